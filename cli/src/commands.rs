@@ -1,0 +1,557 @@
+//! One function per subcommand; each returns the process exit code.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::Context as _;
+use serde_json::json;
+use tokio_util::sync::CancellationToken;
+use xslider_pipeline::{
+    Dag, DirtyReason, Engine, GcMode, KeyPreimage, NodeState, OnFailure, PipelineError, RunOptions,
+};
+use xslider_store::registry::ExecutionFilter;
+
+use crate::{Cli, Command, DagFormat};
+
+const EXIT_BAD_INPUT: i32 = 2;
+
+pub async fn dispatch(cli: Cli) -> i32 {
+    let result = match cli.command {
+        Command::Run {
+            experiment,
+            targets,
+            jobs,
+            keep_going,
+            json,
+        } => run(&cli.store, &experiment, targets, jobs, keep_going, json).await,
+        Command::Plan {
+            experiment,
+            targets,
+            json,
+        } => plan(&cli.store, &experiment, &targets, json).await,
+        Command::Dag { experiment, format } => dag(&cli.store, &experiment, format).await,
+        Command::Status { json } => status(&cli.store, json).await,
+        Command::Runs {
+            experiment,
+            state,
+            stage,
+            node,
+            limit,
+            json,
+        } => {
+            let filter = ExecutionFilter {
+                experiment,
+                state,
+                stage,
+                node_id: node,
+                since_ms: None,
+                limit: Some(limit),
+            };
+            runs(&cli.store, &filter, json).await
+        }
+        Command::Show {
+            node,
+            experiment,
+            json,
+        } => show(&cli.store, &node, experiment.as_deref(), json).await,
+        Command::Diff {
+            a,
+            b,
+            experiment,
+            json,
+        } => diff(&cli.store, &a, &b, experiment.as_deref(), json).await,
+        Command::Report { experiment, json } => report(&cli.store, &experiment, json).await,
+        Command::Gc { dry_run, json } => gc(&cli.store, dry_run, json).await,
+        Command::Stages { json } => stages(json),
+    };
+    match result {
+        Ok(code) => code,
+        Err(error) => {
+            let code = error
+                .downcast_ref::<PipelineError>()
+                .map(PipelineError::exit_code)
+                .unwrap_or(1);
+            if code == EXIT_BAD_INPUT {
+                eprintln!("{error}");
+            } else {
+                eprintln!("error: {error:#}");
+            }
+            code
+        }
+    }
+}
+
+async fn open_engine(store: &Path) -> anyhow::Result<Engine> {
+    Ok(Engine::open(store, xslider_stages::builtin_stages()).await?)
+}
+
+async fn load(
+    store: &Path,
+    experiment: &Path,
+) -> anyhow::Result<(Engine, xslider_pipeline::Experiment, Dag)> {
+    let engine = open_engine(store).await?;
+    let experiment = engine.load(experiment)?;
+    let dag = Dag::expand(&experiment);
+    Ok((engine, experiment, dag))
+}
+
+fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let mut out = std::io::stdout().lock();
+    serde_json::to_writer_pretty(&mut out, value)?;
+    writeln!(out)?;
+    Ok(())
+}
+
+async fn run(
+    store: &Path,
+    experiment: &Path,
+    targets: Vec<String>,
+    jobs: Option<usize>,
+    keep_going: bool,
+    json: bool,
+) -> anyhow::Result<i32> {
+    let (engine, experiment, dag) = load(store, experiment).await?;
+    let mut options = RunOptions {
+        targets,
+        on_failure: if keep_going {
+            OnFailure::KeepGoing
+        } else {
+            OnFailure::Stop
+        },
+        ..RunOptions::default()
+    };
+    if let Some(jobs) = jobs {
+        options.jobs = jobs.max(1);
+    }
+    let cancel = CancellationToken::new();
+    let ctrl_c = {
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("\ncancelling: waiting for running stages to stop (Ctrl-C again to abort at once)");
+                cancel.cancel();
+                if tokio::signal::ctrl_c().await.is_ok() {
+                    std::process::exit(130);
+                }
+            }
+        })
+    };
+    let (sender, receiver) = tokio::sync::mpsc::unbounded_channel();
+    let display = tokio::spawn(crate::progress::show_progress(receiver));
+    let summary = engine
+        .run(&experiment, &dag, &options, Some(sender), cancel)
+        .await;
+    let _ = display.await;
+    ctrl_c.abort();
+    let summary = summary?;
+    if json {
+        print_json(&summary)?;
+    } else {
+        println!(
+            "{}: {} nodes, {} cached, {} ran, {} done by another runner, {} failed, {} skipped{} in {:.1} s",
+            summary.experiment,
+            summary.selected,
+            summary.cached,
+            summary.ran,
+            summary.done_elsewhere,
+            summary.failed.len(),
+            summary.skipped,
+            if summary.cancelled { ", CANCELLED" } else { "" },
+            summary.wall_ms as f64 / 1000.0
+        );
+        for (node, error) in &summary.failed {
+            println!("  failed {node}: {error}");
+        }
+    }
+    Ok(summary.exit_code())
+}
+
+async fn plan(
+    store: &Path,
+    experiment: &Path,
+    targets: &[String],
+    json: bool,
+) -> anyhow::Result<i32> {
+    let (engine, experiment, dag) = load(store, experiment).await?;
+    let plan = engine.plan(&experiment, &dag, targets).await?;
+    if json {
+        print_json(&plan)?;
+        return Ok(0);
+    }
+    let mut out = std::io::stdout().lock();
+    for node in &plan.nodes {
+        let state = match node.state {
+            NodeState::Cached => "cached ",
+            NodeState::Run => "run    ",
+            NodeState::Pending => "pending",
+        };
+        let reasons: Vec<String> = node.reasons.iter().map(DirtyReason::to_string).collect();
+        if reasons.is_empty() {
+            writeln!(out, "{state} {}", node.node_id)?;
+        } else {
+            writeln!(out, "{state} {}  ({})", node.node_id, reasons.join("; "))?;
+        }
+    }
+    writeln!(
+        out,
+        "{} nodes: {} cached, {} to run, {} waiting on upstream",
+        plan.nodes.len(),
+        plan.count(NodeState::Cached),
+        plan.count(NodeState::Run),
+        plan.count(NodeState::Pending)
+    )?;
+    Ok(0)
+}
+
+async fn dag(store: &Path, experiment: &Path, format: DagFormat) -> anyhow::Result<i32> {
+    let (_engine, experiment, dag) = load(store, experiment).await?;
+    match format {
+        DagFormat::Dot => print!("{}", dag.to_dot(&experiment)),
+        DagFormat::Mermaid => print!("{}", dag.to_mermaid(&experiment)),
+        DagFormat::Json => {
+            let nodes: Vec<_> = dag.nodes.iter().map(|n| json!({"id": n.id, "stage": n.stage, "kind": n.kind, "axes": n.axes, "seed": n.seed, "group": n.group_id, "params": n.params})).collect();
+            let edges: Vec<_> = dag.edges().into_iter().map(|(a, b, slot)| json!({"from": dag.nodes[a].id, "to": dag.nodes[b].id, "slot": slot})).collect();
+            let data: Vec<_> = experiment
+                .data
+                .values()
+                .map(|d| json!({"name": d.name, "path": d.path}))
+                .collect();
+            print_json(
+                &json!({"experiment": experiment.name, "data": data, "nodes": nodes, "edges": edges}),
+            )?;
+        }
+    }
+    Ok(0)
+}
+
+async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
+    let engine = open_engine(store).await?;
+    let progress = engine.registry.progress().await?;
+    if json {
+        let mut rows = Vec::new();
+        for p in &progress {
+            let groups = engine.registry.seed_group_progress(p.experiment.id).await?;
+            rows.push(json!({"progress": p, "seed_groups": groups}));
+        }
+        print_json(&rows)?;
+        return Ok(0);
+    }
+    if progress.is_empty() {
+        println!(
+            "no experiment recorded in {}",
+            engine.store.root().display()
+        );
+    }
+    for p in &progress {
+        println!(
+            "{}: {}/{} nodes done, {} running, {} failed; seed groups complete {}/{}  ({})",
+            p.experiment.name,
+            p.n_done,
+            p.n_nodes,
+            p.n_running,
+            p.n_failed,
+            p.n_seed_groups_complete,
+            p.n_seed_groups,
+            p.experiment.path
+        );
+        for g in engine.registry.seed_group_progress(p.experiment.id).await? {
+            if g.group.n_seeds > 1 {
+                println!(
+                    "  {} {}: {}/{} seeds done",
+                    g.group.stage, g.group.axes_json, g.n_done, g.group.n_seeds
+                );
+            }
+        }
+    }
+    Ok(0)
+}
+
+async fn runs(store: &Path, filter: &ExecutionFilter, json: bool) -> anyhow::Result<i32> {
+    let engine = open_engine(store).await?;
+    let rows = engine.registry.executions(filter).await?;
+    if json {
+        print_json(&rows)?;
+        return Ok(0);
+    }
+    let mut out = std::io::stdout().lock();
+    writeln!(
+        out,
+        "{:>6}  {:<11} {:>9}  {:<16} node",
+        "id", "state", "wall", "experiment"
+    )?;
+    for r in rows {
+        let wall = r
+            .wall_ms
+            .map(|w| format!("{:.2}s", w as f64 / 1000.0))
+            .unwrap_or_default();
+        writeln!(
+            out,
+            "{:>6}  {:<11} {:>9}  {:<16} {}",
+            r.id, r.state, wall, r.experiment, r.node_id
+        )?;
+        if let Some(error) = r.error {
+            writeln!(out, "        {error}")?;
+        }
+    }
+    Ok(0)
+}
+
+async fn show(
+    store: &Path,
+    node_id: &str,
+    experiment: Option<&str>,
+    json: bool,
+) -> anyhow::Result<i32> {
+    let engine = open_engine(store).await?;
+    let nodes = engine.registry.node(experiment, node_id).await?;
+    let (experiment_name, node) = match nodes.as_slice() {
+        [] => {
+            return Err(PipelineError::Usage(format!(
+                "no node `{node_id}` is recorded (see `xslider plan` for node ids)"
+            ))
+            .into())
+        }
+        [one] => one.clone(),
+        many => {
+            let names: Vec<&str> = many.iter().map(|(e, _)| e.as_str()).collect();
+            return Err(PipelineError::Usage(format!(
+                "node `{node_id}` is in several experiments ({}); pass --experiment",
+                names.join(", ")
+            ))
+            .into());
+        }
+    };
+    let key = node.current_key.clone();
+    let preimage = match &key {
+        Some(k) => engine.registry.preimage(k).await?,
+        None => None,
+    };
+    let done = match &key {
+        Some(k) => engine.registry.done_execution(k).await?,
+        None => None,
+    };
+    let artifacts: Vec<_> = done
+        .as_ref()
+        .map(|(_, outputs, _, _)| outputs.iter().map(|o| json!({"name": o.name, "hash": o.hash, "path": engine.store.object_path(&o.hash)})).collect())
+        .unwrap_or_default();
+    let value = json!({
+        "experiment": experiment_name,
+        "node": node,
+        "params": serde_json::from_str::<serde_json::Value>(&node.params_json)?,
+        "key": key,
+        "preimage": preimage.as_deref().map(serde_json::from_str::<serde_json::Value>).transpose()?,
+        "execution": done.as_ref().map(|d| &d.0),
+        "artifacts": artifacts,
+        "metrics": done.as_ref().map(|d| d.2.iter().map(|(n, v)| (n.clone(), json!(v))).collect::<serde_json::Map<_, _>>()),
+        "series": done.as_ref().map(|d| &d.3),
+    });
+    if json {
+        print_json(&value)?;
+        return Ok(0);
+    }
+    println!(
+        "node        {} ({}, experiment {experiment_name})",
+        node.node_id, node.kind
+    );
+    println!("seed        {}  group {}", node.seed, node.group_id);
+    println!("params      {}", node.params_json);
+    println!(
+        "key         {}",
+        key.as_deref()
+            .unwrap_or("(not known yet: an input has not been computed)")
+    );
+    if let Some(p) = &preimage {
+        println!("pre-image   {p}");
+    }
+    match &done {
+        None => println!("state       not done"),
+        Some((execution, outputs, metrics, series)) => {
+            println!(
+                "execution   #{} {} in {} ms on {}:{}",
+                execution.id,
+                execution.state,
+                execution.wall_ms.unwrap_or(0),
+                execution.host.as_deref().unwrap_or("?"),
+                execution.pid.unwrap_or(0)
+            );
+            if let Some(log) = &execution.log_path {
+                println!("log         {log}");
+            }
+            for o in outputs {
+                println!(
+                    "artifact    {} = {}",
+                    o.name,
+                    engine.store.object_path(&o.hash).display()
+                );
+            }
+            for (name, v) in metrics {
+                println!("metric      {name} = {v}");
+            }
+            if !series.is_empty() {
+                println!("series      {} points", series.len());
+            }
+        }
+    }
+    Ok(0)
+}
+
+async fn resolve_preimage(
+    engine: &Engine,
+    reference: &str,
+    experiment: Option<&str>,
+) -> anyhow::Result<(String, KeyPreimage)> {
+    let key = if reference.len() == 64 && reference.bytes().all(|b| b.is_ascii_hexdigit()) {
+        reference.to_owned()
+    } else {
+        let nodes = engine.registry.node(experiment, reference).await?;
+        let [(_, node)] = nodes.as_slice() else {
+            return Err(PipelineError::Usage(format!(
+                "`{reference}` names no single recorded node (pass a key, or --experiment)"
+            ))
+            .into());
+        };
+        node.current_key
+            .clone()
+            .ok_or_else(|| PipelineError::Usage(format!("node `{reference}` has no key yet")))?
+    };
+    let json = engine
+        .registry
+        .preimage(&key)
+        .await?
+        .ok_or_else(|| PipelineError::Usage(format!("no pre-image recorded for key {key}")))?;
+    Ok((
+        key,
+        serde_json::from_str(&json).context("reading a recorded pre-image")?,
+    ))
+}
+
+async fn diff(
+    store: &Path,
+    a: &str,
+    b: &str,
+    experiment: Option<&str>,
+    json: bool,
+) -> anyhow::Result<i32> {
+    let engine = open_engine(store).await?;
+    let (key_a, pre_a) = resolve_preimage(&engine, a, experiment).await?;
+    let (key_b, pre_b) = resolve_preimage(&engine, b, experiment).await?;
+    let reasons = xslider_pipeline::key::diff_preimages(&pre_a, &pre_b, true);
+    if json {
+        print_json(&json!({"a": key_a, "b": key_b, "differences": reasons}))?;
+    } else if reasons.is_empty() {
+        println!("same pre-image ({key_a})");
+    } else {
+        for r in reasons {
+            println!("{r}");
+        }
+    }
+    Ok(0)
+}
+
+async fn report(store: &Path, experiment: &str, json: bool) -> anyhow::Result<i32> {
+    let engine = open_engine(store).await?;
+    let rows = match xslider_reports::seed_group_report(&engine.registry, experiment).await {
+        Ok(rows) => rows,
+        Err(xslider_reports::ReportError::UnknownExperiment(name)) => {
+            return Err(PipelineError::Usage(format!(
+                "no experiment `{name}` in the registry (run it first, or see `xslider status`)"
+            ))
+            .into())
+        }
+        Err(e) => return Err(e.into()),
+    };
+    if json {
+        print_json(&rows)?;
+        return Ok(0);
+    }
+    let mut out = std::io::stdout().lock();
+    for row in &rows {
+        writeln!(
+            out,
+            "{:<18} {:<28} {:<24} {}",
+            row.stage,
+            row.axes.to_string(),
+            row.metric,
+            xslider_reports::format_group_value(row)
+        )?;
+    }
+    Ok(0)
+}
+
+async fn gc(store: &Path, dry_run: bool, json: bool) -> anyhow::Result<i32> {
+    let engine = open_engine(store).await?;
+    let report = engine
+        .gc(if dry_run {
+            GcMode::DryRun
+        } else {
+            GcMode::Delete
+        })
+        .await?;
+    if json {
+        print_json(&report)?;
+    } else {
+        println!(
+            "{} {} unreferenced artifacts ({:.1} MB), kept {}; removed {} temporaries and {} work directories",
+            if dry_run { "would remove" } else { "removed" },
+            report.removed,
+            report.removed_bytes as f64 / 1e6,
+            report.kept,
+            report.temporaries_removed,
+            report.work_dirs_removed
+        );
+    }
+    Ok(0)
+}
+
+fn stages(json: bool) -> anyhow::Result<i32> {
+    let registry = xslider_stages::builtin_stages();
+    let kinds: Vec<_> = registry
+        .kinds()
+        .map(|s| {
+            json!({
+                "kind": s.kind(),
+                "version": s.version(),
+                "doc": s.doc(),
+                "params": s.params().iter().map(|p| json!({"name": p.name, "type": p.ty.describe(), "default": p.default, "doc": p.doc})).collect::<Vec<_>>(),
+                "inputs": s.inputs().iter().map(|i| json!({"name": i.name, "many": i.arity == xslider_pipeline::Arity::Many, "doc": i.doc})).collect::<Vec<_>>(),
+                "outputs": s.outputs().iter().map(|o| json!({"name": o.name, "format": o.format, "doc": o.doc})).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    if json {
+        print_json(&kinds)?;
+        return Ok(0);
+    }
+    for s in registry.kinds() {
+        println!("{} (v{}): {}", s.kind(), s.version(), s.doc());
+        for p in s.params() {
+            let default = p
+                .default
+                .as_ref()
+                .map(|d| format!(" [default {d}]"))
+                .unwrap_or_else(|| " [required]".into());
+            println!(
+                "  param  {}: {}{default}: {}",
+                p.name,
+                p.ty.describe(),
+                p.doc
+            );
+        }
+        for i in s.inputs() {
+            println!(
+                "  input  {}{}: {}",
+                i.name,
+                if i.arity == xslider_pipeline::Arity::Many {
+                    " (many)"
+                } else {
+                    ""
+                },
+                i.doc
+            );
+        }
+        for o in s.outputs() {
+            println!("  output {} ({}): {}", o.name, o.format, o.doc);
+        }
+    }
+    Ok(0)
+}

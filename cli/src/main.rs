@@ -1,0 +1,155 @@
+//! `xslider`: the only place that prints, installs logging and (later) picks the burn backend.
+
+mod commands;
+mod progress;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(
+    name = "xslider",
+    version,
+    about = "Deep inertial navigation experiments as cached, resumable DAGs"
+)]
+struct Cli {
+    /// Store directory: artifacts, registry and logs.
+    #[arg(long, global = true, env = "XSLIDER_STORE", default_value = ".xslider")]
+    store: PathBuf,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum DagFormat {
+    Dot,
+    Mermaid,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run an experiment, or only what the named targets need.
+    Run {
+        experiment: PathBuf,
+        /// Node ids, stage names or stage kinds; with their upstream nodes.
+        targets: Vec<String>,
+        /// Stages running at once.
+        #[arg(long, short = 'j')]
+        jobs: Option<usize>,
+        /// After a failure, keep running the nodes that do not depend on it.
+        #[arg(long, short = 'k')]
+        keep_going: bool,
+        /// Print the run summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// List every node and whether it is cached or must run, and why.
+    Plan {
+        experiment: PathBuf,
+        targets: Vec<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Export the graph of stage instances.
+    Dag {
+        experiment: PathBuf,
+        #[arg(long, value_enum, default_value = "dot")]
+        format: DagFormat,
+    },
+    /// Progress of each recorded experiment and its seed groups.
+    Status {
+        #[arg(long)]
+        json: bool,
+    },
+    /// List executions, newest first.
+    Runs {
+        #[arg(long)]
+        experiment: Option<String>,
+        /// queued, running, done, cached, failed, cancelled, skipped, abandoned, invalidated
+        #[arg(long)]
+        state: Option<String>,
+        #[arg(long)]
+        stage: Option<String>,
+        #[arg(long)]
+        node: Option<String>,
+        #[arg(long, default_value_t = 50)]
+        limit: i64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One node: resolved parameters, key pre-image, artifact paths and metrics.
+    Show {
+        node: String,
+        #[arg(long)]
+        experiment: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Compare the key pre-images of two nodes (ids) or keys (hex).
+    Diff {
+        a: String,
+        b: String,
+        #[arg(long)]
+        experiment: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Metrics averaged over each seed group; incomplete groups are marked.
+    Report {
+        /// The experiment's name (as in its `experiment:` key).
+        experiment: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Remove artifacts that no recorded node references.
+    Gc {
+        #[arg(long)]
+        dry_run: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// List the stage kinds with their parameters, inputs and outputs.
+    Stages {
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn install_logging() {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let level = std::env::var("XSLIDER_LOG")
+        .ok()
+        .and_then(|l| l.parse::<tracing::Level>().ok())
+        .unwrap_or(tracing::Level::WARN);
+    let stderr = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_filter(tracing_subscriber::filter::LevelFilter::from_level(level));
+    let _ = tracing_subscriber::registry()
+        .with(stderr)
+        .with(xslider_pipeline::nodelog::NodeLogLayer)
+        .try_init();
+}
+
+use tracing_subscriber::Layer as _;
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    install_logging();
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(runtime) => runtime,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let code = runtime.block_on(commands::dispatch(cli));
+    ExitCode::from(code as u8)
+}

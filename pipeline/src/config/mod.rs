@@ -1,0 +1,729 @@
+//! Experiments in YAML: raw serde types are parsed first (unknown keys and wrong types are
+//! rejected there, with serde_yaml's location), then lowered and validated against the stage
+//! kinds' schemas into [`Experiment`], which is all the engine ever sees.
+
+mod locate;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::Deserialize;
+use serde_yaml::Value;
+use xslider_store::{hash_bytes, ContentHash};
+
+pub use locate::{Location, LocationIndex};
+
+use crate::params::{describe_yaml, ParamType, ParamValue};
+use crate::stage::{Arity, Stage, StageRegistry};
+
+/// One problem in an experiment file, with where it is.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct Diagnostic {
+    pub file: PathBuf,
+    pub line: usize,
+    pub column: usize,
+    /// The dotted path of the key at fault, e.g. `stages.train.params.lr`.
+    pub key: String,
+    pub message: String,
+}
+
+impl fmt::Display for Diagnostic {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}:{}:{}: {}: {}",
+            self.file.display(),
+            self.line,
+            self.column,
+            self.key,
+            self.message
+        )
+    }
+}
+
+/// Every problem found in an experiment file (not just the first).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ConfigError {
+    pub diagnostics: Vec<Diagnostic>,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for (i, d) in self.diagnostics.iter().enumerate() {
+            if i > 0 {
+                writeln!(f)?;
+            }
+            write!(f, "{d}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawExperiment {
+    experiment: String,
+    #[serde(default)]
+    description: String,
+    #[serde(default)]
+    data: BTreeMap<String, RawDataSource>,
+    stages: BTreeMap<String, RawStage>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDataSource {
+    path: String,
+    #[serde(default)]
+    description: String,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawStage {
+    kind: String,
+    #[serde(default)]
+    description: String,
+    #[serde(default)]
+    params: BTreeMap<String, Value>,
+    #[serde(default)]
+    inputs: BTreeMap<String, Value>,
+    #[serde(default)]
+    sweep: BTreeMap<String, Value>,
+    seeds: Option<u32>,
+}
+
+/// A validated experiment.
+#[derive(Clone)]
+pub struct Experiment {
+    pub name: String,
+    pub description: String,
+    pub file: PathBuf,
+    /// Hash of the file's text: recorded so the registry knows which version was planned.
+    pub spec_hash: ContentHash,
+    pub data: BTreeMap<String, DataSource>,
+    pub stages: BTreeMap<String, StageDecl>,
+}
+
+#[derive(Clone, Debug)]
+pub struct DataSource {
+    pub name: String,
+    pub description: String,
+    /// Absolute; relative paths in the file are resolved against the file's directory.
+    pub path: PathBuf,
+}
+
+#[derive(Clone)]
+pub struct StageDecl {
+    pub name: String,
+    pub kind: String,
+    pub description: String,
+    pub stage: Arc<dyn Stage>,
+    /// Fixed parameters with defaults filled in; swept parameters are absent.
+    pub params: BTreeMap<String, ParamValue>,
+    /// Sweep axes in file order of their names (sorted); `seed` is one of them when swept.
+    pub sweep: Vec<(String, Vec<ParamValue>)>,
+    pub inputs: BTreeMap<String, InputBinding>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Source {
+    Stage(String),
+    Data(String),
+}
+
+impl fmt::Display for Source {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Source::Stage(name) => f.write_str(name),
+            Source::Data(name) => write!(f, "data.{name}"),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Gather {
+    /// Bind the one upstream node with the same sweep coordinates.
+    Nothing,
+    /// Bind every upstream node that differs only along these axes.
+    Axes(Vec<String>),
+    /// Bind every upstream node.
+    All,
+}
+
+#[derive(Clone, Debug)]
+pub struct InputBinding {
+    pub source: Source,
+    pub gather: Gather,
+}
+
+pub const SEED_AXIS: &str = "seed";
+
+fn valid_name(name: &str) -> bool {
+    !name.is_empty()
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
+struct Lowering<'a> {
+    file: &'a Path,
+    index: LocationIndex,
+    diagnostics: Vec<Diagnostic>,
+}
+
+impl Lowering<'_> {
+    fn error_at(&mut self, location: Location, path: &[&str], message: impl Into<String>) {
+        self.diagnostics.push(Diagnostic {
+            file: self.file.to_path_buf(),
+            line: location.line,
+            column: location.column,
+            key: if path.is_empty() {
+                "(document)".to_owned()
+            } else {
+                path.join(".")
+            },
+            message: message.into(),
+        });
+    }
+    fn key_error(&mut self, path: &[&str], message: impl Into<String>) {
+        let location = self.index.key(path);
+        self.error_at(location, path, message);
+    }
+    fn value_error(&mut self, path: &[&str], message: impl Into<String>) {
+        let location = self.index.value(path);
+        self.error_at(location, path, message);
+    }
+}
+
+/// Reads, parses and validates an experiment file against the known stage kinds.
+pub fn load_experiment(file: &Path, kinds: &StageRegistry) -> Result<Experiment, ConfigError> {
+    let text = std::fs::read_to_string(file).map_err(|e| ConfigError {
+        diagnostics: vec![Diagnostic {
+            file: file.to_path_buf(),
+            line: 0,
+            column: 0,
+            key: "(file)".into(),
+            message: format!("cannot read the experiment file: {e}"),
+        }],
+    })?;
+    parse_experiment(file, &text, kinds)
+}
+
+pub fn parse_experiment(
+    file: &Path,
+    text: &str,
+    kinds: &StageRegistry,
+) -> Result<Experiment, ConfigError> {
+    let raw: RawExperiment = serde_yaml::from_str(text).map_err(|e| {
+        let (line, column) = e
+            .location()
+            .map(|l| (l.line(), l.column()))
+            .unwrap_or((1, 1));
+        let message = e.to_string();
+        // serde_yaml writes "path.to.key: message at line L column C"; split the key out.
+        let message = message
+            .split(" at line ")
+            .next()
+            .unwrap_or(&message)
+            .to_owned();
+        let (key, message) = match message.split_once(": ") {
+            Some((key, rest)) if !key.contains(' ') => (key.to_owned(), rest.to_owned()),
+            _ => ("(document)".to_owned(), message),
+        };
+        ConfigError {
+            diagnostics: vec![Diagnostic {
+                file: file.to_path_buf(),
+                line,
+                column,
+                key,
+                message,
+            }],
+        }
+    })?;
+    let mut lowering = Lowering {
+        file,
+        index: LocationIndex::build(text),
+        diagnostics: Vec::new(),
+    };
+    let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
+    let base_dir = if base_dir.as_os_str().is_empty() {
+        PathBuf::from(".")
+    } else {
+        base_dir
+    };
+
+    if !valid_name(&raw.experiment) {
+        lowering.value_error(
+            &["experiment"],
+            "an experiment name is letters, digits, `-` and `_`",
+        );
+    }
+    let mut data = BTreeMap::new();
+    for (name, source) in &raw.data {
+        if !valid_name(name) {
+            lowering.key_error(
+                &["data", name],
+                "a data source name is letters, digits, `-` and `_`",
+            );
+        }
+        let path = base_dir.join(&source.path);
+        match std::fs::canonicalize(&path) {
+            Ok(path) => {
+                data.insert(
+                    name.clone(),
+                    DataSource {
+                        name: name.clone(),
+                        description: source.description.clone(),
+                        path,
+                    },
+                );
+            }
+            Err(e) => lowering.value_error(
+                &["data", name, "path"],
+                format!("cannot open `{}`: {e}", path.display()),
+            ),
+        }
+    }
+
+    let mut stages = BTreeMap::new();
+    for (name, raw_stage) in &raw.stages {
+        if let Some(decl) = lower_stage(&mut lowering, name, raw_stage, &raw, kinds) {
+            stages.insert(name.clone(), decl);
+        }
+    }
+    check_cycles(&mut lowering, &stages);
+    if lowering.diagnostics.is_empty() {
+        check_axes(&mut lowering, &stages);
+    }
+    if !lowering.diagnostics.is_empty() {
+        lowering.diagnostics.sort_by_key(|d| (d.line, d.column));
+        return Err(ConfigError {
+            diagnostics: lowering.diagnostics,
+        });
+    }
+    Ok(Experiment {
+        name: raw.experiment,
+        description: raw.description,
+        file: std::fs::canonicalize(file).unwrap_or_else(|_| file.to_path_buf()),
+        spec_hash: hash_bytes(text.as_bytes()),
+        data,
+        stages,
+    })
+}
+
+fn lower_stage(
+    lw: &mut Lowering<'_>,
+    name: &str,
+    raw: &RawStage,
+    experiment: &RawExperiment,
+    kinds: &StageRegistry,
+) -> Option<StageDecl> {
+    if !valid_name(name) {
+        lw.key_error(
+            &["stages", name],
+            "a stage name is letters, digits, `-` and `_`",
+        );
+    }
+    let Some(stage) = kinds.get(&raw.kind) else {
+        lw.value_error(
+            &["stages", name, "kind"],
+            format!(
+                "unknown stage kind `{}`; known kinds: {}",
+                raw.kind,
+                kinds.names().join(", ")
+            ),
+        );
+        return None;
+    };
+    let specs = stage.params();
+    let mut params = BTreeMap::new();
+    for (param, value) in &raw.params {
+        let Some(spec) = specs.iter().find(|s| s.name == param) else {
+            let known: Vec<_> = specs.iter().map(|s| s.name).collect();
+            lw.key_error(
+                &["stages", name, "params", param],
+                format!(
+                    "unknown parameter of `{}`; it takes: {}",
+                    raw.kind,
+                    if known.is_empty() {
+                        "none".into()
+                    } else {
+                        known.join(", ")
+                    }
+                ),
+            );
+            continue;
+        };
+        match spec.ty.coerce(value) {
+            Ok(v) => {
+                params.insert(param.clone(), v);
+            }
+            Err(message) => lw.value_error(&["stages", name, "params", param], message),
+        }
+    }
+
+    let mut sweep = Vec::new();
+    if let Some(n) = raw.seeds {
+        if raw.sweep.contains_key(SEED_AXIS) {
+            lw.key_error(
+                &["stages", name, "seeds"],
+                "`seeds` and `sweep.seed` both set the seeds; keep one",
+            );
+        } else if n == 0 {
+            lw.value_error(&["stages", name, "seeds"], "expected at least one seed");
+        } else {
+            sweep.push((
+                SEED_AXIS.to_owned(),
+                (0..n as i64).map(ParamValue::Int).collect(),
+            ));
+        }
+    }
+    for (axis, values) in &raw.sweep {
+        let path = ["stages", name, "sweep", axis.as_str()];
+        let ty = if axis == SEED_AXIS {
+            ParamType::Int {
+                min: Some(0),
+                max: None,
+            }
+        } else if let Some(spec) = specs.iter().find(|s| s.name == axis) {
+            if raw.params.contains_key(axis) {
+                lw.key_error(
+                    &path,
+                    format!("`{axis}` is both set in `params` and swept; keep one"),
+                );
+                continue;
+            }
+            spec.ty.clone()
+        } else {
+            lw.key_error(&path, format!("cannot sweep `{axis}`: `{}` has no such parameter (sweep `seed` or one of its parameters)", raw.kind));
+            continue;
+        };
+        let Value::Sequence(items) = values else {
+            lw.value_error(
+                &path,
+                format!(
+                    "expected a list of values to sweep, found {}",
+                    describe_yaml(values)
+                ),
+            );
+            continue;
+        };
+        if items.is_empty() {
+            lw.value_error(&path, "expected at least one value to sweep");
+            continue;
+        }
+        let mut coerced = Vec::new();
+        for (i, item) in items.iter().enumerate() {
+            let index = i.to_string();
+            match ty.coerce(item) {
+                Ok(v) if coerced.contains(&v) => lw.value_error(
+                    &[&path[..], &[index.as_str()]].concat(),
+                    format!("`{v}` is swept twice"),
+                ),
+                Ok(v) => coerced.push(v),
+                Err(message) => lw.value_error(&[&path[..], &[index.as_str()]].concat(), message),
+            }
+        }
+        sweep.push((axis.clone(), coerced));
+    }
+    sweep.sort_by(|a, b| a.0.cmp(&b.0));
+    let swept: BTreeSet<&str> = sweep.iter().map(|(a, _)| a.as_str()).collect();
+    for spec in &specs {
+        if params.contains_key(spec.name)
+            || swept.contains(spec.name)
+            || raw.params.contains_key(spec.name)
+        {
+            continue;
+        }
+        match &spec.default {
+            Some(default) => {
+                params.insert(spec.name.to_owned(), default.clone());
+            }
+            None => lw.key_error(
+                &["stages", name],
+                format!(
+                    "missing required parameter `{}` of `{}` ({})",
+                    spec.name, raw.kind, spec.doc
+                ),
+            ),
+        }
+    }
+
+    let input_specs = stage.inputs();
+    let mut inputs = BTreeMap::new();
+    for (slot, value) in &raw.inputs {
+        let path = ["stages", name, "inputs", slot.as_str()];
+        let Some(spec) = input_specs.iter().find(|s| s.name == slot) else {
+            let known: Vec<_> = input_specs.iter().map(|s| s.name).collect();
+            lw.key_error(
+                &path,
+                format!(
+                    "unknown input of `{}`; it takes: {}",
+                    raw.kind,
+                    if known.is_empty() {
+                        "none".into()
+                    } else {
+                        known.join(", ")
+                    }
+                ),
+            );
+            continue;
+        };
+        if let Some(binding) = lower_input(lw, &path, value, experiment) {
+            if spec.arity == Arity::One && binding.gather != Gather::Nothing {
+                lw.value_error(
+                    &path,
+                    format!(
+                        "input `{slot}` of `{}` takes one upstream node; it cannot gather",
+                        raw.kind
+                    ),
+                );
+                continue;
+            }
+            inputs.insert(slot.clone(), binding);
+        }
+    }
+    for spec in &input_specs {
+        if !raw.inputs.contains_key(spec.name) {
+            lw.key_error(
+                &["stages", name],
+                format!(
+                    "missing input `{}` of `{}` ({})",
+                    spec.name, raw.kind, spec.doc
+                ),
+            );
+        }
+    }
+    Some(StageDecl {
+        name: name.to_owned(),
+        kind: raw.kind.clone(),
+        description: raw.description.clone(),
+        stage: stage.clone(),
+        params,
+        sweep,
+        inputs,
+    })
+}
+
+fn lower_input(
+    lw: &mut Lowering<'_>,
+    path: &[&str],
+    value: &Value,
+    experiment: &RawExperiment,
+) -> Option<InputBinding> {
+    let resolve = |lw: &mut Lowering<'_>, reference: &str, at: &[&str]| -> Option<Source> {
+        if let Some(data) = reference.strip_prefix("data.") {
+            if experiment.data.contains_key(data) {
+                return Some(Source::Data(data.to_owned()));
+            }
+            let known: Vec<_> = experiment.data.keys().cloned().collect();
+            lw.value_error(
+                at,
+                format!(
+                    "no data source `{data}` (declared: {})",
+                    if known.is_empty() {
+                        "none".into()
+                    } else {
+                        known.join(", ")
+                    }
+                ),
+            );
+            return None;
+        }
+        if experiment.stages.contains_key(reference) {
+            return Some(Source::Stage(reference.to_owned()));
+        }
+        lw.value_error(at, format!("no stage `{reference}` in this experiment (an input names a stage, or `data.NAME` for a data source)"));
+        None
+    };
+    match value {
+        Value::String(reference) => resolve(lw, reference, path).map(|source| InputBinding {
+            source,
+            gather: Gather::Nothing,
+        }),
+        Value::Mapping(map) => {
+            let mut source = None;
+            let mut gather = Gather::Nothing;
+            for (key, item) in map {
+                let key = key.as_str().unwrap_or("<non-string key>");
+                let at = [path, &[key]].concat();
+                match (key, item) {
+                    ("from", Value::String(reference)) => source = resolve(lw, reference, &at),
+                    ("gather", Value::String(all)) if all == "all" => gather = Gather::All,
+                    ("gather", Value::Sequence(axes)) => {
+                        let mut names = Vec::new();
+                        for (i, axis) in axes.iter().enumerate() {
+                            match axis.as_str() {
+                                Some(a) => names.push(a.to_owned()),
+                                None => lw.value_error(
+                                    &[&at[..], &[i.to_string().as_str()]].concat(),
+                                    "expected an axis name",
+                                ),
+                            }
+                        }
+                        gather = Gather::Axes(names);
+                    }
+                    ("from", other) => lw.value_error(
+                        &at,
+                        format!(
+                            "expected a stage name or `data.NAME`, found {}",
+                            describe_yaml(other)
+                        ),
+                    ),
+                    ("gather", other) => lw.value_error(
+                        &at,
+                        format!(
+                            "expected a list of sweep axes or `all`, found {}",
+                            describe_yaml(other)
+                        ),
+                    ),
+                    _ => lw.key_error(
+                        &at,
+                        "unknown key of an input; expected `from` and optionally `gather`",
+                    ),
+                }
+            }
+            if !map.contains_key("from") {
+                lw.value_error(
+                    path,
+                    "missing `from`: the stage or `data.NAME` this input reads",
+                );
+            }
+            source.map(|source| InputBinding { source, gather })
+        }
+        other => {
+            lw.value_error(
+                path,
+                format!(
+                    "expected a stage name, `data.NAME` or a mapping with `from`, found {}",
+                    describe_yaml(other)
+                ),
+            );
+            None
+        }
+    }
+}
+
+/// Rejects dependency cycles between stages, naming every stage on the cycle.
+fn check_cycles(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
+    let mut graph = petgraph::graph::DiGraph::<&str, ()>::new();
+    let ids: BTreeMap<&str, _> = stages
+        .keys()
+        .map(|name| (name.as_str(), graph.add_node(name.as_str())))
+        .collect();
+    for (name, decl) in stages {
+        for binding in decl.inputs.values() {
+            if let Source::Stage(upstream) = &binding.source {
+                if let Some(&from) = ids.get(upstream.as_str()) {
+                    graph.add_edge(from, ids[name.as_str()], ());
+                }
+            }
+        }
+    }
+    for component in petgraph::algo::tarjan_scc(&graph) {
+        let is_cycle = component.len() > 1 || graph.contains_edge(component[0], component[0]);
+        if !is_cycle {
+            continue;
+        }
+        let mut members: Vec<&str> = component.iter().map(|&i| graph[i]).collect();
+        members.sort();
+        let first = members[0];
+        let slot = stages[first]
+            .inputs
+            .iter()
+            .find(|(_, b)| matches!(&b.source, Source::Stage(s) if members.contains(&s.as_str())))
+            .map(|(slot, _)| slot.clone())
+            .unwrap_or_default();
+        lw.value_error(
+            &["stages", first, "inputs", &slot],
+            format!("dependency cycle between stages: {}", members.join(" -> ")),
+        );
+    }
+}
+
+/// Checks sweep axes across stages: gathered axes must exist upstream, and a stage must not
+/// sweep an axis that it already inherits from an input.
+fn check_axes(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
+    let mut axes_of: BTreeMap<&str, BTreeSet<String>> = BTreeMap::new();
+    let order = stage_order(stages);
+    for name in order {
+        let decl = &stages[name];
+        let mut inherited = BTreeSet::new();
+        for (slot, binding) in &decl.inputs {
+            let Source::Stage(upstream) = &binding.source else {
+                if binding.gather != Gather::Nothing {
+                    lw.value_error(
+                        &["stages", name, "inputs", slot],
+                        "a data source has no sweep axes to gather",
+                    );
+                }
+                continue;
+            };
+            let upstream_axes = axes_of.get(upstream.as_str()).cloned().unwrap_or_default();
+            match &binding.gather {
+                Gather::Nothing => inherited.extend(upstream_axes),
+                Gather::All => {}
+                Gather::Axes(gathered) => {
+                    for axis in gathered {
+                        if !upstream_axes.contains(axis) {
+                            lw.value_error(
+                                &["stages", name, "inputs", slot, "gather"],
+                                format!(
+                                    "stage `{upstream}` is not swept along `{axis}` (its axes: {})",
+                                    if upstream_axes.is_empty() {
+                                        "none".into()
+                                    } else {
+                                        upstream_axes.iter().cloned().collect::<Vec<_>>().join(", ")
+                                    }
+                                ),
+                            );
+                        }
+                    }
+                    inherited.extend(upstream_axes.into_iter().filter(|a| !gathered.contains(a)));
+                }
+            }
+        }
+        let mut axes = inherited.clone();
+        for (axis, _) in &decl.sweep {
+            if inherited.contains(axis) {
+                lw.key_error(
+                    &["stages", name, "sweep", axis],
+                    format!("`{axis}` is already swept upstream; this stage inherits it"),
+                );
+            }
+            axes.insert(axis.clone());
+        }
+        axes_of.insert(name, axes);
+    }
+}
+
+/// Stage names in dependency order (inputs first), ties broken by name. Assumes no cycles.
+pub fn stage_order(stages: &BTreeMap<String, StageDecl>) -> Vec<&str> {
+    let mut order = Vec::with_capacity(stages.len());
+    let mut placed = BTreeSet::new();
+    while order.len() < stages.len() {
+        let before = order.len();
+        for (name, decl) in stages {
+            if placed.contains(name.as_str()) {
+                continue;
+            }
+            let ready = decl.inputs.values().all(|b| match &b.source {
+                Source::Stage(s) => placed.contains(s.as_str()) || !stages.contains_key(s),
+                Source::Data(_) => true,
+            });
+            if ready {
+                placed.insert(name.as_str());
+                order.push(name.as_str());
+            }
+        }
+        if order.len() == before {
+            break;
+        }
+    }
+    order
+}

@@ -1,0 +1,332 @@
+//! Sweep expansion: stage declarations become stage instances (nodes) in a petgraph DAG.
+//!
+//! A node's coordinates are its stage's own sweep axes plus every axis it inherits from its
+//! inputs; an input binds the upstream nodes that agree on the shared coordinates (a natural
+//! join), and `gather` lets one node read all upstream nodes along the gathered axes.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::fmt::Write;
+
+use petgraph::graph::{DiGraph, NodeIndex};
+use petgraph::visit::EdgeRef;
+use petgraph::Direction;
+use xslider_store::hash_bytes;
+
+use crate::config::{stage_order, Experiment, Gather, Source, SEED_AXIS};
+use crate::params::{ParamValue, Params};
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum InputRef {
+    Node(usize),
+    Data(String),
+}
+
+#[derive(Clone, Debug)]
+pub struct NodeSpec {
+    /// `stage` or `stage[axis=value,...]`, axes sorted: stable, readable, usable as a target.
+    pub id: String,
+    pub stage: String,
+    pub kind: String,
+    pub axes: BTreeMap<String, ParamValue>,
+    pub seed: u64,
+    pub params: Params,
+    /// The seed group: same stage and coordinates except the seed.
+    pub group_id: String,
+    pub inputs: BTreeMap<String, Vec<InputRef>>,
+}
+
+pub struct Dag {
+    pub nodes: Vec<NodeSpec>,
+    pub graph: DiGraph<usize, String>,
+    /// Node indices with every node after its inputs.
+    pub order: Vec<usize>,
+    by_id: HashMap<String, usize>,
+}
+
+pub fn node_id(stage: &str, axes: &BTreeMap<String, ParamValue>) -> String {
+    if axes.is_empty() {
+        return stage.to_owned();
+    }
+    let coordinates: Vec<String> = axes.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    format!("{stage}[{}]", coordinates.join(","))
+}
+
+fn axes_key(axes: &BTreeMap<String, ParamValue>, keep: &BTreeSet<String>) -> String {
+    let projected: BTreeMap<&String, &ParamValue> =
+        axes.iter().filter(|(k, _)| keep.contains(*k)).collect();
+    serde_json::to_string(&projected).expect("axes serialise")
+}
+
+fn cartesian(sweep: &[(String, Vec<ParamValue>)]) -> Vec<BTreeMap<String, ParamValue>> {
+    let mut combos = vec![BTreeMap::new()];
+    for (axis, values) in sweep {
+        let mut next = Vec::with_capacity(combos.len() * values.len());
+        for combo in &combos {
+            for value in values {
+                let mut c = combo.clone();
+                c.insert(axis.clone(), value.clone());
+                next.push(c);
+            }
+        }
+        combos = next;
+    }
+    combos
+}
+
+impl Dag {
+    pub fn expand(experiment: &Experiment) -> Dag {
+        let mut nodes: Vec<NodeSpec> = Vec::new();
+        let mut of_stage: HashMap<&str, Vec<usize>> = HashMap::new();
+        for stage_name in stage_order(&experiment.stages) {
+            let decl = &experiment.stages[stage_name];
+            let mut assignments = cartesian(&decl.sweep);
+            // For each input slot: the upstream axes it shares with this stage, and the upstream
+            // nodes indexed by their projection onto those axes.
+            let mut slot_lookup: Vec<(&str, BTreeSet<String>, HashMap<String, Vec<usize>>)> =
+                Vec::new();
+            for (slot, binding) in &decl.inputs {
+                let Source::Stage(upstream) = &binding.source else {
+                    continue;
+                };
+                let upstream_nodes = &of_stage[upstream.as_str()];
+                let upstream_axes: BTreeSet<String> = upstream_nodes
+                    .first()
+                    .map(|&i| nodes[i].axes.keys().cloned().collect())
+                    .unwrap_or_default();
+                let shared: BTreeSet<String> = match &binding.gather {
+                    Gather::Nothing => upstream_axes,
+                    Gather::All => BTreeSet::new(),
+                    Gather::Axes(gathered) => upstream_axes
+                        .into_iter()
+                        .filter(|a| !gathered.contains(a))
+                        .collect(),
+                };
+                let mut by_projection: HashMap<String, Vec<usize>> = HashMap::new();
+                let mut projections: Vec<BTreeMap<String, ParamValue>> = Vec::new();
+                for &i in upstream_nodes {
+                    let key = axes_key(&nodes[i].axes, &shared);
+                    let entry = by_projection.entry(key).or_default();
+                    if entry.is_empty() {
+                        projections.push(
+                            nodes[i]
+                                .axes
+                                .iter()
+                                .filter(|(k, _)| shared.contains(*k))
+                                .map(|(k, v)| (k.clone(), v.clone()))
+                                .collect(),
+                        );
+                    }
+                    entry.push(i);
+                }
+                assignments = natural_join(assignments, &projections);
+                slot_lookup.push((slot.as_str(), shared, by_projection));
+            }
+            let mut indices = Vec::with_capacity(assignments.len());
+            for axes in assignments {
+                let mut params = decl.params.clone();
+                for (axis, _) in &decl.sweep {
+                    if axis != SEED_AXIS {
+                        params.insert(axis.clone(), axes[axis].clone());
+                    }
+                }
+                let mut inputs: BTreeMap<String, Vec<InputRef>> = BTreeMap::new();
+                for (slot, binding) in &decl.inputs {
+                    if let Source::Data(name) = &binding.source {
+                        inputs.insert(slot.clone(), vec![InputRef::Data(name.clone())]);
+                    }
+                }
+                for (slot, shared, by_projection) in &slot_lookup {
+                    let bound = by_projection
+                        .get(&axes_key(&axes, shared))
+                        .cloned()
+                        .unwrap_or_default();
+                    inputs.insert(
+                        slot.to_string(),
+                        bound.into_iter().map(InputRef::Node).collect(),
+                    );
+                }
+                let seed = match axes.get(SEED_AXIS) {
+                    Some(ParamValue::Int(s)) => *s as u64,
+                    _ => 0,
+                };
+                let mut group_axes = axes.clone();
+                group_axes.remove(SEED_AXIS);
+                let group_id = hash_bytes(
+                    format!(
+                        "{}\0{}\0{}",
+                        experiment.name,
+                        stage_name,
+                        serde_json::to_string(&group_axes).expect("axes serialise")
+                    )
+                    .as_bytes(),
+                )
+                .short()
+                .to_owned();
+                indices.push(nodes.len());
+                nodes.push(NodeSpec {
+                    id: node_id(stage_name, &axes),
+                    stage: stage_name.to_owned(),
+                    kind: decl.kind.clone(),
+                    axes,
+                    seed,
+                    params: Params(params),
+                    group_id,
+                    inputs,
+                });
+            }
+            of_stage.insert(stage_name, indices);
+        }
+        let mut graph = DiGraph::with_capacity(nodes.len(), nodes.len());
+        for i in 0..nodes.len() {
+            graph.add_node(i);
+        }
+        for (i, node) in nodes.iter().enumerate() {
+            for (slot, refs) in &node.inputs {
+                for r in refs {
+                    if let InputRef::Node(upstream) = r {
+                        graph.add_edge(NodeIndex::new(*upstream), NodeIndex::new(i), slot.clone());
+                    }
+                }
+            }
+        }
+        let by_id = nodes
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.id.clone(), i))
+            .collect();
+        // Expansion walks stages in dependency order, so node order is already topological.
+        let order = (0..nodes.len()).collect();
+        Dag {
+            nodes,
+            graph,
+            order,
+            by_id,
+        }
+    }
+
+    pub fn index_of(&self, node_id: &str) -> Option<usize> {
+        self.by_id.get(node_id).copied()
+    }
+
+    pub fn dependents(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        self.graph
+            .neighbors_directed(NodeIndex::new(i), Direction::Outgoing)
+            .map(|n| n.index())
+    }
+
+    pub fn upstream(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        self.graph
+            .neighbors_directed(NodeIndex::new(i), Direction::Incoming)
+            .map(|n| n.index())
+    }
+
+    /// The nodes that the targets need: each target (a node id, a stage name or a stage kind)
+    /// with everything upstream of it. No targets select everything.
+    pub fn select(&self, targets: &[String]) -> Result<BTreeSet<usize>, String> {
+        if targets.is_empty() {
+            return Ok((0..self.nodes.len()).collect());
+        }
+        let mut stack = Vec::new();
+        for target in targets {
+            let matched: Vec<usize> = match self.index_of(target) {
+                Some(i) => vec![i],
+                None => (0..self.nodes.len())
+                    .filter(|&i| self.nodes[i].stage == *target || self.nodes[i].kind == *target)
+                    .collect(),
+            };
+            if matched.is_empty() {
+                return Err(format!("target `{target}` is neither a node id, a stage name nor a stage kind of this experiment"));
+            }
+            stack.extend(matched);
+        }
+        let mut selected = BTreeSet::new();
+        while let Some(i) = stack.pop() {
+            if selected.insert(i) {
+                stack.extend(self.upstream(i));
+            }
+        }
+        Ok(selected)
+    }
+
+    pub fn to_dot(&self, experiment: &Experiment) -> String {
+        let mut out = String::from(
+            "digraph xslider {\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];\n",
+        );
+        for name in experiment.data.keys() {
+            let _ = writeln!(out, "  \"data.{name}\" [shape=cylinder];");
+        }
+        for node in &self.nodes {
+            let _ = writeln!(
+                out,
+                "  \"{}\" [label=\"{}\\n({})\"];",
+                node.id, node.id, node.kind
+            );
+        }
+        for node in &self.nodes {
+            for (slot, refs) in &node.inputs {
+                for r in refs {
+                    let from = match r {
+                        InputRef::Node(i) => self.nodes[*i].id.clone(),
+                        InputRef::Data(name) => format!("data.{name}"),
+                    };
+                    let _ = writeln!(out, "  \"{from}\" -> \"{}\" [label=\"{slot}\"];", node.id);
+                }
+            }
+        }
+        out.push_str("}\n");
+        out
+    }
+
+    pub fn to_mermaid(&self, experiment: &Experiment) -> String {
+        // Mermaid ids cannot hold brackets or `=`: number the nodes and put ids in labels.
+        let mut out = String::from("flowchart LR\n");
+        for (i, name) in experiment.data.keys().enumerate() {
+            let _ = writeln!(out, "  d{i}[(\"data.{name}\")]");
+        }
+        let data_index: HashMap<&str, usize> = experiment
+            .data
+            .keys()
+            .enumerate()
+            .map(|(i, n)| (n.as_str(), i))
+            .collect();
+        for (i, node) in self.nodes.iter().enumerate() {
+            let _ = writeln!(out, "  n{i}[\"{}<br/>({})\"]", node.id, node.kind);
+        }
+        for (i, node) in self.nodes.iter().enumerate() {
+            for (slot, refs) in &node.inputs {
+                for r in refs {
+                    let from = match r {
+                        InputRef::Node(j) => format!("n{j}"),
+                        InputRef::Data(name) => format!("d{}", data_index[name.as_str()]),
+                    };
+                    let _ = writeln!(out, "  {from} -->|{slot}| n{i}");
+                }
+            }
+        }
+        out
+    }
+
+    pub fn edges(&self) -> Vec<(usize, usize, &str)> {
+        self.graph
+            .edge_references()
+            .map(|e| (e.source().index(), e.target().index(), e.weight().as_str()))
+            .collect()
+    }
+}
+
+fn natural_join(
+    left: Vec<BTreeMap<String, ParamValue>>,
+    right: &[BTreeMap<String, ParamValue>],
+) -> Vec<BTreeMap<String, ParamValue>> {
+    let mut joined = Vec::with_capacity(left.len() * right.len().max(1));
+    for l in &left {
+        for r in right {
+            if r.iter().all(|(k, v)| l.get(k).is_none_or(|lv| lv == v)) {
+                let mut merged = l.clone();
+                merged.extend(r.iter().map(|(k, v)| (k.clone(), v.clone())));
+                joined.push(merged);
+            }
+        }
+    }
+    joined
+}

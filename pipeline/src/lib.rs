@@ -1,0 +1,28 @@
+//! The pipeline: experiments in YAML, their expansion into a DAG of stage instances, cache keys,
+//! plans and the scheduler.
+//!
+//! Architecture invariant: this crate owns the [`Stage`] trait and calls it, but knows no stage
+//! kind; it never prints (progress goes out as [`RunEvent`]s) and never names a burn backend.
+
+pub mod config;
+pub mod dag;
+mod engine;
+mod error;
+pub mod key;
+pub mod lease;
+pub mod nodelog;
+pub mod params;
+pub mod run;
+pub mod stage;
+
+pub use config::{load_experiment, parse_experiment, ConfigError, Diagnostic, Experiment};
+pub use dag::Dag;
+pub use engine::{Engine, GcMode, GcReport, NodeState, Plan, PlannedNode, DATA_ARTIFACT};
+pub use error::PipelineError;
+pub use key::{DirtyReason, KeyPreimage};
+pub use params::{ParamSpec, ParamType, ParamValue, Params};
+pub use run::{FaultHook, FaultPoint, OnFailure, RunEvent, RunOptions, RunSummary};
+pub use stage::{
+    Arity, InputArtifacts, InputSpec, OutputSpec, Stage, StageContext, StageError, StageErrorKind,
+    StageRegistry,
+};

@@ -1,0 +1,843 @@
+//! Executing a plan: one coordinator (this function's loop) owns the registry writes and the
+//! scheduling state; stages run on blocking threads, at most `jobs` at a time.
+//!
+//! One run, step by step:
+//! 1. snapshot the registry, record the experiment's nodes, queue the nodes that must run;
+//! 2. walk nodes in dependency order: a node whose inputs are known gets its key; a cached key
+//!    with intact artifacts is done at once, otherwise the node is claimed in the registry
+//!    (`BEGIN IMMEDIATE`) and handed to a blocking thread;
+//! 3. a finished stage's outputs are committed to the store (temp, fsync, rename), then recorded
+//!    as done; only then do dependents see its output hashes and get their own keys;
+//! 4. a key held by another live runner is polled until that runner finishes it; a dead
+//!    runner's lease is reclaimed.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::sync::mpsc::UnboundedSender;
+use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
+use xslider_store::registry::{
+    Claim, ClaimRequest, FinishedExecution, FinishedOutput, Liveness, NodeRecord, SeedGroupRecord,
+    SeriesPoint,
+};
+use xslider_store::{ArtifactStore, ContentHash};
+
+use crate::config::Experiment;
+use crate::dag::{Dag, NodeSpec};
+use crate::engine::{Assessment, Engine};
+use crate::key::DirtyReason;
+use crate::lease::{peak_rss_bytes, pid_alive};
+use crate::nodelog::{NodeLog, NODE_SPAN};
+use crate::stage::{InputArtifacts, Stage, StageContext, StageError, StageErrorKind};
+use crate::PipelineError;
+
+/// Progress of a run, for whoever displays it (the binary's progress bars).
+#[derive(Clone, Debug, Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum RunEvent {
+    Planned {
+        total: usize,
+        cached: usize,
+        to_run: usize,
+    },
+    NodeCached {
+        node_id: String,
+    },
+    NodeStarted {
+        node_id: String,
+        reasons: Vec<String>,
+    },
+    NodeProgress {
+        node_id: String,
+        done: u64,
+        total: u64,
+    },
+    NodeFinished {
+        node_id: String,
+        wall_ms: i64,
+    },
+    NodeFailed {
+        node_id: String,
+        error: String,
+    },
+    NodeSkipped {
+        node_id: String,
+        reason: String,
+    },
+    WaitingOnOtherRunner {
+        node_id: String,
+        host: String,
+        pid: u32,
+    },
+    LeaseReclaimed {
+        node_id: String,
+        host: String,
+        pid: u32,
+    },
+}
+
+/// Where a test may crash a run, to prove that resuming gives the same artifacts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FaultPoint {
+    StageStarted,
+    OutputsWritten,
+    OutputsCommitted,
+    ExecutionRecorded,
+}
+
+pub type FaultHook = Arc<dyn Fn(FaultPoint, &str) + Send + Sync>;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnFailure {
+    /// Start nothing new after a failure; running nodes finish.
+    Stop,
+    /// Keep running every node that does not depend on a failed one.
+    KeepGoing,
+}
+
+#[derive(Clone)]
+pub struct RunOptions {
+    pub jobs: usize,
+    pub on_failure: OnFailure,
+    pub targets: Vec<String>,
+    pub heartbeat_interval: Duration,
+    /// A lease not renewed for this long is dead, wherever its holder runs.
+    pub lease_timeout: Duration,
+    /// How often a node held by another runner is looked at again.
+    pub poll_interval: Duration,
+    pub fault_hook: Option<FaultHook>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            jobs: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
+            on_failure: OnFailure::Stop,
+            targets: Vec::new(),
+            heartbeat_interval: Duration::from_secs(5),
+            lease_timeout: Duration::from_secs(60),
+            poll_interval: Duration::from_millis(250),
+            fault_hook: None,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RunSummary {
+    pub experiment: String,
+    pub selected: usize,
+    pub cached: usize,
+    pub ran: usize,
+    /// Finished by another runner while this one waited.
+    pub done_elsewhere: usize,
+    pub failed: Vec<(String, String)>,
+    pub skipped: usize,
+    pub cancelled: bool,
+    pub wall_ms: u128,
+}
+
+impl RunSummary {
+    /// 0 all done, 1 some node failed or was skipped, 130 cancelled.
+    pub fn exit_code(&self) -> i32 {
+        if self.cancelled {
+            130
+        } else if !self.failed.is_empty() || self.skipped > 0 {
+            1
+        } else {
+            0
+        }
+    }
+}
+
+struct Executed {
+    outputs: Vec<(String, &'static str, xslider_store::CommittedObject)>,
+    metrics: Vec<(String, f64)>,
+    series: Vec<SeriesPoint>,
+    wall_ms: i64,
+    peak_rss_bytes: i64,
+}
+
+struct Job {
+    stage: Arc<dyn Stage>,
+    node: NodeSpec,
+    key: ContentHash,
+    inputs: BTreeMap<String, Vec<InputArtifacts>>,
+    store: ArtifactStore,
+    log_path: std::path::PathBuf,
+    reasons: Vec<String>,
+    cancel: CancellationToken,
+    events: Option<UnboundedSender<RunEvent>>,
+    fault_hook: Option<FaultHook>,
+}
+
+fn fault(hook: &Option<FaultHook>, point: FaultPoint, node_id: &str) {
+    if let Some(hook) = hook {
+        hook(point, node_id);
+    }
+}
+
+/// Runs one stage on the current (blocking) thread and commits its outputs.
+fn execute(job: Job) -> Result<Executed, StageError> {
+    let started = Instant::now();
+    let log = NodeLog::open(&job.log_path).map_err(|e| {
+        StageError::failed(format!("cannot open log {}: {e}", job.log_path.display()))
+    })?;
+    log.line(
+        "INFO",
+        &format!(
+            "node {} key {} kind {} v{}",
+            job.node.id,
+            job.key,
+            job.node.kind,
+            job.stage.version()
+        ),
+    );
+    log.line(
+        "INFO",
+        &format!(
+            "params {} seed {}",
+            job.node.params.canonical_json(),
+            job.node.seed
+        ),
+    );
+    log.line("INFO", &format!("runs because: {}", job.reasons.join("; ")));
+    let span =
+        tracing::info_span!(NODE_SPAN, node = %job.node.id, log_path = %job.log_path.display());
+    let _entered = span.enter();
+    fault(&job.fault_hook, FaultPoint::StageStarted, &job.node.id);
+    let work_dir = job.store.work_dir(&job.key)?;
+    let mut ctx = StageContext {
+        node_id: &job.node.id,
+        params: &job.node.params,
+        seed: job.node.seed,
+        inputs: &job.inputs,
+        store: &job.store,
+        work_dir,
+        cancel: job.cancel.clone(),
+        events: job.events.clone(),
+        outputs: BTreeMap::new(),
+        metrics: Vec::new(),
+        series: Vec::new(),
+    };
+    let result = job.stage.run(&mut ctx);
+    let StageContext {
+        outputs,
+        metrics,
+        series,
+        ..
+    } = ctx;
+    if let Err(e) = result {
+        for temp in outputs.values() {
+            let _ = std::fs::remove_file(temp);
+        }
+        log.line("ERROR", &format!("{:?}: {e}", e.kind));
+        return Err(e);
+    }
+    let declared = job.stage.outputs();
+    for name in outputs.keys() {
+        if !declared.iter().any(|d| d.name == name) {
+            return Err(StageError::internal(format!(
+                "stage `{}` wrote undeclared output `{name}`",
+                job.node.kind
+            )));
+        }
+    }
+    for metric in &metrics {
+        if !metric.1.is_finite() {
+            return Err(StageError::failed(format!(
+                "metric `{}` is {}",
+                metric.0, metric.1
+            )));
+        }
+    }
+    fault(&job.fault_hook, FaultPoint::OutputsWritten, &job.node.id);
+    let mut committed = Vec::new();
+    for spec in &declared {
+        let temp = outputs
+            .get(spec.name)
+            .filter(|p| p.is_file())
+            .ok_or_else(|| {
+                StageError::internal(format!(
+                    "stage `{}` did not write its output `{}`",
+                    job.node.kind, spec.name
+                ))
+            })?;
+        committed.push((spec.name.to_owned(), spec.format, job.store.commit(temp)?));
+    }
+    fault(&job.fault_hook, FaultPoint::OutputsCommitted, &job.node.id);
+    let wall_ms = started.elapsed().as_millis() as i64;
+    for (name, _, object) in &committed {
+        log.line(
+            "INFO",
+            &format!(
+                "output {name} = {} ({} bytes)",
+                object.hash, object.stamp.size_bytes
+            ),
+        );
+    }
+    log.line("INFO", &format!("done in {wall_ms} ms"));
+    Ok(Executed {
+        outputs: committed,
+        metrics,
+        series,
+        wall_ms,
+        peak_rss_bytes: peak_rss_bytes(),
+    })
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Progress {
+    Waiting,
+    Ready,
+    Running,
+    HeldElsewhere,
+    Done,
+    Failed,
+    Skipped,
+}
+
+impl Engine {
+    /// Runs what the targets need. Node failures are in the summary; `Err` is for bad input or a
+    /// broken store.
+    pub async fn run(
+        &self,
+        experiment: &Experiment,
+        dag: &Dag,
+        options: &RunOptions,
+        events: Option<UnboundedSender<RunEvent>>,
+        cancel: CancellationToken,
+    ) -> Result<RunSummary, PipelineError> {
+        let started = Instant::now();
+        let emit = |event: RunEvent| {
+            if let Some(events) = &events {
+                let _ = events.send(event);
+            }
+        };
+        let selected = dag.select(&options.targets).map_err(PipelineError::Usage)?;
+        self.store.sweep_temp(pid_alive)?;
+        let snapshot = self.snapshot(experiment).await?;
+        let planned = self.plan_with(dag, &selected, &snapshot)?;
+        let planned_by_id: HashMap<&str, &crate::engine::PlannedNode> =
+            planned.iter().map(|p| (p.node_id.as_str(), p)).collect();
+
+        let (nodes, groups) = node_records(dag, &planned_by_id);
+        let experiment_id = self
+            .registry
+            .record_plan(
+                &experiment.name,
+                &experiment.file.display().to_string(),
+                experiment.spec_hash.as_str(),
+                &nodes,
+                &groups,
+            )
+            .await?;
+        let to_run: Vec<String> = planned
+            .iter()
+            .filter(|p| p.state != crate::engine::NodeState::Cached)
+            .map(|p| p.node_id.clone())
+            .collect();
+        self.registry
+            .enqueue(experiment_id, &to_run, &self.lease)
+            .await?;
+        let n_cached = planned.len() - to_run.len();
+        emit(RunEvent::Planned {
+            total: planned.len(),
+            cached: n_cached,
+            to_run: to_run.len(),
+        });
+
+        let heartbeat = {
+            let registry = self.registry.clone();
+            let runner_id = self.lease.runner_id.clone();
+            let interval = options.heartbeat_interval;
+            tokio::spawn(async move {
+                let mut ticker = tokio::time::interval(interval);
+                loop {
+                    ticker.tick().await;
+                    let _ = registry.heartbeat(&runner_id).await;
+                }
+            })
+        };
+
+        let mut summary = RunSummary {
+            experiment: experiment.name.clone(),
+            selected: selected.len(),
+            ..Default::default()
+        };
+        let mut state: HashMap<usize, Progress> =
+            selected.iter().map(|&i| (i, Progress::Waiting)).collect();
+        let mut unfinished_inputs: HashMap<usize, usize> = HashMap::new();
+        for &i in &selected {
+            let n = dag
+                .upstream(i)
+                .filter(|u| selected.contains(u))
+                .collect::<BTreeSet<_>>()
+                .len();
+            unfinished_inputs.insert(i, n);
+        }
+        let mut ready: VecDeque<usize> = dag
+            .order
+            .iter()
+            .copied()
+            .filter(|i| selected.contains(i) && unfinished_inputs[i] == 0)
+            .collect();
+        for i in &ready {
+            state.insert(*i, Progress::Ready);
+        }
+        let mut known: HashMap<usize, BTreeMap<String, ContentHash>> = HashMap::new();
+        let mut held_elsewhere: Vec<usize> = Vec::new();
+        let mut running: JoinSet<(
+            usize,
+            i64,
+            ContentHash,
+            Result<Result<Executed, StageError>, String>,
+        )> = JoinSet::new();
+        let mut stop_launching = false;
+        let local_host = self.lease.host.clone();
+        let liveness = Liveness {
+            this_host: &local_host,
+            stale_after_ms: options.lease_timeout.as_millis() as i64,
+            pid_alive: &pid_alive,
+        };
+        let jobs = options.jobs.max(1);
+
+        loop {
+            if cancel.is_cancelled() {
+                stop_launching = true;
+                summary.cancelled = true;
+            }
+            while !stop_launching && running.len() < jobs {
+                let Some(i) = ready.pop_front() else { break };
+                let node = &dag.nodes[i];
+                let (preimage, pending) = self.preimage(node, &known, &snapshot);
+                debug_assert!(pending.is_empty(), "a ready node has all inputs");
+                let (key, preimage, reasons) = match self.assess(node, preimage, &snapshot)? {
+                    Assessment::Cached { key, outputs } => {
+                        self.registry
+                            .set_current_key(experiment_id, &node.id, key.as_str())
+                            .await?;
+                        known.insert(i, outputs);
+                        state.insert(i, Progress::Done);
+                        emit(RunEvent::NodeCached {
+                            node_id: node.id.clone(),
+                        });
+                        release_dependents(
+                            dag,
+                            i,
+                            &selected,
+                            &mut unfinished_inputs,
+                            &mut state,
+                            &mut ready,
+                        );
+                        continue;
+                    }
+                    Assessment::Run {
+                        key,
+                        preimage,
+                        reasons,
+                        corrupt,
+                    } => {
+                        // A corrupt object is deleted before it is recomputed, never trusted.
+                        if !corrupt.is_empty() {
+                            let mut memo = self.memo.lock().expect("memo lock");
+                            for hash in &corrupt {
+                                self.store.remove(hash, &mut memo)?;
+                            }
+                        }
+                        if reasons.iter().any(|r| {
+                            matches!(
+                                r,
+                                DirtyReason::ArtifactMissing { .. }
+                                    | DirtyReason::ArtifactCorrupt { .. }
+                            )
+                        }) {
+                            let text: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
+                            self.registry
+                                .invalidate_key(key.as_str(), &text.join("; "))
+                                .await?;
+                        }
+                        (key, preimage, reasons)
+                    }
+                };
+                self.registry
+                    .set_current_key(experiment_id, &node.id, key.as_str())
+                    .await?;
+                let log_path = self.store.logs_dir().join(&experiment.name).join(format!(
+                    "{}.{}.log",
+                    sanitize(&node.id),
+                    key.short()
+                ));
+                let preimage_json = preimage.canonical_json();
+                let request = ClaimRequest {
+                    experiment_id,
+                    node_id: &node.id,
+                    key: key.as_str(),
+                    preimage_json: &preimage_json,
+                    lease: &self.lease,
+                    log_path: &log_path.display().to_string(),
+                };
+                match self.registry.claim(&request, &liveness).await? {
+                    Claim::AlreadyDone { outputs, .. } => {
+                        known.insert(i, outputs.into_iter().map(|o| (o.name, o.hash)).collect());
+                        state.insert(i, Progress::Done);
+                        summary.done_elsewhere += 1;
+                        emit(RunEvent::NodeCached {
+                            node_id: node.id.clone(),
+                        });
+                        release_dependents(
+                            dag,
+                            i,
+                            &selected,
+                            &mut unfinished_inputs,
+                            &mut state,
+                            &mut ready,
+                        );
+                    }
+                    Claim::HeldBy(held) => {
+                        state.insert(i, Progress::HeldElsewhere);
+                        held_elsewhere.push(i);
+                        emit(RunEvent::WaitingOnOtherRunner {
+                            node_id: node.id.clone(),
+                            host: held.lease.host,
+                            pid: held.lease.pid,
+                        });
+                    }
+                    Claim::Claimed {
+                        execution_id,
+                        reclaimed,
+                    } => {
+                        if let Some(held) = reclaimed {
+                            emit(RunEvent::LeaseReclaimed {
+                                node_id: node.id.clone(),
+                                host: held.lease.host,
+                                pid: held.lease.pid,
+                            });
+                        }
+                        let reasons: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
+                        emit(RunEvent::NodeStarted {
+                            node_id: node.id.clone(),
+                            reasons: reasons.clone(),
+                        });
+                        let job = Job {
+                            stage: self
+                                .kinds
+                                .get(&node.kind)
+                                .expect("validated kinds exist")
+                                .clone(),
+                            node: node.clone(),
+                            key: key.clone(),
+                            inputs: self.bind_inputs(experiment, dag, node, &known),
+                            store: self.store.clone(),
+                            log_path,
+                            reasons,
+                            cancel: cancel.clone(),
+                            events: events.clone(),
+                            fault_hook: options.fault_hook.clone(),
+                        };
+                        state.insert(i, Progress::Running);
+                        running.spawn(async move {
+                            let outcome = tokio::task::spawn_blocking(move || execute(job))
+                                .await
+                                .map_err(|e| panic_message(e));
+                            (i, execution_id, key, outcome)
+                        });
+                    }
+                }
+            }
+
+            if running.is_empty()
+                && (ready.is_empty() || stop_launching)
+                && held_elsewhere.is_empty()
+            {
+                break;
+            }
+            if running.is_empty()
+                && !held_elsewhere.is_empty()
+                && (ready.is_empty() || stop_launching)
+            {
+                tokio::select! {
+                    _ = tokio::time::sleep(options.poll_interval) => {}
+                    _ = cancel.cancelled() => {}
+                }
+                if cancel.is_cancelled() {
+                    break;
+                }
+                for i in held_elsewhere.drain(..) {
+                    state.insert(i, Progress::Ready);
+                    ready.push_back(i);
+                }
+                continue;
+            }
+            if running.is_empty() {
+                continue;
+            }
+            let joined = tokio::select! {
+                joined = running.join_next() => joined,
+                _ = tokio::time::sleep(options.poll_interval), if !held_elsewhere.is_empty() => {
+                    for i in held_elsewhere.drain(..) {
+                        state.insert(i, Progress::Ready);
+                        ready.push_back(i);
+                    }
+                    continue;
+                }
+                _ = cancel.cancelled(), if !summary.cancelled => continue,
+            };
+            let Some(joined) = joined else { continue };
+            let (i, execution_id, key, outcome) = joined
+                .map_err(|e| PipelineError::Internal(format!("scheduler task failed: {e}")))?;
+            let node = &dag.nodes[i];
+            match outcome {
+                Ok(Ok(executed)) => {
+                    let finished = FinishedExecution {
+                        outputs: executed
+                            .outputs
+                            .iter()
+                            .map(|(name, format, object)| FinishedOutput {
+                                name: name.clone(),
+                                hash: object.hash.clone(),
+                                size_bytes: object.stamp.size_bytes,
+                                format: format.to_string(),
+                            })
+                            .collect(),
+                        metrics: executed.metrics,
+                        series: executed.series,
+                        wall_ms: executed.wall_ms,
+                        peak_rss_bytes: executed.peak_rss_bytes,
+                    };
+                    {
+                        let mut memo = self.memo.lock().expect("memo lock");
+                        for (_, _, object) in &executed.outputs {
+                            memo.remember(object.path.clone(), object.stamp, object.hash.clone());
+                        }
+                    }
+                    self.registry.finish(execution_id, &finished).await?;
+                    fault(&options.fault_hook, FaultPoint::ExecutionRecorded, &node.id);
+                    self.store.remove_work_dir(&key)?;
+                    known.insert(
+                        i,
+                        executed
+                            .outputs
+                            .into_iter()
+                            .map(|(name, _, object)| (name, object.hash))
+                            .collect(),
+                    );
+                    state.insert(i, Progress::Done);
+                    summary.ran += 1;
+                    emit(RunEvent::NodeFinished {
+                        node_id: node.id.clone(),
+                        wall_ms: finished.wall_ms,
+                    });
+                    release_dependents(
+                        dag,
+                        i,
+                        &selected,
+                        &mut unfinished_inputs,
+                        &mut state,
+                        &mut ready,
+                    );
+                }
+                Ok(Err(error)) if error.kind == StageErrorKind::Cancelled => {
+                    self.registry
+                        .end_unsuccessfully(execution_id, "cancelled", "cancelled by the user", 0)
+                        .await?;
+                    state.insert(i, Progress::Failed);
+                    summary.cancelled = true;
+                }
+                failure => {
+                    let message = match failure {
+                        Ok(Err(error)) => format!("{}: {error}", kind_label(error.kind)),
+                        Err(panic) => format!("internal error: stage panicked: {panic}"),
+                        Ok(Ok(_)) => unreachable!(),
+                    };
+                    self.registry
+                        .end_unsuccessfully(execution_id, "failed", &message, 0)
+                        .await?;
+                    state.insert(i, Progress::Failed);
+                    emit(RunEvent::NodeFailed {
+                        node_id: node.id.clone(),
+                        error: message.clone(),
+                    });
+                    summary.failed.push((node.id.clone(), message));
+                    match options.on_failure {
+                        OnFailure::Stop => stop_launching = true,
+                        OnFailure::KeepGoing => {
+                            let skipped = skip_dependents(dag, i, &selected, &mut state);
+                            let ids: Vec<String> =
+                                skipped.iter().map(|&j| dag.nodes[j].id.clone()).collect();
+                            let reason = format!("upstream {} failed", node.id);
+                            self.registry
+                                .end_queued(&self.lease.runner_id, &ids, "skipped", &reason)
+                                .await?;
+                            for id in ids {
+                                emit(RunEvent::NodeSkipped {
+                                    node_id: id,
+                                    reason: reason.clone(),
+                                });
+                            }
+                            summary.skipped += skipped.len();
+                        }
+                    }
+                }
+            }
+        }
+        heartbeat.abort();
+
+        let leftover: Vec<String> = state
+            .iter()
+            .filter(|(_, p)| {
+                matches!(
+                    p,
+                    Progress::Waiting | Progress::Ready | Progress::HeldElsewhere
+                )
+            })
+            .map(|(&i, _)| dag.nodes[i].id.clone())
+            .collect();
+        if !leftover.is_empty() {
+            let (end_state, reason) = if summary.cancelled {
+                (
+                    "cancelled",
+                    "batch cancelled before the node started".to_owned(),
+                )
+            } else {
+                (
+                    "skipped",
+                    format!(
+                        "batch stopped after {} failed (use --keep-going to run independent nodes)",
+                        summary
+                            .failed
+                            .first()
+                            .map(|f| f.0.as_str())
+                            .unwrap_or("a node")
+                    ),
+                )
+            };
+            self.registry
+                .end_queued(&self.lease.runner_id, &leftover, end_state, &reason)
+                .await?;
+            if !summary.cancelled {
+                summary.skipped += leftover.len();
+                for id in leftover {
+                    emit(RunEvent::NodeSkipped {
+                        node_id: id,
+                        reason: reason.clone(),
+                    });
+                }
+            }
+        }
+        summary.cached = n_cached;
+        self.save_memo().await?;
+        summary.wall_ms = started.elapsed().as_millis();
+        Ok(summary)
+    }
+}
+
+fn kind_label(kind: StageErrorKind) -> &'static str {
+    match kind {
+        StageErrorKind::BadInput => "bad input",
+        StageErrorKind::Failed => "failed",
+        StageErrorKind::Cancelled => "cancelled",
+        StageErrorKind::Internal => "internal error",
+    }
+}
+
+fn panic_message(error: tokio::task::JoinError) -> String {
+    match error.try_into_panic() {
+        Ok(payload) => payload
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "unknown panic".into()),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn release_dependents(
+    dag: &Dag,
+    i: usize,
+    selected: &BTreeSet<usize>,
+    unfinished: &mut HashMap<usize, usize>,
+    state: &mut HashMap<usize, Progress>,
+    ready: &mut VecDeque<usize>,
+) {
+    let dependents: BTreeSet<usize> = dag.dependents(i).filter(|d| selected.contains(d)).collect();
+    for d in dependents {
+        let n = unfinished.get_mut(&d).expect("selected nodes are counted");
+        *n -= 1;
+        if *n == 0 && state[&d] == Progress::Waiting {
+            state.insert(d, Progress::Ready);
+            ready.push_back(d);
+        }
+    }
+}
+
+fn skip_dependents(
+    dag: &Dag,
+    failed: usize,
+    selected: &BTreeSet<usize>,
+    state: &mut HashMap<usize, Progress>,
+) -> Vec<usize> {
+    let mut skipped = Vec::new();
+    let mut stack: Vec<usize> = dag.dependents(failed).collect();
+    while let Some(d) = stack.pop() {
+        if selected.contains(&d) && state[&d] == Progress::Waiting {
+            state.insert(d, Progress::Skipped);
+            skipped.push(d);
+            stack.extend(dag.dependents(d));
+        }
+    }
+    skipped
+}
+
+/// Node ids hold brackets, `=` and commas; log file names keep only safe characters.
+fn sanitize(node_id: &str) -> String {
+    node_id
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '=' || c == ',' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+fn node_records(
+    dag: &Dag,
+    planned: &HashMap<&str, &crate::engine::PlannedNode>,
+) -> (Vec<NodeRecord>, Vec<SeedGroupRecord>) {
+    let mut groups: BTreeMap<String, SeedGroupRecord> = BTreeMap::new();
+    let nodes = dag
+        .nodes
+        .iter()
+        .map(|node| {
+            let mut group_axes = node.axes.clone();
+            group_axes.remove(crate::config::SEED_AXIS);
+            let group = groups
+                .entry(node.group_id.clone())
+                .or_insert_with(|| SeedGroupRecord {
+                    group_id: node.group_id.clone(),
+                    stage: node.stage.clone(),
+                    axes_json: serde_json::to_string(&group_axes).expect("axes serialise"),
+                    n_seeds: 0,
+                });
+            group.n_seeds += 1;
+            NodeRecord {
+                node_id: node.id.clone(),
+                stage: node.stage.clone(),
+                kind: node.kind.clone(),
+                axes_json: serde_json::to_string(&node.axes).expect("axes serialise"),
+                seed: node.seed as i64,
+                group_id: node.group_id.clone(),
+                params_json: node.params.canonical_json(),
+                current_key: planned.get(node.id.as_str()).and_then(|p| p.key.clone()),
+            }
+        })
+        .collect();
+    (nodes, groups.into_values().collect())
+}

@@ -1,0 +1,307 @@
+//! `csv-import`: a CSV file with a header becomes a typed Parquet table and an import report.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, Int64Array, StringArray};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use serde::Serialize;
+use xslider_pipeline::{
+    Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
+};
+
+use crate::table::write_table;
+use crate::StagesError;
+
+pub struct CsvImport;
+
+/// A column's values as parsed so far; it widens Int -> Float -> Text as cells demand.
+enum ColumnValues {
+    Int(Vec<Option<i64>>),
+    Float(Vec<Option<f64>>),
+    Text(Vec<Option<String>>),
+}
+
+impl ColumnValues {
+    fn push(&mut self, cell: &str) {
+        let cell = cell.trim();
+        if cell.is_empty() {
+            match self {
+                ColumnValues::Int(v) => v.push(None),
+                ColumnValues::Float(v) => v.push(None),
+                ColumnValues::Text(v) => v.push(None),
+            }
+            return;
+        }
+        loop {
+            match self {
+                ColumnValues::Int(v) => match cell.parse::<i64>() {
+                    Ok(x) => return v.push(Some(x)),
+                    Err(_) => {
+                        *self = ColumnValues::Float(v.iter().map(|x| x.map(|x| x as f64)).collect())
+                    }
+                },
+                ColumnValues::Float(v) => match cell.parse::<f64>() {
+                    Ok(x) => return v.push(Some(x)),
+                    Err(_) => {
+                        *self =
+                            ColumnValues::Text(v.iter().map(|x| x.map(|x| x.to_string())).collect())
+                    }
+                },
+                ColumnValues::Text(v) => return v.push(Some(cell.to_owned())),
+            }
+        }
+    }
+
+    fn into_array(self) -> (DataType, ArrayRef) {
+        match self {
+            ColumnValues::Int(v) => (DataType::Int64, Arc::new(Int64Array::from(v))),
+            ColumnValues::Float(v) => (DataType::Float64, Arc::new(Float64Array::from(v))),
+            ColumnValues::Text(v) => (DataType::Utf8, Arc::new(StringArray::from(v))),
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct ColumnReport {
+    name: String,
+    source_name: String,
+    data_type: String,
+    nulls: u64,
+    non_finite: u64,
+}
+
+#[derive(Serialize)]
+struct ImportReport {
+    file: String,
+    rows: u64,
+    columns: Vec<ColumnReport>,
+    null_cells: u64,
+    non_finite_cells: u64,
+    renamed_columns: Vec<(String, String)>,
+}
+
+pub fn import_csv(
+    path: &Path,
+    delimiter: u8,
+    wanted: &[String],
+) -> Result<(RecordBatch, serde_json::Value), StagesError> {
+    let bad_file = |message: String| StagesError::BadFile {
+        path: path.to_path_buf(),
+        message,
+    };
+    let mut reader = csv::ReaderBuilder::new()
+        .delimiter(delimiter)
+        .flexible(true)
+        .from_path(path)
+        .map_err(|e| StagesError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::other(e.to_string()),
+        })?;
+    let header = reader
+        .headers()
+        .map_err(|e| bad_file(format!("cannot read the header: {e}")))?
+        .clone();
+    if header.is_empty() {
+        return Err(bad_file("the file is empty: expected a header line".into()));
+    }
+    let mut renamed = Vec::new();
+    let names: Vec<String> = header
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let name = name.trim();
+            if name.is_empty() {
+                // pandas writes its index as an unnamed first column.
+                let new = format!("column_{i}");
+                renamed.push((name.to_owned(), new.clone()));
+                new
+            } else {
+                name.to_owned()
+            }
+        })
+        .collect();
+    for (i, name) in names.iter().enumerate() {
+        if names[..i].contains(name) {
+            return Err(bad_file(format!(
+                "column `{name}` appears twice in the header"
+            )));
+        }
+    }
+    let selected: Vec<usize> = if wanted.is_empty() {
+        (0..names.len()).collect()
+    } else {
+        wanted
+            .iter()
+            .map(|w| {
+                names.iter().position(|n| n == w).ok_or_else(|| {
+                    bad_file(format!(
+                        "no column `{w}` (the header has: {})",
+                        names.join(", ")
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?
+    };
+    let mut columns: Vec<ColumnValues> = selected
+        .iter()
+        .map(|_| ColumnValues::Int(Vec::new()))
+        .collect();
+    let mut rows = 0u64;
+    let mut record = csv::StringRecord::new();
+    loop {
+        match reader.read_record(&mut record) {
+            Ok(false) => break,
+            Ok(true) => {}
+            Err(e) => {
+                let line = e.position().map(|p| p.line()).unwrap_or(rows + 2);
+                return Err(StagesError::BadRecord {
+                    path: path.to_path_buf(),
+                    line,
+                    message: e.to_string(),
+                });
+            }
+        }
+        if record.len() != names.len() {
+            let line = record.position().map(|p| p.line()).unwrap_or(rows + 2);
+            return Err(StagesError::BadRecord {
+                path: path.to_path_buf(),
+                line,
+                message: format!(
+                    "expected {} fields as in the header, found {}",
+                    names.len(),
+                    record.len()
+                ),
+            });
+        }
+        for (column, &i) in columns.iter_mut().zip(&selected) {
+            column.push(&record[i]);
+        }
+        rows += 1;
+    }
+    let mut fields = Vec::new();
+    let mut arrays = Vec::new();
+    let mut reports = Vec::new();
+    for (column, &i) in columns.into_iter().zip(&selected) {
+        let (nulls, non_finite) = match &column {
+            ColumnValues::Int(v) => (v.iter().filter(|x| x.is_none()).count(), 0),
+            ColumnValues::Float(v) => (
+                v.iter().filter(|x| x.is_none()).count(),
+                v.iter()
+                    .filter(|x| x.is_some_and(|x| !x.is_finite()))
+                    .count(),
+            ),
+            ColumnValues::Text(v) => (v.iter().filter(|x| x.is_none()).count(), 0),
+        };
+        let (data_type, array) = column.into_array();
+        reports.push(ColumnReport {
+            name: names[i].clone(),
+            source_name: header[i].to_owned(),
+            data_type: data_type.to_string(),
+            nulls: nulls as u64,
+            non_finite: non_finite as u64,
+        });
+        fields.push(Field::new(&names[i], data_type, true));
+        arrays.push(array);
+    }
+    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)?;
+    let report = ImportReport {
+        file: path.display().to_string(),
+        rows,
+        null_cells: reports.iter().map(|r| r.nulls).sum(),
+        non_finite_cells: reports.iter().map(|r| r.non_finite).sum(),
+        columns: reports,
+        renamed_columns: renamed,
+    };
+    Ok((
+        batch,
+        serde_json::to_value(report).expect("reports serialise"),
+    ))
+}
+
+impl Stage for CsvImport {
+    fn kind(&self) -> &'static str {
+        "csv-import"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Reads a CSV file with a header into a typed Parquet table (int64, float64 or text per column, empty cells as nulls) and reports nulls and non-finite values per column."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![
+            ParamSpec::list(
+                "columns",
+                ParamType::Str,
+                "columns to keep, in this order; empty keeps all",
+            )
+            .default_value(ParamValue::List(Vec::new())),
+            ParamSpec::string("delimiter", "the field separator, one ASCII character")
+                .default_str(","),
+        ]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec {
+            name: "source",
+            arity: Arity::One,
+            doc: "the CSV file (a data source)",
+        }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![
+            OutputSpec {
+                name: "table",
+                format: "parquet",
+                doc: "the imported table",
+            },
+            OutputSpec {
+                name: "report",
+                format: "json",
+                doc: "rows, per-column types, nulls and non-finite counts",
+            },
+        ]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let path = ctx
+            .single_input("source")?
+            .path(xslider_pipeline::DATA_ARTIFACT)?
+            .to_path_buf();
+        let delimiter = match ctx.string("delimiter")?.as_bytes() {
+            [d] if d.is_ascii() => *d,
+            other => {
+                return Err(StageError::bad_input(format!(
+                    "parameter `delimiter` must be one ASCII character, found {:?}",
+                    String::from_utf8_lossy(other)
+                )))
+            }
+        };
+        let (batch, report) = import_csv(&path, delimiter, &ctx.strings("columns")?)
+            .map_err(StagesError::into_stage_error)?;
+        tracing::info!(
+            rows = batch.num_rows(),
+            columns = batch.num_columns(),
+            "imported {}",
+            path.display()
+        );
+        ctx.metric("rows", batch.num_rows() as f64);
+        ctx.metric("null_cells", report["null_cells"].as_f64().unwrap_or(0.0));
+        ctx.metric(
+            "non_finite_cells",
+            report["non_finite_cells"].as_f64().unwrap_or(0.0),
+        );
+        let table = ctx.create_output("table");
+        write_table(&table, &batch)?;
+        let report_path = ctx.create_output("report");
+        std::fs::write(
+            &report_path,
+            serde_json::to_vec_pretty(&report).expect("reports serialise"),
+        )
+        .map_err(|source| StagesError::Io {
+            path: report_path.clone(),
+            source,
+        })?;
+        Ok(())
+    }
+}

@@ -1,0 +1,33 @@
+//! The stage kinds of xslider. Each implements `xslider_pipeline::Stage`; [`register_all`] is
+//! the one list of what exists.
+//!
+//! Architecture invariant: stages read their inputs and write their outputs only through the
+//! `StageContext`; they never touch the registry, never print, and never pick a backend.
+
+mod bootstrap;
+mod csv_import;
+mod describe;
+mod error;
+mod rng;
+mod table;
+mod vector_norm;
+
+pub use error::StagesError;
+pub use rng::SplitMix64;
+
+use xslider_pipeline::StageRegistry;
+
+/// Every built-in stage kind.
+pub fn register_all(registry: &mut StageRegistry) {
+    registry.register(csv_import::CsvImport);
+    registry.register(vector_norm::VectorNorm);
+    registry.register(describe::Describe);
+    registry.register(bootstrap::BootstrapMean);
+    registry.register(bootstrap::SeedSummary);
+}
+
+pub fn builtin_stages() -> StageRegistry {
+    let mut registry = StageRegistry::new();
+    register_all(&mut registry);
+    registry
+}

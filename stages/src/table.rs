@@ -1,0 +1,90 @@
+//! Small helpers over Arrow tables shared by the stages.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, Float64Array};
+use arrow::compute::concat_batches;
+use arrow::datatypes::{DataType, Schema};
+use arrow::record_batch::RecordBatch;
+
+use crate::StagesError;
+
+pub fn read_table(path: &Path) -> Result<RecordBatch, StagesError> {
+    let (schema, batches) = xslider_store::table::read_parquet(path)?;
+    Ok(concat_batches(&schema, &batches)?)
+}
+
+pub fn write_table(path: &Path, batch: &RecordBatch) -> Result<(), StagesError> {
+    xslider_store::table::write_parquet(path, batch.schema(), std::slice::from_ref(batch))?;
+    Ok(())
+}
+
+/// A numeric column as f64 (integers are widened), nulls as NaN.
+pub fn numeric_column(batch: &RecordBatch, name: &str) -> Result<Vec<f64>, StagesError> {
+    let column = batch
+        .column_by_name(name)
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.to_owned(),
+            message: format!(
+                "no such column (the table has: {})",
+                batch
+                    .schema()
+                    .fields()
+                    .iter()
+                    .map(|f| f.name().as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        })?;
+    let as_f64 =
+        arrow::compute::cast(column, &DataType::Float64).map_err(|e| StagesError::BadColumn {
+            column: name.to_owned(),
+            message: e.to_string(),
+        })?;
+    let values = as_f64
+        .as_any()
+        .downcast_ref::<Float64Array>()
+        .expect("cast to Float64 gives Float64Array");
+    Ok((0..values.len())
+        .map(|i| {
+            if values.is_null(i) {
+                f64::NAN
+            } else {
+                values.value(i)
+            }
+        })
+        .collect())
+}
+
+pub fn is_numeric(data_type: &DataType) -> bool {
+    matches!(
+        data_type,
+        DataType::Float64
+            | DataType::Float32
+            | DataType::Int64
+            | DataType::Int32
+            | DataType::UInt64
+            | DataType::UInt32
+    )
+}
+
+pub fn with_column(
+    batch: &RecordBatch,
+    name: &str,
+    values: Vec<Option<f64>>,
+) -> Result<RecordBatch, StagesError> {
+    let mut fields: Vec<_> = batch
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.as_ref().clone())
+        .collect();
+    fields.push(arrow::datatypes::Field::new(name, DataType::Float64, true));
+    let mut columns: Vec<ArrayRef> = batch.columns().to_vec();
+    columns.push(Arc::new(Float64Array::from(values)));
+    Ok(RecordBatch::try_new(
+        Arc::new(Schema::new(fields)),
+        columns,
+    )?)
+}

@@ -1,0 +1,1155 @@
+//! The run registry: one SQLite database, reached only through [`Registry`].
+//!
+//! The schema is documented in `docs/registry.md`; migrations are append-only and tracked in
+//! `PRAGMA user_version` (as cargo's `util/sqlite.rs` does). Every read-then-write transaction
+//! starts with `BEGIN IMMEDIATE`, so that two runners serialise instead of failing with
+//! "database is locked" half-way through.
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use serde::Serialize;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{AssertSqlSafe, Row, SqlitePool};
+
+use crate::hash::{ContentHash, FileStamp};
+use crate::{now_ms, StoreError};
+
+/// Append-only: a released migration is never edited, a change is a new entry.
+const MIGRATIONS: &[&str] = &[include_str!("../migrations/0001_registry.sql")];
+
+/// How many bound parameters one statement may carry in batched inserts.
+const ROWS_PER_INSERT: usize = 200;
+
+#[derive(Clone, Debug)]
+pub struct Registry {
+    pool: SqlitePool,
+    path: PathBuf,
+}
+
+/// One expanded stage instance of an experiment, as the pipeline planned it.
+#[derive(Clone, Debug, Serialize)]
+pub struct NodeRecord {
+    pub node_id: String,
+    pub stage: String,
+    pub kind: String,
+    pub axes_json: String,
+    pub seed: i64,
+    pub group_id: String,
+    pub params_json: String,
+    /// Unknown (None) until every input's content is known.
+    pub current_key: Option<String>,
+}
+
+/// Nodes that differ only in their seed.
+#[derive(Clone, Debug, Serialize)]
+pub struct SeedGroupRecord {
+    pub group_id: String,
+    pub stage: String,
+    pub axes_json: String,
+    pub n_seeds: i64,
+}
+
+/// Who holds a running execution.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct Lease {
+    pub host: String,
+    pub pid: u32,
+    pub runner_id: String,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct HeldLease {
+    pub execution_id: i64,
+    pub lease: Lease,
+    pub heartbeat_at_ms: i64,
+}
+
+/// Decides whether a running execution's holder is gone, so its lease can be reclaimed.
+pub struct Liveness<'a> {
+    pub this_host: &'a str,
+    /// A holder whose heartbeat is older than this is dead wherever it runs.
+    pub stale_after_ms: i64,
+    /// For holders on this host: whether the process still exists.
+    pub pid_alive: &'a (dyn Fn(u32) -> bool + Sync),
+}
+
+impl Liveness<'_> {
+    fn is_dead(&self, held: &HeldLease, now: i64) -> bool {
+        let stale = now - held.heartbeat_at_ms > self.stale_after_ms;
+        let gone_locally = held.lease.host == self.this_host && !(self.pid_alive)(held.lease.pid);
+        stale || gone_locally
+    }
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct OutputRecord {
+    pub name: String,
+    pub hash: ContentHash,
+}
+
+#[derive(Debug)]
+pub enum Claim {
+    /// This runner now holds the node's execution.
+    Claimed {
+        execution_id: i64,
+        reclaimed: Option<HeldLease>,
+    },
+    /// Another runner finished the same key in the meantime.
+    AlreadyDone {
+        execution_id: i64,
+        outputs: Vec<OutputRecord>,
+    },
+    /// Another live runner is executing the same key.
+    HeldBy(HeldLease),
+}
+
+pub struct ClaimRequest<'a> {
+    pub experiment_id: i64,
+    pub node_id: &'a str,
+    pub key: &'a str,
+    pub preimage_json: &'a str,
+    pub lease: &'a Lease,
+    pub log_path: &'a str,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct FinishedExecution {
+    pub outputs: Vec<FinishedOutput>,
+    pub metrics: Vec<(String, f64)>,
+    pub series: Vec<SeriesPoint>,
+    pub wall_ms: i64,
+    pub peak_rss_bytes: i64,
+}
+
+#[derive(Clone, Debug)]
+pub struct FinishedOutput {
+    pub name: String,
+    pub hash: ContentHash,
+    pub size_bytes: u64,
+    pub format: String,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SeriesPoint {
+    pub name: String,
+    pub step: i64,
+    pub value: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ExperimentRow {
+    pub id: i64,
+    pub name: String,
+    pub path: String,
+    pub spec_hash: String,
+    pub updated_at_ms: i64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ExperimentProgress {
+    pub experiment: ExperimentRow,
+    pub n_nodes: i64,
+    pub n_done: i64,
+    pub n_running: i64,
+    pub n_failed: i64,
+    pub n_seed_groups: i64,
+    pub n_seed_groups_complete: i64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SeedGroupProgress {
+    pub group: SeedGroupRecord,
+    pub n_done: i64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ExecutionRow {
+    pub id: i64,
+    pub experiment: String,
+    pub node_id: String,
+    pub key: Option<String>,
+    pub state: String,
+    pub host: Option<String>,
+    pub pid: Option<i64>,
+    pub heartbeat_at_ms: Option<i64>,
+    pub queued_at_ms: i64,
+    pub started_at_ms: Option<i64>,
+    pub finished_at_ms: Option<i64>,
+    pub wall_ms: Option<i64>,
+    pub peak_rss_bytes: Option<i64>,
+    pub error: Option<String>,
+    pub log_path: Option<String>,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ExecutionFilter {
+    pub experiment: Option<String>,
+    pub state: Option<String>,
+    pub stage: Option<String>,
+    pub node_id: Option<String>,
+    pub since_ms: Option<i64>,
+    pub limit: Option<i64>,
+}
+
+/// A metric of a node whose current key is done: what reports average over seed groups.
+#[derive(Clone, Debug, Serialize)]
+pub struct NodeMetric {
+    pub node_id: String,
+    pub stage: String,
+    pub group_id: String,
+    pub axes_json: String,
+    pub seed: i64,
+    pub name: String,
+    pub value: f64,
+}
+
+const EXECUTION_COLUMNS: &str = "e.id, x.name AS experiment, e.node_id, e.key, e.state, e.host, e.pid, e.heartbeat_at_ms, \
+     e.queued_at_ms, e.started_at_ms, e.finished_at_ms, e.wall_ms, e.peak_rss_bytes, e.error, e.log_path";
+
+impl Registry {
+    /// Opens (creating if needed) and migrates the registry at `path`.
+    pub async fn open(path: &Path) -> Result<Registry, StoreError> {
+        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
+            .map_err(|source| StoreError::Database {
+                action: "parsing path",
+                path: path.to_path_buf(),
+                source,
+            })?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(60))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await
+            .map_err(|source| StoreError::Database {
+                action: "opening",
+                path: path.to_path_buf(),
+                source,
+            })?;
+        let registry = Registry {
+            pool,
+            path: path.to_path_buf(),
+        };
+        registry.migrate().await?;
+        Ok(registry)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn db(&self, action: &'static str) -> impl FnOnce(sqlx::Error) -> StoreError + '_ {
+        move |source| StoreError::Database {
+            action,
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    async fn migrate(&self) -> Result<(), StoreError> {
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("starting migration"))?;
+        let version: i64 = sqlx::query_scalar("PRAGMA user_version")
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(self.db("reading schema version"))?;
+        let supported = MIGRATIONS.len() as i64;
+        if version > supported {
+            return Err(StoreError::SchemaTooNew {
+                path: self.path.clone(),
+                found: version,
+                supported,
+            });
+        }
+        for migration in &MIGRATIONS[version as usize..] {
+            sqlx::raw_sql(AssertSqlSafe(*migration))
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("migrating"))?;
+        }
+        if version < supported {
+            sqlx::query(AssertSqlSafe(format!("PRAGMA user_version = {supported}")))
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("writing schema version"))?;
+        }
+        tx.commit().await.map_err(self.db("committing migration"))
+    }
+
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    /// Records an experiment and the nodes its current plan expands to, replacing the previous
+    /// plan's node list (executions are history and stay).
+    pub async fn record_plan(
+        &self,
+        name: &str,
+        path: &str,
+        spec_hash: &str,
+        nodes: &[NodeRecord],
+        groups: &[SeedGroupRecord],
+    ) -> Result<i64, StoreError> {
+        let now = now_ms();
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("recording plan"))?;
+        let experiment_id: i64 = sqlx::query_scalar(
+            "INSERT INTO experiments (name, path, spec_hash, created_at_ms, updated_at_ms) VALUES (?, ?, ?, ?, ?)
+             ON CONFLICT(name) DO UPDATE SET path = excluded.path, spec_hash = excluded.spec_hash, updated_at_ms = excluded.updated_at_ms
+             RETURNING id",
+        )
+        .bind(name)
+        .bind(path)
+        .bind(spec_hash)
+        .bind(now)
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(self.db("recording experiment"))?;
+        sqlx::query("DELETE FROM nodes WHERE experiment_id = ?")
+            .bind(experiment_id)
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("replacing nodes"))?;
+        sqlx::query("DELETE FROM seed_groups WHERE experiment_id = ?")
+            .bind(experiment_id)
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("replacing seed groups"))?;
+        for chunk in groups.chunks(ROWS_PER_INSERT) {
+            let placeholders = vec!["(?, ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let sql = format!("INSERT INTO seed_groups (group_id, experiment_id, stage, axes_json, n_seeds) VALUES {placeholders}");
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for g in chunk {
+                query = query
+                    .bind(&g.group_id)
+                    .bind(experiment_id)
+                    .bind(&g.stage)
+                    .bind(&g.axes_json)
+                    .bind(g.n_seeds);
+            }
+            query
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("recording seed groups"))?;
+        }
+        for chunk in nodes.chunks(ROWS_PER_INSERT) {
+            let placeholders = vec!["(?, ?, ?, ?, ?, ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let sql = format!(
+                "INSERT INTO nodes (experiment_id, node_id, stage, kind, axes_json, seed, group_id, params_json, current_key) VALUES {placeholders}"
+            );
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for n in chunk {
+                query = query
+                    .bind(experiment_id)
+                    .bind(&n.node_id)
+                    .bind(&n.stage)
+                    .bind(&n.kind)
+                    .bind(&n.axes_json)
+                    .bind(n.seed)
+                    .bind(&n.group_id)
+                    .bind(&n.params_json)
+                    .bind(&n.current_key);
+            }
+            query
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("recording nodes"))?;
+        }
+        tx.commit().await.map_err(self.db("committing plan"))?;
+        Ok(experiment_id)
+    }
+
+    pub async fn set_current_key(
+        &self,
+        experiment_id: i64,
+        node_id: &str,
+        key: &str,
+    ) -> Result<(), StoreError> {
+        sqlx::query("UPDATE nodes SET current_key = ? WHERE experiment_id = ? AND node_id = ?")
+            .bind(key)
+            .bind(experiment_id)
+            .bind(node_id)
+            .execute(&self.pool)
+            .await
+            .map_err(self.db("recording node key"))?;
+        Ok(())
+    }
+
+    /// Outputs of the newest done execution of every key.
+    pub async fn done_outputs(&self) -> Result<HashMap<String, Vec<OutputRecord>>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT e.key, o.name, o.artifact_hash FROM executions e JOIN outputs o ON o.execution_id = e.id
+             WHERE e.state = 'done' AND e.id = (SELECT MAX(id) FROM executions d WHERE d.key = e.key AND d.state = 'done')
+             ORDER BY e.key, o.name",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading cached outputs"))?;
+        let mut by_key: HashMap<String, Vec<OutputRecord>> = HashMap::new();
+        for row in rows {
+            let key: String = row.get(0);
+            let hash: String = row.get(2);
+            by_key.entry(key).or_default().push(OutputRecord {
+                name: row.get(1),
+                hash: self.parse_hash(&hash)?,
+            });
+        }
+        // A done execution with no outputs is still a cache entry.
+        let empty = sqlx::query_scalar::<_, String>(
+            "SELECT DISTINCT key FROM executions e WHERE state = 'done' AND NOT EXISTS (SELECT 1 FROM outputs o WHERE o.execution_id = e.id)",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading cached outputs"))?;
+        for key in empty {
+            by_key.entry(key).or_default();
+        }
+        Ok(by_key)
+    }
+
+    fn parse_hash(&self, hex: &str) -> Result<ContentHash, StoreError> {
+        ContentHash::from_hex(hex).ok_or_else(|| StoreError::Corrupt {
+            path: self.path.clone(),
+            message: format!("artifact hash {hex:?} is not 64 hex digits"),
+        })
+    }
+
+    /// For each node of the experiment: the key and pre-image of its newest done execution, the
+    /// baseline a plan compares against to say why a node must run.
+    pub async fn last_done_preimages(
+        &self,
+        experiment_id: i64,
+    ) -> Result<HashMap<String, (String, String)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT e.node_id, e.key, k.preimage_json FROM executions e JOIN cache_keys k ON k.key = e.key
+             WHERE e.experiment_id = ? AND e.state IN ('done', 'invalidated') ORDER BY e.id",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading previous keys"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| (r.get::<String, _>(0), (r.get(1), r.get(2))))
+            .collect())
+    }
+
+    /// The newest execution state and error of each node, to tell "failed last time" apart from
+    /// "never ran".
+    pub async fn last_attempts(
+        &self,
+        experiment_id: i64,
+    ) -> Result<HashMap<String, (String, Option<String>)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT node_id, state, error FROM executions WHERE experiment_id = ? ORDER BY id",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading previous attempts"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| (r.get::<String, _>(0), (r.get(1), r.get(2))))
+            .collect())
+    }
+
+    pub async fn experiment_id(&self, name: &str) -> Result<Option<i64>, StoreError> {
+        sqlx::query_scalar("SELECT id FROM experiments WHERE name = ?")
+            .bind(name)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(self.db("looking up experiment"))
+    }
+
+    pub async fn preimage(&self, key: &str) -> Result<Option<String>, StoreError> {
+        sqlx::query_scalar("SELECT preimage_json FROM cache_keys WHERE key = ?")
+            .bind(key)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(self.db("reading key pre-image"))
+    }
+
+    /// Records that nodes are waiting to run in this batch.
+    pub async fn enqueue(
+        &self,
+        experiment_id: i64,
+        node_ids: &[String],
+        lease: &Lease,
+    ) -> Result<(), StoreError> {
+        let now = now_ms();
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("queueing nodes"))?;
+        for chunk in node_ids.chunks(ROWS_PER_INSERT) {
+            let placeholders = vec!["(?, ?, 'queued', ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let sql = format!("INSERT INTO executions (experiment_id, node_id, state, host, pid, runner_id, queued_at_ms) VALUES {placeholders}");
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for node_id in chunk {
+                query = query
+                    .bind(experiment_id)
+                    .bind(node_id)
+                    .bind(&lease.host)
+                    .bind(lease.pid as i64)
+                    .bind(&lease.runner_id)
+                    .bind(now);
+            }
+            query
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("queueing nodes"))?;
+        }
+        tx.commit().await.map_err(self.db("queueing nodes"))
+    }
+
+    /// Claims the execution of a key for this runner, unless it is done or held by a live runner.
+    /// A dead runner's lease is reclaimed: its execution becomes `abandoned`.
+    pub async fn claim(
+        &self,
+        request: &ClaimRequest<'_>,
+        liveness: &Liveness<'_>,
+    ) -> Result<Claim, StoreError> {
+        let now = now_ms();
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("claiming node"))?;
+        let done: Option<i64> =
+            sqlx::query_scalar("SELECT MAX(id) FROM executions WHERE key = ? AND state = 'done'")
+                .bind(request.key)
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(self.db("claiming node"))?;
+        if let Some(execution_id) = done {
+            let outputs = self.outputs_of(&mut tx, execution_id).await?;
+            sqlx::query("UPDATE executions SET state = 'cached', finished_at_ms = ? WHERE experiment_id = ? AND node_id = ? AND runner_id = ? AND state = 'queued'")
+                .bind(now)
+                .bind(request.experiment_id)
+                .bind(request.node_id)
+                .bind(&request.lease.runner_id)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("claiming node"))?;
+            tx.commit().await.map_err(self.db("claiming node"))?;
+            return Ok(Claim::AlreadyDone {
+                execution_id,
+                outputs,
+            });
+        }
+        let running = sqlx::query("SELECT id, host, pid, runner_id, heartbeat_at_ms FROM executions WHERE key = ? AND state = 'running'")
+            .bind(request.key)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(self.db("claiming node"))?;
+        let mut reclaimed = None;
+        if let Some(row) = running {
+            let held = HeldLease {
+                execution_id: row.get(0),
+                lease: Lease {
+                    host: row.get(1),
+                    pid: row.get::<i64, _>(2) as u32,
+                    runner_id: row.get(3),
+                },
+                heartbeat_at_ms: row.get(4),
+            };
+            if !liveness.is_dead(&held, now) {
+                tx.commit().await.map_err(self.db("claiming node"))?;
+                return Ok(Claim::HeldBy(held));
+            }
+            sqlx::query("UPDATE executions SET state = 'abandoned', finished_at_ms = ?, error = ? WHERE id = ?")
+                .bind(now)
+                .bind(format!(
+                    "lease of {}:{} (runner {}) expired; reclaimed by {}:{}",
+                    held.lease.host, held.lease.pid, held.lease.runner_id, request.lease.host, request.lease.pid
+                ))
+                .bind(held.execution_id)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("reclaiming lease"))?;
+            reclaimed = Some(held);
+        }
+        sqlx::query(
+            "INSERT INTO cache_keys (key, preimage_json) VALUES (?, ?) ON CONFLICT(key) DO NOTHING",
+        )
+        .bind(request.key)
+        .bind(request.preimage_json)
+        .execute(&mut *tx)
+        .await
+        .map_err(self.db("recording key"))?;
+        let queued: Option<i64> = sqlx::query_scalar(
+            "SELECT MIN(id) FROM executions WHERE experiment_id = ? AND node_id = ? AND runner_id = ? AND state = 'queued'",
+        )
+        .bind(request.experiment_id)
+        .bind(request.node_id)
+        .bind(&request.lease.runner_id)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(self.db("claiming node"))?;
+        let execution_id = match queued {
+            Some(id) => {
+                sqlx::query(
+                    "UPDATE executions SET state = 'running', key = ?, started_at_ms = ?, heartbeat_at_ms = ?, log_path = ? WHERE id = ?",
+                )
+                .bind(request.key)
+                .bind(now)
+                .bind(now)
+                .bind(request.log_path)
+                .bind(id)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("claiming node"))?;
+                id
+            }
+            None => sqlx::query_scalar(
+                "INSERT INTO executions (experiment_id, node_id, key, state, host, pid, runner_id, heartbeat_at_ms, queued_at_ms, started_at_ms, log_path)
+                 VALUES (?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+            )
+            .bind(request.experiment_id)
+            .bind(request.node_id)
+            .bind(request.key)
+            .bind(&request.lease.host)
+            .bind(request.lease.pid as i64)
+            .bind(&request.lease.runner_id)
+            .bind(now)
+            .bind(now)
+            .bind(now)
+            .bind(request.log_path)
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(self.db("claiming node"))?,
+        };
+        tx.commit().await.map_err(self.db("claiming node"))?;
+        Ok(Claim::Claimed {
+            execution_id,
+            reclaimed,
+        })
+    }
+
+    async fn outputs_of(
+        &self,
+        tx: &mut sqlx::SqliteConnection,
+        execution_id: i64,
+    ) -> Result<Vec<OutputRecord>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT name, artifact_hash FROM outputs WHERE execution_id = ? ORDER BY name",
+        )
+        .bind(execution_id)
+        .fetch_all(&mut *tx)
+        .await
+        .map_err(self.db("reading outputs"))?;
+        rows.into_iter()
+            .map(|r| {
+                Ok(OutputRecord {
+                    name: r.get(0),
+                    hash: self.parse_hash(&r.get::<String, _>(1))?,
+                })
+            })
+            .collect()
+    }
+
+    /// Renews the leases of every execution this runner holds.
+    pub async fn heartbeat(&self, runner_id: &str) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE executions SET heartbeat_at_ms = ? WHERE runner_id = ? AND state = 'running'",
+        )
+        .bind(now_ms())
+        .bind(runner_id)
+        .execute(&self.pool)
+        .await
+        .map_err(self.db("renewing leases"))?;
+        Ok(())
+    }
+
+    /// Records a successful execution: its artifacts, metrics and series, in one transaction,
+    /// after the artifacts are durable in the store (the key is written only after success).
+    pub async fn finish(
+        &self,
+        execution_id: i64,
+        finished: &FinishedExecution,
+    ) -> Result<(), StoreError> {
+        let now = now_ms();
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("recording success"))?;
+        for output in &finished.outputs {
+            sqlx::query("INSERT INTO artifacts (hash, size_bytes, format, created_at_ms) VALUES (?, ?, ?, ?) ON CONFLICT(hash) DO NOTHING")
+                .bind(output.hash.as_str())
+                .bind(output.size_bytes as i64)
+                .bind(&output.format)
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("recording artifact"))?;
+            sqlx::query("INSERT INTO outputs (execution_id, name, artifact_hash) VALUES (?, ?, ?)")
+                .bind(execution_id)
+                .bind(&output.name)
+                .bind(output.hash.as_str())
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("recording output"))?;
+        }
+        for (name, value) in &finished.metrics {
+            sqlx::query(
+                "INSERT OR REPLACE INTO metrics (execution_id, name, value) VALUES (?, ?, ?)",
+            )
+            .bind(execution_id)
+            .bind(name)
+            .bind(value)
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("recording metric"))?;
+        }
+        for chunk in finished.series.chunks(ROWS_PER_INSERT) {
+            let placeholders = vec!["(?, ?, ?, ?)"; chunk.len()].join(", ");
+            let sql = format!("INSERT OR REPLACE INTO series (execution_id, name, step, value) VALUES {placeholders}");
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for point in chunk {
+                query = query
+                    .bind(execution_id)
+                    .bind(&point.name)
+                    .bind(point.step)
+                    .bind(point.value);
+            }
+            query
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("recording series"))?;
+        }
+        sqlx::query(
+            "UPDATE executions SET state = 'done', finished_at_ms = ?, wall_ms = ?, peak_rss_bytes = ?, error = NULL WHERE id = ?",
+        )
+        .bind(now)
+        .bind(finished.wall_ms)
+        .bind(finished.peak_rss_bytes)
+        .bind(execution_id)
+        .execute(&mut *tx)
+        .await
+        .map_err(self.db("recording success"))?;
+        tx.commit().await.map_err(self.db("recording success"))
+    }
+
+    /// Ends an execution that did not succeed (`failed`, `cancelled`).
+    pub async fn end_unsuccessfully(
+        &self,
+        execution_id: i64,
+        state: &str,
+        error: &str,
+        wall_ms: i64,
+    ) -> Result<(), StoreError> {
+        sqlx::query("UPDATE executions SET state = ?, finished_at_ms = ?, wall_ms = ?, error = ? WHERE id = ?")
+            .bind(state)
+            .bind(now_ms())
+            .bind(wall_ms)
+            .bind(error)
+            .bind(execution_id)
+            .execute(&self.pool)
+            .await
+            .map_err(self.db("recording failure"))?;
+        Ok(())
+    }
+
+    /// Ends this runner's queued executions that never started (`skipped` after an upstream
+    /// failure, `cancelled` after Ctrl-C), with the reason.
+    pub async fn end_queued(
+        &self,
+        runner_id: &str,
+        node_ids: &[String],
+        state: &str,
+        reason: &str,
+    ) -> Result<(), StoreError> {
+        let now = now_ms();
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("ending queued nodes"))?;
+        for node_id in node_ids {
+            sqlx::query("UPDATE executions SET state = ?, finished_at_ms = ?, error = ? WHERE runner_id = ? AND node_id = ? AND state = 'queued'")
+                .bind(state)
+                .bind(now)
+                .bind(reason)
+                .bind(runner_id)
+                .bind(node_id)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("ending queued nodes"))?;
+        }
+        tx.commit().await.map_err(self.db("ending queued nodes"))
+    }
+
+    /// Marks the done executions of a key whose artifacts are missing or corrupt, so that the key
+    /// is computed again instead of trusted.
+    pub async fn invalidate_key(&self, key: &str, reason: &str) -> Result<(), StoreError> {
+        sqlx::query("UPDATE executions SET state = 'invalidated', error = ? WHERE key = ? AND state = 'done'")
+            .bind(reason)
+            .bind(key)
+            .execute(&self.pool)
+            .await
+            .map_err(self.db("invalidating key"))?;
+        Ok(())
+    }
+
+    pub async fn experiments(&self) -> Result<Vec<ExperimentRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT id, name, path, spec_hash, updated_at_ms FROM experiments ORDER BY name",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("listing experiments"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| ExperimentRow {
+                id: r.get(0),
+                name: r.get(1),
+                path: r.get(2),
+                spec_hash: r.get(3),
+                updated_at_ms: r.get(4),
+            })
+            .collect())
+    }
+
+    /// Progress of every experiment: a node is done when its current key has a done execution.
+    pub async fn progress(&self) -> Result<Vec<ExperimentProgress>, StoreError> {
+        let mut progress = Vec::new();
+        for experiment in self.experiments().await? {
+            let row = sqlx::query(
+                "SELECT COUNT(*),
+                   SUM(EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done')),
+                   SUM(EXISTS (SELECT 1 FROM executions e WHERE e.experiment_id = n.experiment_id AND e.node_id = n.node_id AND e.state = 'running')),
+                   SUM((SELECT e.state FROM executions e WHERE e.experiment_id = n.experiment_id AND e.node_id = n.node_id ORDER BY e.id DESC LIMIT 1) = 'failed')
+                 FROM nodes n WHERE n.experiment_id = ?",
+            )
+            .bind(experiment.id)
+            .fetch_one(&self.pool)
+            .await
+            .map_err(self.db("reading progress"))?;
+            let groups = self.seed_group_progress(experiment.id).await?;
+            progress.push(ExperimentProgress {
+                n_nodes: row.get(0),
+                n_done: row.get::<Option<i64>, _>(1).unwrap_or(0),
+                n_running: row.get::<Option<i64>, _>(2).unwrap_or(0),
+                n_failed: row.get::<Option<i64>, _>(3).unwrap_or(0),
+                n_seed_groups: groups.len() as i64,
+                n_seed_groups_complete: groups
+                    .iter()
+                    .filter(|g| g.n_done == g.group.n_seeds)
+                    .count() as i64,
+                experiment,
+            });
+        }
+        Ok(progress)
+    }
+
+    /// Every seed group of an experiment with how many of its seeds are done.
+    pub async fn seed_group_progress(
+        &self,
+        experiment_id: i64,
+    ) -> Result<Vec<SeedGroupProgress>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT g.group_id, g.stage, g.axes_json, g.n_seeds,
+               (SELECT COUNT(*) FROM nodes n WHERE n.experiment_id = g.experiment_id AND n.group_id = g.group_id
+                  AND EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done'))
+             FROM seed_groups g WHERE g.experiment_id = ? ORDER BY g.stage, g.axes_json",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading seed groups"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| SeedGroupProgress {
+                group: SeedGroupRecord {
+                    group_id: r.get(0),
+                    stage: r.get(1),
+                    axes_json: r.get(2),
+                    n_seeds: r.get(3),
+                },
+                n_done: r.get(4),
+            })
+            .collect())
+    }
+
+    /// Scalar metrics of every node of the experiment whose current key is done.
+    pub async fn current_metrics(&self, experiment_id: i64) -> Result<Vec<NodeMetric>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT n.node_id, n.stage, n.group_id, n.axes_json, n.seed, m.name, m.value
+             FROM nodes n
+             JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
+             JOIN metrics m ON m.execution_id = e.id
+             WHERE n.experiment_id = ? ORDER BY n.stage, n.group_id, m.name, n.seed",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading metrics"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| NodeMetric {
+                node_id: r.get(0),
+                stage: r.get(1),
+                group_id: r.get(2),
+                axes_json: r.get(3),
+                seed: r.get(4),
+                name: r.get(5),
+                value: r.get(6),
+            })
+            .collect())
+    }
+
+    pub async fn executions(
+        &self,
+        filter: &ExecutionFilter,
+    ) -> Result<Vec<ExecutionRow>, StoreError> {
+        let mut sql = format!(
+            "SELECT {EXECUTION_COLUMNS} FROM executions e JOIN experiments x ON x.id = e.experiment_id
+             LEFT JOIN nodes n ON n.experiment_id = e.experiment_id AND n.node_id = e.node_id WHERE 1 = 1"
+        );
+        let mut binds: Vec<String> = Vec::new();
+        for (column, value) in [
+            ("x.name", &filter.experiment),
+            ("e.state", &filter.state),
+            ("n.stage", &filter.stage),
+            ("e.node_id", &filter.node_id),
+        ] {
+            if let Some(value) = value {
+                sql.push_str(&format!(" AND {column} = ?"));
+                binds.push(value.clone());
+            }
+        }
+        if let Some(since) = filter.since_ms {
+            sql.push_str(&format!(" AND e.queued_at_ms >= {since}"));
+        }
+        sql.push_str(" ORDER BY e.id DESC");
+        if let Some(limit) = filter.limit {
+            sql.push_str(&format!(" LIMIT {limit}"));
+        }
+        let mut query = sqlx::query(AssertSqlSafe(sql));
+        for value in &binds {
+            query = query.bind(value);
+        }
+        let rows = query
+            .fetch_all(&self.pool)
+            .await
+            .map_err(self.db("listing executions"))?;
+        Ok(rows.iter().map(execution_row).collect())
+    }
+
+    pub async fn node(
+        &self,
+        experiment: Option<&str>,
+        node_id: &str,
+    ) -> Result<Vec<(String, NodeRecord)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT x.name, n.node_id, n.stage, n.kind, n.axes_json, n.seed, n.group_id, n.params_json, n.current_key
+             FROM nodes n JOIN experiments x ON x.id = n.experiment_id
+             WHERE n.node_id = ? AND (? IS NULL OR x.name = ?) ORDER BY x.name",
+        )
+        .bind(node_id)
+        .bind(experiment)
+        .bind(experiment)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading node"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| {
+                (
+                    r.get(0),
+                    NodeRecord {
+                        node_id: r.get(1),
+                        stage: r.get(2),
+                        kind: r.get(3),
+                        axes_json: r.get(4),
+                        seed: r.get(5),
+                        group_id: r.get(6),
+                        params_json: r.get(7),
+                        current_key: r.get(8),
+                    },
+                )
+            })
+            .collect())
+    }
+
+    /// The newest done execution of a key with its outputs, metrics and series.
+    pub async fn done_execution(
+        &self,
+        key: &str,
+    ) -> Result<
+        Option<(
+            ExecutionRow,
+            Vec<OutputRecord>,
+            Vec<(String, f64)>,
+            Vec<SeriesPoint>,
+        )>,
+        StoreError,
+    > {
+        let sql = format!(
+            "SELECT {EXECUTION_COLUMNS} FROM executions e JOIN experiments x ON x.id = e.experiment_id
+             WHERE e.key = ? AND e.state = 'done' ORDER BY e.id DESC LIMIT 1"
+        );
+        let Some(row) = sqlx::query(AssertSqlSafe(sql))
+            .bind(key)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(self.db("reading execution"))?
+        else {
+            return Ok(None);
+        };
+        let execution = execution_row(&row);
+        let mut conn = self
+            .pool
+            .acquire()
+            .await
+            .map_err(self.db("reading execution"))?;
+        let outputs = self.outputs_of(&mut conn, execution.id).await?;
+        let metrics =
+            sqlx::query("SELECT name, value FROM metrics WHERE execution_id = ? ORDER BY name")
+                .bind(execution.id)
+                .fetch_all(&mut *conn)
+                .await
+                .map_err(self.db("reading metrics"))?
+                .into_iter()
+                .map(|r| (r.get(0), r.get(1)))
+                .collect();
+        let series = sqlx::query(
+            "SELECT name, step, value FROM series WHERE execution_id = ? ORDER BY name, step",
+        )
+        .bind(execution.id)
+        .fetch_all(&mut *conn)
+        .await
+        .map_err(self.db("reading series"))?
+        .into_iter()
+        .map(|r| SeriesPoint {
+            name: r.get(0),
+            step: r.get(1),
+            value: r.get(2),
+        })
+        .collect();
+        Ok(Some((execution, outputs, metrics, series)))
+    }
+
+    /// Artifacts that some done execution still names: everything else is garbage.
+    pub async fn referenced_artifacts(&self) -> Result<HashSet<String>, StoreError> {
+        let hashes: Vec<String> = sqlx::query_scalar(
+            "SELECT DISTINCT o.artifact_hash FROM outputs o JOIN executions e ON e.id = o.execution_id WHERE e.state = 'done'",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading referenced artifacts"))?;
+        Ok(hashes.into_iter().collect())
+    }
+
+    /// Drops the registry's rows for artifacts that garbage collection deleted.
+    pub async fn forget_artifacts(&self, hashes: &[String]) -> Result<(), StoreError> {
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("forgetting artifacts"))?;
+        for hash in hashes {
+            sqlx::query("DELETE FROM outputs WHERE artifact_hash = ?")
+                .bind(hash)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("forgetting artifacts"))?;
+            sqlx::query("DELETE FROM artifacts WHERE hash = ?")
+                .bind(hash)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("forgetting artifacts"))?;
+        }
+        tx.commit().await.map_err(self.db("forgetting artifacts"))
+    }
+
+    pub async fn load_file_hashes(
+        &self,
+    ) -> Result<Vec<(PathBuf, FileStamp, ContentHash)>, StoreError> {
+        let rows = sqlx::query("SELECT path, size_bytes, mtime_ns, inode, hash FROM file_hashes")
+            .fetch_all(&self.pool)
+            .await
+            .map_err(self.db("reading file hashes"))?;
+        let mut entries = Vec::with_capacity(rows.len());
+        for r in rows {
+            let stamp = FileStamp {
+                size_bytes: r.get::<i64, _>(1) as u64,
+                mtime_ns: r.get(2),
+                inode: r.get::<i64, _>(3) as u64,
+            };
+            entries.push((
+                PathBuf::from(r.get::<String, _>(0)),
+                stamp,
+                self.parse_hash(&r.get::<String, _>(4))?,
+            ));
+        }
+        Ok(entries)
+    }
+
+    pub async fn save_file_hashes(
+        &self,
+        entries: &[(PathBuf, FileStamp, ContentHash)],
+    ) -> Result<(), StoreError> {
+        if entries.is_empty() {
+            return Ok(());
+        }
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("writing file hashes"))?;
+        for chunk in entries.chunks(ROWS_PER_INSERT) {
+            let placeholders = vec!["(?, ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let sql = format!("INSERT OR REPLACE INTO file_hashes (path, size_bytes, mtime_ns, inode, hash) VALUES {placeholders}");
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for (path, stamp, hash) in chunk {
+                query = query
+                    .bind(path.to_string_lossy().into_owned())
+                    .bind(stamp.size_bytes as i64)
+                    .bind(stamp.mtime_ns)
+                    .bind(stamp.inode as i64)
+                    .bind(hash.as_str());
+            }
+            query
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("writing file hashes"))?;
+        }
+        tx.commit().await.map_err(self.db("writing file hashes"))
+    }
+}
+
+fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
+    ExecutionRow {
+        id: r.get(0),
+        experiment: r.get(1),
+        node_id: r.get(2),
+        key: r.get(3),
+        state: r.get(4),
+        host: r.get(5),
+        pid: r.get(6),
+        heartbeat_at_ms: r.get(7),
+        queued_at_ms: r.get(8),
+        started_at_ms: r.get(9),
+        finished_at_ms: r.get(10),
+        wall_ms: r.get(11),
+        peak_rss_bytes: r.get(12),
+        error: r.get(13),
+        log_path: r.get(14),
+    }
+}

@@ -1,0 +1,64 @@
+//! Parquet, the format of every tabular artifact, so that users open them from Python as they are.
+
+use std::fs;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::datatypes::Schema;
+use arrow::record_batch::RecordBatch;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::WriterProperties;
+
+use crate::StoreError;
+
+fn parquet_error(path: &Path) -> impl Fn(String) -> StoreError + '_ {
+    move |message| StoreError::Parquet {
+        path: path.to_path_buf(),
+        message,
+    }
+}
+
+/// Writes batches to one Parquet file. The writer settings are fixed so that the same table
+/// always gives the same bytes, which is what lets an unchanged output leave downstream cached.
+pub fn write_parquet(
+    path: &Path,
+    schema: Arc<Schema>,
+    batches: &[RecordBatch],
+) -> Result<u64, StoreError> {
+    let err = parquet_error(path);
+    let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
+    let properties = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(3).map_err(|e| err(e.to_string()))?,
+        ))
+        .set_created_by("xslider".to_owned())
+        .build();
+    let mut writer =
+        ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| err(e.to_string()))?;
+    let mut rows = 0u64;
+    for batch in batches {
+        writer.write(batch).map_err(|e| err(e.to_string()))?;
+        rows += batch.num_rows() as u64;
+    }
+    let file = writer.into_inner().map_err(|e| err(e.to_string()))?;
+    file.sync_all().map_err(StoreError::io("syncing", path))?;
+    Ok(rows)
+}
+
+/// Reads a whole Parquet file.
+pub fn read_parquet(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>), StoreError> {
+    let err = parquet_error(path);
+    let file = fs::File::open(path).map_err(StoreError::io("opening", path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(e.to_string()))?;
+    let schema = builder.schema().clone();
+    let reader = builder
+        .with_batch_size(64 * 1024)
+        .build()
+        .map_err(|e| err(e.to_string()))?;
+    let batches = reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| err(e.to_string()))?;
+    Ok((schema, batches))
+}
