@@ -1,1 +1,329 @@
+//! Test stages and a harness for engine tests (as ripgrep's `searcher/src/testutil.rs`): stages
+//! small enough to reason about, real enough to exercise every engine path.
 
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio_util::sync::CancellationToken;
+use xslider_pipeline::{
+    Arity, Dag, Engine, Experiment, InputSpec, OutputSpec, ParamSpec, ParamValue, Plan, RunOptions, RunSummary, Stage, StageContext, StageError, StageRegistry,
+};
+
+/// Records which nodes executed: in memory for in-process tests, in a file (one line per
+/// execution, appended) for tests that run several processes.
+#[derive(Clone, Default)]
+pub struct Recorder {
+    memory: Arc<Mutex<Vec<String>>>,
+    file: Option<PathBuf>,
+}
+
+impl Recorder {
+    pub fn to_file(path: PathBuf) -> Recorder {
+        Recorder { memory: Arc::default(), file: Some(path) }
+    }
+    fn record(&self, node_id: &str) {
+        self.memory.lock().unwrap().push(node_id.to_owned());
+        if let Some(path) = &self.file {
+            let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).expect("open execution log");
+            file.write_all(format!("{node_id}\n").as_bytes()).expect("append execution log");
+        }
+    }
+    /// The executions recorded since the last call, sorted.
+    pub fn take(&self) -> Vec<String> {
+        let mut taken = std::mem::take(&mut *self.memory.lock().unwrap());
+        taken.sort();
+        taken
+    }
+}
+
+fn sleep_cancellable(ctx: &StageContext<'_>, ms: i64) -> Result<(), StageError> {
+    let deadline = std::time::Instant::now() + Duration::from_millis(ms.max(0) as u64);
+    while std::time::Instant::now() < deadline {
+        ctx.check_cancelled()?;
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(())
+}
+
+fn write_text(ctx: &mut StageContext<'_>, text: &str) -> Result<(), StageError> {
+    let path = ctx.create_output("out");
+    std::fs::write(&path, text)?;
+    Ok(())
+}
+
+fn read_text(path: &Path) -> Result<String, StageError> {
+    Ok(std::fs::read_to_string(path)?)
+}
+
+/// `emit`: writes `value` (and the seed, if `with_seed`). `salt` changes the key but not the
+/// output, which is how tests provoke early cutoff.
+pub struct Emit(pub Recorder);
+
+impl Stage for Emit {
+    fn kind(&self) -> &'static str {
+        "emit"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "test stage: writes its value"
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![
+            ParamSpec::string("value", "what to write"),
+            ParamSpec::int("salt", "changes the key, not the output").default_int(0),
+            ParamSpec::boolean("with_seed", "append the seed to the output").default_bool(false),
+            ParamSpec::boolean("fail", "fail instead").default_bool(false),
+            ParamSpec::int("sleep_ms", "work this long first").default_int(0),
+            ParamSpec::float("weight", "a number, for type tests").default_float(1.0).range(Some(0.0), Some(10.0)),
+            ParamSpec::choice("mode", &["plain", "fancy"], "a choice, for type tests").default_str("plain"),
+        ]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        Vec::new()
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec { name: "out", format: "text", doc: "the value" }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        self.0.record(ctx.node_id());
+        sleep_cancellable(ctx, ctx.int("sleep_ms")?)?;
+        if ctx.boolean("fail")? {
+            return Err(StageError::failed(format!("asked to fail (value {})", ctx.string("value")?)));
+        }
+        let mut text = ctx.string("value")?.to_owned();
+        if ctx.boolean("with_seed")? {
+            text.push_str(&format!("-s{}", ctx.seed()));
+        }
+        ctx.metric("length", text.len() as f64);
+        ctx.metric("seed", ctx.seed() as f64);
+        write_text(ctx, &text)
+    }
+}
+
+/// `upper`: upper-cases one input; `concat`: joins many inputs with `+` in binding order.
+pub struct Upper(pub Recorder);
+pub struct Concat(pub Recorder);
+
+impl Stage for Upper {
+    fn kind(&self) -> &'static str {
+        "upper"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "test stage: upper-cases its input"
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![ParamSpec::int("sleep_ms", "work this long first").default_int(0), ParamSpec::int("factor", "a sweepable integer").default_int(1)]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec { name: "text", arity: Arity::One, doc: "one text" }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec { name: "out", format: "text", doc: "upper-cased" }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        self.0.record(ctx.node_id());
+        sleep_cancellable(ctx, ctx.int("sleep_ms")?)?;
+        let text = read_text(ctx.single_input("text")?.path("out")?)?;
+        let factor = ctx.int("factor")? as usize;
+        write_text(ctx, &text.to_uppercase().repeat(factor))
+    }
+}
+
+impl Stage for Concat {
+    fn kind(&self) -> &'static str {
+        "concat"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "test stage: joins its inputs"
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![ParamSpec::int("sleep_ms", "work this long first").default_int(0)]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec { name: "parts", arity: Arity::Many, doc: "texts" }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec { name: "out", format: "text", doc: "joined" }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        self.0.record(ctx.node_id());
+        sleep_cancellable(ctx, ctx.int("sleep_ms")?)?;
+        let mut parts = Vec::new();
+        for input in ctx.input("parts")? {
+            parts.push(read_text(input.path("out")?)?);
+        }
+        write_text(ctx, &parts.join("+"))
+    }
+}
+
+/// `read-file`: copies a data source, so that data inputs are exercised.
+pub struct ReadFile(pub Recorder);
+
+impl Stage for ReadFile {
+    fn kind(&self) -> &'static str {
+        "read-file"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "test stage: copies a data source"
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        Vec::new()
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec { name: "source", arity: Arity::One, doc: "a file" }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec { name: "out", format: "text", doc: "the file's text" }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        self.0.record(ctx.node_id());
+        let text = read_text(ctx.single_input("source")?.path(xslider_pipeline::DATA_ARTIFACT)?)?;
+        write_text(ctx, &text)
+    }
+}
+
+/// The test stage kinds, with `emit` at the given code version (to test version bumps).
+pub struct Versioned<S>(pub S, pub u32);
+
+impl<S: Stage> Stage for Versioned<S> {
+    fn kind(&self) -> &'static str {
+        self.0.kind()
+    }
+    fn version(&self) -> u32 {
+        self.1
+    }
+    fn doc(&self) -> &'static str {
+        self.0.doc()
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        self.0.params()
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        self.0.inputs()
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        self.0.outputs()
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        self.0.run(ctx)
+    }
+}
+
+pub fn test_stages(recorder: &Recorder, emit_version: u32) -> StageRegistry {
+    let mut registry = StageRegistry::new();
+    registry.register(Versioned(Emit(recorder.clone()), emit_version));
+    registry.register(Upper(recorder.clone()));
+    registry.register(Concat(recorder.clone()));
+    registry.register(ReadFile(recorder.clone()));
+    registry
+}
+
+/// A temporary directory with a store and experiment files; each call opens a fresh engine, as
+/// separate invocations of `xslider` would.
+pub struct Harness {
+    pub dir: tempfile::TempDir,
+    pub recorder: Recorder,
+    pub emit_version: u32,
+}
+
+impl Default for Harness {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Harness {
+    pub fn new() -> Harness {
+        Harness { dir: tempfile::tempdir().expect("temp dir"), recorder: Recorder::default(), emit_version: 1 }
+    }
+    pub fn store(&self) -> PathBuf {
+        self.dir.path().join("store")
+    }
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+    pub fn write(&self, name: &str, text: &str) -> PathBuf {
+        let path = self.path(name);
+        std::fs::write(&path, text).expect("write test file");
+        path
+    }
+    pub async fn engine(&self) -> Engine {
+        Engine::open(&self.store(), test_stages(&self.recorder, self.emit_version)).await.expect("open engine")
+    }
+    pub async fn load(&self, file: &Path) -> (Engine, Experiment, Dag) {
+        let engine = self.engine().await;
+        let experiment = engine.load(file).unwrap_or_else(|e| panic!("experiment should load: {e}"));
+        let dag = Dag::expand(&experiment);
+        (engine, experiment, dag)
+    }
+    pub async fn run_with(&self, file: &Path, options: RunOptions) -> RunSummary {
+        let (engine, experiment, dag) = self.load(file).await;
+        let summary = engine.run(&experiment, &dag, &options, None, CancellationToken::new()).await.expect("run");
+        engine.registry.close().await;
+        summary
+    }
+    pub async fn run(&self, file: &Path) -> RunSummary {
+        self.run_with(file, RunOptions { jobs: 2, ..RunOptions::default() }).await
+    }
+    pub async fn plan(&self, file: &Path) -> Plan {
+        let (engine, experiment, dag) = self.load(file).await;
+        let plan = engine.plan(&experiment, &dag, &[]).await.expect("plan");
+        engine.registry.close().await;
+        plan
+    }
+    /// `node -> reasons` for every node of the plan, reasons rendered as the CLI shows them.
+    pub async fn plan_lines(&self, file: &Path) -> Vec<String> {
+        self.plan(file)
+            .await
+            .nodes
+            .iter()
+            .map(|n| {
+                let reasons: Vec<String> = n.reasons.iter().map(|r| r.to_string()).collect();
+                format!("{:?} {}: {}", n.state, n.node_id, reasons.join("; "))
+            })
+            .collect()
+    }
+}
+
+/// Every artifact of a store, as (node id, artifact name, content), for comparing two stores.
+pub async fn artifacts_by_node(store: &Path, experiment: &str) -> Vec<(String, String, Vec<u8>)> {
+    let artifact_store = xslider_store::ArtifactStore::open(store).expect("store");
+    let registry = xslider_store::Registry::open(&artifact_store.registry_path()).await.expect("registry");
+    let id = registry.experiment_id(experiment).await.expect("lookup").expect("experiment recorded");
+    let mut rows = Vec::new();
+    let filter = xslider_store::registry::ExecutionFilter { experiment: Some(experiment.into()), ..Default::default() };
+    let mut nodes: Vec<String> = registry.executions(&filter).await.expect("executions").into_iter().map(|e| e.node_id).collect();
+    nodes.sort();
+    nodes.dedup();
+    for node in nodes {
+        let records = registry.node(Some(experiment), &node).await.expect("node");
+        let Some((_, record)) = records.into_iter().next() else { continue };
+        let Some(key) = record.current_key else { continue };
+        if let Some((_, outputs, _, _)) = registry.done_execution(&key).await.expect("done") {
+            for o in outputs {
+                let bytes = std::fs::read(artifact_store.object_path(&o.hash)).expect("artifact readable");
+                rows.push((node.clone(), o.name, bytes));
+            }
+        }
+    }
+    let _ = id;
+    registry.close().await;
+    rows
+}
+
+pub fn param_str(value: &str) -> ParamValue {
+    ParamValue::Str(value.to_owned())
+}

@@ -19,6 +19,9 @@ pub struct Location {
 pub struct LocationIndex {
     keys: HashMap<Vec<String>, Location>,
     values: HashMap<Vec<String>, Location>,
+    /// Keys that appear twice in one mapping, at their second occurrence. serde would silently
+    /// keep the last one.
+    pub duplicates: Vec<(Vec<String>, Location)>,
 }
 
 impl LocationIndex {
@@ -63,6 +66,7 @@ enum Frame {
     Map {
         path: Vec<String>,
         key: Option<String>,
+        seen: std::collections::HashSet<String>,
     },
     Seq {
         path: Vec<String>,
@@ -89,7 +93,7 @@ impl Builder {
     fn place(&mut self, ev: &Event, mark: Marker) -> Option<Vec<String>> {
         match self.stack.last_mut() {
             None => Some(Vec::new()),
-            Some(Frame::Map { path, key }) => match key.take() {
+            Some(Frame::Map { path, key, seen }) => match key.take() {
                 None => {
                     let name = match ev {
                         Event::Scalar(s, ..) => s.clone(),
@@ -97,6 +101,9 @@ impl Builder {
                     };
                     let mut key_path = path.clone();
                     key_path.push(name.clone());
+                    if !seen.insert(name.clone()) {
+                        self.index.duplicates.push((key_path.clone(), location(mark)));
+                    }
                     self.index.keys.insert(key_path, location(mark));
                     *key = Some(name);
                     None
@@ -131,7 +138,7 @@ impl MarkedEventReceiver for Builder {
                 let path = path.unwrap_or_else(|| vec!["<complex key>".to_owned()]);
                 self.index.values.insert(path.clone(), location(mark));
                 self.stack.push(match ev {
-                    Event::MappingStart(..) => Frame::Map { path, key: None },
+                    Event::MappingStart(..) => Frame::Map { path, key: None, seen: Default::default() },
                     _ => Frame::Seq {
                         path,
                         next_index: 0,

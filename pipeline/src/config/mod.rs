@@ -250,6 +250,14 @@ pub fn parse_experiment(
         index: LocationIndex::build(text),
         diagnostics: Vec::new(),
     };
+    for (path, location) in std::mem::take(&mut lowering.index.duplicates) {
+        let key = path.last().cloned().unwrap_or_default();
+        let parent: Vec<&str> = path[..path.len() - 1].iter().map(String::as_str).collect();
+        lowering.error_at(location, &parent, format!("duplicate key `{key}`"));
+    }
+    if !lowering.diagnostics.is_empty() {
+        return Err(ConfigError { diagnostics: lowering.diagnostics });
+    }
     let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let base_dir = if base_dir.as_os_str().is_empty() {
         PathBuf::from(".")

@@ -1,0 +1,47 @@
+//! Runs an experiment of test stages in its own process, for crash and concurrency tests.
+//! `XSLIDER_TEST_EXEC_LOG` appends one line per stage execution; `XSLIDER_TEST_CRASH=POINT:NODE`
+//! aborts the process (as `kill -9` would: no cleanup) at that fault point of that node.
+//!
+//! usage: xslider-test-runner STORE EXPERIMENT.yaml [JOBS]
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use tokio_util::sync::CancellationToken;
+use xslider_pipeline::{Dag, Engine, FaultPoint, RunOptions};
+use xslider_tests::{test_stages, Recorder};
+
+fn parse_point(name: &str) -> FaultPoint {
+    match name {
+        "stage-started" => FaultPoint::StageStarted,
+        "outputs-written" => FaultPoint::OutputsWritten,
+        "outputs-committed" => FaultPoint::OutputsCommitted,
+        "execution-recorded" => FaultPoint::ExecutionRecorded,
+        other => panic!("unknown fault point {other}"),
+    }
+}
+
+#[tokio::main]
+async fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let store = PathBuf::from(&args[1]);
+    let file = PathBuf::from(&args[2]);
+    let jobs = args.get(3).map(|j| j.parse().expect("jobs")).unwrap_or(2);
+    let recorder = std::env::var("XSLIDER_TEST_EXEC_LOG").map(|p| Recorder::to_file(p.into())).unwrap_or_default();
+    let engine = Engine::open(&store, test_stages(&recorder, 1)).await.expect("open engine");
+    let experiment = engine.load(&file).expect("experiment loads");
+    let dag = Dag::expand(&experiment);
+    let mut options = RunOptions { jobs, ..RunOptions::default() };
+    if let Ok(spec) = std::env::var("XSLIDER_TEST_CRASH") {
+        let (point, node) = spec.split_once(':').expect("POINT:NODE");
+        let (point, node) = (parse_point(point), node.to_owned());
+        options.fault_hook = Some(Arc::new(move |at: FaultPoint, node_id: &str| {
+            if at == point && node_id == node {
+                std::process::abort();
+            }
+        }));
+    }
+    let summary = engine.run(&experiment, &dag, &options, None, CancellationToken::new()).await.expect("run");
+    println!("{}", serde_json::to_string(&summary).expect("summary serialises"));
+    std::process::exit(summary.exit_code());
+}

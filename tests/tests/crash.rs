@@ -1,0 +1,184 @@
+//! Crash safety and concurrent runners, with real processes: a runner aborted at any fault point
+//! (as `kill -9` would: no cleanup) and then resumed gives the artifacts of one uninterrupted run,
+//! and two runners on one store never execute the same node twice.
+
+use std::path::Path;
+use std::process::Command;
+
+use proptest::prelude::*;
+use xslider_tests::artifacts_by_node;
+
+const RUNNER: &str = env!("CARGO_BIN_EXE_xslider-test-runner");
+
+const EXPERIMENT: &str = r#"
+experiment: crashy
+stages:
+  a:
+    kind: emit
+    params: { value: alpha }
+  b:
+    kind: upper
+    inputs: { text: a }
+  c:
+    kind: emit
+    params: { value: gamma, with_seed: true }
+    seeds: 3
+  d:
+    kind: concat
+    inputs:
+      parts: { from: c, gather: [seed] }
+  e:
+    kind: upper
+    inputs: { text: d }
+    sweep:
+      factor: [1, 2]
+"#;
+
+const NODES: &[&str] = &["a", "b", "c[seed=0]", "c[seed=1]", "c[seed=2]", "d", "e[factor=1]", "e[factor=2]"];
+const POINTS: &[&str] = &["stage-started", "outputs-written", "outputs-committed", "execution-recorded"];
+
+fn run_runner(store: &Path, experiment: &Path, crash: Option<&str>, exec_log: &Path, jobs: usize) -> std::process::Output {
+    let mut command = Command::new(RUNNER);
+    command.arg(store).arg(experiment).arg(jobs.to_string()).env("XSLIDER_TEST_EXEC_LOG", exec_log);
+    if let Some(spec) = crash {
+        command.env("XSLIDER_TEST_CRASH", spec);
+    }
+    command.output().expect("runner starts")
+}
+
+fn executions(log: &Path) -> Vec<String> {
+    std::fs::read_to_string(log).unwrap_or_default().lines().map(str::to_owned).collect()
+}
+
+fn reference_artifacts() -> &'static Vec<(String, String, Vec<u8>)> {
+    static REFERENCE: std::sync::OnceLock<Vec<(String, String, Vec<u8>)>> = std::sync::OnceLock::new();
+    REFERENCE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("exp.yaml");
+        std::fs::write(&file, EXPERIMENT).unwrap();
+        let output = run_runner(&dir.path().join("store"), &file, None, &dir.path().join("exec.log"), 2);
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let runtime = tokio::runtime::Runtime::new().unwrap();
+        let artifacts = runtime.block_on(artifacts_by_node(&dir.path().join("store"), "crashy"));
+        assert_eq!(artifacts.len(), NODES.len());
+        artifacts
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, failure_persistence: None, .. ProptestConfig::default() })]
+
+    /// Crash at one to three (point, node) places in a row, then resume to completion.
+    #[test]
+    fn interrupted_and_resumed_equals_run_once(crashes in prop::collection::vec((0..POINTS.len(), 0..NODES.len()), 1..4), jobs in 1usize..3) {
+        let dir = tempfile::tempdir().unwrap();
+        let store = dir.path().join("store");
+        let file = dir.path().join("exp.yaml");
+        std::fs::write(&file, EXPERIMENT).unwrap();
+        let log = dir.path().join("exec.log");
+        let runtime = tokio::runtime::Runtime::new().unwrap();
+        for (round, (point, node)) in crashes.iter().enumerate() {
+            let spec = format!("{}:{}", POINTS[*point], NODES[*node]);
+            let output = run_runner(&store, &file, Some(&spec), &log, jobs);
+            prop_assert!(round > 0 || !output.status.success(), "the first crash always happens");
+            if output.status.success() {
+                // The crash node was already done in an earlier round, so nothing crashed.
+                continue;
+            }
+            prop_assert!(output.status.code().is_none(), "aborted by a signal, not an error: {:?}", output);
+            let done_before_crash: Vec<String> = runtime.block_on(artifacts_by_node(&store, "crashy")).into_iter().map(|r| r.0).collect();
+            let resumed_from = executions(&log).len();
+            let output = run_runner(&store, &file, None, &log, jobs);
+            prop_assert!(output.status.success(), "resume failed: {}", String::from_utf8_lossy(&output.stderr));
+            let rerun: Vec<String> = executions(&log)[resumed_from..].to_vec();
+            for node in &rerun {
+                prop_assert!(!done_before_crash.contains(node), "{node} was done before the crash but ran again");
+            }
+        }
+        let output = run_runner(&store, &file, None, &log, jobs);
+        prop_assert!(output.status.success());
+        let artifacts = runtime.block_on(artifacts_by_node(&store, "crashy"));
+        prop_assert_eq!(&artifacts, reference_artifacts());
+        let mut counts = std::collections::BTreeMap::new();
+        for node in executions(&log) {
+            *counts.entry(node).or_insert(0) += 1;
+        }
+        // A node executes more than once only when a crash interrupted it before it was recorded.
+        let interrupted = crashes.iter().filter(|(p, _)| POINTS[*p] != "execution-recorded").count();
+        let extra: usize = counts.values().map(|c| c - 1).sum();
+        prop_assert!(extra <= interrupted, "{counts:?} after {crashes:?}");
+        prop_assert_eq!(counts.len(), NODES.len());
+        let tmp_left = std::fs::read_dir(store.join("tmp")).unwrap().count();
+        prop_assert_eq!(tmp_left, 0, "temporaries of dead runs are swept");
+    }
+}
+
+#[test]
+fn two_concurrent_runners_never_execute_a_node_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let slow = EXPERIMENT.replace("value: gamma, with_seed: true }", "value: gamma, with_seed: true, sleep_ms: 300 }").replace("value: alpha }", "value: alpha, sleep_ms: 300 }");
+    let file = dir.path().join("exp.yaml");
+    std::fs::write(&file, slow).unwrap();
+    let log = dir.path().join("exec.log");
+    // Create the registry first so that both runners race on claims, not on migrations.
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let s = xslider_store::ArtifactStore::open(&store).unwrap();
+        xslider_store::Registry::open(&s.registry_path()).await.unwrap().close().await;
+    });
+    let spawn = || {
+        Command::new(RUNNER)
+            .arg(&store)
+            .arg(&file)
+            .arg("2")
+            .env("XSLIDER_TEST_EXEC_LOG", &log)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (first, second) = (spawn(), spawn());
+    let outputs = [first.wait_with_output().unwrap(), second.wait_with_output().unwrap()];
+    let mut ran_total = 0;
+    for output in &outputs {
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        ran_total += summary["ran"].as_u64().unwrap();
+        let accounted = summary["ran"].as_u64().unwrap() + summary["done_elsewhere"].as_u64().unwrap() + summary["cached"].as_u64().unwrap();
+        assert_eq!(accounted as usize, NODES.len(), "{summary}");
+    }
+    let mut executed = executions(&log);
+    executed.sort();
+    let mut expected: Vec<String> = NODES.iter().map(|s| s.to_string()).collect();
+    expected.sort();
+    assert_eq!(executed, expected, "each node exactly once across both runners");
+    assert_eq!(ran_total as usize, NODES.len());
+}
+
+#[tokio::test]
+async fn a_dead_runners_lease_is_reclaimed_after_its_heartbeat_goes_stale() {
+    use xslider_store::registry::{Claim, ClaimRequest, Lease, Liveness};
+    let dir = tempfile::tempdir().unwrap();
+    let registry = xslider_store::Registry::open(&dir.path().join("r.sqlite")).await.unwrap();
+    let id = registry.record_plan("e", "e.yaml", "h", &[], &[]).await.unwrap();
+    let far = Lease { host: "other-host".into(), pid: 1, runner_id: "far".into() };
+    let near = Lease { host: "this-host".into(), pid: 2, runner_id: "near".into() };
+    let request = |lease| ClaimRequest { experiment_id: id, node_id: "n", key: "k", preimage_json: "{}", lease, log_path: "" };
+    let alive = |_: u32| true;
+    let patient = Liveness { this_host: "this-host", stale_after_ms: 60_000, pid_alive: &alive };
+    assert!(matches!(registry.claim(&request(&far), &patient).await.unwrap(), Claim::Claimed { reclaimed: None, .. }));
+    match registry.claim(&request(&near), &patient).await.unwrap() {
+        Claim::HeldBy(held) => assert_eq!(held.lease, far),
+        other => panic!("expected the lease to be held, got {other:?}"),
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    let impatient = Liveness { this_host: "this-host", stale_after_ms: 10, pid_alive: &alive };
+    match registry.claim(&request(&near), &impatient).await.unwrap() {
+        Claim::Claimed { reclaimed: Some(held), .. } => assert_eq!(held.lease, far),
+        other => panic!("expected a reclaimed lease, got {other:?}"),
+    }
+    let filter = xslider_store::registry::ExecutionFilter::default();
+    let states: Vec<String> = registry.executions(&filter).await.unwrap().into_iter().map(|e| e.state).collect();
+    assert_eq!(states, vec!["running", "abandoned"]);
+}
