@@ -35,6 +35,9 @@ pub struct NodeSpec {
     pub inputs: BTreeMap<String, Vec<InputRef>>,
 }
 
+/// An input slot, the upstream axes it shares, and the upstream nodes by their projection.
+type SlotLookup<'a> = (&'a str, BTreeSet<String>, HashMap<String, Vec<usize>>);
+
 pub struct Dag {
     pub nodes: Vec<NodeSpec>,
     pub graph: DiGraph<usize, String>,
@@ -82,8 +85,7 @@ impl Dag {
             let mut assignments = cartesian(&decl.sweep);
             // For each input slot: the upstream axes it shares with this stage, and the upstream
             // nodes indexed by their projection onto those axes.
-            let mut slot_lookup: Vec<(&str, BTreeSet<String>, HashMap<String, Vec<usize>>)> =
-                Vec::new();
+            let mut slot_lookup: Vec<SlotLookup<'_>> = Vec::new();
             for (slot, binding) in &decl.inputs {
                 let Source::Stage(upstream) = &binding.source else {
                     continue;

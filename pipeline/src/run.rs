@@ -162,6 +162,14 @@ struct Executed {
     peak_rss_bytes: i64,
 }
 
+/// A finished job: node index, execution id, key, and the stage's result (Err: it panicked).
+type JobOutcome = (
+    usize,
+    i64,
+    ContentHash,
+    Result<Result<Executed, StageError>, String>,
+);
+
 struct Job {
     stage: Arc<dyn Stage>,
     node: NodeSpec,
@@ -391,12 +399,7 @@ impl Engine {
         }
         let mut known: HashMap<usize, BTreeMap<String, ContentHash>> = HashMap::new();
         let mut held_elsewhere: Vec<usize> = Vec::new();
-        let mut running: JoinSet<(
-            usize,
-            i64,
-            ContentHash,
-            Result<Result<Executed, StageError>, String>,
-        )> = JoinSet::new();
+        let mut running: JoinSet<JobOutcome> = JoinSet::new();
         let mut stop_launching = false;
         let local_host = self.lease.host.clone();
         let liveness = Liveness {
@@ -418,9 +421,16 @@ impl Engine {
                 debug_assert!(pending.is_empty(), "a ready node has all inputs");
                 let (key, preimage, reasons) = match self.assess(node, preimage, &snapshot)? {
                     Assessment::Cached { key, outputs } => {
-                        self.registry
-                            .set_current_key(experiment_id, &node.id, key.as_str())
-                            .await?;
+                        // record_plan already stored the keys the plan knew; only keys learnt
+                        // during this run are written, one statement each.
+                        let planned_key = planned_by_id
+                            .get(node.id.as_str())
+                            .and_then(|p| p.key.as_deref());
+                        if planned_key != Some(key.as_str()) {
+                            self.registry
+                                .set_current_key(experiment_id, &node.id, key.as_str())
+                                .await?;
+                        }
                         known.insert(i, outputs);
                         state.insert(i, Progress::Done);
                         emit(RunEvent::NodeCached {
@@ -543,7 +553,7 @@ impl Engine {
                         running.spawn(async move {
                             let outcome = tokio::task::spawn_blocking(move || execute(job))
                                 .await
-                                .map_err(|e| panic_message(e));
+                                .map_err(panic_message);
                             (i, execution_id, key, outcome)
                         });
                     }

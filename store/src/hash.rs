@@ -46,11 +46,24 @@ pub fn hash_bytes(bytes: &[u8]) -> ContentHash {
     ContentHash(blake3::hash(bytes).to_hex().to_string())
 }
 
-/// Hashes a file by streaming it in large blocks, which keeps BLAKE3 at disk speed without
-/// holding the file in memory.
+/// Files at least this large are memory-mapped and hashed on all cores.
+const PARALLEL_HASH_BYTES: u64 = 16 << 20;
+
+/// Hashes a file at disk speed: small files are streamed in large blocks; large ones are
+/// memory-mapped and hashed with BLAKE3's tree parallelism, so hashing is not bound by one core.
 pub fn hash_file(path: &Path) -> Result<ContentHash, StoreError> {
     let mut file = fs::File::open(path).map_err(StoreError::io("opening", path))?;
     let mut hasher = blake3::Hasher::new();
+    let size = file
+        .metadata()
+        .map_err(StoreError::io("reading metadata of", path))?
+        .len();
+    if size >= PARALLEL_HASH_BYTES {
+        hasher
+            .update_mmap_rayon(path)
+            .map_err(StoreError::io("reading", path))?;
+        return Ok(ContentHash(hasher.finalize().to_hex().to_string()));
+    }
     let mut buffer = vec![0u8; 1 << 20];
     loop {
         let n = file
@@ -136,5 +149,37 @@ impl FileHashMemo {
     /// Entries learnt since the memo was loaded: what the registry must write back.
     pub fn take_changed(&mut self) -> Vec<(PathBuf, FileStamp, ContentHash)> {
         self.changed.drain().map(|(p, (s, h))| (p, s, h)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn memo_reuses_a_hash_until_the_file_changes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f");
+        fs::write(&path, b"one").unwrap();
+        let mut memo = FileHashMemo::default();
+        assert_eq!(memo.hash(&path).unwrap(), hash_bytes(b"one"));
+        // A memo entry with a wrong hash but the file's current stamp is trusted: that is the
+        // point of memoising (and why the stamp includes size, mtime and inode).
+        let stamp = FileStamp::of(&path).unwrap();
+        memo.remember(path.clone(), stamp, hash_bytes(b"remembered"));
+        assert_eq!(memo.hash(&path).unwrap(), hash_bytes(b"remembered"));
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        fs::write(&path, b"two!").unwrap();
+        assert_eq!(memo.hash(&path).unwrap(), hash_bytes(b"two!"));
+        assert_eq!(memo.take_changed().len(), 1);
+    }
+
+    #[test]
+    fn file_hash_equals_hash_of_its_bytes_across_buffer_boundaries() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("big");
+        let bytes: Vec<u8> = (0..(20 << 20) + 17).map(|i| (i * 31 % 251) as u8).collect();
+        fs::write(&path, &bytes).unwrap();
+        assert_eq!(hash_file(&path).unwrap(), hash_bytes(&bytes));
     }
 }

@@ -192,10 +192,7 @@ impl ArtifactStore {
         for entry in fs::read_dir(&tmp).map_err(StoreError::io("listing", &tmp))? {
             let entry = entry.map_err(StoreError::io("listing", &tmp))?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            let pid = name
-                .rsplitn(3, '-')
-                .nth(1)
-                .and_then(|p| p.parse::<u32>().ok());
+            let pid = name.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok());
             if pid.is_some_and(|pid| !is_live_pid(pid)) {
                 let path = entry.path();
                 let result = if path.is_dir() {
@@ -208,5 +205,77 @@ impl ArtifactStore {
             }
         }
         Ok(removed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn committed(store: &ArtifactStore, bytes: &[u8]) -> CommittedObject {
+        let temp = store.temp_path("out");
+        fs::write(&temp, bytes).unwrap();
+        store.commit(&temp).unwrap()
+    }
+
+    #[test]
+    fn commit_names_the_object_by_its_content_and_protects_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = ArtifactStore::open(dir.path()).unwrap();
+        let object = committed(&store, b"hello");
+        assert_eq!(object.hash, crate::hash_bytes(b"hello"));
+        assert_eq!(fs::read(&object.path).unwrap(), b"hello");
+        assert!(fs::metadata(&object.path).unwrap().permissions().readonly());
+        assert_eq!(
+            fs::read_dir(dir.path().join("tmp")).unwrap().count(),
+            0,
+            "the temporary was moved"
+        );
+        // Committing the same bytes again is idempotent.
+        assert_eq!(committed(&store, b"hello").path, object.path);
+    }
+
+    #[test]
+    fn check_tells_intact_missing_and_corrupt_apart() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = ArtifactStore::open(dir.path()).unwrap();
+        let object = committed(&store, b"payload");
+        let mut memo = FileHashMemo::default();
+        assert_eq!(
+            store.check(&object.hash, &mut memo).unwrap(),
+            ArtifactCheck::Intact
+        );
+        let mut permissions = fs::metadata(&object.path).unwrap().permissions();
+        #[allow(clippy::permissions_set_readonly_false)]
+        permissions.set_readonly(false);
+        fs::set_permissions(&object.path, permissions).unwrap();
+        fs::write(&object.path, b"payloaD").unwrap();
+        assert_eq!(
+            store.check(&object.hash, &mut memo).unwrap(),
+            ArtifactCheck::Corrupt {
+                actual: crate::hash_bytes(b"payloaD")
+            }
+        );
+        store.remove(&object.hash, &mut memo).unwrap();
+        assert_eq!(
+            store.check(&object.hash, &mut memo).unwrap(),
+            ArtifactCheck::Missing
+        );
+    }
+
+    #[test]
+    fn sweep_removes_temporaries_of_dead_processes_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = ArtifactStore::open(dir.path()).unwrap();
+        let mine = store.temp_path("out");
+        fs::write(&mine, b"x").unwrap();
+        let dead = dir
+            .path()
+            .join("tmp")
+            .join("out-999999999-0000000000000001");
+        fs::write(&dead, b"y").unwrap();
+        let removed = store.sweep_temp(|pid| pid == std::process::id()).unwrap();
+        assert_eq!(removed, 1);
+        assert!(mine.exists() && !dead.exists());
     }
 }

@@ -1061,7 +1061,11 @@ impl Registry {
     /// Records that garbage collection deleted these artifacts: executions that produced them
     /// are no longer cache entries (`invalidated`), and their rows go.
     pub async fn forget_artifacts(&self, hashes: &[String]) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await.map_err(self.db("forgetting artifacts"))?;
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("forgetting artifacts"))?;
         for hash in hashes {
             sqlx::query(
                 "UPDATE executions SET state = 'invalidated', error = 'artifacts removed by gc'
@@ -1071,8 +1075,16 @@ impl Registry {
             .execute(&mut *tx)
             .await
             .map_err(self.db("forgetting artifacts"))?;
-            sqlx::query("DELETE FROM outputs WHERE artifact_hash = ?").bind(hash).execute(&mut *tx).await.map_err(self.db("forgetting artifacts"))?;
-            sqlx::query("DELETE FROM artifacts WHERE hash = ?").bind(hash).execute(&mut *tx).await.map_err(self.db("forgetting artifacts"))?;
+            sqlx::query("DELETE FROM outputs WHERE artifact_hash = ?")
+                .bind(hash)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("forgetting artifacts"))?;
+            sqlx::query("DELETE FROM artifacts WHERE hash = ?")
+                .bind(hash)
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("forgetting artifacts"))?;
         }
         tx.commit().await.map_err(self.db("forgetting artifacts"))
     }

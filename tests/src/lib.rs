@@ -8,7 +8,8 @@ use std::time::Duration;
 
 use tokio_util::sync::CancellationToken;
 use xslider_pipeline::{
-    Arity, Dag, Engine, Experiment, InputSpec, OutputSpec, ParamSpec, ParamValue, Plan, RunOptions, RunSummary, Stage, StageContext, StageError, StageRegistry,
+    Arity, Dag, Engine, Experiment, InputSpec, OutputSpec, ParamSpec, ParamValue, Plan, RunOptions,
+    RunSummary, Stage, StageContext, StageError, StageRegistry,
 };
 
 /// Records which nodes executed: in memory for in-process tests, in a file (one line per
@@ -21,13 +22,21 @@ pub struct Recorder {
 
 impl Recorder {
     pub fn to_file(path: PathBuf) -> Recorder {
-        Recorder { memory: Arc::default(), file: Some(path) }
+        Recorder {
+            memory: Arc::default(),
+            file: Some(path),
+        }
     }
     fn record(&self, node_id: &str) {
         self.memory.lock().unwrap().push(node_id.to_owned());
         if let Some(path) = &self.file {
-            let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).expect("open execution log");
-            file.write_all(format!("{node_id}\n").as_bytes()).expect("append execution log");
+            let mut file = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .expect("open execution log");
+            file.write_all(format!("{node_id}\n").as_bytes())
+                .expect("append execution log");
         }
     }
     /// The executions recorded since the last call, sorted.
@@ -78,21 +87,31 @@ impl Stage for Emit {
             ParamSpec::boolean("with_seed", "append the seed to the output").default_bool(false),
             ParamSpec::boolean("fail", "fail instead").default_bool(false),
             ParamSpec::int("sleep_ms", "work this long first").default_int(0),
-            ParamSpec::float("weight", "a number, for type tests").default_float(1.0).range(Some(0.0), Some(10.0)),
-            ParamSpec::choice("mode", &["plain", "fancy"], "a choice, for type tests").default_str("plain"),
+            ParamSpec::float("weight", "a number, for type tests")
+                .default_float(1.0)
+                .range(Some(0.0), Some(10.0)),
+            ParamSpec::choice("mode", &["plain", "fancy"], "a choice, for type tests")
+                .default_str("plain"),
         ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
         Vec::new()
     }
     fn outputs(&self) -> Vec<OutputSpec> {
-        vec![OutputSpec { name: "out", format: "text", doc: "the value" }]
+        vec![OutputSpec {
+            name: "out",
+            format: "text",
+            doc: "the value",
+        }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         self.0.record(ctx.node_id());
         sleep_cancellable(ctx, ctx.int("sleep_ms")?)?;
         if ctx.boolean("fail")? {
-            return Err(StageError::failed(format!("asked to fail (value {})", ctx.string("value")?)));
+            return Err(StageError::failed(format!(
+                "asked to fail (value {})",
+                ctx.string("value")?
+            )));
         }
         let mut text = ctx.string("value")?.to_owned();
         if ctx.boolean("with_seed")? {
@@ -119,13 +138,24 @@ impl Stage for Upper {
         "test stage: upper-cases its input"
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::int("sleep_ms", "work this long first").default_int(0), ParamSpec::int("factor", "a sweepable integer").default_int(1)]
+        vec![
+            ParamSpec::int("sleep_ms", "work this long first").default_int(0),
+            ParamSpec::int("factor", "a sweepable integer").default_int(1),
+        ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
-        vec![InputSpec { name: "text", arity: Arity::One, doc: "one text" }]
+        vec![InputSpec {
+            name: "text",
+            arity: Arity::One,
+            doc: "one text",
+        }]
     }
     fn outputs(&self) -> Vec<OutputSpec> {
-        vec![OutputSpec { name: "out", format: "text", doc: "upper-cased" }]
+        vec![OutputSpec {
+            name: "out",
+            format: "text",
+            doc: "upper-cased",
+        }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         self.0.record(ctx.node_id());
@@ -150,10 +180,18 @@ impl Stage for Concat {
         vec![ParamSpec::int("sleep_ms", "work this long first").default_int(0)]
     }
     fn inputs(&self) -> Vec<InputSpec> {
-        vec![InputSpec { name: "parts", arity: Arity::Many, doc: "texts" }]
+        vec![InputSpec {
+            name: "parts",
+            arity: Arity::Many,
+            doc: "texts",
+        }]
     }
     fn outputs(&self) -> Vec<OutputSpec> {
-        vec![OutputSpec { name: "out", format: "text", doc: "joined" }]
+        vec![OutputSpec {
+            name: "out",
+            format: "text",
+            doc: "joined",
+        }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         self.0.record(ctx.node_id());
@@ -183,14 +221,25 @@ impl Stage for ReadFile {
         Vec::new()
     }
     fn inputs(&self) -> Vec<InputSpec> {
-        vec![InputSpec { name: "source", arity: Arity::One, doc: "a file" }]
+        vec![InputSpec {
+            name: "source",
+            arity: Arity::One,
+            doc: "a file",
+        }]
     }
     fn outputs(&self) -> Vec<OutputSpec> {
-        vec![OutputSpec { name: "out", format: "text", doc: "the file's text" }]
+        vec![OutputSpec {
+            name: "out",
+            format: "text",
+            doc: "the file's text",
+        }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         self.0.record(ctx.node_id());
-        let text = read_text(ctx.single_input("source")?.path(xslider_pipeline::DATA_ARTIFACT)?)?;
+        let text = read_text(
+            ctx.single_input("source")?
+                .path(xslider_pipeline::DATA_ARTIFACT)?,
+        )?;
         write_text(ctx, &text)
     }
 }
@@ -247,7 +296,11 @@ impl Default for Harness {
 
 impl Harness {
     pub fn new() -> Harness {
-        Harness { dir: tempfile::tempdir().expect("temp dir"), recorder: Recorder::default(), emit_version: 1 }
+        Harness {
+            dir: tempfile::tempdir().expect("temp dir"),
+            recorder: Recorder::default(),
+            emit_version: 1,
+        }
     }
     pub fn store(&self) -> PathBuf {
         self.dir.path().join("store")
@@ -261,22 +314,39 @@ impl Harness {
         path
     }
     pub async fn engine(&self) -> Engine {
-        Engine::open(&self.store(), test_stages(&self.recorder, self.emit_version)).await.expect("open engine")
+        Engine::open(
+            &self.store(),
+            test_stages(&self.recorder, self.emit_version),
+        )
+        .await
+        .expect("open engine")
     }
     pub async fn load(&self, file: &Path) -> (Engine, Experiment, Dag) {
         let engine = self.engine().await;
-        let experiment = engine.load(file).unwrap_or_else(|e| panic!("experiment should load: {e}"));
+        let experiment = engine
+            .load(file)
+            .unwrap_or_else(|e| panic!("experiment should load: {e}"));
         let dag = Dag::expand(&experiment);
         (engine, experiment, dag)
     }
     pub async fn run_with(&self, file: &Path, options: RunOptions) -> RunSummary {
         let (engine, experiment, dag) = self.load(file).await;
-        let summary = engine.run(&experiment, &dag, &options, None, CancellationToken::new()).await.expect("run");
+        let summary = engine
+            .run(&experiment, &dag, &options, None, CancellationToken::new())
+            .await
+            .expect("run");
         engine.registry.close().await;
         summary
     }
     pub async fn run(&self, file: &Path) -> RunSummary {
-        self.run_with(file, RunOptions { jobs: 2, ..RunOptions::default() }).await
+        self.run_with(
+            file,
+            RunOptions {
+                jobs: 2,
+                ..RunOptions::default()
+            },
+        )
+        .await
     }
     pub async fn plan(&self, file: &Path) -> Plan {
         let (engine, experiment, dag) = self.load(file).await;
@@ -301,20 +371,40 @@ impl Harness {
 /// Every artifact of a store, as (node id, artifact name, content), for comparing two stores.
 pub async fn artifacts_by_node(store: &Path, experiment: &str) -> Vec<(String, String, Vec<u8>)> {
     let artifact_store = xslider_store::ArtifactStore::open(store).expect("store");
-    let registry = xslider_store::Registry::open(&artifact_store.registry_path()).await.expect("registry");
-    let id = registry.experiment_id(experiment).await.expect("lookup").expect("experiment recorded");
+    let registry = xslider_store::Registry::open(&artifact_store.registry_path())
+        .await
+        .expect("registry");
+    let id = registry
+        .experiment_id(experiment)
+        .await
+        .expect("lookup")
+        .expect("experiment recorded");
     let mut rows = Vec::new();
-    let filter = xslider_store::registry::ExecutionFilter { experiment: Some(experiment.into()), ..Default::default() };
-    let mut nodes: Vec<String> = registry.executions(&filter).await.expect("executions").into_iter().map(|e| e.node_id).collect();
+    let filter = xslider_store::registry::ExecutionFilter {
+        experiment: Some(experiment.into()),
+        ..Default::default()
+    };
+    let mut nodes: Vec<String> = registry
+        .executions(&filter)
+        .await
+        .expect("executions")
+        .into_iter()
+        .map(|e| e.node_id)
+        .collect();
     nodes.sort();
     nodes.dedup();
     for node in nodes {
         let records = registry.node(Some(experiment), &node).await.expect("node");
-        let Some((_, record)) = records.into_iter().next() else { continue };
-        let Some(key) = record.current_key else { continue };
+        let Some((_, record)) = records.into_iter().next() else {
+            continue;
+        };
+        let Some(key) = record.current_key else {
+            continue;
+        };
         if let Some((_, outputs, _, _)) = registry.done_execution(&key).await.expect("done") {
             for o in outputs {
-                let bytes = std::fs::read(artifact_store.object_path(&o.hash)).expect("artifact readable");
+                let bytes =
+                    std::fs::read(artifact_store.object_path(&o.hash)).expect("artifact readable");
                 rows.push((node.clone(), o.name, bytes));
             }
         }

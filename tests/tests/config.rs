@@ -11,7 +11,11 @@ fn diagnostics(yaml: &str) -> Vec<String> {
     let kinds = test_stages(&Recorder::default(), 1);
     match parse_experiment(Path::new("exp.yaml"), yaml, &kinds) {
         Ok(_) => Vec::new(),
-        Err(e) => e.diagnostics.iter().map(|d| format!("{}:{} {}: {}", d.line, d.column, d.key, d.message)).collect(),
+        Err(e) => e
+            .diagnostics
+            .iter()
+            .map(|d| format!("{}:{} {}: {}", d.line, d.column, d.key, d.message))
+            .collect(),
     }
 }
 
@@ -25,7 +29,10 @@ const HEAD: &str = "experiment: bad\nstages:\n";
 
 #[test]
 fn a_valid_file_has_no_diagnostics() {
-    check(&format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v }}\n"), &[]);
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v }}\n"),
+        &[],
+    );
 }
 
 #[test]
@@ -47,23 +54,44 @@ fn unknown_keys_are_rejected_where_they_are() {
 
 #[test]
 fn wrong_types_are_rejected_with_what_was_expected() {
-    check(&format!("{HEAD}  a:\n    kind: emit\n    seeds: many\n    params: {{ value: v }}\n"), &["5:12 stages.a.seeds: invalid type: string \"many\", expected u32"]);
-    check(&format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: 3 }}\n"), &["5:22 stages.a.params.value: expected a string, found the number 3"]);
-    check(&format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, weight: 11 }}\n"), &["5:33 stages.a.params.weight: 11 is out of range: expected a number in [0, 10]"]);
-    check(&format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, salt: 1.5 }}\n"), &["5:31 stages.a.params.salt: expected an integer, found the number 1.5"]);
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n    seeds: many\n    params: {{ value: v }}\n"),
+        &["5:12 stages.a.seeds: invalid type: string \"many\", expected u32"],
+    );
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: 3 }}\n"),
+        &["5:22 stages.a.params.value: expected a string, found the number 3"],
+    );
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, weight: 11 }}\n"),
+        &["5:33 stages.a.params.weight: 11 is out of range: expected a number in [0, 10]"],
+    );
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, salt: 1.5 }}\n"),
+        &["5:31 stages.a.params.salt: expected an integer, found the number 1.5"],
+    );
     check(
         &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, mode: odd }}\n"),
         &["5:31 stages.a.params.mode: unknown value `odd`: expected one of `plain`, `fancy`"],
     );
-    check(&format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, fail: yes please }}\n"), &["5:31 stages.a.params.fail: expected a boolean, found the string \"yes please\""]);
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, fail: yes please }}\n"),
+        &["5:31 stages.a.params.fail: expected a boolean, found the string \"yes please\""],
+    );
     check(&format!("{HEAD}  a:\n    kind: upper\n    inputs: {{ text: [a] }}\n"), &["5:21 stages.a.inputs.text: expected a stage name, `data.NAME` or a mapping with `from`, found a list"]);
 }
 
 #[test]
 fn unknown_kinds_and_missing_parameters_and_inputs() {
     check(&format!("{HEAD}  a:\n    kind: emitt\n"), &["4:11 stages.a.kind: unknown stage kind `emitt`; known kinds: concat, emit, read-file, upper"]);
-    check(&format!("{HEAD}  a:\n    kind: emit\n"), &["3:3 stages.a: missing required parameter `value` of `emit` (what to write)"]);
-    check(&format!("{HEAD}  a:\n    kind: upper\n"), &["3:3 stages.a: missing input `text` of `upper` (one text)"]);
+    check(
+        &format!("{HEAD}  a:\n    kind: emit\n"),
+        &["3:3 stages.a: missing required parameter `value` of `emit` (what to write)"],
+    );
+    check(
+        &format!("{HEAD}  a:\n    kind: upper\n"),
+        &["3:3 stages.a: missing input `text` of `upper` (one text)"],
+    );
 }
 
 #[test]
@@ -72,7 +100,10 @@ fn missing_references_are_rejected() {
         &format!("{HEAD}  b:\n    kind: upper\n    inputs: {{ text: nowhere }}\n"),
         &["5:21 stages.b.inputs.text: no stage `nowhere` in this experiment (an input names a stage, or `data.NAME` for a data source)"],
     );
-    check(&format!("{HEAD}  b:\n    kind: read-file\n    inputs: {{ source: data.raw }}\n"), &["5:23 stages.b.inputs.source: no data source `raw` (declared: none)"]);
+    check(
+        &format!("{HEAD}  b:\n    kind: read-file\n    inputs: {{ source: data.raw }}\n"),
+        &["5:23 stages.b.inputs.source: no data source `raw` (declared: none)"],
+    );
     check(
         "experiment: bad\ndata:\n  raw:\n    path: /definitely/not/here.csv\nstages:\n  b:\n    kind: read-file\n    inputs: { source: data.raw }\n",
         &["4:11 data.raw.path: cannot open `/definitely/not/here.csv`: No such file or directory (os error 2)"],
@@ -89,22 +120,44 @@ fn cycles_are_rejected_naming_every_stage_on_them() {
         &format!("{HEAD}  a:\n    kind: upper\n    inputs: {{ text: c }}\n  b:\n    kind: upper\n    inputs: {{ text: a }}\n  c:\n    kind: upper\n    inputs: {{ text: b }}\n"),
         &["5:21 stages.a.inputs.text: dependency cycle between stages: a -> b -> c"],
     );
-    check(&format!("{HEAD}  a:\n    kind: upper\n    inputs: {{ text: a }}\n"), &["5:21 stages.a.inputs.text: dependency cycle between stages: a"]);
+    check(
+        &format!("{HEAD}  a:\n    kind: upper\n    inputs: {{ text: a }}\n"),
+        &["5:21 stages.a.inputs.text: dependency cycle between stages: a"],
+    );
 }
 
 #[test]
 fn bad_sweeps_are_rejected() {
-    let emit = |rest: &str| format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v }}\n{rest}");
+    let emit =
+        |rest: &str| format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v }}\n{rest}");
     check(
         &emit("    sweep:\n      speed: [1, 2]\n"),
         &["7:7 stages.a.sweep.speed: cannot sweep `speed`: `emit` has no such parameter (sweep `seed` or one of its parameters)"],
     );
-    check(&emit("    sweep:\n      value: [x, y]\n"), &["7:7 stages.a.sweep.value: `value` is both set in `params` and swept; keep one"]);
-    check(&emit("    sweep:\n      salt: 3\n"), &["7:13 stages.a.sweep.salt: expected a list of values to sweep, found the number 3"]);
-    check(&emit("    sweep:\n      salt: [1, one]\n"), &["7:17 stages.a.sweep.salt.1: expected an integer, found the string \"one\""]);
-    check(&emit("    sweep:\n      salt: [1, 1]\n"), &["7:17 stages.a.sweep.salt.1: `1` is swept twice"]);
-    check(&emit("    seeds: 2\n    sweep:\n      seed: [0, 1]\n"), &["6:5 stages.a.seeds: `seeds` and `sweep.seed` both set the seeds; keep one"]);
-    check(&emit("    seeds: 0\n"), &["6:12 stages.a.seeds: expected at least one seed"]);
+    check(
+        &emit("    sweep:\n      value: [x, y]\n"),
+        &["7:7 stages.a.sweep.value: `value` is both set in `params` and swept; keep one"],
+    );
+    check(
+        &emit("    sweep:\n      salt: 3\n"),
+        &["7:13 stages.a.sweep.salt: expected a list of values to sweep, found the number 3"],
+    );
+    check(
+        &emit("    sweep:\n      salt: [1, one]\n"),
+        &["7:17 stages.a.sweep.salt.1: expected an integer, found the string \"one\""],
+    );
+    check(
+        &emit("    sweep:\n      salt: [1, 1]\n"),
+        &["7:17 stages.a.sweep.salt.1: `1` is swept twice"],
+    );
+    check(
+        &emit("    seeds: 2\n    sweep:\n      seed: [0, 1]\n"),
+        &["6:5 stages.a.seeds: `seeds` and `sweep.seed` both set the seeds; keep one"],
+    );
+    check(
+        &emit("    seeds: 0\n"),
+        &["6:12 stages.a.seeds: expected at least one seed"],
+    );
 }
 
 #[test]
@@ -126,12 +179,18 @@ fn gathers_and_inherited_axes_are_checked() {
 
 #[test]
 fn yaml_syntax_errors_and_duplicates_have_locations() {
-    check("experiment: bad\nstages:\n  a:\n    kind: emit\n   params: {}\n", &["5:4 (document): did not find expected key"]);
+    check(
+        "experiment: bad\nstages:\n  a:\n    kind: emit\n   params: {}\n",
+        &["5:4 (document): did not find expected key"],
+    );
     check(
         &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v }}\n  a:\n    kind: emit\n"),
         &["6:3 stages: duplicate key `a`"],
     );
-    check("- just\n- a list\n", &["1:1 (document): invalid type: sequence, expected struct RawExperiment"]);
+    check(
+        "- just\n- a list\n",
+        &["1:1 (document): invalid type: sequence, expected struct RawExperiment"],
+    );
 }
 
 #[test]

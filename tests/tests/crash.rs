@@ -34,12 +34,36 @@ stages:
       factor: [1, 2]
 "#;
 
-const NODES: &[&str] = &["a", "b", "c[seed=0]", "c[seed=1]", "c[seed=2]", "d", "e[factor=1]", "e[factor=2]"];
-const POINTS: &[&str] = &["stage-started", "outputs-written", "outputs-committed", "execution-recorded"];
+const NODES: &[&str] = &[
+    "a",
+    "b",
+    "c[seed=0]",
+    "c[seed=1]",
+    "c[seed=2]",
+    "d",
+    "e[factor=1]",
+    "e[factor=2]",
+];
+const POINTS: &[&str] = &[
+    "stage-started",
+    "outputs-written",
+    "outputs-committed",
+    "execution-recorded",
+];
 
-fn run_runner(store: &Path, experiment: &Path, crash: Option<&str>, exec_log: &Path, jobs: usize) -> std::process::Output {
+fn run_runner(
+    store: &Path,
+    experiment: &Path,
+    crash: Option<&str>,
+    exec_log: &Path,
+    jobs: usize,
+) -> std::process::Output {
     let mut command = Command::new(RUNNER);
-    command.arg(store).arg(experiment).arg(jobs.to_string()).env("XSLIDER_TEST_EXEC_LOG", exec_log);
+    command
+        .arg(store)
+        .arg(experiment)
+        .arg(jobs.to_string())
+        .env("XSLIDER_TEST_EXEC_LOG", exec_log);
     if let Some(spec) = crash {
         command.env("XSLIDER_TEST_CRASH", spec);
     }
@@ -47,17 +71,32 @@ fn run_runner(store: &Path, experiment: &Path, crash: Option<&str>, exec_log: &P
 }
 
 fn executions(log: &Path) -> Vec<String> {
-    std::fs::read_to_string(log).unwrap_or_default().lines().map(str::to_owned).collect()
+    std::fs::read_to_string(log)
+        .unwrap_or_default()
+        .lines()
+        .map(str::to_owned)
+        .collect()
 }
 
 fn reference_artifacts() -> &'static Vec<(String, String, Vec<u8>)> {
-    static REFERENCE: std::sync::OnceLock<Vec<(String, String, Vec<u8>)>> = std::sync::OnceLock::new();
+    static REFERENCE: std::sync::OnceLock<Vec<(String, String, Vec<u8>)>> =
+        std::sync::OnceLock::new();
     REFERENCE.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("exp.yaml");
         std::fs::write(&file, EXPERIMENT).unwrap();
-        let output = run_runner(&dir.path().join("store"), &file, None, &dir.path().join("exec.log"), 2);
-        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let output = run_runner(
+            &dir.path().join("store"),
+            &file,
+            None,
+            &dir.path().join("exec.log"),
+            2,
+        );
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
         let runtime = tokio::runtime::Runtime::new().unwrap();
         let artifacts = runtime.block_on(artifacts_by_node(&dir.path().join("store"), "crashy"));
         assert_eq!(artifacts.len(), NODES.len());
@@ -103,10 +142,10 @@ proptest! {
         for node in executions(&log) {
             *counts.entry(node).or_insert(0) += 1;
         }
-        // A node executes more than once only when a crash interrupted it before it was recorded.
-        let interrupted = crashes.iter().filter(|(p, _)| POINTS[*p] != "execution-recorded").count();
+        // A node executes again only if a crash interrupted it: each crash interrupts at most
+        // `jobs` nodes in flight (the nodes done before it never rerun, checked above).
         let extra: usize = counts.values().map(|c| c - 1).sum();
-        prop_assert!(extra <= interrupted, "{counts:?} after {crashes:?}");
+        prop_assert!(extra <= crashes.len() * jobs, "{counts:?} after {crashes:?}");
         prop_assert_eq!(counts.len(), NODES.len());
         let tmp_left = std::fs::read_dir(store.join("tmp")).unwrap().count();
         prop_assert_eq!(tmp_left, 0, "temporaries of dead runs are swept");
@@ -117,7 +156,12 @@ proptest! {
 fn two_concurrent_runners_never_execute_a_node_twice() {
     let dir = tempfile::tempdir().unwrap();
     let store = dir.path().join("store");
-    let slow = EXPERIMENT.replace("value: gamma, with_seed: true }", "value: gamma, with_seed: true, sleep_ms: 300 }").replace("value: alpha }", "value: alpha, sleep_ms: 300 }");
+    let slow = EXPERIMENT
+        .replace(
+            "value: gamma, with_seed: true }",
+            "value: gamma, with_seed: true, sleep_ms: 300 }",
+        )
+        .replace("value: alpha }", "value: alpha, sleep_ms: 300 }");
     let file = dir.path().join("exp.yaml");
     std::fs::write(&file, slow).unwrap();
     let log = dir.path().join("exec.log");
@@ -125,7 +169,11 @@ fn two_concurrent_runners_never_execute_a_node_twice() {
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
         let s = xslider_store::ArtifactStore::open(&store).unwrap();
-        xslider_store::Registry::open(&s.registry_path()).await.unwrap().close().await;
+        xslider_store::Registry::open(&s.registry_path())
+            .await
+            .unwrap()
+            .close()
+            .await;
     });
     let spawn = || {
         Command::new(RUNNER)
@@ -139,20 +187,32 @@ fn two_concurrent_runners_never_execute_a_node_twice() {
             .unwrap()
     };
     let (first, second) = (spawn(), spawn());
-    let outputs = [first.wait_with_output().unwrap(), second.wait_with_output().unwrap()];
+    let outputs = [
+        first.wait_with_output().unwrap(),
+        second.wait_with_output().unwrap(),
+    ];
     let mut ran_total = 0;
     for output in &outputs {
-        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
         let summary: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
         ran_total += summary["ran"].as_u64().unwrap();
-        let accounted = summary["ran"].as_u64().unwrap() + summary["done_elsewhere"].as_u64().unwrap() + summary["cached"].as_u64().unwrap();
+        let accounted = summary["ran"].as_u64().unwrap()
+            + summary["done_elsewhere"].as_u64().unwrap()
+            + summary["cached"].as_u64().unwrap();
         assert_eq!(accounted as usize, NODES.len(), "{summary}");
     }
     let mut executed = executions(&log);
     executed.sort();
     let mut expected: Vec<String> = NODES.iter().map(|s| s.to_string()).collect();
     expected.sort();
-    assert_eq!(executed, expected, "each node exactly once across both runners");
+    assert_eq!(
+        executed, expected,
+        "each node exactly once across both runners"
+    );
     assert_eq!(ran_total as usize, NODES.len());
 }
 
@@ -160,25 +220,68 @@ fn two_concurrent_runners_never_execute_a_node_twice() {
 async fn a_dead_runners_lease_is_reclaimed_after_its_heartbeat_goes_stale() {
     use xslider_store::registry::{Claim, ClaimRequest, Lease, Liveness};
     let dir = tempfile::tempdir().unwrap();
-    let registry = xslider_store::Registry::open(&dir.path().join("r.sqlite")).await.unwrap();
-    let id = registry.record_plan("e", "e.yaml", "h", &[], &[]).await.unwrap();
-    let far = Lease { host: "other-host".into(), pid: 1, runner_id: "far".into() };
-    let near = Lease { host: "this-host".into(), pid: 2, runner_id: "near".into() };
-    let request = |lease| ClaimRequest { experiment_id: id, node_id: "n", key: "k", preimage_json: "{}", lease, log_path: "" };
+    let registry = xslider_store::Registry::open(&dir.path().join("r.sqlite"))
+        .await
+        .unwrap();
+    let id = registry
+        .record_plan("e", "e.yaml", "h", &[], &[])
+        .await
+        .unwrap();
+    let far = Lease {
+        host: "other-host".into(),
+        pid: 1,
+        runner_id: "far".into(),
+    };
+    let near = Lease {
+        host: "this-host".into(),
+        pid: 2,
+        runner_id: "near".into(),
+    };
+    let request = |lease| ClaimRequest {
+        experiment_id: id,
+        node_id: "n",
+        key: "k",
+        preimage_json: "{}",
+        lease,
+        log_path: "",
+    };
     let alive = |_: u32| true;
-    let patient = Liveness { this_host: "this-host", stale_after_ms: 60_000, pid_alive: &alive };
-    assert!(matches!(registry.claim(&request(&far), &patient).await.unwrap(), Claim::Claimed { reclaimed: None, .. }));
+    let patient = Liveness {
+        this_host: "this-host",
+        stale_after_ms: 60_000,
+        pid_alive: &alive,
+    };
+    assert!(matches!(
+        registry.claim(&request(&far), &patient).await.unwrap(),
+        Claim::Claimed {
+            reclaimed: None,
+            ..
+        }
+    ));
     match registry.claim(&request(&near), &patient).await.unwrap() {
         Claim::HeldBy(held) => assert_eq!(held.lease, far),
         other => panic!("expected the lease to be held, got {other:?}"),
     }
     tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-    let impatient = Liveness { this_host: "this-host", stale_after_ms: 10, pid_alive: &alive };
+    let impatient = Liveness {
+        this_host: "this-host",
+        stale_after_ms: 10,
+        pid_alive: &alive,
+    };
     match registry.claim(&request(&near), &impatient).await.unwrap() {
-        Claim::Claimed { reclaimed: Some(held), .. } => assert_eq!(held.lease, far),
+        Claim::Claimed {
+            reclaimed: Some(held),
+            ..
+        } => assert_eq!(held.lease, far),
         other => panic!("expected a reclaimed lease, got {other:?}"),
     }
     let filter = xslider_store::registry::ExecutionFilter::default();
-    let states: Vec<String> = registry.executions(&filter).await.unwrap().into_iter().map(|e| e.state).collect();
+    let states: Vec<String> = registry
+        .executions(&filter)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| e.state)
+        .collect();
     assert_eq!(states, vec!["running", "abandoned"]);
 }

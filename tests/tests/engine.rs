@@ -23,7 +23,10 @@ stages:
 "#;
 
 fn all_nodes() -> Vec<String> {
-    ["a", "b", "c[seed=0]", "c[seed=1]", "c[seed=2]", "d"].iter().map(|s| s.to_string()).collect()
+    ["a", "b", "c[seed=0]", "c[seed=1]", "c[seed=2]", "d"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
 }
 
 #[tokio::test]
@@ -31,12 +34,22 @@ async fn first_run_executes_everything_and_second_run_nothing() {
     let h = Harness::new();
     let file = h.write("exp.yaml", PIPELINE);
     let summary = h.run(&file).await;
-    assert_eq!((summary.ran, summary.cached, summary.exit_code()), (6, 0, 0));
+    assert_eq!(
+        (summary.ran, summary.cached, summary.exit_code()),
+        (6, 0, 0)
+    );
     assert_eq!(h.recorder.take(), all_nodes());
     let summary = h.run(&file).await;
-    assert_eq!((summary.ran, summary.cached, summary.exit_code()), (0, 6, 0));
+    assert_eq!(
+        (summary.ran, summary.cached, summary.exit_code()),
+        (0, 6, 0)
+    );
     assert!(h.recorder.take().is_empty());
-    assert!(h.plan_lines(&file).await.iter().all(|l| l.starts_with("Cached")));
+    assert!(h
+        .plan_lines(&file)
+        .await
+        .iter()
+        .all(|l| l.starts_with("Cached")));
 }
 
 #[tokio::test]
@@ -45,9 +58,15 @@ async fn gathered_inputs_arrive_in_seed_order() {
     let file = h.write("exp.yaml", PIPELINE);
     h.run(&file).await;
     let artifacts = xslider_tests::artifacts_by_node(&h.store(), "cachetest").await;
-    let d = artifacts.iter().find(|(node, _, _)| node == "d").expect("d has an artifact");
+    let d = artifacts
+        .iter()
+        .find(|(node, _, _)| node == "d")
+        .expect("d has an artifact");
     assert_eq!(String::from_utf8_lossy(&d.2), "x-s0+x-s1+x-s2");
-    let b = artifacts.iter().find(|(node, _, _)| node == "b").expect("b has an artifact");
+    let b = artifacts
+        .iter()
+        .find(|(node, _, _)| node == "b")
+        .expect("b has an artifact");
     assert_eq!(String::from_utf8_lossy(&b.2), "HELLO");
 }
 
@@ -59,8 +78,14 @@ async fn parameter_change_reruns_the_node_and_says_why() {
     h.recorder.take();
     h.write("exp.yaml", &PIPELINE.replace("value: hello", "value: bye"));
     let lines = h.plan_lines(&file).await;
-    assert!(lines.contains(&"Run a: parameter `value` changed: hello -> bye".to_string()), "{lines:#?}");
-    assert!(lines.contains(&"Pending b: waits on a".to_string()), "{lines:#?}");
+    assert!(
+        lines.contains(&"Run a: parameter `value` changed: hello -> bye".to_string()),
+        "{lines:#?}"
+    );
+    assert!(
+        lines.contains(&"Pending b: waits on a".to_string()),
+        "{lines:#?}"
+    );
     assert!(lines.contains(&"Cached d: ".to_string()), "{lines:#?}");
     h.run(&file).await;
     assert_eq!(h.recorder.take(), vec!["a", "b"]);
@@ -74,7 +99,10 @@ async fn added_parameter_with_its_default_value_keeps_the_cache() {
     h.recorder.take();
     // Writing a default explicitly, or an int where a float is expected, resolves to the same
     // canonical parameters.
-    h.write("exp.yaml", &PIPELINE.replace("value: hello }", "value: hello, salt: 0, weight: 1 }"));
+    h.write(
+        "exp.yaml",
+        &PIPELINE.replace("value: hello }", "value: hello, salt: 0, weight: 1 }"),
+    );
     h.run(&file).await;
     assert!(h.recorder.take().is_empty());
 }
@@ -85,11 +113,21 @@ async fn identical_output_stops_propagation_early_cutoff() {
     let file = h.write("exp.yaml", PIPELINE);
     h.run(&file).await;
     h.recorder.take();
-    h.write("exp.yaml", &PIPELINE.replace("value: hello }", "value: hello, salt: 7 }"));
+    h.write(
+        "exp.yaml",
+        &PIPELINE.replace("value: hello }", "value: hello, salt: 7 }"),
+    );
     let lines = h.plan_lines(&file).await;
-    assert!(lines.contains(&"Run a: parameter `salt` changed: 0 -> 7".to_string()), "{lines:#?}");
+    assert!(
+        lines.contains(&"Run a: parameter `salt` changed: 0 -> 7".to_string()),
+        "{lines:#?}"
+    );
     h.run(&file).await;
-    assert_eq!(h.recorder.take(), vec!["a"], "b reads identical bytes and stays cached");
+    assert_eq!(
+        h.recorder.take(),
+        vec!["a"],
+        "b reads identical bytes and stays cached"
+    );
 }
 
 #[tokio::test]
@@ -100,11 +138,20 @@ async fn code_version_bump_reruns_every_node_of_the_kind() {
     h.recorder.take();
     h.emit_version = 2;
     let lines = h.plan_lines(&file).await;
-    assert!(lines.contains(&"Run a: code version of `emit` bumped: 1 -> 2".to_string()), "{lines:#?}");
-    assert!(lines.contains(&"Run c[seed=1]: code version of `emit` bumped: 1 -> 2".to_string()), "{lines:#?}");
+    assert!(
+        lines.contains(&"Run a: code version of `emit` bumped: 1 -> 2".to_string()),
+        "{lines:#?}"
+    );
+    assert!(
+        lines.contains(&"Run c[seed=1]: code version of `emit` bumped: 1 -> 2".to_string()),
+        "{lines:#?}"
+    );
     h.run(&file).await;
     // The outputs are the same bytes, so upper and concat stay cached.
-    assert_eq!(h.recorder.take(), vec!["a", "c[seed=0]", "c[seed=1]", "c[seed=2]"]);
+    assert_eq!(
+        h.recorder.take(),
+        vec!["a", "c[seed=0]", "c[seed=1]", "c[seed=2]"]
+    );
 }
 
 #[tokio::test]
@@ -121,16 +168,32 @@ async fn changed_data_file_reruns_its_readers() {
     assert!(h.recorder.take().is_empty());
     h.write("input.txt", "two");
     let lines = h.plan_lines(&file).await;
-    assert_eq!(lines, vec!["Run read: input `source` changed", "Pending up: waits on read"]);
+    assert_eq!(
+        lines,
+        vec![
+            "Run read: input `source` changed",
+            "Pending up: waits on read"
+        ]
+    );
     h.run(&file).await;
     assert_eq!(h.recorder.take(), vec!["read", "up"]);
 }
 
 async fn artifact_path(h: &Harness, experiment: &str, node: &str) -> std::path::PathBuf {
     let store = xslider_store::ArtifactStore::open(&h.store()).unwrap();
-    let registry = xslider_store::Registry::open(&store.registry_path()).await.unwrap();
-    let (_, record) = registry.node(Some(experiment), node).await.unwrap().remove(0);
-    let (_, outputs, _, _) = registry.done_execution(&record.current_key.unwrap()).await.unwrap().expect("node is done");
+    let registry = xslider_store::Registry::open(&store.registry_path())
+        .await
+        .unwrap();
+    let (_, record) = registry
+        .node(Some(experiment), node)
+        .await
+        .unwrap()
+        .remove(0);
+    let (_, outputs, _, _) = registry
+        .done_execution(&record.current_key.unwrap())
+        .await
+        .unwrap()
+        .expect("node is done");
     registry.close().await;
     store.object_path(&outputs[0].hash)
 }
@@ -148,11 +211,20 @@ async fn corrupt_artifact_is_recomputed_not_trusted() {
     std::fs::set_permissions(&path, permissions).unwrap();
     std::fs::write(&path, "TAMPERED").unwrap();
     let lines = h.plan_lines(&file).await;
-    assert!(lines.iter().any(|l| l.starts_with("Run b: artifact `out` corrupt: named ")), "{lines:#?}");
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("Run b: artifact `out` corrupt: named ")),
+        "{lines:#?}"
+    );
     h.run(&file).await;
     assert_eq!(h.recorder.take(), vec!["b"]);
     assert_eq!(std::fs::read_to_string(&path).unwrap(), "HELLO");
-    assert!(h.plan_lines(&file).await.iter().all(|l| l.starts_with("Cached")));
+    assert!(h
+        .plan_lines(&file)
+        .await
+        .iter()
+        .all(|l| l.starts_with("Cached")));
 }
 
 #[tokio::test]
@@ -164,9 +236,18 @@ async fn missing_artifact_is_recomputed() {
     let path = artifact_path(&h, "cachetest", "c[seed=1]").await;
     std::fs::remove_file(&path).unwrap();
     let lines = h.plan_lines(&file).await;
-    assert!(lines.iter().any(|l| l.starts_with("Run c[seed=1]: artifact `out` (") && l.ends_with("missing")), "{lines:#?}");
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("Run c[seed=1]: artifact `out` (") && l.ends_with("missing")),
+        "{lines:#?}"
+    );
     h.run(&file).await;
-    assert_eq!(h.recorder.take(), vec!["c[seed=1]"], "the recomputed bytes are identical, so d stays cached");
+    assert_eq!(
+        h.recorder.take(),
+        vec!["c[seed=1]"],
+        "the recomputed bytes are identical, so d stays cached"
+    );
     assert!(path.is_file());
 }
 
@@ -175,12 +256,31 @@ async fn failure_stops_the_batch_and_is_reported_next_time() {
     let h = Harness::new();
     let failing = PIPELINE.replace("value: hello }", "value: hello, fail: true }");
     let file = h.write("exp.yaml", &failing);
-    let summary = h.run_with(&file, RunOptions { jobs: 1, ..RunOptions::default() }).await;
+    let summary = h
+        .run_with(
+            &file,
+            RunOptions {
+                jobs: 1,
+                ..RunOptions::default()
+            },
+        )
+        .await;
     assert_eq!(summary.exit_code(), 1);
-    assert_eq!(summary.failed, vec![("a".to_string(), "failed: asked to fail (value hello)".to_string())]);
+    assert_eq!(
+        summary.failed,
+        vec![(
+            "a".to_string(),
+            "failed: asked to fail (value hello)".to_string()
+        )]
+    );
     assert!(!h.recorder.take().contains(&"b".to_string()));
     let lines = h.plan_lines(&file).await;
-    assert!(lines.contains(&"Run a: previous attempt failed: failed: asked to fail (value hello)".to_string()), "{lines:#?}");
+    assert!(
+        lines.contains(
+            &"Run a: previous attempt failed: failed: asked to fail (value hello)".to_string()
+        ),
+        "{lines:#?}"
+    );
     h.write("exp.yaml", PIPELINE);
     let summary = h.run(&file).await;
     assert_eq!(summary.exit_code(), 0);
@@ -189,27 +289,70 @@ async fn failure_stops_the_batch_and_is_reported_next_time() {
 #[tokio::test]
 async fn keep_going_finishes_independent_branches() {
     let h = Harness::new();
-    let file = h.write("exp.yaml", &PIPELINE.replace("value: hello }", "value: hello, fail: true }"));
-    let summary = h.run_with(&file, RunOptions { jobs: 1, on_failure: OnFailure::KeepGoing, ..RunOptions::default() }).await;
+    let file = h.write(
+        "exp.yaml",
+        &PIPELINE.replace("value: hello }", "value: hello, fail: true }"),
+    );
+    let summary = h
+        .run_with(
+            &file,
+            RunOptions {
+                jobs: 1,
+                on_failure: OnFailure::KeepGoing,
+                ..RunOptions::default()
+            },
+        )
+        .await;
     assert_eq!(summary.exit_code(), 1);
     assert_eq!(summary.skipped, 1, "b depends on the failed a");
-    assert_eq!(h.recorder.take(), vec!["a", "c[seed=0]", "c[seed=1]", "c[seed=2]", "d"]);
+    assert_eq!(
+        h.recorder.take(),
+        vec!["a", "c[seed=0]", "c[seed=1]", "c[seed=2]", "d"]
+    );
 }
 
 #[tokio::test]
 async fn targets_run_only_what_they_need() {
     let h = Harness::new();
     let file = h.write("exp.yaml", PIPELINE);
-    let summary = h.run_with(&file, RunOptions { targets: vec!["b".into()], ..RunOptions::default() }).await;
+    let summary = h
+        .run_with(
+            &file,
+            RunOptions {
+                targets: vec!["b".into()],
+                ..RunOptions::default()
+            },
+        )
+        .await;
     assert_eq!(summary.selected, 2);
     assert_eq!(h.recorder.take(), vec!["a", "b"]);
-    h.run_with(&file, RunOptions { targets: vec!["c[seed=2]".into()], ..RunOptions::default() }).await;
+    h.run_with(
+        &file,
+        RunOptions {
+            targets: vec!["c[seed=2]".into()],
+            ..RunOptions::default()
+        },
+    )
+    .await;
     assert_eq!(h.recorder.take(), vec!["c[seed=2]"]);
-    h.run_with(&file, RunOptions { targets: vec!["concat".into()], ..RunOptions::default() }).await;
+    h.run_with(
+        &file,
+        RunOptions {
+            targets: vec!["concat".into()],
+            ..RunOptions::default()
+        },
+    )
+    .await;
     assert_eq!(h.recorder.take(), vec!["c[seed=0]", "c[seed=1]", "d"]);
     let (engine, experiment, dag) = h.load(&file).await;
-    let options = RunOptions { targets: vec!["nope".into()], ..RunOptions::default() };
-    let error = engine.run(&experiment, &dag, &options, None, Default::default()).await.err().expect("unknown target");
+    let options = RunOptions {
+        targets: vec!["nope".into()],
+        ..RunOptions::default()
+    };
+    let error = engine
+        .run(&experiment, &dag, &options, None, Default::default())
+        .await
+        .expect_err("unknown target");
     assert_eq!(error.exit_code(), 2);
     assert!(error.to_string().contains("target `nope`"), "{error}");
 }
@@ -218,21 +361,43 @@ async fn targets_run_only_what_they_need() {
 async fn seed_groups_track_completion_and_reports_mark_partial_groups() {
     let h = Harness::new();
     let file = h.write("exp.yaml", PIPELINE);
-    h.run_with(&file, RunOptions { targets: vec!["c[seed=0]".into(), "c[seed=2]".into()], ..RunOptions::default() }).await;
+    h.run_with(
+        &file,
+        RunOptions {
+            targets: vec!["c[seed=0]".into(), "c[seed=2]".into()],
+            ..RunOptions::default()
+        },
+    )
+    .await;
     let engine = h.engine().await;
-    let id = engine.registry.experiment_id("cachetest").await.unwrap().unwrap();
+    let id = engine
+        .registry
+        .experiment_id("cachetest")
+        .await
+        .unwrap()
+        .unwrap();
     let groups = engine.registry.seed_group_progress(id).await.unwrap();
     let c = groups.iter().find(|g| g.group.stage == "c").unwrap();
     assert_eq!((c.n_done, c.group.n_seeds), (2, 3));
-    let rows = xslider_reports::seed_group_report(&engine.registry, "cachetest").await.unwrap();
-    let seed_metric = rows.iter().find(|r| r.stage == "c" && r.metric == "seed").unwrap();
+    let rows = xslider_reports::seed_group_report(&engine.registry, "cachetest")
+        .await
+        .unwrap();
+    let seed_metric = rows
+        .iter()
+        .find(|r| r.stage == "c" && r.metric == "seed")
+        .unwrap();
     assert!(!seed_metric.complete);
     assert_eq!(seed_metric.mean, 1.0);
     engine.registry.close().await;
     h.run(&file).await;
     let engine = h.engine().await;
-    let rows = xslider_reports::seed_group_report(&engine.registry, "cachetest").await.unwrap();
-    let seed_metric = rows.iter().find(|r| r.stage == "c" && r.metric == "seed").unwrap();
+    let rows = xslider_reports::seed_group_report(&engine.registry, "cachetest")
+        .await
+        .unwrap();
+    let seed_metric = rows
+        .iter()
+        .find(|r| r.stage == "c" && r.metric == "seed")
+        .unwrap();
     assert!(seed_metric.complete);
     assert_eq!((seed_metric.n_done, seed_metric.mean), (3, 1.0));
 }
@@ -264,7 +429,10 @@ async fn each_execution_has_a_log_file_and_recorded_metrics() {
     let file = h.write("exp.yaml", PIPELINE);
     h.run(&file).await;
     let engine = h.engine().await;
-    let filter = xslider_store::registry::ExecutionFilter { node_id: Some("c[seed=1]".into()), ..Default::default() };
+    let filter = xslider_store::registry::ExecutionFilter {
+        node_id: Some("c[seed=1]".into()),
+        ..Default::default()
+    };
     let runs = engine.registry.executions(&filter).await.unwrap();
     assert_eq!(runs.len(), 1);
     assert_eq!(runs[0].state, "done");
@@ -272,8 +440,16 @@ async fn each_execution_has_a_log_file_and_recorded_metrics() {
     let log = std::fs::read_to_string(runs[0].log_path.as_ref().unwrap()).unwrap();
     assert!(log.contains("node c[seed=1] key"), "{log}");
     assert!(log.contains("runs because: new"), "{log}");
-    let (_, _, metrics, _) = engine.registry.done_execution(runs[0].key.as_ref().unwrap()).await.unwrap().unwrap();
-    assert_eq!(metrics, vec![("length".to_string(), 4.0), ("seed".to_string(), 1.0)]);
+    let (_, _, metrics, _) = engine
+        .registry
+        .done_execution(runs[0].key.as_ref().unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        metrics,
+        vec![("length".to_string(), 4.0), ("seed".to_string(), 1.0)]
+    );
 }
 
 #[tokio::test]
@@ -288,14 +464,36 @@ async fn cancelling_stops_running_stages_and_a_rerun_resumes() {
         trigger.cancel();
     });
     let started = std::time::Instant::now();
-    let summary = engine.run(&experiment, &dag, &RunOptions::default(), None, cancel).await.unwrap();
-    assert!(started.elapsed() < std::time::Duration::from_secs(3), "the stage observed the cancellation");
+    let summary = engine
+        .run(&experiment, &dag, &RunOptions::default(), None, cancel)
+        .await
+        .unwrap();
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(3),
+        "the stage observed the cancellation"
+    );
     assert!(summary.cancelled);
     assert_eq!(summary.exit_code(), 130);
-    let filter = xslider_store::registry::ExecutionFilter { experiment: Some("slow".into()), ..Default::default() };
-    let mut states: Vec<(String, String)> = engine.registry.executions(&filter).await.unwrap().into_iter().map(|e| (e.node_id, e.state)).collect();
+    let filter = xslider_store::registry::ExecutionFilter {
+        experiment: Some("slow".into()),
+        ..Default::default()
+    };
+    let mut states: Vec<(String, String)> = engine
+        .registry
+        .executions(&filter)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| (e.node_id, e.state))
+        .collect();
     states.sort();
-    assert_eq!(states, vec![("a".into(), "cancelled".into()), ("b".into(), "cancelled".into())]);
+    assert_eq!(
+        states,
+        vec![
+            ("a".into(), "cancelled".into()),
+            ("b".into(), "cancelled".into())
+        ]
+    );
     engine.registry.close().await;
     h.write("exp.yaml", "experiment: slow\nstages:\n  a:\n    kind: emit\n    params: { value: v, sleep_ms: 1 }\n  b:\n    kind: upper\n    inputs: { text: a }\n");
     assert_eq!(h.run(&file).await.ran, 2);

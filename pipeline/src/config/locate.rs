@@ -102,7 +102,9 @@ impl Builder {
                     let mut key_path = path.clone();
                     key_path.push(name.clone());
                     if !seen.insert(name.clone()) {
-                        self.index.duplicates.push((key_path.clone(), location(mark)));
+                        self.index
+                            .duplicates
+                            .push((key_path.clone(), location(mark)));
                     }
                     self.index.keys.insert(key_path, location(mark));
                     *key = Some(name);
@@ -138,7 +140,11 @@ impl MarkedEventReceiver for Builder {
                 let path = path.unwrap_or_else(|| vec!["<complex key>".to_owned()]);
                 self.index.values.insert(path.clone(), location(mark));
                 self.stack.push(match ev {
-                    Event::MappingStart(..) => Frame::Map { path, key: None, seen: Default::default() },
+                    Event::MappingStart(..) => Frame::Map {
+                        path,
+                        key: None,
+                        seen: Default::default(),
+                    },
                     _ => Frame::Seq {
                         path,
                         next_index: 0,

@@ -256,7 +256,9 @@ pub fn parse_experiment(
         lowering.error_at(location, &parent, format!("duplicate key `{key}`"));
     }
     if !lowering.diagnostics.is_empty() {
-        return Err(ConfigError { diagnostics: lowering.diagnostics });
+        return Err(ConfigError {
+            diagnostics: lowering.diagnostics,
+        });
     }
     let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let base_dir = if base_dir.as_os_str().is_empty() {

@@ -27,11 +27,18 @@ async fn main() {
     let store = PathBuf::from(&args[1]);
     let file = PathBuf::from(&args[2]);
     let jobs = args.get(3).map(|j| j.parse().expect("jobs")).unwrap_or(2);
-    let recorder = std::env::var("XSLIDER_TEST_EXEC_LOG").map(|p| Recorder::to_file(p.into())).unwrap_or_default();
-    let engine = Engine::open(&store, test_stages(&recorder, 1)).await.expect("open engine");
+    let recorder = std::env::var("XSLIDER_TEST_EXEC_LOG")
+        .map(|p| Recorder::to_file(p.into()))
+        .unwrap_or_default();
+    let engine = Engine::open(&store, test_stages(&recorder, 1))
+        .await
+        .expect("open engine");
     let experiment = engine.load(&file).expect("experiment loads");
     let dag = Dag::expand(&experiment);
-    let mut options = RunOptions { jobs, ..RunOptions::default() };
+    let mut options = RunOptions {
+        jobs,
+        ..RunOptions::default()
+    };
     if let Ok(spec) = std::env::var("XSLIDER_TEST_CRASH") {
         let (point, node) = spec.split_once(':').expect("POINT:NODE");
         let (point, node) = (parse_point(point), node.to_owned());
@@ -41,7 +48,13 @@ async fn main() {
             }
         }));
     }
-    let summary = engine.run(&experiment, &dag, &options, None, CancellationToken::new()).await.expect("run");
-    println!("{}", serde_json::to_string(&summary).expect("summary serialises"));
+    let summary = engine
+        .run(&experiment, &dag, &options, None, CancellationToken::new())
+        .await
+        .expect("run");
+    println!(
+        "{}",
+        serde_json::to_string(&summary).expect("summary serialises")
+    );
     std::process::exit(summary.exit_code());
 }

@@ -1,0 +1,199 @@
+//! The `xslider` binary as a user meets it: exit codes, what goes to stdout and stderr, JSON.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+const XSLIDER: &str = env!("CARGO_BIN_EXE_xslider");
+
+fn xslider(store: &Path, args: &[&str]) -> Output {
+    Command::new(XSLIDER)
+        .arg("--store")
+        .arg(store)
+        .args(args)
+        .output()
+        .expect("xslider starts")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+const CSV: &str =
+    ",s,ax,ay,az\n0,1,0.0,0.0,1.0\n1,2,0.1,0.0,1.0\n2,3,0.0,0.2,0.9\n3,4,0.1,0.1,1.1\n";
+
+fn experiment(dir: &Path, csv: &str) -> std::path::PathBuf {
+    std::fs::write(dir.join("imu.csv"), csv).unwrap();
+    let file = dir.join("exp.yaml");
+    std::fs::write(
+        &file,
+        "experiment: cli\ndata:\n  imu:\n    path: imu.csv\nstages:\n  import:\n    kind: csv-import\n    inputs: { source: data.imu }\n  norm:\n    kind: vector-norm\n    inputs: { table: import }\n    params: { columns: [ax, ay, az], scale: 9.80665, output: acc }\n  boot:\n    kind: bootstrap-mean\n    inputs: { table: norm }\n    params: { column: acc, resamples: 50 }\n    seeds: 2\n",
+    )
+    .unwrap();
+    file
+}
+
+#[test]
+fn run_plan_status_show_and_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = experiment(dir.path(), CSV);
+    let file = file.to_str().unwrap();
+
+    let plan = xslider(&store, &["plan", file, "--json"]);
+    assert_eq!(plan.status.code(), Some(0), "{}", stderr(&plan));
+    let plan: serde_json::Value = serde_json::from_slice(&plan.stdout).unwrap();
+    let states: Vec<&str> = plan["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["state"].as_str().unwrap())
+        .collect();
+    assert_eq!(states, vec!["run", "pending", "pending", "pending"]);
+
+    let run = xslider(&store, &["run", file]);
+    assert_eq!(run.status.code(), Some(0), "{}", stderr(&run));
+    assert!(
+        stdout(&run).starts_with("cli: 4 nodes, 0 cached, 4 ran"),
+        "{}",
+        stdout(&run)
+    );
+    assert!(
+        stderr(&run).is_empty(),
+        "piped runs are quiet: {}",
+        stderr(&run)
+    );
+
+    let again = xslider(&store, &["run", file, "--json"]);
+    let summary: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
+    assert_eq!(
+        (summary["cached"].as_u64(), summary["ran"].as_u64()),
+        (Some(4), Some(0))
+    );
+
+    let status = xslider(&store, &["status"]);
+    assert!(
+        stdout(&status).contains("cli: 4/4 nodes done"),
+        "{}",
+        stdout(&status)
+    );
+    assert!(
+        stdout(&status).contains("boot {}: 2/2 seeds done"),
+        "{}",
+        stdout(&status)
+    );
+
+    let show = xslider(&store, &["show", "boot[seed=1]", "--json"]);
+    assert_eq!(show.status.code(), Some(0), "{}", stderr(&show));
+    let show: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
+    assert_eq!(show["preimage"]["seed"], 1);
+    assert_eq!(show["preimage"]["params"]["resamples"], 50);
+    let artifact = show["artifacts"][0]["path"].as_str().unwrap();
+    let estimate: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(artifact).unwrap()).unwrap();
+    assert_eq!(estimate["n_values"], 4);
+    assert!(
+        show["metrics"]["ci_low"].as_f64().unwrap() <= show["metrics"]["ci_high"].as_f64().unwrap()
+    );
+
+    let diff = xslider(&store, &["diff", "boot[seed=0]", "boot[seed=1]"]);
+    assert_eq!(stdout(&diff), "seed changed: 0 -> 1\n");
+
+    let report = xslider(&store, &["report", "cli", "--json"]);
+    let rows: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    let mean = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["stage"] == "boot" && r["metric"] == "mean")
+        .unwrap();
+    assert_eq!(
+        (mean["n_done"].as_i64(), mean["complete"].as_bool()),
+        (Some(2), Some(true))
+    );
+
+    let runs = xslider(&store, &["runs", "--state", "done", "--json"]);
+    assert_eq!(
+        serde_json::from_slice::<serde_json::Value>(&runs.stdout)
+            .unwrap()
+            .as_array()
+            .unwrap()
+            .len(),
+        4
+    );
+
+    let dot = xslider(&store, &["dag", file, "--format", "dot"]);
+    assert!(
+        stdout(&dot).contains("\"norm\" -> \"boot[seed=1]\" [label=\"table\"];"),
+        "{}",
+        stdout(&dot)
+    );
+    let mermaid = xslider(&store, &["dag", file, "--format", "mermaid"]);
+    assert!(stdout(&mermaid).starts_with("flowchart LR\n"));
+    assert!(stdout(&mermaid).contains("-->|table|"));
+
+    let gc = xslider(&store, &["gc", "--json"]);
+    let gc: serde_json::Value = serde_json::from_slice(&gc.stdout).unwrap();
+    assert_eq!(
+        (gc["removed"].as_u64(), gc["kept"].as_u64()),
+        (Some(0), Some(5)),
+        "import writes 2 artifacts, norm 1, the two boot seeds 1 each"
+    );
+}
+
+#[test]
+fn bad_yaml_exits_2_naming_file_line_and_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("bad.yaml");
+    std::fs::write(&file, "experiment: bad\nstages:\n  a:\n    kind: describe\n    params: { columns: 3 }\n    inputs: { table: nowhere }\n").unwrap();
+    let out = xslider(&dir.path().join("store"), &["plan", file.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(
+        err.contains(
+            "bad.yaml:5:24: stages.a.params.columns: expected a list of string, found the number 3"
+        ),
+        "{err}"
+    );
+    assert!(
+        err.contains("bad.yaml:6:22: stages.a.inputs.table: no stage `nowhere`"),
+        "{err}"
+    );
+    assert!(stdout(&out).is_empty());
+}
+
+#[test]
+fn usage_errors_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = experiment(dir.path(), CSV);
+    let out = xslider(&store, &["run", file.to_str().unwrap(), "no-such-target"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("target `no-such-target`"));
+    assert_eq!(xslider(&store, &["frobnicate"]).status.code(), Some(2));
+    assert_eq!(xslider(&store, &["show", "nothing"]).status.code(), Some(2));
+}
+
+#[test]
+fn a_bad_input_file_fails_the_node_with_its_line_and_exits_1() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = experiment(dir.path(), ",s,ax,ay,az\n0,1,0.0,0.0,1.0\n1,2,0.1,0.0\n");
+    let out = xslider(&store, &["run", file.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    assert!(
+        stdout(&out).contains("imu.csv:3: expected 5 fields as in the header, found 4"),
+        "{}",
+        stdout(&out)
+    );
+    assert!(stdout(&out).contains("3 skipped"), "{}", stdout(&out));
+    let runs = xslider(&store, &["runs", "--state", "failed", "--json"]);
+    let runs: serde_json::Value = serde_json::from_slice(&runs.stdout).unwrap();
+    assert_eq!(runs[0]["node_id"], "import");
+    assert!(runs[0]["error"]
+        .as_str()
+        .unwrap()
+        .starts_with("bad input: "));
+}

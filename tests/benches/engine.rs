@@ -1,0 +1,112 @@
+//! Engine benchmarks (run by hand: `cargo bench -p xslider-tests --bench engine`), printed as
+//! JSON: planning a 10,000-node sweep, executing it (scheduling overhead per node, with a stage
+//! that writes a few bytes), re-running it fully cached, and hashing throughput against a plain
+//! read of the same file.
+
+use std::io::Read;
+use std::time::Instant;
+
+use tokio_util::sync::CancellationToken;
+use xslider_pipeline::{Dag, RunOptions};
+use xslider_tests::Harness;
+
+fn experiment(n_salts: usize) -> String {
+    let salts: Vec<String> = (0..n_salts).map(|s| s.to_string()).collect();
+    format!(
+        "experiment: bench\nstages:\n  emit:\n    kind: emit\n    params: {{ value: v, with_seed: true }}\n    seeds: 8\n    sweep:\n      salt: [{}]\n",
+        salts.join(", ")
+    )
+}
+
+fn main() {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let harness = Harness::new();
+    let file = harness.write("bench.yaml", &experiment(1250));
+    let mut results = serde_json::Map::new();
+    runtime.block_on(async {
+        let started = Instant::now();
+        let (engine, exp, dag) = harness.load(&file).await;
+        let plan = engine.plan(&exp, &dag, &[]).await.unwrap();
+        let plan_cold_s = started.elapsed().as_secs_f64();
+        assert_eq!(plan.nodes.len(), 10_000);
+        results.insert("nodes".into(), plan.nodes.len().into());
+        results.insert("plan_new_s".into(), plan_cold_s.into());
+
+        let started = Instant::now();
+        let options = RunOptions {
+            jobs: 2,
+            ..RunOptions::default()
+        };
+        let summary = engine
+            .run(&exp, &dag, &options, None, CancellationToken::new())
+            .await
+            .unwrap();
+        let run_s = started.elapsed().as_secs_f64();
+        assert_eq!(summary.ran, 10_000);
+        results.insert("run_all_s".into(), run_s.into());
+        results.insert("per_node_ms".into(), (run_s * 1000.0 / 10_000.0).into());
+        engine.registry.close().await;
+
+        // A fresh process's view: open, load, expand, plan against a full registry.
+        let started = Instant::now();
+        let (engine, exp, dag) = harness.load(&file).await;
+        let plan = engine.plan(&exp, &dag, &[]).await.unwrap();
+        results.insert(
+            "plan_cached_s".into(),
+            started.elapsed().as_secs_f64().into(),
+        );
+        assert_eq!(plan.count(xslider_pipeline::NodeState::Cached), 10_000);
+
+        let started = Instant::now();
+        let summary = engine
+            .run(&exp, &dag, &options, None, CancellationToken::new())
+            .await
+            .unwrap();
+        results.insert(
+            "rerun_cached_s".into(),
+            started.elapsed().as_secs_f64().into(),
+        );
+        assert_eq!(summary.cached, 10_000);
+        let _ = Dag::expand(&exp);
+    });
+
+    let path = harness.path("blob");
+    let size: usize = 512 << 20;
+    let block: Vec<u8> = (0..(1 << 20))
+        .map(|i: u32| (i.wrapping_mul(2654435761) >> 13) as u8)
+        .collect();
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&path).unwrap();
+        for _ in 0..(size >> 20) {
+            f.write_all(&block).unwrap();
+        }
+    }
+    let started = Instant::now();
+    let mut f = std::fs::File::open(&path).unwrap();
+    let mut buffer = vec![0u8; 1 << 20];
+    while f.read(&mut buffer).unwrap() > 0 {}
+    let read_s = started.elapsed().as_secs_f64();
+    let started = Instant::now();
+    xslider_store::hash_file(&path).unwrap();
+    let hash_s = started.elapsed().as_secs_f64();
+    let mut memo = xslider_store::FileHashMemo::default();
+    memo.hash(&path).unwrap();
+    let started = Instant::now();
+    for _ in 0..1000 {
+        memo.hash(&path).unwrap();
+    }
+    results.insert("read_mb_per_s".into(), (size as f64 / 1e6 / read_s).into());
+    results.insert("hash_mb_per_s".into(), (size as f64 / 1e6 / hash_s).into());
+    results.insert(
+        "memo_hit_us".into(),
+        (started.elapsed().as_secs_f64() * 1e6 / 1000.0).into(),
+    );
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::Value::Object(results)).unwrap()
+    );
+}
