@@ -1,0 +1,41 @@
+//! The raw xSlider recording format (documented in `docs/recording-format.md`): what one
+//! measurement session leaves in the MQTT broker's database. One JSON Lines file per session,
+//! one line per MQTT message, optionally zstd-compressed, and a manifest beside it.
+//!
+//! Architecture invariant: this crate knows the format only: no physics, no stages, no store.
+
+mod manifest;
+mod message;
+mod reader;
+mod writer;
+
+pub use manifest::{validate_manifest, ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION};
+pub use message::{Envelope, Message, Payload, Topic};
+pub use reader::{read_session, LineError, LineOutcome};
+pub use writer::SessionWriter;
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    BadManifest { path: PathBuf, message: String },
+}
+
+/// The conventional file names of a session inside a directory.
+pub fn session_file_name(session_id: &str, compressed: bool) -> String {
+    if compressed {
+        format!("{session_id}.jsonl.zst")
+    } else {
+        format!("{session_id}.jsonl")
+    }
+}
+
+pub fn manifest_file_name(session_id: &str) -> String {
+    format!("{session_id}.manifest.json")
+}
