@@ -127,14 +127,23 @@ impl Dag {
             for axes in assignments {
                 let mut params = decl.params.clone();
                 for (axis, _) in &decl.sweep {
-                    if axis != SEED_AXIS {
+                    if axis != SEED_AXIS && !decl.input_axes.contains(axis) {
                         params.insert(axis.clone(), axes[axis].clone());
                     }
                 }
                 let mut inputs: BTreeMap<String, Vec<InputRef>> = BTreeMap::new();
                 for (slot, binding) in &decl.inputs {
-                    if let Source::Data(name) = &binding.source {
-                        inputs.insert(slot.clone(), vec![InputRef::Data(name.clone())]);
+                    match &binding.source {
+                        Source::Data(name) => {
+                            inputs.insert(slot.clone(), vec![InputRef::Data(name.clone())]);
+                        }
+                        Source::DataSweep(_) => {
+                            let ParamValue::Str(name) = &axes[slot] else {
+                                unreachable!("data sweep axes hold source names")
+                            };
+                            inputs.insert(slot.clone(), vec![InputRef::Data(name.clone())]);
+                        }
+                        Source::Stage(_) => {}
                     }
                 }
                 for (slot, shared, by_projection) in &slot_lookup {

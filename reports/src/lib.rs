@@ -48,16 +48,26 @@ pub fn aggregate_seed_groups(
         .iter()
         .map(|g| (g.group.group_id.as_str(), g))
         .collect();
-    let mut values: BTreeMap<(&str, &str, &str), (Vec<f64>, &str)> = BTreeMap::new();
+    // Keyed by stage, then the group's coordinates, so that rows read in sweep order.
+    let mut values: BTreeMap<(&str, String, &str, &str), (Vec<f64>, &str)> = BTreeMap::new();
     for m in metrics {
+        let coordinates = sizes
+            .get(m.group_id.as_str())
+            .map(|g| g.group.axes_json.clone())
+            .unwrap_or_default();
         values
-            .entry((m.stage.as_str(), m.group_id.as_str(), m.name.as_str()))
+            .entry((
+                m.stage.as_str(),
+                coordinates,
+                m.group_id.as_str(),
+                m.name.as_str(),
+            ))
             .or_insert_with(|| (Vec::new(), m.axes_json.as_str()))
             .0
             .push(m.value);
     }
     let mut rows = Vec::new();
-    for ((stage, group_id, metric), (vals, axes_json)) in values {
+    for ((stage, _, group_id, metric), (vals, axes_json)) in values {
         let n_seeds = sizes
             .get(group_id)
             .map(|g| g.group.n_seeds)

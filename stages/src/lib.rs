@@ -7,10 +7,22 @@
 mod bootstrap;
 mod csv_import;
 mod describe;
+mod domain_shift;
 mod error;
+mod import_table;
+mod ingest;
+mod label;
 mod rng;
+mod segment;
+mod streams;
+mod sync;
 mod table;
 mod vector_norm;
+
+pub use domain_shift::wasserstein_1d;
+pub use ingest::{ingest_session, IngestReport, TopicQuality};
+pub use label::{anchor_to_com, imu_position};
+pub use streams::Stream;
 
 pub use error::StagesError;
 pub use rng::SplitMix64;
@@ -24,6 +36,12 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(describe::Describe);
     registry.register(bootstrap::BootstrapMean);
     registry.register(bootstrap::SeedSummary);
+    registry.register(ingest::Ingest);
+    registry.register(import_table::ImportTable);
+    registry.register(sync::Sync);
+    registry.register(label::LabelTranslation);
+    registry.register(segment::Segmentation);
+    registry.register(domain_shift::DomainShift);
 }
 
 pub fn builtin_stages() -> StageRegistry {

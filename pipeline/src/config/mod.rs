@@ -128,12 +128,16 @@ pub struct StageDecl {
     /// Sweep axes in file order of their names (sorted); `seed` is one of them when swept.
     pub sweep: Vec<(String, Vec<ParamValue>)>,
     pub inputs: BTreeMap<String, InputBinding>,
+    /// Sweep axes that are input slots sweeping over data sources (not parameters).
+    pub input_axes: BTreeSet<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Source {
     Stage(String),
     Data(String),
+    /// A list of data sources: an axis named after the input slot, one node per source.
+    DataSweep(Vec<String>),
 }
 
 impl fmt::Display for Source {
@@ -141,6 +145,15 @@ impl fmt::Display for Source {
         match self {
             Source::Stage(name) => f.write_str(name),
             Source::Data(name) => write!(f, "data.{name}"),
+            Source::DataSweep(names) => write!(
+                f,
+                "[{}]",
+                names
+                    .iter()
+                    .map(|n| format!("data.{n}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
         }
     }
 }
@@ -509,6 +522,20 @@ fn lower_stage(
             );
         }
     }
+    let mut input_axes = BTreeSet::new();
+    for (slot, binding) in &inputs {
+        if let Source::DataSweep(names) = &binding.source {
+            if specs.iter().any(|s| s.name == slot) || raw.sweep.contains_key(slot) {
+                lw.key_error(&["stages", name, "inputs", slot], format!("input `{slot}` sweeps data sources, but `{slot}` is also a parameter or sweep axis"));
+            }
+            input_axes.insert(slot.clone());
+            sweep.push((
+                slot.clone(),
+                names.iter().map(|n| ParamValue::Str(n.clone())).collect(),
+            ));
+        }
+    }
+    sweep.sort_by(|a, b| a.0.cmp(&b.0));
     Some(StageDecl {
         name: name.to_owned(),
         kind: raw.kind.clone(),
@@ -517,6 +544,7 @@ fn lower_stage(
         params,
         sweep,
         inputs,
+        input_axes,
     })
 }
 
@@ -606,11 +634,34 @@ fn lower_input(
             }
             source.map(|source| InputBinding { source, gather })
         }
+        Value::Sequence(items)
+            if !items.is_empty()
+                && items
+                    .iter()
+                    .all(|i| i.as_str().is_some_and(|r| r.starts_with("data."))) =>
+        {
+            let mut names = Vec::new();
+            for (i, item) in items.iter().enumerate() {
+                let index = i.to_string();
+                let at = [path, &[index.as_str()]].concat();
+                if let Some(Source::Data(name)) = resolve(lw, item.as_str().expect("checked"), &at)
+                {
+                    if names.contains(&name) {
+                        lw.value_error(&at, format!("`data.{name}` is listed twice"));
+                    }
+                    names.push(name);
+                }
+            }
+            (names.len() == items.len()).then_some(InputBinding {
+                source: Source::DataSweep(names),
+                gather: Gather::Nothing,
+            })
+        }
         other => {
             lw.value_error(
                 path,
                 format!(
-                    "expected a stage name, `data.NAME` or a mapping with `from`, found {}",
+                    "expected a stage name, `data.NAME`, a list of data sources or a mapping with `from`, found {}",
                     describe_yaml(other)
                 ),
             );
@@ -724,7 +775,7 @@ pub fn stage_order(stages: &BTreeMap<String, StageDecl>) -> Vec<&str> {
             }
             let ready = decl.inputs.values().all(|b| match &b.source {
                 Source::Stage(s) => placed.contains(s.as_str()) || !stages.contains_key(s),
-                Source::Data(_) => true,
+                Source::Data(_) | Source::DataSweep(_) => true,
             });
             if ready {
                 placed.insert(name.as_str());

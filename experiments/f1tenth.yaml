@@ -1,0 +1,54 @@
+# Real recordings: five runs of an F1/10 indoor car with an IMU and a lidar particle-filter pose
+# (../../shared/data/f1tenth-frictionmaps/README.md). The IMU logs acceleration in g and angular
+# rate in deg/s (its upstream README's m/s^2 and rad/s are wrong), has no magnetometer, and
+# samples irregularly at 19 to 33 Hz, so the time line is 30 Hz and windows are 6 samples (0.2 s).
+experiment: f1tenth
+description: Import the FrictionMaps runs and take them through sync, label translation and segmentation.
+
+data:
+  ds1: { path: ../../shared/data/f1tenth-frictionmaps/DS1 }
+  ds2: { path: ../../shared/data/f1tenth-frictionmaps/DS2 }
+  ds3: { path: ../../shared/data/f1tenth-frictionmaps/DS3 }
+  ds4: { path: ../../shared/data/f1tenth-frictionmaps/DS4 }
+  ds5: { path: ../../shared/data/f1tenth-frictionmaps/DS5 }
+
+stages:
+  import:
+    kind: import-table
+    inputs:
+      recording: [data.ds1, data.ds2, data.ds3, data.ds4, data.ds5]
+    params:
+      imu_file: imuData.csv
+      pose_file: pfPoseData.csv
+      imu_time_columns: [s, ns]
+      imu_time_unit: s+ns
+      acc_columns: [ax, ay, az]
+      acc_unit: g
+      gyr_columns: [wx, wy, wz]
+      gyr_unit: deg/s
+      fusion_heading_column: phi_y
+      fusion_heading_unit: deg
+      pose_time_columns: [s, ns]
+      pose_time_unit: s+ns
+      pose_columns: [x, y]
+      pose_quaternion_columns: [q.x, q.y, q.z, q.w]
+      nominal_rate_hz: 25
+
+  sync:
+    kind: sync
+    inputs: { streams: import }
+    params: { rate_hz: 30, imu_max_gap_s: 0.25, slam_max_gap_s: 0.5 }
+
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params:
+      imu: imu1
+      channels: [acc_x, acc_y, acc_z, gyr_x, gyr_y, gyr_z]
+      window_samples: 6
+      sequence_s: 10
+      block_sequences: 2

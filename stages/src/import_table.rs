@@ -1,0 +1,481 @@
+//! `import-table`: a third-party recording (CSV files of an IMU and of a pose) becomes the same
+//! stream tables as `ingest` writes, with its column mapping, units and mounting declared in
+//! the experiment. Streams it lacks (a second IMU, a magnetometer, fusion outputs) stay empty
+//! or null, and the report says so.
+
+use std::collections::BTreeMap;
+
+use xslider_pipeline::{
+    Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
+};
+use xslider_recording::{ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION};
+
+use crate::csv_import::import_csv;
+use crate::ingest::{stream_outputs, write_ingested, IngestReport, IngestedSession, TopicQuality};
+use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
+use crate::table::numeric_column;
+use crate::StagesError;
+
+pub struct ImportTable;
+
+fn strings(values: &[&str]) -> ParamValue {
+    ParamValue::List(
+        values
+            .iter()
+            .map(|v| ParamValue::Str(v.to_string()))
+            .collect(),
+    )
+}
+
+const TIME_UNITS: &[&str] = &["s", "ms", "us", "ns", "s+ns"];
+
+/// Device time in ns from one column (in `unit`) or from whole seconds plus nanoseconds.
+fn time_ns(
+    batch: &arrow::record_batch::RecordBatch,
+    columns: &[String],
+    unit: &str,
+) -> Result<Vec<f64>, StagesError> {
+    let bad = |message: String| StagesError::BadColumn {
+        column: columns.join("+"),
+        message,
+    };
+    match (unit, columns) {
+        ("s+ns", [s, ns]) => {
+            let (s, ns) = (numeric_column(batch, s)?, numeric_column(batch, ns)?);
+            Ok(s.iter().zip(&ns).map(|(s, ns)| s * 1e9 + ns).collect())
+        }
+        ("s+ns", _) => Err(bad(
+            "time unit `s+ns` needs two columns: seconds, nanoseconds".into(),
+        )),
+        (unit, [one]) => {
+            let scale = match unit {
+                "s" => 1e9,
+                "ms" => 1e6,
+                "us" => 1e3,
+                _ => 1.0,
+            };
+            Ok(numeric_column(batch, one)?
+                .iter()
+                .map(|v| v * scale)
+                .collect())
+        }
+        _ => Err(bad(format!("time unit `{unit}` needs one column"))),
+    }
+}
+
+fn columns3(
+    batch: &arrow::record_batch::RecordBatch,
+    names: &[String],
+    what: &str,
+    scale: f64,
+) -> Result<Vec<Vec<f64>>, StagesError> {
+    if names.len() != 3 {
+        return Err(StagesError::BadColumn {
+            column: what.into(),
+            message: format!("expected 3 columns (x, y, z), found {}", names.len()),
+        });
+    }
+    names
+        .iter()
+        .map(|n| numeric_column(batch, n).map(|v| v.into_iter().map(|x| x * scale).collect()))
+        .collect()
+}
+
+/// Heading (yaw about z) of a unit quaternion (x, y, z, w).
+pub fn quaternion_yaw(x: f64, y: f64, z: f64, w: f64) -> f64 {
+    (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+}
+
+impl Stage for ImportTable {
+    fn kind(&self) -> &'static str {
+        "import-table"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Imports a third-party recording from CSV: an IMU file and a pose file, with the column mapping, units and mounting offsets given as parameters."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        let unit =
+            |name: &'static str, choices: &[&'static str], default: &str, doc: &'static str| {
+                ParamSpec::choice(name, choices, doc).default_str(default)
+            };
+        vec![
+            ParamSpec::string(
+                "session_id",
+                "the recording's name in reports; empty takes the directory's name",
+            )
+            .default_str(""),
+            ParamSpec::string("imu_file", "the IMU CSV file in the recording's directory")
+                .default_str("imu.csv"),
+            ParamSpec::string(
+                "pose_file",
+                "the pose CSV file in the recording's directory",
+            )
+            .default_str("pose.csv"),
+            ParamSpec::list(
+                "imu_time_columns",
+                ParamType::Str,
+                "device time: one column, or seconds and nanoseconds",
+            )
+            .default_value(strings(&["t"])),
+            unit(
+                "imu_time_unit",
+                TIME_UNITS,
+                "s",
+                "unit of the IMU time columns",
+            ),
+            ParamSpec::list("acc_columns", ParamType::Str, "accelerometer x, y, z"),
+            unit(
+                "acc_unit",
+                &["m/s^2", "g", "mg"],
+                "m/s^2",
+                "accelerometer unit",
+            ),
+            ParamSpec::list("gyr_columns", ParamType::Str, "gyroscope x, y, z"),
+            unit("gyr_unit", &["rad/s", "deg/s"], "rad/s", "gyroscope unit"),
+            ParamSpec::list(
+                "mag_columns",
+                ParamType::Str,
+                "magnetometer x, y, z; empty when there is none",
+            )
+            .default_value(ParamValue::List(Vec::new())),
+            unit("mag_unit", &["uT", "mG"], "uT", "magnetometer unit"),
+            ParamSpec::string(
+                "fusion_heading_column",
+                "a fused heading (yaw) column of the IMU file; empty when there is none",
+            )
+            .default_str(""),
+            unit(
+                "fusion_heading_unit",
+                &["rad", "deg"],
+                "rad",
+                "unit of the fused heading",
+            ),
+            ParamSpec::list(
+                "pose_time_columns",
+                ParamType::Str,
+                "pose time: one column, or seconds and nanoseconds",
+            )
+            .default_value(strings(&["t"])),
+            unit(
+                "pose_time_unit",
+                TIME_UNITS,
+                "s",
+                "unit of the pose time columns",
+            ),
+            ParamSpec::list("pose_columns", ParamType::Str, "pose x, y")
+                .default_value(strings(&["x", "y"])),
+            unit("pose_unit", &["m", "cm", "mm"], "m", "pose position unit"),
+            ParamSpec::list(
+                "pose_quaternion_columns",
+                ParamType::Str,
+                "orientation quaternion x, y, z, w; or empty and a heading column",
+            )
+            .default_value(ParamValue::List(Vec::new())),
+            ParamSpec::string(
+                "pose_heading_column",
+                "pose heading column, when there is no quaternion",
+            )
+            .default_str(""),
+            unit(
+                "pose_heading_unit",
+                &["rad", "deg"],
+                "rad",
+                "unit of the pose heading column",
+            ),
+            ParamSpec::float(
+                "imu_x_m",
+                "IMU offset from the reference point of the pose, forward",
+            )
+            .default_float(0.0),
+            ParamSpec::float("imu_y_m", "IMU offset, left").default_float(0.0),
+            ParamSpec::float(
+                "imu_yaw_rad",
+                "rotation of the IMU's axes relative to the body",
+            )
+            .default_float(0.0),
+            ParamSpec::float("nominal_rate_hz", "the IMU's nominal sampling rate")
+                .default_float(50.0)
+                .range(Some(0.1), Some(10000.0)),
+        ]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec {
+            name: "recording",
+            arity: Arity::One,
+            doc: "a data source: the recording's directory",
+        }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        stream_outputs()
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let dir = ctx
+            .single_input("recording")?
+            .path(xslider_pipeline::DATA_ARTIFACT)?
+            .to_path_buf();
+        if !dir.is_dir() {
+            return Err(StageError::bad_input(format!(
+                "{}: expected a directory holding `{}` and `{}`",
+                dir.display(),
+                ctx.string("imu_file")?,
+                ctx.string("pose_file")?
+            )));
+        }
+        let imu_path = dir.join(ctx.string("imu_file")?);
+        let pose_path = dir.join(ctx.string("pose_file")?);
+        let session_id = match ctx.string("session_id")? {
+            "" => dir
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "recording".into()),
+            id => id.to_owned(),
+        };
+        let in_file = |path: &std::path::Path| {
+            let path = path.to_path_buf();
+            move |e: StagesError| match e {
+                StagesError::BadColumn { column, message } => StagesError::BadFile {
+                    path: path.clone(),
+                    message: format!("column `{column}`: {message}"),
+                }
+                .into_stage_error(),
+                other => other.into_stage_error(),
+            }
+        };
+        let (imu_batch, _) =
+            import_csv(&imu_path, b',', &[]).map_err(StagesError::into_stage_error)?;
+        let (pose_batch, _) =
+            import_csv(&pose_path, b',', &[]).map_err(StagesError::into_stage_error)?;
+        let units = Units {
+            acceleration: ctx.string("acc_unit")?.to_owned(),
+            angular_rate: ctx.string("gyr_unit")?.to_owned(),
+            magnetic_field: ctx.string("mag_unit")?.to_owned(),
+            heading: ctx.string("pose_heading_unit")?.to_owned(),
+            position: ctx.string("pose_unit")?.to_owned(),
+        };
+        let t = time_ns(
+            &imu_batch,
+            &ctx.strings("imu_time_columns")?,
+            ctx.string("imu_time_unit")?,
+        )
+        .map_err(in_file(&imu_path))?;
+        let acc = columns3(
+            &imu_batch,
+            &ctx.strings("acc_columns")?,
+            "acc_columns",
+            units.acceleration_to_si().expect("choice"),
+        )
+        .map_err(in_file(&imu_path))?;
+        let gyr = columns3(
+            &imu_batch,
+            &ctx.strings("gyr_columns")?,
+            "gyr_columns",
+            units.angular_rate_to_si().expect("choice"),
+        )
+        .map_err(in_file(&imu_path))?;
+        let mag_names = ctx.strings("mag_columns")?;
+        let mag = if mag_names.is_empty() {
+            None
+        } else {
+            Some(
+                columns3(
+                    &imu_batch,
+                    &mag_names,
+                    "mag_columns",
+                    units.magnetic_field_to_si().expect("choice"),
+                )
+                .map_err(in_file(&imu_path))?,
+            )
+        };
+        let fusion_column = ctx.string("fusion_heading_column")?.to_owned();
+        let fusion_scale = if ctx.string("fusion_heading_unit")? == "deg" {
+            std::f64::consts::PI / 180.0
+        } else {
+            1.0
+        };
+        let fusion_heading = if fusion_column.is_empty() {
+            None
+        } else {
+            Some(numeric_column(&imu_batch, &fusion_column).map_err(in_file(&imu_path))?)
+        };
+
+        let mut report = IngestReport {
+            session_id,
+            source_file: imu_path.display().to_string(),
+            ..Default::default()
+        };
+        let mut rejected = BTreeMap::new();
+        let mut imu = Stream::new(&IMU_CHANNELS);
+        let mut fusion = Stream::new(&FUSION_CHANNELS);
+        for row in 0..imu_batch.num_rows() {
+            let mut values = [
+                acc[0][row],
+                acc[1][row],
+                acc[2][row],
+                gyr[0][row],
+                gyr[1][row],
+                gyr[2][row],
+                f64::NAN,
+                f64::NAN,
+                f64::NAN,
+            ];
+            if let Some(mag) = &mag {
+                values[6..].copy_from_slice(&[mag[0][row], mag[1][row], mag[2][row]]);
+            }
+            let finite = t[row].is_finite()
+                && values[..6].iter().all(|v| v.is_finite())
+                && (mag.is_none() || values[6..].iter().all(|v| v.is_finite()));
+            if !finite {
+                *rejected
+                    .entry("imu: missing or non-finite value".to_owned())
+                    .or_insert(0u64) += 1;
+                // Line numbers count the header as line 1.
+                report.rejected_examples.push((
+                    row as u64 + 2,
+                    "non-finite".into(),
+                    format!("{}: a value is missing or not finite", imu_path.display()),
+                ));
+                continue;
+            }
+            imu.push(t[row] as i64, t[row] as i64, &values);
+            if let Some(heading) = &fusion_heading {
+                if heading[row].is_finite() {
+                    fusion.push(
+                        t[row] as i64,
+                        t[row] as i64,
+                        &[
+                            heading[row] * fusion_scale,
+                            f64::NAN,
+                            f64::NAN,
+                            f64::NAN,
+                            f64::NAN,
+                            f64::NAN,
+                            f64::NAN,
+                        ],
+                    );
+                }
+            }
+        }
+        let pose_t = time_ns(
+            &pose_batch,
+            &ctx.strings("pose_time_columns")?,
+            ctx.string("pose_time_unit")?,
+        )
+        .map_err(in_file(&pose_path))?;
+        let pose_names = ctx.strings("pose_columns")?;
+        if pose_names.len() != 2 {
+            return Err(StageError::bad_input(format!(
+                "parameter `pose_columns` needs x and y, found {} names",
+                pose_names.len()
+            )));
+        }
+        let position_scale = units.position_to_si().expect("choice");
+        let px = numeric_column(&pose_batch, &pose_names[0]).map_err(in_file(&pose_path))?;
+        let py = numeric_column(&pose_batch, &pose_names[1]).map_err(in_file(&pose_path))?;
+        let quaternion = ctx.strings("pose_quaternion_columns")?;
+        let heading: Vec<f64> = match quaternion.as_slice() {
+            [qx, qy, qz, qw] => {
+                let q: Vec<Vec<f64>> = [qx, qy, qz, qw]
+                    .iter()
+                    .map(|n| numeric_column(&pose_batch, n))
+                    .collect::<Result<_, _>>()
+                    .map_err(in_file(&pose_path))?;
+                (0..pose_batch.num_rows())
+                    .map(|i| quaternion_yaw(q[0][i], q[1][i], q[2][i], q[3][i]))
+                    .collect()
+            }
+            [] => {
+                let column = ctx.string("pose_heading_column")?;
+                if column.is_empty() {
+                    return Err(StageError::bad_input("the pose needs a heading: set `pose_quaternion_columns` or `pose_heading_column`"));
+                }
+                let scale = units.heading_to_si().expect("choice");
+                numeric_column(&pose_batch, column)
+                    .map_err(in_file(&pose_path))?
+                    .into_iter()
+                    .map(|h| h * scale)
+                    .collect()
+            }
+            other => {
+                return Err(StageError::bad_input(format!(
+                    "parameter `pose_quaternion_columns` needs 4 names (x, y, z, w), found {}",
+                    other.len()
+                )))
+            }
+        };
+        let mut slam = Stream::new(&SLAM_CHANNELS);
+        for i in 0..pose_batch.num_rows() {
+            let values = [px[i] * position_scale, py[i] * position_scale, heading[i]];
+            if !pose_t[i].is_finite() || values.iter().any(|v| !v.is_finite()) {
+                *rejected
+                    .entry("pose: missing or non-finite value".to_owned())
+                    .or_insert(0u64) += 1;
+                report.rejected_examples.push((
+                    i as u64 + 2,
+                    "non-finite".into(),
+                    format!("{}: a value is missing or not finite", pose_path.display()),
+                ));
+                continue;
+            }
+            slam.push(pose_t[i] as i64, pose_t[i] as i64, &values);
+        }
+        if imu.is_empty() || slam.is_empty() {
+            return Err(StageError::bad_input(format!(
+                "{} has no usable IMU sample or {} no usable pose",
+                imu_path.display(),
+                pose_path.display()
+            )));
+        }
+        report.lines = (imu_batch.num_rows() + pose_batch.num_rows()) as u64;
+        report.rejected_lines = rejected;
+        for (name, stream, gap) in [
+            ("imu1", &mut imu, 0.5),
+            ("imu1/fusion", &mut fusion, 0.5),
+            ("slam", &mut slam, 0.5),
+        ] {
+            let mut quality = TopicQuality {
+                messages: stream.len() as u64,
+                ..Default::default()
+            };
+            crate::ingest::clean_stream(stream, &mut quality, gap, 10.0);
+            report.topics.insert(name.to_owned(), quality);
+        }
+        report.missing_optional_topics = vec!["imu2".into(), "imu2/fusion".into(), "slider".into()];
+        if mag.is_none() {
+            report.missing_optional_topics.push("magnetometer".into());
+        }
+        let mounting = ImuMounting {
+            x_m: ctx.float("imu_x_m")?,
+            y_m: ctx.float("imu_y_m")?,
+            yaw_rad: ctx.float("imu_yaw_rad")?,
+        };
+        let manifest = Manifest {
+            format_version: FORMAT_VERSION,
+            session_id: report.session_id.clone(),
+            source: "recorded".into(),
+            domain_index: 0,
+            slider_offset_cm: 0.0,
+            imus: BTreeMap::from([("imu1".to_owned(), mounting), ("imu2".to_owned(), mounting)]),
+            slam_anchor: Offset2 { x_m: 0.0, y_m: 0.0 },
+            units,
+            nominal_rate_hz: ctx.float("nominal_rate_hz")?,
+            start_ns: imu.t_ns[0],
+            notes: format!(
+                "imported from {} and {}",
+                imu_path.display(),
+                pose_path.display()
+            ),
+            generator: None,
+        };
+        let session = IngestedSession {
+            manifest,
+            imu: [imu, Stream::new(&IMU_CHANNELS)],
+            fusion: [fusion, Stream::new(&FUSION_CHANNELS)],
+            slam,
+            report,
+        };
+        write_ingested(ctx, &session)
+    }
+}

@@ -1,0 +1,266 @@
+//! `label-translation`: the paper's pseudo ground truth (appendix, eq. "IMU positions"). The SLAM
+//! pose is of an anchor at the robot's front; it is moved to the centre of mass, and each IMU is
+//! placed from its measured offset:
+//!
+//! r = sqrt(x^2 + y^2),  x_imu = x_com + Re{ r e^{j(phi + phi_imu)} },  y_imu = y_com + Im{ ... }
+//!
+//! with phi the robot's heading and phi_imu = atan2(y, x) the bearing of the IMU's offset. Labels
+//! are per-step displacements, Cartesian (dx, dy, world frame) and Polar (dd = |(dx, dy)|,
+//! dphi = heading change), for step k -> k+1, valid when both ends are.
+
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
+use xslider_recording::{ImuMounting, Manifest, Offset2};
+
+use crate::sync::wrap_angle;
+use crate::table::{numeric_column, read_table, write_table};
+use crate::StagesError;
+
+pub struct LabelTranslation;
+
+/// The centre of mass from the anchor's pose: p_com = p_anchor - R(phi) a.
+pub fn anchor_to_com(x: f64, y: f64, phi: f64, anchor: Offset2) -> (f64, f64) {
+    let (s, c) = phi.sin_cos();
+    (
+        x - (c * anchor.x_m - s * anchor.y_m),
+        y - (s * anchor.x_m + c * anchor.y_m),
+    )
+}
+
+/// The paper's equation: an IMU's world position from the centre of mass and its offset.
+pub fn imu_position(x_com: f64, y_com: f64, phi: f64, mounting: &ImuMounting) -> (f64, f64) {
+    let r = mounting.x_m.hypot(mounting.y_m);
+    let bearing = mounting.y_m.atan2(mounting.x_m);
+    let (s, c) = (phi + bearing).sin_cos();
+    (x_com + r * c, y_com + r * s)
+}
+
+fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesError> {
+    let column = batch
+        .column_by_name(name)
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.into(),
+            message: "missing".into(),
+        })?;
+    let values = column
+        .as_any()
+        .downcast_ref::<BooleanArray>()
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.into(),
+            message: "not boolean".into(),
+        })?;
+    Ok((0..values.len()).map(|i| values.value(i)).collect())
+}
+
+pub fn int_column(batch: &RecordBatch, name: &str) -> Result<Vec<i64>, StagesError> {
+    let column = batch
+        .column_by_name(name)
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.into(),
+            message: "missing".into(),
+        })?;
+    let values = column
+        .as_any()
+        .downcast_ref::<Int64Array>()
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.into(),
+            message: "not int64".into(),
+        })?;
+    Ok(values.values().to_vec())
+}
+
+pub fn valid_column(batch: &RecordBatch) -> Result<Vec<bool>, StagesError> {
+    bool_column(batch, "valid")
+}
+
+pub fn translate_labels(
+    synced: &RecordBatch,
+    manifest: &Manifest,
+) -> Result<RecordBatch, StagesError> {
+    let t = int_column(synced, "t_ns")?;
+    let valid = valid_column(synced)?;
+    let (ax, ay, heading) = (
+        numeric_column(synced, "slam_x_m")?,
+        numeric_column(synced, "slam_y_m")?,
+        numeric_column(synced, "slam_heading_rad")?,
+    );
+    let n = t.len();
+    let mut com_x = Vec::with_capacity(n);
+    let mut com_y = Vec::with_capacity(n);
+    for i in 0..n {
+        let (x, y) = anchor_to_com(ax[i], ay[i], heading[i], manifest.slam_anchor);
+        com_x.push(x);
+        com_y.push(y);
+    }
+    let step_valid: Vec<bool> = (0..n)
+        .map(|i| i + 1 < n && valid[i] && valid[i + 1])
+        .collect();
+    let mut fields = vec![
+        Field::new("t_ns", DataType::Int64, false),
+        Field::new("valid", DataType::Boolean, false),
+    ];
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(Int64Array::from(t.clone())),
+        Arc::new(BooleanArray::from(step_valid.clone())),
+    ];
+    let mut add = |name: String, values: Vec<f64>| {
+        fields.push(Field::new(name, DataType::Float64, true));
+        columns.push(Arc::new(
+            values
+                .into_iter()
+                .map(|v| v.is_finite().then_some(v))
+                .collect::<Float64Array>(),
+        ));
+    };
+    let dphi: Vec<f64> = (0..n)
+        .map(|i| {
+            if step_valid[i] {
+                wrap_angle(heading[i + 1] - heading[i])
+            } else {
+                f64::NAN
+            }
+        })
+        .collect();
+    add("com_x_m".into(), com_x.clone());
+    add("com_y_m".into(), com_y.clone());
+    add("heading_rad".into(), heading.clone());
+    for name in ["imu1", "imu2"] {
+        let mounting = manifest
+            .imus
+            .get(name)
+            .ok_or_else(|| StagesError::BadColumn {
+                column: name.into(),
+                message: "the manifest has no mounting for it".into(),
+            })?;
+        let (mut px, mut py) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for i in 0..n {
+            let (x, y) = imu_position(com_x[i], com_y[i], heading[i], mounting);
+            px.push(x);
+            py.push(y);
+        }
+        let dx: Vec<f64> = (0..n)
+            .map(|i| {
+                if step_valid[i] {
+                    px[i + 1] - px[i]
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect();
+        let dy: Vec<f64> = (0..n)
+            .map(|i| {
+                if step_valid[i] {
+                    py[i + 1] - py[i]
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect();
+        let dd: Vec<f64> = dx.iter().zip(&dy).map(|(a, b)| a.hypot(*b)).collect();
+        add(format!("{name}_x_m"), px);
+        add(format!("{name}_y_m"), py);
+        add(format!("{name}_dx_m"), dx);
+        add(format!("{name}_dy_m"), dy);
+        add(format!("{name}_dd_m"), dd);
+        add(format!("{name}_dphi_rad"), dphi.clone());
+    }
+    Ok(RecordBatch::try_new(
+        Arc::new(Schema::new(fields)),
+        columns,
+    )?)
+}
+
+impl Stage for LabelTranslation {
+    fn kind(&self) -> &'static str {
+        "label-translation"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Moves the SLAM anchor's pose to the centre of mass, places each IMU from its measured offset (the paper's eq.), and derives per-step Cartesian (dx, dy) and Polar (dd, dphi) labels."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        Vec::new()
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec {
+            name: "synced",
+            arity: Arity::One,
+            doc: "a `sync` node",
+        }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec {
+            name: "labels",
+            format: "parquet",
+            doc: "t_ns, valid (step k->k+1), com_x_m, com_y_m, heading_rad, imuN_x_m, imuN_y_m, imuN_dx_m, imuN_dy_m, imuN_dd_m, imuN_dphi_rad",
+        }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let input = ctx.single_input("synced")?;
+        let synced = read_table(input.path("synced")?)?;
+        let manifest_path = input.path("manifest")?;
+        let manifest: Manifest =
+            serde_json::from_slice(&std::fs::read(manifest_path)?).map_err(|e| {
+                StagesError::BadFile {
+                    path: manifest_path.to_path_buf(),
+                    message: e.to_string(),
+                }
+                .into_stage_error()
+            })?;
+        let labels = translate_labels(&synced, &manifest).map_err(StagesError::into_stage_error)?;
+        let dd = numeric_column(&labels, "imu2_dd_m")?;
+        let com_path: f64 = numeric_column(&labels, "com_x_m")?
+            .windows(2)
+            .zip(numeric_column(&labels, "com_y_m")?.windows(2))
+            .map(|(x, y)| (x[1] - x[0]).hypot(y[1] - y[0]))
+            .filter(|d| d.is_finite())
+            .sum();
+        ctx.metric("imu2_path_m", dd.iter().filter(|d| d.is_finite()).sum());
+        ctx.metric("com_path_m", com_path);
+        let path = ctx.create_output("labels");
+        write_table(&path, &labels)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::FRAC_PI_2;
+
+    #[test]
+    fn the_anchor_in_front_moves_back_to_the_centre_of_mass() {
+        let anchor = Offset2 {
+            x_m: 0.12,
+            y_m: 0.0,
+        };
+        // Facing +y, the anchor is 12 cm north of the centre of mass.
+        let (x, y) = anchor_to_com(1.0, 2.12, FRAC_PI_2, anchor);
+        assert!((x - 1.0).abs() < 1e-12 && (y - 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn imu_positions_follow_the_papers_equation() {
+        let m = ImuMounting {
+            x_m: 0.03,
+            y_m: -0.04,
+            yaw_rad: 0.3,
+        };
+        // Heading 0: the offset is added as it is; heading pi/2: rotated a quarter turn.
+        let (x, y) = imu_position(1.0, 1.0, 0.0, &m);
+        assert!((x - 1.03).abs() < 1e-12 && (y - 0.96).abs() < 1e-12);
+        let (x, y) = imu_position(0.0, 0.0, FRAC_PI_2, &m);
+        assert!((x - 0.04).abs() < 1e-12 && (y - 0.03).abs() < 1e-12);
+        // Spinning in place, the IMU moves on a circle of radius r around the centre of mass.
+        for k in 0..16 {
+            let (x, y) = imu_position(0.5, -0.5, k as f64 * 0.4, &m);
+            assert!(((x - 0.5).hypot(y + 0.5) - 0.05).abs() < 1e-12);
+        }
+    }
+}
