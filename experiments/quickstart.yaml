@@ -1,47 +1,36 @@
-# The quickstart: runs on a fresh machine in seconds, on real recordings (an F1/10 car's IMU,
-# see ../../shared/data/f1tenth-frictionmaps/README.md). Until the simulator lands it imports the
-# IMU log, converts the accelerometer (logged in g) to m/s^2, describes every channel and
-# bootstraps the mean acceleration norm with 8 seeds, summarised over the seed group.
+# The quickstart: the whole data path on simulated xSlider sessions, in a few minutes on 2 cores.
+# Eight sessions (one per slider domain) of 10 minutes each are simulated, ingested, put on one
+# 70 Hz time line, labelled (SLAM anchor -> centre of mass -> each IMU), cut into 20 s sequences
+# split 80/20 by blocks, and compared across domains (CDFs of the acceleration norm and their
+# Wasserstein distances).
 experiment: quickstart
-description: Import a real IMU log, describe it, bootstrap its mean acceleration norm over 8 seeds.
-
-data:
-  imu:
-    path: ../../shared/data/f1tenth-frictionmaps/DS1/imuData.csv
-    description: F1/10 car, run DS1, IMU at about 33 Hz (acceleration in g, rate in deg/s)
+description: Simulate 8 short xSlider sessions and take them from raw messages to segmented sequences.
 
 stages:
-  import:
-    kind: csv-import
-    inputs:
-      source: data.imu
+  simulate:
+    kind: simulate
+    params: { scale: smoke, duration_s: 600 }
+    sweep:
+      domain: [0, 1, 2, 3, 4, 5, 6, 7]
 
-  acceleration-norm:
-    kind: vector-norm
-    inputs:
-      table: import
-    params:
-      columns: [ax, ay, az]
-      scale: 9.80665
-      output: acc_norm_ms2
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
 
-  describe:
-    kind: describe
-    inputs:
-      table: acceleration-norm
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
 
-  bootstrap:
-    kind: bootstrap-mean
-    inputs:
-      table: acceleration-norm
-    params:
-      column: acc_norm_ms2
-      resamples: 2000
-    seeds: 8
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
 
-  seed-summary:
-    kind: seed-summary
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { block_sequences: 2 }
+
+  domain-shift:
+    kind: domain-shift
     inputs:
-      estimates: { from: bootstrap, gather: [seed] }
-    params:
-      expected_seeds: 8
+      synced: { from: sync, gather: [domain] }

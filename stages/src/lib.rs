@@ -23,6 +23,7 @@ pub use domain_shift::wasserstein_1d;
 pub use ingest::{ingest_session, IngestReport, TopicQuality};
 pub use label::{anchor_to_com, imu_position};
 pub use streams::Stream;
+pub use sync::synchronise;
 
 pub use error::StagesError;
 pub use rng::SplitMix64;

@@ -1,0 +1,34 @@
+# Paper scale: 8 sessions of 6.75 h (about 54 h, ~20 km per IMU), one per slider domain, from raw
+# messages to segmented 20 s sequences, and the Wasserstein analysis of the paper's Fig. (domain
+# shift). The model stages join in later experiments that read these nodes' outputs.
+experiment: paper
+description: The xSlider data set at the paper's scale, simulated, and its domain-shift analysis.
+
+stages:
+  simulate:
+    kind: simulate
+    params: { scale: paper }
+    sweep:
+      domain: [0, 1, 2, 3, 4, 5, 6, 7]
+
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { block_sequences: 10 }
+
+  domain-shift:
+    kind: domain-shift
+    inputs:
+      synced: { from: sync, gather: [domain] }
