@@ -282,11 +282,7 @@ impl MagneticField {
             moment: m,
         };
         MagneticField {
-            earth: [
-                EARTH_FIELD_UT * inc.cos(),
-                0.0,
-                -EARTH_FIELD_UT * inc.sin(),
-            ],
+            earth: [EARTH_FIELD_UT * inc.cos(), 0.0, -EARTH_FIELD_UT * inc.sin()],
             dipoles: vec![
                 // Living room radiator under the window (south wall).
                 dip(2.5, -0.12, 0.4, [0.6, 1.2, -1.4]),
@@ -351,7 +347,10 @@ mod tests {
                     door.centre[1] - 0.3 * door.into_room[1],
                 ];
                 assert!(plan.contains(door.centre));
-                assert_eq!(plan.room_of(inside), plan.rooms.iter().position(|r| r == room));
+                assert_eq!(
+                    plan.room_of(inside),
+                    plan.rooms.iter().position(|r| r == room)
+                );
                 assert_eq!(plan.room_of(outside), Some(plan.corridor));
                 assert!(plan.contains_disc(door.centre, 0.2));
             }
@@ -387,7 +386,11 @@ mod tests {
         for i in 0..2 {
             for j in 0..2 {
                 let num = (sp.hess[i][j] - sm.hess[i][j]) / (2.0 * dt);
-                assert!((num - s.hess_dot[i][j]).abs() < 1e-5, "{num} {}", s.hess_dot[i][j]);
+                assert!(
+                    (num - s.hess_dot[i][j]).abs() < 1e-5,
+                    "{num} {}",
+                    s.hess_dot[i][j]
+                );
             }
         }
     }

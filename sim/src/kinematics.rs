@@ -154,11 +154,7 @@ pub fn euler_rates_from_body(roll: f64, pitch: f64, omega: Vec3) -> Vec3 {
     let (sf, cf) = roll.sin_cos();
     let (st, ct) = pitch.sin_cos();
     let dyaw = (omega[1] * sf + omega[2] * cf) / ct;
-    [
-        omega[0] + dyaw * st,
-        omega[1] * cf - omega[2] * sf,
-        dyaw,
-    ]
+    [omega[0] + dyaw * st, omega[1] * cf - omega[2] * sf, dyaw]
 }
 
 /// Wraps an angle to (-pi, pi].
@@ -181,7 +177,11 @@ mod tests {
 
     #[test]
     fn spinning_in_place_gives_centripetal_acceleration_towards_the_centre() {
-        for (omega, r) in [(1.5, [0.066, -0.02]), (-2.0, [-0.05, 0.045]), (0.7, [0.0, 0.1])] {
+        for (omega, r) in [
+            (1.5, [0.066, -0.02]),
+            (-2.0, [-0.05, 0.045]),
+            (0.7, [0.0, 0.1]),
+        ] {
             let f = specific_force_body([0.0, 0.0], omega, 0.0, r);
             let expected = [-omega * omega * r[0], -omega * omega * r[1], GRAVITY];
             assert!(close(f, expected, 1e-12), "{f:?} vs {expected:?}");
@@ -252,8 +252,16 @@ mod tests {
         // Angles as smooth functions of time; omega from the formula vs. R^T dR/dt numerically.
         let angles = |t: f64| {
             (
-                [0.02 * (3.0 * t).sin(), 0.06 * (3.0 * t).cos(), -0.18 * (3.0 * t).sin()],
-                [0.015 * (5.0 * t).cos(), -0.075 * (5.0 * t).sin(), -0.375 * (5.0 * t).cos()],
+                [
+                    0.02 * (3.0 * t).sin(),
+                    0.06 * (3.0 * t).cos(),
+                    -0.18 * (3.0 * t).sin(),
+                ],
+                [
+                    0.015 * (5.0 * t).cos(),
+                    -0.075 * (5.0 * t).sin(),
+                    -0.375 * (5.0 * t).cos(),
+                ],
                 [0.4 * t + 0.3 * t * t, 0.4 + 0.6 * t, 0.6],
             )
         };

@@ -1,1 +1,175 @@
+//! A physics-faithful simulator of the xSlider platform: a Roborock-S50-like differential-drive
+//! vacuum robot cleaning a flat, carrying two BNO055 IMUs (IMU1 fixed, IMU2 on the slider at one
+//! of eight positions along body x), with SLAM pseudo-groundtruth of its front anchor, NTP
+//! time stamps and MQTT delivery over Wi-Fi. Sessions are written in the raw recording format
+//! of `xslider-recording`, exactly as the real campaign's broker database exports them.
+//!
+//! The domain shift between slider positions is physical: each IMU's specific force comes from
+//! the rigid-body kinematics at its own lever arm (`a_cm + alpha x r + omega x (omega x r)`,
+//! minus gravity, in the sensor frame), so the paired IMUs differ by exactly the rigid-body terms
+//! of their offset, on top of each sensor's own errors.
+//!
+//! Conventions: world x is magnetic north, y to its left, z up (the SLAM map frame); headings
+//! are counter-clockwise from world x. SLAM headings are written in the manifest's heading unit
+//! (degrees, like the fusion heading), wrapped to (-180, 180]; fusion headings to [0, 360).
+//!
+//! Layout: `kinematics` (rigid-body core), `profile` (jerk-limited profiles), `planner`
+//! (cleaning behaviour), `robot` (motion, tilts), `floorplan` (flat, floor, magnetic field),
+//! `imu` (BNO055 model and fusion), `network` (clocks, Wi-Fi), `session` (the session loop and
+//! the files).
 
+pub mod floorplan;
+pub mod imu;
+pub mod kinematics;
+pub mod network;
+pub mod planner;
+pub mod profile;
+pub mod rng;
+pub mod robot;
+mod session;
+
+use std::fmt;
+use std::path::PathBuf;
+use std::str::FromStr;
+
+use xslider_recording::{ImuMounting, Offset2, RecordingError};
+
+pub use imu::{noiseless_imu, NoiselessImu};
+pub use kinematics::{
+    body_to_sensor, rigid_body_acceleration, specific_force, specific_force_body, GRAVITY,
+};
+pub use robot::{BodyState, Robot, SIM_DT};
+pub use session::{session_id, simulate_session, start_ns_for_domain};
+
+/// The simulator's model version: bumped whenever the same spec would produce other bytes.
+pub const MODEL_VERSION: u32 = 1;
+/// Nominal raw IMU rate, Hz.
+pub const IMU_RATE_HZ: f64 = 70.0;
+/// Fusion output rate, Hz.
+pub const FUSION_OUTPUT_HZ: f64 = 10.0;
+/// SLAM pose rate, Hz.
+pub const SLAM_RATE_HZ: f64 = 5.0;
+
+/// IMU1's position on the platform (body frame, m) and mounting yaw (rad).
+pub const IMU1_MOUNTING: ImuMounting = ImuMounting {
+    x_m: -0.05,
+    y_m: 0.045,
+    yaw_rad: 0.012,
+};
+/// IMU2's lateral position on the slider rail and mounting yaw.
+pub const IMU2_Y_M: f64 = -0.02;
+pub const IMU2_YAW_RAD: f64 = -0.008;
+/// The SLAM anchor at the robot's front.
+pub const SLAM_ANCHOR: Offset2 = Offset2 {
+    x_m: 0.12,
+    y_m: 0.0,
+};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scale {
+    /// A two-minute session, for tests and quick runs.
+    Smoke,
+    /// The paper's session length: 6.75 hours.
+    Paper,
+}
+
+impl Scale {
+    pub fn session_duration_s(self) -> f64 {
+        match self {
+            Scale::Smoke => 120.0,
+            Scale::Paper => 6.75 * 3600.0,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Scale::Smoke => "smoke",
+            Scale::Paper => "paper",
+        }
+    }
+}
+
+impl fmt::Display for Scale {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Scale {
+    type Err = SimError;
+    fn from_str(s: &str) -> Result<Scale, SimError> {
+        match s {
+            "smoke" => Ok(Scale::Smoke),
+            "paper" => Ok(Scale::Paper),
+            other => Err(SimError::UnknownScale(other.to_owned())),
+        }
+    }
+}
+
+/// One session to simulate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionSpec {
+    /// Slider position, 0 to 7.
+    pub domain_index: u32,
+    pub duration_s: f64,
+    pub seed: u64,
+    /// Write `.jsonl.zst` instead of `.jsonl`.
+    pub compressed: bool,
+}
+
+impl SessionSpec {
+    /// A compressed session of the scale's length.
+    pub fn new(domain_index: u32, scale: Scale, seed: u64) -> SessionSpec {
+        SessionSpec {
+            domain_index,
+            duration_s: scale.session_duration_s(),
+            seed,
+            compressed: true,
+        }
+    }
+}
+
+/// What a simulated session contains.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionSummary {
+    pub session_id: String,
+    pub session_path: PathBuf,
+    pub manifest_path: PathBuf,
+    /// Raw samples that reached the broker, IMU1 and IMU2.
+    pub n_imu_samples: [u64; 2],
+    /// SLAM poses that reached the broker.
+    pub n_slam: u64,
+    /// Path length of the centre of mass, m.
+    pub distance_m: f64,
+    /// Packets lost on the way to the broker (all topics).
+    pub n_lost_packets: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("invalid session spec: {0}")]
+    InvalidSpec(String),
+    #[error("unknown scale `{0}` (expected `smoke` or `paper`)")]
+    UnknownScale(String),
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// IMU2's slider offset from the centre of mass for a domain, cm: -0.4 + domain.
+pub fn slider_offset_cm(domain_index: u32) -> f64 {
+    (10.0 * domain_index as f64 - 4.0) / 10.0
+}
+
+/// The mounting of IMU1 and IMU2 and the SLAM anchor for a domain (what goes into the manifest).
+pub fn mounting_for_domain(domain_index: u32) -> (ImuMounting, ImuMounting, Offset2) {
+    let imu2 = ImuMounting {
+        x_m: (10.0 * domain_index as f64 - 4.0) / 1000.0,
+        y_m: IMU2_Y_M,
+        yaw_rad: IMU2_YAW_RAD,
+    };
+    (IMU1_MOUNTING, imu2, SLAM_ANCHOR)
+}

@@ -14,6 +14,7 @@ mod ingest;
 mod label;
 mod rng;
 mod segment;
+mod simulate;
 mod streams;
 mod sync;
 mod table;
@@ -37,6 +38,7 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(describe::Describe);
     registry.register(bootstrap::BootstrapMean);
     registry.register(bootstrap::SeedSummary);
+    registry.register(simulate::Simulate);
     registry.register(ingest::Ingest);
     registry.register(import_table::ImportTable);
     registry.register(sync::Sync);

@@ -20,10 +20,26 @@ impl Stage for Simulate {
     }
     fn params(&self) -> Vec<ParamSpec> {
         vec![
-            ParamSpec::int("domain", "slider position index, 0 to 7 (IMU2 at -0.4 + domain cm from the centre of mass)").range(Some(0.0), Some(7.0)),
-            ParamSpec::choice("scale", &["smoke", "paper"], "session length: smoke (minutes) or paper (6.75 h)").default_str("smoke"),
-            ParamSpec::float("duration_s", "overrides the scale's session length when positive").default_float(0.0).range(Some(0.0), Some(1e6)),
-            ParamSpec::int("sim_seed", "the simulator's seed (not the model seed)").default_int(0).range(Some(0.0), None),
+            ParamSpec::int(
+                "domain",
+                "slider position index, 0 to 7 (IMU2 at -0.4 + domain cm from the centre of mass)",
+            )
+            .range(Some(0.0), Some(7.0)),
+            ParamSpec::choice(
+                "scale",
+                &["smoke", "paper"],
+                "session length: smoke (minutes) or paper (6.75 h)",
+            )
+            .default_str("smoke"),
+            ParamSpec::float(
+                "duration_s",
+                "overrides the scale's session length when positive",
+            )
+            .default_float(0.0)
+            .range(Some(0.0), Some(1e6)),
+            ParamSpec::int("sim_seed", "the simulator's seed (not the model seed)")
+                .default_int(0)
+                .range(Some(0.0), None),
         ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
@@ -31,20 +47,35 @@ impl Stage for Simulate {
     }
     fn outputs(&self) -> Vec<OutputSpec> {
         vec![
-            OutputSpec { name: "session", format: "jsonl.zst", doc: "the raw session, one MQTT message per line, zstd-compressed" },
-            OutputSpec { name: "manifest", format: "json", doc: "the session's manifest" },
+            OutputSpec {
+                name: "session",
+                format: "jsonl.zst",
+                doc: "the raw session, one MQTT message per line, zstd-compressed",
+            },
+            OutputSpec {
+                name: "manifest",
+                format: "json",
+                doc: "the session's manifest",
+            },
         ]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
-        let scale = Scale::from_str(ctx.string("scale")?).map_err(|_| StageError::internal("scale is a validated choice"))?;
+        let scale = Scale::from_str(ctx.string("scale")?)
+            .map_err(|_| StageError::internal("scale is a validated choice"))?;
         let duration_s = match ctx.float("duration_s")? {
             d if d > 0.0 => d,
             _ => scale.session_duration_s(),
         };
-        let spec = SessionSpec { domain_index: ctx.int("domain")? as u32, duration_s, seed: ctx.int("sim_seed")? as u64, compressed: true };
+        let spec = SessionSpec {
+            domain_index: ctx.int("domain")? as u32,
+            duration_s,
+            seed: ctx.int("sim_seed")? as u64,
+            compressed: true,
+        };
         let dir = ctx.work_dir().join("session");
         std::fs::create_dir_all(&dir)?;
-        let summary = simulate_session(&spec, &dir).map_err(|e| StageError::failed(e.to_string()))?;
+        let summary =
+            simulate_session(&spec, &dir).map_err(|e| StageError::failed(e.to_string()))?;
         ctx.metric("imu1_samples", summary.n_imu_samples[0] as f64);
         ctx.metric("imu2_samples", summary.n_imu_samples[1] as f64);
         ctx.metric("slam_poses", summary.n_slam as f64);

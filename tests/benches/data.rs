@@ -7,33 +7,72 @@
 use std::process::Command;
 use std::time::Instant;
 
-use xslider_stages::{ingest_session, synchronise};
 use xslider_sim::{simulate_session, Scale, SessionSpec};
+use xslider_stages::{ingest_session, synchronise};
 
 fn main() {
-    let duration_s = std::env::var("XSLIDER_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(Scale::Paper.session_duration_s());
+    let duration_s = std::env::var("XSLIDER_BENCH_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(Scale::Paper.session_duration_s());
     let dir = tempfile::tempdir().unwrap();
     let mut results = serde_json::Map::new();
     let started = Instant::now();
-    let summary = simulate_session(&SessionSpec { domain_index: 3, duration_s, seed: 0, compressed: true }, dir.path()).unwrap();
+    let summary = simulate_session(
+        &SessionSpec {
+            domain_index: 3,
+            duration_s,
+            seed: 0,
+            compressed: true,
+        },
+        dir.path(),
+    )
+    .unwrap();
     results.insert("session_s".into(), duration_s.into());
     results.insert("simulate_s".into(), started.elapsed().as_secs_f64().into());
-    results.insert("session_bytes".into(), std::fs::metadata(&summary.session_path).unwrap().len().into());
+    results.insert(
+        "session_bytes".into(),
+        std::fs::metadata(&summary.session_path)
+            .unwrap()
+            .len()
+            .into(),
+    );
 
     let started = Instant::now();
     let required: Vec<String> = vec!["imu1".into(), "imu2".into(), "slam".into()];
-    let ingested = ingest_session(&summary.session_path, &summary.manifest_path, &required, 0.1, 10.0).unwrap();
+    let ingested = ingest_session(
+        &summary.session_path,
+        &summary.manifest_path,
+        &required,
+        0.1,
+        10.0,
+    )
+    .unwrap();
     let out = dir.path().join("rust");
     std::fs::create_dir(&out).unwrap();
-    for (name, stream) in [("imu1", &ingested.imu[0]), ("imu2", &ingested.imu[1]), ("fusion1", &ingested.fusion[0]), ("fusion2", &ingested.fusion[1]), ("slam", &ingested.slam)] {
+    for (name, stream) in [
+        ("imu1", &ingested.imu[0]),
+        ("imu2", &ingested.imu[1]),
+        ("fusion1", &ingested.fusion[0]),
+        ("fusion2", &ingested.fusion[1]),
+        ("slam", &ingested.slam),
+    ] {
         stream.write(&out.join(format!("{name}.parquet"))).unwrap();
     }
     let ingest_s = started.elapsed().as_secs_f64();
     let started = Instant::now();
     let imus = [("imu1", &ingested.imu[0]), ("imu2", &ingested.imu[1])];
-    let fusions = [("fusion1", &ingested.fusion[0]), ("fusion2", &ingested.fusion[1])];
+    let fusions = [
+        ("fusion1", &ingested.fusion[0]),
+        ("fusion2", &ingested.fusion[1]),
+    ];
     let synced = synchronise(&imus, &fusions, &ingested.slam, 70.0, 0.1, 0.5).unwrap();
-    xslider_store::table::write_parquet(&out.join("synced.parquet"), synced.batch.schema(), &[synced.batch.clone()]).unwrap();
+    xslider_store::table::write_parquet(
+        &out.join("synced.parquet"),
+        synced.batch.schema(),
+        &[synced.batch.clone()],
+    )
+    .unwrap();
     let sync_s = started.elapsed().as_secs_f64();
     results.insert("messages".into(), ingested.report.lines.into());
     results.insert("ingest_s".into(), ingest_s.into());
@@ -43,21 +82,35 @@ fn main() {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/python/ingest_sync.py");
     let py_out = dir.path().join("python");
     std::fs::create_dir(&py_out).unwrap();
-    match Command::new("python3").arg(script).arg(&summary.session_path).arg(&py_out).output() {
+    match Command::new("python3")
+        .arg(script)
+        .arg(&summary.session_path)
+        .arg(&py_out)
+        .output()
+    {
         Ok(output) if output.status.success() => {
             let python: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-            let (pi, ps) = (python["ingest_s"].as_f64().unwrap(), python["sync_s"].as_f64().unwrap());
+            let (pi, ps) = (
+                python["ingest_s"].as_f64().unwrap(),
+                python["sync_s"].as_f64().unwrap(),
+            );
             results.insert("polars_ingest_s".into(), pi.into());
             results.insert("polars_sync_s".into(), ps.into());
             results.insert("speedup_ingest".into(), (pi / ingest_s).into());
             results.insert("speedup_sync".into(), (ps / sync_s).into());
         }
         Ok(output) => {
-            results.insert("polars".into(), format!("failed: {}", String::from_utf8_lossy(&output.stderr)).into());
+            results.insert(
+                "polars".into(),
+                format!("failed: {}", String::from_utf8_lossy(&output.stderr)).into(),
+            );
         }
         Err(e) => {
             results.insert("polars".into(), format!("not run: {e}").into());
         }
     }
-    println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(results)).unwrap());
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::Value::Object(results)).unwrap()
+    );
 }

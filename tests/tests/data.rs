@@ -4,7 +4,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use xslider_recording::{ImuMounting, Manifest, Message, Offset2, SessionWriter, Topic, Units, FORMAT_VERSION};
+use xslider_recording::{
+    ImuMounting, Manifest, Message, Offset2, SessionWriter, Topic, Units, FORMAT_VERSION,
+};
 use xslider_stages::ingest_session;
 
 fn manifest(units: Units) -> Manifest {
@@ -15,10 +17,27 @@ fn manifest(units: Units) -> Manifest {
         domain_index: 2,
         slider_offset_cm: 1.6,
         imus: BTreeMap::from([
-            ("imu1".to_owned(), ImuMounting { x_m: -0.05, y_m: 0.045, yaw_rad: 0.0 }),
-            ("imu2".to_owned(), ImuMounting { x_m: 0.016, y_m: -0.02, yaw_rad: 0.0 }),
+            (
+                "imu1".to_owned(),
+                ImuMounting {
+                    x_m: -0.05,
+                    y_m: 0.045,
+                    yaw_rad: 0.0,
+                },
+            ),
+            (
+                "imu2".to_owned(),
+                ImuMounting {
+                    x_m: 0.016,
+                    y_m: -0.02,
+                    yaw_rad: 0.0,
+                },
+            ),
         ]),
-        slam_anchor: Offset2 { x_m: 0.12, y_m: 0.0 },
+        slam_anchor: Offset2 {
+            x_m: 0.12,
+            y_m: 0.0,
+        },
         units,
         nominal_rate_hz: 70.0,
         start_ns: 0,
@@ -31,13 +50,32 @@ const MS: i64 = 1_000_000;
 
 /// A session of `seconds`: both IMUs at 70 Hz at rest, fusion at 10 Hz, SLAM at 5 Hz, plus
 /// `extra` raw lines appended.
-fn write_session(dir: &Path, seconds: i64, manifest: &Manifest, skip: &[Topic], extra: &[&str]) -> (PathBuf, PathBuf) {
+fn write_session(
+    dir: &Path,
+    seconds: i64,
+    manifest: &Manifest,
+    skip: &[Topic],
+    extra: &[&str],
+) -> (PathBuf, PathBuf) {
     let session = dir.join("s.jsonl");
     let mut w = SessionWriter::create(&session, false).unwrap();
-    let rest = Message::Imu { acc: [0.0, 0.0, 9.81], gyr: [0.0, 0.0, 0.0], mag: Some([20.0, 0.0, -40.0]) };
+    let rest = Message::Imu {
+        acc: [0.0, 0.0, 9.81],
+        gyr: [0.0, 0.0, 0.0],
+        mag: Some([20.0, 0.0, -40.0]),
+    };
     let n = seconds * 70;
     if !skip.contains(&Topic::Slider) {
-        w.write(Topic::Slider, 0, 0, &Message::Slider { index: manifest.domain_index, offset_cm: manifest.slider_offset_cm }).unwrap();
+        w.write(
+            Topic::Slider,
+            0,
+            0,
+            &Message::Slider {
+                index: manifest.domain_index,
+                offset_cm: manifest.slider_offset_cm,
+            },
+        )
+        .unwrap();
     }
     for k in 0..n {
         let t = k * 1000 * MS / 70;
@@ -49,14 +87,34 @@ fn write_session(dir: &Path, seconds: i64, manifest: &Manifest, skip: &[Topic], 
         if k % 7 == 0 {
             for topic in [Topic::Fusion1, Topic::Fusion2] {
                 if !skip.contains(&topic) {
-                    w.write(topic, t + 3 * MS, t, &Message::Fusion { heading: 90.0, lin_acc: [0.0; 3], gravity: [0.0, 0.0, 9.81] }).unwrap();
+                    w.write(
+                        topic,
+                        t + 3 * MS,
+                        t,
+                        &Message::Fusion {
+                            heading: 90.0,
+                            lin_acc: [0.0; 3],
+                            gravity: [0.0, 0.0, 9.81],
+                        },
+                    )
+                    .unwrap();
                 }
             }
         }
         if k % 14 == 0 && !skip.contains(&Topic::Slam) {
             // Driving along x at 0.2 m/s, heading 0; the anchor is 12 cm ahead.
             let x = 0.2 * t as f64 / 1e9 + 0.12;
-            w.write(Topic::Slam, t + 80 * MS, t, &Message::Slam { x, y: 0.0, heading: 0.0 }).unwrap();
+            w.write(
+                Topic::Slam,
+                t + 80 * MS,
+                t,
+                &Message::Slam {
+                    x,
+                    y: 0.0,
+                    heading: 0.0,
+                },
+            )
+            .unwrap();
         }
     }
     for line in extra {
@@ -93,7 +151,10 @@ fn a_clean_session_ingests_every_message() {
     assert!((report.topics["imu1"].mean_rate_hz - 70.0).abs() < 0.1);
     assert!((report.topics["slam"].latency_p50_ms - 80.0).abs() < 1e-9);
     // Units are converted to SI: deg/s to rad/s, degrees to radians.
-    assert!((ingested.fusion[0].channel("heading_rad").unwrap()[0] - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    assert!(
+        (ingested.fusion[0].channel("heading_rad").unwrap()[0] - std::f64::consts::FRAC_PI_2).abs()
+            < 1e-12
+    );
 }
 
 #[test]
@@ -108,8 +169,17 @@ fn bad_lines_are_counted_with_their_line_numbers_and_the_rest_is_kept() {
     ];
     let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
     let (session, manifest) = write_session(dir.path(), 2, &manifest(Units::bno055()), &[], &extra);
-    let report = ingest_session(&session, &manifest, &required(), 0.1, 10.0).unwrap().report;
-    assert_eq!(report.rejected_lines, BTreeMap::from([("invalid".to_string(), 1), ("non-finite".to_string(), 2), ("truncated".to_string(), 1)]));
+    let report = ingest_session(&session, &manifest, &required(), 0.1, 10.0)
+        .unwrap()
+        .report;
+    assert_eq!(
+        report.rejected_lines,
+        BTreeMap::from([
+            ("invalid".to_string(), 1),
+            ("non-finite".to_string(), 2),
+            ("truncated".to_string(), 1)
+        ])
+    );
     let lines: Vec<u64> = report.rejected_examples.iter().map(|e| e.0).collect();
     let total = report.lines;
     assert_eq!(lines, vec![total - 3, total - 2, total - 1, total]);
@@ -119,31 +189,57 @@ fn bad_lines_are_counted_with_their_line_numbers_and_the_rest_is_kept() {
 #[test]
 fn duplicates_out_of_order_gaps_and_clock_jumps_are_repaired_or_reported() {
     let dir = tempfile::tempdir().unwrap();
-    let line = |t: i64, ax: f64| format!("{{\"topic\":\"imu2\",\"recv_ns\":{t},\"t_ns\":{t},\"payload\":{{\"acc\":[{ax:?},0.0,9.81],\"gyr\":[0.0,0.0,0.0],\"mag\":[20.0,0.0,-40.0]}}}}\n");
+    let line = |t: i64, ax: f64| {
+        format!("{{\"topic\":\"imu2\",\"recv_ns\":{t},\"t_ns\":{t},\"payload\":{{\"acc\":[{ax:?},0.0,9.81],\"gyr\":[0.0,0.0,0.0],\"mag\":[20.0,0.0,-40.0]}}}}\n")
+    };
     // Samples near t = 1 s that repeat, come late, and one 30 s later (a clock jump).
-    let extra = [line(1_000 * MS, 0.0), line(1_000 * MS, 0.5), line(500 * MS + 1, 0.0), line(31_000 * MS, 0.0)];
+    let extra = [
+        line(1_000 * MS, 0.0),
+        line(1_000 * MS, 0.5),
+        line(500 * MS + 1, 0.0),
+        line(31_000 * MS, 0.0),
+    ];
     let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
     let (session, manifest) = write_session(dir.path(), 2, &manifest(Units::bno055()), &[], &extra);
     let ingested = ingest_session(&session, &manifest, &required(), 0.1, 10.0).unwrap();
     let q = &ingested.report.topics["imu2"];
     assert_eq!(q.messages, 144);
-    assert_eq!((q.duplicates_identical, q.duplicates_conflicting), (1, 1), "t = 1 s is sample 70 of the regular stream");
-    assert_eq!(q.out_of_order_repaired, 3, "all three late samples arrive after the stream has moved on");
+    assert_eq!(
+        (q.duplicates_identical, q.duplicates_conflicting),
+        (1, 1),
+        "t = 1 s is sample 70 of the regular stream"
+    );
+    assert_eq!(
+        q.out_of_order_repaired, 3,
+        "all three late samples arrive after the stream has moved on"
+    );
     assert_eq!(q.clock_jumps, 1);
     assert_eq!(q.kept, 142);
-    assert!(ingested.imu[1].t_ns.windows(2).all(|w| w[0] < w[1]), "sorted by device time");
+    assert!(
+        ingested.imu[1].t_ns.windows(2).all(|w| w[0] < w[1]),
+        "sorted by device time"
+    );
 }
 
 #[test]
 fn gaps_are_counted_and_masked_by_sync() {
     let dir = tempfile::tempdir().unwrap();
-    let (session, manifest_path) = write_session(dir.path(), 6, &manifest(Units::bno055()), &[], &[]);
+    let (session, manifest_path) =
+        write_session(dir.path(), 6, &manifest(Units::bno055()), &[], &[]);
     // Remove half a second of IMU2 (t in [2, 2.5) s).
     let text = std::fs::read_to_string(&session).unwrap();
     let kept: Vec<&str> = text
         .lines()
         .filter(|l| {
-            let t: i64 = l.split("\"t_ns\":").nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+            let t: i64 = l
+                .split("\"t_ns\":")
+                .nth(1)
+                .unwrap()
+                .split(',')
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap();
             !(l.contains("\"imu2\"") && (2_000 * MS..2_500 * MS).contains(&t))
         })
         .collect();
@@ -158,45 +254,95 @@ fn empty_sessions_missing_topics_and_bad_manifests_are_rejected_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let good = manifest(Units::bno055());
     let (session, manifest_path) = write_session(dir.path(), 0, &good, &[Topic::Slider], &[]);
-    assert!(ingest_error(&session, &manifest_path).contains("the session has no valid message (0 lines"), "{}", ingest_error(&session, &manifest_path));
+    assert!(
+        ingest_error(&session, &manifest_path)
+            .contains("the session has no valid message (0 lines"),
+        "{}",
+        ingest_error(&session, &manifest_path)
+    );
 
     let (session, manifest_path) = write_session(dir.path(), 1, &good, &[Topic::Imu2], &[]);
     assert!(ingest_error(&session, &manifest_path).ends_with("no message on required topic `imu2`"));
 
-    let (session, manifest_path) = write_session(dir.path(), 1, &good, &[Topic::Fusion1, Topic::Fusion2], &[]);
-    let report = ingest_session(&session, &manifest_path, &required(), 0.1, 10.0).unwrap().report;
-    assert_eq!(report.missing_optional_topics, vec!["imu1/fusion", "imu2/fusion"]);
+    let (session, manifest_path) =
+        write_session(dir.path(), 1, &good, &[Topic::Fusion1, Topic::Fusion2], &[]);
+    let report = ingest_session(&session, &manifest_path, &required(), 0.1, 10.0)
+        .unwrap()
+        .report;
+    assert_eq!(
+        report.missing_optional_topics,
+        vec!["imu1/fusion", "imu2/fusion"]
+    );
 
     let mut wrong_units = good.clone();
     wrong_units.units.acceleration = "km/h".into();
     let (session, manifest_path) = write_session(dir.path(), 1, &wrong_units, &[], &[]);
     let error = ingest_error(&session, &manifest_path);
-    assert!(error.contains("s.manifest.json") && error.contains("units.acceleration: unknown unit `km/h`, expected m/s^2, g or mg"), "{error}");
+    assert!(
+        error.contains("s.manifest.json")
+            && error.contains("units.acceleration: unknown unit `km/h`, expected m/s^2, g or mg"),
+        "{error}"
+    );
 
     let mut centimetres = good.clone();
     centimetres.imus.get_mut("imu2").unwrap().x_m = 1.6;
     let (session, manifest_path) = write_session(dir.path(), 1, &centimetres, &[], &[]);
-    assert!(ingest_error(&session, &manifest_path).contains("imus.imu2: offset (1.6, -0.02) m is not on the robot"));
+    assert!(ingest_error(&session, &manifest_path)
+        .contains("imus.imu2: offset (1.6, -0.02) m is not on the robot"));
 
     let mut wrong_domain = good.clone();
     wrong_domain.domain_index = 5;
     let (session, manifest_path) = write_session(dir.path(), 1, &good, &[], &[]);
     std::fs::write(&manifest_path, serde_json::to_vec(&wrong_domain).unwrap()).unwrap();
-    assert!(ingest_error(&session, &manifest_path).ends_with("the slider reports index 2 but the manifest says domain 5"));
+    assert!(ingest_error(&session, &manifest_path)
+        .ends_with("the slider reports index 2 but the manifest says domain 5"));
 }
 
-async fn run_real(experiment: &Path, store: &Path) -> (xslider_pipeline::Engine, xslider_pipeline::RunSummary) {
-    let engine = xslider_pipeline::Engine::open(store, xslider_stages::builtin_stages()).await.unwrap();
+async fn run_real(
+    experiment: &Path,
+    store: &Path,
+) -> (xslider_pipeline::Engine, xslider_pipeline::RunSummary) {
+    let engine = xslider_pipeline::Engine::open(store, xslider_stages::builtin_stages())
+        .await
+        .unwrap();
     let exp = engine.load(experiment).unwrap_or_else(|e| panic!("{e}"));
     let dag = xslider_pipeline::Dag::expand(&exp);
-    let summary = engine.run(&exp, &dag, &xslider_pipeline::RunOptions::default(), None, Default::default()).await.unwrap();
+    let summary = engine
+        .run(
+            &exp,
+            &dag,
+            &xslider_pipeline::RunOptions::default(),
+            None,
+            Default::default(),
+        )
+        .await
+        .unwrap();
     (engine, summary)
 }
 
-async fn metric(engine: &xslider_pipeline::Engine, experiment: &str, node: &str, name: &str) -> f64 {
-    let (_, record) = engine.registry.node(Some(experiment), node).await.unwrap().remove(0);
-    let (_, _, metrics, _) = engine.registry.done_execution(&record.current_key.unwrap()).await.unwrap().unwrap();
-    metrics.into_iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("{node} has no metric {name}")).1
+async fn metric(
+    engine: &xslider_pipeline::Engine,
+    experiment: &str,
+    node: &str,
+    name: &str,
+) -> f64 {
+    let (_, record) = engine
+        .registry
+        .node(Some(experiment), node)
+        .await
+        .unwrap()
+        .remove(0);
+    let (_, _, metrics, _) = engine
+        .registry
+        .done_execution(&record.current_key.unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    metrics
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .unwrap_or_else(|| panic!("{node} has no metric {name}"))
+        .1
 }
 
 #[tokio::test]
@@ -216,21 +362,47 @@ async fn a_session_goes_through_sync_labels_and_segmentation() {
     // 0.2 m/s for 29.8 s of SLAM: the centre of mass and IMU2 (same heading) travel the same.
     let com = metric(&engine, "handmade", "labels", "com_path_m").await;
     assert!((com - 0.2 * 29.8).abs() < 0.02, "{com}");
-    assert_eq!(metric(&engine, "handmade", "sync", "masked_fraction").await, 0.0);
+    assert_eq!(
+        metric(&engine, "handmade", "sync", "masked_fraction").await,
+        0.0
+    );
     let train = metric(&engine, "handmade", "segments", "train_sequences").await;
     let test = metric(&engine, "handmade", "segments", "test_sequences").await;
-    assert_eq!(train + test, 14.0, "29.8 s of valid samples make 14 sequences of 2 s");
+    assert_eq!(
+        train + test,
+        14.0,
+        "29.8 s of valid samples make 14 sequences of 2 s"
+    );
     assert!(test >= 2.0);
     // The labels place IMU2 at its offset from the centre of mass: x + 0.016, y - 0.02.
-    let (_, record) = engine.registry.node(Some("handmade"), "labels").await.unwrap().remove(0);
-    let (_, outputs, _, _) = engine.registry.done_execution(&record.current_key.unwrap()).await.unwrap().unwrap();
-    let (_, batches) = xslider_store::table::read_parquet(&engine.store.object_path(&outputs[0].hash)).unwrap();
+    let (_, record) = engine
+        .registry
+        .node(Some("handmade"), "labels")
+        .await
+        .unwrap()
+        .remove(0);
+    let (_, outputs, _, _) = engine
+        .registry
+        .done_execution(&record.current_key.unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    let (_, batches) =
+        xslider_store::table::read_parquet(&engine.store.object_path(&outputs[0].hash)).unwrap();
     let column = |name: &str| -> Vec<Option<f64>> {
         let array = batches[0].column_by_name(name).unwrap();
-        let floats = array.as_any().downcast_ref::<arrow::array::Float64Array>().unwrap();
+        let floats = array
+            .as_any()
+            .downcast_ref::<arrow::array::Float64Array>()
+            .unwrap();
         floats.iter().collect()
     };
-    let (com_x, imu_x, imu_y, dx) = (column("com_x_m"), column("imu2_x_m"), column("imu2_y_m"), column("imu2_dx_m"));
+    let (com_x, imu_x, imu_y, dx) = (
+        column("com_x_m"),
+        column("imu2_x_m"),
+        column("imu2_y_m"),
+        column("imu2_dx_m"),
+    );
     for k in [0, 500, 1500] {
         assert!((imu_x[k].unwrap() - com_x[k].unwrap() - 0.016).abs() < 1e-9);
         assert!((imu_y[k].unwrap() + 0.02).abs() < 1e-9);
@@ -247,11 +419,111 @@ async fn the_real_f1tenth_recordings_import_and_segment() {
     assert_eq!(summary.ran, 20);
     for ds in ["ds1", "ds2", "ds3", "ds4", "ds5"] {
         let node = format!("import[recording={ds}]");
-        assert_eq!(metric(&engine, "f1tenth", &node, "rejected_lines").await, 0.0);
-        assert!(metric(&engine, "f1tenth", &format!("labels[recording={ds}]"), "com_path_m").await > 100.0, "every run covers over 100 m");
-        assert!(metric(&engine, "f1tenth", &format!("segments[recording={ds}]"), "train_sequences").await >= 2.0);
+        assert_eq!(
+            metric(&engine, "f1tenth", &node, "rejected_lines").await,
+            0.0
+        );
+        assert!(
+            metric(
+                &engine,
+                "f1tenth",
+                &format!("labels[recording={ds}]"),
+                "com_path_m"
+            )
+            .await
+                > 100.0,
+            "every run covers over 100 m"
+        );
+        assert!(
+            metric(
+                &engine,
+                "f1tenth",
+                &format!("segments[recording={ds}]"),
+                "train_sequences"
+            )
+            .await
+                >= 2.0
+        );
     }
     // DS1 is about 43 s at about 33 Hz.
     let rows = metric(&engine, "f1tenth", "import[recording=ds1]", "imu1.kept").await;
     assert!((1300.0..1500.0).contains(&rows), "{rows}");
+}
+
+#[tokio::test]
+async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("sim.yaml");
+    std::fs::write(
+        &file,
+        "experiment: simulated\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 90 }\n    sweep: { domain: [0, 7] }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { sequence_s: 10, block_sequences: 1 }\n  shift:\n    kind: domain-shift\n    inputs:\n      synced: { from: sync, gather: [domain] }\n",
+    )
+    .unwrap();
+    let (engine, summary) = run_real(&file, &dir.path().join("store")).await;
+    assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
+    for domain in [0, 7] {
+        let ingest = format!("ingest[domain={domain}]");
+        assert_eq!(
+            metric(&engine, "simulated", &ingest, "rejected_lines").await,
+            0.0,
+            "the simulator writes clean lines"
+        );
+        let kept = metric(&engine, "simulated", &ingest, "imu2.kept").await;
+        assert!(
+            (kept - 90.0 * 70.0).abs() < 90.0 * 70.0 * 0.05,
+            "~70 Hz less ~0.5% lost packets: {kept}"
+        );
+        let masked = metric(
+            &engine,
+            "simulated",
+            &format!("sync[domain={domain}]"),
+            "masked_fraction",
+        )
+        .await;
+        assert!(masked < 0.05, "{masked}");
+        let sequences = metric(
+            &engine,
+            "simulated",
+            &format!("segments[domain={domain}]"),
+            "train_sequences",
+        )
+        .await
+            + metric(
+                &engine,
+                "simulated",
+                &format!("segments[domain={domain}]"),
+                "test_sequences",
+            )
+            .await;
+        assert!(sequences >= 7.0, "{sequences}");
+    }
+    let (_, record) = engine
+        .registry
+        .node(Some("simulated"), "shift")
+        .await
+        .unwrap()
+        .remove(0);
+    let (_, outputs, _, _) = engine
+        .registry
+        .done_execution(&record.current_key.unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    let matrix = outputs.iter().find(|o| o.name == "wasserstein").unwrap();
+    let (_, batches) =
+        xslider_store::table::read_parquet(&engine.store.object_path(&matrix.hash)).unwrap();
+    let distances: Vec<f64> = batches[0]
+        .column_by_name("distance_ms2")
+        .unwrap()
+        .as_any()
+        .downcast_ref::<arrow::array::Float64Array>()
+        .unwrap()
+        .values()
+        .to_vec();
+    assert_eq!(distances.len(), 4);
+    assert_eq!((distances[0], distances[3]), (0.0, 0.0));
+    assert!(
+        distances[1] > 0.0 && (distances[1] - distances[2]).abs() < 1e-12,
+        "{distances:?}"
+    );
 }

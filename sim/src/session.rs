@@ -1,0 +1,447 @@
+//! The session loop: steps the robot on the 200 Hz grid, evaluates every device's samples at
+//! their own instants inside each step, sends them over the links, and writes the broker's
+//! messages in receive order as they become final (a small heap holds those in flight), so a
+//! 6.75 h session streams through in constant memory.
+
+use std::cmp::Ordering;
+use std::collections::{BTreeMap, BinaryHeap};
+use std::path::Path;
+
+use xslider_recording::{
+    manifest_file_name, session_file_name, Manifest, Message, SessionWriter, Topic, Units,
+    FORMAT_VERSION,
+};
+
+use crate::floorplan::MagneticField;
+use crate::imu::{spec, Bno055};
+use crate::kinematics::wrap_pi;
+use crate::network::{DeviceClock, Link, LinkKind, Sampler, LOSS_PROBABILITY};
+use crate::rng::{Rng, Stream};
+use crate::robot::{Robot, SIM_DT};
+use crate::{
+    mounting_for_domain, slider_offset_cm, SessionSpec, SessionSummary, SimError, FUSION_OUTPUT_HZ,
+    IMU_RATE_HZ, MODEL_VERSION, SLAM_RATE_HZ,
+};
+
+/// 2021-06-01T08:00:00Z, ns since the Unix epoch: the campaign's first morning.
+pub const CAMPAIGN_START_NS: i64 = 1_622_534_400_000_000_000;
+
+/// The session id of a spec: `xslider-d<domain>-s<seed>`.
+pub fn session_id(spec: &SessionSpec) -> String {
+    format!("xslider-d{}-s{}", spec.domain_index, spec.seed)
+}
+
+/// The session's start: one campaign day per slider position, at 08:00 UTC.
+pub fn start_ns_for_domain(domain_index: u32) -> i64 {
+    CAMPAIGN_START_NS + i64::from(domain_index) * 86_400_000_000_000
+}
+
+/// SLAM noise: a Gauss-Markov part (the filter's slowly varying error) plus white noise.
+const SLAM_POS_GM_M: f64 = 0.003;
+const SLAM_POS_TAU_S: f64 = 2.0;
+const SLAM_POS_WHITE_M: f64 = 0.001;
+const SLAM_HEADING_GM_DEG: f64 = 0.4;
+const SLAM_HEADING_TAU_S: f64 = 3.0;
+const SLAM_HEADING_WHITE_DEG: f64 = 0.25;
+
+/// A message on its way to the broker's log; ordered by receive time, then by creation.
+struct Pending {
+    recv_ns: i64,
+    seq: u64,
+    topic: Topic,
+    t_ns: i64,
+    message: Message,
+}
+
+impl PartialEq for Pending {
+    fn eq(&self, other: &Self) -> bool {
+        (self.recv_ns, self.seq) == (other.recv_ns, other.seq)
+    }
+}
+impl Eq for Pending {}
+impl PartialOrd for Pending {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for Pending {
+    // Reversed: `BinaryHeap` is a max-heap and the earliest must come out first.
+    fn cmp(&self, other: &Self) -> Ordering {
+        (other.recv_ns, other.seq).cmp(&(self.recv_ns, self.seq))
+    }
+}
+
+struct Outbox {
+    heap: BinaryHeap<Pending>,
+    seq: u64,
+    writer: SessionWriter,
+}
+
+impl Outbox {
+    fn push(&mut self, topic: Topic, recv_ns: i64, t_ns: i64, message: Message) {
+        self.heap.push(Pending {
+            recv_ns,
+            seq: self.seq,
+            topic,
+            t_ns,
+            message,
+        });
+        self.seq += 1;
+    }
+
+    /// Writes every message received before `until_ns` (nothing later can precede them).
+    fn flush(&mut self, until_ns: i64) -> Result<(), SimError> {
+        while self.heap.peek().is_some_and(|p| p.recv_ns < until_ns) {
+            let p = self.heap.pop().expect("peeked");
+            self.writer.write(p.topic, p.recv_ns, p.t_ns, &p.message)?;
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Event {
+    Mag(usize),
+    Raw(usize),
+    Fusion(usize),
+    Slam,
+}
+
+struct SlamNoise {
+    rng: Rng,
+    pos: [f64; 2],
+    heading: f64,
+    rho_pos: f64,
+    rho_heading: f64,
+}
+
+impl SlamNoise {
+    fn new(mut rng: Rng) -> SlamNoise {
+        let pos = [SLAM_POS_GM_M * rng.normal(), SLAM_POS_GM_M * rng.normal()];
+        let heading = SLAM_HEADING_GM_DEG.to_radians() * rng.normal();
+        let dt = 1.0 / SLAM_RATE_HZ;
+        SlamNoise {
+            rng,
+            pos,
+            heading,
+            rho_pos: (-dt / SLAM_POS_TAU_S).exp(),
+            rho_heading: (-dt / SLAM_HEADING_TAU_S).exp(),
+        }
+    }
+
+    /// The next pose error: (dx, dy, dheading).
+    fn next(&mut self) -> (f64, f64, f64) {
+        let r = &mut self.rng;
+        let k = (1.0 - self.rho_pos * self.rho_pos).sqrt();
+        for p in &mut self.pos {
+            *p = self.rho_pos * *p + SLAM_POS_GM_M * k * r.normal();
+        }
+        let kh = (1.0 - self.rho_heading * self.rho_heading).sqrt();
+        self.heading =
+            self.rho_heading * self.heading + SLAM_HEADING_GM_DEG.to_radians() * kh * r.normal();
+        (
+            self.pos[0] + SLAM_POS_WHITE_M * r.normal(),
+            self.pos[1] + SLAM_POS_WHITE_M * r.normal(),
+            self.heading + SLAM_HEADING_WHITE_DEG.to_radians() * r.normal(),
+        )
+    }
+}
+
+fn round_to(x: f64, decimals: i32) -> f64 {
+    let s = 10f64.powi(decimals);
+    (x * s).round() / s + 0.0
+}
+
+fn to_ns(start_ns: i64, t: f64) -> i64 {
+    start_ns + (t * 1e9).round() as i64
+}
+
+fn validate(spec: &SessionSpec) -> Result<(), SimError> {
+    if spec.domain_index > 7 {
+        return Err(SimError::InvalidSpec(format!(
+            "domain_index {} is not a slider position (0 to 7)",
+            spec.domain_index
+        )));
+    }
+    if !(spec.duration_s.is_finite() && spec.duration_s > 0.0 && spec.duration_s <= 7.0 * 86400.0) {
+        return Err(SimError::InvalidSpec(format!(
+            "duration_s {} must be positive and at most a week",
+            spec.duration_s
+        )));
+    }
+    Ok(())
+}
+
+/// Simulates one session and writes `<dir>/<session_id>.jsonl[.zst]` and
+/// `<dir>/<session_id>.manifest.json`.
+pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary, SimError> {
+    validate(spec)?;
+    std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let id = session_id(spec);
+    let session_path = dir.join(session_file_name(&id, spec.compressed));
+    let manifest_path = dir.join(manifest_file_name(&id));
+    let domain = spec.domain_index;
+    let start_ns = start_ns_for_domain(domain);
+    let stream = |tag| Rng::stream(spec.seed, domain, tag);
+    let (m1, m2, anchor) = mounting_for_domain(domain);
+
+    let mut robot = Robot::for_session(spec.seed, domain);
+    let field = MagneticField::flat();
+    let mut imus = [
+        Bno055::new(
+            m1,
+            stream(Stream::ImuParams1),
+            stream(Stream::ImuNoise1),
+            stream(Stream::ImuSlow1),
+            stream(Stream::Fusion1),
+        ),
+        Bno055::new(
+            m2,
+            stream(Stream::ImuParams2),
+            stream(Stream::ImuNoise2),
+            stream(Stream::ImuSlow2),
+            stream(Stream::Fusion2),
+        ),
+    ];
+    let mut timing = [stream(Stream::Timing1), stream(Stream::Timing2)];
+    let mut slam_timing = stream(Stream::TimingSlam);
+    let clocks = [
+        DeviceClock::new(&mut timing[0]),
+        DeviceClock::new(&mut timing[1]),
+    ];
+    let slam_clock = DeviceClock::new(&mut slam_timing);
+    let slider_clock = DeviceClock::new(&mut slam_timing);
+    let mut raw_samplers = [0, 1].map(|i| {
+        let t = &mut timing[i];
+        let first = t.range(0.06, 0.2);
+        let interval = t.range(0.995, 1.005) / IMU_RATE_HZ;
+        Sampler::new(first, interval, 1.5e-3, 4.5e-3, Rng::new(t.next_u64()))
+    });
+    let mut fusion_samplers = [0, 1].map(|i| {
+        let t = &mut timing[i];
+        let first = t.range(0.1, 0.2);
+        Sampler::new(
+            first,
+            1.0 / FUSION_OUTPUT_HZ,
+            0.5e-3,
+            1.5e-3,
+            Rng::new(t.next_u64()),
+        )
+    });
+    let mut mag_samplers = [0, 1].map(|i| {
+        let t = &mut timing[i];
+        let first = t.range(0.0, 1.0 / spec::MAG_RATE_HZ);
+        Sampler::new(
+            first,
+            1.0 / spec::MAG_RATE_HZ,
+            0.0,
+            0.0,
+            Rng::new(t.next_u64()),
+        )
+    });
+    let mut slam_sampler = {
+        let first = slam_timing.range(0.1, 0.3);
+        Sampler::new(
+            first,
+            1.0 / SLAM_RATE_HZ,
+            1e-3,
+            3e-3,
+            Rng::new(slam_timing.next_u64()),
+        )
+    };
+    let mut links = [
+        Link::new(LinkKind::Wifi, stream(Stream::Link1)),
+        Link::new(LinkKind::Wifi, stream(Stream::Link2)),
+    ];
+    let mut slam_link = Link::new(LinkKind::Slam, stream(Stream::LinkSlam));
+    let mut slam_noise = SlamNoise::new(stream(Stream::SlamNoise));
+
+    let mut out = Outbox {
+        heap: BinaryHeap::new(),
+        seq: 0,
+        writer: SessionWriter::create(&session_path, spec.compressed)?,
+    };
+    out.push(
+        Topic::Slider,
+        to_ns(start_ns, 0.004),
+        slider_clock.stamp(start_ns, 0.0),
+        Message::Slider {
+            index: domain,
+            offset_cm: slider_offset_cm(domain),
+        },
+    );
+    let initial = robot.state();
+    for imu in &mut imus {
+        imu.update_mag(&initial, &field);
+    }
+
+    let mut n_imu = [0u64; 2];
+    let mut n_slam = 0u64;
+    let mut n_lost = 0u64;
+    let fusion_dt = 1.0 / spec::FUSION_RATE_HZ;
+    let fusion_every = (fusion_dt / SIM_DT).round() as u64;
+    let n_steps = (spec.duration_s / SIM_DT).ceil() as u64;
+    let mut events: Vec<(f64, Event)> = Vec::with_capacity(16);
+    for k in 0..n_steps {
+        let t0 = k as f64 * SIM_DT;
+        let t1 = (k + 1) as f64 * SIM_DT;
+        let limit = t1.min(spec.duration_s);
+        if k % fusion_every == 0 {
+            let state = robot.state();
+            for imu in &mut imus {
+                imu.update_fusion(&state, &field, fusion_dt);
+            }
+        }
+        events.clear();
+        for i in 0..2 {
+            while mag_samplers[i].peek() < limit {
+                events.push((mag_samplers[i].advance(), Event::Mag(i)));
+            }
+            while raw_samplers[i].peek() < limit {
+                events.push((raw_samplers[i].advance(), Event::Raw(i)));
+            }
+            while fusion_samplers[i].peek() < limit {
+                events.push((fusion_samplers[i].advance(), Event::Fusion(i)));
+            }
+        }
+        while slam_sampler.peek() < limit {
+            events.push((slam_sampler.advance(), Event::Slam));
+        }
+        events.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for &(t, event) in &events {
+            let tau = (t - t0).clamp(0.0, SIM_DT);
+            match event {
+                Event::Mag(i) => imus[i].update_mag(&robot.state_at(tau), &field),
+                Event::Raw(i) => {
+                    let (acc, gyr, mag) = imus[i].raw(&robot.state_at(tau));
+                    match links[i].deliver(t) {
+                        Some(recv) => {
+                            n_imu[i] += 1;
+                            out.push(
+                                [Topic::Imu1, Topic::Imu2][i],
+                                to_ns(start_ns, recv),
+                                clocks[i].stamp(start_ns, t),
+                                Message::Imu {
+                                    acc,
+                                    gyr,
+                                    mag: Some(mag),
+                                },
+                            );
+                        }
+                        None => n_lost += 1,
+                    }
+                }
+                Event::Fusion(i) => {
+                    let f = imus[i].fusion_output(t);
+                    match links[i].deliver(t) {
+                        Some(recv) => out.push(
+                            [Topic::Fusion1, Topic::Fusion2][i],
+                            to_ns(start_ns, recv),
+                            clocks[i].stamp(start_ns, t),
+                            Message::Fusion {
+                                heading: f.heading_deg,
+                                lin_acc: f.lin_acc,
+                                gravity: f.gravity,
+                            },
+                        ),
+                        None => n_lost += 1,
+                    }
+                }
+                Event::Slam => {
+                    let s = robot.state_at(tau);
+                    let (sy, cy) = s.yaw.sin_cos();
+                    let (dx, dy, dh) = slam_noise.next();
+                    let x = s.position[0] + cy * anchor.x_m - sy * anchor.y_m + dx;
+                    let y = s.position[1] + sy * anchor.x_m + cy * anchor.y_m + dy;
+                    let mut heading = round_to(wrap_pi(s.yaw + dh).to_degrees(), 2);
+                    if heading <= -180.0 {
+                        heading += 360.0;
+                    }
+                    match slam_link.deliver(t) {
+                        Some(recv) => {
+                            n_slam += 1;
+                            out.push(
+                                Topic::Slam,
+                                to_ns(start_ns, recv),
+                                slam_clock.stamp(start_ns, t),
+                                Message::Slam {
+                                    x: round_to(x, 4),
+                                    y: round_to(y, 4),
+                                    heading,
+                                },
+                            );
+                        }
+                        None => n_lost += 1,
+                    }
+                }
+            }
+        }
+        robot.step();
+        out.flush(to_ns(start_ns, t1))?;
+    }
+    out.flush(i64::MAX)?;
+    out.writer.finish()?;
+
+    let manifest = manifest(spec, &id, start_ns);
+    let text = serde_json::to_vec_pretty(&manifest).expect("manifests serialise");
+    std::fs::write(&manifest_path, text).map_err(|source| SimError::Io {
+        path: manifest_path.clone(),
+        source,
+    })?;
+    Ok(SessionSummary {
+        session_id: id,
+        session_path,
+        manifest_path,
+        n_imu_samples: n_imu,
+        n_slam,
+        distance_m: robot.distance(),
+        n_lost_packets: n_lost,
+    })
+}
+
+fn manifest(spec: &SessionSpec, id: &str, start_ns: i64) -> Manifest {
+    let (m1, m2, anchor) = mounting_for_domain(spec.domain_index);
+    let mut imus = BTreeMap::new();
+    imus.insert("imu1".to_owned(), m1);
+    imus.insert("imu2".to_owned(), m2);
+    // Keys in alphabetical order: the bytes are the same whether or not serde_json keeps
+    // insertion order (its `preserve_order` feature).
+    let generator = serde_json::json!({
+        "compressed": spec.compressed,
+        "domain_index": spec.domain_index,
+        "duration_s": spec.duration_s,
+        "floor_plan": "flat: living, study, corridor, kitchen, bedroom (74.9 m^2)",
+        "frames": "world x = magnetic north, z up; headings counter-clockwise from world x",
+        "fusion_rate_hz": FUSION_OUTPUT_HZ,
+        "imu_height_above_com_m": crate::imu::IMU_HEIGHT_ABOVE_COM,
+        "imu_rate_hz": IMU_RATE_HZ,
+        "internal_rate_hz": 1.0 / SIM_DT,
+        "loss_probability": LOSS_PROBABILITY,
+        "magnetometer_rate_hz": spec::MAG_RATE_HZ,
+        "model_version": MODEL_VERSION,
+        "seed": spec.seed,
+        "simulator": "xslider-sim",
+        "slam_rate_hz": SLAM_RATE_HZ,
+        "version": env!("CARGO_PKG_VERSION"),
+    });
+    Manifest {
+        format_version: FORMAT_VERSION,
+        session_id: id.to_owned(),
+        source: "simulated".to_owned(),
+        domain_index: spec.domain_index,
+        slider_offset_cm: slider_offset_cm(spec.domain_index),
+        imus,
+        slam_anchor: anchor,
+        units: Units::bno055(),
+        nominal_rate_hz: IMU_RATE_HZ,
+        start_ns,
+        notes: "Simulated by xslider-sim. SLAM pose is the front anchor's, heading in the \
+                manifest's heading unit, wrapped to (-180, 180]; fusion heading in [0, 360). \
+                Both counter-clockwise from world x (magnetic north)."
+            .to_owned(),
+        generator: Some(generator),
+    }
+}
