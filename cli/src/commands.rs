@@ -63,6 +63,23 @@ pub async fn dispatch(cli: Cli) -> i32 {
         Command::Report { experiment, json } => report(&cli.store, &experiment, json).await,
         Command::Gc { dry_run, json } => gc(&cli.store, dry_run, json).await,
         Command::Stages { json } => stages(json),
+        Command::Simulate {
+            out,
+            scale,
+            domains,
+            duration_s,
+            seed,
+            uncompressed,
+            json,
+        } => simulate(
+            &out,
+            &scale,
+            &domains,
+            duration_s,
+            seed,
+            !uncompressed,
+            json,
+        ),
     };
     match result {
         Ok(code) => code,
@@ -552,6 +569,87 @@ fn stages(json: bool) -> anyhow::Result<i32> {
         for o in s.outputs() {
             println!("  output {} ({}): {}", o.name, o.format, o.doc);
         }
+    }
+    Ok(0)
+}
+
+/// Simulates one session per domain, domains in parallel on all cores.
+fn simulate(
+    out: &Path,
+    scale: &str,
+    domains: &[u32],
+    duration_s: Option<f64>,
+    seed: u64,
+    compressed: bool,
+    json: bool,
+) -> anyhow::Result<i32> {
+    use std::str::FromStr;
+    let scale = xslider_sim::Scale::from_str(scale).map_err(|_| {
+        PipelineError::Usage(format!("unknown scale `{scale}`: expected smoke or paper"))
+    })?;
+    if let Some(bad) = domains.iter().find(|d| **d > 7) {
+        return Err(PipelineError::Usage(format!(
+            "domain {bad} is not a slider position (0 to 7)"
+        ))
+        .into());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let duration_s = duration_s.unwrap_or(scale.session_duration_s());
+    let started = std::time::Instant::now();
+    let workers = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..workers.min(domains.len()) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&domain) = domains.get(i) else { break };
+                let spec = xslider_sim::SessionSpec {
+                    domain_index: domain,
+                    duration_s,
+                    seed,
+                    compressed,
+                };
+                let result = xslider_sim::simulate_session(&spec, out);
+                results.lock().expect("results lock").push((domain, result));
+            });
+        }
+    });
+    let mut results = results.into_inner().expect("results lock");
+    results.sort_by_key(|(d, _)| *d);
+    let mut rows = Vec::new();
+    for (domain, result) in results {
+        let summary = result.with_context(|| format!("simulating domain {domain}"))?;
+        rows.push(json!({
+            "domain": domain,
+            "session": summary.session_path,
+            "manifest": summary.manifest_path,
+            "imu_samples": summary.n_imu_samples,
+            "slam_poses": summary.n_slam,
+            "distance_m": summary.distance_m,
+            "lost_packets": summary.n_lost_packets,
+        }));
+    }
+    if json {
+        print_json(&json!({"sessions": rows, "wall_s": started.elapsed().as_secs_f64()}))?;
+    } else {
+        for row in &rows {
+            println!(
+                "domain {}: {} ({} m, {} lost packets)",
+                row["domain"],
+                row["session"].as_str().unwrap_or(""),
+                row["distance_m"],
+                row["lost_packets"]
+            );
+        }
+        println!(
+            "{} sessions of {:.0} s in {:.1} s",
+            rows.len(),
+            duration_s,
+            started.elapsed().as_secs_f64()
+        );
     }
     Ok(0)
 }

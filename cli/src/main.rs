@@ -111,6 +111,28 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Simulate xSlider sessions in the raw recording format (docs/recording-format.md).
+    Simulate {
+        /// Where the session files and manifests go.
+        #[arg(long)]
+        out: PathBuf,
+        /// smoke (2 minutes a session) or paper (6.75 h a session).
+        #[arg(long, default_value = "smoke")]
+        scale: String,
+        /// Slider domains to simulate, one session each.
+        #[arg(long, value_delimiter = ',', default_value = "0,1,2,3,4,5,6,7")]
+        domains: Vec<u32>,
+        /// Overrides the scale's session length.
+        #[arg(long)]
+        duration_s: Option<f64>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write plain JSON Lines instead of zstd.
+        #[arg(long)]
+        uncompressed: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// List the stage kinds with their parameters, inputs and outputs.
     Stages {
         #[arg(long)]

@@ -197,3 +197,48 @@ fn a_bad_input_file_fails_the_node_with_its_line_and_exits_1() {
         .unwrap()
         .starts_with("bad input: "));
 }
+
+#[test]
+fn simulate_writes_sessions_that_ingest_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sessions");
+    let sim = xslider(
+        &dir.path().join("store"),
+        &[
+            "simulate",
+            "--out",
+            out.to_str().unwrap(),
+            "--domains",
+            "2,5",
+            "--duration-s",
+            "20",
+            "--json",
+        ],
+    );
+    assert_eq!(sim.status.code(), Some(0), "{}", stderr(&sim));
+    let report: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
+    assert_eq!(report["sessions"].as_array().unwrap().len(), 2);
+    assert!(
+        out.join("xslider-d5-s0.jsonl.zst").is_file()
+            && out.join("xslider-d5-s0.manifest.json").is_file()
+    );
+    let file = dir.path().join("exp.yaml");
+    std::fs::write(
+        &file,
+        format!("experiment: recorded\ndata:\n  d5: {{ path: {} }}\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{ recording: data.d5 }}\n", out.join("xslider-d5-s0.jsonl.zst").display()),
+    )
+    .unwrap();
+    let run = xslider(&dir.path().join("store"), &["run", file.to_str().unwrap()]);
+    assert_eq!(
+        run.status.code(),
+        Some(0),
+        "{}{}",
+        stdout(&run),
+        stderr(&run)
+    );
+    let bad = xslider(
+        &dir.path().join("store"),
+        &["simulate", "--out", out.to_str().unwrap(), "--domains", "9"],
+    );
+    assert_eq!(bad.status.code(), Some(2));
+}

@@ -183,8 +183,14 @@ pub fn validate_manifest(path: &Path) -> Result<Manifest, RecordingError> {
             return Err(bad(format!("imus: missing `{name}`")));
         };
         // Offsets beyond a metre are not on a 35 cm robot: almost certainly centimetres given as metres.
-        if !(m.x_m.abs() < 1.0 && m.y_m.abs() < 1.0) || !m.yaw_rad.is_finite() {
+        if !(m.x_m.abs() < 1.0 && m.y_m.abs() < 1.0) {
             return Err(bad(format!("imus.{name}: offset ({}, {}) m is not on the robot (expected metres, |x|, |y| < 1)", m.x_m, m.y_m)));
+        }
+        if !m.yaw_rad.is_finite() {
+            return Err(bad(format!(
+                "imus.{name}.yaw_rad: {} is not an angle",
+                m.yaw_rad
+            )));
         }
     }
     if let Some(other) = manifest.imus.keys().find(|k| *k != "imu1" && *k != "imu2") {

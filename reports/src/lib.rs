@@ -38,6 +38,9 @@ pub struct GroupMetric {
     pub max: f64,
 }
 
+/// (stage, the group's coordinates as JSON, group id, metric name).
+type GroupMetricKey<'a> = (&'a str, String, &'a str, &'a str);
+
 /// Averages every metric over the seeds of its group. Groups with missing seeds are kept but
 /// marked `complete: false`, so a table can never silently average a partial group.
 pub fn aggregate_seed_groups(
@@ -49,7 +52,7 @@ pub fn aggregate_seed_groups(
         .map(|g| (g.group.group_id.as_str(), g))
         .collect();
     // Keyed by stage, then the group's coordinates, so that rows read in sweep order.
-    let mut values: BTreeMap<(&str, String, &str, &str), (Vec<f64>, &str)> = BTreeMap::new();
+    let mut values: BTreeMap<GroupMetricKey<'_>, (Vec<f64>, &str)> = BTreeMap::new();
     for m in metrics {
         let coordinates = sizes
             .get(m.group_id.as_str())

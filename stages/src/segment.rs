@@ -237,7 +237,7 @@ impl Stage for Segmentation {
         let rate = manifest_rate(&t);
         let length = (ctx.float("sequence_s")? * rate).round() as usize;
         let window = ctx.int("window_samples")? as usize;
-        if length == 0 || length % window != 0 {
+        if length == 0 || !length.is_multiple_of(window) {
             return Err(StageError::bad_input(format!(
                 "a sequence of {length} samples is not a whole number of {window}-sample windows"
             )));

@@ -30,9 +30,12 @@ pub fn write_parquet(
     let err = parquet_error(path);
     let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
     let properties = WriterProperties::builder()
+        // zstd level 1 without dictionaries: sensor floats are high-cardinality, so dictionary
+        // pages only cost time, and level 1 compresses them nearly as well as level 3.
         .set_compression(Compression::ZSTD(
-            ZstdLevel::try_new(3).map_err(|e| err(e.to_string()))?,
+            ZstdLevel::try_new(1).map_err(|e| err(e.to_string()))?,
         ))
+        .set_dictionary_enabled(false)
         .set_created_by("xslider".to_owned())
         .build();
     let mut writer =

@@ -70,7 +70,7 @@ fn main() {
     xslider_store::table::write_parquet(
         &out.join("synced.parquet"),
         synced.batch.schema(),
-        &[synced.batch.clone()],
+        std::slice::from_ref(&synced.batch),
     )
     .unwrap();
     let sync_s = started.elapsed().as_secs_f64();

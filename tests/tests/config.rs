@@ -78,7 +78,7 @@ fn wrong_types_are_rejected_with_what_was_expected() {
         &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, fail: yes please }}\n"),
         &["5:31 stages.a.params.fail: expected a boolean, found the string \"yes please\""],
     );
-    check(&format!("{HEAD}  a:\n    kind: upper\n    inputs: {{ text: [a] }}\n"), &["5:21 stages.a.inputs.text: expected a stage name, `data.NAME` or a mapping with `from`, found a list"]);
+    check(&format!("{HEAD}  a:\n    kind: upper\n    inputs: {{ text: [a] }}\n"), &["5:21 stages.a.inputs.text: expected a stage name, `data.NAME`, a list of data sources or a mapping with `from`, found a list"]);
 }
 
 #[test]
@@ -197,4 +197,57 @@ fn yaml_syntax_errors_and_duplicates_have_locations() {
 fn every_problem_is_reported_not_just_the_first() {
     let found = diagnostics(&format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: 1, weight: -1 }}\n  b:\n    kind: upper\n    inputs: {{ text: zz }}\n"));
     assert_eq!(found.len(), 3, "{found:#?}");
+}
+
+#[test]
+fn data_source_sweeps_become_an_axis_and_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["one.txt", "two.txt"] {
+        std::fs::write(dir.path().join(name), name).unwrap();
+    }
+    let file = dir.path().join("exp.yaml");
+    let yaml = "experiment: sweep\ndata:\n  one: { path: one.txt }\n  two: { path: two.txt }\nstages:\n  read:\n    kind: read-file\n    inputs: { source: [data.one, data.two] }\n  up:\n    kind: upper\n    inputs: { text: read }\n";
+    let kinds = test_stages(&Recorder::default(), 1);
+    let experiment = parse_experiment(&file, yaml, &kinds).unwrap();
+    let dag = xslider_pipeline::Dag::expand(&experiment);
+    let ids: Vec<&str> = dag.nodes.iter().map(|n| n.id.as_str()).collect();
+    assert_eq!(
+        ids,
+        vec![
+            "read[source=one]",
+            "read[source=two]",
+            "up[source=one]",
+            "up[source=two]"
+        ]
+    );
+    assert!(
+        dag.nodes[0].params.0.is_empty(),
+        "an input axis is not a parameter"
+    );
+    let errors: Vec<String> = parse_experiment(
+        &file,
+        &yaml.replace("[data.one, data.two]", "[data.one, data.one]"),
+        &kinds,
+    )
+    .err()
+    .unwrap()
+    .diagnostics
+    .iter()
+    .map(|d| format!("{}:{} {}: {}", d.line, d.column, d.key, d.message))
+    .collect();
+    assert_eq!(
+        errors,
+        vec!["8:34 stages.read.inputs.source.1: `data.one` is listed twice"]
+    );
+    let errors = parse_experiment(
+        &file,
+        &yaml.replace("[data.one, data.two]", "[data.one, data.three]"),
+        &kinds,
+    )
+    .err()
+    .unwrap();
+    assert_eq!(
+        errors.diagnostics[0].message,
+        "no data source `three` (declared: one, two)"
+    );
 }
