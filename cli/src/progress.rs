@@ -68,8 +68,9 @@ pub async fn show_progress(mut events: UnboundedReceiver<RunEvent>) {
                 if let Some(b) = &batch {
                     b.inc(1);
                 }
-                let _ = multi.println(format!("failed {node_id}: {error}"));
-                if !interactive {
+                if interactive {
+                    let _ = multi.println(format!("failed {node_id}: {error}"));
+                } else {
                     eprintln!("failed {node_id}: {error}");
                 }
             }

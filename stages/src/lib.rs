@@ -9,6 +9,8 @@ mod csv_import;
 mod describe;
 mod domain_shift;
 mod error;
+mod evaluate;
+mod fusion_baseline;
 mod import_table;
 mod ingest;
 mod label;
@@ -45,6 +47,8 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(label::LabelTranslation);
     registry.register(segment::Segmentation);
     registry.register(domain_shift::DomainShift);
+    registry.register(fusion_baseline::FusionBaseline);
+    registry.register(evaluate::Evaluate);
 }
 
 pub fn builtin_stages() -> StageRegistry {

@@ -147,18 +147,20 @@ pub fn synchronise(
             message: "sync needs at least one IMU stream and the SLAM stream".into(),
         });
     }
-    let start = present
+    // Fusion streams bound the time line too: every method is evaluated on the same samples, and
+    // the fusion baseline needs its outputs wherever a sequence may start.
+    let fusion_present: Vec<&(&str, &Stream)> =
+        fusions.iter().filter(|(_, s)| !s.is_empty()).collect();
+    let firsts = present
         .iter()
-        .map(|(_, s)| s.t_ns[0])
-        .chain([slam.t_ns[0]])
-        .max()
-        .unwrap();
-    let end = present
+        .chain(&fusion_present)
+        .map(|(_, s)| s.t_ns[0]);
+    let lasts = present
         .iter()
-        .map(|(_, s)| *s.t_ns.last().unwrap())
-        .chain([*slam.t_ns.last().unwrap()])
-        .min()
-        .unwrap();
+        .chain(&fusion_present)
+        .map(|(_, s)| *s.t_ns.last().unwrap());
+    let start = firsts.chain([slam.t_ns[0]]).max().unwrap();
+    let end = lasts.chain([*slam.t_ns.last().unwrap()]).min().unwrap();
     if end <= start {
         return Err(StagesError::BadColumn {
             column: "streams".into(),
@@ -220,9 +222,17 @@ pub fn synchronise(
         report.masked_by_stream.insert(name.to_string(), masked);
     }
     for (name, stream) in fusions {
+        let mut masked = 0u64;
         for (channel, values) in FUSION_CHANNELS.iter().zip(&stream.channels) {
             let resampled = if *channel == "heading_rad" {
-                let (v, _) = interpolate(&stream.t_ns, &unwrap_angles(values), &grid, imu_gap * 5);
+                let (v, ok) = interpolate(&stream.t_ns, &unwrap_angles(values), &grid, imu_gap * 5);
+                // The heading is the one channel every fusion source has: it alone masks.
+                for (v, o) in valid.iter_mut().zip(&ok) {
+                    if !o && *v {
+                        *v = false;
+                        masked += 1;
+                    }
+                }
                 v.into_iter().map(wrap_angle).collect()
             } else {
                 interpolate(&stream.t_ns, values, &grid, imu_gap * 5).0
@@ -234,6 +244,7 @@ pub fn synchronise(
                 &mut columns,
             );
         }
+        report.masked_by_stream.insert(name.to_string(), masked);
     }
     let slam_gap = (slam_gap_s * 1e9) as i64;
     let mut masked = 0u64;
@@ -278,7 +289,7 @@ impl Stage for Sync {
         "sync"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn doc(&self) -> &'static str {
         "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (position linearly, heading on the circle), masking gaps."

@@ -456,7 +456,7 @@ async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix
     let file = dir.path().join("sim.yaml");
     std::fs::write(
         &file,
-        "experiment: simulated\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 90 }\n    sweep: { domain: [0, 7] }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { sequence_s: 10, block_sequences: 1 }\n  shift:\n    kind: domain-shift\n    inputs:\n      synced: { from: sync, gather: [domain] }\n",
+        "experiment: simulated\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 90 }\n    sweep: { domain: [0, 7] }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { sequence_s: 10, block_sequences: 1 }\n  shift:\n    kind: domain-shift\n    inputs:\n      synced: { from: sync, gather: [domain] }\n  fusion:\n    kind: fusion-baseline\n    inputs: { synced: sync, segments: segments }\n  evaluate:\n    kind: evaluate\n    inputs: { predictions: fusion, segments: segments }\n",
     )
     .unwrap();
     let (engine, summary) = run_real(&file, &dir.path().join("store")).await;
@@ -496,6 +496,37 @@ async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix
             )
             .await;
         assert!(sequences >= 7.0, "{sequences}");
+        let test = metric(
+            &engine,
+            "simulated",
+            &format!("segments[domain={domain}]"),
+            "test_sequences",
+        )
+        .await;
+        let evaluated = metric(
+            &engine,
+            "simulated",
+            &format!("evaluate[domain={domain}]"),
+            "sequences",
+        )
+        .await;
+        assert_eq!(evaluated, test, "the baseline predicts every test sequence");
+        let p50 = metric(
+            &engine,
+            "simulated",
+            &format!("evaluate[domain={domain}]"),
+            "final_distance_m.p50",
+        )
+        .await;
+        let p90 = metric(
+            &engine,
+            "simulated",
+            &format!("evaluate[domain={domain}]"),
+            "final_distance_m.p90",
+        )
+        .await;
+        // Double integration of a biased accelerometer: metres, not centimetres, over 10 s.
+        assert!(p50 > 0.05 && p90 >= p50 && p90 < 50.0, "{p50} {p90}");
     }
     let (_, record) = engine
         .registry

@@ -1,0 +1,236 @@
+//! `fusion-baseline`: the paper's conventional fusion baseline. The BNO055's on-chip fusion gives
+//! a heading and a linear acceleration (gravity removed, sensor frame); the linear acceleration
+//! is levelled with the fusion's gravity vector, turned into the world frame with the heading,
+//! and integrated twice over each test sequence.
+//!
+//! Two choices the paper leaves open, made explicit here: the fused heading is aligned with the
+//! ground truth once at each sequence's start (which removes mounting yaw and magnetic
+//! declination, as a user of the fusion would), and the integration starts from the true
+//! velocity at the sequence's start (`initial_velocity: ground-truth`) or from rest (`zero`).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, Int32Array, Int64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
+
+use crate::label::int_column;
+use crate::sync::{unwrap_angles, wrap_angle};
+use crate::table::{numeric_column, read_table, write_table};
+use crate::StagesError;
+
+pub struct FusionBaseline;
+
+/// The horizontal components of a sensor-frame vector, in the level frame whose x axis is the
+/// sensor's x projected onto the horizontal plane; `up` is the fusion's gravity vector.
+pub fn level(a: [f64; 3], up: [f64; 3]) -> [f64; 2] {
+    let norm = (up[0] * up[0] + up[1] * up[1] + up[2] * up[2]).sqrt();
+    let u = [up[0] / norm, up[1] / norm, up[2] / norm];
+    let dot = |p: [f64; 3], q: [f64; 3]| p[0] * q[0] + p[1] * q[1] + p[2] * q[2];
+    let ex = [1.0 - u[0] * u[0], -u[0] * u[1], -u[0] * u[2]];
+    let n = dot(ex, ex).sqrt();
+    let xh = [ex[0] / n, ex[1] / n, ex[2] / n];
+    let yh = [
+        u[1] * xh[2] - u[2] * xh[1],
+        u[2] * xh[0] - u[0] * xh[2],
+        u[0] * xh[1] - u[1] * xh[0],
+    ];
+    [dot(a, xh), dot(a, yh)]
+}
+
+impl Stage for FusionBaseline {
+    fn kind(&self) -> &'static str {
+        "fusion-baseline"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Conventional fusion: the BNO055's linear acceleration, levelled with its gravity vector and rotated by its heading, double-integrated over each test sequence."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![
+            ParamSpec::choice(
+                "imu",
+                &["imu1", "imu2"],
+                "whose fusion outputs; must match the segmentation's IMU",
+            )
+            .default_str("imu2"),
+            ParamSpec::choice(
+                "initial_velocity",
+                &["ground-truth", "zero"],
+                "the velocity each sequence's integration starts from",
+            )
+            .default_str("ground-truth"),
+        ]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![
+            InputSpec {
+                name: "synced",
+                arity: Arity::One,
+                doc: "the `sync` node (fusion outputs on the time line)",
+            },
+            InputSpec {
+                name: "segments",
+                arity: Arity::One,
+                doc: "the `segmentation` node whose test split is predicted",
+            },
+        ]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec {
+            name: "predictions",
+            format: "parquet",
+            doc: "sequence, k, t_ns, dx_m, dy_m, dphi_rad per test step",
+        }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let bad = |e: StagesError| e.into_stage_error();
+        let synced = read_table(ctx.single_input("synced")?.path("synced")?)?;
+        let test = read_table(ctx.single_input("segments")?.path("test")?)?;
+        let fusion = match ctx.string("imu")? {
+            "imu1" => "fusion1",
+            _ => "fusion2",
+        };
+        let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}")).map_err(bad);
+        let heading = column("heading_rad")?;
+        let acc = [
+            column("lin_acc_x")?,
+            column("lin_acc_y")?,
+            column("lin_acc_z")?,
+        ];
+        let gravity = [
+            column("gravity_x")?,
+            column("gravity_y")?,
+            column("gravity_z")?,
+        ];
+        let row_of: HashMap<i64, usize> = int_column(&synced, "t_ns")
+            .map_err(bad)?
+            .into_iter()
+            .enumerate()
+            .map(|(i, t)| (t, i))
+            .collect();
+        let t = int_column(&test, "t_ns").map_err(bad)?;
+        let sequence = test
+            .column_by_name("sequence")
+            .and_then(|c| {
+                c.as_any()
+                    .downcast_ref::<Int32Array>()
+                    .map(|a| a.values().to_vec())
+            })
+            .ok_or_else(|| {
+                StageError::bad_input("the test split has no int32 `sequence` column")
+            })?;
+        let k_column = test
+            .column_by_name("k")
+            .and_then(|c| {
+                c.as_any()
+                    .downcast_ref::<Int32Array>()
+                    .map(|a| a.values().to_vec())
+            })
+            .ok_or_else(|| StageError::bad_input("the test split has no int32 `k` column"))?;
+        let (true_dx, true_dy, true_heading) = (
+            numeric_column(&test, "dx_m").map_err(bad)?,
+            numeric_column(&test, "dy_m").map_err(bad)?,
+            numeric_column(&test, "heading_rad").map_err(bad)?,
+        );
+        let from_rest = ctx.string("initial_velocity")? == "zero";
+        let n = t.len();
+        let (mut dx, mut dy, mut dphi) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut start = 0;
+        while start < n {
+            let mut end = start;
+            while end < n && sequence[end] == sequence[start] {
+                end += 1;
+            }
+            let rows: Vec<usize> = t[start..end]
+                .iter()
+                .map(|ts| {
+                    row_of.get(ts).copied().ok_or_else(|| {
+                        StageError::bad_input(format!(
+                            "test time stamp {ts} is not on the synced time line"
+                        ))
+                    })
+                })
+                .collect::<Result<_, _>>()?;
+            let dt = if end - start > 1 {
+                (t[start + 1] - t[start]) as f64 / 1e9
+            } else {
+                1.0 / 70.0
+            };
+            let fused: Vec<f64> =
+                unwrap_angles(&rows.iter().map(|&r| heading[r]).collect::<Vec<_>>());
+            let offset = wrap_angle(true_heading[start] - fused[0]);
+            let (mut vx, mut vy) = if from_rest {
+                (0.0, 0.0)
+            } else {
+                (true_dx[start] / dt, true_dy[start] / dt)
+            };
+            for (j, &r) in rows.iter().enumerate() {
+                let i = start + j;
+                let a = [acc[0][r], acc[1][r], acc[2][r]];
+                let up = [gravity[0][r], gravity[1][r], gravity[2][r]];
+                if a.iter().chain(&up).any(|v| !v.is_finite()) || fused[j].is_nan() {
+                    return Err(StageError::bad_input(format!(
+                        "fusion output missing at t = {} ns (is `{fusion}` in the recording?)",
+                        t[i]
+                    )));
+                }
+                let [ax, ay] = level(a, up);
+                let (s, c) = (fused[j] + offset).sin_cos();
+                let (wx, wy) = (c * ax - s * ay, s * ax + c * ay);
+                dx[i] = vx * dt + 0.5 * wx * dt * dt;
+                dy[i] = vy * dt + 0.5 * wy * dt * dt;
+                vx += wx * dt;
+                vy += wy * dt;
+                dphi[i] = if j + 1 < rows.len() {
+                    fused[j + 1] - fused[j]
+                } else {
+                    0.0
+                };
+            }
+            start = end;
+        }
+        let batch = RecordBatch::try_new(
+            Arc::new(Schema::new(vec![
+                Field::new("sequence", DataType::Int32, false),
+                Field::new("k", DataType::Int32, false),
+                Field::new("t_ns", DataType::Int64, false),
+                Field::new("dx_m", DataType::Float64, false),
+                Field::new("dy_m", DataType::Float64, false),
+                Field::new("dphi_rad", DataType::Float64, false),
+            ])),
+            vec![
+                Arc::new(Int32Array::from(sequence)) as ArrayRef,
+                Arc::new(Int32Array::from(k_column)),
+                Arc::new(Int64Array::from(t)),
+                Arc::new(Float64Array::from(dx)),
+                Arc::new(Float64Array::from(dy)),
+                Arc::new(Float64Array::from(dphi)),
+            ],
+        )
+        .map_err(StagesError::from)?;
+        let path = ctx.create_output("predictions");
+        write_table(&path, &batch)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::level;
+
+    #[test]
+    fn levelling_removes_tilt() {
+        // Level: the horizontal part is the vector's x and y.
+        assert_eq!(level([1.0, 2.0, 0.0], [0.0, 0.0, 9.81]), [1.0, 2.0]);
+        // Pitched by 30 degrees: a horizontal forward push of 1 reads (cos30, 0, sin30) in the
+        // sensor frame, with the gravity vector (-sin30, 0, cos30) * g.
+        let (s, c) = (30f64.to_radians().sin(), 30f64.to_radians().cos());
+        let h = level([c, 0.0, s], [-s * 9.81, 0.0, c * 9.81]);
+        assert!((h[0] - 1.0).abs() < 1e-12 && h[1].abs() < 1e-12, "{h:?}");
+    }
+}
