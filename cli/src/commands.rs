@@ -306,6 +306,9 @@ async fn runs(store: &Path, filter: &ExecutionFilter, json: bool) -> anyhow::Res
             "{:>6}  {:<11} {:>9}  {:<16} {}",
             r.id, r.state, wall, r.experiment, r.node_id
         )?;
+        if let Some(reason) = r.reason.filter(|_| r.state != "cached") {
+            writeln!(out, "        because: {reason}")?;
+        }
         if let Some(error) = r.error {
             writeln!(out, "        {error}")?;
         }

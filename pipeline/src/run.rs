@@ -483,6 +483,11 @@ impl Engine {
                     key.short()
                 ));
                 let preimage_json = preimage.canonical_json();
+                let reason_text = reasons
+                    .iter()
+                    .map(|r| r.to_string())
+                    .collect::<Vec<_>>()
+                    .join("; ");
                 let request = ClaimRequest {
                     experiment_id,
                     node_id: &node.id,
@@ -490,6 +495,7 @@ impl Engine {
                     preimage_json: &preimage_json,
                     lease: &self.lease,
                     log_path: &log_path.display().to_string(),
+                    reason: &reason_text,
                 };
                 match self.registry.claim(&request, &liveness).await? {
                     Claim::AlreadyDone { outputs, .. } => {

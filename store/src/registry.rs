@@ -18,7 +18,10 @@ use crate::hash::{ContentHash, FileStamp};
 use crate::{now_ms, StoreError};
 
 /// Append-only: a released migration is never edited, a change is a new entry.
-const MIGRATIONS: &[&str] = &[include_str!("../migrations/0001_registry.sql")];
+const MIGRATIONS: &[&str] = &[
+    include_str!("../migrations/0001_registry.sql"),
+    include_str!("../migrations/0002_execution_reason.sql"),
+];
 
 /// How many bound parameters one statement may carry in batched inserts.
 const ROWS_PER_INSERT: usize = 200;
@@ -113,6 +116,8 @@ pub struct ClaimRequest<'a> {
     pub preimage_json: &'a str,
     pub lease: &'a Lease,
     pub log_path: &'a str,
+    /// Why the node runs, as the plan says it.
+    pub reason: &'a str,
 }
 
 #[derive(Clone, Debug, Default)]
@@ -182,6 +187,8 @@ pub struct ExecutionRow {
     pub peak_rss_bytes: Option<i64>,
     pub error: Option<String>,
     pub log_path: Option<String>,
+    /// Why it ran (schema version 2 on).
+    pub reason: Option<String>,
 }
 
 #[derive(Clone, Debug, Default)]
@@ -207,7 +214,7 @@ pub struct NodeMetric {
 }
 
 const EXECUTION_COLUMNS: &str = "e.id, x.name AS experiment, e.node_id, e.key, e.state, e.host, e.pid, e.heartbeat_at_ms, \
-     e.queued_at_ms, e.started_at_ms, e.finished_at_ms, e.wall_ms, e.peak_rss_bytes, e.error, e.log_path";
+     e.queued_at_ms, e.started_at_ms, e.finished_at_ms, e.wall_ms, e.peak_rss_bytes, e.error, e.log_path, e.reason";
 
 impl Registry {
     /// Opens (creating if needed) and migrates the registry at `path`.
@@ -603,12 +610,13 @@ impl Registry {
         let execution_id = match queued {
             Some(id) => {
                 sqlx::query(
-                    "UPDATE executions SET state = 'running', key = ?, started_at_ms = ?, heartbeat_at_ms = ?, log_path = ? WHERE id = ?",
+                    "UPDATE executions SET state = 'running', key = ?, started_at_ms = ?, heartbeat_at_ms = ?, log_path = ?, reason = ? WHERE id = ?",
                 )
                 .bind(request.key)
                 .bind(now)
                 .bind(now)
                 .bind(request.log_path)
+                .bind(request.reason)
                 .bind(id)
                 .execute(&mut *tx)
                 .await
@@ -616,8 +624,8 @@ impl Registry {
                 id
             }
             None => sqlx::query_scalar(
-                "INSERT INTO executions (experiment_id, node_id, key, state, host, pid, runner_id, heartbeat_at_ms, queued_at_ms, started_at_ms, log_path)
-                 VALUES (?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                "INSERT INTO executions (experiment_id, node_id, key, state, host, pid, runner_id, heartbeat_at_ms, queued_at_ms, started_at_ms, log_path, reason)
+                 VALUES (?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
             )
             .bind(request.experiment_id)
             .bind(request.node_id)
@@ -629,6 +637,7 @@ impl Registry {
             .bind(now)
             .bind(now)
             .bind(request.log_path)
+            .bind(request.reason)
             .fetch_one(&mut *tx)
             .await
             .map_err(self.db("claiming node"))?,
@@ -1162,5 +1171,103 @@ fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
         peak_rss_bytes: r.get(12),
         error: r.get(13),
         log_path: r.get(14),
+        reason: r.get(15),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn an_older_registry_is_migrated_in_place() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.sqlite");
+        {
+            let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
+                .unwrap()
+                .create_if_missing(true);
+            let pool = SqlitePoolOptions::new()
+                .max_connections(1)
+                .connect_with(options)
+                .await
+                .unwrap();
+            sqlx::raw_sql(AssertSqlSafe(MIGRATIONS[0]))
+                .execute(&pool)
+                .await
+                .unwrap();
+            sqlx::query("PRAGMA user_version = 1")
+                .execute(&pool)
+                .await
+                .unwrap();
+            sqlx::query("INSERT INTO experiments (name, path, spec_hash, created_at_ms, updated_at_ms) VALUES ('kept', 'p', 'h', 0, 0)").execute(&pool).await.unwrap();
+            pool.close().await;
+        }
+        let registry = Registry::open(&path).await.unwrap();
+        let version: i64 = sqlx::query_scalar("PRAGMA user_version")
+            .fetch_one(&registry.pool)
+            .await
+            .unwrap();
+        assert_eq!(version, MIGRATIONS.len() as i64);
+        assert_eq!(
+            registry.experiments().await.unwrap()[0].name,
+            "kept",
+            "data survives the migration"
+        );
+        let id = registry.experiment_id("kept").await.unwrap().unwrap();
+        let lease = Lease {
+            host: "h".into(),
+            pid: 1,
+            runner_id: "r".into(),
+        };
+        let request = ClaimRequest {
+            experiment_id: id,
+            node_id: "n",
+            key: "k",
+            preimage_json: "{}",
+            lease: &lease,
+            log_path: "",
+            reason: "new",
+        };
+        let alive = |_: u32| true;
+        registry
+            .claim(
+                &request,
+                &Liveness {
+                    this_host: "h",
+                    stale_after_ms: 1000,
+                    pid_alive: &alive,
+                },
+            )
+            .await
+            .unwrap();
+        assert_eq!(
+            registry
+                .executions(&ExecutionFilter::default())
+                .await
+                .unwrap()[0]
+                .reason
+                .as_deref(),
+            Some("new")
+        );
+    }
+
+    #[tokio::test]
+    async fn a_newer_registry_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("new.sqlite");
+        let registry = Registry::open(&path).await.unwrap();
+        sqlx::query("PRAGMA user_version = 99")
+            .execute(&registry.pool)
+            .await
+            .unwrap();
+        registry.close().await;
+        let error = Registry::open(&path).await.unwrap_err();
+        assert!(
+            error
+                .to_string()
+                .contains("schema version 99, newer than this xslider understands"),
+            "{error}"
+        );
     }
 }

@@ -244,6 +244,7 @@ async fn a_dead_runners_lease_is_reclaimed_after_its_heartbeat_goes_stale() {
         preimage_json: "{}",
         lease,
         log_path: "",
+        reason: "new",
     };
     let alive = |_: u32| true;
     let patient = Liveness {

@@ -89,6 +89,17 @@ async fn parameter_change_reruns_the_node_and_says_why() {
     assert!(lines.contains(&"Cached d: ".to_string()), "{lines:#?}");
     h.run(&file).await;
     assert_eq!(h.recorder.take(), vec!["a", "b"]);
+    let engine = h.engine().await;
+    let filter = xslider_store::registry::ExecutionFilter {
+        node_id: Some("a".into()),
+        limit: Some(1),
+        ..Default::default()
+    };
+    let newest = engine.registry.executions(&filter).await.unwrap().remove(0);
+    assert_eq!(
+        newest.reason.as_deref(),
+        Some("parameter `value` changed: hello -> bye")
+    );
 }
 
 #[tokio::test]
@@ -440,6 +451,11 @@ async fn each_execution_has_a_log_file_and_recorded_metrics() {
     let log = std::fs::read_to_string(runs[0].log_path.as_ref().unwrap()).unwrap();
     assert!(log.contains("node c[seed=1] key"), "{log}");
     assert!(log.contains("runs because: new"), "{log}");
+    assert_eq!(
+        runs[0].reason.as_deref(),
+        Some("new"),
+        "the registry records why it ran"
+    );
     let (_, _, metrics, _) = engine
         .registry
         .done_execution(runs[0].key.as_ref().unwrap())
