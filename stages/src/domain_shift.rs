@@ -14,7 +14,7 @@ use xslider_pipeline::{
 
 use crate::describe::quantile_sorted;
 use crate::label::valid_column;
-use crate::table::{numeric_column, read_table, write_table};
+use crate::table::{numeric_column, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct DomainShift;
@@ -97,7 +97,15 @@ impl Stage for DomainShift {
                 Some(ParamValue::Int(d)) => *d,
                 _ => i as i64,
             };
-            let synced = read_table(input.path("synced")?)?;
+            let wanted = [
+                "valid".to_owned(),
+                format!("{imu}_acc_x"),
+                format!("{imu}_acc_y"),
+                format!("{imu}_acc_z"),
+            ];
+            let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
+            let synced = read_table_columns(input.path("synced")?, &wanted)
+                .map_err(StagesError::into_stage_error)?;
             let valid = valid_column(&synced).map_err(StagesError::into_stage_error)?;
             let c: Vec<Vec<f64>> = ["acc_x", "acc_y", "acc_z"]
                 .iter()

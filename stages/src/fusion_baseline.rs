@@ -18,7 +18,7 @@ use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageCont
 
 use crate::label::int_column;
 use crate::sync::{unwrap_angles, wrap_angle};
-use crate::table::{numeric_column, read_table, write_table};
+use crate::table::{numeric_column, read_table, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct FusionBaseline;
@@ -89,12 +89,28 @@ impl Stage for FusionBaseline {
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let bad = |e: StagesError| e.into_stage_error();
-        let synced = read_table(ctx.single_input("synced")?.path("synced")?)?;
-        let test = read_table(ctx.single_input("segments")?.path("test")?)?;
         let fusion = match ctx.string("imu")? {
             "imu1" => "fusion1",
             _ => "fusion2",
         };
+        let mut wanted = vec!["t_ns".to_owned()];
+        wanted.extend(
+            [
+                "heading_rad",
+                "lin_acc_x",
+                "lin_acc_y",
+                "lin_acc_z",
+                "gravity_x",
+                "gravity_y",
+                "gravity_z",
+            ]
+            .iter()
+            .map(|c| format!("{fusion}_{c}")),
+        );
+        let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
+        let synced = read_table_columns(ctx.single_input("synced")?.path("synced")?, &wanted)
+            .map_err(bad)?;
+        let test = read_table(ctx.single_input("segments")?.path("test")?)?;
         let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}")).map_err(bad);
         let heading = column("heading_rad")?;
         let acc = [

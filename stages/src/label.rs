@@ -17,7 +17,7 @@ use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageCont
 use xslider_recording::{ImuMounting, Manifest, Offset2};
 
 use crate::sync::wrap_angle;
-use crate::table::{numeric_column, read_table, write_table};
+use crate::table::{numeric_column, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct LabelTranslation;
@@ -203,7 +203,11 @@ impl Stage for LabelTranslation {
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let input = ctx.single_input("synced")?;
-        let synced = read_table(input.path("synced")?)?;
+        let synced = read_table_columns(
+            input.path("synced")?,
+            &["t_ns", "valid", "slam_x_m", "slam_y_m", "slam_heading_rad"],
+        )
+        .map_err(StagesError::into_stage_error)?;
         let manifest_path = input.path("manifest")?;
         let manifest: Manifest =
             serde_json::from_slice(&std::fs::read(manifest_path)?).map_err(|e| {

@@ -19,7 +19,7 @@ use xslider_pipeline::{
 use xslider_store::hash_bytes;
 
 use crate::label::{int_column, valid_column};
-use crate::table::{numeric_column, read_table, write_table};
+use crate::table::{numeric_column, read_table, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct Segmentation;
@@ -220,7 +220,13 @@ impl Stage for Segmentation {
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let synced_input = ctx.single_input("synced")?;
-        let synced = read_table(synced_input.path("synced")?)?;
+        let imu = ctx.string("imu")?.to_owned();
+        let channels = ctx.strings("channels")?;
+        let mut wanted = vec!["t_ns".to_owned(), "valid".to_owned()];
+        wanted.extend(channels.iter().map(|c| format!("{imu}_{c}")));
+        let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
+        let synced = read_table_columns(synced_input.path("synced")?, &wanted)
+            .map_err(StagesError::into_stage_error)?;
         let manifest: serde_json::Value =
             serde_json::from_slice(&std::fs::read(synced_input.path("manifest")?)?)?;
         let session_id = manifest["session_id"]
@@ -242,9 +248,8 @@ impl Stage for Segmentation {
                 "a sequence of {length} samples is not a whole number of {window}-sample windows"
             )));
         }
-        let imu = ctx.string("imu")?.to_owned();
         let mut inputs = Vec::new();
-        for channel in ctx.strings("channels")? {
+        for channel in channels {
             let values = numeric_column(&synced, &format!("{imu}_{channel}"))
                 .map_err(StagesError::into_stage_error)?;
             inputs.push((channel, values));

@@ -15,6 +15,12 @@ pub fn read_table(path: &Path) -> Result<RecordBatch, StagesError> {
     Ok(concat_batches(&schema, &batches)?)
 }
 
+/// Only the named columns of a table (see `xslider_store::table::read_parquet_columns`).
+pub fn read_table_columns(path: &Path, columns: &[&str]) -> Result<RecordBatch, StagesError> {
+    let (schema, batches) = xslider_store::table::read_parquet_columns(path, columns)?;
+    Ok(concat_batches(&schema, &batches)?)
+}
+
 pub fn write_table(path: &Path, batch: &RecordBatch) -> Result<(), StagesError> {
     xslider_store::table::write_parquet(path, batch.schema(), std::slice::from_ref(batch))?;
     Ok(())

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use arrow::datatypes::Schema;
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
+use parquet::arrow::{ArrowWriter, ProjectionMask};
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::properties::WriterProperties;
 
@@ -63,5 +63,39 @@ pub fn read_parquet(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>), Stor
     let batches = reader
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| err(e.to_string()))?;
+    Ok((schema, batches))
+}
+
+/// Reads only the named top-level columns of a Parquet file (in the file's column order):
+/// stages that need a few channels of a wide table skip decoding the rest.
+pub fn read_parquet_columns(
+    path: &Path,
+    columns: &[&str],
+) -> Result<(Arc<Schema>, Vec<RecordBatch>), StoreError> {
+    let err = parquet_error(path);
+    let file = fs::File::open(path).map_err(StoreError::io("opening", path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(e.to_string()))?;
+    let fields = builder.schema().fields();
+    let mut roots = Vec::with_capacity(columns.len());
+    for name in columns {
+        let index = fields
+            .iter()
+            .position(|f| f.name() == name)
+            .ok_or_else(|| err(format!("no column `{name}`")))?;
+        roots.push(index);
+    }
+    let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+    let reader = builder
+        .with_projection(mask)
+        .with_batch_size(64 * 1024)
+        .build()
+        .map_err(|e| err(e.to_string()))?;
+    let batches = reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| err(e.to_string()))?;
+    let schema = batches
+        .first()
+        .map(|b| b.schema())
+        .unwrap_or_else(|| Arc::new(Schema::empty()));
     Ok((schema, batches))
 }
