@@ -15,7 +15,7 @@ use xslider_pipeline::{
 
 use crate::describe::quantile_sorted;
 use crate::sync::wrap_angle;
-use crate::table::{numeric_column, read_table, write_table};
+use crate::table::{int32_column, numeric_column, read_table, write_table};
 use crate::StagesError;
 
 pub struct Evaluate;
@@ -28,23 +28,6 @@ pub struct SequenceErrors {
     pub ate_m: f64,
     /// NaN when the method predicts no heading.
     pub heading_error_rad: f64,
-}
-
-fn int32_column(batch: &RecordBatch, name: &str) -> Result<Vec<i32>, StagesError> {
-    let column = batch
-        .column_by_name(name)
-        .ok_or_else(|| StagesError::BadColumn {
-            column: name.into(),
-            message: "missing".into(),
-        })?;
-    let values = column
-        .as_any()
-        .downcast_ref::<Int32Array>()
-        .ok_or_else(|| StagesError::BadColumn {
-            column: name.into(),
-            message: "not int32".into(),
-        })?;
-    Ok(values.values().to_vec())
 }
 
 /// Per-step rows grouped by sequence, in row order.

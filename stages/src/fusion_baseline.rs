@@ -18,7 +18,7 @@ use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageCont
 
 use crate::label::int_column;
 use crate::sync::{unwrap_angles, wrap_angle};
-use crate::table::{numeric_column, read_table, read_table_columns, write_table};
+use crate::table::{int32_column, numeric_column, read_table, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct FusionBaseline;
@@ -130,24 +130,8 @@ impl Stage for FusionBaseline {
             .map(|(i, t)| (t, i))
             .collect();
         let t = int_column(&test, "t_ns").map_err(bad)?;
-        let sequence = test
-            .column_by_name("sequence")
-            .and_then(|c| {
-                c.as_any()
-                    .downcast_ref::<Int32Array>()
-                    .map(|a| a.values().to_vec())
-            })
-            .ok_or_else(|| {
-                StageError::bad_input("the test split has no int32 `sequence` column")
-            })?;
-        let k_column = test
-            .column_by_name("k")
-            .and_then(|c| {
-                c.as_any()
-                    .downcast_ref::<Int32Array>()
-                    .map(|a| a.values().to_vec())
-            })
-            .ok_or_else(|| StageError::bad_input("the test split has no int32 `k` column"))?;
+        let sequence = int32_column(&test, "sequence").map_err(bad)?;
+        let k_column = int32_column(&test, "k").map_err(bad)?;
         let (true_dx, true_dy, true_heading) = (
             numeric_column(&test, "dx_m").map_err(bad)?,
             numeric_column(&test, "dy_m").map_err(bad)?,

@@ -10,7 +10,7 @@
 
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, BooleanArray, Float64Array, Int64Array};
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
@@ -39,43 +39,11 @@ pub fn imu_position(x_com: f64, y_com: f64, phi: f64, mounting: &ImuMounting) ->
     (x_com + r * c, y_com + r * s)
 }
 
-fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesError> {
-    let column = batch
-        .column_by_name(name)
-        .ok_or_else(|| StagesError::BadColumn {
-            column: name.into(),
-            message: "missing".into(),
-        })?;
-    let values = column
-        .as_any()
-        .downcast_ref::<BooleanArray>()
-        .ok_or_else(|| StagesError::BadColumn {
-            column: name.into(),
-            message: "not boolean".into(),
-        })?;
-    Ok((0..values.len()).map(|i| values.value(i)).collect())
-}
-
-pub fn int_column(batch: &RecordBatch, name: &str) -> Result<Vec<i64>, StagesError> {
-    let column = batch
-        .column_by_name(name)
-        .ok_or_else(|| StagesError::BadColumn {
-            column: name.into(),
-            message: "missing".into(),
-        })?;
-    let values = column
-        .as_any()
-        .downcast_ref::<Int64Array>()
-        .ok_or_else(|| StagesError::BadColumn {
-            column: name.into(),
-            message: "not int64".into(),
-        })?;
-    Ok(values.values().to_vec())
-}
-
 pub fn valid_column(batch: &RecordBatch) -> Result<Vec<bool>, StagesError> {
-    bool_column(batch, "valid")
+    crate::table::bool_column(batch, "valid")
 }
+
+pub use crate::table::int64_column as int_column;
 
 pub fn translate_labels(
     synced: &RecordBatch,

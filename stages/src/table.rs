@@ -94,3 +94,45 @@ pub fn with_column(
         columns,
     )?)
 }
+
+/// A typed column, or an error naming it: what a stage reading its own artifacts expects.
+fn typed_column<'a, A: Array + 'static>(
+    batch: &'a RecordBatch,
+    name: &str,
+    type_name: &str,
+) -> Result<&'a A, StagesError> {
+    let column = batch
+        .column_by_name(name)
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.into(),
+            message: "missing".into(),
+        })?;
+    column
+        .as_any()
+        .downcast_ref::<A>()
+        .ok_or_else(|| StagesError::BadColumn {
+            column: name.into(),
+            message: format!("not {type_name}"),
+        })
+}
+
+pub fn int64_column(batch: &RecordBatch, name: &str) -> Result<Vec<i64>, StagesError> {
+    Ok(
+        typed_column::<arrow::array::Int64Array>(batch, name, "int64")?
+            .values()
+            .to_vec(),
+    )
+}
+
+pub fn int32_column(batch: &RecordBatch, name: &str) -> Result<Vec<i32>, StagesError> {
+    Ok(
+        typed_column::<arrow::array::Int32Array>(batch, name, "int32")?
+            .values()
+            .to_vec(),
+    )
+}
+
+pub fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesError> {
+    let values = typed_column::<arrow::array::BooleanArray>(batch, name, "boolean")?;
+    Ok((0..values.len()).map(|i| values.value(i)).collect())
+}
