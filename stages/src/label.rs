@@ -10,14 +10,14 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, Float64Array, Int64Array};
+use arrow::array::{ArrayRef, BooleanArray, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 use xslider_recording::{ImuMounting, Manifest, Offset2};
 
 use crate::sync::wrap_angle;
-use crate::table::{numeric_column, read_table_columns, write_table};
+use crate::table::{nullable_f64, numeric_column, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct LabelTranslation;
@@ -77,12 +77,7 @@ pub fn translate_labels(
     ];
     let mut add = |name: String, values: Vec<f64>| {
         fields.push(Field::new(name, DataType::Float64, true));
-        columns.push(Arc::new(
-            values
-                .into_iter()
-                .map(|v| v.is_finite().then_some(v))
-                .collect::<Float64Array>(),
-        ));
+        columns.push(nullable_f64(values));
     };
     let dphi: Vec<f64> = (0..n)
         .map(|i| {

@@ -10,11 +10,11 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Array, Int64Array};
+use arrow::array::{ArrayRef, Float64Array, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 
-use crate::table::{read_table, write_table};
+use crate::table::{int64_column, numeric_column, read_table, write_table};
 use crate::StagesError;
 
 /// A stream in memory: time columns and named float channels (NaN = null).
@@ -138,48 +138,19 @@ impl Stream {
 
     pub fn read(path: &Path, names: &[&'static str]) -> Result<Stream, StagesError> {
         let batch = read_table(path)?;
-        let int_column = |name: &str| -> Result<Vec<i64>, StagesError> {
-            let column = batch
-                .column_by_name(name)
-                .ok_or_else(|| StagesError::BadFile {
-                    path: path.to_path_buf(),
-                    message: format!("no column `{name}`"),
-                })?;
-            let ints = column
-                .as_any()
-                .downcast_ref::<Int64Array>()
-                .ok_or_else(|| StagesError::BadFile {
-                    path: path.to_path_buf(),
-                    message: format!("column `{name}` is not int64"),
-                })?;
-            Ok(ints.values().to_vec())
+        // Errors name the stream's file: these tables are our own artifacts.
+        let in_file = |e: StagesError| match e {
+            StagesError::BadColumn { column, message } => StagesError::BadFile {
+                path: path.to_path_buf(),
+                message: format!("column `{column}`: {message}"),
+            },
+            other => other,
         };
         let mut stream = Stream::new(names);
-        stream.t_ns = int_column("t_ns")?;
-        stream.recv_ns = int_column("recv_ns")?;
+        stream.t_ns = int64_column(&batch, "t_ns").map_err(in_file)?;
+        stream.recv_ns = int64_column(&batch, "recv_ns").map_err(in_file)?;
         for (i, name) in names.iter().enumerate() {
-            let column = batch
-                .column_by_name(name)
-                .ok_or_else(|| StagesError::BadFile {
-                    path: path.to_path_buf(),
-                    message: format!("no column `{name}`"),
-                })?;
-            let floats = column
-                .as_any()
-                .downcast_ref::<Float64Array>()
-                .ok_or_else(|| StagesError::BadFile {
-                    path: path.to_path_buf(),
-                    message: format!("column `{name}` is not float64"),
-                })?;
-            stream.channels[i] = (0..floats.len())
-                .map(|k| {
-                    if floats.is_null(k) {
-                        f64::NAN
-                    } else {
-                        floats.value(k)
-                    }
-                })
-                .collect();
+            stream.channels[i] = numeric_column(&batch, name).map_err(in_file)?;
         }
         Ok(stream)
     }

@@ -6,14 +6,14 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, Float64Array, Int64Array};
+use arrow::array::{ArrayRef, BooleanArray, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use serde::Serialize;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
-use crate::table::write_table;
+use crate::table::{nullable_f64, write_table};
 use crate::StagesError;
 
 pub struct Sync;
@@ -186,12 +186,7 @@ pub fn synchronise(
     let add =
         |name: String, values: Vec<f64>, fields: &mut Vec<Field>, columns: &mut Vec<ArrayRef>| {
             fields.push(Field::new(name, DataType::Float64, true));
-            columns.push(Arc::new(
-                values
-                    .into_iter()
-                    .map(|v| v.is_finite().then_some(v))
-                    .collect::<Float64Array>(),
-            ));
+            columns.push(nullable_f64(values));
         };
     for (name, stream) in imus {
         let mut masked = 0u64;

@@ -136,3 +136,14 @@ pub fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesE
     let values = typed_column::<arrow::array::BooleanArray>(batch, name, "boolean")?;
     Ok((0..values.len()).map(|i| values.value(i)).collect())
 }
+
+/// A float64 column with non-finite values stored as nulls, which is how every stage writes
+/// "no value here".
+pub fn nullable_f64(values: Vec<f64>) -> ArrayRef {
+    Arc::new(
+        values
+            .into_iter()
+            .map(|v| v.is_finite().then_some(v))
+            .collect::<Float64Array>(),
+    )
+}
