@@ -207,7 +207,7 @@ pub fn import_csv(
     }
     let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)?;
     let report = ImportReport {
-        file: path.display().to_string(),
+        file: crate::table::file_name(path),
         rows,
         null_cells: reports.iter().map(|r| r.nulls).sum(),
         non_finite_cells: reports.iter().map(|r| r.non_finite).sum(),
@@ -225,7 +225,7 @@ impl Stage for CsvImport {
         "csv-import"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn doc(&self) -> &'static str {
         "Reads a CSV file with a header into a typed Parquet table (int64, float64 or text per column, empty cells as nulls) and reports nulls and non-finite values per column."

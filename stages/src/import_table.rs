@@ -13,7 +13,7 @@ use xslider_recording::{ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION};
 use crate::csv_import::import_csv;
 use crate::ingest::{stream_outputs, write_ingested, IngestReport, IngestedSession, TopicQuality};
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
-use crate::table::numeric_column;
+use crate::table::{file_name, numeric_column};
 use crate::StagesError;
 
 pub struct ImportTable;
@@ -91,7 +91,7 @@ impl Stage for ImportTable {
         "import-table"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn doc(&self) -> &'static str {
         "Imports a third-party recording from CSV: an IMU file and a pose file, with the column mapping, units and mounting offsets given as parameters."
@@ -303,7 +303,7 @@ impl Stage for ImportTable {
 
         let mut report = IngestReport {
             session_id,
-            source_file: imu_path.display().to_string(),
+            source_file: file_name(&imu_path),
             ..Default::default()
         };
         let mut rejected = BTreeMap::new();
@@ -335,7 +335,7 @@ impl Stage for ImportTable {
                 report.rejected_examples.push((
                     row as u64 + 2,
                     "non-finite".into(),
-                    format!("{}: a value is missing or not finite", imu_path.display()),
+                    format!("{}: a value is missing or not finite", file_name(&imu_path)),
                 ));
                 continue;
             }
@@ -415,7 +415,10 @@ impl Stage for ImportTable {
                 report.rejected_examples.push((
                     i as u64 + 2,
                     "non-finite".into(),
-                    format!("{}: a value is missing or not finite", pose_path.display()),
+                    format!(
+                        "{}: a value is missing or not finite",
+                        file_name(&pose_path)
+                    ),
                 ));
                 continue;
             }
@@ -464,8 +467,8 @@ impl Stage for ImportTable {
             start_ns: imu.t_ns[0],
             notes: format!(
                 "imported from {} and {}",
-                imu_path.display(),
-                pose_path.display()
+                file_name(&imu_path),
+                file_name(&pose_path)
             ),
             generator: None,
         };

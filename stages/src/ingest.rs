@@ -235,7 +235,7 @@ pub fn ingest_session(
     let mut slam = Stream::new(&SLAM_CHANNELS);
     let mut report = IngestReport {
         session_id: manifest.session_id.clone(),
-        source_file: session.display().to_string(),
+        source_file: crate::table::file_name(session),
         ..Default::default()
     };
     let mut counts: BTreeMap<Topic, u64> = BTreeMap::new();
@@ -431,7 +431,7 @@ impl Stage for Ingest {
         "ingest"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn doc(&self) -> &'static str {
         "Reads a raw xSlider session (JSON Lines, optionally zstd) and its manifest into typed stream tables in SI units, with a quality report."

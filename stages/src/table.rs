@@ -147,3 +147,11 @@ pub fn nullable_f64(values: Vec<f64>) -> ArrayRef {
             .collect::<Float64Array>(),
     )
 }
+
+/// A file's name without its directory: what artifacts record of their sources, since the same
+/// bytes must not differ by where a store or a checkout lives.
+pub fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}

@@ -558,3 +558,41 @@ async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix
         "{distances:?}"
     );
 }
+
+#[tokio::test]
+async fn the_data_path_is_deterministic_across_stores() {
+    let mut hashes = Vec::new();
+    for _ in 0..2 {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("sim.yaml");
+        std::fs::write(
+            &file,
+            "experiment: determinism\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 40, domain: 4 }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { sequence_s: 5, block_sequences: 1 }\n",
+        )
+        .unwrap();
+        let (engine, summary) = run_real(&file, &dir.path().join("store")).await;
+        assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
+        let mut run = Vec::new();
+        for node in ["simulate", "ingest", "sync", "labels", "segments"] {
+            let (_, record) = engine
+                .registry
+                .node(Some("determinism"), node)
+                .await
+                .unwrap()
+                .remove(0);
+            let (_, outputs, _, _) = engine
+                .registry
+                .done_execution(&record.current_key.unwrap())
+                .await
+                .unwrap()
+                .unwrap();
+            run.extend(outputs.into_iter().map(|o| (node, o.name, o.hash)));
+        }
+        hashes.push(run);
+    }
+    assert_eq!(hashes[0].len(), 2 + 7 + 3 + 1 + 5);
+    assert_eq!(
+        hashes[0], hashes[1],
+        "every artifact is byte-identical in a fresh store"
+    );
+}
