@@ -13,8 +13,12 @@ pub async fn show_progress(mut events: UnboundedReceiver<RunEvent>) {
     let multi = MultiProgress::new();
     let mut batch: Option<ProgressBar> = None;
     let mut nodes: HashMap<String, ProgressBar> = HashMap::new();
+    // A stage that reports progress gets a bar; one that does not, only a spinner.
     let node_style =
-        ProgressStyle::with_template("  {spinner} {msg} {pos}/{len}").expect("valid template");
+        ProgressStyle::with_template("  {spinner} {msg} {elapsed}").expect("valid template");
+    let counted_style =
+        ProgressStyle::with_template("  {spinner} {msg} {bar:20} {pos}/{len} {elapsed}")
+            .expect("valid template");
     while let Some(event) = events.recv().await {
         match event {
             RunEvent::Planned {
@@ -49,7 +53,10 @@ pub async fn show_progress(mut events: UnboundedReceiver<RunEvent>) {
                 total,
             } => {
                 if let Some(bar) = nodes.get(&node_id) {
-                    bar.set_length(total);
+                    if bar.length() != Some(total) {
+                        bar.set_style(counted_style.clone());
+                        bar.set_length(total);
+                    }
                     bar.set_position(done);
                 }
             }
