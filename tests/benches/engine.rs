@@ -7,7 +7,7 @@ use std::io::Read;
 use std::time::Instant;
 
 use tokio_util::sync::CancellationToken;
-use xslider_pipeline::{Dag, RunOptions};
+use xslider_pipeline::RunOptions;
 use xslider_tests::Harness;
 
 fn experiment(n_salts: usize) -> String {
@@ -70,7 +70,6 @@ fn main() {
             started.elapsed().as_secs_f64().into(),
         );
         assert_eq!(summary.cached, 10_000);
-        let _ = Dag::expand(&exp);
     });
 
     let path = harness.path("blob");

@@ -8,8 +8,8 @@ use std::time::Duration;
 
 use tokio_util::sync::CancellationToken;
 use xslider_pipeline::{
-    Arity, Dag, Engine, Experiment, InputSpec, OutputSpec, ParamSpec, ParamValue, Plan, RunOptions,
-    RunSummary, Stage, StageContext, StageError, StageRegistry,
+    Arity, Dag, Engine, Experiment, InputSpec, OutputSpec, ParamSpec, Plan, RunOptions, RunSummary,
+    Stage, StageContext, StageError, StageRegistry,
 };
 
 /// Records which nodes executed: in memory for in-process tests, in a file (one line per
@@ -374,7 +374,7 @@ pub async fn artifacts_by_node(store: &Path, experiment: &str) -> Vec<(String, S
     let registry = xslider_store::Registry::open(&artifact_store.registry_path())
         .await
         .expect("registry");
-    let id = registry
+    registry
         .experiment_id(experiment)
         .await
         .expect("lookup")
@@ -409,11 +409,6 @@ pub async fn artifacts_by_node(store: &Path, experiment: &str) -> Vec<(String, S
             }
         }
     }
-    let _ = id;
     registry.close().await;
     rows
-}
-
-pub fn param_str(value: &str) -> ParamValue {
-    ParamValue::Str(value.to_owned())
 }
