@@ -32,3 +32,12 @@ stages:
     kind: domain-shift
     inputs:
       synced: { from: sync, gather: [domain] }
+
+  # The conventional fusion baseline of the paper on each domain's test split.
+  fusion:
+    kind: fusion-baseline
+    inputs: { synced: sync, segments: segments }
+
+  evaluate-fusion:
+    kind: evaluate
+    inputs: { predictions: fusion, segments: segments }

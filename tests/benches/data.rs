@@ -38,6 +38,12 @@ fn main() {
             .into(),
     );
 
+    // Decompression and JSON parsing alone, to see what the rest of ingest costs.
+    let started = Instant::now();
+    let mut lines = 0u64;
+    xslider_recording::read_session(&summary.session_path, |_, _| lines += 1).unwrap();
+    results.insert("parse_only_s".into(), started.elapsed().as_secs_f64().into());
+
     let started = Instant::now();
     let required: Vec<String> = vec!["imu1".into(), "imu2".into(), "slam".into()];
     let ingested = ingest_session(
