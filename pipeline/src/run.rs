@@ -433,6 +433,9 @@ impl Engine {
                         }
                         known.insert(i, outputs);
                         state.insert(i, Progress::Done);
+                        // Counts the plan's cache hits and those found once upstream work wrote
+                        // identical bytes (early cutoff).
+                        summary.cached += 1;
                         emit(RunEvent::NodeCached {
                             node_id: node.id.clone(),
                         });
@@ -745,7 +748,6 @@ impl Engine {
                 }
             }
         }
-        summary.cached = n_cached;
         self.save_memo().await?;
         summary.wall_ms = started.elapsed().as_millis();
         Ok(summary)

@@ -42,7 +42,10 @@ fn main() {
     let started = Instant::now();
     let mut lines = 0u64;
     xslider_recording::read_session(&summary.session_path, |_, _| lines += 1).unwrap();
-    results.insert("parse_only_s".into(), started.elapsed().as_secs_f64().into());
+    results.insert(
+        "parse_only_s".into(),
+        started.elapsed().as_secs_f64().into(),
+    );
 
     let started = Instant::now();
     let required: Vec<String> = vec!["imu1".into(), "imu2".into(), "slam".into()];

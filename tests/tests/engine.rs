@@ -514,3 +514,20 @@ async fn cancelling_stops_running_stages_and_a_rerun_resumes() {
     h.write("exp.yaml", "experiment: slow\nstages:\n  a:\n    kind: emit\n    params: { value: v, sleep_ms: 1 }\n  b:\n    kind: upper\n    inputs: { text: a }\n");
     assert_eq!(h.run(&file).await.ran, 2);
 }
+
+#[tokio::test]
+async fn the_summary_counts_cache_hits_found_by_early_cutoff() {
+    let h = Harness::new();
+    let file = h.write("exp.yaml", PIPELINE);
+    h.run(&file).await;
+    h.write(
+        "exp.yaml",
+        &PIPELINE.replace("value: hello }", "value: hello, salt: 3 }"),
+    );
+    let summary = h.run(&file).await;
+    assert_eq!(
+        (summary.ran, summary.cached, summary.selected),
+        (1, 5, 6),
+        "b was pending at plan time and hit the cache after a re-ran"
+    );
+}
