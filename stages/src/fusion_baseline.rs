@@ -17,6 +17,7 @@ use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
 use crate::label::int_column;
+use crate::streams::FUSION_CHANNELS;
 use crate::sync::{unwrap_angles, wrap_angle};
 use crate::table::{int32_column, numeric_column, read_table, read_table_columns, write_table};
 use crate::StagesError;
@@ -94,19 +95,7 @@ impl Stage for FusionBaseline {
             _ => "fusion2",
         };
         let mut wanted = vec!["t_ns".to_owned()];
-        wanted.extend(
-            [
-                "heading_rad",
-                "lin_acc_x",
-                "lin_acc_y",
-                "lin_acc_z",
-                "gravity_x",
-                "gravity_y",
-                "gravity_z",
-            ]
-            .iter()
-            .map(|c| format!("{fusion}_{c}")),
-        );
+        wanted.extend(FUSION_CHANNELS.iter().map(|c| format!("{fusion}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
         let synced = read_table_columns(ctx.single_input("synced")?.path("synced")?, &wanted)
             .map_err(bad)?;

@@ -87,6 +87,19 @@ pub fn interpolate(
     (out, valid)
 }
 
+/// Clears `valid` where `ok` is false and returns how many samples this newly masked, so that
+/// each stream is charged only for what it alone masks first.
+fn mask_into(valid: &mut [bool], ok: &[bool]) -> u64 {
+    let mut masked = 0;
+    for (v, o) in valid.iter_mut().zip(ok) {
+        if !o && *v {
+            *v = false;
+            masked += 1;
+        }
+    }
+    masked
+}
+
 /// Leave-one-out residuals: each interior sample against the line through its neighbours.
 fn residuals(times: &[i64], values: &[f64], max_gap_ns: i64) -> Vec<f64> {
     let mut r = Vec::new();
@@ -194,12 +207,7 @@ pub fn synchronise(
             let (resampled, ok) = interpolate(&stream.t_ns, values, &grid, imu_gap);
             // The magnetometer may be absent (all NaN): it never masks a sample.
             if !channel.starts_with("mag") && !stream.is_empty() {
-                for (v, o) in valid.iter_mut().zip(&ok) {
-                    if !o && *v {
-                        *v = false;
-                        masked += 1;
-                    }
-                }
+                masked += mask_into(&mut valid, &ok);
                 if *channel == "acc_x" || *channel == "gyr_z" {
                     report.residuals.insert(
                         format!("{name}.{channel}"),
@@ -222,12 +230,7 @@ pub fn synchronise(
             let resampled = if *channel == "heading_rad" {
                 let (v, ok) = interpolate(&stream.t_ns, &unwrap_angles(values), &grid, imu_gap * 5);
                 // The heading is the one channel every fusion source has: it alone masks.
-                for (v, o) in valid.iter_mut().zip(&ok) {
-                    if !o && *v {
-                        *v = false;
-                        masked += 1;
-                    }
-                }
+                masked += mask_into(&mut valid, &ok);
                 v.into_iter().map(wrap_angle).collect()
             } else {
                 interpolate(&stream.t_ns, values, &grid, imu_gap * 5).0
@@ -257,12 +260,7 @@ pub fn synchronise(
         if *channel == "heading_rad" {
             resampled = resampled.into_iter().map(wrap_angle).collect();
         }
-        for (v, o) in valid.iter_mut().zip(&ok) {
-            if !o && *v {
-                *v = false;
-                masked += 1;
-            }
-        }
+        masked += mask_into(&mut valid, &ok);
         add(
             format!("slam_{channel}"),
             resampled,

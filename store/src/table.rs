@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use arrow::datatypes::Schema;
 use arrow::record_batch::RecordBatch;
+use arrow::record_batch::RecordBatchReader;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::{ArrowWriter, ProjectionMask};
 use parquet::basic::{Compression, ZstdLevel};
@@ -52,18 +53,7 @@ pub fn write_parquet(
 
 /// Reads a whole Parquet file.
 pub fn read_parquet(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>), StoreError> {
-    let err = parquet_error(path);
-    let file = fs::File::open(path).map_err(StoreError::io("opening", path))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(e.to_string()))?;
-    let schema = builder.schema().clone();
-    let reader = builder
-        .with_batch_size(64 * 1024)
-        .build()
-        .map_err(|e| err(e.to_string()))?;
-    let batches = reader
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| err(e.to_string()))?;
-    Ok((schema, batches))
+    read(path, None)
 }
 
 /// Reads only the named top-level columns of a Parquet file (in the file's column order):
@@ -72,30 +62,38 @@ pub fn read_parquet_columns(
     path: &Path,
     columns: &[&str],
 ) -> Result<(Arc<Schema>, Vec<RecordBatch>), StoreError> {
+    read(path, Some(columns))
+}
+
+fn read(
+    path: &Path,
+    columns: Option<&[&str]>,
+) -> Result<(Arc<Schema>, Vec<RecordBatch>), StoreError> {
     let err = parquet_error(path);
     let file = fs::File::open(path).map_err(StoreError::io("opening", path))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(e.to_string()))?;
-    let fields = builder.schema().fields();
-    let mut roots = Vec::with_capacity(columns.len());
-    for name in columns {
-        let index = fields
-            .iter()
-            .position(|f| f.name() == name)
-            .ok_or_else(|| err(format!("no column `{name}`")))?;
-        roots.push(index);
+    let mut builder =
+        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(e.to_string()))?;
+    if let Some(columns) = columns {
+        let fields = builder.schema().fields();
+        let mut roots = Vec::with_capacity(columns.len());
+        for name in columns {
+            roots.push(
+                fields
+                    .iter()
+                    .position(|f| f.name() == name)
+                    .ok_or_else(|| err(format!("no column `{name}`")))?,
+            );
+        }
+        let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+        builder = builder.with_projection(mask);
     }
-    let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
     let reader = builder
-        .with_projection(mask)
         .with_batch_size(64 * 1024)
         .build()
         .map_err(|e| err(e.to_string()))?;
+    let schema = reader.schema();
     let batches = reader
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| err(e.to_string()))?;
-    let schema = batches
-        .first()
-        .map(|b| b.schema())
-        .unwrap_or_else(|| Arc::new(Schema::empty()));
     Ok((schema, batches))
 }

@@ -412,3 +412,31 @@ pub async fn artifacts_by_node(store: &Path, experiment: &str) -> Vec<(String, S
     registry.close().await;
     rows
 }
+
+/// The outputs and metrics of the done execution of a node's current key; panics (a test
+/// failure) when the node is not recorded or not done.
+pub async fn done_node(
+    registry: &xslider_store::Registry,
+    experiment: &str,
+    node: &str,
+) -> (
+    Vec<xslider_store::registry::OutputRecord>,
+    Vec<(String, f64)>,
+) {
+    let (_, record) = registry
+        .node(Some(experiment), node)
+        .await
+        .expect("node lookup")
+        .into_iter()
+        .next()
+        .unwrap_or_else(|| panic!("no node {node}"));
+    let key = record
+        .current_key
+        .unwrap_or_else(|| panic!("{node} has no key"));
+    let (_, outputs, metrics, _) = registry
+        .done_execution(&key)
+        .await
+        .expect("execution lookup")
+        .unwrap_or_else(|| panic!("{node} is not done"));
+    (outputs, metrics)
+}

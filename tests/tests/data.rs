@@ -326,18 +326,7 @@ async fn metric(
     node: &str,
     name: &str,
 ) -> f64 {
-    let (_, record) = engine
-        .registry
-        .node(Some(experiment), node)
-        .await
-        .unwrap()
-        .remove(0);
-    let (_, _, metrics, _) = engine
-        .registry
-        .done_execution(&record.current_key.unwrap())
-        .await
-        .unwrap()
-        .unwrap();
+    let (_, metrics) = xslider_tests::done_node(&engine.registry, experiment, node).await;
     metrics
         .into_iter()
         .find(|(n, _)| n == name)
@@ -375,18 +364,7 @@ async fn a_session_goes_through_sync_labels_and_segmentation() {
     );
     assert!(test >= 2.0);
     // The labels place IMU2 at its offset from the centre of mass: x + 0.016, y - 0.02.
-    let (_, record) = engine
-        .registry
-        .node(Some("handmade"), "labels")
-        .await
-        .unwrap()
-        .remove(0);
-    let (_, outputs, _, _) = engine
-        .registry
-        .done_execution(&record.current_key.unwrap())
-        .await
-        .unwrap()
-        .unwrap();
+    let (outputs, _) = xslider_tests::done_node(&engine.registry, "handmade", "labels").await;
     let (_, batches) =
         xslider_store::table::read_parquet(&engine.store.object_path(&outputs[0].hash)).unwrap();
     let column = |name: &str| -> Vec<Option<f64>> {
@@ -528,18 +506,7 @@ async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix
         // Double integration of a biased accelerometer: metres, not centimetres, over 10 s.
         assert!(p50 > 0.05 && p90 >= p50 && p90 < 50.0, "{p50} {p90}");
     }
-    let (_, record) = engine
-        .registry
-        .node(Some("simulated"), "shift")
-        .await
-        .unwrap()
-        .remove(0);
-    let (_, outputs, _, _) = engine
-        .registry
-        .done_execution(&record.current_key.unwrap())
-        .await
-        .unwrap()
-        .unwrap();
+    let (outputs, _) = xslider_tests::done_node(&engine.registry, "simulated", "shift").await;
     let matrix = outputs.iter().find(|o| o.name == "wasserstein").unwrap();
     let (_, batches) =
         xslider_store::table::read_parquet(&engine.store.object_path(&matrix.hash)).unwrap();
@@ -574,18 +541,8 @@ async fn the_data_path_is_deterministic_across_stores() {
         assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
         let mut run = Vec::new();
         for node in ["simulate", "ingest", "sync", "labels", "segments"] {
-            let (_, record) = engine
-                .registry
-                .node(Some("determinism"), node)
-                .await
-                .unwrap()
-                .remove(0);
-            let (_, outputs, _, _) = engine
-                .registry
-                .done_execution(&record.current_key.unwrap())
-                .await
-                .unwrap()
-                .unwrap();
+            let (outputs, _) =
+                xslider_tests::done_node(&engine.registry, "determinism", node).await;
             run.extend(outputs.into_iter().map(|o| (node, o.name, o.hash)));
         }
         hashes.push(run);

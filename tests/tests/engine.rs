@@ -195,16 +195,7 @@ async fn artifact_path(h: &Harness, experiment: &str, node: &str) -> std::path::
     let registry = xslider_store::Registry::open(&store.registry_path())
         .await
         .unwrap();
-    let (_, record) = registry
-        .node(Some(experiment), node)
-        .await
-        .unwrap()
-        .remove(0);
-    let (_, outputs, _, _) = registry
-        .done_execution(&record.current_key.unwrap())
-        .await
-        .unwrap()
-        .expect("node is done");
+    let (outputs, _) = xslider_tests::done_node(&registry, experiment, node).await;
     registry.close().await;
     store.object_path(&outputs[0].hash)
 }
