@@ -4,7 +4,7 @@
 # split 80/20 by blocks, and compared across domains (CDFs of the acceleration norm and their
 # Wasserstein distances).
 experiment: quickstart
-description: Simulate 8 short xSlider sessions and take them from raw messages to segmented sequences.
+description: Simulate 8 short xSlider sessions, take them from raw messages to segmented sequences, and train and evaluate a small deep inertial tracker against the fusion baseline.
 
 stages:
   simulate:
@@ -43,3 +43,26 @@ stages:
   evaluate-fusion:
     kind: evaluate
     inputs: { predictions: fusion, segments: segments }
+
+  # The paper's deep inertial tracker, small enough to train in about a minute on 2 cores:
+  # trained on the pooled training splits of all eight domains, evaluated on each test split.
+  tracker:
+    kind: train-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params:
+      conv_channels: 32
+      lstm_hidden: 64
+      latent: 32
+      regressor_hidden: 32
+      epochs: 25
+      batch_size: 16
+      learning_rate: 0.003
+
+  predict-tracker:
+    kind: predict
+    inputs: { model: tracker, segments: segments }
+
+  evaluate-tracker:
+    kind: evaluate
+    inputs: { predictions: predict-tracker, segments: segments }

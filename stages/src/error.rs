@@ -18,6 +18,8 @@ pub enum StagesError {
     Store(#[from] xslider_store::StoreError),
     #[error("arrow: {0}")]
     Arrow(#[from] arrow::error::ArrowError),
+    #[error(transparent)]
+    Model(#[from] xslider_models::ModelError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -33,7 +35,15 @@ impl StagesError {
         let kind = match &error {
             StagesError::BadRecord { .. }
             | StagesError::BadFile { .. }
-            | StagesError::BadColumn { .. } => xslider_pipeline::StageErrorKind::BadInput,
+            | StagesError::BadColumn { .. }
+            | StagesError::Model(xslider_models::ModelError::Config(_))
+            | StagesError::Model(xslider_models::ModelError::Data(_))
+            | StagesError::Model(xslider_models::ModelError::Checkpoint { .. }) => {
+                xslider_pipeline::StageErrorKind::BadInput
+            }
+            StagesError::Model(xslider_models::ModelError::Cancelled) => {
+                return xslider_pipeline::StageError::cancelled()
+            }
             _ => xslider_pipeline::StageErrorKind::Failed,
         };
         xslider_pipeline::StageError {

@@ -14,6 +14,7 @@ mod fusion_baseline;
 mod import_table;
 mod ingest;
 mod label;
+pub mod learn;
 mod rng;
 mod segment;
 mod simulate;
@@ -49,6 +50,9 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(domain_shift::DomainShift);
     registry.register(fusion_baseline::FusionBaseline);
     registry.register(evaluate::Evaluate);
+    registry.register(learn::TrainTracker);
+    registry.register(learn::TrainRonin);
+    registry.register(learn::Predict);
 }
 
 pub fn builtin_stages() -> StageRegistry {

@@ -154,7 +154,8 @@ impl Stage for Segmentation {
         "segmentation"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: the tables carry the BNO055 fused heading (`fusion_heading_rad`) for RoNIN.
+        2
     }
     fn doc(&self) -> &'static str {
         "Cuts fixed-length sequences from valid stretches, splits them into train and test by blocks deterministically, and computes normalisation statistics on training data only."
@@ -211,7 +212,7 @@ impl Stage for Segmentation {
     }
     fn outputs(&self) -> Vec<OutputSpec> {
         vec![
-            OutputSpec { name: "train", format: "parquet", doc: "training sequences, one row per sample: sequence, k, t_ns, channels (float32), dx_m, dy_m, dd_m, dphi_rad, x_m, y_m, heading_rad" },
+            OutputSpec { name: "train", format: "parquet", doc: "training sequences, one row per sample: sequence, k, t_ns, channels (float32), dx_m, dy_m, dd_m, dphi_rad, x_m, y_m, heading_rad, fusion_heading_rad (the BNO055 heading)" },
             OutputSpec { name: "test", format: "parquet", doc: "test sequences, same columns" },
             OutputSpec { name: "sequences", format: "parquet", doc: "sequence, split, block, start_ns" },
             OutputSpec { name: "normalisation", format: "json", doc: "per-channel mean and std over training samples" },
@@ -222,7 +223,8 @@ impl Stage for Segmentation {
         let synced_input = ctx.single_input("synced")?;
         let imu = ctx.string("imu")?.to_owned();
         let channels = ctx.strings("channels")?;
-        let mut wanted = vec!["t_ns".to_owned(), "valid".to_owned()];
+        let fusion_heading = format!("{}_heading_rad", if imu == "imu1" { "fusion1" } else { "fusion2" });
+        let mut wanted = vec!["t_ns".to_owned(), "valid".to_owned(), fusion_heading.clone()];
         wanted.extend(channels.iter().map(|c| format!("{imu}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
         let synced = read_table_columns(synced_input.path("synced")?, &wanted)
@@ -279,6 +281,11 @@ impl Stage for Segmentation {
         label_columns.push((
             "heading_rad".to_owned(),
             numeric_column(&labels, "heading_rad").map_err(StagesError::into_stage_error)?,
+        ));
+        // The device's own heading estimate, which RoNIN rotates its inputs with.
+        label_columns.push((
+            "fusion_heading_rad".to_owned(),
+            numeric_column(&synced, &fusion_heading).map_err(StagesError::into_stage_error)?,
         ));
 
         let starts = cut_sequences(&valid, length);

@@ -1,0 +1,107 @@
+//! A stacked LSTM in PyTorch's parameterisation (gates i, f, g, o; `weight_ih_l{k}`,
+//! `weight_hh_l{k}`, `bias_ih_l{k}`, `bias_hh_l{k}`), run step by step over lists of per-step
+//! tensors.
+//!
+//! Why lists and not one [B, S, F] tensor: burn's autodiff differentiates a slice by writing
+//! the gradient into a zero tensor of the parent's full shape, so slicing S steps out of one
+//! tracked tensor costs S full-size allocations and additions in the backward pass. Keeping
+//! every step's tensors separate (and stacking only the final outputs, whose backward is a
+//! cheap split) avoids that; it is what made this layer several times faster than
+//! `burn::nn::Lstm` on the canonical shape.
+
+use burn::tensor::activation::sigmoid;
+use burn::tensor::Tensor;
+
+use crate::params::{Init, Params};
+use crate::rng::SplitMix64;
+
+#[derive(Clone, Debug)]
+struct LstmLayer {
+    w_ih: usize,
+    w_hh: usize,
+    b_ih: usize,
+    b_hh: usize,
+}
+
+#[derive(Clone, Debug)]
+pub struct Lstm {
+    layers: Vec<LstmLayer>,
+    pub hidden: usize,
+}
+
+impl Lstm {
+    /// Adds the parameters of a `layers`-deep LSTM named `{prefix}.…` to `params`, initialised
+    /// as PyTorch does (uniform in ±1/sqrt(hidden)).
+    pub fn new(
+        prefix: &str,
+        input: usize,
+        hidden: usize,
+        layers: usize,
+        params: &mut Params,
+        rng: &mut SplitMix64,
+    ) -> Lstm {
+        let bound = 1.0 / (hidden as f64).sqrt();
+        let init = Init::Uniform(bound);
+        let layers = (0..layers)
+            .map(|l| {
+                let fan_in = if l == 0 { input } else { hidden };
+                LstmLayer {
+                    w_ih: params.add(
+                        &format!("{prefix}.weight_ih_l{l}"),
+                        &[4 * hidden, fan_in],
+                        init,
+                        rng,
+                    ),
+                    w_hh: params.add(
+                        &format!("{prefix}.weight_hh_l{l}"),
+                        &[4 * hidden, hidden],
+                        init,
+                        rng,
+                    ),
+                    b_ih: params.add(&format!("{prefix}.bias_ih_l{l}"), &[4 * hidden], init, rng),
+                    b_hh: params.add(&format!("{prefix}.bias_hh_l{l}"), &[4 * hidden], init, rng),
+                }
+            })
+            .collect();
+        Lstm { layers, hidden }
+    }
+
+    /// Runs all layers over the per-step inputs ([B, F] each) from zero states; returns the last
+    /// layer's hidden state per step.
+    pub fn forward(&self, p: &Params, mut steps: Vec<Tensor<2>>) -> Vec<Tensor<2>> {
+        for layer in &self.layers {
+            steps = self.layer_forward(p, layer, steps);
+        }
+        steps
+    }
+
+    fn layer_forward(&self, p: &Params, l: &LstmLayer, inputs: Vec<Tensor<2>>) -> Vec<Tensor<2>> {
+        let h_dim = self.hidden;
+        let w_ih_t = p.matrix(l.w_ih).transpose();
+        let w_hh_t = p.matrix(l.w_hh).transpose();
+        let bias = (p.vector(l.b_ih) + p.vector(l.b_hh)).unsqueeze::<2>();
+        let mut state: Option<(Tensor<2>, Tensor<2>)> = None;
+        let mut out = Vec::with_capacity(inputs.len());
+        for x in inputs {
+            let mut gates = x.matmul(w_ih_t.clone()) + bias.clone();
+            if let Some((h, _)) = &state {
+                gates = gates + h.clone().matmul(w_hh_t.clone());
+            }
+            // One sigmoid over all four gates (the g quarter is unused) costs less than three
+            // separate ones on this backend.
+            let act = sigmoid(gates.clone());
+            let i = act.clone().narrow(1, 0, h_dim);
+            let f = act.clone().narrow(1, h_dim, h_dim);
+            let o = act.narrow(1, 3 * h_dim, h_dim);
+            let g = gates.narrow(1, 2 * h_dim, h_dim).tanh();
+            let c = match state {
+                Some((_, c)) => f * c + i * g,
+                None => i * g,
+            };
+            let h = o * c.clone().tanh();
+            out.push(h.clone());
+            state = Some((h, c));
+        }
+        out
+    }
+}

@@ -1,0 +1,207 @@
+//! The paper's deep inertial tracker (section "Representation Learning").
+//!
+//! E: g_loc, a CNN over each window of `window` raw samples (conv layers of `conv_channels`,
+//! kernel `kernel`, ReLU, then the mean over the window), g_ar, a stacked LSTM over the S window
+//! summaries, and L, a linear layer giving the latent z_s. R: at state s, two linear layers with
+//! a ReLU between them, fed z_s and the previous estimate y_{s-1} (y_0 = 0): the explicit
+//! feedback, not detached. Heads: Cartesian (dx, dy) or Polar (dd, dphi = pi * tanh(.)).
+//!
+//! Parameter names and shapes are those of `shared/bench/pytorch-reference/model.py` for the
+//! default two conv layers (`conv1`, `conv2`, `lstm`, `fc_latent`, `r1`, `r2`).
+
+use burn::tensor::activation::relu;
+use burn::tensor::module::conv1d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::config::{Head, TrackerConfig};
+use crate::lstm::Lstm;
+use crate::params::{Init, Params};
+use crate::rng::SplitMix64;
+
+#[derive(Clone, Debug)]
+pub struct Tracker {
+    pub config: TrackerConfig,
+    /// Per-component scale of the targets: the regressor works in units of it.
+    pub target_scale: [f32; 2],
+    conv: Vec<(usize, usize)>,
+    lstm: Lstm,
+    latent: (usize, usize),
+    r1: (usize, usize),
+    r2: (usize, usize),
+}
+
+fn linear_params(
+    params: &mut Params,
+    name: &str,
+    fan_in: usize,
+    fan_out: usize,
+    rng: &mut SplitMix64,
+) -> (usize, usize) {
+    let init = Init::Uniform(1.0 / (fan_in as f64).sqrt());
+    (
+        params.add(&format!("{name}.weight"), &[fan_out, fan_in], init, rng),
+        params.add(&format!("{name}.bias"), &[fan_out], init, rng),
+    )
+}
+
+/// x [N, in] -> x W^T + b.
+pub(crate) fn linear(p: &Params, (w, b): (usize, usize), x: Tensor<2>) -> Tensor<2> {
+    x.matmul(p.matrix(w).transpose()) + p.vector(b).unsqueeze::<2>()
+}
+
+impl Tracker {
+    /// A tracker with fresh parameters drawn from `seed` (PyTorch's default initialisation).
+    pub fn new(config: TrackerConfig, seed: u64, device: &Device) -> (Tracker, Params) {
+        let mut rng = SplitMix64::new(seed ^ 0x7472_6163_6b65_7221);
+        let mut params = Params::new(device);
+        let mut conv = Vec::new();
+        let mut in_channels = config.channels;
+        for l in 0..config.conv_layers {
+            let fan_in = in_channels * config.kernel;
+            let init = Init::Uniform(1.0 / (fan_in as f64).sqrt());
+            conv.push((
+                params.add(
+                    &format!("conv{}.weight", l + 1),
+                    &[config.conv_channels, in_channels, config.kernel],
+                    init,
+                    &mut rng,
+                ),
+                params.add(
+                    &format!("conv{}.bias", l + 1),
+                    &[config.conv_channels],
+                    init,
+                    &mut rng,
+                ),
+            ));
+            in_channels = config.conv_channels;
+        }
+        let lstm = Lstm::new(
+            "lstm",
+            config.conv_channels,
+            config.lstm_hidden,
+            config.lstm_layers,
+            &mut params,
+            &mut rng,
+        );
+        let latent = linear_params(
+            &mut params,
+            "fc_latent",
+            config.lstm_hidden,
+            config.latent,
+            &mut rng,
+        );
+        let r1 = linear_params(
+            &mut params,
+            "r1",
+            config.latent + 2,
+            config.regressor_hidden,
+            &mut rng,
+        );
+        let r2 = linear_params(&mut params, "r2", config.regressor_hidden, 2, &mut rng);
+        (
+            Tracker {
+                config,
+                target_scale: [1.0, 1.0],
+                conv,
+                lstm,
+                latent,
+                r1,
+                r2,
+            },
+            params,
+        )
+    }
+
+    /// x [B, S * window, channels] -> the latent z_s per state, each [B, latent].
+    pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
+        let [b, t, c] = x.dims();
+        let w = self.config.window;
+        let s = t / w;
+        assert_eq!(s * w, t, "the sequence is not a whole number of windows");
+        let pad = self.config.kernel / 2;
+        let options = ConvOptions::new([1], [pad], [1], 1);
+        // g_loc over all windows at once: [B*S, C, W].
+        let mut h = x.reshape([b * s, w, c]).swap_dims(1, 2);
+        for &(weight, bias) in &self.conv {
+            h = relu(conv1d(
+                h,
+                p.cube(weight),
+                Some(p.vector(bias)),
+                options.clone(),
+            ));
+        }
+        let summaries = h.mean_dim(2).reshape([b, s, self.config.conv_channels]);
+        // One slice per state of this small tensor; the LSTM then runs on per-step tensors.
+        let steps: Vec<Tensor<2>> = (0..s)
+            .map(|k| {
+                summaries
+                    .clone()
+                    .narrow(1, k, 1)
+                    .reshape([b, self.config.conv_channels])
+            })
+            .collect();
+        self.lstm
+            .forward(p, steps)
+            .into_iter()
+            .map(|a| linear(p, self.latent, a))
+            .collect()
+    }
+
+    /// The regressor with its feedback loop over the latents; returns [B, S, 2] in physical
+    /// units (metres, or metres and radians for Polar).
+    pub fn regress(&self, p: &Params, latents: Vec<Tensor<2>>) -> Tensor<3> {
+        let device = latents[0].device();
+        let latent = self.config.latent;
+        let w1 = p.matrix(self.r1.0);
+        let (w_z, w_y) = (
+            w1.clone().narrow(1, 0, latent).transpose(),
+            w1.narrow(1, latent, 2).transpose(),
+        );
+        let b1 = p.vector(self.r1.1).unsqueeze::<2>();
+        let scale = Tensor::<2>::from_data(
+            TensorData::new(self.target_scale.to_vec(), [1, 2]),
+            &device,
+        );
+        let mut previous: Option<Tensor<2>> = None; // the last estimate in units of the scale
+        let mut out = Vec::with_capacity(latents.len());
+        for z in latents {
+            let mut pre = z.matmul(w_z.clone()) + b1.clone();
+            if let (true, Some(y)) = (self.config.feedback, &previous) {
+                pre = pre + y.clone().matmul(w_y.clone());
+            }
+            let u = linear(p, self.r2, relu(pre));
+            let units = match self.config.head {
+                Head::Cartesian => u,
+                Head::Polar => {
+                    let dd = u.clone().narrow(1, 0, 1);
+                    let dphi = u.narrow(1, 1, 1).tanh().mul_scalar(std::f32::consts::PI)
+                        / scale.clone().narrow(1, 1, 1);
+                    Tensor::cat(vec![dd, dphi], 1)
+                }
+            };
+            out.push(units.clone() * scale.clone());
+            previous = Some(units);
+        }
+        Tensor::stack(out, 1)
+    }
+
+    pub fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
+        self.regress(p, self.encode(p, x))
+    }
+}
+
+impl crate::train::SequenceModel for Tracker {
+    fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
+        Tracker::forward(self, p, x)
+    }
+    fn loss(&self, prediction: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
+        crate::train::scaled_mse(prediction, target, self.target_scale)
+    }
+    fn target_scale(&self) -> [f32; 2] {
+        self.target_scale
+    }
+    fn set_target_scale(&mut self, scale: [f32; 2]) {
+        self.target_scale = scale;
+    }
+}

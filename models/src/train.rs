@@ -1,0 +1,440 @@
+//! The training loop every learner shares: mini-batches of sequences in a seeded order, Adam
+//! with a learning-rate schedule, global-norm gradient clipping, early stopping on a validation
+//! split of the training sequences, divergence checks, and a checkpoint after every epoch from
+//! which a killed run resumes to the same result as an uninterrupted one.
+//!
+//! The loop is open to the next steps: [`TrainHooks::extra_loss`] adds terms (an adaptation
+//! loss drawing its own batches from other domains) to each batch's loss.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::adam::Adam;
+use crate::checkpoint::{self, HostTensor};
+use crate::config::{Schedule, TrainConfig};
+use crate::data::SequenceSet;
+use crate::params::{tensor_to_vec, Params};
+use crate::rng::SplitMix64;
+use crate::ModelError;
+
+/// What the loop needs of a model.
+pub trait SequenceModel {
+    /// Predictions [B, S, 2] in physical units for inputs [B, T, C].
+    fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3>;
+    /// The batch loss in normalised units (a one-element tensor).
+    fn loss(&self, prediction: Tensor<3>, target: Tensor<3>) -> Tensor<1>;
+    fn target_scale(&self) -> [f32; 2];
+    fn set_target_scale(&mut self, scale: [f32; 2]);
+    /// Transforms a training batch's host values ([B, T, C] inputs, [B, S, 2] targets) before
+    /// the step (RoNIN's random yaw), drawing from `rng`. Training only.
+    fn augment(
+        &self,
+        _inputs: &mut [f32],
+        _targets: &mut [f32],
+        _batch: usize,
+        _rng: &mut SplitMix64,
+    ) {
+    }
+}
+
+/// Mean squared error of `prediction` against `target`, both divided by `scale` per component.
+pub fn scaled_mse(prediction: Tensor<3>, target: Tensor<3>, scale: [f32; 2]) -> Tensor<1> {
+    let device = prediction.device();
+    let inverse = Tensor::<3>::from_data(
+        burn::tensor::TensorData::new(vec![1.0 / scale[0], 1.0 / scale[1]], [1, 1, 2]),
+        &device,
+    );
+    ((prediction - target) * inverse).powi_scalar(2).mean()
+}
+
+/// One epoch's figures, as they go into the registry's series and the training history.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub validation_loss: f64,
+    pub learning_rate: f64,
+    pub grad_norm_mean: f64,
+    /// Batches whose gradient norm exceeded the clipping threshold.
+    pub clipped_batches: usize,
+}
+
+/// The loop's state between epochs: everything a resumed run needs besides the tensors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopState {
+    /// Epochs completed.
+    pub epoch: usize,
+    pub rng_state: u64,
+    pub learning_rate: f64,
+    pub best_loss: f64,
+    pub best_epoch: usize,
+    pub epochs_without_improvement: usize,
+    pub epochs_since_decay: usize,
+    pub stopped_early: bool,
+    pub history: Vec<EpochRecord>,
+    /// Identifies the run a checkpoint belongs to (configuration and data).
+    pub fingerprint: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrainOutcome {
+    pub epochs_run: usize,
+    pub best_epoch: usize,
+    pub best_loss: f64,
+    pub stopped_early: bool,
+    pub resumed_from_epoch: Option<usize>,
+    pub train_sequences: usize,
+    pub validation_sequences: usize,
+    pub history: Vec<EpochRecord>,
+}
+
+/// Callbacks of the loop. Returning an error stops training (a cancelled run keeps its last
+/// checkpoint).
+pub trait TrainHooks<M> {
+    fn batch(&mut self, _epoch: usize, _done: usize, _total: usize) -> Result<(), ModelError> {
+        Ok(())
+    }
+    fn epoch(&mut self, _record: &EpochRecord) -> Result<(), ModelError> {
+        Ok(())
+    }
+    /// Extra loss terms for this batch, computed with the tracked parameters.
+    fn extra_loss(&mut self, _model: &M, _params: &Params, _epoch: usize) -> Option<Tensor<1>> {
+        None
+    }
+}
+
+/// Hooks that do nothing.
+pub struct NoHooks;
+impl<M> TrainHooks<M> for NoHooks {}
+
+/// Splits `n` sequences into (train, validation) indices, deterministically from `seed`.
+pub fn validation_split(n: usize, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let mut order: Vec<usize> = (0..n).collect();
+    SplitMix64::new(seed ^ 0x7661_6c69_6461_7465).shuffle(&mut order);
+    let mut n_val = (fraction * n as f64).round() as usize;
+    if fraction > 0.0 && n >= 2 {
+        n_val = n_val.clamp(1, n - 1);
+    }
+    let mut validation = order[..n_val].to_vec();
+    let mut train = order[n_val..].to_vec();
+    validation.sort_unstable();
+    train.sort_unstable();
+    (train, validation)
+}
+
+fn learning_rate(cfg: &TrainConfig, epoch: usize, current: f64) -> f64 {
+    match cfg.schedule {
+        Schedule::Constant | Schedule::Plateau => current,
+        Schedule::Cosine => {
+            let progress = epoch as f64 / cfg.epochs.max(1) as f64;
+            let floor = cfg.min_lr_factor;
+            cfg.learning_rate
+                * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+        }
+    }
+}
+
+/// Mean loss of `params` over sequences `indices`, without gradients.
+pub fn evaluate_loss<M: SequenceModel>(
+    model: &M,
+    params: &Params,
+    data: &SequenceSet,
+    indices: &[usize],
+    batch: usize,
+) -> f64 {
+    let mut total = 0.0;
+    for chunk in indices.chunks(batch.max(1)) {
+        let x = data.input_batch(chunk, &params.device);
+        let y = data.target_batch(chunk, &params.device);
+        let loss = model.loss(model.forward(params, x), y);
+        total += loss.into_scalar::<f32>() as f64 * chunk.len() as f64;
+    }
+    total / indices.len().max(1) as f64
+}
+
+/// Predictions [n, S, 2] (physical units) for every sequence of `data`.
+pub fn predict<M: SequenceModel>(
+    model: &M,
+    params: &Params,
+    data: &SequenceSet,
+    batch: usize,
+) -> Vec<f32> {
+    let indices: Vec<usize> = (0..data.len()).collect();
+    let mut out = Vec::with_capacity(data.len() * data.states * 2);
+    for chunk in indices.chunks(batch.max(1)) {
+        let x = data.input_batch(chunk, &params.device);
+        out.extend(tensor_to_vec(model.forward(params, x)));
+    }
+    out
+}
+
+fn host_tensors(prefix: &str, params: &Params, values: &[Vec<f32>]) -> Vec<HostTensor> {
+    params
+        .entries
+        .iter()
+        .zip(values)
+        .map(|(p, v)| HostTensor {
+            name: format!("{prefix}{}", p.name),
+            shape: p.shape.clone(),
+            values: v.clone(),
+        })
+        .collect()
+}
+
+fn vectors_of(tensors: &[Tensor<1>]) -> Vec<Vec<f32>> {
+    tensors.iter().map(|t| tensor_to_vec(t.clone())).collect()
+}
+
+struct Checkpointed {
+    params: Vec<Vec<f32>>,
+    best: Vec<Vec<f32>>,
+    adam_m: Vec<Vec<f32>>,
+    adam_v: Vec<Vec<f32>>,
+    adam_step: u64,
+    state: LoopState,
+}
+
+fn save_checkpoint(
+    path: &Path,
+    params: &Params,
+    best: &[Vec<f32>],
+    adam: &Adam,
+    state: &LoopState,
+) -> Result<(), ModelError> {
+    let mut tensors = host_tensors("model.", params, &params.to_host());
+    tensors.extend(host_tensors("best.", params, best));
+    tensors.extend(host_tensors("adam.m.", params, &vectors_of(&adam.m)));
+    tensors.extend(host_tensors("adam.v.", params, &vectors_of(&adam.v)));
+    let mut metadata = HashMap::new();
+    metadata.insert("format".into(), "xslider-checkpoint/1".into());
+    metadata.insert("adam_step".into(), adam.step.to_string());
+    metadata.insert(
+        "loop".into(),
+        serde_json::to_string(state).expect("serialises"),
+    );
+    checkpoint::write(path, &tensors, metadata)
+}
+
+fn load_checkpoint(path: &Path, params: &Params) -> Result<Checkpointed, ModelError> {
+    let (tensors, metadata) = checkpoint::read(path)?;
+    let bad = |message: String| ModelError::Checkpoint {
+        path: path.to_owned(),
+        message,
+    };
+    let by_name: HashMap<&str, &HostTensor> =
+        tensors.iter().map(|t| (t.name.as_str(), t)).collect();
+    let group = |prefix: &str| -> Result<Vec<Vec<f32>>, ModelError> {
+        params
+            .entries
+            .iter()
+            .map(|p| {
+                let name = format!("{prefix}{}", p.name);
+                match by_name.get(name.as_str()) {
+                    Some(t) if t.shape == p.shape => Ok(t.values.clone()),
+                    Some(t) => Err(bad(format!(
+                        "{name} has shape {:?}, the model expects {:?}",
+                        t.shape, p.shape
+                    ))),
+                    None => Err(bad(format!("{name} is missing"))),
+                }
+            })
+            .collect()
+    };
+    let state: LoopState = serde_json::from_str(
+        metadata
+            .get("loop")
+            .ok_or_else(|| bad("no loop state".into()))?,
+    )
+    .map_err(|e| bad(format!("loop state: {e}")))?;
+    Ok(Checkpointed {
+        params: group("model.")?,
+        best: group("best.")?,
+        adam_m: group("adam.m.")?,
+        adam_v: group("adam.v.")?,
+        adam_step: metadata
+            .get("adam_step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("no adam_step".into()))?,
+        state,
+    })
+}
+
+fn to_device(values: Vec<Vec<f32>>, like: &Params) -> Result<Vec<Tensor<1>>, ModelError> {
+    let mut copy = like.clone();
+    copy.set_host(values)?;
+    Ok(copy.entries.into_iter().map(|p| p.value).collect())
+}
+
+/// Trains `params` of `model` on `data`; on return `params` holds the best parameters (by
+/// validation loss). With `checkpoint`, the state is saved after every epoch and a run finding a
+/// checkpoint of the same `fingerprint` continues from it.
+pub fn fit<M: SequenceModel>(
+    model: &mut M,
+    params: &mut Params,
+    data: &SequenceSet,
+    cfg: &TrainConfig,
+    fingerprint: &str,
+    checkpoint: Option<&Path>,
+    hooks: &mut dyn TrainHooks<M>,
+) -> Result<TrainOutcome, ModelError> {
+    cfg.validate()?;
+    if data.is_empty() {
+        return Err(ModelError::Data("no training sequence".into()));
+    }
+    let (train_idx, val_idx) = validation_split(data.len(), cfg.validation_fraction, cfg.seed);
+    model.set_target_scale(data.target_scale(&train_idx));
+
+    let mut adam = Adam::new(params);
+    let mut best = params.to_host();
+    let mut state = LoopState {
+        epoch: 0,
+        rng_state: SplitMix64::new(cfg.seed ^ 0x6261_7463_6865_7321).state(),
+        learning_rate: cfg.learning_rate,
+        best_loss: f64::INFINITY,
+        best_epoch: 0,
+        epochs_without_improvement: 0,
+        epochs_since_decay: 0,
+        stopped_early: false,
+        history: Vec::new(),
+        fingerprint: fingerprint.to_owned(),
+    };
+    let mut resumed_from_epoch = None;
+    if let Some(path) = checkpoint.filter(|p| p.exists()) {
+        let saved = load_checkpoint(path, params)?;
+        if saved.state.fingerprint == fingerprint {
+            params.set_host(saved.params)?;
+            best = saved.best;
+            adam.m = to_device(saved.adam_m, params)?;
+            adam.v = to_device(saved.adam_v, params)?;
+            adam.step = saved.adam_step;
+            resumed_from_epoch = Some(saved.state.epoch);
+            state = saved.state;
+        }
+    }
+
+    let batches = train_idx.len().div_ceil(cfg.batch_size);
+    while state.epoch < cfg.epochs && !state.stopped_early {
+        let epoch = state.epoch;
+        let lr = learning_rate(cfg, epoch, state.learning_rate);
+        let mut rng = SplitMix64::new(state.rng_state);
+        let mut order = train_idx.clone();
+        rng.shuffle(&mut order);
+        let (mut loss_sum, mut norm_sum, mut clipped) = (0.0, 0.0, 0);
+        for (b, chunk) in order.chunks(cfg.batch_size).enumerate() {
+            hooks.batch(epoch, b, batches)?;
+            let tracked = params.tracked();
+            let (mut inputs, mut targets) = (data.input_values(chunk), data.target_values(chunk));
+            model.augment(&mut inputs, &mut targets, chunk.len(), &mut rng);
+            let x = data.to_input_tensor(inputs, chunk.len(), &tracked.device);
+            let y = data.to_target_tensor(targets, chunk.len(), &tracked.device);
+            let mut loss = model.loss(model.forward(&tracked, x), y);
+            if let Some(extra) = hooks.extra_loss(model, &tracked, epoch) {
+                loss = loss + extra;
+            }
+            let value = loss.clone().into_scalar::<f32>() as f64;
+            if !value.is_finite() {
+                return Err(ModelError::Diverged {
+                    epoch,
+                    batch: b,
+                    loss: value,
+                    why: "the loss is not finite",
+                });
+            }
+            if value > cfg.max_loss {
+                return Err(ModelError::Diverged {
+                    epoch,
+                    batch: b,
+                    loss: value,
+                    why: "the loss exploded past max_loss",
+                });
+            }
+            let grads = loss.backward();
+            let grads: Vec<Option<Tensor<1>>> = tracked
+                .entries
+                .iter()
+                .map(|p| p.value.grad(&grads).map(|g| g.without_autodiff()))
+                .collect();
+            let norm = adam.update(params, grads, lr, cfg.clip_grad_norm, cfg.weight_decay);
+            if !norm.is_finite() {
+                return Err(ModelError::Diverged {
+                    epoch,
+                    batch: b,
+                    loss: value,
+                    why: "the gradient is not finite",
+                });
+            }
+            if cfg.clip_grad_norm > 0.0 && norm > cfg.clip_grad_norm {
+                clipped += 1;
+            }
+            loss_sum += value * chunk.len() as f64;
+            norm_sum += norm;
+        }
+        let train_loss = loss_sum / train_idx.len() as f64;
+        let validation_loss = if val_idx.is_empty() {
+            train_loss
+        } else {
+            evaluate_loss(model, params, data, &val_idx, 256)
+        };
+        if !validation_loss.is_finite() {
+            return Err(ModelError::Diverged {
+                epoch,
+                batch: batches,
+                loss: validation_loss,
+                why: "the validation loss is not finite",
+            });
+        }
+        if validation_loss < state.best_loss {
+            state.best_loss = validation_loss;
+            state.best_epoch = epoch;
+            state.epochs_without_improvement = 0;
+            state.epochs_since_decay = 0;
+            best = params.to_host();
+        } else {
+            state.epochs_without_improvement += 1;
+            state.epochs_since_decay += 1;
+        }
+        if cfg.schedule == Schedule::Plateau && state.epochs_since_decay >= cfg.plateau_patience {
+            state.learning_rate *= cfg.plateau_factor;
+            state.epochs_since_decay = 0;
+        }
+        if cfg.early_stopping_patience > 0
+            && state.epochs_without_improvement >= cfg.early_stopping_patience
+        {
+            state.stopped_early = true;
+        }
+        let record = EpochRecord {
+            epoch,
+            train_loss,
+            validation_loss,
+            learning_rate: lr,
+            grad_norm_mean: norm_sum / batches as f64,
+            clipped_batches: clipped,
+        };
+        state.history.push(record.clone());
+        state.rng_state = rng.state();
+        state.epoch += 1;
+        if let Some(path) = checkpoint {
+            save_checkpoint(path, params, &best, &adam, &state)?;
+        }
+        hooks.epoch(&record)?;
+    }
+    params.set_host(best)?;
+    Ok(TrainOutcome {
+        epochs_run: state.epoch,
+        best_epoch: state.best_epoch,
+        best_loss: state.best_loss,
+        stopped_early: state.stopped_early,
+        resumed_from_epoch,
+        train_sequences: train_idx.len(),
+        validation_sequences: val_idx.len(),
+        history: state.history,
+    })
+}
+
+/// The device a set of parameters lives on.
+pub fn device_of(params: &Params) -> Device {
+    params.device.clone()
+}

@@ -1,0 +1,930 @@
+//! The learners as stages: `train-tracker` (the paper's deep inertial tracker), `train-ronin`
+//! (the RoNIN LSTM baseline) and `predict` (a trained model on a segmentation's test split, as
+//! the `predictions` table `evaluate` reads).
+//!
+//! Frames. The tracker sees only the IMU, so its Cartesian targets are displacements in the
+//! frame of the sequence's initial heading (every sequence starts facing +x); predictions are
+//! rotated back with the known initial pose, as dead reckoning starts from one. The Polar head
+//! predicts distance and heading change and is integrated from the initial heading. RoNIN's
+//! inputs are rotated into the world frame with the BNO055 heading, aligned to the initial pose
+//! at the first sample (RoNIN's own alignment of device orientation to ground truth), and it
+//! regresses world-frame displacement.
+//!
+//! Per-state predictions become per-sample rows by spreading each window's displacement evenly
+//! over its samples, so `evaluate` integrates them at the data rate.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, Int32Array, Int64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use serde::{Deserialize, Serialize};
+use xslider_models::checkpoint::{self, HostTensor};
+use xslider_models::data::SequenceSet;
+use xslider_models::ronin::Ronin;
+use xslider_models::tracker::Tracker;
+use xslider_models::train::{self, EpochRecord, SequenceModel, TrainHooks, TrainOutcome};
+use xslider_models::{Head, ModelError, Params, RoninConfig, TrackerConfig, TrainConfig};
+use xslider_pipeline::{
+    Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
+};
+
+use crate::sync::wrap_angle;
+use crate::table::{int32_column, int64_column as int_column, numeric_column, read_table, write_table};
+use crate::StagesError;
+
+/// The IMU channels the tracker reads by default (9-DoF).
+pub const IMU_CHANNELS: [&str; 9] = [
+    "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z", "mag_x", "mag_y", "mag_z",
+];
+
+/// One split of a segmentation, sequence by sequence.
+pub struct SplitTable {
+    /// Sequence id per sequence, in row order.
+    pub ids: Vec<i32>,
+    /// Samples per sequence.
+    pub length: usize,
+    pub t_ns: Vec<i64>,
+    pub k: Vec<i32>,
+    pub sequence: Vec<i32>,
+    /// Named per-row columns as f64.
+    pub columns: HashMap<String, Vec<f64>>,
+}
+
+impl SplitTable {
+    pub fn read(path: &Path, channels: &[&str]) -> Result<SplitTable, StagesError> {
+        let table = read_table(path)?;
+        let sequence = int32_column(&table, "sequence")?;
+        let k = int32_column(&table, "k")?;
+        let t_ns = int_column(&table, "t_ns")?;
+        let mut columns = HashMap::new();
+        let wanted = channels.iter().copied().chain([
+            "dx_m",
+            "dy_m",
+            "dd_m",
+            "dphi_rad",
+            "heading_rad",
+            "fusion_heading_rad",
+        ]);
+        for name in wanted {
+            columns.insert(name.to_owned(), numeric_column(&table, name)?);
+        }
+        let mut ids = Vec::new();
+        let mut length = 0;
+        let mut start = 0;
+        while start < sequence.len() {
+            let mut end = start;
+            while end < sequence.len() && sequence[end] == sequence[start] {
+                end += 1;
+            }
+            if length == 0 {
+                length = end - start;
+            } else if end - start != length {
+                return Err(StagesError::BadFile {
+                    path: path.to_owned(),
+                    message: format!(
+                        "sequence {} has {} rows, the others {length}",
+                        sequence[start],
+                        end - start
+                    ),
+                });
+            }
+            ids.push(sequence[start]);
+            start = end;
+        }
+        Ok(SplitTable {
+            ids,
+            length,
+            t_ns,
+            k,
+            sequence,
+            columns,
+        })
+    }
+
+    fn column(&self, name: &str) -> &[f64] {
+        &self.columns[name]
+    }
+    fn rows(&self, q: usize) -> std::ops::Range<usize> {
+        q * self.length..(q + 1) * self.length
+    }
+    fn initial_heading(&self, q: usize) -> f64 {
+        self.column("heading_rad")[q * self.length]
+    }
+}
+
+/// Per-channel input normalisation, computed on the training inputs and kept with the model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InputNormalisation {
+    pub channels: Vec<String>,
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+/// How a model's inputs are made from a split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputFrame {
+    /// The IMU's own channels, as recorded.
+    Sensor,
+    /// Gyroscope and accelerometer rotated into the world frame with the fused heading.
+    World,
+}
+
+/// Raw (unnormalised) model inputs of every sequence, [n, T, C] row major.
+fn raw_inputs(split: &SplitTable, frame: InputFrame, channels: &[String]) -> Vec<f64> {
+    let n = split.ids.len();
+    match frame {
+        InputFrame::Sensor => {
+            let cols: Vec<&[f64]> = channels.iter().map(|c| split.column(c)).collect();
+            let mut out = Vec::with_capacity(n * split.length * cols.len());
+            for row in 0..n * split.length {
+                out.extend(cols.iter().map(|c| c[row]));
+            }
+            out
+        }
+        InputFrame::World => {
+            let get = |name: &str| split.column(name);
+            let (gx, gy, gz) = (get("gyr_x"), get("gyr_y"), get("gyr_z"));
+            let (ax, ay, az) = (get("acc_x"), get("acc_y"), get("acc_z"));
+            let fused = get("fusion_heading_rad");
+            let mut out = Vec::with_capacity(n * split.length * 6);
+            for q in 0..n {
+                let rows = split.rows(q);
+                let align = split.initial_heading(q) - fused[rows.start];
+                for r in rows {
+                    let (s, c) = (fused[r] + align).sin_cos();
+                    out.extend([
+                        c * gx[r] - s * gy[r],
+                        s * gx[r] + c * gy[r],
+                        gz[r],
+                        c * ax[r] - s * ay[r],
+                        s * ax[r] + c * ay[r],
+                        az[r],
+                    ]);
+                }
+            }
+            out
+        }
+    }
+}
+
+pub const WORLD_CHANNELS: [&str; 6] = ["gyr_e", "gyr_n", "gyr_z", "acc_e", "acc_n", "acc_z"];
+
+/// Mean and standard deviation per channel of [rows, C] values; for world-frame inputs the
+/// horizontal pairs share one scale around zero so that yaw rotations keep them consistent.
+fn normalisation_of(values: &[f64], channels: &[String], frame: InputFrame) -> InputNormalisation {
+    let c = channels.len();
+    let rows = (values.len() / c).max(1) as f64;
+    let (mut sum, mut sum2) = (vec![0.0; c], vec![0.0; c]);
+    for row in values.chunks_exact(c) {
+        for j in 0..c {
+            sum[j] += row[j];
+            sum2[j] += row[j] * row[j];
+        }
+    }
+    let mut mean: Vec<f64> = sum.iter().map(|s| s / rows).collect();
+    let mut std: Vec<f64> = (0..c)
+        .map(|j| (sum2[j] / rows - mean[j] * mean[j]).max(0.0).sqrt().max(1e-9))
+        .collect();
+    if frame == InputFrame::World {
+        for (i, j) in [(0, 1), (3, 4)] {
+            let rms = ((sum2[i] + sum2[j]) / (2.0 * rows)).sqrt().max(1e-9);
+            mean[i] = 0.0;
+            mean[j] = 0.0;
+            std[i] = rms;
+            std[j] = rms;
+        }
+    }
+    InputNormalisation {
+        channels: channels.to_vec(),
+        mean,
+        std,
+    }
+}
+
+fn normalise(values: &[f64], norm: &InputNormalisation) -> Vec<f32> {
+    let c = norm.channels.len();
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| ((v - norm.mean[i % c]) / norm.std[i % c]) as f32)
+        .collect()
+}
+
+/// What a model predicts per state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Target {
+    /// (dx, dy) in the initial-heading frame.
+    Cartesian,
+    /// (dd, dphi).
+    Polar,
+    /// (dx, dy) in the world frame.
+    World,
+}
+
+fn targets(split: &SplitTable, target: Target, window: usize) -> Vec<f32> {
+    let (dx, dy) = (split.column("dx_m"), split.column("dy_m"));
+    let (dd, dphi) = (split.column("dd_m"), split.column("dphi_rad"));
+    let mut out = Vec::with_capacity(split.ids.len() * split.length / window * 2);
+    for q in 0..split.ids.len() {
+        let rows = split.rows(q);
+        let (s, c) = (-split.initial_heading(q)).sin_cos();
+        for w in rows.step_by(window) {
+            let r = w..w + window;
+            let (sx, sy): (f64, f64) = (dx[r.clone()].iter().sum(), dy[r.clone()].iter().sum());
+            let pair = match target {
+                Target::Cartesian => (c * sx - s * sy, s * sx + c * sy),
+                Target::World => (sx, sy),
+                Target::Polar => (dd[r.clone()].iter().sum(), dphi[r].iter().sum()),
+            };
+            out.extend([pair.0 as f32, pair.1 as f32]);
+        }
+    }
+    out
+}
+
+/// Everything a model file carries besides its tensors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ModelCard {
+    pub architecture: Architecture,
+    pub target: Target,
+    pub input_frame: InputFrame,
+    pub normalisation: InputNormalisation,
+    pub target_scale: [f32; 2],
+    pub window: usize,
+    pub samples: usize,
+    pub training: TrainingSummary,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Architecture {
+    Tracker(TrackerConfig),
+    Ronin(RoninConfig),
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    pub config: TrainConfig,
+    pub epochs_run: usize,
+    pub best_epoch: usize,
+    pub best_validation_loss: f64,
+    pub stopped_early: bool,
+    pub train_sequences: usize,
+    pub validation_sequences: usize,
+}
+
+/// A loaded model of either kind.
+pub enum AnyModel {
+    Tracker(Tracker),
+    Ronin(Ronin),
+}
+
+impl SequenceModel for AnyModel {
+    fn forward(&self, p: &Params, x: xslider_models::Tensor<3>) -> xslider_models::Tensor<3> {
+        match self {
+            AnyModel::Tracker(m) => SequenceModel::forward(m, p, x),
+            AnyModel::Ronin(m) => m.forward(p, x),
+        }
+    }
+    fn loss(
+        &self,
+        prediction: xslider_models::Tensor<3>,
+        target: xslider_models::Tensor<3>,
+    ) -> xslider_models::Tensor<1> {
+        match self {
+            AnyModel::Tracker(m) => m.loss(prediction, target),
+            AnyModel::Ronin(m) => m.loss(prediction, target),
+        }
+    }
+    fn target_scale(&self) -> [f32; 2] {
+        match self {
+            AnyModel::Tracker(m) => m.target_scale,
+            AnyModel::Ronin(m) => m.target_scale,
+        }
+    }
+    fn set_target_scale(&mut self, scale: [f32; 2]) {
+        match self {
+            AnyModel::Tracker(m) => m.set_target_scale(scale),
+            AnyModel::Ronin(m) => m.set_target_scale(scale),
+        }
+    }
+    fn augment(&self, inputs: &mut [f32], targets: &mut [f32], batch: usize, rng: &mut xslider_models::rng::SplitMix64) {
+        if let AnyModel::Ronin(m) = self {
+            m.augment(inputs, targets, batch, rng)
+        }
+    }
+}
+
+impl AnyModel {
+    fn new(architecture: &Architecture, seed: u64, device: &xslider_models::Device) -> (AnyModel, Params) {
+        match architecture {
+            Architecture::Tracker(c) => {
+                let (m, p) = Tracker::new(c.clone(), seed, device);
+                (AnyModel::Tracker(m), p)
+            }
+            Architecture::Ronin(c) => {
+                let (m, p) = Ronin::new(c.clone(), seed, device);
+                (AnyModel::Ronin(m), p)
+            }
+        }
+    }
+}
+
+const CARD_KEY: &str = "xslider.model";
+
+pub fn save_model(path: &Path, card: &ModelCard, params: &Params) -> Result<(), StagesError> {
+    let tensors: Vec<HostTensor> = params
+        .entries
+        .iter()
+        .zip(params.to_host())
+        .map(|(p, values)| HostTensor {
+            name: p.name.clone(),
+            shape: p.shape.clone(),
+            values,
+        })
+        .collect();
+    let mut metadata = HashMap::new();
+    metadata.insert(
+        CARD_KEY.to_owned(),
+        serde_json::to_string(card).expect("serialises"),
+    );
+    checkpoint::write(path, &tensors, metadata)?;
+    Ok(())
+}
+
+pub fn load_model(
+    path: &Path,
+    device: &xslider_models::Device,
+) -> Result<(ModelCard, AnyModel, Params), StagesError> {
+    let (tensors, metadata) = checkpoint::read(path)?;
+    let bad = |message: String| StagesError::BadFile {
+        path: path.to_owned(),
+        message,
+    };
+    let card: ModelCard = serde_json::from_str(
+        metadata
+            .get(CARD_KEY)
+            .ok_or_else(|| bad(format!("no `{CARD_KEY}` metadata: not an xslider model")))?,
+    )
+    .map_err(|e| bad(format!("{CARD_KEY}: {e}")))?;
+    let (mut model, mut params) = AnyModel::new(&card.architecture, 0, device);
+    let by_name: HashMap<&str, &HostTensor> =
+        tensors.iter().map(|t| (t.name.as_str(), t)).collect();
+    let mut values = Vec::new();
+    for p in &params.entries {
+        match by_name.get(p.name.as_str()) {
+            Some(t) if t.shape == p.shape => values.push(t.values.clone()),
+            Some(t) => {
+                return Err(bad(format!(
+                    "{} has shape {:?}, the architecture needs {:?}",
+                    p.name, t.shape, p.shape
+                )))
+            }
+            None => return Err(bad(format!("parameter {} is missing", p.name))),
+        }
+    }
+    params.set_host(values)?;
+    model.set_target_scale(card.target_scale);
+    if let AnyModel::Ronin(m) = &mut model {
+        m.target_scale = card.target_scale;
+    }
+    Ok((card, model, params))
+}
+
+fn train_config(ctx: &StageContext<'_>) -> Result<TrainConfig, StageError> {
+    Ok(TrainConfig {
+        epochs: ctx.int("epochs")? as usize,
+        batch_size: ctx.int("batch_size")? as usize,
+        learning_rate: ctx.float("learning_rate")?,
+        schedule: xslider_models::config::Schedule::parse(ctx.string("schedule")?)
+            .map_err(|e| StagesError::from(e).into_stage_error())?,
+        min_lr_factor: ctx.float("min_lr_factor")?,
+        plateau_factor: 0.5,
+        plateau_patience: ctx.int("plateau_patience")? as usize,
+        early_stopping_patience: ctx.int("early_stopping_patience")? as usize,
+        validation_fraction: ctx.float("validation_fraction")?,
+        clip_grad_norm: ctx.float("clip_grad_norm")?,
+        max_loss: ctx.float("max_loss")?,
+        weight_decay: ctx.float("weight_decay")?,
+        seed: ctx.seed(),
+    })
+}
+
+fn training_params(epochs: i64) -> Vec<ParamSpec> {
+    vec![
+        ParamSpec::int("epochs", "passes over the training sequences")
+            .default_int(epochs)
+            .range(Some(1.0), None),
+        ParamSpec::int("batch_size", "sequences per mini-batch")
+            .default_int(32)
+            .range(Some(1.0), None),
+        ParamSpec::float("learning_rate", "Adam's initial learning rate")
+            .default_float(1e-3)
+            .range(Some(1e-9), Some(1.0)),
+        ParamSpec::choice(
+            "schedule",
+            &["cosine", "plateau", "constant"],
+            "learning-rate schedule over epochs",
+        )
+        .default_str("cosine"),
+        ParamSpec::float("min_lr_factor", "cosine: final rate as a share of the first")
+            .default_float(0.05)
+            .range(Some(0.0), Some(1.0)),
+        ParamSpec::int("plateau_patience", "plateau: epochs without improvement before halving")
+            .default_int(4)
+            .range(Some(1.0), None),
+        ParamSpec::int(
+            "early_stopping_patience",
+            "stop after this many epochs without a better validation loss (0: never)",
+        )
+        .default_int(10)
+        .range(Some(0.0), None),
+        ParamSpec::float(
+            "validation_fraction",
+            "share of training sequences held out for early stopping",
+        )
+        .default_float(0.1)
+        .range(Some(0.0), Some(0.5)),
+        ParamSpec::float("clip_grad_norm", "global gradient norm limit (0: none)")
+            .default_float(1.0)
+            .range(Some(0.0), None),
+        ParamSpec::float("max_loss", "a batch loss above this fails the node as exploded")
+            .default_float(1e6)
+            .range(Some(0.0), None),
+        ParamSpec::float("weight_decay", "L2 penalty added to the gradient")
+            .default_float(0.0)
+            .range(Some(0.0), None),
+        ParamSpec::choice(
+            "device",
+            &["cpu", "cuda"],
+            "cpu: burn's flex backend (deterministic); cuda needs a build with --features cuda",
+        )
+        .default_str("cpu"),
+    ]
+}
+
+fn segments_inputs() -> Vec<InputSpec> {
+    vec![InputSpec {
+        name: "segments",
+        arity: Arity::Many,
+        doc: "`segmentation` nodes whose training splits are pooled",
+    }]
+}
+
+fn model_outputs() -> Vec<OutputSpec> {
+    vec![
+        OutputSpec {
+            name: "model",
+            format: "safetensors",
+            doc: "parameters under PyTorch names; metadata `xslider.model` holds architecture, normalisation and training summary",
+        },
+        OutputSpec {
+            name: "history",
+            format: "parquet",
+            doc: "epoch, train_loss, validation_loss, learning_rate, grad_norm_mean, clipped_batches",
+        },
+    ]
+}
+
+/// Reports epochs to the registry, progress to the engine, and observes cancellation.
+struct StageHooks<'c, 'a> {
+    ctx: &'c mut StageContext<'a>,
+    epochs: usize,
+}
+
+impl<M> TrainHooks<M> for StageHooks<'_, '_> {
+    fn batch(&mut self, epoch: usize, done: usize, total: usize) -> Result<(), ModelError> {
+        if self.ctx.is_cancelled() {
+            return Err(ModelError::Cancelled);
+        }
+        self.ctx.progress(
+            (epoch * total + done) as u64,
+            (self.epochs * total) as u64,
+        );
+        Ok(())
+    }
+    fn epoch(&mut self, r: &EpochRecord) -> Result<(), ModelError> {
+        let step = r.epoch as i64;
+        self.ctx.series("train_loss", step, r.train_loss);
+        self.ctx.series("validation_loss", step, r.validation_loss);
+        self.ctx.series("learning_rate", step, r.learning_rate);
+        self.ctx.series("grad_norm", step, r.grad_norm_mean);
+        Ok(())
+    }
+}
+
+fn history_table(history: &[EpochRecord]) -> Result<RecordBatch, StagesError> {
+    let f = |g: &dyn Fn(&EpochRecord) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from(history.iter().map(g).collect::<Vec<_>>()))
+    };
+    Ok(RecordBatch::try_new(
+        Arc::new(Schema::new(vec![
+            Field::new("epoch", DataType::Int32, false),
+            Field::new("train_loss", DataType::Float64, false),
+            Field::new("validation_loss", DataType::Float64, false),
+            Field::new("learning_rate", DataType::Float64, false),
+            Field::new("grad_norm_mean", DataType::Float64, false),
+            Field::new("clipped_batches", DataType::Int32, false),
+        ])),
+        vec![
+            Arc::new(Int32Array::from(
+                history.iter().map(|r| r.epoch as i32).collect::<Vec<_>>(),
+            )),
+            f(&|r| r.train_loss),
+            f(&|r| r.validation_loss),
+            f(&|r| r.learning_rate),
+            f(&|r| r.grad_norm_mean),
+            Arc::new(Int32Array::from(
+                history
+                    .iter()
+                    .map(|r| r.clipped_batches as i32)
+                    .collect::<Vec<_>>(),
+            )),
+        ],
+    )?)
+}
+
+/// The shared body of the two training stages.
+fn run_training(
+    ctx: &mut StageContext<'_>,
+    architecture: Architecture,
+    target: Target,
+    frame: InputFrame,
+    channels: Vec<String>,
+    window: usize,
+) -> Result<(), StageError> {
+    let cfg = train_config(ctx)?;
+    let device_name = ctx.string("device")?.to_owned();
+    let device = xslider_models::device::pick(&device_name)
+        .map_err(|e| StagesError::from(e).into_stage_error())?;
+    let channel_refs: Vec<&str> = IMU_CHANNELS.to_vec();
+    let (mut raw, mut raw_targets, mut samples) = (Vec::new(), Vec::new(), 0);
+    for input in ctx.input("segments")? {
+        let split = SplitTable::read(input.path("train")?, &channel_refs)
+            .map_err(StagesError::into_stage_error)?;
+        if split.ids.is_empty() {
+            continue;
+        }
+        if samples != 0 && split.length != samples {
+            return Err(StageError::bad_input(format!(
+                "the pooled segmentations have sequences of {samples} and {} samples",
+                split.length
+            )));
+        }
+        samples = split.length;
+        if samples % window != 0 {
+            return Err(StageError::bad_input(format!(
+                "sequences of {samples} samples are not a whole number of {window}-sample windows"
+            )));
+        }
+        raw.extend(raw_inputs(&split, frame, &channels));
+        raw_targets.extend(targets(&split, target, window));
+    }
+    if samples == 0 {
+        return Err(StageError::bad_input("the training splits hold no sequence"));
+    }
+    let normalisation = normalisation_of(&raw, &channels, frame);
+    let data = SequenceSet::new(
+        channels.len(),
+        samples,
+        samples / window,
+        normalise(&raw, &normalisation),
+        raw_targets,
+    )
+    .map_err(|e| StagesError::from(e).into_stage_error())?;
+    drop(raw);
+    let (mut model, mut params) = AnyModel::new(&architecture, cfg.seed, &device);
+    let fingerprint = {
+        let mut bytes = serde_json::to_vec(&(&architecture, &cfg, &normalisation)).expect("serialises");
+        bytes.extend(data.inputs.iter().flat_map(|v| v.to_le_bytes()));
+        bytes.extend(data.targets.iter().flat_map(|v| v.to_le_bytes()));
+        xslider_store::hash_bytes(&bytes).to_string()
+    };
+    std::fs::create_dir_all(ctx.work_dir())?;
+    let checkpoint_path = ctx.work_dir().join("checkpoint.safetensors");
+    let epochs = cfg.epochs;
+    let outcome: TrainOutcome = {
+        let mut hooks = StageHooks { ctx, epochs };
+        train::fit(
+            &mut model,
+            &mut params,
+            &data,
+            &cfg,
+            &fingerprint,
+            Some(&checkpoint_path),
+            &mut hooks,
+        )
+        .map_err(|e| StagesError::from(e).into_stage_error())?
+    };
+    if let Some(epoch) = outcome.resumed_from_epoch {
+        tracing::info!(epoch, "resumed from checkpoint");
+    }
+    ctx.metric("epochs_run", outcome.epochs_run as f64);
+    ctx.metric("best_epoch", outcome.best_epoch as f64);
+    ctx.metric("best_validation_loss", outcome.best_loss);
+    ctx.metric("train_sequences", outcome.train_sequences as f64);
+    ctx.metric("validation_sequences", outcome.validation_sequences as f64);
+    ctx.metric("parameters", params.count() as f64);
+    let card = ModelCard {
+        architecture,
+        target,
+        input_frame: frame,
+        normalisation,
+        target_scale: model.target_scale(),
+        window,
+        samples,
+        training: TrainingSummary {
+            config: cfg,
+            epochs_run: outcome.epochs_run,
+            best_epoch: outcome.best_epoch,
+            best_validation_loss: outcome.best_loss,
+            stopped_early: outcome.stopped_early,
+            train_sequences: outcome.train_sequences,
+            validation_sequences: outcome.validation_sequences,
+        },
+    };
+    let path = ctx.create_output("model");
+    save_model(&path, &card, &params).map_err(StagesError::into_stage_error)?;
+    let path = ctx.create_output("history");
+    write_table(&path, &history_table(&outcome.history)?)?;
+    Ok(())
+}
+
+pub struct TrainTracker;
+
+impl Stage for TrainTracker {
+    fn kind(&self) -> &'static str {
+        "train-tracker"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        let mut params = vec![
+            ParamSpec::choice("head", &["cartesian", "polar"], "(dx, dy) or (dd, dphi)")
+                .default_str("cartesian"),
+            ParamSpec::int("window", "samples per state (g_loc's window)")
+                .default_int(14)
+                .range(Some(1.0), None),
+            ParamSpec::int("conv_layers", "convolution layers of g_loc")
+                .default_int(2)
+                .range(Some(1.0), Some(8.0)),
+            ParamSpec::int("conv_channels", "channels of each convolution")
+                .default_int(64)
+                .range(Some(1.0), None),
+            ParamSpec::int("kernel", "convolution kernel (odd)")
+                .default_int(3)
+                .range(Some(1.0), None),
+            ParamSpec::int("lstm_layers", "stacked LSTM layers of g_ar")
+                .default_int(2)
+                .range(Some(1.0), Some(8.0)),
+            ParamSpec::int("lstm_hidden", "LSTM hidden size")
+                .default_int(128)
+                .range(Some(1.0), None),
+            ParamSpec::int("latent", "size of the latent z (layer L)")
+                .default_int(64)
+                .range(Some(1.0), None),
+            ParamSpec::int("regressor_hidden", "hidden size of the regressor R")
+                .default_int(64)
+                .range(Some(1.0), None),
+            ParamSpec::boolean("feedback", "feed R's previous estimate back into it")
+                .default_value(ParamValue::Bool(true)),
+        ];
+        params.extend(training_params(60));
+        params
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        segments_inputs()
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        model_outputs()
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let head = Head::parse(ctx.string("head")?).map_err(|e| StagesError::from(e).into_stage_error())?;
+        let config = TrackerConfig {
+            channels: IMU_CHANNELS.len(),
+            window: ctx.int("window")? as usize,
+            conv_layers: ctx.int("conv_layers")? as usize,
+            conv_channels: ctx.int("conv_channels")? as usize,
+            kernel: ctx.int("kernel")? as usize,
+            lstm_layers: ctx.int("lstm_layers")? as usize,
+            lstm_hidden: ctx.int("lstm_hidden")? as usize,
+            latent: ctx.int("latent")? as usize,
+            regressor_hidden: ctx.int("regressor_hidden")? as usize,
+            head,
+            feedback: ctx.boolean("feedback")?,
+        };
+        config
+            .validate()
+            .map_err(|e| StagesError::from(e).into_stage_error())?;
+        let window = config.window;
+        let target = match head {
+            Head::Cartesian => Target::Cartesian,
+            Head::Polar => Target::Polar,
+        };
+        run_training(
+            ctx,
+            Architecture::Tracker(config),
+            target,
+            InputFrame::Sensor,
+            IMU_CHANNELS.iter().map(|c| c.to_string()).collect(),
+            window,
+        )
+    }
+}
+
+pub struct TrainRonin;
+
+impl Stage for TrainRonin {
+    fn kind(&self) -> &'static str {
+        "train-ronin"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Trains the RoNIN LSTM baseline: gyroscope and accelerometer rotated into the world frame with the BNO055 heading, stacked LSTM, Linear-Linear to world-frame displacement, loss on integrated positions, random-yaw augmentation."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        let mut params = vec![
+            ParamSpec::int("window", "samples averaged into one LSTM step")
+                .default_int(14)
+                .range(Some(1.0), None),
+            ParamSpec::int("lstm_layers", "stacked LSTM layers (RoNIN: 3)")
+                .default_int(3)
+                .range(Some(1.0), Some(8.0)),
+            ParamSpec::int("lstm_hidden", "LSTM hidden size (RoNIN: 100)")
+                .default_int(100)
+                .range(Some(1.0), None),
+            ParamSpec::int("bottleneck", "width of the first linear layer (RoNIN: 10)")
+                .default_int(10)
+                .range(Some(1.0), None),
+        ];
+        params.extend(training_params(60));
+        params
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        segments_inputs()
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        model_outputs()
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let window = ctx.int("window")? as usize;
+        let config = RoninConfig {
+            channels: WORLD_CHANNELS.len(),
+            lstm_layers: ctx.int("lstm_layers")? as usize,
+            lstm_hidden: ctx.int("lstm_hidden")? as usize,
+            bottleneck: ctx.int("bottleneck")? as usize,
+            window,
+        };
+        run_training(
+            ctx,
+            Architecture::Ronin(config),
+            Target::World,
+            InputFrame::World,
+            WORLD_CHANNELS.iter().map(|c| c.to_string()).collect(),
+            window,
+        )
+    }
+}
+
+/// Per-state predictions [n, S, 2] of `split` to per-sample world-frame (dx, dy[, dphi]) rows.
+pub fn predictions_to_rows(
+    split: &SplitTable,
+    target: Target,
+    window: usize,
+    predicted: &[f32],
+) -> (Vec<f64>, Vec<f64>, Option<Vec<f64>>) {
+    let rows = split.ids.len() * split.length;
+    let (mut dx, mut dy) = (Vec::with_capacity(rows), Vec::with_capacity(rows));
+    let mut dphi = (target == Target::Polar).then(|| Vec::with_capacity(rows));
+    let states = split.length / window;
+    for q in 0..split.ids.len() {
+        let heading0 = split.initial_heading(q);
+        let mut heading = heading0;
+        for s in 0..states {
+            let (a, b) = (
+                predicted[(q * states + s) * 2] as f64,
+                predicted[(q * states + s) * 2 + 1] as f64,
+            );
+            let (wx, wy) = match target {
+                Target::World => (a, b),
+                Target::Cartesian => {
+                    let (sin, cos) = heading0.sin_cos();
+                    (cos * a - sin * b, sin * a + cos * b)
+                }
+                Target::Polar => {
+                    // Travel along the mean heading of the window.
+                    let direction = heading + 0.5 * b;
+                    heading = wrap_angle(heading + b);
+                    (a * direction.cos(), a * direction.sin())
+                }
+            };
+            for _ in 0..window {
+                dx.push(wx / window as f64);
+                dy.push(wy / window as f64);
+                if let Some(d) = dphi.as_mut() {
+                    d.push(b / window as f64);
+                }
+            }
+        }
+    }
+    (dx, dy, dphi)
+}
+
+pub struct Predict;
+
+impl Stage for Predict {
+    fn kind(&self) -> &'static str {
+        "predict"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "Runs a trained model (train-tracker or train-ronin) on a segmentation's test split and writes per-sample world-frame displacements for `evaluate`."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![
+            ParamSpec::int("batch_size", "sequences per inference batch")
+                .default_int(256)
+                .range(Some(1.0), None),
+            ParamSpec::choice("device", &["cpu", "cuda"], "where inference runs")
+                .default_str("cpu"),
+        ]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![
+            InputSpec { name: "model", arity: Arity::One, doc: "a `train-tracker` or `train-ronin` node" },
+            InputSpec { name: "segments", arity: Arity::One, doc: "the `segmentation` node whose test split is predicted" },
+        ]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec {
+            name: "predictions",
+            format: "parquet",
+            doc: "sequence, k, t_ns, dx_m, dy_m (world frame, per sample) and dphi_rad for Polar models",
+        }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let device = xslider_models::device::pick(ctx.string("device")?)
+            .map_err(|e| StagesError::from(e).into_stage_error())?;
+        let (card, model, params) = load_model(ctx.single_input("model")?.path("model")?, &device)
+            .map_err(StagesError::into_stage_error)?;
+        let split = SplitTable::read(ctx.single_input("segments")?.path("test")?, &IMU_CHANNELS)
+            .map_err(StagesError::into_stage_error)?;
+        if split.ids.is_empty() {
+            return Err(StageError::bad_input("the test split holds no sequence"));
+        }
+        if split.length != card.samples {
+            return Err(StageError::bad_input(format!(
+                "the model was trained on sequences of {} samples, the test split has {}",
+                card.samples, split.length
+            )));
+        }
+        let raw = raw_inputs(&split, card.input_frame, &card.normalisation.channels);
+        let data = SequenceSet::new(
+            card.normalisation.channels.len(),
+            split.length,
+            split.length / card.window,
+            normalise(&raw, &card.normalisation),
+            targets(&split, card.target, card.window),
+        )
+        .map_err(|e| StagesError::from(e).into_stage_error())?;
+        let predicted = train::predict(&model, &params, &data, ctx.int("batch_size")? as usize);
+        let (dx, dy, dphi) = predictions_to_rows(&split, card.target, card.window, &predicted);
+        let mut fields = vec![
+            Field::new("sequence", DataType::Int32, false),
+            Field::new("k", DataType::Int32, false),
+            Field::new("t_ns", DataType::Int64, false),
+            Field::new("dx_m", DataType::Float64, false),
+            Field::new("dy_m", DataType::Float64, false),
+        ];
+        let mut columns: Vec<ArrayRef> = vec![
+            Arc::new(Int32Array::from(split.sequence.clone())),
+            Arc::new(Int32Array::from(split.k.clone())),
+            Arc::new(Int64Array::from(split.t_ns.clone())),
+            Arc::new(Float64Array::from(dx)),
+            Arc::new(Float64Array::from(dy)),
+        ];
+        if let Some(dphi) = dphi {
+            fields.push(Field::new("dphi_rad", DataType::Float64, false));
+            columns.push(Arc::new(Float64Array::from(dphi)));
+        }
+        let table = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
+            .map_err(StagesError::from)?;
+        let path = ctx.create_output("predictions");
+        write_table(&path, &table)?;
+        ctx.metric("sequences", split.ids.len() as f64);
+        Ok(())
+    }
+}
