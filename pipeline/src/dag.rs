@@ -91,9 +91,19 @@ impl Dag {
                     continue;
                 };
                 let upstream_nodes = &of_stage[upstream.as_str()];
+                // Upstream axes under their names here: gathered ones keep theirs (they do not
+                // reach this stage), the others go through the binding's `rename`.
+                let local = |axes: &BTreeMap<String, ParamValue>| -> BTreeMap<String, ParamValue> {
+                    axes.iter()
+                        .map(|(k, v)| {
+                            let gathered = matches!(&binding.gather, Gather::Axes(g) if g.contains(k));
+                            (if gathered { k.clone() } else { binding.local_axis(k) }, v.clone())
+                        })
+                        .collect()
+                };
                 let upstream_axes: BTreeSet<String> = upstream_nodes
                     .first()
-                    .map(|&i| nodes[i].axes.keys().cloned().collect())
+                    .map(|&i| local(&nodes[i].axes).into_keys().collect())
                     .unwrap_or_default();
                 let shared: BTreeSet<String> = match &binding.gather {
                     Gather::Nothing => upstream_axes,
@@ -106,12 +116,12 @@ impl Dag {
                 let mut by_projection: HashMap<String, Vec<usize>> = HashMap::new();
                 let mut projections: Vec<BTreeMap<String, ParamValue>> = Vec::new();
                 for &i in upstream_nodes {
-                    let key = axes_key(&nodes[i].axes, &shared);
+                    let axes_here = local(&nodes[i].axes);
+                    let key = axes_key(&axes_here, &shared);
                     let entry = by_projection.entry(key).or_default();
                     if entry.is_empty() {
                         projections.push(
-                            nodes[i]
-                                .axes
+                            axes_here
                                 .iter()
                                 .filter(|(k, _)| shared.contains(*k))
                                 .map(|(k, v)| (k.clone(), v.clone()))

@@ -553,3 +553,121 @@ async fn the_data_path_is_deterministic_across_stores() {
         "every artifact is byte-identical in a fresh store"
     );
 }
+
+const LEARN_EXPERIMENT: &str = r#"experiment: learn
+stages:
+  simulate:
+    kind: simulate
+    params: { duration_s: 100 }
+    sweep: { domain: [0, 7] }
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { sequence_s: 4, block_sequences: 1 }
+  tracker:
+    kind: train-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { conv_channels: 8, lstm_hidden: 16, latent: 8, regressor_hidden: 8, epochs: 3, batch_size: 8 }
+    sweep: { head: [cartesian, polar] }
+  predict:
+    kind: predict
+    inputs: { model: tracker, segments: segments }
+  evaluate:
+    kind: evaluate
+    inputs: { predictions: predict, segments: segments }
+  ronin:
+    kind: train-ronin
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { lstm_layers: 1, lstm_hidden: 8, epochs: 2, batch_size: 8 }
+  predict-ronin:
+    kind: predict
+    inputs: { model: ronin, segments: segments }
+  evaluate-ronin:
+    kind: evaluate
+    inputs: { predictions: predict-ronin, segments: segments }
+  per-domain:
+    kind: train-tracker
+    inputs: { segments: segments }
+    params: { conv_channels: 4, lstm_hidden: 4, latent: 4, regressor_hidden: 4, epochs: 1 }
+  cross:
+    kind: predict
+    inputs:
+      model: { from: per-domain, rename: { domain: source } }
+      segments: segments
+"#;
+
+#[tokio::test]
+async fn trackers_and_ronin_train_predict_and_evaluate_on_simulated_sessions() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("learn.yaml");
+    std::fs::write(&file, LEARN_EXPERIMENT).unwrap();
+    let (engine, summary) = run_real(&file, &dir.path().join("store")).await;
+    assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
+
+    for head in ["cartesian", "polar"] {
+        let node = format!("tracker[head={head}]");
+        assert_eq!(metric(&engine, "learn", &node, "epochs_run").await, 3.0);
+        let (outputs, _) = xslider_tests::done_node(&engine.registry, "learn", &node).await;
+        let model = outputs.iter().find(|o| o.name == "model").unwrap();
+        let (card, _, params) = xslider_stages::learn::load_model(
+            &engine.store.object_path(&model.hash),
+            &xslider_models::Device::flex(),
+        )
+        .unwrap();
+        assert_eq!(card.training.epochs_run, 3);
+        assert!(params.index("lstm.weight_hh_l1").is_some());
+        assert_eq!(card.normalisation.channels.len(), 9);
+        for domain in [0, 7] {
+            let at = format!("evaluate[domain={domain},head={head}]");
+            let test = metric(&engine, "learn", &format!("segments[domain={domain}]"), "test_sequences").await;
+            assert_eq!(metric(&engine, "learn", &at, "sequences").await, test);
+            let p90 = metric(&engine, "learn", &at, "final_distance_m.p90").await;
+            assert!(p90.is_finite() && p90 >= 0.0, "{p90}");
+            let heading = engine_has_metric(&engine, &at, "heading_error_deg.p90").await;
+            assert_eq!(heading, head == "polar", "only the Polar head predicts heading");
+        }
+    }
+    // Per-epoch figures reach the registry as series.
+    let (_, record) = engine
+        .registry
+        .node(Some("learn"), "tracker[head=cartesian]")
+        .await
+        .unwrap()
+        .remove(0);
+    let (_, _, _, series) = engine
+        .registry
+        .done_execution(&record.current_key.unwrap())
+        .await
+        .unwrap()
+        .unwrap();
+    let losses: Vec<_> = series.iter().filter(|s| s.name == "validation_loss").collect();
+    assert_eq!(losses.len(), 3);
+    for domain in [0, 7] {
+        let at = format!("evaluate-ronin[domain={domain}]");
+        assert!(metric(&engine, "learn", &at, "final_distance_m.p90").await.is_finite());
+    }
+    // `rename` crosses per-domain models with every domain's test split: 2 x 2 predictions.
+    for source in [0, 7] {
+        for domain in [0, 7] {
+            let node = format!("cross[domain={domain},source={source}]");
+            let test = metric(&engine, "learn", &format!("segments[domain={domain}]"), "test_sequences").await;
+            assert_eq!(metric(&engine, "learn", &node, "sequences").await, test);
+        }
+    }
+}
+
+async fn engine_has_metric(engine: &xslider_pipeline::Engine, node: &str, name: &str) -> bool {
+    let (_, metrics) = xslider_tests::done_node(&engine.registry, "learn", node).await;
+    metrics.iter().any(|(n, _)| n == name)
+}

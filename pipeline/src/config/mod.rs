@@ -172,6 +172,19 @@ pub enum Gather {
 pub struct InputBinding {
     pub source: Source,
     pub gather: Gather,
+    /// Upstream axis -> the name it has here (`rename: { domain: source }`), so that a model
+    /// trained per domain can be crossed with every domain's test data instead of joined.
+    pub rename: BTreeMap<String, String>,
+}
+
+impl InputBinding {
+    /// An upstream axis's name in this stage.
+    pub fn local_axis(&self, upstream: &str) -> String {
+        self.rename
+            .get(upstream)
+            .cloned()
+            .unwrap_or_else(|| upstream.to_owned())
+    }
 }
 
 pub const SEED_AXIS: &str = "seed";
@@ -583,10 +596,12 @@ fn lower_input(
         Value::String(reference) => resolve(lw, reference, path).map(|source| InputBinding {
             source,
             gather: Gather::Nothing,
+            rename: BTreeMap::new(),
         }),
         Value::Mapping(map) => {
             let mut source = None;
             let mut gather = Gather::Nothing;
+            let mut rename = BTreeMap::new();
             for (key, item) in map {
                 let key = key.as_str().unwrap_or("<non-string key>");
                 let at = [path, &[key]].concat();
@@ -606,6 +621,26 @@ fn lower_input(
                         }
                         gather = Gather::Axes(names);
                     }
+                    ("rename", Value::Mapping(pairs)) => {
+                        for (from, to) in pairs {
+                            match (from.as_str(), to.as_str()) {
+                                (Some(f), Some(t)) if valid_name(t) => {
+                                    rename.insert(f.to_owned(), t.to_owned());
+                                }
+                                _ => lw.value_error(
+                                    &[&at[..], &[from.as_str().unwrap_or("?")]].concat(),
+                                    "expected `upstream_axis: new_name` with a plain name",
+                                ),
+                            }
+                        }
+                    }
+                    ("rename", other) => lw.value_error(
+                        &at,
+                        format!(
+                            "expected a mapping of upstream axes to new names, found {}",
+                            describe_yaml(other)
+                        ),
+                    ),
                     ("from", other) => lw.value_error(
                         &at,
                         format!(
@@ -622,7 +657,7 @@ fn lower_input(
                     ),
                     _ => lw.key_error(
                         &at,
-                        "unknown key of an input; expected `from` and optionally `gather`",
+                        "unknown key of an input; expected `from` and optionally `gather` and `rename`",
                     ),
                 }
             }
@@ -632,7 +667,11 @@ fn lower_input(
                     "missing `from`: the stage or `data.NAME` this input reads",
                 );
             }
-            source.map(|source| InputBinding { source, gather })
+            source.map(|source| InputBinding {
+                source,
+                gather,
+                rename,
+            })
         }
         Value::Sequence(items)
             if !items.is_empty()
@@ -653,6 +692,7 @@ fn lower_input(
                 }
             }
             (names.len() == items.len()).then_some(InputBinding {
+                rename: BTreeMap::new(),
                 source: Source::DataSweep(names),
                 gather: Gather::Nothing,
             })
@@ -726,6 +766,21 @@ fn check_axes(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
                 continue;
             };
             let upstream_axes = axes_of.get(upstream.as_str()).cloned().unwrap_or_default();
+            for from in binding.rename.keys() {
+                if !upstream_axes.contains(from) {
+                    lw.value_error(
+                        &["stages", name, "inputs", slot, "rename", from],
+                        format!("stage `{upstream}` is not swept along `{from}`"),
+                    );
+                }
+            }
+            let upstream_axes: BTreeSet<String> = match &binding.gather {
+                Gather::Axes(gathered) => upstream_axes
+                    .into_iter()
+                    .map(|a| if gathered.contains(&a) { a } else { binding.local_axis(&a) })
+                    .collect(),
+                _ => upstream_axes.iter().map(|a| binding.local_axis(a)).collect(),
+            };
             match &binding.gather {
                 Gather::Nothing => inherited.extend(upstream_axes),
                 Gather::All => {}

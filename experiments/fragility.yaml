@@ -1,0 +1,46 @@
+# The paper's fragility matrix (Fig. inertial_dl_fragility): one Cartesian tracker per slider
+# domain, trained on that domain's training split alone, then tested on the test split of every
+# domain: 8 x 8 cells, each averaged over 8 seeds by `xslider report fragility`. The model's
+# `domain` axis is renamed `source` where it meets the test data, which crosses the two sweeps
+# instead of joining them. The data stages are those of paper.yaml.
+experiment: fragility
+description: Per-domain trackers tested on all 8 domains (the 8x8 fragility matrix), 8 seeds.
+
+stages:
+  simulate:
+    kind: simulate
+    params: { scale: paper }
+    sweep:
+      domain: [0, 1, 2, 3, 4, 5, 6, 7]
+
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { block_sequences: 10 }
+
+  tracker:
+    kind: train-tracker
+    inputs: { segments: segments }
+    seeds: 8
+
+  predict:
+    kind: predict
+    inputs:
+      model: { from: tracker, rename: { domain: source } }
+      segments: segments
+
+  evaluate:
+    kind: evaluate
+    inputs: { predictions: predict, segments: segments }

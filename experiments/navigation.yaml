@@ -1,0 +1,70 @@
+# The paper's navigation experiment (section "Navigation", Fig. navigation_vs_baselines): the deep
+# inertial tracker with Cartesian and Polar heads, the RoNIN LSTM baseline with the BNO055
+# heading, and conventional fusion, on the simulated xSlider data set at paper scale. Each
+# learner is trained on the pooled training splits of all eight domains, 8 seeds each, and
+# evaluated on every domain's test split; `xslider report navigation` averages over seeds.
+# The data stages are those of paper.yaml, so one store shares them.
+experiment: navigation
+description: DL tracker (Cartesian, Polar) vs RoNIN vs fusion on 8 x 6.75 h of simulated xSlider data, 8 seeds.
+
+stages:
+  simulate:
+    kind: simulate
+    params: { scale: paper }
+    sweep:
+      domain: [0, 1, 2, 3, 4, 5, 6, 7]
+
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { block_sequences: 10 }
+
+  fusion:
+    kind: fusion-baseline
+    inputs: { synced: sync, segments: segments }
+
+  evaluate-fusion:
+    kind: evaluate
+    inputs: { predictions: fusion, segments: segments }
+
+  tracker:
+    kind: train-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    seeds: 8
+    sweep:
+      head: [cartesian, polar]
+
+  predict-tracker:
+    kind: predict
+    inputs: { model: tracker, segments: segments }
+
+  evaluate-tracker:
+    kind: evaluate
+    inputs: { predictions: predict-tracker, segments: segments }
+
+  ronin:
+    kind: train-ronin
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    seeds: 8
+
+  predict-ronin:
+    kind: predict
+    inputs: { model: ronin, segments: segments }
+
+  evaluate-ronin:
+    kind: evaluate
+    inputs: { predictions: predict-ronin, segments: segments }

@@ -1,0 +1,361 @@
+//! Behaviour of the learners: shapes, gradient flow, fitting, determinism, checkpoints.
+
+use burn::tensor::{Distribution, TensorData};
+use xslider_models::checkpoint;
+use xslider_models::config::Schedule;
+use xslider_models::data::SequenceSet;
+use xslider_models::params::tensor_to_vec;
+use xslider_models::ronin::Ronin;
+use xslider_models::rng::SplitMix64;
+use xslider_models::tracker::Tracker;
+use xslider_models::train::{self, EpochRecord, NoHooks, SequenceModel, TrainHooks};
+use xslider_models::{
+    Device, Head, ModelError, Params, RoninConfig, Tensor, TrackerConfig, TrainConfig,
+};
+
+fn cpu() -> Device {
+    Device::flex()
+}
+
+fn tiny(head: Head) -> TrackerConfig {
+    TrackerConfig {
+        channels: 9,
+        window: 4,
+        conv_layers: 2,
+        conv_channels: 8,
+        kernel: 3,
+        lstm_layers: 2,
+        lstm_hidden: 16,
+        latent: 8,
+        regressor_hidden: 8,
+        head,
+        feedback: true,
+    }
+}
+
+/// Sequences whose targets are a smooth function of the inputs (learnable).
+fn toy_data(n: usize, states: usize, window: usize, seed: u64) -> SequenceSet {
+    let mut rng = SplitMix64::new(seed);
+    let samples = states * window;
+    let mut inputs = Vec::new();
+    let mut targets = Vec::new();
+    for _ in 0..n {
+        let speed = rng.uniform() as f32;
+        let turn = rng.uniform() as f32 - 0.5;
+        for _ in 0..samples {
+            for c in 0..9 {
+                let signal = match c {
+                    0 => speed,
+                    5 => turn,
+                    _ => 0.0,
+                };
+                inputs.push(signal + 0.05 * (rng.uniform() as f32 - 0.5));
+            }
+        }
+        for s in 0..states {
+            targets.push(0.05 * speed * (1.0 + 0.1 * s as f32));
+            targets.push(0.3 * turn);
+        }
+    }
+    SequenceSet::new(9, samples, states, inputs, targets).unwrap()
+}
+
+fn quick_config(epochs: usize) -> TrainConfig {
+    TrainConfig {
+        epochs,
+        batch_size: 4,
+        learning_rate: 3e-3,
+        schedule: Schedule::Constant,
+        early_stopping_patience: 0,
+        validation_fraction: 0.25,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn the_canonical_tracker_has_the_reference_models_parameters_and_shapes() {
+    let (model, params) = Tracker::new(TrackerConfig::default(), 0, &cpu());
+    // shared/bench/pytorch-reference/model.py: 258,242 parameters.
+    assert_eq!(params.count(), 258_242);
+    let names: Vec<&str> = params.entries.iter().map(|p| p.name.as_str()).collect();
+    for expected in [
+        "conv1.weight",
+        "conv2.bias",
+        "lstm.weight_ih_l0",
+        "lstm.weight_hh_l1",
+        "lstm.bias_ih_l1",
+        "fc_latent.weight",
+        "r1.weight",
+        "r2.bias",
+    ] {
+        assert!(names.contains(&expected), "{expected} missing from {names:?}");
+    }
+    let r1 = &params.entries[params.index("r1.weight").unwrap()];
+    assert_eq!(r1.shape, vec![64, 66], "latent 64 + the 2-wide feedback");
+    let x = Tensor::<3>::random([2, 1400, 9], Distribution::Normal(0.0, 1.0), &cpu());
+    let latents = model.encode(&params, x.clone());
+    assert_eq!(latents.len(), 100, "100 states of 14 samples");
+    assert_eq!(latents[0].dims(), [2, 64]);
+    assert_eq!(model.forward(&params, x).dims(), [2, 100, 2]);
+}
+
+#[test]
+fn gradients_reach_every_parameter() {
+    for head in [Head::Cartesian, Head::Polar] {
+        let (mut model, params) = Tracker::new(tiny(head), 1, &cpu());
+        model.set_target_scale([0.05, 0.1]);
+        let data = toy_data(3, 5, 4, 2);
+        let tracked = params.tracked();
+        let x = data.input_batch(&[0, 1, 2], &tracked.device);
+        let y = data.target_batch(&[0, 1, 2], &tracked.device);
+        let grads = model.loss(model.forward(&tracked, x), y).backward();
+        for p in &tracked.entries {
+            let g = p
+                .value
+                .grad(&grads)
+                .unwrap_or_else(|| panic!("{head:?}: no gradient for {}", p.name));
+            let norm: f32 = tensor_to_vec(g).iter().map(|v| v * v).sum();
+            assert!(norm > 0.0 && norm.is_finite(), "{head:?}: {} gradient {norm}", p.name);
+        }
+    }
+}
+
+#[test]
+fn the_feedback_carries_gradient_from_later_estimates_to_earlier_latents() {
+    for (feedback, expect) in [(true, true), (false, false)] {
+        let config = TrackerConfig {
+            feedback,
+            ..tiny(Head::Cartesian)
+        };
+        let (model, params) = Tracker::new(config, 3, &cpu());
+        let device = cpu().autodiff();
+        let latents: Vec<Tensor<2>> = (0..6)
+            .map(|_| {
+                Tensor::<2>::random([2, 8], Distribution::Normal(0.0, 1.0), &device).require_grad()
+            })
+            .collect();
+        let tracked = params.tracked();
+        let y = model.regress(&tracked, latents.clone());
+        let grads = y.narrow(1, 5, 1).sum().backward();
+        let g3 = latents[3]
+            .grad(&grads)
+            .map(|g| tensor_to_vec(g).iter().map(|v| v.abs()).sum::<f32>())
+            .unwrap_or(0.0);
+        assert_eq!(g3 > 0.0, expect, "feedback {feedback}: |d y5 / d z3| = {g3}");
+    }
+}
+
+#[test]
+fn the_polar_heading_change_stays_within_pi() {
+    let (mut model, mut params) = Tracker::new(tiny(Head::Polar), 4, &cpu());
+    model.set_target_scale([0.05, 0.2]);
+    // Blow the weights up so the pre-activation saturates.
+    let big: Vec<Vec<f32>> = params
+        .to_host()
+        .into_iter()
+        .map(|v| v.into_iter().map(|w| w * 50.0).collect())
+        .collect();
+    params.set_host(big).unwrap();
+    let x = Tensor::<3>::random([4, 20, 9], Distribution::Normal(0.0, 3.0), &cpu());
+    let out = tensor_to_vec(model.forward(&params, x));
+    let dphi: Vec<f32> = out.iter().skip(1).step_by(2).copied().collect();
+    assert!(dphi.iter().all(|v| v.abs() <= std::f32::consts::PI + 1e-5));
+    assert!(dphi.iter().any(|v| v.abs() > 3.0), "saturates near pi: {dphi:?}");
+}
+
+#[test]
+fn a_tiny_tracker_overfits_four_sequences_tenfold() {
+    let data = toy_data(4, 5, 4, 5);
+    let (mut model, mut params) = Tracker::new(tiny(Head::Cartesian), 6, &cpu());
+    let cfg = TrainConfig {
+        validation_fraction: 0.0,
+        learning_rate: 1e-2,
+        epochs: 150,
+        ..quick_config(150)
+    };
+    let outcome = train::fit(&mut model, &mut params, &data, &cfg, "overfit", None, &mut NoHooks)
+        .unwrap();
+    let first = outcome.history[0].train_loss;
+    let best = outcome.best_loss;
+    assert!(
+        best < first / 10.0,
+        "loss fell from {first} to only {best}"
+    );
+}
+
+#[test]
+fn training_is_deterministic_for_a_seed_and_differs_across_seeds() {
+    let data = toy_data(8, 5, 4, 7);
+    let run = |seed: u64| {
+        let (mut model, mut params) = Tracker::new(tiny(Head::Polar), seed, &cpu());
+        let cfg = TrainConfig {
+            seed,
+            ..quick_config(3)
+        };
+        let outcome =
+            train::fit(&mut model, &mut params, &data, &cfg, "det", None, &mut NoHooks).unwrap();
+        (params.to_host(), outcome.history)
+    };
+    let (a, history_a) = run(1);
+    let (b, history_b) = run(1);
+    assert_eq!(a, b, "same seed, same parameters bit for bit");
+    assert_eq!(history_a, history_b);
+    let (c, _) = run(2);
+    assert_ne!(a, c);
+}
+
+/// Stops the run after `after` epochs, as a kill would (the checkpoint is already written).
+struct KillAfter {
+    after: usize,
+}
+impl<M> TrainHooks<M> for KillAfter {
+    fn epoch(&mut self, record: &EpochRecord) -> Result<(), ModelError> {
+        if record.epoch + 1 >= self.after {
+            return Err(ModelError::Cancelled);
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_killed_training_resumes_from_its_checkpoint_to_the_same_result() {
+    let data = toy_data(10, 5, 4, 8);
+    let cfg = TrainConfig {
+        schedule: Schedule::Cosine,
+        early_stopping_patience: 3,
+        ..quick_config(5)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let fresh = || Tracker::new(tiny(Head::Cartesian), 9, &cpu());
+
+    let (mut model, mut params) = fresh();
+    let once = train::fit(&mut model, &mut params, &data, &cfg, "run", None, &mut NoHooks).unwrap();
+    let uninterrupted = params.to_host();
+
+    let path = dir.path().join("checkpoint.safetensors");
+    let (mut model, mut params) = fresh();
+    let killed = train::fit(
+        &mut model,
+        &mut params,
+        &data,
+        &cfg,
+        "run",
+        Some(&path),
+        &mut KillAfter { after: 2 },
+    );
+    assert!(matches!(killed, Err(ModelError::Cancelled)));
+    assert!(path.exists());
+    // A new process: fresh parameters, the checkpoint on disk.
+    let (mut model, mut params) = fresh();
+    let resumed =
+        train::fit(&mut model, &mut params, &data, &cfg, "run", Some(&path), &mut NoHooks).unwrap();
+    assert_eq!(resumed.resumed_from_epoch, Some(2));
+    assert_eq!(params.to_host(), uninterrupted, "resumed == uninterrupted, bit for bit");
+    assert_eq!(resumed.history, once.history);
+
+    // A checkpoint of another run (other fingerprint) is not resumed from.
+    let (mut model, mut params) = fresh();
+    let other =
+        train::fit(&mut model, &mut params, &data, &cfg, "other", Some(&path), &mut NoHooks).unwrap();
+    assert_eq!(other.resumed_from_epoch, None);
+}
+
+#[test]
+fn checkpoints_round_trip_names_shapes_and_values() {
+    let (_, params) = Tracker::new(tiny(Head::Cartesian), 10, &cpu());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let tensors: Vec<checkpoint::HostTensor> = params
+        .entries
+        .iter()
+        .zip(params.to_host())
+        .map(|(p, values)| checkpoint::HostTensor {
+            name: p.name.clone(),
+            shape: p.shape.clone(),
+            values,
+        })
+        .collect();
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("note".to_owned(), "hello".to_owned());
+    checkpoint::write(&path, &tensors, meta).unwrap();
+    let (back, meta) = checkpoint::read(&path).unwrap();
+    assert_eq!(meta["note"], "hello");
+    let mut expected = tensors.clone();
+    expected.sort_by(|a, b| a.name.cmp(&b.name));
+    assert_eq!(back, expected);
+    // No temporary is left beside it.
+    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+    assert_eq!(names.len(), 1);
+    // A truncated file is reported, not misread.
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let error = checkpoint::read(&path).unwrap_err().to_string();
+    assert!(error.contains("m.safetensors"), "{error}");
+}
+
+#[test]
+fn a_nan_loss_fails_training_with_a_clear_error() {
+    let data = toy_data(4, 5, 4, 11);
+    let (mut model, mut params) = Tracker::new(tiny(Head::Cartesian), 12, &cpu());
+    let mut values = params.to_host();
+    values[0][0] = f32::NAN;
+    params.set_host(values).unwrap();
+    let error = train::fit(&mut model, &mut params, &data, &quick_config(2), "nan", None, &mut NoHooks)
+        .unwrap_err();
+    assert!(
+        matches!(error, ModelError::Diverged { epoch: 0, batch: 0, .. }),
+        "{error}"
+    );
+    assert!(error.to_string().contains("not finite"), "{error}");
+}
+
+#[test]
+fn non_finite_training_data_is_rejected_with_its_position() {
+    let mut inputs = vec![0.0f32; 2 * 8 * 9];
+    inputs[8 * 9 + 3] = f32::INFINITY;
+    let error = SequenceSet::new(9, 8, 2, inputs, vec![0.0; 8]).unwrap_err();
+    assert!(error.to_string().contains("sequence 1"), "{error}");
+}
+
+#[test]
+fn ronin_predicts_per_state_and_random_yaw_keeps_norms() {
+    let config = RoninConfig {
+        channels: 6,
+        lstm_layers: 2,
+        lstm_hidden: 12,
+        bottleneck: 4,
+        window: 4,
+    };
+    let (mut model, params): (Ronin, Params) = Ronin::new(config, 13, &cpu());
+    model.set_target_scale([0.05, 0.05]);
+    let x = Tensor::<3>::random([3, 20, 6], Distribution::Normal(0.0, 1.0), &cpu());
+    assert_eq!(model.forward(&params, x).dims(), [3, 5, 2]);
+    let mut inputs: Vec<f32> = (0..2 * 20 * 6).map(|i| (i % 7) as f32 - 3.0).collect();
+    let mut targets: Vec<f32> = (0..2 * 5 * 2).map(|i| (i % 5) as f32 * 0.01).collect();
+    let (before_in, before_t) = (inputs.clone(), targets.clone());
+    model.augment(&mut inputs, &mut targets, 2, &mut SplitMix64::new(1));
+    assert_ne!(inputs, before_in);
+    let norm = |v: &[f32], i: usize, j: usize| (v[i] * v[i] + v[j] * v[j]).sqrt();
+    for k in 0..40 {
+        let (a, b) = (&before_in[k * 6..], &inputs[k * 6..]);
+        assert!((norm(a, 0, 1) - norm(b, 0, 1)).abs() < 1e-4);
+        assert!((norm(a, 3, 4) - norm(b, 3, 4)).abs() < 1e-4);
+        assert_eq!(a[2], b[2], "the vertical axis is untouched");
+    }
+    for k in 0..10 {
+        assert!((norm(&before_t, 2 * k, 2 * k + 1) - norm(&targets, 2 * k, 2 * k + 1)).abs() < 1e-6);
+    }
+    // The loss compares integrated positions: a constant per-step bias costs more than noise.
+    let zeros = Tensor::<3>::zeros([1, 5, 2], &cpu());
+    let bias = Tensor::<3>::from_data(TensorData::new(vec![0.01f32; 10], [1, 5, 2]), &cpu());
+    let alternating = Tensor::<3>::from_data(
+        TensorData::new(
+            (0..10).map(|i| if (i / 2) % 2 == 0 { 0.01f32 } else { -0.01 }).collect(),
+            [1, 5, 2],
+        ),
+        &cpu(),
+    );
+    let l_bias = model.loss(bias, zeros.clone()).into_scalar::<f32>();
+    let l_alt = model.loss(alternating, zeros).into_scalar::<f32>();
+    assert!(l_bias > 3.0 * l_alt, "{l_bias} vs {l_alt}");
+}
