@@ -63,6 +63,14 @@ pub async fn dispatch(cli: Cli) -> i32 {
         Command::Report { experiment, json } => report(&cli.store, &experiment, json).await,
         Command::Gc { dry_run, json } => gc(&cli.store, dry_run, json).await,
         Command::Stages { json } => stages(json),
+        Command::Bench {
+            what: crate::BenchTarget::Model,
+            device,
+            train_batch,
+            infer_batch,
+            warmup,
+            iters,
+        } => bench_model(&device, train_batch, infer_batch, warmup, iters),
         Command::Simulate {
             out,
             scale,
@@ -520,6 +528,35 @@ async fn gc(store: &Path, dry_run: bool, json: bool) -> anyhow::Result<i32> {
             report.work_dirs_removed
         );
     }
+    Ok(0)
+}
+
+fn bench_model(
+    device: &str,
+    train_batch: usize,
+    infer_batch: usize,
+    warmup: usize,
+    iters: usize,
+) -> anyhow::Result<i32> {
+    let device_handle = xslider_models::device::pick(device)?;
+    let options = xslider_models::bench::BenchOptions {
+        train_batch,
+        infer_batch,
+        warmup,
+        iters,
+        ..Default::default()
+    };
+    let report = xslider_models::bench::run(&options, &device_handle);
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json!({
+            "device": device,
+            "available_parallelism": threads,
+            "rayon_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+            "report": report,
+        }))?
+    );
     Ok(0)
 }
 

@@ -29,6 +29,11 @@ pub enum DagFormat {
     Json,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+pub enum BenchTarget {
+    Model,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run an experiment, or only what the named targets need.
@@ -132,6 +137,22 @@ enum Command {
         uncompressed: bool,
         #[arg(long)]
         json: bool,
+    },
+    /// Benchmarks: `model` times training and inference of the canonical tracker and prints JSON.
+    Bench {
+        #[arg(value_enum)]
+        what: BenchTarget,
+        /// cpu (burn's flex backend) or, in a build with --features cuda, cuda / cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        #[arg(long, default_value_t = 32)]
+        train_batch: usize,
+        #[arg(long, default_value_t = 256)]
+        infer_batch: usize,
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
     },
     /// List the stage kinds with their parameters, inputs and outputs.
     Stages {

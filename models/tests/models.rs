@@ -359,3 +359,4 @@ fn ronin_predicts_per_state_and_random_yaw_keeps_norms() {
     let l_alt = model.loss(alternating, zeros).into_scalar::<f32>();
     assert!(l_bias > 3.0 * l_alt, "{l_bias} vs {l_alt}");
 }
+

@@ -1,0 +1,134 @@
+//! The model benchmark behind `xslider bench model`: training steps (forward, backward, Adam) at
+//! one batch size and inference at another, on random data of the canonical shape, timed like
+//! `shared/bench/pytorch-reference/bench.py` (warm-ups, then the median of timed calls) so that
+//! the two can be compared as a ratio on one machine.
+
+use std::time::Instant;
+
+use burn::tensor::{Device, Distribution, Tensor};
+use serde::Serialize;
+
+use crate::adam::Adam;
+use crate::config::TrackerConfig;
+use crate::tracker::Tracker;
+use crate::train::SequenceModel;
+
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub config: TrackerConfig,
+    pub states: usize,
+    pub train_batch: usize,
+    pub infer_batch: usize,
+    pub warmup: usize,
+    pub iters: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions {
+            config: TrackerConfig::default(),
+            states: 100,
+            train_batch: 32,
+            infer_batch: 256,
+            warmup: 3,
+            iters: 20,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct CaseResult {
+    pub case: &'static str,
+    pub batch: usize,
+    pub median_s: f64,
+    pub min_s: f64,
+    pub max_s: f64,
+    pub seq_per_s: f64,
+    pub first_value: f64,
+    pub last_value: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub parameters: usize,
+    pub samples_per_sequence: usize,
+    pub train: CaseResult,
+    pub infer: CaseResult,
+}
+
+fn case(
+    name: &'static str,
+    batch: usize,
+    options: &BenchOptions,
+    mut step: impl FnMut() -> f64,
+) -> CaseResult {
+    let first = (0..options.warmup).map(|_| step()).next().unwrap_or(f64::NAN);
+    let mut times = Vec::with_capacity(options.iters);
+    let mut last = first;
+    for _ in 0..options.iters.max(1) {
+        let start = Instant::now();
+        last = step();
+        times.push(start.elapsed().as_secs_f64());
+    }
+    let mut sorted = times.clone();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let median = sorted[sorted.len() / 2];
+    CaseResult {
+        case: name,
+        batch,
+        median_s: median,
+        min_s: sorted[0],
+        max_s: sorted[sorted.len() - 1],
+        seq_per_s: batch as f64 / median,
+        first_value: first,
+        last_value: last,
+    }
+}
+
+/// Times training and inference of the tracker on `device`.
+pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
+    let (mut model, mut params) = Tracker::new(options.config.clone(), 0, device);
+    model.set_target_scale([0.05, 0.05]);
+    let samples = options.states * options.config.window;
+    let channels = options.config.channels;
+    let training = device.clone().autodiff();
+    let x = Tensor::<3>::random(
+        [options.train_batch, samples, channels],
+        Distribution::Normal(0.0, 1.0),
+        &training,
+    );
+    let y = Tensor::<3>::random(
+        [options.train_batch, options.states, 2],
+        Distribution::Normal(0.0, 0.05),
+        &training,
+    );
+    let mut adam = Adam::new(&params);
+    let train = case("train", options.train_batch, options, || {
+        let tracked = params.tracked();
+        let loss = model.loss(model.forward(&tracked, x.clone()), y.clone());
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        let grads = loss.backward();
+        let grads = tracked
+            .entries
+            .iter()
+            .map(|p| p.value.grad(&grads).map(|g| g.without_autodiff()))
+            .collect();
+        adam.update(&mut params, grads, 1e-3, 0.0, 0.0);
+        value
+    });
+    let x = Tensor::<3>::random(
+        [options.infer_batch, samples, channels],
+        Distribution::Normal(0.0, 1.0),
+        device,
+    );
+    let infer = case("infer", options.infer_batch, options, || {
+        let out = model.forward(&params, x.clone());
+        out.narrow(0, 0, 1).sum().into_scalar::<f32>() as f64
+    });
+    BenchReport {
+        parameters: params.count(),
+        samples_per_sequence: samples,
+        train,
+        infer,
+    }
+}
