@@ -175,6 +175,14 @@ fn gathers_and_inherited_axes_are_checked() {
         &format!("{base}  b:\n    kind: upper\n    inputs: {{ text: a }}\n    sweep:\n      seed: [0, 1]\n"),
         &["11:7 stages.b.sweep.seed: `seed` is already swept upstream; this stage inherits it"],
     );
+    check(
+        &format!("{base}  b:\n    kind: upper\n    inputs:\n      text: {{ from: a, rename: {{ salt: s }} }}\n"),
+        &["10:40 stages.b.inputs.text.rename.salt: stage `a` is not swept along `salt`"],
+    );
+    check(
+        &format!("{base}  b:\n    kind: upper\n    inputs:\n      text: {{ from: a, rename: [seed] }}\n"),
+        &["10:32 stages.b.inputs.text.rename: expected a mapping of upstream axes to new names, found a list"],
+    );
 }
 
 #[test]
