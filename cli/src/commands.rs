@@ -547,7 +547,9 @@ fn bench_model(
         ..Default::default()
     };
     let report = xslider_models::bench::run(&options, &device_handle);
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     println!(
         "{}",
         serde_json::to_string_pretty(&json!({

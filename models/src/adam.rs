@@ -67,11 +67,17 @@ impl Adam {
             if weight_decay > 0.0 {
                 g = g + p.value.clone().mul_scalar(weight_decay as f32);
             }
-            let m = self.m[i].clone().mul_scalar(BETA1 as f32) + g.clone().mul_scalar((1.0 - BETA1) as f32);
+            let m = self.m[i].clone().mul_scalar(BETA1 as f32)
+                + g.clone().mul_scalar((1.0 - BETA1) as f32);
             let v = self.v[i].clone().mul_scalar(BETA2 as f32)
                 + g.powi_scalar(2).mul_scalar((1.0 - BETA2) as f32);
-            let denominator = (v.clone().div_scalar(correction2 as f32)).sqrt().add_scalar(EPSILON as f32);
-            let delta = m.clone().div(denominator).mul_scalar((lr / correction1) as f32);
+            let denominator = (v.clone().div_scalar(correction2 as f32))
+                .sqrt()
+                .add_scalar(EPSILON as f32);
+            let delta = m
+                .clone()
+                .div(denominator)
+                .mul_scalar((lr / correction1) as f32);
             p.value = p.value.clone() - delta;
             self.m[i] = m;
             self.v[i] = v;

@@ -62,7 +62,10 @@ fn case(
     options: &BenchOptions,
     mut step: impl FnMut() -> f64,
 ) -> CaseResult {
-    let first = (0..options.warmup).map(|_| step()).next().unwrap_or(f64::NAN);
+    let first = (0..options.warmup)
+        .map(|_| step())
+        .next()
+        .unwrap_or(f64::NAN);
     let mut times = Vec::with_capacity(options.iters);
     let mut last = first;
     for _ in 0..options.iters.max(1) {

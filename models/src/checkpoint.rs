@@ -42,19 +42,17 @@ pub fn write(
                 })
         })
         .collect::<Result<_, _>>()?;
-    let data = safetensors::serialize(views, Some(metadata)).map_err(|e| {
-        ModelError::Checkpoint {
+    let data =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| ModelError::Checkpoint {
             path: path.to_owned(),
             message: e.to_string(),
-        }
-    })?;
+        })?;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let temporary = path.with_file_name(format!(".{name}.tmp"));
-    let mut file =
-        std::fs::File::create(&temporary).map_err(|e| ModelError::io(&temporary, e))?;
+    let mut file = std::fs::File::create(&temporary).map_err(|e| ModelError::io(&temporary, e))?;
     file.write_all(&data)
         .and_then(|_| file.sync_all())
         .map_err(|e| ModelError::io(&temporary, e))?;

@@ -65,7 +65,10 @@ impl Params {
     }
     /// Number of scalar parameters.
     pub fn count(&self) -> usize {
-        self.entries.iter().map(|p| p.shape.iter().product::<usize>()).sum()
+        self.entries
+            .iter()
+            .map(|p| p.shape.iter().product::<usize>())
+            .sum()
     }
 
     pub fn vector(&self, i: usize) -> Tensor<1> {

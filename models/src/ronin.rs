@@ -41,7 +41,12 @@ impl Ronin {
         let mut linear_params = |name: &str, fan_in: usize, fan_out: usize| {
             let init = Init::Uniform(1.0 / (fan_in as f64).sqrt());
             (
-                params.add(&format!("{name}.weight"), &[fan_out, fan_in], init, &mut rng),
+                params.add(
+                    &format!("{name}.weight"),
+                    &[fan_out, fan_in],
+                    init,
+                    &mut rng,
+                ),
                 params.add(&format!("{name}.bias"), &[fan_out], init, &mut rng),
             )
         };

@@ -159,10 +159,8 @@ impl Tracker {
             w1.narrow(1, latent, 2).transpose(),
         );
         let b1 = p.vector(self.r1.1).unsqueeze::<2>();
-        let scale = Tensor::<2>::from_data(
-            TensorData::new(self.target_scale.to_vec(), [1, 2]),
-            &device,
-        );
+        let scale =
+            Tensor::<2>::from_data(TensorData::new(self.target_scale.to_vec(), [1, 2]), &device);
         let mut previous: Option<Tensor<2>> = None; // the last estimate in units of the scale
         let mut out = Vec::with_capacity(latents.len());
         for z in latents {

@@ -5,8 +5,8 @@ use xslider_models::checkpoint;
 use xslider_models::config::Schedule;
 use xslider_models::data::SequenceSet;
 use xslider_models::params::tensor_to_vec;
-use xslider_models::ronin::Ronin;
 use xslider_models::rng::SplitMix64;
+use xslider_models::ronin::Ronin;
 use xslider_models::tracker::Tracker;
 use xslider_models::train::{self, EpochRecord, NoHooks, SequenceModel, TrainHooks};
 use xslider_models::{
@@ -88,7 +88,10 @@ fn the_canonical_tracker_has_the_reference_models_parameters_and_shapes() {
         "r1.weight",
         "r2.bias",
     ] {
-        assert!(names.contains(&expected), "{expected} missing from {names:?}");
+        assert!(
+            names.contains(&expected),
+            "{expected} missing from {names:?}"
+        );
     }
     let r1 = &params.entries[params.index("r1.weight").unwrap()];
     assert_eq!(r1.shape, vec![64, 66], "latent 64 + the 2-wide feedback");
@@ -115,7 +118,11 @@ fn gradients_reach_every_parameter() {
                 .grad(&grads)
                 .unwrap_or_else(|| panic!("{head:?}: no gradient for {}", p.name));
             let norm: f32 = tensor_to_vec(g).iter().map(|v| v * v).sum();
-            assert!(norm > 0.0 && norm.is_finite(), "{head:?}: {} gradient {norm}", p.name);
+            assert!(
+                norm > 0.0 && norm.is_finite(),
+                "{head:?}: {} gradient {norm}",
+                p.name
+            );
         }
     }
 }
@@ -141,7 +148,11 @@ fn the_feedback_carries_gradient_from_later_estimates_to_earlier_latents() {
             .grad(&grads)
             .map(|g| tensor_to_vec(g).iter().map(|v| v.abs()).sum::<f32>())
             .unwrap_or(0.0);
-        assert_eq!(g3 > 0.0, expect, "feedback {feedback}: |d y5 / d z3| = {g3}");
+        assert_eq!(
+            g3 > 0.0,
+            expect,
+            "feedback {feedback}: |d y5 / d z3| = {g3}"
+        );
     }
 }
 
@@ -160,7 +171,10 @@ fn the_polar_heading_change_stays_within_pi() {
     let out = tensor_to_vec(model.forward(&params, x));
     let dphi: Vec<f32> = out.iter().skip(1).step_by(2).copied().collect();
     assert!(dphi.iter().all(|v| v.abs() <= std::f32::consts::PI + 1e-5));
-    assert!(dphi.iter().any(|v| v.abs() > 3.0), "saturates near pi: {dphi:?}");
+    assert!(
+        dphi.iter().any(|v| v.abs() > 3.0),
+        "saturates near pi: {dphi:?}"
+    );
 }
 
 #[test]
@@ -173,14 +187,19 @@ fn a_tiny_tracker_overfits_four_sequences_tenfold() {
         epochs: 150,
         ..quick_config(150)
     };
-    let outcome = train::fit(&mut model, &mut params, &data, &cfg, "overfit", None, &mut NoHooks)
-        .unwrap();
+    let outcome = train::fit(
+        &mut model,
+        &mut params,
+        &data,
+        &cfg,
+        "overfit",
+        None,
+        &mut NoHooks,
+    )
+    .unwrap();
     let first = outcome.history[0].train_loss;
     let best = outcome.best_loss;
-    assert!(
-        best < first / 10.0,
-        "loss fell from {first} to only {best}"
-    );
+    assert!(best < first / 10.0, "loss fell from {first} to only {best}");
 }
 
 #[test]
@@ -192,8 +211,16 @@ fn training_is_deterministic_for_a_seed_and_differs_across_seeds() {
             seed,
             ..quick_config(3)
         };
-        let outcome =
-            train::fit(&mut model, &mut params, &data, &cfg, "det", None, &mut NoHooks).unwrap();
+        let outcome = train::fit(
+            &mut model,
+            &mut params,
+            &data,
+            &cfg,
+            "det",
+            None,
+            &mut NoHooks,
+        )
+        .unwrap();
         (params.to_host(), outcome.history)
     };
     let (a, history_a) = run(1);
@@ -229,34 +256,47 @@ fn a_killed_training_resumes_from_its_checkpoint_to_the_same_result() {
     let fresh = || Tracker::new(tiny(Head::Cartesian), 9, &cpu());
 
     let (mut model, mut params) = fresh();
-    let once = train::fit(&mut model, &mut params, &data, &cfg, "run", None, &mut NoHooks).unwrap();
-    let uninterrupted = params.to_host();
-
-    let path = dir.path().join("checkpoint.safetensors");
-    let (mut model, mut params) = fresh();
-    let killed = train::fit(
+    let once = train::fit(
         &mut model,
         &mut params,
         &data,
         &cfg,
         "run",
-        Some(&path),
-        &mut KillAfter { after: 2 },
-    );
+        None,
+        &mut NoHooks,
+    )
+    .unwrap();
+    let uninterrupted = params.to_host();
+
+    let path = dir.path().join("checkpoint.safetensors");
+    // Each call is a new process: fresh parameters, whatever checkpoint is on disk.
+    let run = |fingerprint: &str, hooks: &mut dyn TrainHooks<Tracker>| {
+        let (mut model, mut params) = fresh();
+        train::fit(
+            &mut model,
+            &mut params,
+            &data,
+            &cfg,
+            fingerprint,
+            Some(&path),
+            hooks,
+        )
+        .map(|outcome| (outcome, params.to_host()))
+    };
+    let killed = run("run", &mut KillAfter { after: 2 });
     assert!(matches!(killed, Err(ModelError::Cancelled)));
     assert!(path.exists());
-    // A new process: fresh parameters, the checkpoint on disk.
-    let (mut model, mut params) = fresh();
-    let resumed =
-        train::fit(&mut model, &mut params, &data, &cfg, "run", Some(&path), &mut NoHooks).unwrap();
+    let (resumed, resumed_params) = run("run", &mut NoHooks).unwrap();
     assert_eq!(resumed.resumed_from_epoch, Some(2));
-    assert_eq!(params.to_host(), uninterrupted, "resumed == uninterrupted, bit for bit");
+    assert_eq!(
+        params.to_host(),
+        uninterrupted,
+        "resumed == uninterrupted, bit for bit"
+    );
     assert_eq!(resumed.history, once.history);
 
     // A checkpoint of another run (other fingerprint) is not resumed from.
-    let (mut model, mut params) = fresh();
-    let other =
-        train::fit(&mut model, &mut params, &data, &cfg, "other", Some(&path), &mut NoHooks).unwrap();
+    let (other, _) = run("other", &mut NoHooks).unwrap();
     assert_eq!(other.resumed_from_epoch, None);
 }
 
@@ -300,10 +340,25 @@ fn a_nan_loss_fails_training_with_a_clear_error() {
     let mut values = params.to_host();
     values[0][0] = f32::NAN;
     params.set_host(values).unwrap();
-    let error = train::fit(&mut model, &mut params, &data, &quick_config(2), "nan", None, &mut NoHooks)
-        .unwrap_err();
+    let error = train::fit(
+        &mut model,
+        &mut params,
+        &data,
+        &quick_config(2),
+        "nan",
+        None,
+        &mut NoHooks,
+    )
+    .unwrap_err();
     assert!(
-        matches!(error, ModelError::Diverged { epoch: 0, batch: 0, .. }),
+        matches!(
+            error,
+            ModelError::Diverged {
+                epoch: 0,
+                batch: 0,
+                ..
+            }
+        ),
         "{error}"
     );
     assert!(error.to_string().contains("not finite"), "{error}");
@@ -343,14 +398,18 @@ fn ronin_predicts_per_state_and_random_yaw_keeps_norms() {
         assert_eq!(a[2], b[2], "the vertical axis is untouched");
     }
     for k in 0..10 {
-        assert!((norm(&before_t, 2 * k, 2 * k + 1) - norm(&targets, 2 * k, 2 * k + 1)).abs() < 1e-6);
+        assert!(
+            (norm(&before_t, 2 * k, 2 * k + 1) - norm(&targets, 2 * k, 2 * k + 1)).abs() < 1e-6
+        );
     }
     // The loss compares integrated positions: a constant per-step bias costs more than noise.
     let zeros = Tensor::<3>::zeros([1, 5, 2], &cpu());
     let bias = Tensor::<3>::from_data(TensorData::new(vec![0.01f32; 10], [1, 5, 2]), &cpu());
     let alternating = Tensor::<3>::from_data(
         TensorData::new(
-            (0..10).map(|i| if (i / 2) % 2 == 0 { 0.01f32 } else { -0.01 }).collect(),
+            (0..10)
+                .map(|i| if (i / 2) % 2 == 0 { 0.01f32 } else { -0.01 })
+                .collect(),
             [1, 5, 2],
         ),
         &cpu(),
@@ -359,4 +418,3 @@ fn ronin_predicts_per_state_and_random_yaw_keeps_norms() {
     let l_alt = model.loss(alternating, zeros).into_scalar::<f32>();
     assert!(l_bias > 3.0 * l_alt, "{l_bias} vs {l_alt}");
 }
-

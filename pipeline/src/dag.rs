@@ -96,8 +96,16 @@ impl Dag {
                 let local = |axes: &BTreeMap<String, ParamValue>| -> BTreeMap<String, ParamValue> {
                     axes.iter()
                         .map(|(k, v)| {
-                            let gathered = matches!(&binding.gather, Gather::Axes(g) if g.contains(k));
-                            (if gathered { k.clone() } else { binding.local_axis(k) }, v.clone())
+                            let gathered =
+                                matches!(&binding.gather, Gather::Axes(g) if g.contains(k));
+                            (
+                                if gathered {
+                                    k.clone()
+                                } else {
+                                    binding.local_axis(k)
+                                },
+                                v.clone(),
+                            )
                         })
                         .collect()
                 };

@@ -32,7 +32,9 @@ use xslider_pipeline::{
 };
 
 use crate::sync::wrap_angle;
-use crate::table::{int32_column, int64_column as int_column, numeric_column, read_table, write_table};
+use crate::table::{
+    int32_column, int64_column as int_column, numeric_column, read_table, write_table,
+};
 use crate::StagesError;
 
 /// The IMU channels the tracker reads by default (9-DoF).
@@ -187,7 +189,12 @@ fn normalisation_of(values: &[f64], channels: &[String], frame: InputFrame) -> I
     }
     let mut mean: Vec<f64> = sum.iter().map(|s| s / rows).collect();
     let mut std: Vec<f64> = (0..c)
-        .map(|j| (sum2[j] / rows - mean[j] * mean[j]).max(0.0).sqrt().max(1e-9))
+        .map(|j| {
+            (sum2[j] / rows - mean[j] * mean[j])
+                .max(0.0)
+                .sqrt()
+                .max(1e-9)
+        })
         .collect();
     if frame == InputFrame::World {
         for (i, j) in [(0, 1), (3, 4)] {
@@ -313,7 +320,13 @@ impl SequenceModel for AnyModel {
             AnyModel::Ronin(m) => m.set_target_scale(scale),
         }
     }
-    fn augment(&self, inputs: &mut [f32], targets: &mut [f32], batch: usize, rng: &mut xslider_models::rng::SplitMix64) {
+    fn augment(
+        &self,
+        inputs: &mut [f32],
+        targets: &mut [f32],
+        batch: usize,
+        rng: &mut xslider_models::rng::SplitMix64,
+    ) {
         if let AnyModel::Ronin(m) = self {
             m.augment(inputs, targets, batch, rng)
         }
@@ -321,7 +334,11 @@ impl SequenceModel for AnyModel {
 }
 
 impl AnyModel {
-    fn new(architecture: &Architecture, seed: u64, device: &xslider_models::Device) -> (AnyModel, Params) {
+    fn new(
+        architecture: &Architecture,
+        seed: u64,
+        device: &xslider_models::Device,
+    ) -> (AnyModel, Params) {
         match architecture {
             Architecture::Tracker(c) => {
                 let (m, p) = Tracker::new(c.clone(), seed, device);
@@ -432,12 +449,18 @@ fn training_params(epochs: i64) -> Vec<ParamSpec> {
             "learning-rate schedule over epochs",
         )
         .default_str("cosine"),
-        ParamSpec::float("min_lr_factor", "cosine: final rate as a share of the first")
-            .default_float(0.05)
-            .range(Some(0.0), Some(1.0)),
-        ParamSpec::int("plateau_patience", "plateau: epochs without improvement before halving")
-            .default_int(4)
-            .range(Some(1.0), None),
+        ParamSpec::float(
+            "min_lr_factor",
+            "cosine: final rate as a share of the first",
+        )
+        .default_float(0.05)
+        .range(Some(0.0), Some(1.0)),
+        ParamSpec::int(
+            "plateau_patience",
+            "plateau: epochs without improvement before halving",
+        )
+        .default_int(4)
+        .range(Some(1.0), None),
         ParamSpec::int(
             "early_stopping_patience",
             "stop after this many epochs without a better validation loss (0: never)",
@@ -453,9 +476,12 @@ fn training_params(epochs: i64) -> Vec<ParamSpec> {
         ParamSpec::float("clip_grad_norm", "global gradient norm limit (0: none)")
             .default_float(1.0)
             .range(Some(0.0), None),
-        ParamSpec::float("max_loss", "a batch loss above this fails the node as exploded")
-            .default_float(1e6)
-            .range(Some(0.0), None),
+        ParamSpec::float(
+            "max_loss",
+            "a batch loss above this fails the node as exploded",
+        )
+        .default_float(1e6)
+        .range(Some(0.0), None),
         ParamSpec::float("weight_decay", "L2 penalty added to the gradient")
             .default_float(0.0)
             .range(Some(0.0), None),
@@ -502,10 +528,8 @@ impl<M> TrainHooks<M> for StageHooks<'_, '_> {
         if self.ctx.is_cancelled() {
             return Err(ModelError::Cancelled);
         }
-        self.ctx.progress(
-            (epoch * total + done) as u64,
-            (self.epochs * total) as u64,
-        );
+        self.ctx
+            .progress((epoch * total + done) as u64, (self.epochs * total) as u64);
         Ok(())
     }
     fn epoch(&mut self, r: &EpochRecord) -> Result<(), ModelError> {
@@ -520,7 +544,9 @@ impl<M> TrainHooks<M> for StageHooks<'_, '_> {
 
 fn history_table(history: &[EpochRecord]) -> Result<RecordBatch, StagesError> {
     let f = |g: &dyn Fn(&EpochRecord) -> f64| -> ArrayRef {
-        Arc::new(Float64Array::from(history.iter().map(g).collect::<Vec<_>>()))
+        Arc::new(Float64Array::from(
+            history.iter().map(g).collect::<Vec<_>>(),
+        ))
     };
     Ok(RecordBatch::try_new(
         Arc::new(Schema::new(vec![
@@ -586,7 +612,9 @@ fn run_training(
         raw_targets.extend(targets(&split, target, window));
     }
     if samples == 0 {
-        return Err(StageError::bad_input("the training splits hold no sequence"));
+        return Err(StageError::bad_input(
+            "the training splits hold no sequence",
+        ));
     }
     let normalisation = normalisation_of(&raw, &channels, frame);
     let data = SequenceSet::new(
@@ -600,7 +628,8 @@ fn run_training(
     drop(raw);
     let (mut model, mut params) = AnyModel::new(&architecture, cfg.seed, &device);
     let fingerprint = {
-        let mut bytes = serde_json::to_vec(&(&architecture, &cfg, &normalisation)).expect("serialises");
+        let mut bytes =
+            serde_json::to_vec(&(&architecture, &cfg, &normalisation)).expect("serialises");
         bytes.extend(data.inputs.iter().flat_map(|v| v.to_le_bytes()));
         bytes.extend(data.targets.iter().flat_map(|v| v.to_le_bytes()));
         xslider_store::hash_bytes(&bytes).to_string()
@@ -708,7 +737,8 @@ impl Stage for TrainTracker {
         model_outputs()
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
-        let head = Head::parse(ctx.string("head")?).map_err(|e| StagesError::from(e).into_stage_error())?;
+        let head = Head::parse(ctx.string("head")?)
+            .map_err(|e| StagesError::from(e).into_stage_error())?;
         let config = TrackerConfig {
             channels: IMU_CHANNELS.len(),
             window: ctx.int("window")? as usize,
@@ -864,8 +894,16 @@ impl Stage for Predict {
     }
     fn inputs(&self) -> Vec<InputSpec> {
         vec![
-            InputSpec { name: "model", arity: Arity::One, doc: "a `train-tracker` or `train-ronin` node" },
-            InputSpec { name: "segments", arity: Arity::One, doc: "the `segmentation` node whose test split is predicted" },
+            InputSpec {
+                name: "model",
+                arity: Arity::One,
+                doc: "a `train-tracker` or `train-ronin` node",
+            },
+            InputSpec {
+                name: "segments",
+                arity: Arity::One,
+                doc: "the `segmentation` node whose test split is predicted",
+            },
         ]
     }
     fn outputs(&self) -> Vec<OutputSpec> {

@@ -223,8 +223,15 @@ impl Stage for Segmentation {
         let synced_input = ctx.single_input("synced")?;
         let imu = ctx.string("imu")?.to_owned();
         let channels = ctx.strings("channels")?;
-        let fusion_heading = format!("{}_heading_rad", if imu == "imu1" { "fusion1" } else { "fusion2" });
-        let mut wanted = vec!["t_ns".to_owned(), "valid".to_owned(), fusion_heading.clone()];
+        let fusion_heading = format!(
+            "{}_heading_rad",
+            if imu == "imu1" { "fusion1" } else { "fusion2" }
+        );
+        let mut wanted = vec![
+            "t_ns".to_owned(),
+            "valid".to_owned(),
+            fusion_heading.clone(),
+        ];
         wanted.extend(channels.iter().map(|c| format!("{imu}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
         let synced = read_table_columns(synced_input.path("synced")?, &wanted)

@@ -21,6 +21,16 @@ const BANNED: &[(&str, &[&str])] = &[
     ),
     ("xslider-stages", &["xslider-reports", "xslider"]),
     (
+        "xslider-models",
+        &[
+            "xslider-store",
+            "xslider-pipeline",
+            "xslider-stages",
+            "xslider-reports",
+            "xslider",
+        ],
+    ),
+    (
         "xslider-reports",
         &["xslider-pipeline", "xslider-stages", "xslider"],
     ),

@@ -630,12 +630,16 @@ async fn trackers_and_ronin_train_predict_and_evaluate_on_simulated_sessions() {
         assert_eq!(card.normalisation.channels.len(), 9);
         for domain in [0, 7] {
             let at = format!("evaluate[domain={domain},head={head}]");
-            let test = metric(&engine, "learn", &format!("segments[domain={domain}]"), "test_sequences").await;
+            let test = test_sequences(&engine, domain).await;
             assert_eq!(metric(&engine, "learn", &at, "sequences").await, test);
             let p90 = metric(&engine, "learn", &at, "final_distance_m.p90").await;
             assert!(p90.is_finite() && p90 >= 0.0, "{p90}");
             let heading = engine_has_metric(&engine, &at, "heading_error_deg.p90").await;
-            assert_eq!(heading, head == "polar", "only the Polar head predicts heading");
+            assert_eq!(
+                heading,
+                head == "polar",
+                "only the Polar head predicts heading"
+            );
         }
     }
     // Per-epoch figures reach the registry as series.
@@ -651,20 +655,35 @@ async fn trackers_and_ronin_train_predict_and_evaluate_on_simulated_sessions() {
         .await
         .unwrap()
         .unwrap();
-    let losses: Vec<_> = series.iter().filter(|s| s.name == "validation_loss").collect();
+    let losses: Vec<_> = series
+        .iter()
+        .filter(|s| s.name == "validation_loss")
+        .collect();
     assert_eq!(losses.len(), 3);
     for domain in [0, 7] {
         let at = format!("evaluate-ronin[domain={domain}]");
-        assert!(metric(&engine, "learn", &at, "final_distance_m.p90").await.is_finite());
+        assert!(metric(&engine, "learn", &at, "final_distance_m.p90")
+            .await
+            .is_finite());
     }
     // `rename` crosses per-domain models with every domain's test split: 2 x 2 predictions.
     for source in [0, 7] {
         for domain in [0, 7] {
             let node = format!("cross[domain={domain},source={source}]");
-            let test = metric(&engine, "learn", &format!("segments[domain={domain}]"), "test_sequences").await;
+            let test = test_sequences(&engine, domain).await;
             assert_eq!(metric(&engine, "learn", &node, "sequences").await, test);
         }
     }
+}
+
+async fn test_sequences(engine: &xslider_pipeline::Engine, domain: i32) -> f64 {
+    metric(
+        engine,
+        "learn",
+        &format!("segments[domain={domain}]"),
+        "test_sequences",
+    )
+    .await
 }
 
 async fn engine_has_metric(engine: &xslider_pipeline::Engine, node: &str, name: &str) -> bool {

@@ -777,9 +777,18 @@ fn check_axes(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
             let upstream_axes: BTreeSet<String> = match &binding.gather {
                 Gather::Axes(gathered) => upstream_axes
                     .into_iter()
-                    .map(|a| if gathered.contains(&a) { a } else { binding.local_axis(&a) })
+                    .map(|a| {
+                        if gathered.contains(&a) {
+                            a
+                        } else {
+                            binding.local_axis(&a)
+                        }
+                    })
                     .collect(),
-                _ => upstream_axes.iter().map(|a| binding.local_axis(a)).collect(),
+                _ => upstream_axes
+                    .iter()
+                    .map(|a| binding.local_axis(a))
+                    .collect(),
             };
             match &binding.gather {
                 Gather::Nothing => inherited.extend(upstream_axes),
