@@ -115,11 +115,3 @@ fn gather(values: &[f32], per: usize, indices: &[usize]) -> Vec<f32> {
     }
     out
 }
-
-/// Sums of consecutive `window`-sized runs: per-sample labels to per-state targets.
-pub fn window_sums(values: &[f64], window: usize) -> Vec<f64> {
-    values
-        .chunks(window)
-        .map(|chunk| chunk.iter().sum())
-        .collect()
-}

@@ -23,8 +23,3 @@ pub fn pick(name: &str) -> Result<Device, ModelError> {
         other => Err(ModelError::Device(other.to_owned(), GPU_NAMES)),
     }
 }
-
-/// True for devices whose results a seed fixes bit for bit (the CPU backend).
-pub fn is_deterministic(name: &str) -> bool {
-    matches!(name, "cpu" | "flex")
-}

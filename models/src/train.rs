@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
@@ -432,9 +432,4 @@ pub fn fit<M: SequenceModel>(
         validation_sequences: val_idx.len(),
         history: state.history,
     })
-}
-
-/// The device a set of parameters lives on.
-pub fn device_of(params: &Params) -> Device {
-    params.device.clone()
 }

@@ -406,10 +406,8 @@ pub fn load_model(
         }
     }
     params.set_host(values)?;
+    // RoNIN's setter averages x and y; a saved scale already has them equal.
     model.set_target_scale(card.target_scale);
-    if let AnyModel::Ronin(m) = &mut model {
-        m.target_scale = card.target_scale;
-    }
     Ok((card, model, params))
 }
 
@@ -627,13 +625,13 @@ fn run_training(
     .map_err(|e| StagesError::from(e).into_stage_error())?;
     drop(raw);
     let (mut model, mut params) = AnyModel::new(&architecture, cfg.seed, &device);
-    let fingerprint = {
-        let mut bytes =
-            serde_json::to_vec(&(&architecture, &cfg, &normalisation)).expect("serialises");
-        bytes.extend(data.inputs.iter().flat_map(|v| v.to_le_bytes()));
-        bytes.extend(data.targets.iter().flat_map(|v| v.to_le_bytes()));
-        xslider_store::hash_bytes(&bytes).to_string()
-    };
+    // The work directory is per cache key (inputs, parameters, seed, version), so this only
+    // guards against a checkpoint left by other code under the same key.
+    let fingerprint = xslider_store::hash_bytes(
+        &serde_json::to_vec(&(&architecture, &cfg, &normalisation, data.len()))
+            .expect("serialises"),
+    )
+    .to_string();
     std::fs::create_dir_all(ctx.work_dir())?;
     let checkpoint_path = ctx.work_dir().join("checkpoint.safetensors");
     let epochs = cfg.epochs;
