@@ -12,7 +12,8 @@
 use burn::tensor::activation::sigmoid;
 use burn::tensor::Tensor;
 
-use crate::params::{Init, Params};
+use crate::host_lstm::LayerWeights;
+use crate::params::{tensor_to_vec, Init, Params};
 use crate::rng::SplitMix64;
 
 #[derive(Clone, Debug)]
@@ -64,6 +65,32 @@ impl Lstm {
             })
             .collect();
         Lstm { layers, hidden }
+    }
+
+    /// The layers' weights as host vectors (for `host_lstm`), and for each layer the parameter
+    /// indices (w_ih, w_hh, b_ih, b_hh) its gradients go to.
+    pub fn host_layers(&self, p: &Params) -> Vec<(LayerWeights, [usize; 4])> {
+        self.layers
+            .iter()
+            .map(|l| {
+                let bias: Vec<f32> = tensor_to_vec(p.vector(l.b_ih))
+                    .iter()
+                    .zip(tensor_to_vec(p.vector(l.b_hh)))
+                    .map(|(a, b)| a + b)
+                    .collect();
+                let w_ih = tensor_to_vec(p.vector(l.w_ih));
+                (
+                    LayerWeights {
+                        input: w_ih.len() / (4 * self.hidden),
+                        hidden: self.hidden,
+                        w_ih,
+                        w_hh: tensor_to_vec(p.vector(l.w_hh)),
+                        bias,
+                    },
+                    [l.w_ih, l.w_hh, l.b_ih, l.b_hh],
+                )
+            })
+            .collect()
     }
 
     /// Runs all layers over the per-step inputs ([B, F] each) from zero states; returns the last

@@ -15,6 +15,8 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{Head, TrackerConfig};
+use crate::host_lstm::{swap_batch_and_time, LayerTape, LayerWeights};
+use crate::params::tensor_to_vec;
 use crate::lstm::Lstm;
 use crate::params::{Init, Params};
 use crate::rng::SplitMix64;
@@ -26,6 +28,8 @@ pub struct Tracker {
     pub target_scale: [f32; 2],
     conv: Vec<(usize, usize)>,
     lstm: Lstm,
+    /// Run the LSTM with `host_lstm` (set for the CPU backend).
+    host_lstm: bool,
     latent: (usize, usize),
     r1: (usize, usize),
     r2: (usize, usize),
@@ -43,6 +47,11 @@ fn linear_params(
         params.add(&format!("{name}.weight"), &[fan_out, fan_in], init, rng),
         params.add(&format!("{name}.bias"), &[fan_out], init, rng),
     )
+}
+
+/// The CPU backend, where the host LSTM is faster than tensor operations.
+pub fn is_cpu(device: &Device) -> bool {
+    device.clone().without_autodiff() == Device::flex()
 }
 
 /// x [N, in] -> x W^T + b.
@@ -105,6 +114,7 @@ impl Tracker {
                 target_scale: [1.0, 1.0],
                 conv,
                 lstm,
+                host_lstm: is_cpu(device),
                 latent,
                 r1,
                 r2,
@@ -113,8 +123,8 @@ impl Tracker {
         )
     }
 
-    /// x [B, S * window, channels] -> the latent z_s per state, each [B, latent].
-    pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
+    /// g_loc: x [B, S * window, channels] -> one summary per state, [B, S, conv_channels].
+    pub fn summaries(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
         let [b, t, c] = x.dims();
         let w = self.config.window;
         let s = t / w;
@@ -131,7 +141,17 @@ impl Tracker {
                 options.clone(),
             ));
         }
-        let summaries = h.mean_dim(2).reshape([b, s, self.config.conv_channels]);
+        h.mean_dim(2).reshape([b, s, self.config.conv_channels])
+    }
+
+    /// x [B, S * window, channels] -> the latent z_s per state, each [B, latent].
+    pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
+        let summaries = self.summaries(p, x);
+        let [b, s, _] = summaries.dims();
+        if self.host_lstm && !p.device.is_autodiff() {
+            let (top, _) = self.host_forward(p, &summaries);
+            return top.into_iter().map(|a| linear(p, self.latent, a)).collect();
+        }
         // One slice per state of this small tensor; the LSTM then runs on per-step tensors.
         let steps: Vec<Tensor<2>> = (0..s)
             .map(|k| {
@@ -146,6 +166,39 @@ impl Tracker {
             .into_iter()
             .map(|a| linear(p, self.latent, a))
             .collect()
+    }
+
+    /// The LSTM on the host over `summaries` [B, S, F]: the top layer's hidden state per step as
+    /// [B, H] tensors on the parameters' device, and the tapes for the backward pass.
+    fn host_forward(
+        &self,
+        p: &Params,
+        summaries: &Tensor<3>,
+    ) -> (Vec<Tensor<2>>, Vec<(LayerWeights, [usize; 4], LayerTape)>) {
+        let [b, s, f] = summaries.dims();
+        let mut input = swap_batch_and_time(&tensor_to_vec(summaries.clone()), b, s, f);
+        let mut layers = Vec::new();
+        for (weights, indices) in self.lstm.host_layers(p) {
+            let tape = weights.forward(input, s, b);
+            input = tape.h.clone();
+            layers.push((weights, indices, tape));
+        }
+        let h = self.config.lstm_hidden;
+        let steps = (0..s)
+            .map(|k| {
+                Tensor::from_data(
+                    TensorData::new(input[k * b * h..(k + 1) * b * h].to_vec(), [b, h]),
+                    &p.device,
+                )
+            })
+            .collect();
+        (steps, layers)
+    }
+
+    /// Whether the LSTM runs on the host (the CPU backend) or as tensor operations.
+    pub fn with_host_lstm(mut self, on: bool) -> Tracker {
+        self.host_lstm = on;
+        self
     }
 
     /// The regressor with its feedback loop over the latents; returns [B, S, 2] in physical
@@ -201,5 +254,74 @@ impl crate::train::SequenceModel for Tracker {
     }
     fn set_target_scale(&mut self, scale: [f32; 2]) {
         self.target_scale = scale;
+    }
+
+    /// With the host LSTM, a step has two backward passes: the first from the loss to the
+    /// LSTM's outputs (leaves here), then the host backward through the LSTM, then a second from
+    /// g_loc's summaries, weighted by their gradient, to the convolutions.
+    fn train_step(
+        &self,
+        p: &Params,
+        x: Tensor<3>,
+        y: Tensor<3>,
+        extra: &mut dyn FnMut(&Params) -> Option<Tensor<1>>,
+    ) -> crate::train::Step {
+        if !self.host_lstm {
+            return crate::train::default_step(self, p, x, y, extra);
+        }
+        let summaries = self.summaries(p, x);
+        let [b, s, f] = summaries.dims();
+        let (tops, layers) = self.host_forward(p, &summaries);
+        let leaves: Vec<Tensor<2>> = tops.into_iter().map(|t| t.require_grad()).collect();
+        let latents = leaves.iter().map(|h| linear(p, self.latent, h.clone())).collect();
+        let mut loss = crate::train::SequenceModel::loss(self, self.regress(p, latents), y);
+        if let Some(term) = extra(p) {
+            loss = loss + term;
+        }
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        let first = loss.backward();
+        let h = self.config.lstm_hidden;
+        let mut upstream = vec![0.0f32; s * b * h];
+        for (k, leaf) in leaves.iter().enumerate() {
+            if let Some(g) = leaf.grad(&first) {
+                upstream[k * b * h..(k + 1) * b * h].copy_from_slice(&tensor_to_vec(g));
+            }
+        }
+        let mut host: Vec<(usize, Vec<f32>)> = Vec::new();
+        for (weights, [w_ih, w_hh, b_ih, b_hh], tape) in layers.iter().rev() {
+            let (dx, grads) = weights.backward(tape, &upstream);
+            host.push((*w_ih, grads.w_ih));
+            host.push((*w_hh, grads.w_hh));
+            host.push((*b_ih, grads.bias.clone()));
+            host.push((*b_hh, grads.bias));
+            upstream = dx;
+        }
+        let weight = Tensor::<3>::from_data(
+            TensorData::new(swap_batch_and_time(&upstream, s, b, f), [b, s, f]),
+            &p.device,
+        );
+        let second = (summaries * weight).sum().backward();
+        let mut grads: Vec<Option<Tensor<1>>> = p
+            .entries
+            .iter()
+            .map(|param| {
+                let parts = [param.value.grad(&first), param.value.grad(&second)];
+                parts
+                    .into_iter()
+                    .flatten()
+                    .map(|g| g.without_autodiff())
+                    .reduce(|a, b| a + b)
+            })
+            .collect();
+        let device = p.device.clone().without_autodiff();
+        for (index, values) in host {
+            let n = values.len();
+            let g = Tensor::<1>::from_data(TensorData::new(values, [n]), &device);
+            grads[index] = Some(match grads[index].take() {
+                Some(existing) => existing + g,
+                None => g,
+            });
+        }
+        crate::train::Step { loss: value, grads }
     }
 }

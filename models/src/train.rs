@@ -28,6 +28,16 @@ pub trait SequenceModel {
     fn loss(&self, prediction: Tensor<3>, target: Tensor<3>) -> Tensor<1>;
     fn target_scale(&self) -> [f32; 2];
     fn set_target_scale(&mut self, scale: [f32; 2]);
+    /// Loss and gradients of one batch with the tracked parameters `p`; `extra` adds loss terms.
+    fn train_step(
+        &self,
+        p: &Params,
+        x: Tensor<3>,
+        y: Tensor<3>,
+        extra: &mut dyn FnMut(&Params) -> Option<Tensor<1>>,
+    ) -> Step {
+        default_step(self, p, x, y, extra)
+    }
     /// Transforms a training batch's host values ([B, T, C] inputs, [B, S, 2] targets) before
     /// the step (RoNIN's random yaw), drawing from `rng`. Training only.
     fn augment(
@@ -37,6 +47,36 @@ pub trait SequenceModel {
         _batch: usize,
         _rng: &mut SplitMix64,
     ) {
+    }
+}
+
+/// One training step's loss value and the gradient of every parameter (in order).
+pub struct Step {
+    pub loss: f64,
+    pub grads: Vec<Option<Tensor<1>>>,
+}
+
+/// The plain step: forward, loss (plus `extra`), one backward pass through burn's autodiff.
+pub fn default_step<M: SequenceModel + ?Sized>(
+    model: &M,
+    p: &Params,
+    x: Tensor<3>,
+    y: Tensor<3>,
+    extra: &mut dyn FnMut(&Params) -> Option<Tensor<1>>,
+) -> Step {
+    let mut loss = model.loss(model.forward(p, x), y);
+    if let Some(term) = extra(p) {
+        loss = loss + term;
+    }
+    let value = loss.clone().into_scalar::<f32>() as f64;
+    let grads = loss.backward();
+    Step {
+        loss: value,
+        grads: p
+            .entries
+            .iter()
+            .map(|param| param.value.grad(&grads).map(|g| g.without_autodiff()))
+            .collect(),
     }
 }
 
@@ -330,11 +370,12 @@ pub fn fit<M: SequenceModel>(
             model.augment(&mut inputs, &mut targets, chunk.len(), &mut rng);
             let x = data.to_input_tensor(inputs, chunk.len(), &tracked.device);
             let y = data.to_target_tensor(targets, chunk.len(), &tracked.device);
-            let mut loss = model.loss(model.forward(&tracked, x), y);
-            if let Some(extra) = hooks.extra_loss(model, &tracked, epoch) {
-                loss = loss + extra;
-            }
-            let value = loss.clone().into_scalar::<f32>() as f64;
+            let step = {
+                let model_ref: &M = model;
+                let mut extra = |p: &Params| hooks.extra_loss(model_ref, p, epoch);
+                model.train_step(&tracked, x, y, &mut extra)
+            };
+            let value = step.loss;
             if !value.is_finite() {
                 return Err(ModelError::Diverged {
                     epoch,
@@ -351,12 +392,7 @@ pub fn fit<M: SequenceModel>(
                     why: "the loss exploded past max_loss",
                 });
             }
-            let grads = loss.backward();
-            let grads: Vec<Option<Tensor<1>>> = tracked
-                .entries
-                .iter()
-                .map(|p| p.value.grad(&grads).map(|g| g.without_autodiff()))
-                .collect();
+            let grads = step.grads;
             let norm = adam.update(params, grads, lr, cfg.clip_grad_norm, cfg.weight_decay);
             if !norm.is_finite() {
                 return Err(ModelError::Diverged {

@@ -1,0 +1,232 @@
+//! The stacked LSTM's forward and backward passes written out on the host, for the CPU.
+//!
+//! Why: on burn's CPU backend the LSTM built from tensor operations spends its time in per-op
+//! allocation and autodiff bookkeeping (about 15 small operations per step and layer), not in
+//! arithmetic. Here a layer is one matrix product for the input projection of all steps, one
+//! small product per step for the recurrence, the gate arithmetic in one loop, and in the
+//! backward pass one product per step plus three products over all steps for the weight and
+//! input gradients. The training loop uses it through [`crate::tracker::Tracker`]'s two-phase
+//! step; the tensor version (`lstm.rs`) stays the reference (they are tested equal) and the
+//! path for other devices.
+//!
+//! Layouts are row major and time major: sequences [S, B, F], weights as PyTorch stores them
+//! ([4H, F], gates i, f, g, o).
+
+use matrixmultiply::sgemm;
+
+/// C (m x n) = alpha * A (m x k) * B (k x n) + beta * C, with explicit row and column strides.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let max_a = (m - 1) * rsa + (k.max(1) - 1) * csa;
+    let max_b = (k.max(1) - 1) * rsb + (n - 1) * csb;
+    assert!(k == 0 || (max_a < a.len() && max_b < b.len()), "gemm operand too small");
+    assert!(c.len() >= m * n, "gemm output too small");
+    // SAFETY: the asserts above keep every index the strides reach inside the slices, and `c`
+    // does not alias `a` or `b` (a `&mut` cannot).
+    unsafe {
+        sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            beta,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// One layer's weights on the host.
+#[derive(Clone, Debug)]
+pub struct LayerWeights {
+    pub input: usize,
+    pub hidden: usize,
+    /// [4H, input]
+    pub w_ih: Vec<f32>,
+    /// [4H, H]
+    pub w_hh: Vec<f32>,
+    /// b_ih + b_hh, [4H]
+    pub bias: Vec<f32>,
+}
+
+/// What the backward pass needs of one layer's forward pass.
+pub struct LayerTape {
+    steps: usize,
+    batch: usize,
+    /// [S, B, input]
+    x: Vec<f32>,
+    /// Gate activations i, f, g, o: [S, B, 4H]
+    gates: Vec<f32>,
+    /// Cell states: [S, B, H]
+    c: Vec<f32>,
+    /// Hidden states: [S, B, H]
+    pub h: Vec<f32>,
+}
+
+/// Gradients of one layer's parameters.
+pub struct LayerGrads {
+    pub w_ih: Vec<f32>,
+    pub w_hh: Vec<f32>,
+    /// The same for b_ih and b_hh.
+    pub bias: Vec<f32>,
+}
+
+impl LayerWeights {
+    /// Runs the layer over `x` [S, B, input] from zero states.
+    pub fn forward(&self, x: Vec<f32>, steps: usize, batch: usize) -> LayerTape {
+        let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
+        let rows = steps * batch;
+        assert_eq!(x.len(), rows * self.input);
+        let mut gates = vec![0.0f32; rows * g_dim];
+        for row in gates.chunks_exact_mut(g_dim) {
+            row.copy_from_slice(&self.bias);
+        }
+        // All steps' input projections at once: X [S*B, in] * W_ih^T.
+        gemm(rows, self.input, g_dim, &x, (self.input, 1), &self.w_ih, (1, self.input), 1.0, &mut gates);
+        let mut c = vec![0.0f32; rows * h_dim];
+        let mut h = vec![0.0f32; rows * h_dim];
+        for t in 0..steps {
+            let (g_at, s_at) = (t * batch * g_dim, t * batch * h_dim);
+            if t > 0 {
+                let (done, rest) = h.split_at(s_at);
+                let _ = rest;
+                gemm(
+                    batch,
+                    h_dim,
+                    g_dim,
+                    &done[s_at - batch * h_dim..],
+                    (h_dim, 1),
+                    &self.w_hh,
+                    (1, h_dim),
+                    1.0,
+                    &mut gates[g_at..g_at + batch * g_dim],
+                );
+            }
+            for r in 0..batch {
+                let g = &mut gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
+                for j in 0..h_dim {
+                    g[j] = sigmoid(g[j]);
+                    g[h_dim + j] = sigmoid(g[h_dim + j]);
+                    g[2 * h_dim + j] = g[2 * h_dim + j].tanh();
+                    g[3 * h_dim + j] = sigmoid(g[3 * h_dim + j]);
+                }
+                let at = s_at + r * h_dim;
+                for j in 0..h_dim {
+                    let previous = if t > 0 { c[at - batch * h_dim + j] } else { 0.0 };
+                    let cell = g[h_dim + j] * previous + g[j] * g[2 * h_dim + j];
+                    c[at + j] = cell;
+                    h[at + j] = g[3 * h_dim + j] * cell.tanh();
+                }
+            }
+        }
+        LayerTape {
+            steps,
+            batch,
+            x,
+            gates,
+            c,
+            h,
+        }
+    }
+
+    /// Given dL/dh for every step ([S, B, H]), returns dL/dx ([S, B, input]) and the parameter
+    /// gradients.
+    pub fn backward(&self, tape: &LayerTape, dh: &[f32]) -> (Vec<f32>, LayerGrads) {
+        let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
+        let (steps, batch) = (tape.steps, tape.batch);
+        let rows = steps * batch;
+        assert_eq!(dh.len(), rows * h_dim);
+        let mut d_gates = vec![0.0f32; rows * g_dim];
+        let mut dh_next = vec![0.0f32; batch * h_dim];
+        let mut dc_next = vec![0.0f32; batch * h_dim];
+        for t in (0..steps).rev() {
+            let (g_at, s_at) = (t * batch * g_dim, t * batch * h_dim);
+            for r in 0..batch {
+                let g = &tape.gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
+                let dg = &mut d_gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
+                let at = s_at + r * h_dim;
+                for j in 0..h_dim {
+                    let (i, f, gg, o) = (g[j], g[h_dim + j], g[2 * h_dim + j], g[3 * h_dim + j]);
+                    let tc = tape.c[at + j].tanh();
+                    let dh_j = dh[at + j] + dh_next[r * h_dim + j];
+                    let dc = dh_j * o * (1.0 - tc * tc) + dc_next[r * h_dim + j];
+                    let previous = if t > 0 { tape.c[at - batch * h_dim + j] } else { 0.0 };
+                    dg[j] = dc * gg * i * (1.0 - i);
+                    dg[h_dim + j] = dc * previous * f * (1.0 - f);
+                    dg[2 * h_dim + j] = dc * i * (1.0 - gg * gg);
+                    dg[3 * h_dim + j] = dh_j * tc * o * (1.0 - o);
+                    dc_next[r * h_dim + j] = dc * f;
+                }
+            }
+            if t > 0 {
+                // dh_{t-1} = dGates_t * W_hh.
+                gemm(
+                    batch,
+                    g_dim,
+                    h_dim,
+                    &d_gates[g_at..g_at + batch * g_dim],
+                    (g_dim, 1),
+                    &self.w_hh,
+                    (h_dim, 1),
+                    0.0,
+                    &mut dh_next,
+                );
+            }
+        }
+        // Over all steps at once: dW_ih = dG^T X, dW_hh = dG^T H_{t-1}, dX = dG W_ih.
+        let mut w_ih = vec![0.0f32; g_dim * self.input];
+        gemm(g_dim, rows, self.input, &d_gates, (1, g_dim), &tape.x, (self.input, 1), 0.0, &mut w_ih);
+        let mut w_hh = vec![0.0f32; g_dim * h_dim];
+        if steps > 1 {
+            let later = &d_gates[batch * g_dim..];
+            let earlier = &tape.h[..(steps - 1) * batch * h_dim];
+            gemm(g_dim, (steps - 1) * batch, h_dim, later, (1, g_dim), earlier, (h_dim, 1), 0.0, &mut w_hh);
+        }
+        let mut bias = vec![0.0f32; g_dim];
+        for row in d_gates.chunks_exact(g_dim) {
+            for (b, d) in bias.iter_mut().zip(row) {
+                *b += d;
+            }
+        }
+        let mut dx = vec![0.0f32; rows * self.input];
+        gemm(rows, g_dim, self.input, &d_gates, (g_dim, 1), &self.w_ih, (self.input, 1), 0.0, &mut dx);
+        (dx, LayerGrads { w_ih, w_hh, bias })
+    }
+}
+
+/// [B, S, F] <-> [S, B, F].
+pub fn swap_batch_and_time(values: &[f32], first: usize, second: usize, features: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; values.len()];
+    for a in 0..first {
+        for b in 0..second {
+            let from = (a * second + b) * features;
+            let to = (b * first + a) * features;
+            out[to..to + features].copy_from_slice(&values[from..from + features]);
+        }
+    }
+    out
+}
