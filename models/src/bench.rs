@@ -108,14 +108,8 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
     let mut adam = Adam::new(&params);
     let train = case("train", options.train_batch, options, || {
         let tracked = params.tracked();
-        let loss = model.loss(model.forward(&tracked, x.clone()), y.clone());
-        let value = loss.clone().into_scalar::<f32>() as f64;
-        let grads = loss.backward();
-        let grads = tracked
-            .entries
-            .iter()
-            .map(|p| p.value.grad(&grads).map(|g| g.without_autodiff()))
-            .collect();
+        let step = model.train_step(&tracked, x.clone(), y.clone(), &mut |_| None);
+        let (value, grads) = (step.loss, step.grads);
         adam.update(&mut params, grads, 1e-3, 0.0, 0.0);
         value
     });

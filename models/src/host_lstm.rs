@@ -16,7 +16,7 @@ use matrixmultiply::sgemm;
 
 /// C (m x n) = alpha * A (m x k) * B (k x n) + beta * C, with explicit row and column strides.
 #[allow(clippy::too_many_arguments)]
-fn gemm(
+pub(crate) fn gemm(
     m: usize,
     k: usize,
     n: usize,
@@ -56,8 +56,39 @@ fn gemm(
     }
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+/// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
+/// few ulp; branch-free so that loops over slices vectorise, unlike `f32::tanh`.
+#[inline(always)]
+fn fast_tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16_f32;
+    p = p * x2 + 2.000_188e-13;
+    p = p * x2 - 8.604_672e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    let mut q = 1.198_258_4e-6_f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525e-3;
+    x * p / q
+}
+
+/// Applies `f` to every element (a plain loop the compiler vectorises).
+#[inline(always)]
+fn map_in_place(values: &mut [f32], f: impl Fn(f32) -> f32) {
+    for v in values {
+        *v = f(*v);
+    }
+}
+
+/// sigmoid(x) = (1 + tanh(x / 2)) / 2.
+#[inline(always)]
+fn fast_sigmoid(x: f32) -> f32 {
+    0.5 + 0.5 * fast_tanh(0.5 * x)
 }
 
 /// One layer's weights on the host.
@@ -81,8 +112,9 @@ pub struct LayerTape {
     x: Vec<f32>,
     /// Gate activations i, f, g, o: [S, B, 4H]
     gates: Vec<f32>,
-    /// Cell states: [S, B, H]
+    /// Cell states and their tanh: [S, B, H]
     c: Vec<f32>,
+    tanh_cell: Vec<f32>,
     /// Hidden states: [S, B, H]
     pub h: Vec<f32>,
 }
@@ -108,12 +140,12 @@ impl LayerWeights {
         // All steps' input projections at once: X [S*B, in] * W_ih^T.
         gemm(rows, self.input, g_dim, &x, (self.input, 1), &self.w_ih, (1, self.input), 1.0, &mut gates);
         let mut c = vec![0.0f32; rows * h_dim];
+        let mut tanh_cell = vec![0.0f32; rows * h_dim];
         let mut h = vec![0.0f32; rows * h_dim];
         for t in 0..steps {
             let (g_at, s_at) = (t * batch * g_dim, t * batch * h_dim);
             if t > 0 {
-                let (done, rest) = h.split_at(s_at);
-                let _ = rest;
+                let done = &h[..s_at];
                 gemm(
                     batch,
                     h_dim,
@@ -128,18 +160,32 @@ impl LayerWeights {
             }
             for r in 0..batch {
                 let g = &mut gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
-                for j in 0..h_dim {
-                    g[j] = sigmoid(g[j]);
-                    g[h_dim + j] = sigmoid(g[h_dim + j]);
-                    g[2 * h_dim + j] = g[2 * h_dim + j].tanh();
-                    g[3 * h_dim + j] = sigmoid(g[3 * h_dim + j]);
-                }
+                let (ifg, o) = g.split_at_mut(3 * h_dim);
+                let (if_, gg) = ifg.split_at_mut(2 * h_dim);
+                map_in_place(if_, fast_sigmoid);
+                map_in_place(gg, fast_tanh);
+                map_in_place(o, fast_sigmoid);
                 let at = s_at + r * h_dim;
+                let (i, f) = if_.split_at(h_dim);
+                let (before, now) = c.split_at_mut(at);
+                let cell = &mut now[..h_dim];
+                if t > 0 {
+                    let previous = &before[at - batch * h_dim..at - batch * h_dim + h_dim];
+                    for j in 0..h_dim {
+                        cell[j] = f[j] * previous[j] + i[j] * gg[j];
+                    }
+                } else {
+                    for j in 0..h_dim {
+                        cell[j] = i[j] * gg[j];
+                    }
+                }
+                let tanh_c = &mut tanh_cell[at..at + h_dim];
                 for j in 0..h_dim {
-                    let previous = if t > 0 { c[at - batch * h_dim + j] } else { 0.0 };
-                    let cell = g[h_dim + j] * previous + g[j] * g[2 * h_dim + j];
-                    c[at + j] = cell;
-                    h[at + j] = g[3 * h_dim + j] * cell.tanh();
+                    tanh_c[j] = fast_tanh(cell[j]);
+                }
+                let hidden = &mut h[at..at + h_dim];
+                for j in 0..h_dim {
+                    hidden[j] = o[j] * tanh_c[j];
                 }
             }
         }
@@ -149,6 +195,7 @@ impl LayerWeights {
             x,
             gates,
             c,
+            tanh_cell,
             h,
         }
     }
@@ -171,7 +218,7 @@ impl LayerWeights {
                 let at = s_at + r * h_dim;
                 for j in 0..h_dim {
                     let (i, f, gg, o) = (g[j], g[h_dim + j], g[2 * h_dim + j], g[3 * h_dim + j]);
-                    let tc = tape.c[at + j].tanh();
+                    let tc = tape.tanh_cell[at + j];
                     let dh_j = dh[at + j] + dh_next[r * h_dim + j];
                     let dc = dh_j * o * (1.0 - tc * tc) + dc_next[r * h_dim + j];
                     let previous = if t > 0 { tape.c[at - batch * h_dim + j] } else { 0.0 };

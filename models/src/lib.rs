@@ -18,6 +18,7 @@ pub mod config;
 pub mod data;
 pub mod device;
 mod error;
+pub mod host_conv;
 pub mod host_lstm;
 pub mod lstm;
 pub mod params;

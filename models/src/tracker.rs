@@ -15,6 +15,7 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{Head, TrackerConfig};
+use crate::host_conv::{self, ConvTape, ConvWeights};
 use crate::host_lstm::{swap_batch_and_time, LayerTape, LayerWeights};
 use crate::params::tensor_to_vec;
 use crate::lstm::Lstm;
@@ -47,6 +48,13 @@ fn linear_params(
         params.add(&format!("{name}.weight"), &[fan_out, fan_in], init, rng),
         params.add(&format!("{name}.bias"), &[fan_out], init, rng),
     )
+}
+
+/// What the host encoder's backward pass needs.
+struct HostTapes {
+    convs: Vec<ConvWeights>,
+    conv_tape: Option<ConvTape>,
+    layers: Vec<(LayerWeights, [usize; 4], LayerTape)>,
 }
 
 /// The CPU backend, where the host LSTM is faster than tensor operations.
@@ -146,12 +154,13 @@ impl Tracker {
 
     /// x [B, S * window, channels] -> the latent z_s per state, each [B, latent].
     pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
-        let summaries = self.summaries(p, x);
-        let [b, s, _] = summaries.dims();
         if self.host_lstm && !p.device.is_autodiff() {
-            let (top, _) = self.host_forward(p, &summaries);
+            // Inference: burn's conv1d (multi-threaded) beats the host convolution here.
+            let (top, _, _) = self.host_encoder(p, x, false);
             return top.into_iter().map(|a| linear(p, self.latent, a)).collect();
         }
+        let summaries = self.summaries(p, x);
+        let [b, s, _] = summaries.dims();
         // One slice per state of this small tensor; the LSTM then runs on per-step tensors.
         let steps: Vec<Tensor<2>> = (0..s)
             .map(|k| {
@@ -168,15 +177,40 @@ impl Tracker {
             .collect()
     }
 
-    /// The LSTM on the host over `summaries` [B, S, F]: the top layer's hidden state per step as
-    /// [B, H] tensors on the parameters' device, and the tapes for the backward pass.
-    fn host_forward(
+    /// g_loc and the LSTM on the host: the top layer's hidden state per step as [B, H] tensors
+    /// on the parameters' device, and the tapes of both for the backward pass.
+    fn host_encoder(
         &self,
         p: &Params,
-        summaries: &Tensor<3>,
-    ) -> (Vec<Tensor<2>>, Vec<(LayerWeights, [usize; 4], LayerTape)>) {
-        let [b, s, f] = summaries.dims();
-        let mut input = swap_batch_and_time(&tensor_to_vec(summaries.clone()), b, s, f);
+        x: Tensor<3>,
+        host_convolutions: bool,
+    ) -> (Vec<Tensor<2>>, HostTapes, [usize; 2]) {
+        let [b, t, _] = x.dims();
+        let w = self.config.window;
+        let s = t / w;
+        let convs: Vec<ConvWeights> = self
+            .conv
+            .iter()
+            .enumerate()
+            .map(|(l, &(weight, bias))| {
+                let input = if l == 0 { self.config.channels } else { self.config.conv_channels };
+                ConvWeights::new(
+                    &tensor_to_vec(p.vector(weight)),
+                    tensor_to_vec(p.vector(bias)),
+                    input,
+                    self.config.conv_channels,
+                    self.config.kernel,
+                )
+            })
+            .collect();
+        let (summaries, conv_tape) = if host_convolutions {
+            let (summaries, tape) = host_conv::forward(&convs, &tensor_to_vec(x), b * s, w);
+            (summaries, Some(tape))
+        } else {
+            (tensor_to_vec(self.summaries(p, x)), None)
+        };
+        let f = self.config.conv_channels;
+        let mut input = swap_batch_and_time(&summaries, b, s, f);
         let mut layers = Vec::new();
         for (weights, indices) in self.lstm.host_layers(p) {
             let tape = weights.forward(input, s, b);
@@ -192,7 +226,15 @@ impl Tracker {
                 )
             })
             .collect();
-        (steps, layers)
+        (
+            steps,
+            HostTapes {
+                convs,
+                conv_tape,
+                layers,
+            },
+            [b, s],
+        )
     }
 
     /// Whether the LSTM runs on the host (the CPU backend) or as tensor operations.
@@ -256,9 +298,9 @@ impl crate::train::SequenceModel for Tracker {
         self.target_scale = scale;
     }
 
-    /// With the host LSTM, a step has two backward passes: the first from the loss to the
-    /// LSTM's outputs (leaves here), then the host backward through the LSTM, then a second from
-    /// g_loc's summaries, weighted by their gradient, to the convolutions.
+    /// With the host encoder, burn's autodiff runs from the loss to the LSTM's outputs (leaves
+    /// here), and the host backward passes take it through the LSTM and g_loc. Extra loss terms
+    /// built with burn operations on `p` add their own gradients, summed here.
     fn train_step(
         &self,
         p: &Params,
@@ -269,9 +311,7 @@ impl crate::train::SequenceModel for Tracker {
         if !self.host_lstm {
             return crate::train::default_step(self, p, x, y, extra);
         }
-        let summaries = self.summaries(p, x);
-        let [b, s, f] = summaries.dims();
-        let (tops, layers) = self.host_forward(p, &summaries);
+        let (tops, tapes, [b, s]) = self.host_encoder(p, x, true);
         let leaves: Vec<Tensor<2>> = tops.into_iter().map(|t| t.require_grad()).collect();
         let latents = leaves.iter().map(|h| linear(p, self.latent, h.clone())).collect();
         let mut loss = crate::train::SequenceModel::loss(self, self.regress(p, latents), y);
@@ -288,7 +328,7 @@ impl crate::train::SequenceModel for Tracker {
             }
         }
         let mut host: Vec<(usize, Vec<f32>)> = Vec::new();
-        for (weights, [w_ih, w_hh, b_ih, b_hh], tape) in layers.iter().rev() {
+        for (weights, [w_ih, w_hh, b_ih, b_hh], tape) in tapes.layers.iter().rev() {
             let (dx, grads) = weights.backward(tape, &upstream);
             host.push((*w_ih, grads.w_ih));
             host.push((*w_hh, grads.w_hh));
@@ -296,22 +336,18 @@ impl crate::train::SequenceModel for Tracker {
             host.push((*b_hh, grads.bias));
             upstream = dx;
         }
-        let weight = Tensor::<3>::from_data(
-            TensorData::new(swap_batch_and_time(&upstream, s, b, f), [b, s, f]),
-            &p.device,
-        );
-        let second = (summaries * weight).sum().backward();
+        let f = self.config.conv_channels;
+        let d_summaries = swap_batch_and_time(&upstream, s, b, f);
+        let conv_tape = tapes.conv_tape.as_ref().expect("the training step runs g_loc on the host");
+        let conv_grads = host_conv::backward(&tapes.convs, conv_tape, &d_summaries);
+        for (&(weight, bias), (d_weight, d_bias)) in self.conv.iter().zip(conv_grads) {
+            host.push((weight, d_weight));
+            host.push((bias, d_bias));
+        }
         let mut grads: Vec<Option<Tensor<1>>> = p
             .entries
             .iter()
-            .map(|param| {
-                let parts = [param.value.grad(&first), param.value.grad(&second)];
-                parts
-                    .into_iter()
-                    .flatten()
-                    .map(|g| g.without_autodiff())
-                    .reduce(|a, b| a + b)
-            })
+            .map(|param| param.value.grad(&first).map(|g| g.without_autodiff()))
             .collect();
         let device = p.device.clone().without_autodiff();
         for (index, values) in host {
