@@ -67,16 +67,60 @@ fn columns(a: &[f32], n: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
     cols
 }
 
-/// What the backward pass keeps of the forward.
+/// What the backward pass keeps of the forward, per part of the windows.
 pub struct ConvTape {
+    parts: Vec<PartTape>,
+}
+
+struct PartTape {
     n: usize,
     w: usize,
     /// Per layer: its columns and its output after ReLU.
     layers: Vec<(Vec<f32>, Vec<f32>)>,
 }
 
+/// Windows are independent, so the work splits into parts run on threads. The number of parts
+/// is fixed, not the number of cores, and the weight gradients are summed over the parts in
+/// order: the same inputs give the same bits on any machine.
+pub const PARTS: usize = 4;
+
+fn parts(n: usize) -> Vec<std::ops::Range<usize>> {
+    let size = n.div_ceil(PARTS).max(1);
+    let count = PARTS;
+    (0..count)
+        .map(|i| (i * size).min(n)..((i + 1) * size).min(n))
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
 /// x [N, W, C] through every layer and the mean over W: ([N, out], tape).
 pub fn forward(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f32>, ConvTape) {
+    let c = layers.first().map(|l| l.input).unwrap_or(0);
+    let ranges = parts(n);
+    let results: Vec<(Vec<f32>, PartTape)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = ranges
+            .iter()
+            .map(|r| {
+                let part = &x[r.start * w * c..r.end * w * c];
+                let count = r.len();
+                scope.spawn(move || forward_part(layers, part, count, w))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a g_loc worker panicked"))
+            .collect()
+    });
+    let mut mean = Vec::new();
+    let mut tapes = Vec::new();
+    for (m, t) in results {
+        mean.extend(m);
+        tapes.push(t);
+    }
+    (mean, ConvTape { parts: tapes })
+}
+
+fn forward_part(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f32>, PartTape) {
     let mut a = x.to_vec();
     let mut tape = Vec::new();
     for layer in layers {
@@ -108,11 +152,45 @@ pub fn forward(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f3
     }
     let inv = 1.0 / w as f32;
     mean.iter_mut().for_each(|v| *v *= inv);
-    (mean, ConvTape { n, w, layers: tape })
+    (mean, PartTape { n, w, layers: tape })
 }
 
 /// Given dL/d(mean) [N, out], the gradients of every layer's weight (PyTorch layout) and bias.
 pub fn backward(layers: &[ConvWeights], tape: &ConvTape, d_mean: &[f32]) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let out = layers.last().map(|l| l.output).unwrap_or(0);
+    let mut offsets = Vec::new();
+    let mut at = 0;
+    for part in &tape.parts {
+        offsets.push(at);
+        at += part.n * out;
+    }
+    let results: Vec<Vec<(Vec<f32>, Vec<f32>)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = tape
+            .parts
+            .iter()
+            .zip(&offsets)
+            .map(|(part, &start)| {
+                let d = &d_mean[start..start + part.n * out];
+                scope.spawn(move || backward_part(layers, part, d))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a g_loc worker panicked"))
+            .collect()
+    });
+    let mut results = results.into_iter();
+    let mut total = results.next().unwrap_or_default();
+    for part in results {
+        for ((w, b), (pw, pb)) in total.iter_mut().zip(part) {
+            w.iter_mut().zip(pw).for_each(|(a, v)| *a += v);
+            b.iter_mut().zip(pb).for_each(|(a, v)| *a += v);
+        }
+    }
+    total
+}
+
+fn backward_part(layers: &[ConvWeights], tape: &PartTape, d_mean: &[f32]) -> Vec<(Vec<f32>, Vec<f32>)> {
     let (n, w) = (tape.n, tape.w);
     let last = layers.last().map(|l| l.output).unwrap_or(0);
     let inv = 1.0 / w as f32;

@@ -16,7 +16,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{Head, TrackerConfig};
 use crate::host_conv::{self, ConvTape, ConvWeights};
-use crate::host_lstm::{swap_batch_and_time, LayerTape, LayerWeights};
+use crate::host_lstm::{swap_batch_and_time, LayerGrads, LayerTape, LayerWeights};
 use crate::params::tensor_to_vec;
 use crate::lstm::Lstm;
 use crate::params::{Init, Params};
@@ -54,7 +54,20 @@ fn linear_params(
 struct HostTapes {
     convs: Vec<ConvWeights>,
     conv_tape: Option<ConvTape>,
-    layers: Vec<(LayerWeights, [usize; 4], LayerTape)>,
+    weights: Vec<(LayerWeights, [usize; 4])>,
+    ranges: Vec<std::ops::Range<usize>>,
+    /// Per batch part, per layer.
+    parts: Vec<Vec<LayerTape>>,
+}
+
+const LSTM_PARTS: usize = 2;
+
+fn batch_parts(b: usize) -> Vec<std::ops::Range<usize>> {
+    let size = b.div_ceil(LSTM_PARTS).max(1);
+    (0..LSTM_PARTS)
+        .map(|i| (i * size).min(b)..((i + 1) * size).min(b))
+        .filter(|r| !r.is_empty())
+        .collect()
 }
 
 /// The CPU backend, where the host LSTM is faster than tensor operations.
@@ -210,12 +223,41 @@ impl Tracker {
             (tensor_to_vec(self.summaries(p, x)), None)
         };
         let f = self.config.conv_channels;
-        let mut input = swap_batch_and_time(&summaries, b, s, f);
-        let mut layers = Vec::new();
-        for (weights, indices) in self.lstm.host_layers(p) {
-            let tape = weights.forward(input, s, b);
-            input = tape.h.clone();
-            layers.push((weights, indices, tape));
+        let weights = self.lstm.host_layers(p);
+        // Batch rows are independent: the recurrence runs on LSTM_PARTS slices of the batch in
+        // threads (a fixed count, so results do not depend on the machine).
+        let ranges = batch_parts(b);
+        let parts: Vec<Vec<LayerTape>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = ranges
+                .iter()
+                .map(|r| {
+                    let rows = &summaries[r.start * s * f..r.end * s * f];
+                    let count = r.len();
+                    let weights = &weights;
+                    scope.spawn(move || {
+                        let mut input = swap_batch_and_time(rows, count, s, f);
+                        let mut tapes = Vec::new();
+                        for (layer, _) in weights {
+                            let tape = layer.forward(input, s, count);
+                            input = tape.h.clone();
+                            tapes.push(tape);
+                        }
+                        tapes
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("an LSTM worker panicked")).collect()
+        });
+        // The top layer's states back into one [S, B, H] array.
+        let h_dim = self.config.lstm_hidden;
+        let mut input = vec![0.0f32; s * b * h_dim];
+        for (r, tapes) in ranges.iter().zip(&parts) {
+            let top = &tapes.last().expect("at least one layer").h;
+            for k in 0..s {
+                let from = k * r.len() * h_dim;
+                let to = (k * b + r.start) * h_dim;
+                input[to..to + r.len() * h_dim].copy_from_slice(&top[from..from + r.len() * h_dim]);
+            }
         }
         let h = self.config.lstm_hidden;
         let steps = (0..s)
@@ -231,7 +273,9 @@ impl Tracker {
             HostTapes {
                 convs,
                 conv_tape,
-                layers,
+                weights,
+                ranges,
+                parts,
             },
             [b, s],
         )
@@ -327,17 +371,68 @@ impl crate::train::SequenceModel for Tracker {
                 upstream[k * b * h..(k + 1) * b * h].copy_from_slice(&tensor_to_vec(g));
             }
         }
+        // Each batch part back through its layers, in threads; parameter gradients summed over
+        // the parts in order.
+        let f_dim = self.config.conv_channels;
+        let results: Vec<(Vec<f32>, Vec<LayerGrads>)> = std::thread::scope(|scope| {
+            let handles: Vec<_> = tapes
+                .ranges
+                .iter()
+                .zip(&tapes.parts)
+                .map(|(r, part)| {
+                    let mut d = vec![0.0f32; s * r.len() * h];
+                    for k in 0..s {
+                        let from = (k * b + r.start) * h;
+                        d[k * r.len() * h..(k + 1) * r.len() * h]
+                            .copy_from_slice(&upstream[from..from + r.len() * h]);
+                    }
+                    let weights = &tapes.weights;
+                    scope.spawn(move || {
+                        let mut grads = Vec::new();
+                        for ((layer, _), tape) in weights.iter().zip(part).rev() {
+                            let (dx, g) = layer.backward(tape, &d);
+                            grads.push(g);
+                            d = dx;
+                        }
+                        grads.reverse();
+                        (d, grads)
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("an LSTM worker panicked")).collect()
+        });
+        // dL/d(summaries) as [B, S, F], and the LSTM's gradients.
+        let mut d_summaries = vec![0.0f32; b * s * f_dim];
         let mut host: Vec<(usize, Vec<f32>)> = Vec::new();
-        for (weights, [w_ih, w_hh, b_ih, b_hh], tape) in tapes.layers.iter().rev() {
-            let (dx, grads) = weights.backward(tape, &upstream);
-            host.push((*w_ih, grads.w_ih));
-            host.push((*w_hh, grads.w_hh));
-            host.push((*b_ih, grads.bias.clone()));
-            host.push((*b_hh, grads.bias));
-            upstream = dx;
+        for (l, (_, [w_ih, w_hh, b_ih, b_hh])) in tapes.weights.iter().enumerate() {
+            let mut sum: Option<(Vec<f32>, Vec<f32>, Vec<f32>)> = None;
+            for (_, grads) in &results {
+                let g = &grads[l];
+                match &mut sum {
+                    None => sum = Some((g.w_ih.clone(), g.w_hh.clone(), g.bias.clone())),
+                    Some((a, b_, c)) => {
+                        a.iter_mut().zip(&g.w_ih).for_each(|(x, y)| *x += y);
+                        b_.iter_mut().zip(&g.w_hh).for_each(|(x, y)| *x += y);
+                        c.iter_mut().zip(&g.bias).for_each(|(x, y)| *x += y);
+                    }
+                }
+            }
+            let (gw_ih, gw_hh, g_bias) = sum.expect("at least one batch part");
+            host.push((*w_ih, gw_ih));
+            host.push((*w_hh, gw_hh));
+            host.push((*b_ih, g_bias.clone()));
+            host.push((*b_hh, g_bias));
         }
-        let f = self.config.conv_channels;
-        let d_summaries = swap_batch_and_time(&upstream, s, b, f);
+        for (r, (dx, _)) in tapes.ranges.iter().zip(&results) {
+            // dx is [S, part, F]; scatter into [B, S, F].
+            for k in 0..s {
+                for (q, row) in r.clone().enumerate() {
+                    let from = (k * r.len() + q) * f_dim;
+                    let to = (row * s + k) * f_dim;
+                    d_summaries[to..to + f_dim].copy_from_slice(&dx[from..from + f_dim]);
+                }
+            }
+        }
         let conv_tape = tapes.conv_tape.as_ref().expect("the training step runs g_loc on the host");
         let conv_grads = host_conv::backward(&tapes.convs, conv_tape, &d_summaries);
         for (&(weight, bias), (d_weight, d_bias)) in self.conv.iter().zip(conv_grads) {
