@@ -6,7 +6,9 @@ use xslider_models::host_lstm::LayerWeights;
 use xslider_models::rng::SplitMix64;
 
 fn random(n: usize, rng: &mut SplitMix64, scale: f32) -> Vec<f32> {
-    (0..n).map(|_| (rng.uniform() as f32 - 0.5) * scale).collect()
+    (0..n)
+        .map(|_| (rng.uniform() as f32 - 0.5) * scale)
+        .collect()
 }
 
 fn main() {
@@ -14,8 +16,20 @@ fn main() {
     let (b, s, w) = (32, 100, 14);
     let n = b * s;
     let convs = vec![
-        ConvWeights::new(&random(64 * 9 * 3, &mut rng, 0.3), random(64, &mut rng, 0.1), 9, 64, 3),
-        ConvWeights::new(&random(64 * 64 * 3, &mut rng, 0.1), random(64, &mut rng, 0.1), 64, 64, 3),
+        ConvWeights::new(
+            &random(64 * 9 * 3, &mut rng, 0.3),
+            random(64, &mut rng, 0.1),
+            9,
+            64,
+            3,
+        ),
+        ConvWeights::new(
+            &random(64 * 64 * 3, &mut rng, 0.1),
+            random(64, &mut rng, 0.1),
+            64,
+            64,
+            3,
+        ),
     ];
     let x = random(n * w * 9, &mut rng, 2.0);
     let layer = |input| LayerWeights {

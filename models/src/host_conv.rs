@@ -21,7 +21,13 @@ pub struct ConvWeights {
 
 impl ConvWeights {
     /// From PyTorch's [out, in, k] weight and [out] bias.
-    pub fn new(weight: &[f32], bias: Vec<f32>, input: usize, output: usize, kernel: usize) -> ConvWeights {
+    pub fn new(
+        weight: &[f32],
+        bias: Vec<f32>,
+        input: usize,
+        output: usize,
+        kernel: usize,
+    ) -> ConvWeights {
         let mut matrix = vec![0.0f32; kernel * input * output];
         for o in 0..output {
             for c in 0..input {
@@ -30,7 +36,13 @@ impl ConvWeights {
                 }
             }
         }
-        ConvWeights { input, output, kernel, matrix, bias }
+        ConvWeights {
+            input,
+            output,
+            kernel,
+            matrix,
+            bias,
+        }
     }
 
     /// A [k*in, out] gradient back to PyTorch's [out, in, k].
@@ -130,7 +142,17 @@ fn forward_part(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f
             row.copy_from_slice(&layer.bias);
         }
         let kc = layer.kernel * layer.input;
-        gemm(n * w, kc, layer.output, &cols, (kc, 1), &layer.matrix, (layer.output, 1), 1.0, &mut out);
+        gemm(
+            n * w,
+            kc,
+            layer.output,
+            &cols,
+            (kc, 1),
+            &layer.matrix,
+            (layer.output, 1),
+            1.0,
+            &mut out,
+        );
         // ReLU that lets NaN through (f32::max would turn it into 0 and hide a divergence).
         for v in out.iter_mut() {
             if *v <= 0.0 {
@@ -156,7 +178,11 @@ fn forward_part(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f
 }
 
 /// Given dL/d(mean) [N, out], the gradients of every layer's weight (PyTorch layout) and bias.
-pub fn backward(layers: &[ConvWeights], tape: &ConvTape, d_mean: &[f32]) -> Vec<(Vec<f32>, Vec<f32>)> {
+pub fn backward(
+    layers: &[ConvWeights],
+    tape: &ConvTape,
+    d_mean: &[f32],
+) -> Vec<(Vec<f32>, Vec<f32>)> {
     let out = layers.last().map(|l| l.output).unwrap_or(0);
     let mut offsets = Vec::new();
     let mut at = 0;
@@ -190,7 +216,11 @@ pub fn backward(layers: &[ConvWeights], tape: &ConvTape, d_mean: &[f32]) -> Vec<
     total
 }
 
-fn backward_part(layers: &[ConvWeights], tape: &PartTape, d_mean: &[f32]) -> Vec<(Vec<f32>, Vec<f32>)> {
+fn backward_part(
+    layers: &[ConvWeights],
+    tape: &PartTape,
+    d_mean: &[f32],
+) -> Vec<(Vec<f32>, Vec<f32>)> {
     let (n, w) = (tape.n, tape.w);
     let last = layers.last().map(|l| l.output).unwrap_or(0);
     let inv = 1.0 / w as f32;
@@ -214,7 +244,17 @@ fn backward_part(layers: &[ConvWeights], tape: &PartTape, d_mean: &[f32]) -> Vec
         }
         let kc = layer.kernel * layer.input;
         let mut d_matrix = vec![0.0f32; kc * layer.output];
-        gemm(kc, n * w, layer.output, cols, (1, kc), &d_a, (layer.output, 1), 0.0, &mut d_matrix);
+        gemm(
+            kc,
+            n * w,
+            layer.output,
+            cols,
+            (1, kc),
+            &d_a,
+            (layer.output, 1),
+            0.0,
+            &mut d_matrix,
+        );
         let mut d_bias = vec![0.0f32; layer.output];
         for row in d_a.chunks_exact(layer.output) {
             for (b, d) in d_bias.iter_mut().zip(row) {
@@ -224,7 +264,17 @@ fn backward_part(layers: &[ConvWeights], tape: &PartTape, d_mean: &[f32]) -> Vec
         grads.push((layer.to_torch_layout(&d_matrix), d_bias));
         if l > 0 {
             let mut d_cols = vec![0.0f32; n * w * kc];
-            gemm(n * w, layer.output, kc, &d_a, (layer.output, 1), &layer.matrix, (1, layer.output), 0.0, &mut d_cols);
+            gemm(
+                n * w,
+                layer.output,
+                kc,
+                &d_a,
+                (layer.output, 1),
+                &layer.matrix,
+                (1, layer.output),
+                0.0,
+                &mut d_cols,
+            );
             // Columns back to the activations they were copied from.
             let (c, k, pad) = (layer.input, layer.kernel, layer.kernel / 2);
             let mut previous = vec![0.0f32; n * w * c];

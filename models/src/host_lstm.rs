@@ -32,7 +32,10 @@ pub(crate) fn gemm(
     }
     let max_a = (m - 1) * rsa + (k.max(1) - 1) * csa;
     let max_b = (k.max(1) - 1) * rsb + (n - 1) * csb;
-    assert!(k == 0 || (max_a < a.len() && max_b < b.len()), "gemm operand too small");
+    assert!(
+        k == 0 || (max_a < a.len() && max_b < b.len()),
+        "gemm operand too small"
+    );
     assert!(c.len() >= m * n, "gemm output too small");
     // SAFETY: the asserts above keep every index the strides reach inside the slices, and `c`
     // does not alias `a` or `b` (a `&mut` cannot).
@@ -138,7 +141,17 @@ impl LayerWeights {
             row.copy_from_slice(&self.bias);
         }
         // All steps' input projections at once: X [S*B, in] * W_ih^T.
-        gemm(rows, self.input, g_dim, &x, (self.input, 1), &self.w_ih, (1, self.input), 1.0, &mut gates);
+        gemm(
+            rows,
+            self.input,
+            g_dim,
+            &x,
+            (self.input, 1),
+            &self.w_ih,
+            (1, self.input),
+            1.0,
+            &mut gates,
+        );
         let mut c = vec![0.0f32; rows * h_dim];
         let mut tanh_cell = vec![0.0f32; rows * h_dim];
         let mut h = vec![0.0f32; rows * h_dim];
@@ -221,7 +234,11 @@ impl LayerWeights {
                     let tc = tape.tanh_cell[at + j];
                     let dh_j = dh[at + j] + dh_next[r * h_dim + j];
                     let dc = dh_j * o * (1.0 - tc * tc) + dc_next[r * h_dim + j];
-                    let previous = if t > 0 { tape.c[at - batch * h_dim + j] } else { 0.0 };
+                    let previous = if t > 0 {
+                        tape.c[at - batch * h_dim + j]
+                    } else {
+                        0.0
+                    };
                     dg[j] = dc * gg * i * (1.0 - i);
                     dg[h_dim + j] = dc * previous * f * (1.0 - f);
                     dg[2 * h_dim + j] = dc * i * (1.0 - gg * gg);
@@ -246,12 +263,32 @@ impl LayerWeights {
         }
         // Over all steps at once: dW_ih = dG^T X, dW_hh = dG^T H_{t-1}, dX = dG W_ih.
         let mut w_ih = vec![0.0f32; g_dim * self.input];
-        gemm(g_dim, rows, self.input, &d_gates, (1, g_dim), &tape.x, (self.input, 1), 0.0, &mut w_ih);
+        gemm(
+            g_dim,
+            rows,
+            self.input,
+            &d_gates,
+            (1, g_dim),
+            &tape.x,
+            (self.input, 1),
+            0.0,
+            &mut w_ih,
+        );
         let mut w_hh = vec![0.0f32; g_dim * h_dim];
         if steps > 1 {
             let later = &d_gates[batch * g_dim..];
             let earlier = &tape.h[..(steps - 1) * batch * h_dim];
-            gemm(g_dim, (steps - 1) * batch, h_dim, later, (1, g_dim), earlier, (h_dim, 1), 0.0, &mut w_hh);
+            gemm(
+                g_dim,
+                (steps - 1) * batch,
+                h_dim,
+                later,
+                (1, g_dim),
+                earlier,
+                (h_dim, 1),
+                0.0,
+                &mut w_hh,
+            );
         }
         let mut bias = vec![0.0f32; g_dim];
         for row in d_gates.chunks_exact(g_dim) {
@@ -260,13 +297,28 @@ impl LayerWeights {
             }
         }
         let mut dx = vec![0.0f32; rows * self.input];
-        gemm(rows, g_dim, self.input, &d_gates, (g_dim, 1), &self.w_ih, (self.input, 1), 0.0, &mut dx);
+        gemm(
+            rows,
+            g_dim,
+            self.input,
+            &d_gates,
+            (g_dim, 1),
+            &self.w_ih,
+            (self.input, 1),
+            0.0,
+            &mut dx,
+        );
         (dx, LayerGrads { w_ih, w_hh, bias })
     }
 }
 
 /// [B, S, F] <-> [S, B, F].
-pub fn swap_batch_and_time(values: &[f32], first: usize, second: usize, features: usize) -> Vec<f32> {
+pub fn swap_batch_and_time(
+    values: &[f32],
+    first: usize,
+    second: usize,
+    features: usize,
+) -> Vec<f32> {
     let mut out = vec![0.0f32; values.len()];
     for a in 0..first {
         for b in 0..second {

@@ -6,8 +6,10 @@
 //! the gradient into a zero tensor of the parent's full shape, so slicing S steps out of one
 //! tracked tensor costs S full-size allocations and additions in the backward pass. Keeping
 //! every step's tensors separate (and stacking only the final outputs, whose backward is a
-//! cheap split) avoids that; it is what made this layer several times faster than
-//! `burn::nn::Lstm` on the canonical shape.
+//! cheap split) avoids that.
+//!
+//! This is the device-generic path (any burn backend, e.g. CUDA) and the reference the CPU's
+//! hand-written `host_lstm` is tested against; on the CPU the tracker uses `host_lstm`.
 
 use burn::tensor::activation::sigmoid;
 use burn::tensor::Tensor;

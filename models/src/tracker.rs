@@ -17,8 +17,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use crate::config::{Head, TrackerConfig};
 use crate::host_conv::{self, ConvTape, ConvWeights};
 use crate::host_lstm::{swap_batch_and_time, LayerGrads, LayerTape, LayerWeights};
-use crate::params::tensor_to_vec;
 use crate::lstm::Lstm;
+use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
 use crate::rng::SplitMix64;
 
@@ -206,7 +206,11 @@ impl Tracker {
             .iter()
             .enumerate()
             .map(|(l, &(weight, bias))| {
-                let input = if l == 0 { self.config.channels } else { self.config.conv_channels };
+                let input = if l == 0 {
+                    self.config.channels
+                } else {
+                    self.config.conv_channels
+                };
                 ConvWeights::new(
                     &tensor_to_vec(p.vector(weight)),
                     tensor_to_vec(p.vector(bias)),
@@ -246,7 +250,10 @@ impl Tracker {
                     })
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().expect("an LSTM worker panicked")).collect()
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("an LSTM worker panicked"))
+                .collect()
         });
         // The top layer's states back into one [S, B, H] array.
         let h_dim = self.config.lstm_hidden;
@@ -357,7 +364,10 @@ impl crate::train::SequenceModel for Tracker {
         }
         let (tops, tapes, [b, s]) = self.host_encoder(p, x, true);
         let leaves: Vec<Tensor<2>> = tops.into_iter().map(|t| t.require_grad()).collect();
-        let latents = leaves.iter().map(|h| linear(p, self.latent, h.clone())).collect();
+        let latents = leaves
+            .iter()
+            .map(|h| linear(p, self.latent, h.clone()))
+            .collect();
         let mut loss = crate::train::SequenceModel::loss(self, self.regress(p, latents), y);
         if let Some(term) = extra(p) {
             loss = loss + term;
@@ -399,7 +409,10 @@ impl crate::train::SequenceModel for Tracker {
                     })
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().expect("an LSTM worker panicked")).collect()
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("an LSTM worker panicked"))
+                .collect()
         });
         // dL/d(summaries) as [B, S, F], and the LSTM's gradients.
         let mut d_summaries = vec![0.0f32; b * s * f_dim];
@@ -433,7 +446,10 @@ impl crate::train::SequenceModel for Tracker {
                 }
             }
         }
-        let conv_tape = tapes.conv_tape.as_ref().expect("the training step runs g_loc on the host");
+        let conv_tape = tapes
+            .conv_tape
+            .as_ref()
+            .expect("the training step runs g_loc on the host");
         let conv_grads = host_conv::backward(&tapes.convs, conv_tape, &d_summaries);
         for (&(weight, bias), (d_weight, d_bias)) in self.conv.iter().zip(conv_grads) {
             host.push((weight, d_weight));

@@ -432,7 +432,11 @@ fn the_host_lstm_step_equals_the_tensor_lstm_step() {
         let x = data.input_batch(&idx, &cpu());
         let a = tensor_to_vec(SequenceModel::forward(&model, &params, x.clone()));
         let b = tensor_to_vec(SequenceModel::forward(&host, &params, x));
-        let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max);
         assert!(worst < 1e-5, "{head:?}: predictions differ by {worst}");
         // Training step: loss and every parameter's gradient.
         let tracked = params.tracked();
@@ -445,7 +449,11 @@ fn the_host_lstm_step_equals_the_tensor_lstm_step() {
         for (i, (r, o)) in reference.grads.into_iter().zip(ours.grads).enumerate() {
             let (r, o) = (tensor_to_vec(r.unwrap()), tensor_to_vec(o.unwrap()));
             let scale = r.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
-            let worst = r.iter().zip(&o).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+            let worst = r
+                .iter()
+                .zip(&o)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0f32, f32::max);
             assert!(
                 worst / scale < 1e-4,
                 "{head:?}: gradient of {} differs by {worst} (scale {scale})",
