@@ -320,6 +320,18 @@ impl SequenceModel for AnyModel {
             AnyModel::Ronin(m) => m.set_target_scale(scale),
         }
     }
+    fn train_step(
+        &self,
+        p: &Params,
+        x: xslider_models::Tensor<3>,
+        y: xslider_models::Tensor<3>,
+        extra: &mut dyn FnMut(&Params) -> Option<xslider_models::Tensor<1>>,
+    ) -> train::Step {
+        match self {
+            AnyModel::Tracker(m) => m.train_step(p, x, y, extra),
+            AnyModel::Ronin(m) => m.train_step(p, x, y, extra),
+        }
+    }
     fn augment(
         &self,
         inputs: &mut [f32],
