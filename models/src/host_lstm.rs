@@ -329,3 +329,138 @@ pub fn swap_batch_and_time(
     }
     out
 }
+
+/// A stacked LSTM's forward over a batch split into a fixed number of parts run on threads
+/// (batch rows are independent; a fixed count keeps results the same on any machine).
+pub struct StackTape {
+    batch: usize,
+    steps: usize,
+    hidden: usize,
+    input: usize,
+    ranges: Vec<std::ops::Range<usize>>,
+    /// Per batch part, per layer.
+    parts: Vec<Vec<LayerTape>>,
+}
+
+pub const BATCH_PARTS: usize = 2;
+
+fn batch_parts(b: usize) -> Vec<std::ops::Range<usize>> {
+    let size = b.div_ceil(BATCH_PARTS).max(1);
+    (0..BATCH_PARTS)
+        .map(|i| (i * size).min(b)..((i + 1) * size).min(b))
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
+/// Runs `layers` over `input` [B, S, F]; returns the top layer's states [S, B, H] and the tape.
+pub fn stack_forward(
+    layers: &[LayerWeights],
+    input: &[f32],
+    batch: usize,
+    steps: usize,
+) -> (Vec<f32>, StackTape) {
+    let f = layers[0].input;
+    let h = layers.last().expect("at least one layer").hidden;
+    let ranges = batch_parts(batch);
+    let parts: Vec<Vec<LayerTape>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = ranges
+            .iter()
+            .map(|r| {
+                let rows = &input[r.start * steps * f..r.end * steps * f];
+                let count = r.len();
+                scope.spawn(move || {
+                    let mut x = swap_batch_and_time(rows, count, steps, f);
+                    let mut tapes = Vec::new();
+                    for layer in layers {
+                        let tape = layer.forward(x, steps, count);
+                        x = tape.h.clone();
+                        tapes.push(tape);
+                    }
+                    tapes
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|handle| handle.join().expect("an LSTM worker panicked"))
+            .collect()
+    });
+    let mut top = vec![0.0f32; steps * batch * h];
+    for (r, tapes) in ranges.iter().zip(&parts) {
+        let part = &tapes.last().expect("at least one layer").h;
+        for k in 0..steps {
+            let from = k * r.len() * h;
+            let to = (k * batch + r.start) * h;
+            top[to..to + r.len() * h].copy_from_slice(&part[from..from + r.len() * h]);
+        }
+    }
+    let tape = StackTape {
+        batch,
+        steps,
+        hidden: h,
+        input: f,
+        ranges,
+        parts,
+    };
+    (top, tape)
+}
+
+/// Given dL/d(top states) [S, B, H], returns dL/d(input) [B, S, F] and every layer's parameter
+/// gradients (summed over the batch parts in order).
+pub fn stack_backward(
+    layers: &[LayerWeights],
+    tape: &StackTape,
+    upstream: &[f32],
+) -> (Vec<f32>, Vec<LayerGrads>) {
+    let (b, s, h, f) = (tape.batch, tape.steps, tape.hidden, tape.input);
+    let results: Vec<(Vec<f32>, Vec<LayerGrads>)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = tape
+            .ranges
+            .iter()
+            .zip(&tape.parts)
+            .map(|(r, part)| {
+                let mut d = vec![0.0f32; s * r.len() * h];
+                for k in 0..s {
+                    let from = (k * b + r.start) * h;
+                    d[k * r.len() * h..(k + 1) * r.len() * h]
+                        .copy_from_slice(&upstream[from..from + r.len() * h]);
+                }
+                scope.spawn(move || {
+                    let mut grads = Vec::new();
+                    for (layer, layer_tape) in layers.iter().zip(part).rev() {
+                        let (dx, g) = layer.backward(layer_tape, &d);
+                        grads.push(g);
+                        d = dx;
+                    }
+                    grads.reverse();
+                    (d, grads)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|handle| handle.join().expect("an LSTM worker panicked"))
+            .collect()
+    });
+    let mut dx = vec![0.0f32; b * s * f];
+    for (r, (part_dx, _)) in tape.ranges.iter().zip(&results) {
+        // [S, part, F] into [B, S, F].
+        for k in 0..s {
+            for (q, row) in r.clone().enumerate() {
+                let from = (k * r.len() + q) * f;
+                let to = (row * s + k) * f;
+                dx[to..to + f].copy_from_slice(&part_dx[from..from + f]);
+            }
+        }
+    }
+    let mut results = results.into_iter().map(|(_, g)| g);
+    let mut total = results.next().expect("at least one batch part");
+    for part in results {
+        for (t, g) in total.iter_mut().zip(part) {
+            t.w_ih.iter_mut().zip(g.w_ih).for_each(|(a, v)| *a += v);
+            t.w_hh.iter_mut().zip(g.w_hh).for_each(|(a, v)| *a += v);
+            t.bias.iter_mut().zip(g.bias).for_each(|(a, v)| *a += v);
+        }
+    }
+    (dx, total)
+}

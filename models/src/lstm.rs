@@ -14,7 +14,7 @@
 use burn::tensor::activation::sigmoid;
 use burn::tensor::Tensor;
 
-use crate::host_lstm::LayerWeights;
+use crate::host_lstm::{LayerGrads, LayerWeights};
 use crate::params::{tensor_to_vec, Init, Params};
 use crate::rng::SplitMix64;
 
@@ -69,9 +69,8 @@ impl Lstm {
         Lstm { layers, hidden }
     }
 
-    /// The layers' weights as host vectors (for `host_lstm`), and for each layer the parameter
-    /// indices (w_ih, w_hh, b_ih, b_hh) its gradients go to.
-    pub fn host_layers(&self, p: &Params) -> Vec<(LayerWeights, [usize; 4])> {
+    /// The layers' weights as host vectors, for `host_lstm`.
+    pub fn host_layers(&self, p: &Params) -> Vec<LayerWeights> {
         self.layers
             .iter()
             .map(|l| {
@@ -81,18 +80,28 @@ impl Lstm {
                     .map(|(a, b)| a + b)
                     .collect();
                 let w_ih = tensor_to_vec(p.vector(l.w_ih));
-                (
-                    LayerWeights {
-                        input: w_ih.len() / (4 * self.hidden),
-                        hidden: self.hidden,
-                        w_ih,
-                        w_hh: tensor_to_vec(p.vector(l.w_hh)),
-                        bias,
-                    },
-                    [l.w_ih, l.w_hh, l.b_ih, l.b_hh],
-                )
+                LayerWeights {
+                    input: w_ih.len() / (4 * self.hidden),
+                    hidden: self.hidden,
+                    w_ih,
+                    w_hh: tensor_to_vec(p.vector(l.w_hh)),
+                    bias,
+                }
             })
             .collect()
+    }
+
+    /// `host_lstm`'s gradients as (parameter index, values); the summed bias gradient goes to
+    /// both b_ih and b_hh.
+    pub fn host_grads(&self, grads: Vec<LayerGrads>) -> Vec<(usize, Vec<f32>)> {
+        let mut out = Vec::new();
+        for (l, g) in self.layers.iter().zip(grads) {
+            out.push((l.w_ih, g.w_ih));
+            out.push((l.w_hh, g.w_hh));
+            out.push((l.b_ih, g.bias.clone()));
+            out.push((l.b_hh, g.bias));
+        }
+        out
     }
 
     /// Runs all layers over the per-step inputs ([B, F] each) from zero states; returns the last

@@ -11,22 +11,34 @@
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RoninConfig;
+use crate::host_lstm::{stack_backward, stack_forward};
 use crate::lstm::Lstm;
+use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
 use crate::rng::SplitMix64;
-use crate::tracker::linear;
-use crate::train::{scaled_mse, SequenceModel};
+use crate::tracker::{is_cpu, linear};
+use crate::train::{
+    combine_gradients, default_step, leaf_gradients, scaled_mse, step_tensors, SequenceModel, Step,
+};
 
 #[derive(Clone, Debug)]
 pub struct Ronin {
     pub config: RoninConfig,
     pub target_scale: [f32; 2],
     lstm: Lstm,
+    /// Run the LSTM with `host_lstm` (set for the CPU backend).
+    host_lstm: bool,
     fc1: (usize, usize),
     fc2: (usize, usize),
 }
 
 impl Ronin {
+    /// Whether the LSTM runs on the host (the CPU backend) or as tensor operations.
+    pub fn with_host_lstm(mut self, on: bool) -> Ronin {
+        self.host_lstm = on;
+        self
+    }
+
     pub fn new(config: RoninConfig, seed: u64, device: &Device) -> (Ronin, Params) {
         let mut rng = SplitMix64::new(seed ^ 0x726f_6e69_6e21);
         let mut params = Params::new(device);
@@ -57,6 +69,7 @@ impl Ronin {
                 config,
                 target_scale: [1.0, 1.0],
                 lstm,
+                host_lstm: is_cpu(device),
                 fc1,
                 fc2,
             },
@@ -65,11 +78,54 @@ impl Ronin {
     }
 }
 
+impl Ronin {
+    /// The mean of each window of samples: [B, S, C] on the host.
+    fn window_means(&self, x: Tensor<3>) -> (Vec<f32>, usize, usize) {
+        let [b, t, c] = x.dims();
+        let w = self.config.window;
+        let s = t / w;
+        let values = tensor_to_vec(x);
+        let mut means = vec![0.0f32; b * s * c];
+        for row in 0..b * s {
+            for k in 0..w {
+                let at = (row * w + k) * c;
+                for j in 0..c {
+                    means[row * c + j] += values[at + j];
+                }
+            }
+        }
+        let inv = 1.0 / w as f32;
+        means.iter_mut().for_each(|v| *v *= inv);
+        (means, b, s)
+    }
+
+    /// Linear -> Linear on each step's LSTM state, scaled to physical units: [B, S, 2].
+    fn head(&self, p: &Params, states: Vec<Tensor<2>>) -> Tensor<3> {
+        let scale = Tensor::<2>::from_data(
+            burn::tensor::TensorData::new(self.target_scale.to_vec(), [1, 2]),
+            &p.device,
+        );
+        let out: Vec<Tensor<2>> = states
+            .into_iter()
+            .map(|h| linear(p, self.fc2, linear(p, self.fc1, h)) * scale.clone())
+            .collect();
+        Tensor::stack(out, 1)
+    }
+}
+
 /// The horizontal channel pairs a yaw rotation acts on.
 const HORIZONTAL_PAIRS: [(usize, usize); 2] = [(0, 1), (3, 4)];
 
 impl SequenceModel for Ronin {
     fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
+        if self.host_lstm && !p.device.is_autodiff() {
+            let (means, b, s) = self.window_means(x);
+            let (top, _) = stack_forward(&self.lstm.host_layers(p), &means, b, s);
+            return self.head(
+                p,
+                step_tensors(&top, s, b, self.config.lstm_hidden, &p.device),
+            );
+        }
         let [b, t, c] = x.dims();
         let w = self.config.window;
         let s = t / w;
@@ -78,17 +134,38 @@ impl SequenceModel for Ronin {
         let steps: Vec<Tensor<2>> = (0..s)
             .map(|k| steps_in.clone().narrow(1, k, 1).reshape([b, c]))
             .collect();
-        let scale = Tensor::<2>::from_data(
-            burn::tensor::TensorData::new(self.target_scale.to_vec(), [1, 2]),
-            &p.device,
-        );
-        let out: Vec<Tensor<2>> = self
-            .lstm
-            .forward(p, steps)
+        self.head(p, self.lstm.forward(p, steps))
+    }
+
+    /// On the CPU: the LSTM on the host, burn's autodiff for the head and the loss.
+    fn train_step(
+        &self,
+        p: &Params,
+        x: Tensor<3>,
+        y: Tensor<3>,
+        extra: &mut dyn FnMut(&Params) -> Option<Tensor<1>>,
+    ) -> Step {
+        if !self.host_lstm {
+            return default_step(self, p, x, y, extra);
+        }
+        let (means, b, s) = self.window_means(x);
+        let weights = self.lstm.host_layers(p);
+        let (top, tape) = stack_forward(&weights, &means, b, s);
+        let leaves: Vec<Tensor<2>> = step_tensors(&top, s, b, self.config.lstm_hidden, &p.device)
             .into_iter()
-            .map(|h| linear(p, self.fc2, linear(p, self.fc1, h)) * scale.clone())
+            .map(|t| t.require_grad())
             .collect();
-        Tensor::stack(out, 1)
+        let mut loss = self.loss(self.head(p, leaves.clone()), y);
+        if let Some(term) = extra(p) {
+            loss = loss + term;
+        }
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        let grads = loss.backward();
+        let (_, lstm_grads) = stack_backward(&weights, &tape, &leaf_gradients(&leaves, &grads));
+        Step {
+            loss: value,
+            grads: combine_gradients(p, &grads, self.lstm.host_grads(lstm_grads)),
+        }
     }
 
     fn loss(&self, prediction: Tensor<3>, target: Tensor<3>) -> Tensor<1> {

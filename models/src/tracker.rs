@@ -16,11 +16,12 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{Head, TrackerConfig};
 use crate::host_conv::{self, ConvTape, ConvWeights};
-use crate::host_lstm::{swap_batch_and_time, LayerGrads, LayerTape, LayerWeights};
+use crate::host_lstm::{stack_backward, stack_forward, LayerWeights, StackTape};
 use crate::lstm::Lstm;
 use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
 use crate::rng::SplitMix64;
+use crate::train::{combine_gradients, leaf_gradients, step_tensors};
 
 #[derive(Clone, Debug)]
 pub struct Tracker {
@@ -54,20 +55,8 @@ fn linear_params(
 struct HostTapes {
     convs: Vec<ConvWeights>,
     conv_tape: Option<ConvTape>,
-    weights: Vec<(LayerWeights, [usize; 4])>,
-    ranges: Vec<std::ops::Range<usize>>,
-    /// Per batch part, per layer.
-    parts: Vec<Vec<LayerTape>>,
-}
-
-const LSTM_PARTS: usize = 2;
-
-fn batch_parts(b: usize) -> Vec<std::ops::Range<usize>> {
-    let size = b.div_ceil(LSTM_PARTS).max(1);
-    (0..LSTM_PARTS)
-        .map(|i| (i * size).min(b)..((i + 1) * size).min(b))
-        .filter(|r| !r.is_empty())
-        .collect()
+    weights: Vec<LayerWeights>,
+    lstm_tape: StackTape,
 }
 
 /// The CPU backend, where the host LSTM is faster than tensor operations.
@@ -169,7 +158,7 @@ impl Tracker {
     pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
         if self.host_lstm && !p.device.is_autodiff() {
             // Inference: burn's conv1d (multi-threaded) beats the host convolution here.
-            let (top, _, _) = self.host_encoder(p, x, false);
+            let (top, _) = self.host_encoder(p, x, false);
             return top.into_iter().map(|a| linear(p, self.latent, a)).collect();
         }
         let summaries = self.summaries(p, x);
@@ -197,7 +186,7 @@ impl Tracker {
         p: &Params,
         x: Tensor<3>,
         host_convolutions: bool,
-    ) -> (Vec<Tensor<2>>, HostTapes, [usize; 2]) {
+    ) -> (Vec<Tensor<2>>, HostTapes) {
         let [b, t, _] = x.dims();
         let w = self.config.window;
         let s = t / w;
@@ -226,65 +215,17 @@ impl Tracker {
         } else {
             (tensor_to_vec(self.summaries(p, x)), None)
         };
-        let f = self.config.conv_channels;
         let weights = self.lstm.host_layers(p);
-        // Batch rows are independent: the recurrence runs on LSTM_PARTS slices of the batch in
-        // threads (a fixed count, so results do not depend on the machine).
-        let ranges = batch_parts(b);
-        let parts: Vec<Vec<LayerTape>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = ranges
-                .iter()
-                .map(|r| {
-                    let rows = &summaries[r.start * s * f..r.end * s * f];
-                    let count = r.len();
-                    let weights = &weights;
-                    scope.spawn(move || {
-                        let mut input = swap_batch_and_time(rows, count, s, f);
-                        let mut tapes = Vec::new();
-                        for (layer, _) in weights {
-                            let tape = layer.forward(input, s, count);
-                            input = tape.h.clone();
-                            tapes.push(tape);
-                        }
-                        tapes
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().expect("an LSTM worker panicked"))
-                .collect()
-        });
-        // The top layer's states back into one [S, B, H] array.
-        let h_dim = self.config.lstm_hidden;
-        let mut input = vec![0.0f32; s * b * h_dim];
-        for (r, tapes) in ranges.iter().zip(&parts) {
-            let top = &tapes.last().expect("at least one layer").h;
-            for k in 0..s {
-                let from = k * r.len() * h_dim;
-                let to = (k * b + r.start) * h_dim;
-                input[to..to + r.len() * h_dim].copy_from_slice(&top[from..from + r.len() * h_dim]);
-            }
-        }
-        let h = self.config.lstm_hidden;
-        let steps = (0..s)
-            .map(|k| {
-                Tensor::from_data(
-                    TensorData::new(input[k * b * h..(k + 1) * b * h].to_vec(), [b, h]),
-                    &p.device,
-                )
-            })
-            .collect();
+        let (top, lstm_tape) = stack_forward(&weights, &summaries, b, s);
+        let steps = step_tensors(&top, s, b, self.config.lstm_hidden, &p.device);
         (
             steps,
             HostTapes {
                 convs,
                 conv_tape,
                 weights,
-                ranges,
-                parts,
+                lstm_tape,
             },
-            [b, s],
         )
     }
 
@@ -362,7 +303,7 @@ impl crate::train::SequenceModel for Tracker {
         if !self.host_lstm {
             return crate::train::default_step(self, p, x, y, extra);
         }
-        let (tops, tapes, [b, s]) = self.host_encoder(p, x, true);
+        let (tops, tapes) = self.host_encoder(p, x, true);
         let leaves: Vec<Tensor<2>> = tops.into_iter().map(|t| t.require_grad()).collect();
         let latents = leaves
             .iter()
@@ -374,78 +315,9 @@ impl crate::train::SequenceModel for Tracker {
         }
         let value = loss.clone().into_scalar::<f32>() as f64;
         let first = loss.backward();
-        let h = self.config.lstm_hidden;
-        let mut upstream = vec![0.0f32; s * b * h];
-        for (k, leaf) in leaves.iter().enumerate() {
-            if let Some(g) = leaf.grad(&first) {
-                upstream[k * b * h..(k + 1) * b * h].copy_from_slice(&tensor_to_vec(g));
-            }
-        }
-        // Each batch part back through its layers, in threads; parameter gradients summed over
-        // the parts in order.
-        let f_dim = self.config.conv_channels;
-        let results: Vec<(Vec<f32>, Vec<LayerGrads>)> = std::thread::scope(|scope| {
-            let handles: Vec<_> = tapes
-                .ranges
-                .iter()
-                .zip(&tapes.parts)
-                .map(|(r, part)| {
-                    let mut d = vec![0.0f32; s * r.len() * h];
-                    for k in 0..s {
-                        let from = (k * b + r.start) * h;
-                        d[k * r.len() * h..(k + 1) * r.len() * h]
-                            .copy_from_slice(&upstream[from..from + r.len() * h]);
-                    }
-                    let weights = &tapes.weights;
-                    scope.spawn(move || {
-                        let mut grads = Vec::new();
-                        for ((layer, _), tape) in weights.iter().zip(part).rev() {
-                            let (dx, g) = layer.backward(tape, &d);
-                            grads.push(g);
-                            d = dx;
-                        }
-                        grads.reverse();
-                        (d, grads)
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().expect("an LSTM worker panicked"))
-                .collect()
-        });
-        // dL/d(summaries) as [B, S, F], and the LSTM's gradients.
-        let mut d_summaries = vec![0.0f32; b * s * f_dim];
-        let mut host: Vec<(usize, Vec<f32>)> = Vec::new();
-        for (l, (_, [w_ih, w_hh, b_ih, b_hh])) in tapes.weights.iter().enumerate() {
-            let mut sum: Option<(Vec<f32>, Vec<f32>, Vec<f32>)> = None;
-            for (_, grads) in &results {
-                let g = &grads[l];
-                match &mut sum {
-                    None => sum = Some((g.w_ih.clone(), g.w_hh.clone(), g.bias.clone())),
-                    Some((a, b_, c)) => {
-                        a.iter_mut().zip(&g.w_ih).for_each(|(x, y)| *x += y);
-                        b_.iter_mut().zip(&g.w_hh).for_each(|(x, y)| *x += y);
-                        c.iter_mut().zip(&g.bias).for_each(|(x, y)| *x += y);
-                    }
-                }
-            }
-            let (gw_ih, gw_hh, g_bias) = sum.expect("at least one batch part");
-            host.push((*w_ih, gw_ih));
-            host.push((*w_hh, gw_hh));
-            host.push((*b_ih, g_bias.clone()));
-            host.push((*b_hh, g_bias));
-        }
-        for (r, (dx, _)) in tapes.ranges.iter().zip(&results) {
-            // dx is [S, part, F]; scatter into [B, S, F].
-            for k in 0..s {
-                for (q, row) in r.clone().enumerate() {
-                    let from = (k * r.len() + q) * f_dim;
-                    let to = (row * s + k) * f_dim;
-                    d_summaries[to..to + f_dim].copy_from_slice(&dx[from..from + f_dim]);
-                }
-            }
-        }
+        let upstream = leaf_gradients(&leaves, &first);
+        let (d_summaries, lstm_grads) = stack_backward(&tapes.weights, &tapes.lstm_tape, &upstream);
+        let mut host = self.lstm.host_grads(lstm_grads);
         let conv_tape = tapes
             .conv_tape
             .as_ref()
@@ -455,20 +327,7 @@ impl crate::train::SequenceModel for Tracker {
             host.push((weight, d_weight));
             host.push((bias, d_bias));
         }
-        let mut grads: Vec<Option<Tensor<1>>> = p
-            .entries
-            .iter()
-            .map(|param| param.value.grad(&first).map(|g| g.without_autodiff()))
-            .collect();
-        let device = p.device.clone().without_autodiff();
-        for (index, values) in host {
-            let n = values.len();
-            let g = Tensor::<1>::from_data(TensorData::new(values, [n]), &device);
-            grads[index] = Some(match grads[index].take() {
-                Some(existing) => existing + g,
-                None => g,
-            });
-        }
+        let grads = combine_gradients(p, &first, host);
         crate::train::Step { loss: value, grads }
     }
 }

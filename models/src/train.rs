@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use burn::tensor::Tensor;
+use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
@@ -78,6 +78,64 @@ pub fn default_step<M: SequenceModel + ?Sized>(
             .map(|param| param.value.grad(&grads).map(|g| g.without_autodiff()))
             .collect(),
     }
+}
+
+/// The gradient at each per-step leaf [B, H] as one [S, B, H] host array (zero where a leaf got
+/// none).
+pub fn leaf_gradients(leaves: &[Tensor<2>], grads: &burn::tensor::Gradients) -> Vec<f32> {
+    let mut out = Vec::new();
+    for leaf in leaves {
+        let [b, h] = leaf.dims();
+        match leaf.grad(grads) {
+            Some(g) => out.extend(tensor_to_vec(g)),
+            None => out.extend(std::iter::repeat_n(0.0, b * h)),
+        }
+    }
+    out
+}
+
+/// Every parameter's gradient: burn's (`autodiff`) plus the host-computed ones, summed.
+pub fn combine_gradients(
+    p: &Params,
+    autodiff: &burn::tensor::Gradients,
+    host: Vec<(usize, Vec<f32>)>,
+) -> Vec<Option<Tensor<1>>> {
+    let mut grads: Vec<Option<Tensor<1>>> = p
+        .entries
+        .iter()
+        .map(|param| param.value.grad(autodiff).map(|g| g.without_autodiff()))
+        .collect();
+    let device = p.device.clone().without_autodiff();
+    for (index, values) in host {
+        let n = values.len();
+        let g = Tensor::<1>::from_data(burn::tensor::TensorData::new(values, [n]), &device);
+        grads[index] = Some(match grads[index].take() {
+            Some(existing) => existing + g,
+            None => g,
+        });
+    }
+    grads
+}
+
+/// Per-step [B, H] tensors on `device` from a [S, B, H] host array.
+pub fn step_tensors(
+    values: &[f32],
+    steps: usize,
+    batch: usize,
+    hidden: usize,
+    device: &Device,
+) -> Vec<Tensor<2>> {
+    (0..steps)
+        .map(|k| {
+            Tensor::from_data(
+                burn::tensor::TensorData::new(
+                    values[k * batch * hidden..(k + 1) * batch * hidden].to_vec(),
+                    [batch, hidden],
+                ),
+                device,
+            )
+        })
+        .collect()
 }
 
 /// Mean squared error of `prediction` against `target`, both divided by `scale` per component.

@@ -419,46 +419,75 @@ fn ronin_predicts_per_state_and_random_yaw_keeps_norms() {
     assert!(l_bias > 3.0 * l_alt, "{l_bias} vs {l_alt}");
 }
 
+/// The host path (`ours`) gives the tensor path's (`reference`) predictions and gradients.
+fn assert_same_steps<M: SequenceModel>(
+    reference: &M,
+    ours: &M,
+    params: &Params,
+    data: &SequenceSet,
+    what: &str,
+) {
+    let idx = [0, 1, 2];
+    let x = data.input_batch(&idx, &cpu());
+    let a = tensor_to_vec(reference.forward(params, x.clone()));
+    let b = tensor_to_vec(ours.forward(params, x));
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "{what}: predictions differ by {worst}");
+    let tracked = params.tracked();
+    let x = data.input_batch(&idx, &tracked.device);
+    let y = data.target_batch(&idx, &tracked.device);
+    let expected = reference.train_step(&tracked, x.clone(), y.clone(), &mut |_| None);
+    let tracked = params.tracked();
+    let got = ours.train_step(&tracked, x, y, &mut |_| None);
+    assert!(
+        (expected.loss - got.loss).abs() < 1e-6 * expected.loss.abs().max(1.0),
+        "{what}: loss"
+    );
+    for (i, (r, o)) in expected.grads.into_iter().zip(got.grads).enumerate() {
+        let (r, o) = (tensor_to_vec(r.unwrap()), tensor_to_vec(o.unwrap()));
+        let scale = r.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
+        let worst = r
+            .iter()
+            .zip(&o)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst / scale < 1e-4,
+            "{what}: gradient of {} differs by {worst} (scale {scale})",
+            params.entries[i].name
+        );
+    }
+}
+
 #[test]
-fn the_host_lstm_step_equals_the_tensor_lstm_step() {
+fn the_host_encoder_step_equals_the_tensor_step() {
     for head in [Head::Cartesian, Head::Polar] {
         let (model, params) = Tracker::new(tiny(head), 15, &cpu());
         let mut model = model.with_host_lstm(false);
         model.set_target_scale([0.05, 0.1]);
         let host = model.clone().with_host_lstm(true);
-        let data = toy_data(3, 6, 4, 16);
-        let idx = [0, 1, 2];
-        // Inference.
-        let x = data.input_batch(&idx, &cpu());
-        let a = tensor_to_vec(SequenceModel::forward(&model, &params, x.clone()));
-        let b = tensor_to_vec(SequenceModel::forward(&host, &params, x));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "{head:?}: predictions differ by {worst}");
-        // Training step: loss and every parameter's gradient.
-        let tracked = params.tracked();
-        let x = data.input_batch(&idx, &tracked.device);
-        let y = data.target_batch(&idx, &tracked.device);
-        let reference = model.train_step(&tracked, x.clone(), y.clone(), &mut |_| None);
-        let tracked = params.tracked();
-        let ours = host.train_step(&tracked, x, y, &mut |_| None);
-        assert!((reference.loss - ours.loss).abs() < 1e-6 * reference.loss.abs().max(1.0));
-        for (i, (r, o)) in reference.grads.into_iter().zip(ours.grads).enumerate() {
-            let (r, o) = (tensor_to_vec(r.unwrap()), tensor_to_vec(o.unwrap()));
-            let scale = r.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
-            let worst = r
-                .iter()
-                .zip(&o)
-                .map(|(p, q)| (p - q).abs())
-                .fold(0.0f32, f32::max);
-            assert!(
-                worst / scale < 1e-4,
-                "{head:?}: gradient of {} differs by {worst} (scale {scale})",
-                params.entries[i].name
-            );
-        }
+        assert_same_steps(
+            &model,
+            &host,
+            &params,
+            &toy_data(3, 6, 4, 16),
+            &format!("{head:?}"),
+        );
     }
+    let config = RoninConfig {
+        channels: 9,
+        lstm_layers: 3,
+        lstm_hidden: 10,
+        bottleneck: 4,
+        window: 4,
+    };
+    let (model, params) = Ronin::new(config, 17, &cpu());
+    let mut model = model.with_host_lstm(false);
+    model.set_target_scale([0.05, 0.05]);
+    let host = model.clone().with_host_lstm(true);
+    assert_same_steps(&model, &host, &params, &toy_data(3, 6, 4, 18), "RoNIN");
 }
