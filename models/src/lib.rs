@@ -19,6 +19,7 @@ pub mod data;
 pub mod device;
 mod error;
 pub mod host_conv;
+pub mod host_head;
 pub mod host_lstm;
 pub mod lstm;
 pub mod params;

@@ -164,7 +164,7 @@ impl SequenceModel for Ronin {
         let (_, lstm_grads) = stack_backward(&weights, &tape, &leaf_gradients(&leaves, &grads));
         Step {
             loss: value,
-            grads: combine_gradients(p, &grads, self.lstm.host_grads(lstm_grads)),
+            grads: combine_gradients(p, Some(&grads), self.lstm.host_grads(lstm_grads)),
         }
     }
 

@@ -16,12 +16,14 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{Head, TrackerConfig};
 use crate::host_conv::{self, ConvTape, ConvWeights};
+use crate::host_head::{self, HeadWeights};
+use crate::host_lstm::swap_batch_and_time;
 use crate::host_lstm::{stack_backward, stack_forward, LayerWeights, StackTape};
 use crate::lstm::Lstm;
 use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
 use crate::rng::SplitMix64;
-use crate::train::{combine_gradients, leaf_gradients, step_tensors};
+use crate::train::{combine_gradients, step_tensors};
 
 #[derive(Clone, Debug)]
 pub struct Tracker {
@@ -57,6 +59,8 @@ struct HostTapes {
     conv_tape: Option<ConvTape>,
     weights: Vec<LayerWeights>,
     lstm_tape: StackTape,
+    batch: usize,
+    steps: usize,
 }
 
 /// The CPU backend, where the host LSTM is faster than tensor operations.
@@ -158,8 +162,12 @@ impl Tracker {
     pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
         if self.host_lstm && !p.device.is_autodiff() {
             // Inference: burn's conv1d (multi-threaded) beats the host convolution here.
-            let (top, _) = self.host_encoder(p, x, false);
-            return top.into_iter().map(|a| linear(p, self.latent, a)).collect();
+            let (top, tapes) = self.host_encoder(p, x, false);
+            let (b, s) = (tapes.batch, tapes.steps);
+            return step_tensors(&top, s, b, self.config.lstm_hidden, &p.device)
+                .into_iter()
+                .map(|a| linear(p, self.latent, a))
+                .collect();
         }
         let summaries = self.summaries(p, x);
         let [b, s, _] = summaries.dims();
@@ -186,7 +194,7 @@ impl Tracker {
         p: &Params,
         x: Tensor<3>,
         host_convolutions: bool,
-    ) -> (Vec<Tensor<2>>, HostTapes) {
+    ) -> (Vec<f32>, HostTapes) {
         let [b, t, _] = x.dims();
         let w = self.config.window;
         let s = t / w;
@@ -217,16 +225,34 @@ impl Tracker {
         };
         let weights = self.lstm.host_layers(p);
         let (top, lstm_tape) = stack_forward(&weights, &summaries, b, s);
-        let steps = step_tensors(&top, s, b, self.config.lstm_hidden, &p.device);
         (
-            steps,
+            top,
             HostTapes {
                 convs,
                 conv_tape,
                 weights,
                 lstm_tape,
+                batch: b,
+                steps: s,
             },
         )
+    }
+
+    fn host_head(&self, p: &Params) -> HeadWeights {
+        HeadWeights {
+            hidden: self.config.lstm_hidden,
+            latent: self.config.latent,
+            width: self.config.regressor_hidden,
+            polar: self.config.head == Head::Polar,
+            feedback: self.config.feedback,
+            scale: self.target_scale,
+            latent_w: tensor_to_vec(p.vector(self.latent.0)),
+            latent_b: tensor_to_vec(p.vector(self.latent.1)),
+            w1: tensor_to_vec(p.vector(self.r1.0)),
+            b1: tensor_to_vec(p.vector(self.r1.1)),
+            w2: tensor_to_vec(p.vector(self.r2.0)),
+            b2: tensor_to_vec(p.vector(self.r2.1)),
+        }
     }
 
     /// Whether the LSTM runs on the host (the CPU backend) or as tensor operations.
@@ -272,6 +298,15 @@ impl Tracker {
     }
 
     pub fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
+        if self.host_lstm && !p.device.is_autodiff() {
+            let (top, tapes) = self.host_encoder(p, x, false);
+            let (b, s) = (tapes.batch, tapes.steps);
+            let (out, _) = self.host_head(p).forward(top, s, b);
+            return Tensor::from_data(
+                TensorData::new(swap_batch_and_time(&out, s, b, 2), [b, s, 2]),
+                &p.device,
+            );
+        }
         self.regress(p, self.encode(p, x))
     }
 }
@@ -290,9 +325,9 @@ impl crate::train::SequenceModel for Tracker {
         self.target_scale = scale;
     }
 
-    /// With the host encoder, burn's autodiff runs from the loss to the LSTM's outputs (leaves
-    /// here), and the host backward passes take it through the LSTM and g_loc. Extra loss terms
-    /// built with burn operations on `p` add their own gradients, summed here.
+    /// With the host kernels the whole step runs on the host: g_loc, the LSTM, L, R and the loss,
+    /// forward and backward. Extra loss terms built with burn operations on `p` add their own
+    /// gradients, summed here.
     fn train_step(
         &self,
         p: &Params,
@@ -303,19 +338,19 @@ impl crate::train::SequenceModel for Tracker {
         if !self.host_lstm {
             return crate::train::default_step(self, p, x, y, extra);
         }
-        let (tops, tapes) = self.host_encoder(p, x, true);
-        let leaves: Vec<Tensor<2>> = tops.into_iter().map(|t| t.require_grad()).collect();
-        let latents = leaves
-            .iter()
-            .map(|h| linear(p, self.latent, h.clone()))
-            .collect();
-        let mut loss = crate::train::SequenceModel::loss(self, self.regress(p, latents), y);
-        if let Some(term) = extra(p) {
-            loss = loss + term;
-        }
-        let value = loss.clone().into_scalar::<f32>() as f64;
-        let first = loss.backward();
-        let upstream = leaf_gradients(&leaves, &first);
+        let (top, tapes) = self.host_encoder(p, x, true);
+        let (b, s) = (tapes.batch, tapes.steps);
+        let head = self.host_head(p);
+        let (prediction, head_tape) = head.forward(top, s, b);
+        let target = swap_batch_and_time(&tensor_to_vec(y), b, s, 2);
+        let (mut value, d_prediction) =
+            host_head::scaled_mse(&prediction, &target, self.target_scale);
+        // Extra terms are burn graphs on the tracked parameters; their gradients join ours.
+        let extra_grads = extra(p).map(|term| {
+            value += term.clone().into_scalar::<f32>() as f64;
+            term.backward()
+        });
+        let (upstream, head_grads) = head.backward(&head_tape, &d_prediction);
         let (d_summaries, lstm_grads) = stack_backward(&tapes.weights, &tapes.lstm_tape, &upstream);
         let mut host = self.lstm.host_grads(lstm_grads);
         let conv_tape = tapes
@@ -327,7 +362,15 @@ impl crate::train::SequenceModel for Tracker {
             host.push((weight, d_weight));
             host.push((bias, d_bias));
         }
-        let grads = combine_gradients(p, &first, host);
+        host.extend([
+            (self.latent.0, head_grads.latent_w),
+            (self.latent.1, head_grads.latent_b),
+            (self.r1.0, head_grads.w1),
+            (self.r1.1, head_grads.b1),
+            (self.r2.0, head_grads.w2),
+            (self.r2.1, head_grads.b2),
+        ]);
+        let grads = combine_gradients(p, extra_grads.as_ref(), host);
         crate::train::Step { loss: value, grads }
     }
 }

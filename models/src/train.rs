@@ -97,13 +97,17 @@ pub fn leaf_gradients(leaves: &[Tensor<2>], grads: &burn::tensor::Gradients) -> 
 /// Every parameter's gradient: burn's (`autodiff`) plus the host-computed ones, summed.
 pub fn combine_gradients(
     p: &Params,
-    autodiff: &burn::tensor::Gradients,
+    autodiff: Option<&burn::tensor::Gradients>,
     host: Vec<(usize, Vec<f32>)>,
 ) -> Vec<Option<Tensor<1>>> {
     let mut grads: Vec<Option<Tensor<1>>> = p
         .entries
         .iter()
-        .map(|param| param.value.grad(autodiff).map(|g| g.without_autodiff()))
+        .map(|param| {
+            autodiff
+                .and_then(|grads| param.value.grad(grads))
+                .map(|g| g.without_autodiff())
+        })
         .collect();
     let device = p.device.clone().without_autodiff();
     for (index, values) in host {

@@ -440,9 +440,12 @@ fn assert_same_steps<M: SequenceModel>(
     let tracked = params.tracked();
     let x = data.input_batch(&idx, &tracked.device);
     let y = data.target_batch(&idx, &tracked.device);
-    let expected = reference.train_step(&tracked, x.clone(), y.clone(), &mut |_| None);
+    // With an extra loss term on the last parameter (as adaptation losses will add).
+    let last = params.len() - 1;
+    let mut extra = |p: &Params| Some(p.vector(last).powi_scalar(2).sum().mul_scalar(3.0));
+    let expected = reference.train_step(&tracked, x.clone(), y.clone(), &mut extra);
     let tracked = params.tracked();
-    let got = ours.train_step(&tracked, x, y, &mut |_| None);
+    let got = ours.train_step(&tracked, x, y, &mut extra);
     assert!(
         (expected.loss - got.loss).abs() < 1e-6 * expected.loss.abs().max(1.0),
         "{what}: loss"

@@ -1,0 +1,282 @@
+//! The tracker's latent layer L and feedback regressor R, with the MSE loss, forward and
+//! backward on the host (the CPU step; see `host_lstm`). Tested equal to the tensor version.
+//!
+//! Per state s: z = L(h_s); a = W1 [z, y_{s-1}] + b1; u = W2 relu(a) + b2; the estimate in
+//! target-scale units is y_s = u (Cartesian) or (u0, pi tanh(u1) / scale1) (Polar); the
+//! prediction is y_s * scale. Layouts are time major: [S, B, F].
+
+use crate::host_lstm::gemm;
+
+pub struct HeadWeights {
+    pub hidden: usize,
+    pub latent: usize,
+    pub width: usize,
+    pub polar: bool,
+    pub feedback: bool,
+    pub scale: [f32; 2],
+    /// [Z, H], [Z]
+    pub latent_w: Vec<f32>,
+    pub latent_b: Vec<f32>,
+    /// [R, Z + 2], [R]
+    pub w1: Vec<f32>,
+    pub b1: Vec<f32>,
+    /// [2, R], [2]
+    pub w2: Vec<f32>,
+    pub b2: Vec<f32>,
+}
+
+pub struct HeadGrads {
+    pub latent_w: Vec<f32>,
+    pub latent_b: Vec<f32>,
+    pub w1: Vec<f32>,
+    pub b1: Vec<f32>,
+    pub w2: Vec<f32>,
+    pub b2: Vec<f32>,
+}
+
+/// What the backward pass keeps.
+pub struct HeadTape {
+    steps: usize,
+    batch: usize,
+    /// [S*B, H], [S*B, Z], [S*B, R] before and after the ReLU, [S*B, 2] estimates in units,
+    /// [S*B] tanh(u1) for Polar.
+    h: Vec<f32>,
+    z: Vec<f32>,
+    a: Vec<f32>,
+    r: Vec<f32>,
+    y: Vec<f32>,
+    tanh_u1: Vec<f32>,
+}
+
+fn add_rows(values: &mut [f32], bias: &[f32]) {
+    for row in values.chunks_exact_mut(bias.len()) {
+        row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+    }
+}
+
+fn column_sums(values: &[f32], width: usize) -> Vec<f32> {
+    let mut sums = vec![0.0f32; width];
+    for row in values.chunks_exact(width) {
+        sums.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+    }
+    sums
+}
+
+impl HeadWeights {
+    /// Runs L and R over the LSTM's top states `h` [S, B, H]: predictions [S, B, 2] in
+    /// physical units, and the tape.
+    pub fn forward(&self, h: Vec<f32>, steps: usize, batch: usize) -> (Vec<f32>, HeadTape) {
+        let (hd, zd, rd) = (self.hidden, self.latent, self.width);
+        let rows = steps * batch;
+        let mut z = vec![0.0f32; rows * zd];
+        gemm(
+            rows,
+            hd,
+            zd,
+            &h,
+            (hd, 1),
+            &self.latent_w,
+            (1, hd),
+            0.0,
+            &mut z,
+        );
+        add_rows(&mut z, &self.latent_b);
+        // The latent part of R's first layer for every state at once.
+        let mut a = vec![0.0f32; rows * rd];
+        gemm(
+            rows,
+            zd,
+            rd,
+            &z,
+            (zd, 1),
+            &self.w1,
+            (1, zd + 2),
+            0.0,
+            &mut a,
+        );
+        add_rows(&mut a, &self.b1);
+        let mut r = vec![0.0f32; rows * rd];
+        let mut y = vec![0.0f32; rows * 2];
+        let mut tanh_u1 = vec![0.0f32; if self.polar { rows } else { 0 }];
+        let mut out = vec![0.0f32; rows * 2];
+        for s in 0..steps {
+            for q in 0..batch {
+                let row = s * batch + q;
+                let pre = &mut a[row * rd..(row + 1) * rd];
+                if self.feedback && s > 0 {
+                    let prev = (row - batch) * 2;
+                    let (y0, y1) = (y[prev], y[prev + 1]);
+                    for (j, v) in pre.iter_mut().enumerate() {
+                        *v += y0 * self.w1[j * (zd + 2) + zd] + y1 * self.w1[j * (zd + 2) + zd + 1];
+                    }
+                }
+                let act = &mut r[row * rd..(row + 1) * rd];
+                for (o, v) in act.iter_mut().zip(pre.iter()) {
+                    *o = if *v <= 0.0 { 0.0 } else { *v };
+                }
+                let mut u = [self.b2[0], self.b2[1]];
+                for (k, uk) in u.iter_mut().enumerate() {
+                    *uk += act
+                        .iter()
+                        .zip(&self.w2[k * rd..(k + 1) * rd])
+                        .map(|(x, w)| x * w)
+                        .sum::<f32>();
+                }
+                let units = if self.polar {
+                    let t = u[1].tanh();
+                    tanh_u1[row] = t;
+                    [u[0], std::f32::consts::PI * t / self.scale[1]]
+                } else {
+                    u
+                };
+                y[row * 2] = units[0];
+                y[row * 2 + 1] = units[1];
+                out[row * 2] = units[0] * self.scale[0];
+                out[row * 2 + 1] = units[1] * self.scale[1];
+            }
+        }
+        (
+            out,
+            HeadTape {
+                steps,
+                batch,
+                h,
+                z,
+                a,
+                r,
+                y,
+                tanh_u1,
+            },
+        )
+    }
+
+    /// Given dL/d(prediction) [S, B, 2], returns dL/dh [S, B, H] and the parameter gradients.
+    pub fn backward(&self, tape: &HeadTape, d_out: &[f32]) -> (Vec<f32>, HeadGrads) {
+        let (hd, zd, rd) = (self.hidden, self.latent, self.width);
+        let (steps, batch) = (tape.steps, tape.batch);
+        let rows = steps * batch;
+        let mut d_a = vec![0.0f32; rows * rd];
+        let mut w1 = vec![0.0f32; rd * (zd + 2)];
+        let mut w2 = vec![0.0f32; 2 * rd];
+        let mut b2 = vec![0.0f32; 2];
+        // dL/d(units) reaching step s from step s + 1 through the feedback.
+        let mut carried = vec![0.0f32; batch * 2];
+        for s in (0..steps).rev() {
+            for q in 0..batch {
+                let row = s * batch + q;
+                let mut d_units = [
+                    d_out[row * 2] * self.scale[0] + carried[q * 2],
+                    d_out[row * 2 + 1] * self.scale[1] + carried[q * 2 + 1],
+                ];
+                if self.polar {
+                    let t = tape.tanh_u1[row];
+                    d_units[1] *= std::f32::consts::PI * (1.0 - t * t) / self.scale[1];
+                }
+                let du = d_units;
+                b2[0] += du[0];
+                b2[1] += du[1];
+                let act = &tape.r[row * rd..(row + 1) * rd];
+                let pre = &tape.a[row * rd..(row + 1) * rd];
+                let da = &mut d_a[row * rd..(row + 1) * rd];
+                for j in 0..rd {
+                    w2[j] += du[0] * act[j];
+                    w2[rd + j] += du[1] * act[j];
+                    let dr = du[0] * self.w2[j] + du[1] * self.w2[rd + j];
+                    da[j] = if pre[j] <= 0.0 { 0.0 } else { dr };
+                }
+                let mut next = [0.0f32; 2];
+                if self.feedback && s > 0 {
+                    let prev = (row - batch) * 2;
+                    let (y0, y1) = (tape.y[prev], tape.y[prev + 1]);
+                    for j in 0..rd {
+                        w1[j * (zd + 2) + zd] += da[j] * y0;
+                        w1[j * (zd + 2) + zd + 1] += da[j] * y1;
+                        next[0] += da[j] * self.w1[j * (zd + 2) + zd];
+                        next[1] += da[j] * self.w1[j * (zd + 2) + zd + 1];
+                    }
+                }
+                carried[q * 2] = next[0];
+                carried[q * 2 + 1] = next[1];
+            }
+        }
+        // The latent columns of W1 and everything before R, over all states at once.
+        let mut d_wz = vec![0.0f32; rd * zd];
+        gemm(
+            rd,
+            rows,
+            zd,
+            &d_a,
+            (1, rd),
+            &tape.z,
+            (zd, 1),
+            0.0,
+            &mut d_wz,
+        );
+        for j in 0..rd {
+            w1[j * (zd + 2)..j * (zd + 2) + zd].copy_from_slice(&d_wz[j * zd..(j + 1) * zd]);
+        }
+        let b1 = column_sums(&d_a, rd);
+        let mut d_z = vec![0.0f32; rows * zd];
+        gemm(
+            rows,
+            rd,
+            zd,
+            &d_a,
+            (rd, 1),
+            &self.w1,
+            (zd + 2, 1),
+            0.0,
+            &mut d_z,
+        );
+        let mut latent_w = vec![0.0f32; zd * hd];
+        gemm(
+            zd,
+            rows,
+            hd,
+            &d_z,
+            (1, zd),
+            &tape.h,
+            (hd, 1),
+            0.0,
+            &mut latent_w,
+        );
+        let latent_b = column_sums(&d_z, zd);
+        let mut d_h = vec![0.0f32; rows * hd];
+        gemm(
+            rows,
+            zd,
+            hd,
+            &d_z,
+            (zd, 1),
+            &self.latent_w,
+            (hd, 1),
+            0.0,
+            &mut d_h,
+        );
+        (
+            d_h,
+            HeadGrads {
+                latent_w,
+                latent_b,
+                w1,
+                b1,
+                w2,
+                b2,
+            },
+        )
+    }
+}
+
+/// The scaled MSE of predictions against targets (both [S, B, 2]) and its gradient.
+pub fn scaled_mse(prediction: &[f32], target: &[f32], scale: [f32; 2]) -> (f64, Vec<f32>) {
+    let n = prediction.len() as f64;
+    let mut loss = 0.0f64;
+    let mut grad = vec![0.0f32; prediction.len()];
+    for i in 0..prediction.len() {
+        let sigma = scale[i % 2];
+        let e = (prediction[i] - target[i]) / sigma;
+        loss += (e as f64) * (e as f64);
+        grad[i] = (2.0 * e as f64 / (sigma as f64 * n)) as f32;
+    }
+    (loss / n, grad)
+}
