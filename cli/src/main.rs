@@ -181,6 +181,13 @@ fn install_logging() {
 use tracing_subscriber::Layer as _;
 
 fn main() -> ExitCode {
+    // `xslider status | head` should end quietly when the reader goes away, as other Unix tools
+    // do, not panic in println!: restore the default SIGPIPE action Rust's runtime ignores.
+    #[cfg(unix)]
+    // SAFETY: called first thing, before any thread exists; SIG_DFL is a valid handler.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     install_logging();
     let runtime = match tokio::runtime::Builder::new_multi_thread()

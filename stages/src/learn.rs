@@ -701,7 +701,8 @@ impl Stage for TrainTracker {
         "train-tracker"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
+        2
     }
     fn doc(&self) -> &'static str {
         "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
@@ -788,7 +789,8 @@ impl Stage for TrainRonin {
         "train-ronin"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
+        2
     }
     fn doc(&self) -> &'static str {
         "Trains the RoNIN LSTM baseline: gyroscope and accelerometer rotated into the world frame with the BNO055 heading, stacked LSTM, Linear-Linear to world-frame displacement, loss on integrated positions, random-yaw augmentation."
@@ -888,7 +890,8 @@ impl Stage for Predict {
         "predict"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
+        2
     }
     fn doc(&self) -> &'static str {
         "Runs a trained model (train-tracker or train-ronin) on a segmentation's test split and writes per-sample world-frame displacements for `evaluate`."
