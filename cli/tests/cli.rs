@@ -242,3 +242,30 @@ fn simulate_writes_sessions_that_ingest_reads() {
     );
     assert_eq!(bad.status.code(), Some(2));
 }
+
+#[test]
+fn a_reader_that_goes_away_ends_the_output_quietly() {
+    use std::io::Read;
+    use std::process::{Command, Stdio};
+    let dir = tempfile::tempdir().unwrap();
+    // The fragility DAG as JSON is far larger than a pipe's buffer.
+    let experiment = concat!(env!("CARGO_MANIFEST_DIR"), "/../experiments/fragility.yaml");
+    let mut child = Command::new(XSLIDER)
+        .args(["--store", dir.path().join("s").to_str().unwrap()])
+        .args(["dag", experiment, "--format", "json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = [0u8; 64];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap(); // then dropped: closed
+    let output = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    // Like `cat`: ended by SIGPIPE, no panic, no error message, no failure exit code.
+    assert!(err.is_empty(), "{err}");
+    assert!(
+        !matches!(output.status.code(), Some(1) | Some(101)),
+        "{:?}",
+        output.status
+    );
+}
