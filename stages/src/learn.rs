@@ -789,7 +789,7 @@ impl Stage for TrainRonin {
         "train-ronin"
     }
     fn version(&self) -> u32 {
-        // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
+        // 2: on the CPU the LSTM runs as host kernels instead of tensor operations.
         2
     }
     fn doc(&self) -> &'static str {
@@ -890,7 +890,7 @@ impl Stage for Predict {
         "predict"
     }
     fn version(&self) -> u32 {
-        // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
+        // 2: on the CPU inference runs through the host kernels (other bits).
         2
     }
     fn doc(&self) -> &'static str {
