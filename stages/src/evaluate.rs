@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int32Array, StringArray};
+use arrow::array::{ArrayRef, Float64Array, Int32Array, Int64Array, StringArray};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{
@@ -28,6 +28,40 @@ pub struct SequenceErrors {
     pub ate_m: f64,
     /// NaN when the method predicts no heading.
     pub heading_error_rad: f64,
+}
+
+/// The `predictions` table every method writes for `evaluate`: one row per test sample,
+/// world-frame displacements, and the heading change where the method predicts one.
+pub fn predictions_table(
+    sequence: Vec<i32>,
+    k: Vec<i32>,
+    t_ns: Vec<i64>,
+    dx: Vec<f64>,
+    dy: Vec<f64>,
+    dphi: Option<Vec<f64>>,
+) -> Result<RecordBatch, StagesError> {
+    let mut fields = vec![
+        Field::new("sequence", DataType::Int32, false),
+        Field::new("k", DataType::Int32, false),
+        Field::new("t_ns", DataType::Int64, false),
+        Field::new("dx_m", DataType::Float64, false),
+        Field::new("dy_m", DataType::Float64, false),
+    ];
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(Int32Array::from(sequence)),
+        Arc::new(Int32Array::from(k)),
+        Arc::new(Int64Array::from(t_ns)),
+        Arc::new(Float64Array::from(dx)),
+        Arc::new(Float64Array::from(dy)),
+    ];
+    if let Some(dphi) = dphi {
+        fields.push(Field::new("dphi_rad", DataType::Float64, false));
+        columns.push(Arc::new(Float64Array::from(dphi)));
+    }
+    Ok(RecordBatch::try_new(
+        Arc::new(Schema::new(fields)),
+        columns,
+    )?)
 }
 
 /// Per-step rows grouped by sequence, in row order.

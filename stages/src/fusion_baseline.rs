@@ -9,13 +9,10 @@
 //! velocity at the sequence's start (`initial_velocity: ground-truth`) or from rest (`zero`).
 
 use std::collections::HashMap;
-use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int32Array, Int64Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
+use crate::evaluate::predictions_table;
 use crate::label::int_column;
 use crate::streams::FUSION_CHANNELS;
 use crate::sync::{unwrap_angles, wrap_angle};
@@ -183,25 +180,7 @@ impl Stage for FusionBaseline {
             }
             start = end;
         }
-        let batch = RecordBatch::try_new(
-            Arc::new(Schema::new(vec![
-                Field::new("sequence", DataType::Int32, false),
-                Field::new("k", DataType::Int32, false),
-                Field::new("t_ns", DataType::Int64, false),
-                Field::new("dx_m", DataType::Float64, false),
-                Field::new("dy_m", DataType::Float64, false),
-                Field::new("dphi_rad", DataType::Float64, false),
-            ])),
-            vec![
-                Arc::new(Int32Array::from(sequence)) as ArrayRef,
-                Arc::new(Int32Array::from(k_column)),
-                Arc::new(Int64Array::from(t)),
-                Arc::new(Float64Array::from(dx)),
-                Arc::new(Float64Array::from(dy)),
-                Arc::new(Float64Array::from(dphi)),
-            ],
-        )
-        .map_err(StagesError::from)?;
+        let batch = predictions_table(sequence, k_column, t, dx, dy, Some(dphi))?;
         let path = ctx.create_output("predictions");
         write_table(&path, &batch)?;
         Ok(())

@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int32Array, Int64Array};
+use arrow::array::{ArrayRef, Float64Array, Int32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use serde::{Deserialize, Serialize};
@@ -31,6 +31,7 @@ use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
 };
 
+use crate::evaluate::predictions_table;
 use crate::sync::wrap_angle;
 use crate::table::{
     int32_column, int64_column as int_column, numeric_column, read_table, write_table,
@@ -953,26 +954,14 @@ impl Stage for Predict {
         .map_err(|e| StagesError::from(e).into_stage_error())?;
         let predicted = train::predict(&model, &params, &data, ctx.int("batch_size")? as usize);
         let (dx, dy, dphi) = predictions_to_rows(&split, card.target, card.window, &predicted);
-        let mut fields = vec![
-            Field::new("sequence", DataType::Int32, false),
-            Field::new("k", DataType::Int32, false),
-            Field::new("t_ns", DataType::Int64, false),
-            Field::new("dx_m", DataType::Float64, false),
-            Field::new("dy_m", DataType::Float64, false),
-        ];
-        let mut columns: Vec<ArrayRef> = vec![
-            Arc::new(Int32Array::from(split.sequence.clone())),
-            Arc::new(Int32Array::from(split.k.clone())),
-            Arc::new(Int64Array::from(split.t_ns.clone())),
-            Arc::new(Float64Array::from(dx)),
-            Arc::new(Float64Array::from(dy)),
-        ];
-        if let Some(dphi) = dphi {
-            fields.push(Field::new("dphi_rad", DataType::Float64, false));
-            columns.push(Arc::new(Float64Array::from(dphi)));
-        }
-        let table = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
-            .map_err(StagesError::from)?;
+        let table = predictions_table(
+            split.sequence.clone(),
+            split.k.clone(),
+            split.t_ns.clone(),
+            dx,
+            dy,
+            dphi,
+        )?;
         let path = ctx.create_output("predictions");
         write_table(&path, &table)?;
         ctx.metric("sequences", split.ids.len() as f64);
