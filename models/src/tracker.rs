@@ -198,9 +198,11 @@ impl Tracker {
         let [b, t, _] = x.dims();
         let w = self.config.window;
         let s = t / w;
+        // Inference uses burn's conv1d; only the training step needs the host layouts.
         let convs: Vec<ConvWeights> = self
             .conv
             .iter()
+            .filter(|_| host_convolutions)
             .enumerate()
             .map(|(l, &(weight, bias))| {
                 let input = if l == 0 {
