@@ -180,6 +180,19 @@ fn install_logging() {
 
 use tracing_subscriber::Layer as _;
 
+/// Training allocates and frees the same few-megabyte buffers every step. glibc hands blocks
+/// above its mmap threshold back to the kernel on free, so each step faulted them in again
+/// (about a sixth of a training step's time, `perf stat -e page-faults`); with the threshold
+/// at its maximum (32 MiB) and trimming only above 512 MiB of free heap, they are reused.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes the allocator's tuning; called before any thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}
+
 fn main() -> ExitCode {
     // `xslider status | head` should end quietly when the reader goes away, as other Unix tools
     // do, not panic in println!: restore the default SIGPIPE action Rust's runtime ignores.
@@ -188,6 +201,7 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    keep_freed_memory();
     let cli = Cli::parse();
     install_logging();
     let runtime = match tokio::runtime::Builder::new_multi_thread()

@@ -89,7 +89,7 @@ impl TrackerConfig {
                 return Err(ModelError::Config(format!("{name} must be at least 1")));
             }
         }
-        if self.kernel % 2 == 0 {
+        if self.kernel.is_multiple_of(2) {
             return Err(ModelError::Config(format!(
                 "kernel {} must be odd so that padding keeps the window length",
                 self.kernel

@@ -1,21 +1,30 @@
-//! g_loc's convolutions (kernel k, 'same' zero padding, ReLU) and the mean over the window,
-//! forward and backward on the host, as matrix products over shifted copies of each window.
+//! g_loc's convolutions (odd kernel k, 'same' zero padding, ReLU) and the mean over the window,
+//! forward and backward on the host, each as one matrix product that reads the input in place.
 //!
 //! Why: for windows of 14 samples burn's CPU `conv1d` and its backward move far more memory than
-//! the arithmetic needs; here each layer is one product forward and two backward. Used by the
-//! tracker's CPU training step and inference; tested equal to `conv1d`.
+//! the arithmetic needs, and even an im2col copy per layer costs as much as its product. Here
+//! every window is stored with k/2 zero rows on each side ([N, W + k - 1, C], channels last), so
+//! the k shifted rows a convolution output needs are k * C consecutive floats: the product reads
+//! them as overlapping rows of one matrix (row stride C, row length k * C). Rows that straddle
+//! two windows compute garbage that lands only on padding rows, which are zeroed again. The
+//! backward pass is the same product with the kernel flipped (a transposed convolution) and one
+//! product for the weight gradient. Used by the tracker's CPU training step and inference;
+//! tested equal to `conv1d`.
 //!
-//! Layout: activations [N, W, C] row major (N windows of W samples, channels last); weights as
-//! PyTorch stores them, [out, in, k].
+//! Weights come as PyTorch stores them, [out, in, k].
 
-use crate::host_lstm::gemm;
+use crate::host_gemm::gemm;
+use crate::host_parts;
 
-/// One convolution layer's weights, laid out for the products: [k*in, out], row index j*in + c.
+/// One convolution layer's weights, laid out for the products.
 pub struct ConvWeights {
     pub input: usize,
     pub output: usize,
     pub kernel: usize,
+    /// [k*in, out], row index j*in + c: the forward product.
     matrix: Vec<f32>,
+    /// [k*out, in], row index j*out + o holding tap k-1-j: the transposed convolution.
+    flipped: Vec<f32>,
     bias: Vec<f32>,
 }
 
@@ -28,11 +37,16 @@ impl ConvWeights {
         output: usize,
         kernel: usize,
     ) -> ConvWeights {
+        assert!(kernel % 2 == 1, "the host convolution takes odd kernels");
+        assert_eq!(weight.len(), output * input * kernel);
         let mut matrix = vec![0.0f32; kernel * input * output];
+        let mut flipped = vec![0.0f32; kernel * input * output];
         for o in 0..output {
             for c in 0..input {
                 for j in 0..kernel {
-                    matrix[(j * input + c) * output + o] = weight[(o * input + c) * kernel + j];
+                    let value = weight[(o * input + c) * kernel + j];
+                    matrix[(j * input + c) * output + o] = value;
+                    flipped[((kernel - 1 - j) * output + o) * input + c] = value;
                 }
             }
         }
@@ -41,6 +55,7 @@ impl ConvWeights {
             output,
             kernel,
             matrix,
+            flipped,
             bias,
         }
     }
@@ -60,25 +75,6 @@ impl ConvWeights {
     }
 }
 
-/// The shifted copies of every window side by side: [N*W, k*C].
-fn columns(a: &[f32], n: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
-    let pad = k / 2;
-    let mut cols = vec![0.0f32; n * w * k * c];
-    for window in 0..n {
-        for t in 0..w {
-            let row = (window * w + t) * k * c;
-            for j in 0..k {
-                let source = t as isize + j as isize - pad as isize;
-                if source >= 0 && (source as usize) < w {
-                    let from = (window * w + source as usize) * c;
-                    cols[row + j * c..row + (j + 1) * c].copy_from_slice(&a[from..from + c]);
-                }
-            }
-        }
-    }
-    cols
-}
-
 /// What the backward pass keeps of the forward, per part of the windows.
 pub struct ConvTape {
     parts: Vec<PartTape>,
@@ -87,8 +83,8 @@ pub struct ConvTape {
 struct PartTape {
     n: usize,
     w: usize,
-    /// Per layer: its columns and its output after ReLU.
-    layers: Vec<(Vec<f32>, Vec<f32>)>,
+    /// The padded input of every layer and the last layer's padded output (after ReLU).
+    activations: Vec<Vec<f32>>,
 }
 
 /// Windows are independent, so the work splits into parts run on threads. The number of parts
@@ -97,33 +93,26 @@ struct PartTape {
 pub const PARTS: usize = 4;
 
 fn parts(n: usize) -> Vec<std::ops::Range<usize>> {
-    let size = n.div_ceil(PARTS).max(1);
-    let count = PARTS;
-    (0..count)
-        .map(|i| (i * size).min(n)..((i + 1) * size).min(n))
-        .filter(|r| !r.is_empty())
-        .collect()
+    host_parts::split(n, PARTS)
 }
 
-/// x [N, W, C] through every layer and the mean over W: ([N, out], tape).
-pub fn forward(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f32>, ConvTape) {
+/// x [N, W, C] through every layer and the mean over W: ([N, out], tape). Without `keep`, the
+/// tape holds nothing (inference).
+pub fn forward(
+    layers: &[ConvWeights],
+    x: &[f32],
+    n: usize,
+    w: usize,
+    keep: bool,
+) -> (Vec<f32>, ConvTape) {
     let c = layers.first().map(|l| l.input).unwrap_or(0);
+    assert_eq!(x.len(), n * w * c, "g_loc input is not [N, W, C]");
     let ranges = parts(n);
-    let results: Vec<(Vec<f32>, PartTape)> = std::thread::scope(|scope| {
-        let handles: Vec<_> = ranges
-            .iter()
-            .map(|r| {
-                let part = &x[r.start * w * c..r.end * w * c];
-                let count = r.len();
-                scope.spawn(move || forward_part(layers, part, count, w))
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a g_loc worker panicked"))
-            .collect()
+    let results: Vec<(Vec<f32>, PartTape)> = host_parts::run(ranges.len(), |i| {
+        let r = &ranges[i];
+        forward_part(layers, &x[r.start * w * c..r.end * w * c], r.len(), w, keep)
     });
-    let mut mean = Vec::new();
+    let mut mean = Vec::with_capacity(n * layers.last().map(|l| l.output).unwrap_or(0));
     let mut tapes = Vec::new();
     for (m, t) in results {
         mean.extend(m);
@@ -132,49 +121,135 @@ pub fn forward(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f3
     (mean, ConvTape { parts: tapes })
 }
 
-fn forward_part(layers: &[ConvWeights], x: &[f32], n: usize, w: usize) -> (Vec<f32>, PartTape) {
-    let mut a = x.to_vec();
-    let mut tape = Vec::new();
-    for layer in layers {
-        let cols = columns(&a, n, w, layer.input, layer.kernel);
-        let mut out = vec![0.0f32; n * w * layer.output];
-        for row in out.chunks_exact_mut(layer.output) {
-            row.copy_from_slice(&layer.bias);
-        }
-        let kc = layer.kernel * layer.input;
+/// Rows of padding on each side of a window.
+fn padding(layers: &[ConvWeights]) -> usize {
+    let k = layers.first().map(|l| l.kernel).unwrap_or(1);
+    assert!(
+        layers.iter().all(|l| l.kernel == k),
+        "the host convolution takes one kernel size for all layers"
+    );
+    k / 2
+}
+
+/// Zeroes the padding rows of every window in a padded [N, W + 2p, C] buffer.
+fn clear_padding(values: &mut [f32], w: usize, pad: usize, c: usize) {
+    for window in values.chunks_exact_mut((w + 2 * pad) * c) {
+        window[..pad * c].fill(0.0);
+        window[(pad + w) * c..].fill(0.0);
+    }
+}
+
+/// Windows per block: one block's activations (64 windows x 16 rows x 64 channels, 256 KiB per
+/// layer) stay in L2 from one layer's product to the next, forward and backward.
+const BLOCK: usize = 64;
+
+/// A padded layer output for a padded input (`rows` rows): the forward product (or, with the
+/// flipped matrix, the transposed convolution) over overlapping rows, padding rows zeroed.
+#[allow(clippy::too_many_arguments)]
+fn convolve(
+    input: &[f32],
+    rows: usize,
+    channels: usize,
+    matrix: &[f32],
+    outputs: usize,
+    kernel: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    let pad = kernel / 2;
+    if rows > 2 * pad {
+        // View row r is padded rows r..r+k of the input: the output at padded row r + pad.
         gemm(
-            n * w,
-            kc,
-            layer.output,
-            &cols,
-            (kc, 1),
-            &layer.matrix,
-            (layer.output, 1),
-            1.0,
-            &mut out,
+            rows - 2 * pad,
+            kernel * channels,
+            outputs,
+            input,
+            (channels, 1),
+            matrix,
+            (outputs, 1),
+            0.0,
+            &mut out[pad * outputs..],
         );
-        // ReLU that lets NaN through (f32::max would turn it into 0 and hide a divergence).
-        for v in out.iter_mut() {
-            if *v <= 0.0 {
-                *v = 0.0;
-            }
-        }
-        a = out.clone();
-        tape.push((cols, out));
     }
-    let channels = layers.last().map(|l| l.output).unwrap_or(0);
-    let mut mean = vec![0.0f32; n * channels];
-    for window in 0..n {
-        for t in 0..w {
-            let at = (window * w + t) * channels;
-            for c in 0..channels {
-                mean[window * channels + c] += a[at + c];
+    clear_padding(out, w, pad, outputs);
+}
+
+/// Bias and a ReLU that lets NaN through (f32::max would turn it into 0 and hide a
+/// divergence), on the valid rows of padded windows.
+fn bias_relu(out: &mut [f32], bias: &[f32], w: usize, pad: usize) {
+    let c = bias.len();
+    for window in out.chunks_exact_mut((w + 2 * pad) * c) {
+        for row in window[pad * c..(pad + w) * c].chunks_exact_mut(c) {
+            for (v, b) in row.iter_mut().zip(bias) {
+                let x = *v + b;
+                *v = if x <= 0.0 { 0.0 } else { x };
             }
         }
     }
+}
+
+fn forward_part(
+    layers: &[ConvWeights],
+    x: &[f32],
+    n: usize,
+    w: usize,
+    keep: bool,
+) -> (Vec<f32>, PartTape) {
+    let pad = padding(layers);
+    let span = w + 2 * pad;
+    let c = layers.first().map(|l| l.input).unwrap_or(0);
+    let widths: Vec<usize> = std::iter::once(c)
+        .chain(layers.iter().map(|l| l.output))
+        .collect();
+    // With `keep`, every layer's activations for all windows (the tape); without, one block's.
+    let windows = if keep { n } else { BLOCK.min(n) };
+    let mut activations: Vec<Vec<f32>> = widths
+        .iter()
+        .map(|&ch| vec![0.0f32; windows * span * ch])
+        .collect();
+    let last = *widths.last().expect("at least the input");
+    let mut mean = vec![0.0f32; n * last];
     let inv = 1.0 / w as f32;
-    mean.iter_mut().for_each(|v| *v *= inv);
-    (mean, PartTape { n, w, layers: tape })
+    for start in (0..n).step_by(BLOCK) {
+        let count = BLOCK.min(n - start);
+        let at = if keep { start } else { 0 };
+        let block = |ch: usize| at * span * ch..(at + count) * span * ch;
+        // The input's valid rows; its padding rows are zero and never written.
+        let input = &mut activations[0][block(c)];
+        for q in 0..count {
+            let to = (q * span + pad) * c;
+            let from = (start + q) * w * c;
+            input[to..to + w * c].copy_from_slice(&x[from..from + w * c]);
+        }
+        for (l, layer) in layers.iter().enumerate() {
+            let (done, rest) = activations.split_at_mut(l + 1);
+            let out = &mut rest[0][block(layer.output)];
+            convolve(
+                &done[l][block(layer.input)],
+                count * span,
+                layer.input,
+                &layer.matrix,
+                layer.output,
+                layer.kernel,
+                w,
+                out,
+            );
+            bias_relu(out, &layer.bias, w, pad);
+        }
+        let top = &activations[layers.len()][block(last)];
+        for q in 0..count {
+            let m = &mut mean[(start + q) * last..(start + q + 1) * last];
+            for row in top[(q * span + pad) * last..(q * span + pad + w) * last].chunks_exact(last)
+            {
+                m.iter_mut().zip(row).for_each(|(m, v)| *m += v);
+            }
+            m.iter_mut().for_each(|v| *v *= inv);
+        }
+    }
+    if !keep {
+        activations.clear();
+    }
+    (mean, PartTape { n, w, activations })
 }
 
 /// Given dL/d(mean) [N, out], the gradients of every layer's weight (PyTorch layout) and bias.
@@ -187,23 +262,18 @@ pub fn backward(
     let mut offsets = Vec::new();
     let mut at = 0;
     for part in &tape.parts {
+        assert_eq!(
+            part.activations.len(),
+            layers.len() + 1,
+            "the g_loc tape was recorded without keeping it"
+        );
         offsets.push(at);
         at += part.n * out;
     }
-    let results: Vec<Vec<(Vec<f32>, Vec<f32>)>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = tape
-            .parts
-            .iter()
-            .zip(&offsets)
-            .map(|(part, &start)| {
-                let d = &d_mean[start..start + part.n * out];
-                scope.spawn(move || backward_part(layers, part, d))
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a g_loc worker panicked"))
-            .collect()
+    assert_eq!(d_mean.len(), at, "dL/d(mean) does not match the tape");
+    let results: Vec<Vec<(Vec<f32>, Vec<f32>)>> = host_parts::run(tape.parts.len(), |i| {
+        let (part, start) = (&tape.parts[i], offsets[i]);
+        backward_part(layers, part, &d_mean[start..start + part.n * out])
     });
     let mut results = results.into_iter();
     let mut total = results.next().unwrap_or_default();
@@ -222,79 +292,68 @@ fn backward_part(
     d_mean: &[f32],
 ) -> Vec<(Vec<f32>, Vec<f32>)> {
     let (n, w) = (tape.n, tape.w);
+    let pad = padding(layers);
+    let span = w + 2 * pad;
     let last = layers.last().map(|l| l.output).unwrap_or(0);
     let inv = 1.0 / w as f32;
-    let mut d_a = vec![0.0f32; n * w * last];
-    for window in 0..n {
-        for t in 0..w {
-            let at = (window * w + t) * last;
-            for c in 0..last {
-                d_a[at + c] = d_mean[window * last + c] * inv;
+    let mut grads: Vec<(Vec<f32>, Vec<f32>)> = layers
+        .iter()
+        .map(|l| {
+            (
+                vec![0.0f32; l.kernel * l.input * l.output],
+                vec![0.0f32; l.output],
+            )
+        })
+        .collect();
+    for start in (0..n).step_by(BLOCK) {
+        let count = BLOCK.min(n - start);
+        let rows = count * span;
+        // dL/d(a layer's padded output) for this block; zero on padding rows.
+        let mut d_a = vec![0.0f32; rows * last];
+        for q in 0..count {
+            let d = &d_mean[(start + q) * last..(start + q + 1) * last];
+            let at = (q * span + pad) * last;
+            for row in d_a[at..at + w * last].chunks_exact_mut(last) {
+                row.iter_mut().zip(d).for_each(|(r, d)| *r = d * inv);
+            }
+        }
+        for (l, layer) in layers.iter().enumerate().rev() {
+            let (c, k, o) = (layer.input, layer.kernel, layer.output);
+            let input = &tape.activations[l][start * span * c..(start + count) * span * c];
+            let out = &tape.activations[l + 1][start * span * o..(start + count) * span * o];
+            // Through the ReLU (padding rows are zero in `out`, so they stay zero here); a
+            // select, not a branch, so that the loop vectorises.
+            for (d, v) in d_a.iter_mut().zip(out) {
+                *d = if *v <= 0.0 { 0.0 } else { *d };
+            }
+            let (d_matrix, d_bias) = &mut grads[l];
+            // dW[j*C + c, o] += sum over view rows r of input[(r + j) * C + c] * d_a[r + pad, o].
+            if rows > 2 * pad {
+                gemm(
+                    k * c,
+                    rows - 2 * pad,
+                    o,
+                    input,
+                    (1, c),
+                    &d_a[pad * o..],
+                    (o, 1),
+                    1.0,
+                    d_matrix,
+                );
+            }
+            for row in d_a.chunks_exact(o) {
+                d_bias.iter_mut().zip(row).for_each(|(b, d)| *b += d);
+            }
+            if l > 0 {
+                let mut d_input = vec![0.0f32; rows * c];
+                convolve(&d_a, rows, o, &layer.flipped, c, k, w, &mut d_input);
+                d_a = d_input;
             }
         }
     }
-    let mut grads = Vec::with_capacity(layers.len());
-    for (l, layer) in layers.iter().enumerate().rev() {
-        let (cols, out) = &tape.layers[l];
-        // Through the ReLU.
-        for (d, o) in d_a.iter_mut().zip(out) {
-            if *o <= 0.0 {
-                *d = 0.0;
-            }
-        }
-        let kc = layer.kernel * layer.input;
-        let mut d_matrix = vec![0.0f32; kc * layer.output];
-        gemm(
-            kc,
-            n * w,
-            layer.output,
-            cols,
-            (1, kc),
-            &d_a,
-            (layer.output, 1),
-            0.0,
-            &mut d_matrix,
-        );
-        let mut d_bias = vec![0.0f32; layer.output];
-        for row in d_a.chunks_exact(layer.output) {
-            for (b, d) in d_bias.iter_mut().zip(row) {
-                *b += d;
-            }
-        }
-        grads.push((layer.to_torch_layout(&d_matrix), d_bias));
-        if l > 0 {
-            let mut d_cols = vec![0.0f32; n * w * kc];
-            gemm(
-                n * w,
-                layer.output,
-                kc,
-                &d_a,
-                (layer.output, 1),
-                &layer.matrix,
-                (1, layer.output),
-                0.0,
-                &mut d_cols,
-            );
-            // Columns back to the activations they were copied from.
-            let (c, k, pad) = (layer.input, layer.kernel, layer.kernel / 2);
-            let mut previous = vec![0.0f32; n * w * c];
-            for window in 0..n {
-                for t in 0..w {
-                    let row = (window * w + t) * kc;
-                    for j in 0..k {
-                        let source = t as isize + j as isize - pad as isize;
-                        if source >= 0 && (source as usize) < w {
-                            let to = (window * w + source as usize) * c;
-                            for ch in 0..c {
-                                previous[to + ch] += d_cols[row + j * c + ch];
-                            }
-                        }
-                    }
-                }
-            }
-            d_a = previous;
-        }
-    }
-    grads.reverse();
-    grads
+    layers
+        .iter()
+        .zip(grads)
+        .map(|(layer, (d_matrix, d_bias))| (layer.to_torch_layout(&d_matrix), d_bias))
+        .collect()
 }

@@ -12,52 +12,8 @@
 //! Layouts are row major and time major: sequences [S, B, F], weights as PyTorch stores them
 //! ([4H, F], gates i, f, g, o).
 
-use matrixmultiply::sgemm;
-
-/// C (m x n) = alpha * A (m x k) * B (k x n) + beta * C, with explicit row and column strides.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn gemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    (rsa, csa): (usize, usize),
-    b: &[f32],
-    (rsb, csb): (usize, usize),
-    beta: f32,
-    c: &mut [f32],
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let max_a = (m - 1) * rsa + (k.max(1) - 1) * csa;
-    let max_b = (k.max(1) - 1) * rsb + (n - 1) * csb;
-    assert!(
-        k == 0 || (max_a < a.len() && max_b < b.len()),
-        "gemm operand too small"
-    );
-    assert!(c.len() >= m * n, "gemm output too small");
-    // SAFETY: the asserts above keep every index the strides reach inside the slices, and `c`
-    // does not alias `a` or `b` (a `&mut` cannot).
-    unsafe {
-        sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa as isize,
-            csa as isize,
-            b.as_ptr(),
-            rsb as isize,
-            csb as isize,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-    }
-}
+pub(crate) use crate::host_gemm::gemm;
+use crate::host_parts;
 
 /// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
 /// few ulp; branch-free so that loops over slices vectorise, unlike `f32::tanh`.
@@ -92,6 +48,84 @@ fn map_in_place(values: &mut [f32], f: impl Fn(f32) -> f32) {
 #[inline(always)]
 fn fast_sigmoid(x: f32) -> f32 {
     0.5 + 0.5 * fast_tanh(0.5 * x)
+}
+
+/// One step of the cell for a batch: `gates` [B, 4H] (i, f, g, o pre-activations) become their
+/// activations; writes c, tanh(c) and h, each [B, H]. `previous` is c of the step before (none
+/// at the first step).
+fn cell_step(
+    gates: &mut [f32],
+    previous: Option<&[f32]>,
+    c: &mut [f32],
+    tanh_c: &mut [f32],
+    h: &mut [f32],
+    h_dim: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::host_gemm::avx512_available() {
+        // SAFETY: the features were detected at run time.
+        unsafe { cell_step_avx512(gates, previous, c, tanh_c, h, h_dim) };
+        return;
+    }
+    cell_step_body(gates, previous, c, tanh_c, h, h_dim);
+}
+
+/// The same loops compiled for AVX-512: 16 lanes instead of SSE2's 4, same bits (no fused
+/// operations are formed from separate multiplies and adds).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn cell_step_avx512(
+    gates: &mut [f32],
+    previous: Option<&[f32]>,
+    c: &mut [f32],
+    tanh_c: &mut [f32],
+    h: &mut [f32],
+    h_dim: usize,
+) {
+    cell_step_body(gates, previous, c, tanh_c, h, h_dim);
+}
+
+#[inline(always)]
+fn cell_step_body(
+    gates: &mut [f32],
+    previous: Option<&[f32]>,
+    c: &mut [f32],
+    tanh_c: &mut [f32],
+    h: &mut [f32],
+    h_dim: usize,
+) {
+    let g_dim = 4 * h_dim;
+    for (r, g) in gates.chunks_exact_mut(g_dim).enumerate() {
+        let (ifg, o) = g.split_at_mut(3 * h_dim);
+        let (if_, gg) = ifg.split_at_mut(2 * h_dim);
+        map_in_place(if_, fast_sigmoid);
+        map_in_place(gg, fast_tanh);
+        map_in_place(o, fast_sigmoid);
+        let (i, f) = if_.split_at(h_dim);
+        let rows = r * h_dim..(r + 1) * h_dim;
+        let cell = &mut c[rows.clone()];
+        match previous {
+            Some(previous) => {
+                let previous = &previous[rows.clone()];
+                for j in 0..h_dim {
+                    cell[j] = f[j] * previous[j] + i[j] * gg[j];
+                }
+            }
+            None => {
+                for j in 0..h_dim {
+                    cell[j] = i[j] * gg[j];
+                }
+            }
+        }
+        let tanh_row = &mut tanh_c[rows.clone()];
+        for j in 0..h_dim {
+            tanh_row[j] = fast_tanh(cell[j]);
+        }
+        let hidden = &mut h[rows];
+        for j in 0..h_dim {
+            hidden[j] = o[j] * tanh_row[j];
+        }
+    }
 }
 
 /// One layer's weights on the host.
@@ -140,6 +174,9 @@ impl LayerWeights {
         for row in gates.chunks_exact_mut(g_dim) {
             row.copy_from_slice(&self.bias);
         }
+        // The products read B by rows: W^T laid out once per call.
+        let w_ih_t = transpose(&self.w_ih, g_dim, self.input);
+        let w_hh_t = transpose(&self.w_hh, g_dim, h_dim);
         // All steps' input projections at once: X [S*B, in] * W_ih^T.
         gemm(
             rows,
@@ -147,60 +184,41 @@ impl LayerWeights {
             g_dim,
             &x,
             (self.input, 1),
-            &self.w_ih,
-            (1, self.input),
+            &w_ih_t,
+            (g_dim, 1),
             1.0,
             &mut gates,
         );
         let mut c = vec![0.0f32; rows * h_dim];
         let mut tanh_cell = vec![0.0f32; rows * h_dim];
         let mut h = vec![0.0f32; rows * h_dim];
+        let span = batch * h_dim;
         for t in 0..steps {
-            let (g_at, s_at) = (t * batch * g_dim, t * batch * h_dim);
+            let (g_at, s_at) = (t * batch * g_dim, t * span);
+            let step_gates = &mut gates[g_at..g_at + batch * g_dim];
             if t > 0 {
-                let done = &h[..s_at];
                 gemm(
                     batch,
                     h_dim,
                     g_dim,
-                    &done[s_at - batch * h_dim..],
+                    &h[s_at - span..s_at],
                     (h_dim, 1),
-                    &self.w_hh,
-                    (1, h_dim),
+                    &w_hh_t,
+                    (g_dim, 1),
                     1.0,
-                    &mut gates[g_at..g_at + batch * g_dim],
+                    step_gates,
                 );
             }
-            for r in 0..batch {
-                let g = &mut gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
-                let (ifg, o) = g.split_at_mut(3 * h_dim);
-                let (if_, gg) = ifg.split_at_mut(2 * h_dim);
-                map_in_place(if_, fast_sigmoid);
-                map_in_place(gg, fast_tanh);
-                map_in_place(o, fast_sigmoid);
-                let at = s_at + r * h_dim;
-                let (i, f) = if_.split_at(h_dim);
-                let (before, now) = c.split_at_mut(at);
-                let cell = &mut now[..h_dim];
-                if t > 0 {
-                    let previous = &before[at - batch * h_dim..at - batch * h_dim + h_dim];
-                    for j in 0..h_dim {
-                        cell[j] = f[j] * previous[j] + i[j] * gg[j];
-                    }
-                } else {
-                    for j in 0..h_dim {
-                        cell[j] = i[j] * gg[j];
-                    }
-                }
-                let tanh_c = &mut tanh_cell[at..at + h_dim];
-                for j in 0..h_dim {
-                    tanh_c[j] = fast_tanh(cell[j]);
-                }
-                let hidden = &mut h[at..at + h_dim];
-                for j in 0..h_dim {
-                    hidden[j] = o[j] * tanh_c[j];
-                }
-            }
+            let (before, now) = c.split_at_mut(s_at);
+            let previous = (t > 0).then(|| &before[s_at - span..]);
+            cell_step(
+                step_gates,
+                previous,
+                &mut now[..span],
+                &mut tanh_cell[s_at..s_at + span],
+                &mut h[s_at..s_at + span],
+                h_dim,
+            );
         }
         LayerTape {
             steps,
@@ -211,6 +229,67 @@ impl LayerWeights {
             tanh_cell,
             h,
         }
+    }
+
+    /// The hidden states [S, B, H] for `x` [S, B, input], keeping nothing for a backward pass
+    /// (inference): the input projection runs a few steps at a time into buffers that stay in
+    /// cache, and the cell state rolls over two rows of buffers.
+    pub fn states(&self, x: &[f32], steps: usize, batch: usize) -> Vec<f32> {
+        const STEPS: usize = 8;
+        let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
+        assert_eq!(x.len(), steps * batch * self.input);
+        let w_ih_t = transpose(&self.w_ih, g_dim, self.input);
+        let w_hh_t = transpose(&self.w_hh, g_dim, h_dim);
+        let span = batch * h_dim;
+        let mut h = vec![0.0f32; steps * span];
+        let mut gates = vec![0.0f32; STEPS.min(steps) * batch * g_dim];
+        let (mut c, mut c_next) = (vec![0.0f32; span], vec![0.0f32; span]);
+        let mut tanh_cell = vec![0.0f32; span];
+        for t0 in (0..steps).step_by(STEPS) {
+            let count = STEPS.min(steps - t0);
+            let block = &mut gates[..count * batch * g_dim];
+            for row in block.chunks_exact_mut(g_dim) {
+                row.copy_from_slice(&self.bias);
+            }
+            gemm(
+                count * batch,
+                self.input,
+                g_dim,
+                &x[t0 * batch * self.input..(t0 + count) * batch * self.input],
+                (self.input, 1),
+                &w_ih_t,
+                (g_dim, 1),
+                1.0,
+                block,
+            );
+            for (q, step_gates) in block.chunks_exact_mut(batch * g_dim).enumerate() {
+                let t = t0 + q;
+                let (done, now) = h.split_at_mut(t * span);
+                if t > 0 {
+                    gemm(
+                        batch,
+                        h_dim,
+                        g_dim,
+                        &done[(t - 1) * span..],
+                        (h_dim, 1),
+                        &w_hh_t,
+                        (g_dim, 1),
+                        1.0,
+                        step_gates,
+                    );
+                }
+                cell_step(
+                    step_gates,
+                    (t > 0).then_some(&c[..]),
+                    &mut c_next,
+                    &mut tanh_cell,
+                    &mut now[..span],
+                    h_dim,
+                );
+                std::mem::swap(&mut c, &mut c_next);
+            }
+        }
+        h
     }
 
     /// Given dL/dh for every step ([S, B, H]), returns dL/dx ([S, B, input]) and the parameter
@@ -312,6 +391,17 @@ impl LayerWeights {
     }
 }
 
+/// A row-major [rows, cols] matrix as [cols, rows].
+fn transpose(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; values.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            out[c * rows + r] = values[r * cols + c];
+        }
+    }
+    out
+}
+
 /// [B, S, F] <-> [S, B, F].
 pub fn swap_batch_and_time(
     values: &[f32],
@@ -345,11 +435,7 @@ pub struct StackTape {
 pub const BATCH_PARTS: usize = 2;
 
 fn batch_parts(b: usize) -> Vec<std::ops::Range<usize>> {
-    let size = b.div_ceil(BATCH_PARTS).max(1);
-    (0..BATCH_PARTS)
-        .map(|i| (i * size).min(b)..((i + 1) * size).min(b))
-        .filter(|r| !r.is_empty())
-        .collect()
+    host_parts::split(b, BATCH_PARTS)
 }
 
 /// Runs `layers` over `input` [B, S, F]; returns the top layer's states [S, B, H] and the tape.
@@ -362,28 +448,17 @@ pub fn stack_forward(
     let f = layers[0].input;
     let h = layers.last().expect("at least one layer").hidden;
     let ranges = batch_parts(batch);
-    let parts: Vec<Vec<LayerTape>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = ranges
-            .iter()
-            .map(|r| {
-                let rows = &input[r.start * steps * f..r.end * steps * f];
-                let count = r.len();
-                scope.spawn(move || {
-                    let mut x = swap_batch_and_time(rows, count, steps, f);
-                    let mut tapes = Vec::new();
-                    for layer in layers {
-                        let tape = layer.forward(x, steps, count);
-                        x = tape.h.clone();
-                        tapes.push(tape);
-                    }
-                    tapes
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|handle| handle.join().expect("an LSTM worker panicked"))
-            .collect()
+    let parts: Vec<Vec<LayerTape>> = host_parts::run(ranges.len(), |i| {
+        let r = &ranges[i];
+        let rows = &input[r.start * steps * f..r.end * steps * f];
+        let mut x = swap_batch_and_time(rows, r.len(), steps, f);
+        let mut tapes = Vec::new();
+        for layer in layers {
+            let tape = layer.forward(x, steps, r.len());
+            x = tape.h.clone();
+            tapes.push(tape);
+        }
+        tapes
     });
     let mut top = vec![0.0f32; steps * batch * h];
     for (r, tapes) in ranges.iter().zip(&parts) {
@@ -405,6 +480,37 @@ pub fn stack_forward(
     (top, tape)
 }
 
+/// The top layer's states [S, B, H] for `input` [B, S, F], keeping nothing for a backward pass
+/// (inference), over the same fixed batch parts as [`stack_forward`].
+pub fn stack_states(
+    layers: &[LayerWeights],
+    input: &[f32],
+    batch: usize,
+    steps: usize,
+) -> Vec<f32> {
+    let f = layers[0].input;
+    let h = layers.last().expect("at least one layer").hidden;
+    let ranges = batch_parts(batch);
+    let parts: Vec<Vec<f32>> = host_parts::run(ranges.len(), |i| {
+        let r = &ranges[i];
+        let rows = &input[r.start * steps * f..r.end * steps * f];
+        let mut x = swap_batch_and_time(rows, r.len(), steps, f);
+        for layer in layers {
+            x = layer.states(&x, steps, r.len());
+        }
+        x
+    });
+    let mut top = vec![0.0f32; steps * batch * h];
+    for (r, part) in ranges.iter().zip(&parts) {
+        for k in 0..steps {
+            let from = k * r.len() * h;
+            let to = (k * batch + r.start) * h;
+            top[to..to + r.len() * h].copy_from_slice(&part[from..from + r.len() * h]);
+        }
+    }
+    top
+}
+
 /// Given dL/d(top states) [S, B, H], returns dL/d(input) [B, S, F] and every layer's parameter
 /// gradients (summed over the batch parts in order).
 pub fn stack_backward(
@@ -413,34 +519,22 @@ pub fn stack_backward(
     upstream: &[f32],
 ) -> (Vec<f32>, Vec<LayerGrads>) {
     let (b, s, h, f) = (tape.batch, tape.steps, tape.hidden, tape.input);
-    let results: Vec<(Vec<f32>, Vec<LayerGrads>)> = std::thread::scope(|scope| {
-        let handles: Vec<_> = tape
-            .ranges
-            .iter()
-            .zip(&tape.parts)
-            .map(|(r, part)| {
-                let mut d = vec![0.0f32; s * r.len() * h];
-                for k in 0..s {
-                    let from = (k * b + r.start) * h;
-                    d[k * r.len() * h..(k + 1) * r.len() * h]
-                        .copy_from_slice(&upstream[from..from + r.len() * h]);
-                }
-                scope.spawn(move || {
-                    let mut grads = Vec::new();
-                    for (layer, layer_tape) in layers.iter().zip(part).rev() {
-                        let (dx, g) = layer.backward(layer_tape, &d);
-                        grads.push(g);
-                        d = dx;
-                    }
-                    grads.reverse();
-                    (d, grads)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|handle| handle.join().expect("an LSTM worker panicked"))
-            .collect()
+    let results: Vec<(Vec<f32>, Vec<LayerGrads>)> = host_parts::run(tape.ranges.len(), |i| {
+        let (r, part) = (&tape.ranges[i], &tape.parts[i]);
+        let mut d = vec![0.0f32; s * r.len() * h];
+        for k in 0..s {
+            let from = (k * b + r.start) * h;
+            d[k * r.len() * h..(k + 1) * r.len() * h]
+                .copy_from_slice(&upstream[from..from + r.len() * h]);
+        }
+        let mut grads = Vec::new();
+        for (layer, layer_tape) in layers.iter().zip(part).rev() {
+            let (dx, g) = layer.backward(layer_tape, &d);
+            grads.push(g);
+            d = dx;
+        }
+        grads.reverse();
+        (d, grads)
     });
     let mut dx = vec![0.0f32; b * s * f];
     for (r, (part_dx, _)) in tape.ranges.iter().zip(&results) {

@@ -11,7 +11,7 @@
 use burn::tensor::{Device, Tensor};
 
 use crate::config::RoninConfig;
-use crate::host_lstm::{stack_backward, stack_forward};
+use crate::host_lstm::{stack_backward, stack_forward, stack_states};
 use crate::lstm::Lstm;
 use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
@@ -120,7 +120,7 @@ impl SequenceModel for Ronin {
     fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
         if self.host_lstm && !p.device.is_autodiff() {
             let (means, b, s) = self.window_means(x);
-            let (top, _) = stack_forward(&self.lstm.host_layers(p), &means, b, s);
+            let top = stack_states(&self.lstm.host_layers(p), &means, b, s);
             return self.head(
                 p,
                 step_tensors(&top, s, b, self.config.lstm_hidden, &p.device),

@@ -18,7 +18,7 @@ use crate::config::{Head, TrackerConfig};
 use crate::host_conv::{self, ConvTape, ConvWeights};
 use crate::host_head::{self, HeadWeights};
 use crate::host_lstm::swap_batch_and_time;
-use crate::host_lstm::{stack_backward, stack_forward, LayerWeights, StackTape};
+use crate::host_lstm::{stack_backward, stack_forward, stack_states, LayerWeights, StackTape};
 use crate::lstm::Lstm;
 use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
@@ -56,7 +56,7 @@ fn linear_params(
 /// What the host encoder's backward pass needs.
 struct HostTapes {
     convs: Vec<ConvWeights>,
-    conv_tape: Option<ConvTape>,
+    conv_tape: ConvTape,
     weights: Vec<LayerWeights>,
     lstm_tape: StackTape,
     batch: usize,
@@ -161,9 +161,7 @@ impl Tracker {
     /// x [B, S * window, channels] -> the latent z_s per state, each [B, latent].
     pub fn encode(&self, p: &Params, x: Tensor<3>) -> Vec<Tensor<2>> {
         if self.host_lstm && !p.device.is_autodiff() {
-            // Inference: burn's conv1d (multi-threaded) beats the host convolution here.
-            let (top, tapes) = self.host_encoder(p, x, false);
-            let (b, s) = (tapes.batch, tapes.steps);
+            let (top, b, s) = self.host_states(p, x);
             return step_tensors(&top, s, b, self.config.lstm_hidden, &p.device)
                 .into_iter()
                 .map(|a| linear(p, self.latent, a))
@@ -187,22 +185,10 @@ impl Tracker {
             .collect()
     }
 
-    /// g_loc and the LSTM on the host: the top layer's hidden state per step as [B, H] tensors
-    /// on the parameters' device, and the tapes of both for the backward pass.
-    fn host_encoder(
-        &self,
-        p: &Params,
-        x: Tensor<3>,
-        host_convolutions: bool,
-    ) -> (Vec<f32>, HostTapes) {
-        let [b, t, _] = x.dims();
-        let w = self.config.window;
-        let s = t / w;
-        // Inference uses burn's conv1d; only the training step needs the host layouts.
-        let convs: Vec<ConvWeights> = self
-            .conv
+    /// g_loc's layers laid out for the host kernels.
+    fn host_convolutions(&self, p: &Params) -> Vec<ConvWeights> {
+        self.conv
             .iter()
-            .filter(|_| host_convolutions)
             .enumerate()
             .map(|(l, &(weight, bias))| {
                 let input = if l == 0 {
@@ -218,13 +204,17 @@ impl Tracker {
                     self.config.kernel,
                 )
             })
-            .collect();
-        let (summaries, conv_tape) = if host_convolutions {
-            let (summaries, tape) = host_conv::forward(&convs, &tensor_to_vec(x), b * s, w);
-            (summaries, Some(tape))
-        } else {
-            (tensor_to_vec(self.summaries(p, x)), None)
-        };
+            .collect()
+    }
+
+    /// g_loc and the LSTM on the host for a training step: the top layer's hidden states
+    /// [S, B, H] and the tapes of both for the backward pass.
+    fn host_encoder(&self, p: &Params, x: Tensor<3>) -> (Vec<f32>, HostTapes) {
+        let [b, t, _] = x.dims();
+        let w = self.config.window;
+        let s = t / w;
+        let convs = self.host_convolutions(p);
+        let (summaries, conv_tape) = host_conv::forward(&convs, &tensor_to_vec(x), b * s, w, true);
         let weights = self.lstm.host_layers(p);
         let (top, lstm_tape) = stack_forward(&weights, &summaries, b, s);
         (
@@ -238,6 +228,17 @@ impl Tracker {
                 steps: s,
             },
         )
+    }
+
+    /// The same for inference, keeping nothing: (top states [S, B, H], B, S).
+    fn host_states(&self, p: &Params, x: Tensor<3>) -> (Vec<f32>, usize, usize) {
+        let [b, t, _] = x.dims();
+        let w = self.config.window;
+        let s = t / w;
+        let convs = self.host_convolutions(p);
+        let (summaries, _) = host_conv::forward(&convs, &tensor_to_vec(x), b * s, w, false);
+        let top = stack_states(&self.lstm.host_layers(p), &summaries, b, s);
+        (top, b, s)
     }
 
     fn host_head(&self, p: &Params) -> HeadWeights {
@@ -301,8 +302,7 @@ impl Tracker {
 
     pub fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
         if self.host_lstm && !p.device.is_autodiff() {
-            let (top, tapes) = self.host_encoder(p, x, false);
-            let (b, s) = (tapes.batch, tapes.steps);
+            let (top, b, s) = self.host_states(p, x);
             let (out, _) = self.host_head(p).forward(top, s, b);
             return Tensor::from_data(
                 TensorData::new(swap_batch_and_time(&out, s, b, 2), [b, s, 2]),
@@ -340,7 +340,7 @@ impl crate::train::SequenceModel for Tracker {
         if !self.host_lstm {
             return crate::train::default_step(self, p, x, y, extra);
         }
-        let (top, tapes) = self.host_encoder(p, x, true);
+        let (top, tapes) = self.host_encoder(p, x);
         let (b, s) = (tapes.batch, tapes.steps);
         let head = self.host_head(p);
         let (prediction, head_tape) = head.forward(top, s, b);
@@ -355,11 +355,7 @@ impl crate::train::SequenceModel for Tracker {
         let (upstream, head_grads) = head.backward(&head_tape, &d_prediction);
         let (d_summaries, lstm_grads) = stack_backward(&tapes.weights, &tapes.lstm_tape, &upstream);
         let mut host = self.lstm.host_grads(lstm_grads);
-        let conv_tape = tapes
-            .conv_tape
-            .as_ref()
-            .expect("the training step runs g_loc on the host");
-        let conv_grads = host_conv::backward(&tapes.convs, conv_tape, &d_summaries);
+        let conv_grads = host_conv::backward(&tapes.convs, &tapes.conv_tape, &d_summaries);
         for (&(weight, bias), (d_weight, d_bias)) in self.conv.iter().zip(conv_grads) {
             host.push((weight, d_weight));
             host.push((bias, d_bias));

@@ -289,8 +289,7 @@ fn a_killed_training_resumes_from_its_checkpoint_to_the_same_result() {
     let (resumed, resumed_params) = run("run", &mut NoHooks).unwrap();
     assert_eq!(resumed.resumed_from_epoch, Some(2));
     assert_eq!(
-        params.to_host(),
-        uninterrupted,
+        resumed_params, uninterrupted,
         "resumed == uninterrupted, bit for bit"
     );
     assert_eq!(resumed.history, once.history);
@@ -425,9 +424,10 @@ fn assert_same_steps<M: SequenceModel>(
     ours: &M,
     params: &Params,
     data: &SequenceSet,
+    batch: usize,
     what: &str,
 ) {
-    let idx = [0, 1, 2];
+    let idx: Vec<usize> = (0..batch).collect();
     let x = data.input_batch(&idx, &cpu());
     let a = tensor_to_vec(reference.forward(params, x.clone()));
     let b = tensor_to_vec(ours.forward(params, x));
@@ -478,9 +478,33 @@ fn the_host_encoder_step_equals_the_tensor_step() {
             &host,
             &params,
             &toy_data(3, 6, 4, 16),
+            3,
             &format!("{head:?}"),
         );
     }
+    // Large enough that the host kernels split the windows into parts of several blocks, the
+    // LSTM's inference runs several chunks of steps, and channel counts are not multiples of
+    // the 16-lane vectors.
+    let config = TrackerConfig {
+        window: 14,
+        conv_channels: 20,
+        lstm_hidden: 24,
+        latent: 12,
+        regressor_hidden: 10,
+        ..tiny(Head::Polar)
+    };
+    let (model, params) = Tracker::new(config, 16, &cpu());
+    let mut model = model.with_host_lstm(false);
+    model.set_target_scale([0.05, 0.1]);
+    let host = model.clone().with_host_lstm(true);
+    assert_same_steps(
+        &model,
+        &host,
+        &params,
+        &toy_data(14, 20, 14, 19),
+        14,
+        "blocks",
+    );
     let config = RoninConfig {
         channels: 9,
         lstm_layers: 3,
@@ -492,5 +516,5 @@ fn the_host_encoder_step_equals_the_tensor_step() {
     let mut model = model.with_host_lstm(false);
     model.set_target_scale([0.05, 0.05]);
     let host = model.clone().with_host_lstm(true);
-    assert_same_steps(&model, &host, &params, &toy_data(3, 6, 4, 18), "RoNIN");
+    assert_same_steps(&model, &host, &params, &toy_data(3, 6, 4, 18), 3, "RoNIN");
 }

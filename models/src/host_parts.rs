@@ -1,0 +1,22 @@
+//! How the host kernels split work over cores: into a fixed number of parts, whatever the
+//! machine, run on rayon's pool (threads that persist across calls, unlike a spawn per call,
+//! whose stacks and arenas were a measurable share of a training step), results in part order.
+//! A fixed count and an in-order reduction keep the bits independent of the core count.
+
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+/// `0..n` cut into at most `count` contiguous, non-empty ranges of near-equal length.
+pub fn split(n: usize, count: usize) -> Vec<Range<usize>> {
+    let size = n.div_ceil(count.max(1)).max(1);
+    (0..count)
+        .map(|i| (i * size).min(n)..((i + 1) * size).min(n))
+        .filter(|r| !r.is_empty())
+        .collect()
+}
+
+/// `work(i)` for every part index, in parallel; the results in index order.
+pub fn run<T: Send>(parts: usize, work: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    (0..parts).into_par_iter().map(work).collect()
+}
