@@ -128,6 +128,97 @@ fn cell_step_body(
     }
 }
 
+/// One step of the cell's backward pass for a batch: from the gate activations, tanh(c), the
+/// previous c (none at the first step), dL/dh from above and from the next step, and dL/dc from
+/// the next step (replaced by this step's), the gates' pre-activation gradients [B, 4H].
+#[allow(clippy::too_many_arguments)]
+fn cell_backward(
+    gates: &[f32],
+    tanh_c: &[f32],
+    previous: Option<&[f32]>,
+    dh: &[f32],
+    dh_next: &[f32],
+    dc_next: &mut [f32],
+    d_gates: &mut [f32],
+    h_dim: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::host_gemm::avx512_available() {
+        // SAFETY: the features were detected at run time.
+        unsafe {
+            cell_backward_avx512(
+                gates, tanh_c, previous, dh, dh_next, dc_next, d_gates, h_dim,
+            )
+        };
+        return;
+    }
+    cell_backward_body(
+        gates, tanh_c, previous, dh, dh_next, dc_next, d_gates, h_dim,
+    );
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn cell_backward_avx512(
+    gates: &[f32],
+    tanh_c: &[f32],
+    previous: Option<&[f32]>,
+    dh: &[f32],
+    dh_next: &[f32],
+    dc_next: &mut [f32],
+    d_gates: &mut [f32],
+    h_dim: usize,
+) {
+    cell_backward_body(
+        gates, tanh_c, previous, dh, dh_next, dc_next, d_gates, h_dim,
+    );
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn cell_backward_body(
+    gates: &[f32],
+    tanh_c: &[f32],
+    previous: Option<&[f32]>,
+    dh: &[f32],
+    dh_next: &[f32],
+    dc_next: &mut [f32],
+    d_gates: &mut [f32],
+    h_dim: usize,
+) {
+    let g_dim = 4 * h_dim;
+    let rows = gates.len() / g_dim;
+    for r in 0..rows {
+        let g = &gates[r * g_dim..(r + 1) * g_dim];
+        let (i, rest) = g.split_at(h_dim);
+        let (f, rest) = rest.split_at(h_dim);
+        let (gg, o) = rest.split_at(h_dim);
+        let dg = &mut d_gates[r * g_dim..(r + 1) * g_dim];
+        let (d_i, rest) = dg.split_at_mut(h_dim);
+        let (d_f, rest) = rest.split_at_mut(h_dim);
+        let (d_g, d_o) = rest.split_at_mut(h_dim);
+        let row = r * h_dim..(r + 1) * h_dim;
+        let (tc, dh, dh_next) = (
+            &tanh_c[row.clone()],
+            &dh[row.clone()],
+            &dh_next[row.clone()],
+        );
+        let dc_next = &mut dc_next[row.clone()];
+        let previous = previous.map(|p| &p[row]);
+        for j in 0..h_dim {
+            let dh_j = dh[j] + dh_next[j];
+            let dc = dh_j * o[j] * (1.0 - tc[j] * tc[j]) + dc_next[j];
+            let c_before = previous.map_or(0.0, |p| p[j]);
+            d_i[j] = dc * gg[j] * i[j] * (1.0 - i[j]);
+            d_f[j] = dc * c_before * f[j] * (1.0 - f[j]);
+            d_g[j] = dc * i[j] * (1.0 - gg[j] * gg[j]);
+            d_o[j] = dh_j * tc[j] * o[j] * (1.0 - o[j]);
+            dc_next[j] = dc * f[j];
+        }
+    }
+}
+
 /// One layer's weights on the host.
 #[derive(Clone, Debug)]
 pub struct LayerWeights {
@@ -304,27 +395,17 @@ impl LayerWeights {
         let mut dc_next = vec![0.0f32; batch * h_dim];
         for t in (0..steps).rev() {
             let (g_at, s_at) = (t * batch * g_dim, t * batch * h_dim);
-            for r in 0..batch {
-                let g = &tape.gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
-                let dg = &mut d_gates[g_at + r * g_dim..g_at + (r + 1) * g_dim];
-                let at = s_at + r * h_dim;
-                for j in 0..h_dim {
-                    let (i, f, gg, o) = (g[j], g[h_dim + j], g[2 * h_dim + j], g[3 * h_dim + j]);
-                    let tc = tape.tanh_cell[at + j];
-                    let dh_j = dh[at + j] + dh_next[r * h_dim + j];
-                    let dc = dh_j * o * (1.0 - tc * tc) + dc_next[r * h_dim + j];
-                    let previous = if t > 0 {
-                        tape.c[at - batch * h_dim + j]
-                    } else {
-                        0.0
-                    };
-                    dg[j] = dc * gg * i * (1.0 - i);
-                    dg[h_dim + j] = dc * previous * f * (1.0 - f);
-                    dg[2 * h_dim + j] = dc * i * (1.0 - gg * gg);
-                    dg[3 * h_dim + j] = dh_j * tc * o * (1.0 - o);
-                    dc_next[r * h_dim + j] = dc * f;
-                }
-            }
+            let span = batch * h_dim;
+            cell_backward(
+                &tape.gates[g_at..g_at + batch * g_dim],
+                &tape.tanh_cell[s_at..s_at + span],
+                (t > 0).then(|| &tape.c[s_at - span..s_at]),
+                &dh[s_at..s_at + span],
+                &dh_next,
+                &mut dc_next,
+                &mut d_gates[g_at..g_at + batch * g_dim],
+                h_dim,
+            );
             if t > 0 {
                 // dh_{t-1} = dGates_t * W_hh.
                 gemm(

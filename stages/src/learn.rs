@@ -703,7 +703,8 @@ impl Stage for TrainTracker {
     }
     fn version(&self) -> u32 {
         // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
-        2
+        // 3: AVX-512 products and blocked convolutions sum in another order (other bits).
+        3
     }
     fn doc(&self) -> &'static str {
         "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
@@ -791,7 +792,8 @@ impl Stage for TrainRonin {
     }
     fn version(&self) -> u32 {
         // 2: on the CPU the LSTM runs as host kernels instead of tensor operations.
-        2
+        // 3: AVX-512 products and cell loops (other bits).
+        3
     }
     fn doc(&self) -> &'static str {
         "Trains the RoNIN LSTM baseline: gyroscope and accelerometer rotated into the world frame with the BNO055 heading, stacked LSTM, Linear-Linear to world-frame displacement, loss on integrated positions, random-yaw augmentation."
@@ -892,7 +894,8 @@ impl Stage for Predict {
     }
     fn version(&self) -> u32 {
         // 2: on the CPU inference runs through the host kernels (other bits).
-        2
+        // 3: host g_loc instead of burn's conv1d, AVX-512 products (other bits).
+        3
     }
     fn doc(&self) -> &'static str {
         "Runs a trained model (train-tracker or train-ronin) on a segmentation's test split and writes per-sample world-frame displacements for `evaluate`."
