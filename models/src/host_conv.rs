@@ -13,7 +13,7 @@
 //!
 //! Weights come as PyTorch stores them, [out, in, k].
 
-use crate::host_gemm::gemm;
+use crate::host_gemm::{gemm, multiversioned};
 use crate::host_parts;
 
 /// One convolution layer's weights, laid out for the products.
@@ -174,16 +174,29 @@ fn convolve(
     clear_padding(out, w, pad, outputs);
 }
 
-/// Bias and a ReLU that lets NaN through (f32::max would turn it into 0 and hide a
-/// divergence), on the valid rows of padded windows.
-fn bias_relu(out: &mut [f32], bias: &[f32], w: usize, pad: usize) {
-    let c = bias.len();
-    for window in out.chunks_exact_mut((w + 2 * pad) * c) {
-        for row in window[pad * c..(pad + w) * c].chunks_exact_mut(c) {
-            for (v, b) in row.iter_mut().zip(bias) {
-                let x = *v + b;
-                *v = if x <= 0.0 { 0.0 } else { x };
+multiversioned! {
+    /// Bias and a ReLU that lets NaN through (f32::max would turn it into 0 and hide a
+    /// divergence), on the valid rows of padded windows.
+    fn bias_relu(out: &mut [f32], bias: &[f32], w: usize, pad: usize) {
+        let c = bias.len();
+        for window in out.chunks_exact_mut((w + 2 * pad) * c) {
+            for row in window[pad * c..(pad + w) * c].chunks_exact_mut(c) {
+                for (v, b) in row.iter_mut().zip(bias) {
+                    let x = *v + b;
+                    *v = if x <= 0.0 { 0.0 } else { x };
+                }
             }
+        }
+    }
+}
+
+multiversioned! {
+    /// Gradients through the ReLU: zero where its output was (padding rows are zero in `out`,
+    /// so they stay zero in `d`).
+    fn through_relu(d: &mut [f32], out: &[f32]) {
+        // A select, not a branch, so that the loop vectorises.
+        for (d, v) in d.iter_mut().zip(out) {
+            *d = if *v <= 0.0 { 0.0 } else { *d };
         }
     }
 }
@@ -321,11 +334,7 @@ fn backward_part(
             let (c, k, o) = (layer.input, layer.kernel, layer.output);
             let input = &tape.activations[l][start * span * c..(start + count) * span * c];
             let out = &tape.activations[l + 1][start * span * o..(start + count) * span * o];
-            // Through the ReLU (padding rows are zero in `out`, so they stay zero here); a
-            // select, not a branch, so that the loop vectorises.
-            for (d, v) in d_a.iter_mut().zip(out) {
-                *d = if *v <= 0.0 { 0.0 } else { *d };
-            }
+            through_relu(&mut d_a, out);
             let (d_matrix, d_bias) = &mut grads[l];
             // dW[j*C + c, o] += sum over view rows r of input[(r + j) * C + c] * d_a[r + pad, o].
             if rows > 2 * pad {

@@ -84,6 +84,34 @@ pub fn gemm(
     }
 }
 
+/// `fn $name(args) { body }` whose body is compiled twice: for AVX-512, run where the CPU has it
+/// (16 lanes instead of SSE2's 4 for loops the compiler vectorises), and as plain code
+/// elsewhere. The bits are the same either way: Rust fuses no separate multiply and add.
+macro_rules! multiversioned {
+    ($(#[$attr:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$attr])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            if crate::host_gemm::avx512_available() {
+                #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn wide($($arg: $ty),*) {
+                    body($($arg),*)
+                }
+                // SAFETY: the feature was detected at run time.
+                unsafe { wide($($arg),*) };
+                return;
+            }
+            body($($arg),*)
+        }
+    };
+}
+pub(crate) use multiversioned;
+
 /// Whether this CPU runs the AVX-512 kernels (checked once, then a cached flag).
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn avx512_available() -> bool {

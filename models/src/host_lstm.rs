@@ -13,6 +13,7 @@
 //! ([4H, F], gates i, f, g, o).
 
 pub(crate) use crate::host_gemm::gemm;
+use crate::host_gemm::multiversioned;
 use crate::host_parts;
 
 /// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
@@ -50,171 +51,97 @@ fn fast_sigmoid(x: f32) -> f32 {
     0.5 + 0.5 * fast_tanh(0.5 * x)
 }
 
-/// One step of the cell for a batch: `gates` [B, 4H] (i, f, g, o pre-activations) become their
-/// activations; writes c, tanh(c) and h, each [B, H]. `previous` is c of the step before (none
-/// at the first step).
-fn cell_step(
-    gates: &mut [f32],
-    previous: Option<&[f32]>,
-    c: &mut [f32],
-    tanh_c: &mut [f32],
-    h: &mut [f32],
-    h_dim: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::host_gemm::avx512_available() {
-        // SAFETY: the features were detected at run time.
-        unsafe { cell_step_avx512(gates, previous, c, tanh_c, h, h_dim) };
-        return;
-    }
-    cell_step_body(gates, previous, c, tanh_c, h, h_dim);
-}
-
-/// The same loops compiled for AVX-512: 16 lanes instead of SSE2's 4, same bits (no fused
-/// operations are formed from separate multiplies and adds).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn cell_step_avx512(
-    gates: &mut [f32],
-    previous: Option<&[f32]>,
-    c: &mut [f32],
-    tanh_c: &mut [f32],
-    h: &mut [f32],
-    h_dim: usize,
-) {
-    cell_step_body(gates, previous, c, tanh_c, h, h_dim);
-}
-
-#[inline(always)]
-fn cell_step_body(
-    gates: &mut [f32],
-    previous: Option<&[f32]>,
-    c: &mut [f32],
-    tanh_c: &mut [f32],
-    h: &mut [f32],
-    h_dim: usize,
-) {
-    let g_dim = 4 * h_dim;
-    for (r, g) in gates.chunks_exact_mut(g_dim).enumerate() {
-        let (ifg, o) = g.split_at_mut(3 * h_dim);
-        let (if_, gg) = ifg.split_at_mut(2 * h_dim);
-        map_in_place(if_, fast_sigmoid);
-        map_in_place(gg, fast_tanh);
-        map_in_place(o, fast_sigmoid);
-        let (i, f) = if_.split_at(h_dim);
-        let rows = r * h_dim..(r + 1) * h_dim;
-        let cell = &mut c[rows.clone()];
-        match previous {
-            Some(previous) => {
-                let previous = &previous[rows.clone()];
-                for j in 0..h_dim {
-                    cell[j] = f[j] * previous[j] + i[j] * gg[j];
+multiversioned! {
+    /// One step of the cell for a batch: `gates` [B, 4H] (i, f, g, o pre-activations) become
+    /// their activations; writes c, tanh(c) and h, each [B, H]. `previous` is c of the step
+    /// before (none at the first step).
+    fn cell_step(
+        gates: &mut [f32],
+        previous: Option<&[f32]>,
+        c: &mut [f32],
+        tanh_c: &mut [f32],
+        h: &mut [f32],
+        h_dim: usize,
+    ) {
+        let g_dim = 4 * h_dim;
+        for (r, g) in gates.chunks_exact_mut(g_dim).enumerate() {
+            let (ifg, o) = g.split_at_mut(3 * h_dim);
+            let (if_, gg) = ifg.split_at_mut(2 * h_dim);
+            map_in_place(if_, fast_sigmoid);
+            map_in_place(gg, fast_tanh);
+            map_in_place(o, fast_sigmoid);
+            let (i, f) = if_.split_at(h_dim);
+            let rows = r * h_dim..(r + 1) * h_dim;
+            let cell = &mut c[rows.clone()];
+            match previous {
+                Some(previous) => {
+                    let previous = &previous[rows.clone()];
+                    for j in 0..h_dim {
+                        cell[j] = f[j] * previous[j] + i[j] * gg[j];
+                    }
+                }
+                None => {
+                    for j in 0..h_dim {
+                        cell[j] = i[j] * gg[j];
+                    }
                 }
             }
-            None => {
-                for j in 0..h_dim {
-                    cell[j] = i[j] * gg[j];
-                }
+            let tanh_row = &mut tanh_c[rows.clone()];
+            for j in 0..h_dim {
+                tanh_row[j] = fast_tanh(cell[j]);
+            }
+            let hidden = &mut h[rows];
+            for j in 0..h_dim {
+                hidden[j] = o[j] * tanh_row[j];
             }
         }
-        let tanh_row = &mut tanh_c[rows.clone()];
-        for j in 0..h_dim {
-            tanh_row[j] = fast_tanh(cell[j]);
-        }
-        let hidden = &mut h[rows];
-        for j in 0..h_dim {
-            hidden[j] = o[j] * tanh_row[j];
-        }
     }
 }
 
-/// One step of the cell's backward pass for a batch: from the gate activations, tanh(c), the
-/// previous c (none at the first step), dL/dh from above and from the next step, and dL/dc from
-/// the next step (replaced by this step's), the gates' pre-activation gradients [B, 4H].
-#[allow(clippy::too_many_arguments)]
-fn cell_backward(
-    gates: &[f32],
-    tanh_c: &[f32],
-    previous: Option<&[f32]>,
-    dh: &[f32],
-    dh_next: &[f32],
-    dc_next: &mut [f32],
-    d_gates: &mut [f32],
-    h_dim: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::host_gemm::avx512_available() {
-        // SAFETY: the features were detected at run time.
-        unsafe {
-            cell_backward_avx512(
-                gates, tanh_c, previous, dh, dh_next, dc_next, d_gates, h_dim,
-            )
-        };
-        return;
-    }
-    cell_backward_body(
-        gates, tanh_c, previous, dh, dh_next, dc_next, d_gates, h_dim,
-    );
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn cell_backward_avx512(
-    gates: &[f32],
-    tanh_c: &[f32],
-    previous: Option<&[f32]>,
-    dh: &[f32],
-    dh_next: &[f32],
-    dc_next: &mut [f32],
-    d_gates: &mut [f32],
-    h_dim: usize,
-) {
-    cell_backward_body(
-        gates, tanh_c, previous, dh, dh_next, dc_next, d_gates, h_dim,
-    );
-}
-
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn cell_backward_body(
-    gates: &[f32],
-    tanh_c: &[f32],
-    previous: Option<&[f32]>,
-    dh: &[f32],
-    dh_next: &[f32],
-    dc_next: &mut [f32],
-    d_gates: &mut [f32],
-    h_dim: usize,
-) {
-    let g_dim = 4 * h_dim;
-    let rows = gates.len() / g_dim;
-    for r in 0..rows {
-        let g = &gates[r * g_dim..(r + 1) * g_dim];
-        let (i, rest) = g.split_at(h_dim);
-        let (f, rest) = rest.split_at(h_dim);
-        let (gg, o) = rest.split_at(h_dim);
-        let dg = &mut d_gates[r * g_dim..(r + 1) * g_dim];
-        let (d_i, rest) = dg.split_at_mut(h_dim);
-        let (d_f, rest) = rest.split_at_mut(h_dim);
-        let (d_g, d_o) = rest.split_at_mut(h_dim);
-        let row = r * h_dim..(r + 1) * h_dim;
-        let (tc, dh, dh_next) = (
-            &tanh_c[row.clone()],
-            &dh[row.clone()],
-            &dh_next[row.clone()],
-        );
-        let dc_next = &mut dc_next[row.clone()];
-        let previous = previous.map(|p| &p[row]);
-        for j in 0..h_dim {
-            let dh_j = dh[j] + dh_next[j];
-            let dc = dh_j * o[j] * (1.0 - tc[j] * tc[j]) + dc_next[j];
-            let c_before = previous.map_or(0.0, |p| p[j]);
-            d_i[j] = dc * gg[j] * i[j] * (1.0 - i[j]);
-            d_f[j] = dc * c_before * f[j] * (1.0 - f[j]);
-            d_g[j] = dc * i[j] * (1.0 - gg[j] * gg[j]);
-            d_o[j] = dh_j * tc[j] * o[j] * (1.0 - o[j]);
-            dc_next[j] = dc * f[j];
+multiversioned! {
+    /// One step of the cell's backward pass for a batch: from the gate activations, tanh(c),
+    /// the previous c (none at the first step), dL/dh from above and from the next step, and
+    /// dL/dc from the next step (replaced by this step's), the gates' pre-activation gradients
+    /// [B, 4H].
+    fn cell_backward(
+        gates: &[f32],
+        tanh_c: &[f32],
+        previous: Option<&[f32]>,
+        dh: &[f32],
+        dh_next: &[f32],
+        dc_next: &mut [f32],
+        d_gates: &mut [f32],
+        h_dim: usize,
+    ) {
+        let g_dim = 4 * h_dim;
+        let rows = gates.len() / g_dim;
+        for r in 0..rows {
+            let g = &gates[r * g_dim..(r + 1) * g_dim];
+            let (i, rest) = g.split_at(h_dim);
+            let (f, rest) = rest.split_at(h_dim);
+            let (gg, o) = rest.split_at(h_dim);
+            let dg = &mut d_gates[r * g_dim..(r + 1) * g_dim];
+            let (d_i, rest) = dg.split_at_mut(h_dim);
+            let (d_f, rest) = rest.split_at_mut(h_dim);
+            let (d_g, d_o) = rest.split_at_mut(h_dim);
+            let row = r * h_dim..(r + 1) * h_dim;
+            let (tc, dh, dh_next) = (
+                &tanh_c[row.clone()],
+                &dh[row.clone()],
+                &dh_next[row.clone()],
+            );
+            let dc_next = &mut dc_next[row.clone()];
+            let previous = previous.map(|p| &p[row]);
+            for j in 0..h_dim {
+                let dh_j = dh[j] + dh_next[j];
+                let dc = dh_j * o[j] * (1.0 - tc[j] * tc[j]) + dc_next[j];
+                let c_before = previous.map_or(0.0, |p| p[j]);
+                d_i[j] = dc * gg[j] * i[j] * (1.0 - i[j]);
+                d_f[j] = dc * c_before * f[j] * (1.0 - f[j]);
+                d_g[j] = dc * i[j] * (1.0 - gg[j] * gg[j]);
+                d_o[j] = dh_j * tc[j] * o[j] * (1.0 - o[j]);
+                dc_next[j] = dc * f[j];
+            }
         }
     }
 }

@@ -466,21 +466,25 @@ fn assert_same_steps<M: SequenceModel>(
     }
 }
 
+/// A tracker's host kernels (CPU) against its tensor path, on the first `batch` sequences.
+fn assert_host_tracker_equals_tensor_tracker(
+    config: TrackerConfig,
+    data: &SequenceSet,
+    batch: usize,
+    what: &str,
+) {
+    let (model, params) = Tracker::new(config, 15, &cpu());
+    let mut model = model.with_host_lstm(false);
+    model.set_target_scale([0.05, 0.1]);
+    let host = model.clone().with_host_lstm(true);
+    assert_same_steps(&model, &host, &params, data, batch, what);
+}
+
 #[test]
 fn the_host_encoder_step_equals_the_tensor_step() {
     for head in [Head::Cartesian, Head::Polar] {
-        let (model, params) = Tracker::new(tiny(head), 15, &cpu());
-        let mut model = model.with_host_lstm(false);
-        model.set_target_scale([0.05, 0.1]);
-        let host = model.clone().with_host_lstm(true);
-        assert_same_steps(
-            &model,
-            &host,
-            &params,
-            &toy_data(3, 6, 4, 16),
-            3,
-            &format!("{head:?}"),
-        );
+        let data = toy_data(3, 6, 4, 16);
+        assert_host_tracker_equals_tensor_tracker(tiny(head), &data, 3, &format!("{head:?}"));
     }
     // Large enough that the host kernels split the windows into parts of several blocks, the
     // LSTM's inference runs several chunks of steps, and channel counts are not multiples of
@@ -493,18 +497,7 @@ fn the_host_encoder_step_equals_the_tensor_step() {
         regressor_hidden: 10,
         ..tiny(Head::Polar)
     };
-    let (model, params) = Tracker::new(config, 16, &cpu());
-    let mut model = model.with_host_lstm(false);
-    model.set_target_scale([0.05, 0.1]);
-    let host = model.clone().with_host_lstm(true);
-    assert_same_steps(
-        &model,
-        &host,
-        &params,
-        &toy_data(14, 20, 14, 19),
-        14,
-        "blocks",
-    );
+    assert_host_tracker_equals_tensor_tracker(config, &toy_data(14, 20, 14, 19), 14, "blocks");
     let config = RoninConfig {
         channels: 9,
         lstm_layers: 3,
