@@ -32,12 +32,13 @@ fn main() {
         ),
     ];
     let x = random(n * w * 9, &mut rng, 2.0);
-    let layer = |input| LayerWeights {
-        input,
-        hidden: 128,
-        w_ih: random(512 * input, &mut rng.clone(), 0.1),
-        w_hh: random(512 * 128, &mut rng.clone(), 0.1),
-        bias: vec![0.0; 512],
+    let layer = |input: usize| {
+        LayerWeights::new(
+            128,
+            random(512 * input, &mut rng.clone(), 0.1),
+            random(512 * 128, &mut rng.clone(), 0.1),
+            vec![0.0; 512],
+        )
     };
     let (l1, l2) = (layer(64), layer(128));
     for _ in 0..3 {

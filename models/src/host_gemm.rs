@@ -1,11 +1,14 @@
 //! The matrix product every host kernel uses: C (m x n) = A (m x k) * B (k x n) [+ C].
 //!
-//! Why our own: the shapes here are tall and thin (g_loc: 44,800 x 192 by 192 x 64; the LSTM's
-//! recurrence: 16 x 128 by 128 x 512 per step), where matrixmultiply's portable AVX2 kernel and
-//! its packing copies leave most of an AVX-512 core idle. On a CPU with AVX-512 the product runs
-//! on a register-blocked 6 x 64 kernel that reads A and B in place (A through any strides, B by
-//! rows), blocked over k so the B rows it streams stay in cache; elsewhere, and for layouts that
-//! kernel does not take, matrixmultiply does it.
+//! Why our own: the shapes here are tall and thin (g_loc: 12,800 x 192 by 192 x 64 per part;
+//! the LSTM's recurrence: 16 x 128 by 128 x 512 per step), where matrixmultiply's packing of
+//! both operands on every call costs a share of small products. On a CPU with AVX-512 the product
+//! runs on a register-blocked 6 x 64 kernel that reads A and B in place (A through any strides,
+//! B by rows), blocked over k so the B rows it streams stay in cache. One thread, side by side
+//! (`cargo run --release -p xslider-models --example gemm_speed`), it beats matrixmultiply by
+//! 1.1-1.8x on four of the five shapes of a training step (most on the recurrence) and loses
+//! 0.8-0.9x on the LSTM's input projection. Elsewhere, and for layouts the kernel does not take,
+//! matrixmultiply does the product.
 //!
 //! Either way the result depends only on the inputs and the machine's instruction set, never on
 //! timing or threads: callers split work into fixed parts.

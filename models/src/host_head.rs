@@ -5,7 +5,7 @@
 //! target-scale units is y_s = u (Cartesian) or (u0, pi tanh(u1) / scale1) (Polar); the
 //! prediction is y_s * scale. Layouts are time major: [S, B, F].
 
-use crate::host_lstm::gemm;
+use crate::host_gemm::gemm;
 
 pub struct HeadWeights {
     pub hidden: usize,

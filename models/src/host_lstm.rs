@@ -12,8 +12,7 @@
 //! Layouts are row major and time major: sequences [S, B, F], weights as PyTorch stores them
 //! ([4H, F], gates i, f, g, o).
 
-pub(crate) use crate::host_gemm::gemm;
-use crate::host_gemm::multiversioned;
+use crate::host_gemm::{gemm, multiversioned};
 use crate::host_parts;
 
 /// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
@@ -152,11 +151,15 @@ pub struct LayerWeights {
     pub input: usize,
     pub hidden: usize,
     /// [4H, input]
-    pub w_ih: Vec<f32>,
+    w_ih: Vec<f32>,
     /// [4H, H]
-    pub w_hh: Vec<f32>,
+    w_hh: Vec<f32>,
     /// b_ih + b_hh, [4H]
-    pub bias: Vec<f32>,
+    bias: Vec<f32>,
+    /// W_ih^T [input, 4H] and W_hh^T [H, 4H]: the forward products read B by rows. Laid out
+    /// once here, not per batch part and call.
+    w_ih_t: Vec<f32>,
+    w_hh_t: Vec<f32>,
 }
 
 /// What the backward pass needs of one layer's forward pass.
@@ -183,6 +186,24 @@ pub struct LayerGrads {
 }
 
 impl LayerWeights {
+    /// From PyTorch's [4H, input] and [4H, H] weights and the summed biases [4H].
+    pub fn new(hidden: usize, w_ih: Vec<f32>, w_hh: Vec<f32>, bias: Vec<f32>) -> LayerWeights {
+        let g_dim = 4 * hidden;
+        assert_eq!(w_hh.len(), g_dim * hidden, "W_hh is not [4H, H]");
+        assert_eq!(bias.len(), g_dim, "the bias is not [4H]");
+        let input = w_ih.len() / g_dim;
+        assert_eq!(w_ih.len(), g_dim * input, "W_ih is not [4H, input]");
+        LayerWeights {
+            input,
+            hidden,
+            w_ih_t: transpose(&w_ih, g_dim, input),
+            w_hh_t: transpose(&w_hh, g_dim, hidden),
+            w_ih,
+            w_hh,
+            bias,
+        }
+    }
+
     /// Runs the layer over `x` [S, B, input] from zero states.
     pub fn forward(&self, x: Vec<f32>, steps: usize, batch: usize) -> LayerTape {
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
@@ -192,9 +213,6 @@ impl LayerWeights {
         for row in gates.chunks_exact_mut(g_dim) {
             row.copy_from_slice(&self.bias);
         }
-        // The products read B by rows: W^T laid out once per call.
-        let w_ih_t = transpose(&self.w_ih, g_dim, self.input);
-        let w_hh_t = transpose(&self.w_hh, g_dim, h_dim);
         // All steps' input projections at once: X [S*B, in] * W_ih^T.
         gemm(
             rows,
@@ -202,7 +220,7 @@ impl LayerWeights {
             g_dim,
             &x,
             (self.input, 1),
-            &w_ih_t,
+            &self.w_ih_t,
             (g_dim, 1),
             1.0,
             &mut gates,
@@ -221,7 +239,7 @@ impl LayerWeights {
                     g_dim,
                     &h[s_at - span..s_at],
                     (h_dim, 1),
-                    &w_hh_t,
+                    &self.w_hh_t,
                     (g_dim, 1),
                     1.0,
                     step_gates,
@@ -256,8 +274,6 @@ impl LayerWeights {
         const STEPS: usize = 8;
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         assert_eq!(x.len(), steps * batch * self.input);
-        let w_ih_t = transpose(&self.w_ih, g_dim, self.input);
-        let w_hh_t = transpose(&self.w_hh, g_dim, h_dim);
         let span = batch * h_dim;
         let mut h = vec![0.0f32; steps * span];
         let mut gates = vec![0.0f32; STEPS.min(steps) * batch * g_dim];
@@ -275,7 +291,7 @@ impl LayerWeights {
                 g_dim,
                 &x[t0 * batch * self.input..(t0 + count) * batch * self.input],
                 (self.input, 1),
-                &w_ih_t,
+                &self.w_ih_t,
                 (g_dim, 1),
                 1.0,
                 block,
@@ -290,7 +306,7 @@ impl LayerWeights {
                         g_dim,
                         &done[(t - 1) * span..],
                         (h_dim, 1),
-                        &w_hh_t,
+                        &self.w_hh_t,
                         (g_dim, 1),
                         1.0,
                         step_gates,

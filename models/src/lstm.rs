@@ -79,14 +79,12 @@ impl Lstm {
                     .zip(tensor_to_vec(p.vector(l.b_hh)))
                     .map(|(a, b)| a + b)
                     .collect();
-                let w_ih = tensor_to_vec(p.vector(l.w_ih));
-                LayerWeights {
-                    input: w_ih.len() / (4 * self.hidden),
-                    hidden: self.hidden,
-                    w_ih,
-                    w_hh: tensor_to_vec(p.vector(l.w_hh)),
+                LayerWeights::new(
+                    self.hidden,
+                    tensor_to_vec(p.vector(l.w_ih)),
+                    tensor_to_vec(p.vector(l.w_hh)),
                     bias,
-                }
+                )
             })
             .collect()
     }
