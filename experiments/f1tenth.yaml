@@ -1,16 +1,17 @@
-# Real recordings: five runs of an F1/10 indoor car with an IMU and a lidar particle-filter pose
-# (../../shared/data/f1tenth-frictionmaps/README.md). The IMU logs acceleration in g and angular
-# rate in deg/s (its upstream README's m/s^2 and rad/s are wrong), has no magnetometer, and
-# samples irregularly at 19 to 33 Hz, so the time line is 30 Hz and windows are 6 samples (0.2 s).
+# Real recordings: five runs of an F1/10 indoor car with an IMU and a lidar particle-filter pose,
+# shipped with the repository (data/f1tenth-frictionmaps/README.md; MIT licence). The IMU logs
+# acceleration in g and angular rate in deg/s (its upstream README's m/s^2 and rad/s are wrong),
+# has no magnetometer, and samples irregularly at 19 to 33 Hz, so the time line is 30 Hz and
+# windows are 6 samples (0.2 s).
 experiment: f1tenth
 description: Import the FrictionMaps runs and take them through sync, label translation and segmentation.
 
 data:
-  ds1: { path: ../../shared/data/f1tenth-frictionmaps/DS1 }
-  ds2: { path: ../../shared/data/f1tenth-frictionmaps/DS2 }
-  ds3: { path: ../../shared/data/f1tenth-frictionmaps/DS3 }
-  ds4: { path: ../../shared/data/f1tenth-frictionmaps/DS4 }
-  ds5: { path: ../../shared/data/f1tenth-frictionmaps/DS5 }
+  ds1: { path: data/f1tenth-frictionmaps/DS1 }
+  ds2: { path: data/f1tenth-frictionmaps/DS2 }
+  ds3: { path: data/f1tenth-frictionmaps/DS3 }
+  ds4: { path: data/f1tenth-frictionmaps/DS4 }
+  ds5: { path: data/f1tenth-frictionmaps/DS5 }
 
 stages:
   import:

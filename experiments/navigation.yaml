@@ -34,6 +34,10 @@ stages:
   fusion:
     kind: fusion-baseline
     inputs: { synced: sync, segments: segments }
+    # The true initial velocity is a gift the learners do not get: both, side by side
+    # (`evaluate` records it as `given.initial_velocity`).
+    sweep:
+      initial_velocity: [ground-truth, zero]
 
   evaluate-fusion:
     kind: evaluate

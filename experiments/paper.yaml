@@ -28,15 +28,22 @@ stages:
     inputs: { synced: sync, labels: labels }
     params: { block_sequences: 10 }
 
+  # The paper's acceleration norm beside the quantities a lever arm changes at first order.
   domain-shift:
     kind: domain-shift
     inputs:
       synced: { from: sync, gather: [domain] }
+    params:
+      quantities: [acc_norm, horizontal_specific_force, imu_difference, radial_difference]
 
   # The conventional fusion baseline of the paper on each domain's test split.
   fusion:
     kind: fusion-baseline
     inputs: { synced: sync, segments: segments }
+    # The true initial velocity is a gift the learners do not get: both, side by side
+    # (`evaluate` records it as `given.initial_velocity`).
+    sweep:
+      initial_velocity: [ground-truth, zero]
 
   evaluate-fusion:
     kind: evaluate

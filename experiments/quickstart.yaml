@@ -1,8 +1,8 @@
-# The quickstart: the whole data path on simulated xSlider sessions, in a few minutes on 2 cores.
+# The quickstart: the whole data path on simulated xSlider sessions, in under a minute on 2 cores.
 # Eight sessions (one per slider domain) of 10 minutes each are simulated, ingested, put on one
 # 70 Hz time line, labelled (SLAM anchor -> centre of mass -> each IMU), cut into 20 s sequences
-# split 80/20 by blocks, and compared across domains (CDFs of the acceleration norm and their
-# Wasserstein distances).
+# split 80/20 by blocks, and compared across domains (CDFs of the acceleration norm and of the
+# quantities a lever arm changes, and their Wasserstein distances).
 experiment: quickstart
 description: Simulate 8 short xSlider sessions, take them from raw messages to segmented sequences, and train and evaluate a small deep inertial tracker against the fusion baseline.
 
@@ -30,21 +30,28 @@ stages:
     inputs: { synced: sync, labels: labels }
     params: { block_sequences: 2 }
 
+  # The paper's acceleration norm beside the quantities a lever arm changes at first order.
   domain-shift:
     kind: domain-shift
     inputs:
       synced: { from: sync, gather: [domain] }
+    params:
+      quantities: [acc_norm, horizontal_specific_force, imu_difference, radial_difference]
 
   # The conventional fusion baseline of the paper, evaluated on each domain's test split.
   fusion:
     kind: fusion-baseline
     inputs: { synced: sync, segments: segments }
+    # The true initial velocity is a gift the learners do not get: both, side by side
+    # (`evaluate` records it as `given.initial_velocity`).
+    sweep:
+      initial_velocity: [ground-truth, zero]
 
   evaluate-fusion:
     kind: evaluate
     inputs: { predictions: fusion, segments: segments }
 
-  # The paper's deep inertial tracker, small enough to train in about a minute on 2 cores:
+  # The paper's deep inertial tracker, small enough to train in seconds on 2 cores:
   # trained on the pooled training splits of all eight domains, evaluated on each test split.
   tracker:
     kind: train-tracker

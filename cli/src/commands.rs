@@ -2,16 +2,19 @@
 
 use std::io::Write;
 use std::path::Path;
+use std::sync::atomic::{AtomicI32, Ordering};
+use std::sync::Arc;
 
 use anyhow::Context as _;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 use xslider_pipeline::{
-    Dag, DirtyReason, Engine, GcMode, KeyPreimage, NodeState, OnFailure, PipelineError, RunOptions,
+    Dag, DirtyReason, Engine, GcMode, KeyPreimage, NodeState, OnFailure, Override, PipelineError,
+    RunOptions,
 };
 use xslider_store::registry::ExecutionFilter;
 
-use crate::{Cli, Command, DagFormat};
+use crate::{Cli, Command, DagFormat, Overrides};
 
 const EXIT_BAD_INPUT: i32 = 2;
 
@@ -20,16 +23,33 @@ pub async fn dispatch(cli: Cli) -> i32 {
         Command::Run {
             experiment,
             targets,
+            set,
             jobs,
             keep_going,
             json,
-        } => run(&cli.store, &experiment, targets, jobs, keep_going, json).await,
+        } => {
+            let options = RunOptions {
+                targets,
+                on_failure: if keep_going {
+                    OnFailure::KeepGoing
+                } else {
+                    OnFailure::Stop
+                },
+                ..RunOptions::default()
+            };
+            run(&cli.store, &experiment, &set, options, jobs, json).await
+        }
         Command::Plan {
             experiment,
             targets,
+            set,
             json,
-        } => plan(&cli.store, &experiment, &targets, json).await,
-        Command::Dag { experiment, format } => dag(&cli.store, &experiment, format).await,
+        } => plan(&cli.store, &experiment, &set, &targets, json).await,
+        Command::Dag {
+            experiment,
+            set,
+            format,
+        } => dag(&cli.store, &experiment, &set, format).await,
         Command::Status { json } => status(&cli.store, json).await,
         Command::Runs {
             experiment,
@@ -60,7 +80,11 @@ pub async fn dispatch(cli: Cli) -> i32 {
             experiment,
             json,
         } => diff(&cli.store, &a, &b, experiment.as_deref(), json).await,
-        Command::Report { experiment, json } => report(&cli.store, &experiment, json).await,
+        Command::Report {
+            experiment,
+            set,
+            json,
+        } => report(&cli.store, &experiment, &set, json).await,
         Command::Gc { dry_run, json } => gc(&cli.store, dry_run, json).await,
         Command::Stages { json } => stages(json),
         Command::Bench {
@@ -99,25 +123,79 @@ pub async fn dispatch(cli: Cli) -> i32 {
             if code == EXIT_BAD_INPUT {
                 eprintln!("{error}");
             } else {
-                eprintln!("error: {error:#}");
+                eprintln!("error: {}", describe_error(&error));
             }
             code
         }
     }
 }
 
+/// The error and its causes, each said once, then what the user can do about it. Errors here
+/// often include their source in their own message (`registry R: opening: {source}`) and also
+/// return it as `source()`, so printing the whole chain would repeat every cause.
+pub(crate) fn describe_error(error: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in error.chain() {
+        let message = cause.to_string();
+        if text.contains(&message) {
+            continue;
+        }
+        if !text.is_empty() {
+            text.push_str(": ");
+        }
+        text.push_str(&message);
+    }
+    if let Some(advice) = advice(error) {
+        text.push_str("\n  ");
+        text.push_str(advice);
+    }
+    text
+}
+
+fn advice(error: &anyhow::Error) -> Option<&'static str> {
+    error.chain().find_map(|cause| {
+        if let Some(e) = cause.downcast_ref::<PipelineError>() {
+            e.advice()
+        } else if let Some(e) = cause.downcast_ref::<xslider_store::StoreError>() {
+            e.advice()
+        } else {
+            cause
+                .downcast_ref::<std::io::Error>()
+                .and_then(xslider_store::io_advice)
+        }
+    })
+}
+
 async fn open_engine(store: &Path) -> anyhow::Result<Engine> {
     Ok(Engine::open(store, xslider_stages::builtin_stages()).await?)
+}
+
+fn parse_overrides(set: &Overrides) -> Result<Vec<Override>, PipelineError> {
+    set.args
+        .iter()
+        .map(|arg| Override::parse(arg).map_err(PipelineError::Usage))
+        .collect()
 }
 
 async fn load(
     store: &Path,
     experiment: &Path,
+    set: &Overrides,
 ) -> anyhow::Result<(Engine, xslider_pipeline::Experiment, Dag)> {
+    let overrides = parse_overrides(set)?;
     let engine = open_engine(store).await?;
-    let experiment = engine.load(experiment)?;
+    let experiment = engine.load_with(experiment, &overrides)?;
     let dag = Dag::expand(&experiment);
     Ok((engine, experiment, dag))
+}
+
+/// `--set a=1 --set b=2`, for listings.
+fn overrides_text(overrides: &[String]) -> String {
+    overrides
+        .iter()
+        .map(|o| format!("--set {o}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
@@ -130,44 +208,25 @@ fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
 async fn run(
     store: &Path,
     experiment: &Path,
-    targets: Vec<String>,
+    set: &Overrides,
+    mut options: RunOptions,
     jobs: Option<usize>,
-    keep_going: bool,
     json: bool,
 ) -> anyhow::Result<i32> {
-    let (engine, experiment, dag) = load(store, experiment).await?;
-    let mut options = RunOptions {
-        targets,
-        on_failure: if keep_going {
-            OnFailure::KeepGoing
-        } else {
-            OnFailure::Stop
-        },
-        ..RunOptions::default()
-    };
+    let (engine, experiment, dag) = load(store, experiment, set).await?;
     if let Some(jobs) = jobs {
         options.jobs = jobs.max(1);
     }
     let cancel = CancellationToken::new();
-    let ctrl_c = {
-        let cancel = cancel.clone();
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                eprintln!("\ncancelling: waiting for running stages to stop (Ctrl-C again to abort at once)");
-                cancel.cancel();
-                if tokio::signal::ctrl_c().await.is_ok() {
-                    std::process::exit(130);
-                }
-            }
-        })
-    };
+    let stop_signal = Arc::new(AtomicI32::new(0));
+    let signals = tokio::spawn(cancel_on_signals(cancel.clone(), stop_signal.clone()));
     let (sender, receiver) = tokio::sync::mpsc::unbounded_channel();
     let display = tokio::spawn(crate::progress::show_progress(receiver));
     let summary = engine
         .run(&experiment, &dag, &options, Some(sender), cancel)
         .await;
     let _ = display.await;
-    ctrl_c.abort();
+    signals.abort();
     let summary = summary?;
     if json {
         print_json(&summary)?;
@@ -187,17 +246,85 @@ async fn run(
         for (node, error) in &summary.failed {
             println!("  failed {node}: {error}");
         }
+        print_where_results_are(&engine, &experiment);
     }
-    Ok(summary.exit_code())
+    match stop_signal.load(Ordering::SeqCst) {
+        0 => Ok(summary.exit_code()),
+        // A run stopped by a signal exits as the shell reports a process killed by it.
+        signal => Ok(128 + signal),
+    }
+}
+
+/// The store and the commands that look at what a run left there.
+fn print_where_results_are(engine: &Engine, experiment: &xslider_pipeline::Experiment) {
+    let root = engine.store.root();
+    let store = if root == Path::new(".xslider") {
+        String::new()
+    } else {
+        format!(" --store {}", root.display())
+    };
+    let commands = [
+        (
+            format!("report {}", experiment.name),
+            "metrics over seed groups",
+        ),
+        ("status".to_owned(), "progress of each experiment"),
+        ("runs --state failed".to_owned(), "what failed, and why"),
+    ];
+    let width = commands.iter().map(|(c, _)| c.len()).max().unwrap_or(0);
+    println!("results in {}:", root.display());
+    for (command, what) in commands {
+        println!("  xslider{store} {command:<width$}  {what}");
+    }
+}
+
+/// Ctrl-C and SIGTERM (service managers, containers and batch schedulers stop with it) both
+/// stop launching and cancel running stages through their token; the same signal a second time
+/// exits at once. `stop_signal` records which signal it was, for the exit code.
+async fn cancel_on_signals(cancel: CancellationToken, stop_signal: Arc<AtomicI32>) {
+    #[cfg(unix)]
+    let mut terminate =
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(stream) => stream,
+            Err(e) => {
+                eprintln!("warning: cannot handle SIGTERM: {e}");
+                return;
+            }
+        };
+    #[cfg(unix)]
+    let (signal, name) = tokio::select! {
+        r = tokio::signal::ctrl_c() => { if r.is_err() { return; } (libc::SIGINT, "Ctrl-C") }
+        _ = terminate.recv() => (libc::SIGTERM, "SIGTERM"),
+    };
+    #[cfg(not(unix))]
+    let (signal, name) = match tokio::signal::ctrl_c().await {
+        Ok(()) => (2, "Ctrl-C"),
+        Err(_) => return,
+    };
+    stop_signal.store(signal, Ordering::SeqCst);
+    eprintln!(
+        "\n{name}: cancelling: waiting for running stages to stop ({name} again to abort at once)"
+    );
+    cancel.cancel();
+    #[cfg(unix)]
+    if signal == libc::SIGTERM {
+        terminate.recv().await;
+    } else {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+    std::process::exit(128 + signal);
 }
 
 async fn plan(
     store: &Path,
     experiment: &Path,
+    set: &Overrides,
     targets: &[String],
     json: bool,
 ) -> anyhow::Result<i32> {
-    let (engine, experiment, dag) = load(store, experiment).await?;
+    let (engine, experiment, dag) = load(store, experiment, set).await?;
     let plan = engine.plan(&experiment, &dag, targets).await?;
     if json {
         print_json(&plan)?;
@@ -228,8 +355,13 @@ async fn plan(
     Ok(0)
 }
 
-async fn dag(store: &Path, experiment: &Path, format: DagFormat) -> anyhow::Result<i32> {
-    let (_engine, experiment, dag) = load(store, experiment).await?;
+async fn dag(
+    store: &Path,
+    experiment: &Path,
+    set: &Overrides,
+    format: DagFormat,
+) -> anyhow::Result<i32> {
+    let (_engine, experiment, dag) = load(store, experiment, set).await?;
     match format {
         DagFormat::Dot => print!("{}", dag.to_dot(&experiment)),
         DagFormat::Mermaid => print!("{}", dag.to_mermaid(&experiment)),
@@ -242,7 +374,7 @@ async fn dag(store: &Path, experiment: &Path, format: DagFormat) -> anyhow::Resu
                 .map(|d| json!({"name": d.name, "path": d.path}))
                 .collect();
             print_json(
-                &json!({"experiment": experiment.name, "data": data, "nodes": nodes, "edges": edges}),
+                &json!({"experiment": experiment.name, "overrides": experiment.overrides, "data": data, "nodes": nodes, "edges": edges}),
             )?;
         }
     }
@@ -279,6 +411,9 @@ async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
             p.n_seed_groups,
             p.experiment.path
         );
+        if !p.experiment.overrides.is_empty() {
+            println!("  overrides {}", overrides_text(&p.experiment.overrides));
+        }
         for g in engine.registry.seed_group_progress(p.experiment.id).await? {
             if g.group.n_seeds > 1 {
                 println!(
@@ -362,8 +497,15 @@ async fn show(
         .as_ref()
         .map(|(_, outputs, _, _)| outputs.iter().map(|o| json!({"name": o.name, "hash": o.hash, "path": engine.store.object_path(&o.hash)})).collect())
         .unwrap_or_default();
+    let overrides = engine
+        .registry
+        .experiment(&experiment_name)
+        .await?
+        .map(|e| e.overrides)
+        .unwrap_or_default();
     let value = json!({
         "experiment": experiment_name,
+        "overrides": overrides,
         "node": node,
         "params": serde_json::from_str::<serde_json::Value>(&node.params_json)?,
         "key": key,
@@ -382,6 +524,9 @@ async fn show(
         node.node_id, node.kind
     );
     println!("seed        {}  group {}", node.seed, node.group_id);
+    if !overrides.is_empty() {
+        println!("overrides   {}", overrides_text(&overrides));
+    }
     println!("params      {}", node.params_json);
     println!(
         "key         {}",
@@ -476,23 +621,64 @@ async fn diff(
     Ok(0)
 }
 
-async fn report(store: &Path, experiment: &str, json: bool) -> anyhow::Result<i32> {
+/// `experiment` is a recorded experiment's name, or its file; with a file, `--set` names the
+/// overrides the report is for, and they must be those of the experiment's latest plan.
+async fn report(
+    store: &Path,
+    experiment: &str,
+    set: &Overrides,
+    json: bool,
+) -> anyhow::Result<i32> {
     let engine = open_engine(store).await?;
-    let rows = match xslider_reports::seed_group_report(&engine.registry, experiment).await {
+    let (name, asked) = if Path::new(experiment).is_file() {
+        let loaded = engine.load_with(Path::new(experiment), &parse_overrides(set)?)?;
+        (loaded.name, Some(loaded.overrides))
+    } else if !set.args.is_empty() {
+        return Err(PipelineError::Usage(format!(
+            "--set needs the experiment's file, and `{experiment}` is not a file"
+        ))
+        .into());
+    } else {
+        (experiment.to_owned(), None)
+    };
+    let unknown = || {
+        PipelineError::Usage(format!(
+            "no experiment `{name}` in the registry (run it first, or see `xslider status`)"
+        ))
+    };
+    let recorded = engine
+        .registry
+        .experiment(&name)
+        .await?
+        .ok_or_else(unknown)?;
+    if let Some(asked) = asked.filter(|asked| *asked != recorded.overrides) {
+        let said = |o: &[String]| {
+            if o.is_empty() {
+                "no overrides".to_owned()
+            } else {
+                overrides_text(o)
+            }
+        };
+        return Err(PipelineError::Usage(format!(
+            "`{name}` was last run with {}, not {}: run it with these overrides first",
+            said(&recorded.overrides),
+            said(&asked)
+        ))
+        .into());
+    }
+    let rows = match xslider_reports::seed_group_report(&engine.registry, &name).await {
         Ok(rows) => rows,
-        Err(xslider_reports::ReportError::UnknownExperiment(name)) => {
-            return Err(PipelineError::Usage(format!(
-                "no experiment `{name}` in the registry (run it first, or see `xslider status`)"
-            ))
-            .into())
-        }
+        Err(xslider_reports::ReportError::UnknownExperiment(_)) => return Err(unknown().into()),
         Err(e) => return Err(e.into()),
     };
     if json {
-        print_json(&rows)?;
+        print_json(&json!({"experiment": name, "overrides": recorded.overrides, "rows": rows}))?;
         return Ok(0);
     }
     let mut out = std::io::stdout().lock();
+    if !recorded.overrides.is_empty() {
+        writeln!(out, "{name} with {}", overrides_text(&recorded.overrides))?;
+    }
     for row in &rows {
         writeln!(
             out,
@@ -649,10 +835,8 @@ fn simulate(
                 let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(&domain) = domains.get(i) else { break };
                 let spec = xslider_sim::SessionSpec {
-                    domain_index: domain,
-                    duration_s,
-                    seed,
                     compressed,
+                    ..xslider_sim::SessionSpec::with_duration(domain, duration_s, seed)
                 };
                 let result = xslider_sim::simulate_session(&spec, out);
                 results.lock().expect("results lock").push((domain, result));
@@ -694,4 +878,52 @@ fn simulate(
         );
     }
     Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An error that, like `StoreError::Database`, puts its source in its own message and also
+    /// returns it as its source.
+    #[derive(Debug)]
+    struct Repeats(&'static str, Option<Box<Repeats>>);
+
+    impl std::fmt::Display for Repeats {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            match &self.1 {
+                Some(source) => write!(f, "{}: {source}", self.0),
+                None => f.write_str(self.0),
+            }
+        }
+    }
+
+    impl std::error::Error for Repeats {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            self.1.as_deref().map(|e| e as _)
+        }
+    }
+
+    #[test]
+    fn each_cause_is_said_once() {
+        let inner = Repeats("(code: 13) database or disk is full", None);
+        let middle = Repeats("error returned from database", Some(Box::new(inner)));
+        let error = anyhow::Error::new(Repeats("recording failure", Some(Box::new(middle))))
+            .context("registry S/registry.sqlite");
+        assert_eq!(
+            describe_error(&error),
+            "registry S/registry.sqlite: recording failure: error returned from database: (code: 13) database or disk is full"
+        );
+    }
+
+    #[test]
+    fn a_full_disk_says_what_to_do() {
+        let error = anyhow::Error::new(std::io::Error::from(std::io::ErrorKind::StorageFull))
+            .context("writing an artifact");
+        let text = describe_error(&error);
+        assert!(
+            text.ends_with(&format!("\n  {}", xslider_store::DISK_FULL_ADVICE)),
+            "{text}"
+        );
+    }
 }

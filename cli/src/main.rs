@@ -22,6 +22,15 @@ struct Cli {
     command: Command,
 }
 
+/// `--set PATH=VALUE`, repeatable: changes one key of the experiment before it is validated.
+#[derive(clap::Args, Clone, Default)]
+pub struct Overrides {
+    /// Override a key of the experiment file, e.g. `--set stages.train.params.epochs=60`
+    /// (VALUE is YAML; repeatable, applied in order).
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    pub args: Vec<String>,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DagFormat {
     Dot,
@@ -41,6 +50,8 @@ enum Command {
         experiment: PathBuf,
         /// Node ids, stage names or stage kinds; with their upstream nodes.
         targets: Vec<String>,
+        #[command(flatten)]
+        set: Overrides,
         /// Stages running at once.
         #[arg(long, short = 'j')]
         jobs: Option<usize>,
@@ -55,12 +66,16 @@ enum Command {
     Plan {
         experiment: PathBuf,
         targets: Vec<String>,
+        #[command(flatten)]
+        set: Overrides,
         #[arg(long)]
         json: bool,
     },
     /// Export the graph of stage instances.
     Dag {
         experiment: PathBuf,
+        #[command(flatten)]
+        set: Overrides,
         #[arg(long, value_enum, default_value = "dot")]
         format: DagFormat,
     },
@@ -104,8 +119,10 @@ enum Command {
     },
     /// Metrics averaged over each seed group; incomplete groups are marked.
     Report {
-        /// The experiment's name (as in its `experiment:` key).
+        /// The experiment's name (as in its `experiment:` key), or its file (needed with --set).
         experiment: String,
+        #[command(flatten)]
+        set: Overrides,
         #[arg(long)]
         json: bool,
     },

@@ -65,6 +65,11 @@ fn run_plan_status_show_and_report() {
         "piped runs are quiet: {}",
         stderr(&run)
     );
+    let ends_with = format!(
+        "results in {store}:\n  xslider --store {store} report cli           metrics over seed groups\n  xslider --store {store} status               progress of each experiment\n  xslider --store {store} runs --state failed  what failed, and why\n",
+        store = store.display()
+    );
+    assert!(stdout(&run).ends_with(&ends_with), "{}", stdout(&run));
 
     let again = xslider(&store, &["run", file, "--json"]);
     let summary: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
@@ -102,8 +107,9 @@ fn run_plan_status_show_and_report() {
     assert_eq!(stdout(&diff), "seed changed: 0 -> 1\n");
 
     let report = xslider(&store, &["report", "cli", "--json"]);
-    let rows: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
-    let mean = rows
+    let report: serde_json::Value = serde_json::from_slice(&report.stdout).unwrap();
+    assert_eq!(report["overrides"], serde_json::json!([]));
+    let mean = report["rows"]
         .as_array()
         .unwrap()
         .iter()
@@ -267,5 +273,249 @@ fn a_reader_that_goes_away_ends_the_output_quietly() {
         !matches!(output.status.code(), Some(1) | Some(101)),
         "{:?}",
         output.status
+    );
+}
+
+fn json_of(o: &Output) -> serde_json::Value {
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}{}", stdout(o), stderr(o)))
+}
+
+#[test]
+fn overrides_from_the_command_line_are_validated_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = experiment(dir.path(), CSV);
+    let file = file.to_str().unwrap();
+    let sets = [
+        "--set",
+        "stages.boot.seeds=3",
+        "--set",
+        "stages.boot.params.resamples=60",
+    ];
+
+    let plan = xslider(&store, &[&["plan", file, "--json"][..], &sets].concat());
+    assert_eq!(
+        json_of(&plan)["nodes"].as_array().unwrap().len(),
+        5,
+        "3 seeds of boot"
+    );
+    let dag = xslider(
+        &store,
+        &[&["dag", file, "--format", "json"][..], &sets].concat(),
+    );
+    assert_eq!(
+        json_of(&dag)["overrides"][1],
+        "stages.boot.params.resamples=60"
+    );
+
+    let run = xslider(&store, &[&["run", file][..], &sets].concat());
+    assert_eq!(run.status.code(), Some(0), "{}", stderr(&run));
+    assert!(
+        stdout(&run).starts_with("cli: 5 nodes, 0 cached, 5 ran"),
+        "{}",
+        stdout(&run)
+    );
+
+    let status = xslider(&store, &["status"]);
+    assert!(
+        stdout(&status).contains(
+            "  overrides --set stages.boot.seeds=3 --set stages.boot.params.resamples=60\n"
+        ),
+        "{}",
+        stdout(&status)
+    );
+    let show = json_of(&xslider(&store, &["show", "boot[seed=2]", "--json"]));
+    assert_eq!(show["preimage"]["params"]["resamples"], 60);
+    assert_eq!(show["overrides"][0], "stages.boot.seeds=3");
+    let report = json_of(&xslider(&store, &["report", "cli", "--json"]));
+    assert_eq!(report["overrides"].as_array().unwrap().len(), 2);
+    let text = xslider(&store, &["report", "cli"]);
+    assert!(
+        stdout(&text).starts_with("cli with --set stages.boot.seeds=3 --set"),
+        "{}",
+        stdout(&text)
+    );
+    let same = xslider(&store, &[&["report", file][..], &sets].concat());
+    assert_eq!(same.status.code(), Some(0), "{}", stderr(&same));
+
+    // A report for other overrides than the last run's would describe results nobody has.
+    let other = xslider(&store, &["report", file, "--set", "stages.boot.seeds=2"]);
+    assert_eq!(other.status.code(), Some(2));
+    assert!(
+        stderr(&other).contains("`cli` was last run with --set stages.boot.seeds=3 --set stages.boot.params.resamples=60, not --set stages.boot.seeds=2"),
+        "{}",
+        stderr(&other)
+    );
+    let by_name = xslider(&store, &["report", "cli", "--set", "stages.boot.seeds=2"]);
+    assert_eq!(by_name.status.code(), Some(2));
+
+    // Without overrides the file's own values come back, and the cache holds both versions.
+    let plain = json_of(&xslider(&store, &["run", file, "--json"]));
+    assert_eq!(
+        (plain["cached"].as_u64(), plain["ran"].as_u64()),
+        (Some(2), Some(2))
+    );
+    let status = xslider(&store, &["status"]);
+    assert!(
+        !stdout(&status).contains("overrides"),
+        "{}",
+        stdout(&status)
+    );
+
+    for (set, expected) in [
+        ("stages.boot.params.resamples=many", "--set stages.boot.params.resamples=many: stages.boot.params.resamples: expected an integer"),
+        ("stages.bot.seeds=2", "--set stages.bot.seeds=2: stages.bot.seeds: the experiment has no stage `bot` (it has: import, norm, boot)"),
+        ("stages.boot.seeds", "`--set stages.boot.seeds`: expected PATH=VALUE"),
+    ] {
+        let bad = xslider(&store, &["run", file, "--set", set]);
+        assert_eq!(bad.status.code(), Some(2), "{set}");
+        assert!(stderr(&bad).contains(expected), "{set}: {}", stderr(&bad));
+    }
+}
+
+/// Runners started at the same instant on a fresh store all open the registry (creating it,
+/// switching to WAL and migrating take turns), and every node runs exactly once among them.
+#[test]
+fn runners_started_together_on_a_fresh_store_all_succeed() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = experiment(dir.path(), CSV);
+    const ROUNDS: usize = 25;
+    const RUNNERS: usize = 4;
+    for round in 0..ROUNDS {
+        let store = dir.path().join(format!("store-{round}"));
+        let children: Vec<_> = (0..RUNNERS)
+            .map(|_| {
+                Command::new(XSLIDER)
+                    .arg("--store")
+                    .arg(&store)
+                    .args(["run", file.to_str().unwrap(), "--json"])
+                    .stdout(std::process::Stdio::piped())
+                    .stderr(std::process::Stdio::piped())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        for child in children {
+            let out = child.wait_with_output().unwrap();
+            assert_eq!(
+                out.status.code(),
+                Some(0),
+                "round {round}: {}",
+                stderr(&out)
+            );
+        }
+        let done = json_of(&xslider(&store, &["runs", "--state", "done", "--json"]));
+        assert_eq!(
+            done.as_array().unwrap().len(),
+            4,
+            "round {round}: each node ran once"
+        );
+    }
+}
+
+/// A simulated session taken to a training that runs far longer than the test: SIGTERM must
+/// stop it through its cancellation token.
+fn long_training(dir: &Path) -> std::path::PathBuf {
+    let file = dir.join("long.yaml");
+    std::fs::write(
+        &file,
+        "experiment: long\nstages:\n  simulate:\n    kind: simulate\n    params: { scale: smoke, duration_s: 240, domain: 0 }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { block_sequences: 1 }\n  tracker:\n    kind: train-tracker\n    inputs: { segments: segments }\n    params: { conv_channels: 8, lstm_hidden: 8, latent: 8, regressor_hidden: 8, epochs: 100000, early_stopping_patience: 0 }\n",
+    )
+    .unwrap();
+    file
+}
+
+#[cfg(unix)]
+#[test]
+fn sigterm_cancels_running_stages_records_them_and_exits_143() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = long_training(dir.path());
+    let child = Command::new(XSLIDER)
+        .arg("--store")
+        .arg(&store)
+        .args(["run", file.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    loop {
+        let running = xslider(
+            &store,
+            &["runs", "--state", "running", "--node", "tracker", "--json"],
+        );
+        if running.status.success()
+            && json_of(&running)
+                .as_array()
+                .is_some_and(|rows| !rows.is_empty())
+        {
+            break;
+        }
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(300),
+            "the training never started"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    // SAFETY: kill sends a signal to our own child, whose pid is valid until it is waited on.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(143),
+        "{}{}",
+        stdout(&out),
+        stderr(&out)
+    );
+    assert!(
+        stderr(&out).contains("SIGTERM: cancelling"),
+        "{}",
+        stderr(&out)
+    );
+    assert!(stdout(&out).contains("CANCELLED"), "{}", stdout(&out));
+    let runs = json_of(&xslider(&store, &["runs", "--json"]));
+    let states: Vec<(&str, &str)> = runs
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["node_id"].as_str().unwrap(), r["state"].as_str().unwrap()))
+        .collect();
+    assert!(states.contains(&("tracker", "cancelled")), "{states:?}");
+    assert!(!states.iter().any(|(_, s)| *s == "running"), "{states:?}");
+}
+
+/// A store on a file system too small for the registry's schema (a 64 KiB tmpfs in a mount
+/// namespace of the test's own): the error names each cause once and says what to do. Needs the right to make mount namespaces
+/// (root, as in CI); elsewhere it says so and skips.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_full_disk_is_reported_once_with_what_to_do() {
+    if !Command::new("unshare")
+        .args(["--mount", "true"])
+        .status()
+        .is_ok_and(|s| s.success())
+    {
+        eprintln!("skipped: cannot make a mount namespace here (needs root)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = experiment(dir.path(), CSV);
+    let full = dir.path().join("full");
+    std::fs::create_dir(&full).unwrap();
+    let out = Command::new("unshare")
+        .args(["--mount", "sh", "-c"])
+        .arg(r#"mount -t tmpfs -o size=64k none "$1" && exec "$2" --store "$1/store" run "$3""#)
+        .args(["_", full.to_str().unwrap(), XSLIDER, file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert_eq!(err.matches("database or disk is full").count(), 1, "{err}");
+    assert!(
+        err.ends_with(
+            "\n  free space on the store's file system and re-run: nothing done is lost\n"
+        ),
+        "{err}"
     );
 }

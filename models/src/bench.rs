@@ -1,7 +1,7 @@
 //! The model benchmark behind `xslider bench model`: training steps (forward, backward, Adam) at
 //! one batch size and inference at another, on random data of the canonical shape, timed like
-//! `shared/bench/pytorch-reference/bench.py` (warm-ups, then the median of timed calls) so that
-//! the two can be compared as a ratio on one machine.
+//! `tests/benches/python/bench_model.py` (warm-ups, then the median of timed calls) so that
+//! the two can be compared as a ratio on one machine (docs/benchmarks.md).
 
 use std::time::Instant;
 
@@ -62,10 +62,14 @@ fn case(
     options: &BenchOptions,
     mut step: impl FnMut() -> f64,
 ) -> CaseResult {
-    let first = (0..options.warmup)
-        .map(|_| step())
-        .next()
-        .unwrap_or(f64::NAN);
+    // Every warm-up call runs (an iterator's `next` would have run only the first).
+    let mut first = f64::NAN;
+    for i in 0..options.warmup {
+        let value = step();
+        if i == 0 {
+            first = value;
+        }
+    }
     let mut times = Vec::with_capacity(options.iters);
     let mut last = first;
     for _ in 0..options.iters.max(1) {

@@ -1,5 +1,6 @@
 //! Model and training configurations. The defaults are the canonical benchmark configuration
-//! of the paper's tracker (and of `shared/bench/pytorch-reference/model.py`).
+//! of the paper's tracker (and of the PyTorch reference,
+//! `tests/benches/python/tracker_reference.py`).
 
 use serde::{Deserialize, Serialize};
 

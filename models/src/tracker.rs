@@ -6,8 +6,9 @@
 //! a ReLU between them, fed z_s and the previous estimate y_{s-1} (y_0 = 0): the explicit
 //! feedback, not detached. Heads: Cartesian (dx, dy) or Polar (dd, dphi = pi * tanh(.)).
 //!
-//! Parameter names and shapes are those of `shared/bench/pytorch-reference/model.py` for the
-//! default two conv layers (`conv1`, `conv2`, `lstm`, `fc_latent`, `r1`, `r2`).
+//! Parameter names and shapes are those of the PyTorch reference,
+//! `tests/benches/python/tracker_reference.py` (`conv1` .. `convN`, `lstm`, `fc_latent`, `r1`,
+//! `r2`), so model files load there with `load_state_dict`.
 
 use burn::tensor::activation::relu;
 use burn::tensor::module::conv1d;

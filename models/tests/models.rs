@@ -75,7 +75,7 @@ fn quick_config(epochs: usize) -> TrainConfig {
 #[test]
 fn the_canonical_tracker_has_the_reference_models_parameters_and_shapes() {
     let (model, params) = Tracker::new(TrackerConfig::default(), 0, &cpu());
-    // shared/bench/pytorch-reference/model.py: 258,242 parameters.
+    // The PyTorch reference (tests/benches/python/tracker_reference.py): 258,242 parameters.
     assert_eq!(params.count(), 258_242);
     let names: Vec<&str> = params.entries.iter().map(|p| p.name.as_str()).collect();
     for expected in [

@@ -11,7 +11,7 @@ use xslider_store::{
     hash_bytes, ArtifactCheck, ArtifactStore, ContentHash, FileHashMemo, Registry,
 };
 
-use crate::config::{load_experiment, Experiment};
+use crate::config::{load_experiment_with, Experiment, Override};
 use crate::dag::{Dag, InputRef, NodeSpec};
 use crate::key::{diff_preimages, DirtyReason, KeyPreimage};
 use crate::lease::new_lease;
@@ -100,7 +100,16 @@ impl Engine {
     }
 
     pub fn load(&self, file: &Path) -> Result<Experiment, PipelineError> {
-        Ok(load_experiment(file, &self.kinds)?)
+        self.load_with(file, &[])
+    }
+
+    /// [`Engine::load`] with command-line overrides applied before validation.
+    pub fn load_with(
+        &self,
+        file: &Path,
+        overrides: &[Override],
+    ) -> Result<Experiment, PipelineError> {
+        Ok(load_experiment_with(file, &self.kinds, overrides)?)
     }
 
     /// Writes memoised file hashes back so the next run only `stat`s unchanged files.

@@ -23,4 +23,12 @@ impl PipelineError {
             PipelineError::Store(_) | PipelineError::Internal(_) => 1,
         }
     }
+
+    /// What the user can do about it, where the cause is one they can remove (a full disk).
+    pub fn advice(&self) -> Option<&'static str> {
+        match self {
+            PipelineError::Store(e) => e.advice(),
+            _ => None,
+        }
+    }
 }

@@ -15,7 +15,10 @@ pub mod params;
 pub mod run;
 pub mod stage;
 
-pub use config::{load_experiment, parse_experiment, ConfigError, Diagnostic, Experiment};
+pub use config::{
+    load_experiment, load_experiment_with, parse_experiment, parse_experiment_with, ConfigError,
+    Diagnostic, Experiment, Override,
+};
 pub use dag::Dag;
 pub use engine::{Engine, GcMode, GcReport, NodeState, Plan, PlannedNode, DATA_ARTIFACT};
 pub use error::PipelineError;

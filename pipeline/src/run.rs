@@ -340,6 +340,7 @@ impl Engine {
                 &experiment.name,
                 &experiment.file.display().to_string(),
                 experiment.spec_hash.as_str(),
+                &experiment.overrides,
                 &nodes,
                 &groups,
             )

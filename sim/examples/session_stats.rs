@@ -20,12 +20,7 @@ fn main() {
     let domain: u32 = args.get(2).map_or(3, |s| s.parse().unwrap());
     let seed: u64 = args.get(3).map_or(1, |s| s.parse().unwrap());
     let dir = std::env::temp_dir().join(format!("xslider-stats-{}", std::process::id()));
-    let spec = SessionSpec {
-        domain_index: domain,
-        duration_s,
-        seed,
-        compressed: true,
-    };
+    let spec = SessionSpec::with_duration(domain, duration_s, seed);
     let start = std::time::Instant::now();
     let summary = simulate_session(&spec, &dir).unwrap();
     println!(

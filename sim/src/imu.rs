@@ -3,6 +3,23 @@
 //! errors, quantisation, range), its magnetometer (Earth's field, indoor disturbances, hard and
 //! soft iron, the slider's stepper motor) and its on-chip fusion (heading, gravity, linear
 //! acceleration) as a complementary filter with realistic errors.
+//!
+//! What belongs to the chip and what to the session: a `ChipCalibration` (scale and cross-axis
+//! errors, the fixed part of the offsets, temperature coefficients, soft and own hard iron) is
+//! a property of the die and its board, drawn once per campaign; the turn-on bias (the part of
+//! the offset a power cycle changes), the temperature history, the bias instability and the
+//! noise are drawn per session.
+//!
+//! The raw channels are the chip's *uncompensated* sensor data: acceleration and angular rate
+//! carry their offsets, and the magnetometer carries the full hard iron (the chip's own and the
+//! slider's stepper motor, see `STEPPER_POSITION_SLIDER_CM`). A real BNO055 in a fusion mode
+//! (NDOF) reports offset-compensated data instead once its calibration has converged; we model
+//! the raw data because the accelerometer and gyro channels are uncompensated here too, and
+//! one convention for all nine channels is what a model trained on them should see. Only the
+//! fusion outputs (heading, gravity, linear acceleration) use the chip's internal calibration,
+//! which removes most of the hard iron and gyro offset. With one chip per campaign the own hard
+//! iron is the same in every domain; the stepper field is not (it falls off with IMU2's
+//! distance from the motor), so it can be switched off (`SessionSpec::stepper_field`).
 
 use xslider_recording::ImuMounting;
 
@@ -28,8 +45,10 @@ pub mod spec {
     /// Accelerometer noise density, g / sqrt(Hz), and the filter bandwidth it is read through.
     pub const ACC_NOISE_DENSITY_G: f64 = 150e-6;
     pub const ACC_BANDWIDTH_HZ: f64 = 62.5;
-    /// Per-session constant bias, uniform within +-, m/s^2.
+    /// The chip's fixed offset, uniform within +-, m/s^2, and the part a power cycle changes
+    /// (turn-on repeatability, per session), uniform within +-.
     pub const ACC_BIAS: f64 = 0.08;
+    pub const ACC_TURN_ON_BIAS: f64 = 0.01;
     /// Bias instability: Gauss-Markov sigma (m/s^2) and correlation time (s).
     pub const ACC_BIAS_INSTABILITY: f64 = 0.005;
     pub const ACC_BIAS_TAU_S: f64 = 600.0;
@@ -44,8 +63,9 @@ pub mod spec {
     /// Gyroscope noise density, deg/s / sqrt(Hz), and bandwidth.
     pub const GYR_NOISE_DENSITY_DPS: f64 = 0.014;
     pub const GYR_BANDWIDTH_HZ: f64 = 32.0;
-    /// deg/s
+    /// deg/s: the chip's fixed offset and the turn-on part, as for the accelerometer.
     pub const GYR_BIAS_DPS: f64 = 0.3;
+    pub const GYR_TURN_ON_BIAS_DPS: f64 = 0.05;
     pub const GYR_BIAS_INSTABILITY_DPS: f64 = 0.02;
     pub const GYR_BIAS_TAU_S: f64 = 300.0;
     pub const GYR_SCALE: f64 = 0.005;
@@ -82,10 +102,68 @@ pub mod spec {
     pub const HEADING_LSB_DEG: f64 = 1.0 / 16.0;
 }
 
-/// The slider's stepper motor: a small permanent magnet at the end of the rail (body frame, m)
-/// with its moment (A m^2). Its field at IMU2 depends on the slider position.
-pub const STEPPER_POSITION: Vec3 = [0.105, -0.02, IMU_HEIGHT_ABOVE_COM];
+/// The slider's stepper motor: a small permanent magnet (its rotor) at the end of the rail, at
+/// this slider coordinate (cm, the slider's own origin, like the positions -0.4 ... 6.6 cm), on
+/// the rail's line (IMU2's lateral position and height). Its moment is in A m^2. It is fixed
+/// to the rail while IMU2 moves, so its field at IMU2 falls off as the cube of their distance:
+/// a hard-iron term that depends on the domain.
+pub const STEPPER_POSITION_SLIDER_CM: f64 = 10.5;
 pub const STEPPER_MOMENT: Vec3 = [0.0, 0.004, 0.001];
+
+/// The stepper motor's field at IMU2 (sensor frame, uT) with IMU2 at `slider_cm` on the rail.
+pub fn stepper_field_ut(slider_cm: f64, imu2_yaw_rad: f64) -> Vec3 {
+    let from_stepper = [(slider_cm - STEPPER_POSITION_SLIDER_CM) / 100.0, 0.0, 0.0];
+    body_to_sensor(dipole_field_ut(STEPPER_MOMENT, from_stepper), imu2_yaw_rad)
+}
+
+/// One BNO055 chip's calibration: what stays with the chip from day to day.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChipCalibration {
+    pub acc_matrix: Mat3,
+    /// m/s^2
+    pub acc_offset: Vec3,
+    /// m/s^2 per K
+    pub acc_tco: Vec3,
+    pub gyr_matrix: Mat3,
+    /// rad/s
+    pub gyr_offset: Vec3,
+    /// rad/s per K
+    pub gyr_tco: Vec3,
+    pub mag_soft: Mat3,
+    /// The chip's own hard iron (its board and nearby parts), sensor frame, uT.
+    pub mag_hard_own: Vec3,
+}
+
+impl ChipCalibration {
+    pub(crate) fn draw(params: &mut Rng) -> ChipCalibration {
+        use spec::*;
+        let acc_matrix = error_matrix(params, ACC_SCALE, ACC_CROSS_AXIS);
+        let acc_offset = uniform3(params, ACC_BIAS);
+        let acc_tco = uniform3(params, ACC_TCO);
+        let gyr_matrix = error_matrix(params, GYR_SCALE, GYR_CROSS_AXIS);
+        let gyr_offset = uniform3(params, GYR_BIAS_DPS.to_radians());
+        let gyr_tco = uniform3(params, GYR_TCO_DPS.to_radians());
+        let mut mag_soft = IDENTITY;
+        for (i, j) in [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)] {
+            let e = params.sym(MAG_SOFT_IRON);
+            mag_soft[i][j] += e;
+            if i != j {
+                mag_soft[j][i] += e;
+            }
+        }
+        let mag_hard_own = uniform3(params, MAG_HARD_IRON_UT);
+        ChipCalibration {
+            acc_matrix,
+            acc_offset,
+            acc_tco,
+            gyr_matrix,
+            gyr_offset,
+            gyr_tco,
+            mag_soft,
+            mag_hard_own,
+        }
+    }
+}
 
 /// What an ideal sensor at a mounting measures.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -191,7 +269,7 @@ pub struct FusionOutput {
     pub gravity: [f64; 3],
 }
 
-/// One BNO055 with its session's error parameters and state.
+/// One BNO055 in one session: its chip's calibration, the session's draws and its state.
 pub struct Bno055 {
     mounting: ImuMounting,
     acc_matrix: Mat3,
@@ -204,7 +282,7 @@ pub struct Bno055 {
     gyr_tco: Vec3,
     gyr_instability: [SlowProcess; 3],
     mag_soft: Mat3,
-    /// Hard iron (the sensor's own and the stepper's), sensor frame, uT.
+    /// Hard iron (the chip's own and the stepper's), sensor frame, uT.
     mag_hard: Vec3,
     warmup_rise: f64,
     warmup_tau: f64,
@@ -217,36 +295,27 @@ pub struct Bno055 {
 }
 
 impl Bno055 {
+    /// The chip `chip` at `mounting`, with `stepper_ut` the stepper motor's field at it (sensor
+    /// frame, uT) and the session's streams: `session` (turn-on bias, temperature history),
+    /// `noise`, `slow` (bias instability) and `fusion_rng`.
     pub fn new(
         mounting: ImuMounting,
-        mut params: Rng,
+        chip: &ChipCalibration,
+        stepper_ut: Vec3,
+        mut session: Rng,
         noise: Rng,
         mut slow: Rng,
         fusion_rng: Rng,
     ) -> Bno055 {
         use spec::*;
-        let acc_matrix = error_matrix(&mut params, ACC_SCALE, ACC_CROSS_AXIS);
-        let acc_bias = uniform3(&mut params, ACC_BIAS);
-        let acc_tco = uniform3(&mut params, ACC_TCO);
-        let gyr_matrix = error_matrix(&mut params, GYR_SCALE, GYR_CROSS_AXIS);
-        let gyr_bias = uniform3(&mut params, GYR_BIAS_DPS.to_radians());
-        let gyr_tco = uniform3(&mut params, GYR_TCO_DPS.to_radians());
-        let mut mag_soft = IDENTITY;
-        for (i, j) in [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)] {
-            let e = params.sym(MAG_SOFT_IRON);
-            mag_soft[i][j] += e;
-            if i != j {
-                mag_soft[j][i] += e;
-            }
-        }
-        let own_hard = uniform3(&mut params, MAG_HARD_IRON_UT);
-        let stepper = body_to_sensor(
-            dipole_field_ut(STEPPER_MOMENT, sub(lever_arm(&mounting), STEPPER_POSITION)),
-            mounting.yaw_rad,
+        let acc_bias = add(chip.acc_offset, uniform3(&mut session, ACC_TURN_ON_BIAS));
+        let gyr_bias = add(
+            chip.gyr_offset,
+            uniform3(&mut session, GYR_TURN_ON_BIAS_DPS.to_radians()),
         );
-        let mag_hard = add(own_hard, stepper);
-        let warmup_rise = params.range(WARMUP_RISE_K.0, WARMUP_RISE_K.1);
-        let warmup_tau = params.range(WARMUP_TAU_S.0, WARMUP_TAU_S.1);
+        let mag_hard = add(chip.mag_hard_own, stepper_ut);
+        let warmup_rise = session.range(WARMUP_RISE_K.0, WARMUP_RISE_K.1);
+        let warmup_tau = session.range(WARMUP_TAU_S.0, WARMUP_TAU_S.1);
         let acc_instability = [0, 1, 2]
             .map(|_| SlowProcess::new(ACC_BIAS_INSTABILITY, ACC_BIAS_TAU_S, 1.0, &mut slow));
         let gyr_instability = [0, 1, 2].map(|_| {
@@ -270,15 +339,15 @@ impl Bno055 {
         );
         Bno055 {
             mounting,
-            acc_matrix,
+            acc_matrix: chip.acc_matrix,
             acc_bias,
-            acc_tco,
+            acc_tco: chip.acc_tco,
             acc_instability,
-            gyr_matrix,
+            gyr_matrix: chip.gyr_matrix,
             gyr_bias,
-            gyr_tco,
+            gyr_tco: chip.gyr_tco,
             gyr_instability,
-            mag_soft,
+            mag_soft: chip.mag_soft,
             mag_hard,
             warmup_rise,
             warmup_tau,

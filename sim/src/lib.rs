@@ -9,20 +9,32 @@
 //! minus gravity, in the sensor frame), so the paired IMUs differ by exactly the rigid-body terms
 //! of their offset, on top of each sensor's own errors.
 //!
+//! One platform, many domains (`platform`): a campaign (one seed) is one robot with one IMU1
+//! chip and one IMU2 chip, so calibration, chassis and planner limits are the same in every
+//! domain; sessions differ in turn-on bias, temperature history, trajectory, timing and network;
+//! domains differ in the slider position and its physical effects (the lever arm and the
+//! stepper motor's field at IMU2), each switchable. The lever arms are measured from the
+//! robot's turning centre, whose projection on the slider lies at `centre_slider_cm` in slider
+//! coordinates (default 3.1 cm, between indices 3 and 4): slider coordinates -0.4 + i cm are
+//! the slider's own, offsets from the centre are `slider_coordinate_cm(i) - centre_slider_cm`.
+//! The raw magnetometer is the uncompensated sensor data (see `imu`). docs/simulator.md has the
+//! reasons.
+//!
 //! Conventions: world x is magnetic north, y to its left, z up (the SLAM map frame); headings
 //! are counter-clockwise from world x. SLAM headings are written in the manifest's heading unit
 //! (degrees, like the fusion heading), wrapped to (-180, 180]; fusion headings to [0, 360).
 //!
 //! Layout: `kinematics` (rigid-body core), `profile` (jerk-limited profiles), `planner`
 //! (cleaning behaviour), `robot` (motion, tilts), `floorplan` (flat, floor, magnetic field),
-//! `imu` (BNO055 model and fusion), `network` (clocks, Wi-Fi), `session` (the session loop and
-//! the files).
+//! `imu` (BNO055 model and fusion), `platform` (what a campaign shares, what a domain changes),
+//! `network` (clocks, Wi-Fi), `session` (the session loop and the files).
 
 pub mod floorplan;
 pub mod imu;
 pub mod kinematics;
 pub mod network;
 pub mod planner;
+pub mod platform;
 pub mod profile;
 pub mod rng;
 pub mod robot;
@@ -38,11 +50,18 @@ pub use imu::{noiseless_imu, NoiselessImu};
 pub use kinematics::{
     body_to_sensor, rigid_body_acceleration, specific_force, specific_force_body, GRAVITY,
 };
+pub use platform::{imu2_kinematic_mounting, Platform};
 pub use robot::{BodyState, Robot, SIM_DT};
-pub use session::{session_id, simulate_session, start_ns_for_domain};
+pub use session::{session_id, simulate_session, start_ns_for_domain, start_ns_for_session};
 
 /// The simulator's model version: bumped whenever the same spec would produce other bytes.
-pub const MODEL_VERSION: u32 = 1;
+/// 2: one platform per campaign, the centre between indices 3 and 4, switchable position
+/// effects.
+pub const MODEL_VERSION: u32 = 2;
+/// The turning centre's projection on the slider axis, slider coordinates (cm): between
+/// indices 3 and 4, so domains i and 7 - i mirror about it (the paper's reading at its line
+/// ~729 and ~650; 0.0 is the reading of its line ~749).
+pub const DEFAULT_CENTRE_SLIDER_CM: f64 = 3.1;
 /// Nominal raw IMU rate, Hz.
 pub const IMU_RATE_HZ: f64 = 70.0;
 /// Fusion output rate, Hz.
@@ -50,7 +69,8 @@ pub const FUSION_OUTPUT_HZ: f64 = 10.0;
 /// SLAM pose rate, Hz.
 pub const SLAM_RATE_HZ: f64 = 5.0;
 
-/// IMU1's position on the platform (body frame, m) and mounting yaw (rad).
+/// IMU1's position relative to the turning centre (body frame, m) and mounting yaw (rad). IMU1
+/// is fixed to the robot, so its offset does not depend on the slider's reading.
 pub const IMU1_MOUNTING: ImuMounting = ImuMounting {
     x_m: -0.05,
     y_m: 0.045,
@@ -59,7 +79,7 @@ pub const IMU1_MOUNTING: ImuMounting = ImuMounting {
 /// IMU2's lateral position on the slider rail and mounting yaw.
 pub const IMU2_Y_M: f64 = -0.02;
 pub const IMU2_YAW_RAD: f64 = -0.008;
-/// The SLAM anchor at the robot's front.
+/// The SLAM anchor at the robot's front, relative to the turning centre.
 pub const SLAM_ANCHOR: Offset2 = Offset2 {
     x_m: 0.12,
     y_m: 0.0,
@@ -105,25 +125,56 @@ impl FromStr for Scale {
     }
 }
 
+/// Which trajectory a session drives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Trajectory {
+    /// Its own (each session is another day's cleaning run).
+    OwnSession,
+    /// Domain 0's first session's, in every domain: for comparisons where only the slider
+    /// (and the session's sensor draws) differ.
+    ReplayDomain0,
+}
+
 /// One session to simulate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SessionSpec {
     /// Slider position, 0 to 7.
     pub domain_index: u32,
     pub duration_s: f64,
+    /// The campaign's seed: it alone sets the platform (chips, chassis, planner limits).
     pub seed: u64,
     /// Write `.jsonl.zst` instead of `.jsonl`.
     pub compressed: bool,
+    /// Which session of this domain (0: the campaign's day for it); keys only the per-session
+    /// draws, so repetitions measure the spread of one domain.
+    pub repetition: u32,
+    /// The turning centre's projection on the slider axis, slider coordinates, cm.
+    pub centre_slider_cm: f64,
+    /// Whether IMU2 feels the rigid-body terms of its offset from the centre.
+    pub lever_arm: bool,
+    /// Whether the stepper motor's field reaches IMU2's magnetometer.
+    pub stepper_field: bool,
+    pub trajectory: Trajectory,
 }
 
 impl SessionSpec {
-    /// A compressed session of the scale's length.
+    /// A compressed session of the scale's length, with every position effect on.
     pub fn new(domain_index: u32, scale: Scale, seed: u64) -> SessionSpec {
+        SessionSpec::with_duration(domain_index, scale.session_duration_s(), seed)
+    }
+
+    /// A compressed session of `duration_s` seconds, with every position effect on.
+    pub fn with_duration(domain_index: u32, duration_s: f64, seed: u64) -> SessionSpec {
         SessionSpec {
             domain_index,
-            duration_s: scale.session_duration_s(),
+            duration_s,
             seed,
             compressed: true,
+            repetition: 0,
+            centre_slider_cm: DEFAULT_CENTRE_SLIDER_CM,
+            lever_arm: true,
+            stepper_field: true,
+            trajectory: Trajectory::OwnSession,
         }
     }
 }
@@ -159,15 +210,31 @@ pub enum SimError {
     },
 }
 
-/// IMU2's slider offset from the centre of mass for a domain, cm: -0.4 + domain.
-pub fn slider_offset_cm(domain_index: u32) -> f64 {
+/// IMU2's position on the slider for a domain, cm from the slider's own origin: -0.4 + domain.
+pub fn slider_coordinate_cm(domain_index: u32) -> f64 {
     (10.0 * domain_index as f64 - 4.0) / 10.0
 }
 
-/// The mounting of IMU1 and IMU2 and the SLAM anchor for a domain (what goes into the manifest).
-pub fn mounting_for_domain(domain_index: u32) -> (ImuMounting, ImuMounting, Offset2) {
+/// IMU2's signed offset from the turning centre along body x for a domain, cm, rounded to the
+/// micrometre so that a manifest prints 1.5, not 1.4999999999999996.
+pub fn offset_from_centre_cm(domain_index: u32, centre_slider_cm: f64) -> f64 {
+    ((slider_coordinate_cm(domain_index) - centre_slider_cm) * 1e4).round() / 1e4 + 0.0
+}
+
+/// IMU2's distance from the turning centre along the slider, cm: the lever arm's size, which
+/// a physical shift between domains i and j follows (through |d_i - d_j|) rather than |i - j|.
+pub fn distance_from_centre_cm(domain_index: u32, centre_slider_cm: f64) -> f64 {
+    offset_from_centre_cm(domain_index, centre_slider_cm).abs()
+}
+
+/// The mounting of IMU1 and IMU2 and the SLAM anchor for a domain, relative to the turning
+/// centre (what goes into the manifest).
+pub fn mounting_for_domain(
+    domain_index: u32,
+    centre_slider_cm: f64,
+) -> (ImuMounting, ImuMounting, Offset2) {
     let imu2 = ImuMounting {
-        x_m: (10.0 * domain_index as f64 - 4.0) / 1000.0,
+        x_m: offset_from_centre_cm(domain_index, centre_slider_cm) / 100.0,
         y_m: IMU2_Y_M,
         yaw_rad: IMU2_YAW_RAD,
     };

@@ -103,8 +103,34 @@ enum Job {
     Rest(f64),
 }
 
+/// The robot's motion limits: a property of its firmware and motors, so one campaign (one
+/// robot) has one set, whatever the slider position. The yaw-rate limit matters most: the
+/// lever-arm signal scales with its square.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlannerLimits {
+    pub linear: Limits,
+    pub angular: Limits,
+}
+
+impl PlannerLimits {
+    pub(crate) fn draw(rng: &mut Rng) -> PlannerLimits {
+        let linear = Limits {
+            rate: MAX_SPEED,
+            accel: rng.range(0.4, MAX_ACCEL),
+            jerk: rng.range(1.5, 2.5),
+        };
+        let angular = Limits {
+            rate: rng.range(1.4, MAX_YAW_RATE),
+            accel: rng.range(2.5, MAX_YAW_ACCEL),
+            jerk: rng.range(15.0, 25.0),
+        };
+        PlannerLimits { linear, angular }
+    }
+}
+
 pub struct Planner {
     plan: FloorPlan,
+    /// The trajectory's randomness (which rooms, lanes, pauses, bumps): per session.
     rng: Rng,
     tasks: VecDeque<Task>,
     jobs: VecDeque<Job>,
@@ -113,17 +139,7 @@ pub struct Planner {
 }
 
 impl Planner {
-    pub fn new(plan: FloorPlan, mut rng: Rng) -> Planner {
-        let lin = Limits {
-            rate: MAX_SPEED,
-            accel: rng.range(0.4, MAX_ACCEL),
-            jerk: rng.range(1.5, 2.5),
-        };
-        let ang = Limits {
-            rate: rng.range(1.4, MAX_YAW_RATE),
-            accel: rng.range(2.5, MAX_YAW_ACCEL),
-            jerk: rng.range(15.0, 25.0),
-        };
+    pub fn new(plan: FloorPlan, limits: PlannerLimits, mut rng: Rng) -> Planner {
         let mut jobs = VecDeque::new();
         jobs.push_back(Job::Rest(rng.range(3.0, 6.0)));
         Planner {
@@ -131,8 +147,8 @@ impl Planner {
             rng,
             tasks: VecDeque::new(),
             jobs,
-            lin,
-            ang,
+            lin: limits.linear,
+            ang: limits.angular,
         }
     }
 

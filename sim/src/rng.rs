@@ -1,7 +1,13 @@
 //! A small deterministic PRNG (xoshiro256++ seeded through SplitMix64) with the few
-//! distributions the simulator needs. Every random quantity of a session comes from a stream
-//! derived from (seed, domain, stream tag), consumed in a fixed order, so a session is a pure
-//! function of its spec.
+//! distributions the simulator needs. Every random quantity comes from a stream consumed in a
+//! fixed order, so a session is a pure function of its spec. There are two kinds of stream:
+//!
+//! - campaign streams, keyed by the seed alone: what the real campaign kept fixed while the
+//!   slider moved (the two chips' calibration, the chassis, the planner's limits), so every
+//!   domain of one seed sees the same platform;
+//! - session streams, keyed by (seed, session): what differs between recording days (turn-on
+//!   bias, temperature history, the trajectory, timing and network). The session key is the
+//!   domain plus 8 per repetition, so repetition 0 of domain d is the campaign's day d.
 
 /// SplitMix64's finaliser: a bijective 64-bit mixer.
 pub(crate) fn mix64(mut z: u64) -> u64 {
@@ -11,13 +17,21 @@ pub(crate) fn mix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The campaign's random streams: one platform for every domain of a seed.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum CampaignStream {
+    PlannerLimits = 1,
+    Chassis = 2,
+    Chip1 = 10,
+    Chip2 = 11,
+}
+
 /// The independent random streams of a session.
 #[derive(Clone, Copy, Debug)]
 pub(crate) enum Stream {
     Plan = 1,
-    Chassis = 2,
-    ImuParams1 = 10,
-    ImuParams2 = 11,
+    TurnOn1 = 10,
+    TurnOn2 = 11,
     ImuNoise1 = 12,
     ImuNoise2 = 13,
     ImuSlow1 = 14,
@@ -56,9 +70,16 @@ impl Rng {
         }
     }
 
-    /// The stream `tag` of the session (seed, domain).
-    pub(crate) fn stream(seed: u64, domain: u32, tag: Stream) -> Rng {
-        let h = mix64(mix64(mix64(seed) ^ (u64::from(domain) + 1)) ^ (tag as u64));
+    /// The stream `tag` of the session `session_key` (see `session_key`) of campaign `seed`.
+    pub(crate) fn stream(seed: u64, session_key: u64, tag: Stream) -> Rng {
+        let h = mix64(mix64(mix64(seed) ^ (session_key + 1)) ^ (tag as u64));
+        Rng::new(h)
+    }
+
+    /// The campaign stream `tag` of `seed`. Session keys start at 1 in the mix above, so the
+    /// key 0 used here can never collide with a session's stream.
+    pub(crate) fn campaign_stream(seed: u64, tag: CampaignStream) -> Rng {
+        let h = mix64(mix64(mix64(seed)) ^ (0x100 + tag as u64));
         Rng::new(h)
     }
 
@@ -170,17 +191,18 @@ mod tests {
 
     #[test]
     fn streams_are_deterministic_and_distinct() {
-        let mut a = Rng::stream(7, 3, Stream::Plan);
-        let mut b = Rng::stream(7, 3, Stream::Plan);
-        let mut c = Rng::stream(7, 4, Stream::Plan);
-        let mut d = Rng::stream(7, 3, Stream::Chassis);
-        let xa: Vec<u64> = (0..8).map(|_| a.next_u64()).collect();
-        let xb: Vec<u64> = (0..8).map(|_| b.next_u64()).collect();
-        let xc: Vec<u64> = (0..8).map(|_| c.next_u64()).collect();
-        let xd: Vec<u64> = (0..8).map(|_| d.next_u64()).collect();
+        let draw = |mut r: Rng| -> Vec<u64> { (0..8).map(|_| r.next_u64()).collect() };
+        let xa = draw(Rng::stream(7, 3, Stream::Plan));
+        let xb = draw(Rng::stream(7, 3, Stream::Plan));
+        let xc = draw(Rng::stream(7, 4, Stream::Plan));
+        let xd = draw(Rng::stream(7, 3, Stream::TurnOn1));
+        let xe = draw(Rng::campaign_stream(7, CampaignStream::Chassis));
+        let xf = draw(Rng::campaign_stream(8, CampaignStream::Chassis));
         assert_eq!(xa, xb);
         assert_ne!(xa, xc);
         assert_ne!(xa, xd);
+        assert_ne!(xe, xf);
+        assert_ne!(xe, draw(Rng::campaign_stream(7, CampaignStream::Chip1)));
     }
 
     #[test]

@@ -10,8 +10,10 @@ use std::f64::consts::TAU;
 use crate::floorplan::{Floor, FloorPlan};
 use crate::kinematics::{body_rates_from_euler, rotation_zyx, Mat3, Vec3};
 use crate::planner::{Motion, Planner, Pose};
+use crate::platform::Platform;
 use crate::profile::{bump_profile, duration_steps, move_profile, Limits, Pieces};
-use crate::rng::{Rng, Stream};
+use crate::rng::Rng;
+use crate::SessionSpec;
 
 /// The simulation step (200 Hz).
 pub const SIM_DT: f64 = 0.005;
@@ -49,6 +51,7 @@ pub struct BodyState {
     pub bumping: bool,
 }
 
+#[derive(Clone, Debug, PartialEq)]
 struct Sinusoid {
     amplitude: f64,
     omega: f64,
@@ -67,8 +70,10 @@ fn sinusoids(components: &[Sinusoid], t: f64) -> [f64; 3] {
     out
 }
 
-/// The chassis' tilt behaviour (per session).
-struct Chassis {
+/// The chassis' tilt behaviour: static tilt, suspension and vibration spectrum. A property of
+/// the robot, so one per campaign (`Platform`), the same in every domain.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chassis {
     pitch0: f64,
     roll0: f64,
     /// Static pitch per forward acceleration (rad per m/s^2): nose dips when braking. The
@@ -84,7 +89,7 @@ struct Chassis {
 }
 
 impl Chassis {
-    fn new(rng: &mut Rng) -> Chassis {
+    pub(crate) fn draw(rng: &mut Rng) -> Chassis {
         let tilt = |rng: &mut Rng, n: usize, deg: (f64, f64), hz: (f64, f64)| {
             (0..n)
                 .map(|_| Sinusoid {
@@ -241,15 +246,14 @@ const GL_NODES: [f64; 3] = [
 const GL_WEIGHTS: [f64; 3] = [5.0 / 18.0, 8.0 / 18.0, 5.0 / 18.0];
 
 impl Robot {
-    /// A robot at the dock, with its behaviour drawn from `plan_rng` and its chassis from
-    /// `chassis_rng`.
-    pub fn new(plan_rng: Rng, mut chassis_rng: Rng) -> Robot {
+    /// The platform's robot at the dock, with its trajectory drawn from `plan_rng`.
+    pub fn new(platform: &Platform, plan_rng: Rng) -> Robot {
         let plan = FloorPlan::flat();
         let dock = plan.dock;
         let mut robot = Robot {
-            planner: Planner::new(plan, plan_rng),
+            planner: Planner::new(plan, platform.planner_limits, plan_rng),
             floor: Floor::flat(),
-            chassis: Chassis::new(&mut chassis_rng),
+            chassis: platform.chassis.clone(),
             segment: Segment::new(Vec::new(), Vec::new(), 0..0),
             step: 0,
             state: Planar {
@@ -271,13 +275,10 @@ impl Robot {
         robot
     }
 
-    /// The robot of the session (seed, domain): the same behaviour and chassis as
-    /// `simulate_session` gives it.
-    pub fn for_session(seed: u64, domain_index: u32) -> Robot {
-        Robot::new(
-            Rng::stream(seed, domain_index, Stream::Plan),
-            Rng::stream(seed, domain_index, Stream::Chassis),
-        )
+    /// The robot of a session: the same chassis, limits and trajectory as `simulate_session`
+    /// gives it.
+    pub fn for_session(spec: &SessionSpec) -> Robot {
+        Robot::new(&Platform::of_session(spec), crate::platform::plan_rng(spec))
     }
 
     pub fn floor_plan(&self) -> &FloorPlan {

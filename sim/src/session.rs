@@ -13,27 +13,37 @@ use xslider_recording::{
 };
 
 use crate::floorplan::MagneticField;
-use crate::imu::{spec, Bno055};
+use crate::imu::{spec, stepper_field_ut, Bno055};
 use crate::kinematics::wrap_pi;
 use crate::network::{DeviceClock, Link, LinkKind, Sampler, LOSS_PROBABILITY};
+use crate::platform::{imu2_kinematic_mounting, plan_rng, session_key, Platform};
 use crate::rng::{Rng, Stream};
 use crate::robot::{Robot, SIM_DT};
 use crate::{
-    mounting_for_domain, slider_offset_cm, SessionSpec, SessionSummary, SimError, FUSION_OUTPUT_HZ,
-    IMU_RATE_HZ, MODEL_VERSION, SLAM_RATE_HZ,
+    mounting_for_domain, offset_from_centre_cm, slider_coordinate_cm, SessionSpec, SessionSummary,
+    SimError, Trajectory, FUSION_OUTPUT_HZ, IMU_RATE_HZ, MODEL_VERSION, SLAM_RATE_HZ,
 };
 
 /// 2021-06-01T08:00:00Z, ns since the Unix epoch: the campaign's first morning.
 pub const CAMPAIGN_START_NS: i64 = 1_622_534_400_000_000_000;
 
-/// The session id of a spec: `xslider-d<domain>-s<seed>`.
+/// The session id of a spec: `xslider-d<domain>-s<seed>`, with `-r<repetition>` after a
+/// domain's first session.
 pub fn session_id(spec: &SessionSpec) -> String {
-    format!("xslider-d{}-s{}", spec.domain_index, spec.seed)
+    match spec.repetition {
+        0 => format!("xslider-d{}-s{}", spec.domain_index, spec.seed),
+        r => format!("xslider-d{}-s{}-r{r}", spec.domain_index, spec.seed),
+    }
 }
 
-/// The session's start: one campaign day per slider position, at 08:00 UTC.
+/// The first session's start: one campaign day per slider position, at 08:00 UTC.
 pub fn start_ns_for_domain(domain_index: u32) -> i64 {
     CAMPAIGN_START_NS + i64::from(domain_index) * 86_400_000_000_000
+}
+
+/// A session's start: repetitions follow the first campaign's eight days, eight days each.
+pub fn start_ns_for_session(domain_index: u32, repetition: u32) -> i64 {
+    CAMPAIGN_START_NS + session_key(domain_index, repetition) as i64 * 86_400_000_000_000
 }
 
 /// SLAM noise: a Gauss-Markov part (the filter's slowly varying error) plus white noise.
@@ -163,6 +173,12 @@ fn validate(spec: &SessionSpec) -> Result<(), SimError> {
             spec.domain_index
         )));
     }
+    if !(spec.centre_slider_cm.is_finite() && spec.centre_slider_cm.abs() <= 50.0) {
+        return Err(SimError::InvalidSpec(format!(
+            "centre_slider_cm {} must lie within 50 cm of the slider's origin",
+            spec.centre_slider_cm
+        )));
+    }
     if !(spec.duration_s.is_finite() && spec.duration_s > 0.0 && spec.duration_s <= 7.0 * 86400.0) {
         return Err(SimError::InvalidSpec(format!(
             "duration_s {} must be positive and at most a week",
@@ -184,23 +200,36 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
     let session_path = dir.join(session_file_name(&id, spec.compressed));
     let manifest_path = dir.join(manifest_file_name(&id));
     let domain = spec.domain_index;
-    let start_ns = start_ns_for_domain(domain);
-    let stream = |tag| Rng::stream(spec.seed, domain, tag);
-    let (m1, m2, anchor) = mounting_for_domain(domain);
+    let start_ns = start_ns_for_session(domain, spec.repetition);
+    let key = session_key(domain, spec.repetition);
+    let stream = |tag| Rng::stream(spec.seed, key, tag);
+    let (m1, _, anchor) = mounting_for_domain(domain, spec.centre_slider_cm);
+    let m2 = imu2_kinematic_mounting(spec);
+    let platform = Platform::of_session(spec);
+    let stepper_ut = if spec.stepper_field {
+        stepper_field_ut(slider_coordinate_cm(domain), m2.yaw_rad)
+    } else {
+        [0.0; 3]
+    };
 
-    let mut robot = Robot::for_session(spec.seed, domain);
+    let mut robot = Robot::new(&platform, plan_rng(spec));
     let field = MagneticField::flat();
     let mut imus = [
+        // IMU1 is fixed to the robot, away from the stepper motor at the rail's end.
         Bno055::new(
             m1,
-            stream(Stream::ImuParams1),
+            &platform.imu1_chip,
+            [0.0; 3],
+            stream(Stream::TurnOn1),
             stream(Stream::ImuNoise1),
             stream(Stream::ImuSlow1),
             stream(Stream::Fusion1),
         ),
         Bno055::new(
             m2,
-            stream(Stream::ImuParams2),
+            &platform.imu2_chip,
+            stepper_ut,
+            stream(Stream::TurnOn2),
             stream(Stream::ImuNoise2),
             stream(Stream::ImuSlow2),
             stream(Stream::Fusion2),
@@ -268,9 +297,10 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
         Topic::Slider,
         to_ns(start_ns, 0.004),
         slider_clock.stamp(start_ns, 0.0),
+        // The slider reports its own coordinate, not the offset from the centre.
         Message::Slider {
             index: domain,
-            offset_cm: slider_offset_cm(domain),
+            offset_cm: slider_coordinate_cm(domain),
         },
     );
     let initial = robot.state();
@@ -403,13 +433,17 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
 }
 
 fn manifest(spec: &SessionSpec, id: &str, start_ns: i64) -> Manifest {
-    let (m1, m2, anchor) = mounting_for_domain(spec.domain_index);
+    // The mountings the physics used, relative to the turning centre: with the lever arm off,
+    // IMU2's is over the centre, so labels translated to it match its signals.
+    let (m1, _, anchor) = mounting_for_domain(spec.domain_index, spec.centre_slider_cm);
+    let m2 = imu2_kinematic_mounting(spec);
     let mut imus = BTreeMap::new();
     imus.insert("imu1".to_owned(), m1);
     imus.insert("imu2".to_owned(), m2);
     // Keys in alphabetical order: the bytes are the same whether or not serde_json keeps
     // insertion order (its `preserve_order` feature).
     let generator = serde_json::json!({
+        "centre_slider_cm": spec.centre_slider_cm,
         "compressed": spec.compressed,
         "domain_index": spec.domain_index,
         "duration_s": spec.duration_s,
@@ -419,12 +453,21 @@ fn manifest(spec: &SessionSpec, id: &str, start_ns: i64) -> Manifest {
         "imu_height_above_com_m": crate::imu::IMU_HEIGHT_ABOVE_COM,
         "imu_rate_hz": IMU_RATE_HZ,
         "internal_rate_hz": 1.0 / SIM_DT,
+        "lever_arm": spec.lever_arm,
         "loss_probability": LOSS_PROBABILITY,
+        "magnetometer": "raw: uncompensated, with the chip's hard iron and the stepper field",
         "magnetometer_rate_hz": spec::MAG_RATE_HZ,
         "model_version": MODEL_VERSION,
+        "repetition": spec.repetition,
         "seed": spec.seed,
         "simulator": "xslider-sim",
         "slam_rate_hz": SLAM_RATE_HZ,
+        "slider_coordinate_cm": slider_coordinate_cm(spec.domain_index),
+        "stepper_field": spec.stepper_field,
+        "trajectory": match spec.trajectory {
+            Trajectory::OwnSession => "own session",
+            Trajectory::ReplayDomain0 => "replay of domain 0's session",
+        },
         "version": env!("CARGO_PKG_VERSION"),
     });
     Manifest {
@@ -432,7 +475,7 @@ fn manifest(spec: &SessionSpec, id: &str, start_ns: i64) -> Manifest {
         session_id: id.to_owned(),
         source: "simulated".to_owned(),
         domain_index: spec.domain_index,
-        slider_offset_cm: slider_offset_cm(spec.domain_index),
+        slider_offset_cm: offset_from_centre_cm(spec.domain_index, spec.centre_slider_cm),
         imus,
         slam_anchor: anchor,
         units: Units::bno055(),

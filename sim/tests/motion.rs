@@ -6,11 +6,18 @@ use xslider_sim::kinematics::{
     sensor_to_body, sub, Mat3, Vec3, GRAVITY,
 };
 use xslider_sim::planner::{MAX_ACCEL, MAX_SPEED, MAX_YAW_ACCEL, MAX_YAW_RATE, ROBOT_RADIUS};
-use xslider_sim::{mounting_for_domain, noiseless_imu, Robot, SIM_DT};
+use xslider_sim::{
+    mounting_for_domain, noiseless_imu, Robot, SessionSpec, DEFAULT_CENTRE_SLIDER_CM, SIM_DT,
+};
+
+/// The robot of the campaign `seed`'s session in `domain`.
+fn robot(seed: u64, domain: u32) -> Robot {
+    Robot::for_session(&SessionSpec::with_duration(domain, 60.0, seed))
+}
 
 #[test]
 fn the_robot_stays_on_the_floor_and_within_its_limits() {
-    let mut robot = Robot::for_session(11, 2);
+    let mut robot = robot(11, 2);
     let plan = robot.floor_plan().clone();
     let (mut bumps, mut spin_steps, mut rest_steps, mut fast_steps) = (0, 0, 0, 0);
     let mut was_bumping = false;
@@ -101,8 +108,8 @@ fn exp_so3(phi: Vec3) -> Mat3 {
 /// reproduces the attitude.
 #[test]
 fn integrating_the_noiseless_imu_reproduces_the_trajectory() {
-    let (_, imu2, _) = mounting_for_domain(7);
-    let mut robot = Robot::for_session(5, 7);
+    let (_, imu2, _) = mounting_for_domain(7, DEFAULT_CENTRE_SLIDER_CM);
+    let mut robot = robot(5, 7);
     let start = noiseless_imu(&robot.state(), &imu2);
     let mut p = start.position;
     let mut v = [0.0; 3];
@@ -178,8 +185,8 @@ fn angle_between(a: &Mat3, b: &Mat3) -> f64 {
 #[test]
 fn paired_imus_differ_by_the_rigid_body_terms_of_their_offset() {
     for domain in 0..8 {
-        let (imu1, imu2, _) = mounting_for_domain(domain);
-        let mut robot = Robot::for_session(3, domain);
+        let (imu1, imu2, _) = mounting_for_domain(domain, DEFAULT_CENTRE_SLIDER_CM);
+        let mut robot = robot(3, domain);
         let r = |m: &ImuMounting| [m.x_m, m.y_m, 0.0];
         let dr = sub(r(&imu2), r(&imu1));
         let mut max_diff: f64 = 0.0;
@@ -213,7 +220,7 @@ fn paired_imus_differ_by_the_rigid_body_terms_of_their_offset() {
 /// reads +g on z.
 #[test]
 fn resting_sensors_read_gravity_in_their_own_frame() {
-    let robot = Robot::for_session(1, 0);
+    let robot = robot(1, 0);
     let s = robot.state();
     assert_eq!(s.speed, 0.0);
     let m = ImuMounting {

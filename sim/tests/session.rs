@@ -8,6 +8,7 @@ use xslider_sim::floorplan::FloorPlan;
 use xslider_sim::planner::MAX_SPEED;
 use xslider_sim::{
     mounting_for_domain, simulate_session, start_ns_for_domain, Scale, SessionSpec, SimError,
+    DEFAULT_CENTRE_SLIDER_CM,
 };
 
 struct Read {
@@ -51,10 +52,8 @@ fn a_smoke_session_reads_back_with_the_expected_rates_and_contents() {
     let dir = tempfile::tempdir().unwrap();
     let domain = 5;
     let spec = SessionSpec {
-        domain_index: domain,
-        duration_s: 30.0,
-        seed: 42,
         compressed: false,
+        ..SessionSpec::with_duration(domain, 30.0, 42)
     };
     let summary = simulate_session(&spec, dir.path()).unwrap();
     assert_eq!(summary.session_id, "xslider-d5-s42");
@@ -164,7 +163,7 @@ fn a_smoke_session_reads_back_with_the_expected_rates_and_contents() {
 
     // The robot (its centre of mass, from the SLAM anchor) stays in the flat and under its
     // speed limit, and it does move.
-    let (_, _, anchor) = mounting_for_domain(domain);
+    let (_, _, anchor) = mounting_for_domain(domain, DEFAULT_CENTRE_SLIDER_CM);
     let plan = FloorPlan::flat();
     let mut poses: Vec<(i64, [f64; 2])> = of(Topic::Slam)
         .iter()
@@ -198,11 +197,13 @@ fn a_smoke_session_reads_back_with_the_expected_rates_and_contents() {
 
     // The manifest.
     let manifest = validate_manifest(&summary.manifest_path).unwrap();
-    let (imu1, imu2, anchor) = mounting_for_domain(domain);
+    let (imu1, imu2, anchor) = mounting_for_domain(domain, DEFAULT_CENTRE_SLIDER_CM);
     assert_eq!(manifest.session_id, summary.session_id);
     assert_eq!(manifest.source, "simulated");
     assert_eq!(manifest.domain_index, domain);
-    assert_eq!(manifest.slider_offset_cm, 4.6);
+    // The slider message carries the slider's own coordinate, the manifest the offset from the
+    // turning centre (3.1 cm on the slider).
+    assert_eq!(manifest.slider_offset_cm, 1.5);
     assert_eq!(manifest.imus["imu1"], imu1);
     assert_eq!(manifest.imus["imu2"], imu2);
     assert_eq!(manifest.slam_anchor, anchor);
@@ -216,12 +217,7 @@ fn a_smoke_session_reads_back_with_the_expected_rates_and_contents() {
 #[test]
 fn the_same_spec_gives_identical_files_and_other_seeds_or_domains_differ() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = SessionSpec {
-        domain_index: 2,
-        duration_s: 12.0,
-        seed: 7,
-        compressed: true,
-    };
+    let spec = SessionSpec::with_duration(2, 12.0, 7);
     let a = simulate_session(&spec, &dir.path().join("a")).unwrap();
     let b = simulate_session(&spec, &dir.path().join("b")).unwrap();
     let bytes = |p: &Path| std::fs::read(p).unwrap();
@@ -248,7 +244,8 @@ fn the_same_spec_gives_identical_files_and_other_seeds_or_domains_differ() {
     .unwrap();
     assert_ne!(bytes(&a.session_path), bytes(&other_seed.session_path));
     assert_ne!(imu1(&a.session_path), imu1(&other_seed.session_path));
-    // Another domain with the same seed draws other random streams too (IMU1 does not move).
+    // Another domain of the campaign is another session: the same chips, other session draws
+    // (turn-on bias, noise, timing), so even IMU1, which does not move, differs.
     let other_domain = simulate_session(
         &SessionSpec {
             domain_index: 3,
@@ -264,10 +261,8 @@ fn the_same_spec_gives_identical_files_and_other_seeds_or_domains_differ() {
 fn specs_and_scales_are_checked() {
     let dir = tempfile::tempdir().unwrap();
     let bad = SessionSpec {
-        domain_index: 8,
-        duration_s: 10.0,
-        seed: 0,
         compressed: false,
+        ..SessionSpec::with_duration(8, 10.0, 0)
     };
     assert!(matches!(
         simulate_session(&bad, dir.path()),
@@ -288,8 +283,8 @@ fn specs_and_scales_are_checked() {
     assert_eq!(Scale::Paper.session_duration_s(), 24_300.0);
     assert_eq!(Scale::Smoke.session_duration_s(), 120.0);
     for d in 0..8 {
-        let (imu1, imu2, anchor) = mounting_for_domain(d);
-        assert!((imu2.x_m - (-0.004 + 0.01 * d as f64)).abs() < 1e-15);
+        let (imu1, imu2, anchor) = mounting_for_domain(d, DEFAULT_CENTRE_SLIDER_CM);
+        assert!((imu2.x_m - (-0.004 - 0.031 + 0.01 * d as f64)).abs() < 1e-15);
         assert_eq!((imu1.x_m, imu1.y_m), (-0.05, 0.045));
         assert_eq!((anchor.x_m, anchor.y_m), (0.12, 0.0));
     }
@@ -303,10 +298,8 @@ fn the_recorded_difference_between_the_imus_is_the_centripetal_term_of_their_off
     let dir = tempfile::tempdir().unwrap();
     let domain = 7;
     let spec = SessionSpec {
-        domain_index: domain,
-        duration_s: 90.0,
-        seed: 1,
         compressed: false,
+        ..SessionSpec::with_duration(domain, 90.0, 1)
     };
     let summary = simulate_session(&spec, dir.path()).unwrap();
     let r = read(&summary.session_path);
@@ -346,7 +339,7 @@ fn the_recorded_difference_between_the_imus_is_the_centripetal_term_of_their_off
     let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
     let sxx: f64 = xs.iter().map(|x| (x - mx) * (x - mx)).sum();
     let slope = sxy / sxx;
-    let (imu1, imu2, _) = mounting_for_domain(domain);
+    let (imu1, imu2, _) = mounting_for_domain(domain, DEFAULT_CENTRE_SLIDER_CM);
     let dx = imu2.x_m - imu1.x_m;
     assert!(sxx / n > 0.05, "the robot turned in place");
     assert!(

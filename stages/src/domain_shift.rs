@@ -1,16 +1,58 @@
-//! `domain-shift`: the paper's Wasserstein analysis. Per domain, the CDF of the raw
-//! acceleration's L2 norm; between every two domains, the 1D Wasserstein distance of those
-//! distributions, as `scipy.stats.wasserstein_distance` defines it (the area between the two
-//! empirical CDFs).
+//! `domain-shift`: the paper's Wasserstein analysis, and the quantities a lever arm changes.
+//!
+//! Per domain and quantity, the empirical distribution of one scalar per synced sample; between
+//! every two domains, the 1D Wasserstein distance of those distributions, as
+//! `scipy.stats.wasserstein_distance` defines it (the area between the two empirical CDFs).
+//!
+//! An accelerometer at `r` from the point the robot turns about (body frame) reads
+//! `f = R^T (a_c - g) + alpha x r + omega x (omega x r)` plus its own errors. Moving IMU2 along
+//! the slider changes `r` only, so only the last two terms carry the domain: the centripetal
+//! `-omega^2 r` (along the offset) and the tangential `alpha r` (across it), both horizontal for
+//! a level robot turning about z. One centimetre at a 1.7 rad/s turn is 0.03 m/s^2, and only
+//! while turning. The `quantities` parameter picks what is compared:
+//!
+//! | quantity | per sample | why |
+//! |---|---|---|
+//! | `acc_norm` | `|f|` of the `imu` chip | the paper's (Fig. raw acceleration). Gravity dominates it: the lever-arm terms are horizontal and enter `sqrt(g^2 + h^2)` only at second order, `h^2 / 2g`, so a 3 cm/s^2 term moves it by 0.05 mm/s^2 |
+//! | `horizontal_specific_force` | `hypot(f_x, f_y)` of the `imu` chip | where the centripetal and tangential terms live, at first order. Invariant to the chip's mounting yaw, so no manifest is needed |
+//! | `imu_difference` | `|f2 - f1|`, both turned into body axes by their manifest yaw | the common centre acceleration and gravity cancel; what is left is `alpha x b + omega x (omega x b)` with the baseline `b = r2 - r1`, plus the two chips' bias, scale and noise differences |
+//! | `radial_difference` | `(f2 - f1) . b / |b|` | the gyro-free centripetal proxy: along the baseline the tangential term vanishes and the rigid-body part is exactly `-|omega_perp|^2 |b|`, so no gyroscope is needed to isolate the centripetal term |
+//!
+//! Gravity leakage into `horizontal_specific_force`: a tilt `theta` of the chip's z axis from the
+//! vertical puts `g sin(theta)`, 0.17 m/s^2 per degree, into the horizontal components, several
+//! times the lever-arm term per centimetre. It lowers the contrast without creating a shift: the
+//! static tilt and the pitch and roll that follow the centre's acceleration belong to
+//! the chassis, the same in every domain of one platform, so they move every domain's
+//! distribution alike and dilute the W1 between domains (a fixed offset inside the norm); a
+//! session's own floor slopes and turn-on bias do differ between sessions and set
+//! the floor under which a lever-arm shift cannot be seen. The differences cancel gravity (both
+//! chips ride one rigid platform) up to a chip's own tilt against the platform, which the
+//! manifest does not record, and a residual timing offset `dt` between the chips, which turns
+//! the common jerk into `jerk * dt` of difference.
+//!
+//! How a shift grows: per quantity, the Spearman rank correlation of the off-diagonal cells
+//! `W1(i, j)`, `i < j`, with `|i - j|`, and, where every manifest gives IMU2's offset, with
+//! `|d_i - d_j|`, `d_i` the distance of domain i's IMU2 from the centre (the manifest's offsets are
+//! relative to it). A shift that follows the lever arm grows with the latter; with the centre
+//! inside the slider's range the two disagree, because domains mirror about it. The differences'
+//! lever arm is the chips' baseline `|b|`, not IMU2's distance from the centre, so for them the
+//! correlation with `| |b|_i - |b|_j |` is reported too.
+//!
+//! Metrics: `w1.<quantity>.<a>_<b>` for every pair of domains `a < b`,
+//! `w1.<quantity>.spearman_index`, `w1.<quantity>.spearman_centre_distance`,
+//! `w1.<quantity>.spearman_baseline` (differences only; each Spearman only where it is defined,
+//! which takes three domains), `centre_distance_m.<domain>`, and for `acc_norm` the paper's
+//! adjacent-domain keys `w_<a>_<a+1>`.
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int64Array};
+use arrow::array::{ArrayRef, Float64Array, Int64Array, StringArray};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{
-    Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
+    Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };
+use xslider_recording::{ImuMounting, Manifest};
 
 use crate::describe::quantile_sorted;
 use crate::label::valid_column;
@@ -18,6 +60,107 @@ use crate::table::{numeric_column, read_table_columns, write_table};
 use crate::StagesError;
 
 pub struct DomainShift;
+
+/// What `domain-shift` compares across domains (see the module doc for the physics of each).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ShiftQuantity {
+    AccNorm,
+    HorizontalSpecificForce,
+    ImuDifference,
+    RadialDifference,
+}
+
+impl ShiftQuantity {
+    pub const ALL: [ShiftQuantity; 4] = [
+        ShiftQuantity::AccNorm,
+        ShiftQuantity::HorizontalSpecificForce,
+        ShiftQuantity::ImuDifference,
+        ShiftQuantity::RadialDifference,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            ShiftQuantity::AccNorm => "acc_norm",
+            ShiftQuantity::HorizontalSpecificForce => "horizontal_specific_force",
+            ShiftQuantity::ImuDifference => "imu_difference",
+            ShiftQuantity::RadialDifference => "radial_difference",
+        }
+    }
+    pub fn from_name(name: &str) -> Option<ShiftQuantity> {
+        ShiftQuantity::ALL.into_iter().find(|q| q.name() == name)
+    }
+    /// The differences need both chips and their mountings; the others read one chip.
+    fn needs_both_imus(self) -> bool {
+        matches!(
+            self,
+            ShiftQuantity::ImuDifference | ShiftQuantity::RadialDifference
+        )
+    }
+}
+
+/// One chip's acceleration at the valid samples, in its own sensor axes (m/s^2).
+pub type Acceleration = [Vec<f64>; 3];
+
+/// Both chips of one domain at the same instants, with their mountings from the manifest.
+pub struct ImuPair<'a> {
+    pub imu1: (&'a Acceleration, &'a ImuMounting),
+    pub imu2: (&'a Acceleration, &'a ImuMounting),
+}
+
+/// Sensor axes into body axes: the sensor frame is the body frame turned by the mounting yaw.
+fn sensor_to_body(v: [f64; 3], yaw_rad: f64) -> [f64; 3] {
+    let (s, c) = yaw_rad.sin_cos();
+    [c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]
+}
+
+fn body_difference(pair: &ImuPair<'_>, k: usize) -> [f64; 3] {
+    let at = |(acc, mounting): (&Acceleration, &ImuMounting)| {
+        sensor_to_body([acc[0][k], acc[1][k], acc[2][k]], mounting.yaw_rad)
+    };
+    let (f1, f2) = (at(pair.imu1), at(pair.imu2));
+    [f2[0] - f1[0], f2[1] - f1[1], f2[2] - f1[2]]
+}
+
+/// The quantity's value at every sample. `selected` is the `imu` chip; `pair` is required for
+/// the differences.
+pub fn quantity_samples(
+    quantity: ShiftQuantity,
+    selected: &Acceleration,
+    pair: Option<&ImuPair<'_>>,
+) -> Vec<f64> {
+    let n = selected[0].len();
+    match quantity {
+        ShiftQuantity::AccNorm => (0..n)
+            .map(|k| {
+                (selected[0][k].powi(2) + selected[1][k].powi(2) + selected[2][k].powi(2)).sqrt()
+            })
+            .collect(),
+        ShiftQuantity::HorizontalSpecificForce => (0..n)
+            .map(|k| selected[0][k].hypot(selected[1][k]))
+            .collect(),
+        ShiftQuantity::ImuDifference => {
+            let pair = pair.expect("the differences are given both chips");
+            (0..pair.imu1.0[0].len())
+                .map(|k| {
+                    let d = body_difference(pair, k);
+                    (d[0].powi(2) + d[1].powi(2) + d[2].powi(2)).sqrt()
+                })
+                .collect()
+        }
+        ShiftQuantity::RadialDifference => {
+            let pair = pair.expect("the differences are given both chips");
+            let (m1, m2) = (pair.imu1.1, pair.imu2.1);
+            // Both chips sit at one height on the platform, so the baseline is horizontal.
+            let (bx, by) = (m2.x_m - m1.x_m, m2.y_m - m1.y_m);
+            let length = bx.hypot(by);
+            (0..pair.imu1.0[0].len())
+                .map(|k| {
+                    let d = body_difference(pair, k);
+                    (d[0] * bx + d[1] * by) / length
+                })
+                .collect()
+        }
+    }
+}
 
 /// W1 between two empirical distributions: integral of |U(x) - V(x)| over x, with sorted inputs.
 pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
@@ -47,19 +190,138 @@ pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
     total
 }
 
+/// The n x n matrix of W1 between sorted samples. The distance is symmetric bit for bit (the same
+/// sums in the same order), so each pair is computed once.
+pub fn wasserstein_matrix(sorted: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let n = sorted.len();
+    let mut matrix = vec![vec![0.0; n]; n];
+    for i in 0..n {
+        for j in i + 1..n {
+            let w = wasserstein_1d(&sorted[i], &sorted[j]);
+            matrix[i][j] = w;
+            matrix[j][i] = w;
+        }
+    }
+    matrix
+}
+
+/// Values closer than this rank as ties: below it a difference is the float arithmetic's, not the
+/// data's (equal slider spacings written in decimal, or W1 of exactly scaled samples).
+const RANK_RESOLUTION: f64 = 1e-12;
+
+/// Average ranks (1-based), ties sharing the mean of their positions, as `scipy.stats.rankdata`.
+fn average_ranks(values: &[f64]) -> Vec<f64> {
+    let keys: Vec<f64> = values
+        .iter()
+        .map(|v| (v / RANK_RESOLUTION).round())
+        .collect();
+    let mut order: Vec<usize> = (0..keys.len()).collect();
+    order.sort_by(|&a, &b| keys[a].total_cmp(&keys[b]));
+    let mut ranks = vec![0.0; keys.len()];
+    let mut start = 0;
+    while start < order.len() {
+        let mut end = start + 1;
+        while end < order.len() && keys[order[end]] == keys[order[start]] {
+            end += 1;
+        }
+        let rank = (start + end + 1) as f64 / 2.0;
+        for &k in &order[start..end] {
+            ranks[k] = rank;
+        }
+        start = end;
+    }
+    ranks
+}
+
+/// Spearman's rank correlation (Pearson's of the average ranks, as `scipy.stats.spearmanr`);
+/// None where it is undefined: fewer than two pairs or a constant variable.
+pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
+    if x.len() != y.len() || x.len() < 2 {
+        return None;
+    }
+    let (rx, ry) = (average_ranks(x), average_ranks(y));
+    let mean = (x.len() + 1) as f64 / 2.0;
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in rx.iter().zip(&ry) {
+        sxy += (a - mean) * (b - mean);
+        sxx += (a - mean).powi(2);
+        syy += (b - mean).powi(2);
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
+}
+
+/// Spearman of the off-diagonal cells `matrix[i][j]`, `i < j`, with `|coordinate_i - coordinate_j|`.
+pub fn shift_growth(matrix: &[Vec<f64>], coordinates: &[f64]) -> Option<f64> {
+    let (mut w, mut apart) = (Vec::new(), Vec::new());
+    for i in 0..matrix.len() {
+        for j in i + 1..matrix.len() {
+            w.push(matrix[i][j]);
+            apart.push((coordinates[i] - coordinates[j]).abs());
+        }
+    }
+    spearman(&w, &apart)
+}
+
+fn bad_input(message: String) -> StageError {
+    StageError::bad_input(message)
+}
+
+fn read_acceleration(
+    synced: &RecordBatch,
+    imu: &str,
+    valid: &[bool],
+) -> Result<Acceleration, StageError> {
+    let mut out: Acceleration = Default::default();
+    for (axis, column) in ["acc_x", "acc_y", "acc_z"].iter().zip(out.iter_mut()) {
+        let values = numeric_column(synced, &format!("{imu}_{axis}"))
+            .map_err(StagesError::into_stage_error)?;
+        *column = values
+            .iter()
+            .zip(valid)
+            .filter(|(_, ok)| **ok)
+            .map(|(v, _)| *v)
+            .collect();
+    }
+    Ok(out)
+}
+
+fn read_manifest(path: &std::path::Path) -> Result<Manifest, StageError> {
+    let bytes = std::fs::read(path)?;
+    serde_json::from_slice(&bytes).map_err(|e| {
+        StagesError::BadFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
+        .into_stage_error()
+    })
+}
+
 impl Stage for DomainShift {
     fn kind(&self) -> &'static str {
         "domain-shift"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: one row group per quantity (a `quantity` column) and the growth metrics.
+        2
     }
     fn doc(&self) -> &'static str {
-        "Per domain the CDF of the raw acceleration's L2 norm, and the matrix of 1D Wasserstein distances between domains (scipy.stats.wasserstein_distance)."
+        "Per domain and quantity (the paper's raw acceleration norm, the horizontal specific force, the IMU2-IMU1 difference and its component along the chips' baseline) the CDF, the matrix of 1D Wasserstein distances between domains (scipy.stats.wasserstein_distance), and how those grow with the domain index and with the distance from the centre (Spearman)."
     }
     fn params(&self) -> Vec<ParamSpec> {
+        let names: Vec<&'static str> = ShiftQuantity::ALL.iter().map(|q| q.name()).collect();
         vec![
-            ParamSpec::choice("imu", &["imu1", "imu2"], "whose acceleration").default_str("imu2"),
+            ParamSpec::choice(
+                "imu",
+                &["imu1", "imu2"],
+                "whose acceleration `acc_norm` and `horizontal_specific_force` read (the differences read both)",
+            )
+            .default_str("imu2"),
+            ParamSpec::list(
+                "quantities",
+                ParamType::Choice(names),
+                "what is compared across domains, each analysed on its own",
+            )
+            .default_value(ParamValue::List(vec![ParamValue::Str("acc_norm".into())])),
             ParamSpec::int(
                 "cdf_points",
                 "probability levels at which each CDF is tabulated",
@@ -80,89 +342,200 @@ impl Stage for DomainShift {
             OutputSpec {
                 name: "cdf",
                 format: "parquet",
-                doc: "domain, probability, acc_norm_ms2: each domain's quantile function",
+                doc: "quantity, domain, probability, value_ms2: each domain's quantile function per quantity",
             },
             OutputSpec {
                 name: "wasserstein",
                 format: "parquet",
-                doc: "domain_a, domain_b, distance_ms2",
+                doc: "quantity, domain_a, domain_b, distance_ms2",
             },
         ]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let imu = ctx.string("imu")?.to_owned();
+        let mut quantities = Vec::new();
+        for name in ctx.strings("quantities")? {
+            let quantity = ShiftQuantity::from_name(&name)
+                .ok_or_else(|| StageError::internal(format!("unchecked quantity `{name}`")))?;
+            if quantities.contains(&quantity) {
+                return Err(bad_input(format!("quantity `{name}` is listed twice")));
+            }
+            quantities.push(quantity);
+        }
+        if quantities.is_empty() {
+            return Err(bad_input("`quantities` is empty: name at least one".into()));
+        }
+        let needs_both = quantities.iter().any(|q| q.needs_both_imus());
+
         let mut domains = Vec::new();
+        // Per quantity, per domain: sorted samples.
+        let mut samples: Vec<Vec<Vec<f64>>> = vec![Vec::new(); quantities.len()];
+        // IMU2's distance from the centre per domain, while every manifest gives it.
+        let mut centre_distances_m: Option<Vec<f64>> = Some(Vec::new());
+        // The length of the IMU1-IMU2 baseline per domain, likewise.
+        let mut baselines_m: Option<Vec<f64>> = Some(Vec::new());
         for (i, input) in ctx.input("synced")?.iter().enumerate() {
             let domain = match input.axes.get("domain") {
                 Some(ParamValue::Int(d)) => *d,
                 _ => i as i64,
             };
-            let wanted = [
-                "valid".to_owned(),
-                format!("{imu}_acc_x"),
-                format!("{imu}_acc_y"),
-                format!("{imu}_acc_z"),
-            ];
+            let mut chips = vec![imu.clone()];
+            if needs_both {
+                for chip in ["imu1", "imu2"] {
+                    if !chips.iter().any(|c| c == chip) {
+                        chips.push(chip.to_owned());
+                    }
+                }
+            }
+            let mut wanted = vec!["valid".to_owned()];
+            for chip in &chips {
+                wanted.extend(["acc_x", "acc_y", "acc_z"].map(|a| format!("{chip}_{a}")));
+            }
             let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
             let synced = read_table_columns(input.path("synced")?, &wanted)
                 .map_err(StagesError::into_stage_error)?;
             let valid = valid_column(&synced).map_err(StagesError::into_stage_error)?;
-            let c: Vec<Vec<f64>> = ["acc_x", "acc_y", "acc_z"]
-                .iter()
-                .map(|a| numeric_column(&synced, &format!("{imu}_{a}")))
-                .collect::<Result<_, _>>()
-                .map_err(StagesError::into_stage_error)?;
-            let mut norms: Vec<f64> = (0..valid.len())
-                .filter(|&k| valid[k])
-                .map(|k| (c[0][k].powi(2) + c[1][k].powi(2) + c[2][k].powi(2)).sqrt())
-                .collect();
-            norms.sort_by(|a, b| a.partial_cmp(b).expect("valid samples are finite"));
-            domains.push((domain, norms));
+            let manifest = match input.path("manifest") {
+                Ok(path) => Some(read_manifest(path)?),
+                Err(_) => None,
+            };
+            let mounting = |chip: &str| manifest.as_ref().and_then(|m| m.imus.get(chip)).copied();
+            let imu2_mounting = mounting("imu2");
+            centre_distances_m = match (centre_distances_m, imu2_mounting) {
+                (Some(mut d), Some(m)) => {
+                    d.push(m.x_m.hypot(m.y_m));
+                    Some(d)
+                }
+                _ => None,
+            };
+            baselines_m = match (baselines_m, mounting("imu1"), imu2_mounting) {
+                (Some(mut b), Some(m1), Some(m2)) => {
+                    b.push((m2.x_m - m1.x_m).hypot(m2.y_m - m1.y_m));
+                    Some(b)
+                }
+                _ => None,
+            };
+            let selected = read_acceleration(&synced, &imu, &valid)?;
+            let both = if needs_both {
+                let (Some(m1), Some(m2)) = (mounting("imu1"), imu2_mounting) else {
+                    return Err(bad_input(format!(
+                        "input `{}`: the differences need both IMUs' mountings from the manifest (a `sync` node passes it on)",
+                        input.source
+                    )));
+                };
+                if (m2.x_m - m1.x_m).hypot(m2.y_m - m1.y_m) == 0.0 {
+                    return Err(bad_input(format!(
+                        "input `{}`: IMU1 and IMU2 share one position, so the differences have no baseline",
+                        input.source
+                    )));
+                }
+                Some((
+                    read_acceleration(&synced, "imu1", &valid)?,
+                    m1,
+                    read_acceleration(&synced, "imu2", &valid)?,
+                    m2,
+                ))
+            } else {
+                None
+            };
+            let pair = both.as_ref().map(|(a1, m1, a2, m2)| ImuPair {
+                imu1: (a1, m1),
+                imu2: (a2, m2),
+            });
+            for (q, quantity) in quantities.iter().enumerate() {
+                let mut values: Vec<f64> = quantity_samples(*quantity, &selected, pair.as_ref())
+                    .into_iter()
+                    .filter(|v| v.is_finite())
+                    .collect();
+                values.sort_by(f64::total_cmp);
+                samples[q].push(values);
+            }
+            domains.push(domain);
             ctx.check_cancelled()?;
         }
-        let points = ctx.int("cdf_points")? as usize;
-        let (mut d_col, mut p_col, mut v_col) = (Vec::new(), Vec::new(), Vec::new());
-        for (d, norms) in &domains {
-            for k in 0..points {
-                let p = k as f64 / (points - 1) as f64;
-                d_col.push(*d);
-                p_col.push(p);
-                v_col.push(quantile_sorted(norms, p));
+        if let Some(distances) = &centre_distances_m {
+            for (domain, d) in domains.iter().zip(distances) {
+                ctx.metric(&format!("centre_distance_m.{domain}"), *d);
             }
+        }
+
+        let points = ctx.int("cdf_points")? as usize;
+        let (mut cq_col, mut d_col, mut p_col, mut v_col) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut wq_col, mut a_col, mut b_col, mut w_col) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let domain_coordinates: Vec<f64> = domains.iter().map(|d| *d as f64).collect();
+        for (quantity, sorted) in quantities.iter().zip(&samples) {
+            let name = quantity.name();
+            for (d, values) in domains.iter().zip(sorted) {
+                for k in 0..points {
+                    let p = k as f64 / (points - 1) as f64;
+                    cq_col.push(name);
+                    d_col.push(*d);
+                    p_col.push(p);
+                    v_col.push(quantile_sorted(values, p));
+                }
+            }
+            let matrix = wasserstein_matrix(sorted);
+            for (i, a) in domains.iter().enumerate() {
+                for (j, b) in domains.iter().enumerate() {
+                    let w = matrix[i][j];
+                    wq_col.push(name);
+                    a_col.push(*a);
+                    b_col.push(*b);
+                    w_col.push(w);
+                    if a < b {
+                        ctx.metric(&format!("w1.{name}.{a}_{b}"), w);
+                    }
+                    // The paper's quantity keeps the keys it has always had.
+                    if *quantity == ShiftQuantity::AccNorm && *b == a + 1 {
+                        ctx.metric(&format!("w_{a}_{b}"), w);
+                    }
+                }
+            }
+            if let Some(rho) = shift_growth(&matrix, &domain_coordinates) {
+                ctx.metric(&format!("w1.{name}.spearman_index"), rho);
+            }
+            if let Some(rho) = centre_distances_m
+                .as_ref()
+                .and_then(|d| shift_growth(&matrix, d))
+            {
+                ctx.metric(&format!("w1.{name}.spearman_centre_distance"), rho);
+            }
+            if let Some(rho) = baselines_m
+                .as_ref()
+                .filter(|_| quantity.needs_both_imus())
+                .and_then(|b| shift_growth(&matrix, b))
+            {
+                ctx.metric(&format!("w1.{name}.spearman_baseline"), rho);
+            }
+            ctx.check_cancelled()?;
         }
         let cdf = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
+                Field::new("quantity", DataType::Utf8, false),
                 Field::new("domain", DataType::Int64, false),
                 Field::new("probability", DataType::Float64, false),
-                Field::new("acc_norm_ms2", DataType::Float64, false),
+                Field::new("value_ms2", DataType::Float64, false),
             ])),
             vec![
-                Arc::new(Int64Array::from(d_col)) as ArrayRef,
+                Arc::new(StringArray::from(cq_col)) as ArrayRef,
+                Arc::new(Int64Array::from(d_col)),
                 Arc::new(Float64Array::from(p_col)),
                 Arc::new(Float64Array::from(v_col)),
             ],
         )
         .map_err(StagesError::from)?;
-        let (mut a_col, mut b_col, mut w_col) = (Vec::new(), Vec::new(), Vec::new());
-        for (a, u) in &domains {
-            for (b, v) in &domains {
-                let w = wasserstein_1d(u, v);
-                a_col.push(*a);
-                b_col.push(*b);
-                w_col.push(w);
-                if b == &(a + 1) {
-                    ctx.metric(&format!("w_{a}_{b}"), w);
-                }
-            }
-        }
         let matrix = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
+                Field::new("quantity", DataType::Utf8, false),
                 Field::new("domain_a", DataType::Int64, false),
                 Field::new("domain_b", DataType::Int64, false),
                 Field::new("distance_ms2", DataType::Float64, false),
             ])),
             vec![
-                Arc::new(Int64Array::from(a_col)) as ArrayRef,
+                Arc::new(StringArray::from(wq_col)) as ArrayRef,
+                Arc::new(Int64Array::from(a_col)),
                 Arc::new(Int64Array::from(b_col)),
                 Arc::new(Float64Array::from(w_col)),
             ],
@@ -178,7 +551,76 @@ impl Stage for DomainShift {
 
 #[cfg(test)]
 mod tests {
-    use super::wasserstein_1d;
+    use super::*;
+
+    const GRAVITY: f64 = 9.80665;
+    const IMU1: ImuMounting = ImuMounting {
+        x_m: -0.05,
+        y_m: 0.045,
+        yaw_rad: 0.012,
+    };
+
+    fn body_to_sensor(v: [f64; 3], yaw_rad: f64) -> [f64; 3] {
+        sensor_to_body(v, -yaw_rad)
+    }
+
+    /// A level robot spinning in place about its centre at rates 0.5 to 2 rad/s: a chip at `r`
+    /// reads only gravity and the centripetal `-omega^2 r`, in its own axes.
+    fn spinning(mounting: &ImuMounting) -> Acceleration {
+        let mut acc: Acceleration = Default::default();
+        for k in 0..500 {
+            let omega = 0.5 + 1.5 * k as f64 / 499.0;
+            let w2 = omega * omega;
+            let f = body_to_sensor(
+                [-w2 * mounting.x_m, -w2 * mounting.y_m, GRAVITY],
+                mounting.yaw_rad,
+            );
+            for axis in 0..3 {
+                acc[axis].push(f[axis]);
+            }
+        }
+        acc
+    }
+
+    /// Per domain (IMU2 at `x_m[i]`), the sorted samples of `quantity`, its W1 matrix, and the
+    /// Spearman against the domain index and against the distance from the centre.
+    fn analyse(quantity: ShiftQuantity, x_m: &[f64], y_m: f64) -> (Vec<Vec<f64>>, f64, f64) {
+        analyse_with(quantity, &IMU1, x_m, y_m)
+    }
+
+    fn analyse_with(
+        quantity: ShiftQuantity,
+        imu1_mounting: &ImuMounting,
+        x_m: &[f64],
+        y_m: f64,
+    ) -> (Vec<Vec<f64>>, f64, f64) {
+        let imu1 = spinning(imu1_mounting);
+        let mut sorted = Vec::new();
+        let mut centre = Vec::new();
+        for &x in x_m {
+            let m2 = ImuMounting {
+                x_m: x,
+                y_m,
+                yaw_rad: -0.008,
+            };
+            let imu2 = spinning(&m2);
+            let pair = ImuPair {
+                imu1: (&imu1, imu1_mounting),
+                imu2: (&imu2, &m2),
+            };
+            let mut values = quantity_samples(quantity, &imu2, Some(&pair));
+            values.sort_by(f64::total_cmp);
+            sorted.push(values);
+            centre.push(x.hypot(y_m));
+        }
+        let matrix = wasserstein_matrix(&sorted);
+        let index: Vec<f64> = (0..x_m.len()).map(|i| i as f64).collect();
+        (
+            matrix.clone(),
+            shift_growth(&matrix, &index).unwrap(),
+            shift_growth(&matrix, &centre).unwrap(),
+        )
+    }
 
     #[test]
     fn matches_scipy_on_known_cases() {
@@ -189,5 +631,125 @@ mod tests {
         assert!((wasserstein_1d(&[0.0], &[0.0, 1.0]) - 0.5).abs() < 1e-12);
         assert!((wasserstein_1d(&[3.4, 3.9, 7.5, 7.8], &[1.4, 4.5]) - 2.7).abs() < 1e-12);
         assert_eq!(wasserstein_1d(&[1.0, 2.0], &[1.0, 2.0]), 0.0);
+    }
+
+    #[test]
+    fn identical_samples_are_zero_apart_and_the_matrix_is_symmetric() {
+        let a: Vec<f64> = (0..300).map(|k| (k as f64 * 0.37).sin() + 9.8).collect();
+        let mut a_sorted = a.clone();
+        a_sorted.sort_by(f64::total_cmp);
+        let mut b_sorted: Vec<f64> = a.iter().map(|v| v + 0.01 * v.cos()).collect();
+        b_sorted.sort_by(f64::total_cmp);
+        let matrix = wasserstein_matrix(&[a_sorted.clone(), b_sorted.clone(), a_sorted.clone()]);
+        assert_eq!(wasserstein_1d(&a_sorted, &a_sorted), 0.0);
+        assert_eq!((matrix[0][0], matrix[1][1], matrix[0][2]), (0.0, 0.0, 0.0));
+        assert!(matrix[0][1] > 0.0);
+        assert_eq!(matrix[0][1], matrix[1][0]);
+        assert_eq!(matrix[0][1], wasserstein_1d(&b_sorted, &a_sorted));
+        assert_eq!(matrix[1][2], matrix[0][1]);
+    }
+
+    #[test]
+    fn spearman_on_a_known_matrix_equals_the_hand_computed_value() {
+        // Cells (0,1) (0,2) (0,3) (1,2) (1,3) (2,3): W 0.1 0.3 0.2 0.15 0.5 0.05, |i - j| 1 2 3 1 2 1.
+        // Ranks of W: 2 5 4 3 6 1; of |i - j| (ties averaged): 2 4.5 6 2 4.5 2. Both average 3.5;
+        // the centred ranks give sum xy = 12, sum xx = 15, sum yy = 17.5: rho = 12 / sqrt(262.5).
+        let matrix = vec![
+            vec![0.0, 0.1, 0.3, 0.2],
+            vec![0.1, 0.0, 0.15, 0.5],
+            vec![0.3, 0.15, 0.0, 0.05],
+            vec![0.2, 0.5, 0.05, 0.0],
+        ];
+        let rho = shift_growth(&matrix, &[0.0, 1.0, 2.0, 3.0]).unwrap();
+        assert!((rho - 12.0 / 262.5f64.sqrt()).abs() < 1e-12, "{rho}");
+        assert!((rho - 0.740_656_6).abs() < 1e-6, "{rho}");
+        // A shift that shrinks with distance is -1; a constant variable has no correlation.
+        assert_eq!(spearman(&[1.0, 2.0, 3.0], &[3.0, 2.0, 1.0]), Some(-1.0));
+        assert_eq!(spearman(&[1.0, 2.0, 3.0], &[2.0, 2.0, 2.0]), None);
+        assert_eq!(spearman(&[1.0], &[2.0]), None);
+    }
+
+    #[test]
+    fn a_pure_centripetal_lever_arm_grows_with_the_offset_in_every_lever_arm_quantity() {
+        // IMU2 further out in every domain: 1 to 8 cm ahead of the centre; IMU1 behind it on the
+        // same axis, so the chips' baseline, too, grows by 1 cm a domain.
+        let x_m: Vec<f64> = (1..=8).map(|i| i as f64 / 100.0).collect();
+        let imu1_on_axis = ImuMounting { y_m: 0.0, ..IMU1 };
+        for quantity in [
+            ShiftQuantity::HorizontalSpecificForce,
+            ShiftQuantity::ImuDifference,
+            ShiftQuantity::RadialDifference,
+        ] {
+            let (matrix, by_index, by_centre) = analyse_with(quantity, &imu1_on_axis, &x_m, 0.0);
+            assert!((by_index - 1.0).abs() < 1e-12, "{quantity:?}: {by_index}");
+            assert!((by_centre - 1.0).abs() < 1e-12, "{quantity:?}: {by_centre}");
+            assert!(matrix[0][1] > 0.0 && matrix[0][7] > matrix[0][1]);
+        }
+        // With IMU1 off the axis the differences scale with the baseline's length, not linearly
+        // in the index: they grow with it, but less than perfectly in rank.
+        let (_, by_index, _) = analyse(ShiftQuantity::ImuDifference, &x_m, 0.0);
+        assert!(by_index > 0.9 && by_index < 1.0, "{by_index}");
+        let baselines: Vec<f64> = x_m.iter().map(|x| (x - IMU1.x_m).hypot(IMU1.y_m)).collect();
+        let (matrix, _, _) = analyse(ShiftQuantity::ImuDifference, &x_m, 0.0);
+        let by_baseline = shift_growth(&matrix, &baselines).unwrap();
+        assert!((by_baseline - 1.0).abs() < 1e-12, "{by_baseline}");
+        // W1 of omega^2 r against omega^2 r' is |r - r'| E[omega^2]; over the grid of rates
+        // omega = 0.5 + 1.5 k / 499, E[omega^2] = 1.75 + 0.375 / 499.
+        let (matrix, _, _) = analyse(ShiftQuantity::HorizontalSpecificForce, &x_m, 0.0);
+        let mean_w2 = 1.75 + 0.375 / 499.0;
+        assert!(
+            (matrix[0][7] - 0.07 * mean_w2).abs() < 1e-9,
+            "{}",
+            matrix[0][7]
+        );
+    }
+
+    #[test]
+    fn the_gyro_free_proxy_is_the_centripetal_term_along_the_baseline() {
+        let m2 = ImuMounting {
+            x_m: 0.03,
+            y_m: -0.02,
+            yaw_rad: -0.008,
+        };
+        let (imu1, imu2) = (spinning(&IMU1), spinning(&m2));
+        let pair = ImuPair {
+            imu1: (&imu1, &IMU1),
+            imu2: (&imu2, &m2),
+        };
+        let baseline = (m2.x_m - IMU1.x_m).hypot(m2.y_m - IMU1.y_m);
+        let radial = quantity_samples(ShiftQuantity::RadialDifference, &imu2, Some(&pair));
+        let norm = quantity_samples(ShiftQuantity::ImuDifference, &imu2, Some(&pair));
+        for (k, (r, n)) in radial.iter().zip(&norm).enumerate() {
+            let omega = 0.5 + 1.5 * k as f64 / 499.0;
+            assert!((r + omega * omega * baseline).abs() < 1e-12, "{k}: {r}");
+            assert!((n - omega * omega * baseline).abs() < 1e-12, "{k}: {n}");
+        }
+    }
+
+    #[test]
+    fn with_the_centre_inside_the_slider_the_shift_follows_the_distance_not_the_index() {
+        // The centre between domains 3 and 4: domain i at (10 i - 35) mm mirrors domain 7 - i.
+        let x_m: Vec<f64> = (0..8).map(|i| (10 * i - 35) as f64 / 1000.0).collect();
+        let (matrix, by_index, by_centre) =
+            analyse(ShiftQuantity::HorizontalSpecificForce, &x_m, 0.0);
+        assert!((by_centre - 1.0).abs() < 1e-12, "{by_centre}");
+        assert!(by_index < 0.5, "{by_index}");
+        assert!(matrix[0][7] < 1e-12 && matrix[3][4] < 1e-12, "{matrix:?}");
+    }
+
+    #[test]
+    fn the_paper_quantity_is_the_norm_of_the_raw_acceleration() {
+        let acc: Acceleration = [vec![3.0, 0.0], vec![4.0, 0.0], vec![0.0, 9.0]];
+        assert_eq!(
+            quantity_samples(ShiftQuantity::AccNorm, &acc, None),
+            vec![5.0, 9.0]
+        );
+        assert_eq!(
+            quantity_samples(ShiftQuantity::HorizontalSpecificForce, &acc, None),
+            vec![5.0, 0.0]
+        );
+        for quantity in ShiftQuantity::ALL {
+            assert_eq!(ShiftQuantity::from_name(quantity.name()), Some(quantity));
+        }
     }
 }

@@ -1,7 +1,23 @@
 //! `evaluate`: integrates a method's predicted per-step displacements over each test sequence
-//! into a trajectory and compares it with the labels: final distance error, absolute
-//! trajectory error (RMS over the sequence) and, where the method predicts heading changes, the
-//! final heading error; percentiles as metrics and full CDFs as artifacts.
+//! into a trajectory and compares it with the labels; percentiles as metrics and full CDFs as
+//! artifacts. Every method is judged on the segmentation's test samples (the predictions must
+//! hold exactly those rows), with:
+//!
+//! - `final_distance_m`: distance between the predicted and true positions at the end;
+//! - `ate_m`: absolute trajectory error, RMS over the sequence's samples;
+//! - `heading_error_deg`, for every method: the course of travel at the sequence's end, the
+//!   direction from the position `course_distance_m` (straight line) before the end of the true
+//!   track to its end, against the direction of the predicted track between the same samples.
+//!   A trajectory metric, so it means the same for Cartesian, Polar, RoNIN and fusion; a sequence
+//!   whose true track never spans `course_distance_m` has none (`heading_sequences` counts those
+//!   that do);
+//! - `yaw_error_deg`, for methods that predict the robot's heading change (`dphi_rad`, the
+//!   fusion baseline): the error of the integrated heading change against the true one.
+//!
+//! The initial conditions a method was given (the predictions' schema metadata, written by
+//! `predictions_table`) become metrics, `given.initial_position`, `given.initial_heading` and
+//! `given.initial_velocity` (1: the truth, 0: not given or zero), so a comparison of methods
+//! shows what each was handed.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -9,13 +25,14 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, Float64Array, Int32Array, Int64Array, StringArray};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
+use serde::{Deserialize, Serialize};
 use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
 };
 
 use crate::describe::quantile_sorted;
-use crate::sync::wrap_angle;
-use crate::table::{int32_column, numeric_column, read_table, write_table};
+use crate::sync::{unwrap_angles, wrap_angle};
+use crate::table::{int32_column, int64_column, numeric_column, read_table, write_table};
 use crate::StagesError;
 
 pub struct Evaluate;
@@ -26,12 +43,46 @@ pub struct SequenceErrors {
     pub sequence: i32,
     pub final_distance_m: f64,
     pub ate_m: f64,
-    /// NaN when the method predicts no heading.
+    /// Course error at the end (module doc); NaN when the true track is too short.
     pub heading_error_rad: f64,
+    /// NaN when the method predicts no heading change.
+    pub yaw_error_rad: f64,
 }
 
+/// What a method knows of the truth at each sequence's start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Given {
+    GroundTruth,
+    Zero,
+    /// The method has no such state.
+    NotUsed,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InitialConditions {
+    pub position: Given,
+    pub heading: Given,
+    pub velocity: Given,
+}
+
+impl InitialConditions {
+    /// The learners: they start from the true pose (the frame of their targets) and never see a
+    /// velocity.
+    pub fn dead_reckoning() -> InitialConditions {
+        InitialConditions {
+            position: Given::GroundTruth,
+            heading: Given::GroundTruth,
+            velocity: Given::NotUsed,
+        }
+    }
+}
+
+const INITIAL_CONDITIONS_KEY: &str = "xslider.initial_conditions";
+
 /// The `predictions` table every method writes for `evaluate`: one row per test sample,
-/// world-frame displacements, and the heading change where the method predicts one.
+/// world-frame displacements, the robot's heading change where the method predicts one, and
+/// the initial conditions it was given in the schema metadata.
 pub fn predictions_table(
     sequence: Vec<i32>,
     k: Vec<i32>,
@@ -39,6 +90,7 @@ pub fn predictions_table(
     dx: Vec<f64>,
     dy: Vec<f64>,
     dphi: Option<Vec<f64>>,
+    initial: &InitialConditions,
 ) -> Result<RecordBatch, StagesError> {
     let mut fields = vec![
         Field::new("sequence", DataType::Int32, false),
@@ -58,10 +110,20 @@ pub fn predictions_table(
         fields.push(Field::new("dphi_rad", DataType::Float64, false));
         columns.push(Arc::new(Float64Array::from(dphi)));
     }
+    let metadata = std::collections::HashMap::from([(
+        INITIAL_CONDITIONS_KEY.to_owned(),
+        serde_json::to_string(initial).expect("serialises"),
+    )]);
     Ok(RecordBatch::try_new(
-        Arc::new(Schema::new(fields)),
+        Arc::new(Schema::new_with_metadata(fields, metadata)),
         columns,
     )?)
+}
+
+/// The initial conditions recorded in a predictions table, if it has them.
+pub fn initial_conditions(predictions: &RecordBatch) -> Option<InitialConditions> {
+    let schema = predictions.schema();
+    serde_json::from_str(schema.metadata().get(INITIAL_CONDITIONS_KEY)?).ok()
 }
 
 /// Per-step rows grouped by sequence, in row order.
@@ -73,30 +135,67 @@ fn by_sequence(ids: &[i32]) -> BTreeMap<i32, Vec<usize>> {
     groups
 }
 
-/// Errors of predicted against true per-step displacements of one sequence.
+/// Positions after each step, starting from the origin: n + 1 points.
+fn track(dx: &[f64], dy: &[f64]) -> Vec<(f64, f64)> {
+    let mut points = vec![(0.0, 0.0)];
+    let (mut x, mut y) = (0.0, 0.0);
+    for (a, b) in dx.iter().zip(dy) {
+        x += a;
+        y += b;
+        points.push((x, y));
+    }
+    points
+}
+
+/// The course error at the end of a sequence (module doc); NaN when the true track never
+/// spans `course_distance_m`.
+pub fn course_error(truth: &[(f64, f64)], predicted: &[(f64, f64)], course_distance_m: f64) -> f64 {
+    let end = truth.len() - 1;
+    let (tx, ty) = truth[end];
+    let Some(j) = (0..end)
+        .rev()
+        .find(|&j| (tx - truth[j].0).hypot(ty - truth[j].1) >= course_distance_m)
+    else {
+        return f64::NAN;
+    };
+    let true_course = (ty - truth[j].1).atan2(tx - truth[j].0);
+    let (px, py) = predicted[end];
+    let predicted_course = (py - predicted[j].1).atan2(px - predicted[j].0);
+    wrap_angle(predicted_course - true_course).abs()
+}
+
+/// Errors of predicted against true per-step displacements of one sequence; `truth.2` is the
+/// robot's heading at each sample.
 pub fn sequence_errors(
     sequence: i32,
     truth: (&[f64], &[f64], &[f64]),
     predicted: (&[f64], &[f64], Option<&[f64]>),
+    course_distance_m: f64,
 ) -> SequenceErrors {
-    let (mut tx, mut ty, mut px, mut py) = (0.0, 0.0, 0.0, 0.0);
-    let mut squared = 0.0;
-    for k in 0..truth.0.len() {
-        tx += truth.0[k];
-        ty += truth.1[k];
-        px += predicted.0[k];
-        py += predicted.1[k];
-        squared += (px - tx).powi(2) + (py - ty).powi(2);
-    }
-    let heading_error_rad = match predicted.2 {
-        Some(dphi) => wrap_angle(dphi.iter().sum::<f64>() - truth.2.iter().sum::<f64>()).abs(),
+    let (true_track, predicted_track) = (track(truth.0, truth.1), track(predicted.0, predicted.1));
+    let squared: f64 = true_track[1..]
+        .iter()
+        .zip(&predicted_track[1..])
+        .map(|(t, p)| (p.0 - t.0).powi(2) + (p.1 - t.1).powi(2))
+        .sum();
+    let (t_end, p_end) = (
+        true_track[true_track.len() - 1],
+        predicted_track[predicted_track.len() - 1],
+    );
+    let yaw_error_rad = match predicted.2 {
+        Some(dphi) => {
+            let heading = unwrap_angles(truth.2);
+            let true_change = heading[heading.len() - 1] - heading[0];
+            wrap_angle(dphi.iter().sum::<f64>() - true_change).abs()
+        }
         None => f64::NAN,
     };
     SequenceErrors {
         sequence,
-        final_distance_m: (px - tx).hypot(py - ty),
+        final_distance_m: (p_end.0 - t_end.0).hypot(p_end.1 - t_end.1),
         ate_m: (squared / truth.0.len().max(1) as f64).sqrt(),
-        heading_error_rad,
+        heading_error_rad: course_error(&true_track, &predicted_track, course_distance_m),
+        yaw_error_rad,
     }
 }
 
@@ -105,18 +204,28 @@ impl Stage for Evaluate {
         "evaluate"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: a course error for every method, the yaw error for heading predictions, the same
+        // test samples enforced, the initial conditions as metrics.
+        2
     }
     fn doc(&self) -> &'static str {
-        "Integrates predicted per-step displacements over each test sequence and reports final distance error, absolute trajectory error and heading error: percentiles and CDFs."
+        "Integrates predicted per-step displacements over each test sequence and reports final distance error, absolute trajectory error, the course error of every method and the yaw error of methods that predict heading: percentiles and CDFs, and the initial conditions each method was given."
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::int(
-            "cdf_points",
-            "probability levels at which each CDF is tabulated",
-        )
-        .default_value(ParamValue::Int(101))
-        .range(Some(2.0), Some(100000.0))]
+        vec![
+            ParamSpec::int(
+                "cdf_points",
+                "probability levels at which each CDF is tabulated",
+            )
+            .default_value(ParamValue::Int(101))
+            .range(Some(2.0), Some(100000.0)),
+            ParamSpec::float(
+                "course_distance_m",
+                "straight-line distance at the end of a sequence over which the course is compared",
+            )
+            .default_float(0.5)
+            .range(Some(0.01), None),
+        ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
         vec![
@@ -129,7 +238,7 @@ impl Stage for Evaluate {
             OutputSpec {
                 name: "errors",
                 format: "parquet",
-                doc: "sequence, final_distance_m, ate_m, heading_error_deg",
+                doc: "sequence, final_distance_m, ate_m, heading_error_deg (course; null when the track is too short), yaw_error_deg (null unless the method predicts heading)",
             },
             OutputSpec {
                 name: "cdf",
@@ -146,13 +255,18 @@ impl Stage for Evaluate {
             int32_column(&test, "sequence").map_err(bad)?,
             int32_column(&predictions, "sequence").map_err(bad)?,
         );
-        if truth_ids != pred_ids {
-            return Err(StageError::bad_input(format!("the predictions have {} rows and do not follow the test split's {} rows sequence by sequence", pred_ids.len(), truth_ids.len())));
+        // Every method on the same samples: a method that skipped or moved some would be
+        // judged on other data.
+        if truth_ids != pred_ids
+            || int64_column(&test, "t_ns").map_err(bad)?
+                != int64_column(&predictions, "t_ns").map_err(bad)?
+        {
+            return Err(StageError::bad_input(format!("the predictions have {} rows and do not follow the test split's {} samples (sequence and t_ns) row by row", pred_ids.len(), truth_ids.len())));
         }
-        let (tdx, tdy, tdphi) = (
+        let (tdx, tdy, theading) = (
             numeric_column(&test, "dx_m").map_err(bad)?,
             numeric_column(&test, "dy_m").map_err(bad)?,
-            numeric_column(&test, "dphi_rad").map_err(bad)?,
+            numeric_column(&test, "heading_rad").map_err(bad)?,
         );
         let (pdx, pdy) = (
             numeric_column(&predictions, "dx_m").map_err(bad)?,
@@ -168,14 +282,16 @@ impl Stage for Evaluate {
                 "the predictions hold non-finite displacements",
             ));
         }
+        let course_distance_m = ctx.float("course_distance_m")?;
         let mut errors = Vec::new();
         for (sequence, rows) in by_sequence(&truth_ids) {
             let pick = |v: &[f64]| rows.iter().map(|&r| v[r]).collect::<Vec<f64>>();
             let phi = pdphi.as_ref().map(|p| pick(p));
             errors.push(sequence_errors(
                 sequence,
-                (&pick(&tdx), &pick(&tdy), &pick(&tdphi)),
+                (&pick(&tdx), &pick(&tdy), &pick(&theading)),
                 (&pick(&pdx), &pick(&pdy), phi.as_deref()),
+                course_distance_m,
             ));
         }
         if errors.is_empty() {
@@ -183,7 +299,14 @@ impl Stage for Evaluate {
         }
         let points = ctx.int("cdf_points")? as usize;
         let (mut metric_col, mut p_col, mut v_col) = (Vec::new(), Vec::new(), Vec::new());
-        let series: [(&str, Vec<f64>); 3] = [
+        let degrees = |values: Vec<f64>| -> Vec<f64> {
+            values
+                .into_iter()
+                .map(f64::to_degrees)
+                .filter(|v| v.is_finite())
+                .collect()
+        };
+        let series: [(&str, Vec<f64>); 4] = [
             (
                 "final_distance_m",
                 errors.iter().map(|e| e.final_distance_m).collect(),
@@ -191,13 +314,14 @@ impl Stage for Evaluate {
             ("ate_m", errors.iter().map(|e| e.ate_m).collect()),
             (
                 "heading_error_deg",
-                errors
-                    .iter()
-                    .map(|e| e.heading_error_rad.to_degrees())
-                    .filter(|v| v.is_finite())
-                    .collect(),
+                degrees(errors.iter().map(|e| e.heading_error_rad).collect()),
+            ),
+            (
+                "yaw_error_deg",
+                degrees(errors.iter().map(|e| e.yaw_error_rad).collect()),
             ),
         ];
+        ctx.metric("heading_sequences", series[2].1.len() as f64);
         for (name, mut values) in series {
             if values.is_empty() {
                 continue;
@@ -213,12 +337,28 @@ impl Stage for Evaluate {
             }
         }
         ctx.metric("sequences", errors.len() as f64);
+        if let Some(initial) = initial_conditions(&predictions) {
+            for (name, given) in [
+                ("position", initial.position),
+                ("heading", initial.heading),
+                ("velocity", initial.velocity),
+            ] {
+                let truth = if given == Given::GroundTruth {
+                    1.0
+                } else {
+                    0.0
+                };
+                ctx.metric(&format!("given.initial_{name}"), truth);
+            }
+        }
+        let degrees_or_null = |rad: f64| rad.is_finite().then(|| rad.to_degrees());
         let table = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("sequence", DataType::Int32, false),
                 Field::new("final_distance_m", DataType::Float64, false),
                 Field::new("ate_m", DataType::Float64, false),
                 Field::new("heading_error_deg", DataType::Float64, true),
+                Field::new("yaw_error_deg", DataType::Float64, true),
             ])),
             vec![
                 Arc::new(Int32Array::from(
@@ -236,11 +376,13 @@ impl Stage for Evaluate {
                 Arc::new(
                     errors
                         .iter()
-                        .map(|e| {
-                            e.heading_error_rad
-                                .is_finite()
-                                .then(|| e.heading_error_rad.to_degrees())
-                        })
+                        .map(|e| degrees_or_null(e.heading_error_rad))
+                        .collect::<Float64Array>(),
+                ),
+                Arc::new(
+                    errors
+                        .iter()
+                        .map(|e| degrees_or_null(e.yaw_error_rad))
                         .collect::<Float64Array>(),
                 ),
             ],
@@ -273,23 +415,57 @@ mod tests {
 
     #[test]
     fn perfect_predictions_have_no_error_and_a_constant_bias_grows_linearly() {
-        let truth = (vec![0.01; 100], vec![0.0; 100], vec![0.001; 100]);
+        let heading: Vec<f64> = (0..100).map(|k| k as f64 * 0.001).collect();
+        // A heading method's dphi is the change to the next sample; the last has none.
+        let mut dphi = vec![0.001; 99];
+        dphi.push(0.0);
+        let truth = (vec![0.01; 100], vec![0.0; 100], heading);
         let e = sequence_errors(
             0,
             (&truth.0, &truth.1, &truth.2),
-            (&truth.0, &truth.1, Some(&truth.2)),
+            (&truth.0, &truth.1, Some(&dphi)),
+            0.5,
         );
         assert_eq!(
             (e.final_distance_m, e.ate_m, e.heading_error_rad),
             (0.0, 0.0, 0.0)
         );
+        assert!(e.yaw_error_rad < 1e-15, "{}", e.yaw_error_rad);
         // A bias of 1 mm per step in y: 10 cm at the end, RMS over the ramp sqrt(sum k^2 / n) mm.
         let biased = vec![0.001; 100];
-        let e = sequence_errors(0, (&truth.0, &truth.1, &truth.2), (&truth.0, &biased, None));
+        let e = sequence_errors(
+            0,
+            (&truth.0, &truth.1, &truth.2),
+            (&truth.0, &biased, None),
+            0.5,
+        );
         assert!((e.final_distance_m - 0.1).abs() < 1e-12);
         let expected_ate =
             ((1..=100).map(|k| (k as f64 * 0.001).powi(2)).sum::<f64>() / 100.0).sqrt();
         assert!((e.ate_m - expected_ate).abs() < 1e-12);
+        // Over the last 0.5 m (50 steps) the prediction drifts 5 cm sideways: atan(0.1).
+        assert!((e.heading_error_rad - 0.1f64.atan()).abs() < 1e-12);
+        assert!(e.yaw_error_rad.is_nan());
+    }
+
+    #[test]
+    fn the_course_is_that_of_the_last_stretch_and_needs_enough_motion() {
+        // Reversing along -x: predicted and true tracks agree in direction, so no error.
+        let back = vec![-0.01; 100];
+        let zero = vec![0.0; 100];
+        let e = sequence_errors(0, (&back, &zero, &zero), (&back, &zero, None), 0.5);
+        assert_eq!(e.heading_error_rad, 0.0);
+        // A prediction that drives forwards while the robot reverses is off by pi.
+        let e = sequence_errors(
+            0,
+            (&back, &zero, &zero),
+            (&vec![0.01; 100], &zero, None),
+            0.5,
+        );
+        assert!((e.heading_error_rad - std::f64::consts::PI).abs() < 1e-12);
+        // 20 cm in all: no stretch of 0.5 m, no course.
+        let short = vec![0.002; 100];
+        let e = sequence_errors(0, (&short, &zero, &zero), (&short, &zero, None), 0.5);
         assert!(e.heading_error_rad.is_nan());
     }
 }

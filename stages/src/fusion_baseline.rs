@@ -12,7 +12,7 @@ use std::collections::HashMap;
 
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
-use crate::evaluate::predictions_table;
+use crate::evaluate::{predictions_table, Given, InitialConditions};
 use crate::label::int_column;
 use crate::streams::FUSION_CHANNELS;
 use crate::sync::{unwrap_angles, wrap_angle};
@@ -43,7 +43,8 @@ impl Stage for FusionBaseline {
         "fusion-baseline"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: the predictions record the initial conditions the baseline was given.
+        2
     }
     fn doc(&self) -> &'static str {
         "Conventional fusion: the BNO055's linear acceleration, levelled with its gravity vector and rotated by its heading, double-integrated over each test sequence."
@@ -180,7 +181,17 @@ impl Stage for FusionBaseline {
             }
             start = end;
         }
-        let batch = predictions_table(sequence, k_column, t, dx, dy, Some(dphi))?;
+        // The true initial velocity is a gift the learners do not get; `evaluate` says so.
+        let initial = InitialConditions {
+            position: Given::GroundTruth,
+            heading: Given::GroundTruth,
+            velocity: if from_rest {
+                Given::Zero
+            } else {
+                Given::GroundTruth
+            },
+        };
+        let batch = predictions_table(sequence, k_column, t, dx, dy, Some(dphi), &initial)?;
         let path = ctx.create_output("predictions");
         write_table(&path, &batch)?;
         Ok(())

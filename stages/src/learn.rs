@@ -5,7 +5,10 @@
 //! Frames. The tracker sees only the IMU, so its Cartesian targets are displacements in the
 //! frame of the sequence's initial heading (every sequence starts facing +x); predictions are
 //! rotated back with the known initial pose, as dead reckoning starts from one. The Polar head
-//! predicts distance and heading change and is integrated from the initial heading. RoNIN's
+//! predicts each window's signed distance along the IMU's course and the course's change
+//! (`label::polar_from_displacements` of the window's displacement), integrated from the initial
+//! heading by `label::displacements_from_polar`, so that its labels decode to the Cartesian
+//! track. RoNIN's
 //! inputs are rotated into the world frame with the BNO055 heading, aligned to the initial pose
 //! at the first sample (RoNIN's own alignment of device orientation to ground truth), and it
 //! regresses world-frame displacement.
@@ -31,8 +34,8 @@ use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
 };
 
-use crate::evaluate::predictions_table;
-use crate::sync::wrap_angle;
+use crate::evaluate::{predictions_table, InitialConditions};
+use crate::label::{displacements_from_polar, polar_from_displacements};
 use crate::table::{
     int32_column, int64_column as int_column, numeric_column, read_table, write_table,
 };
@@ -63,14 +66,11 @@ impl SplitTable {
         let k = int32_column(&table, "k")?;
         let t_ns = int_column(&table, "t_ns")?;
         let mut columns = HashMap::new();
-        let wanted = channels.iter().copied().chain([
-            "dx_m",
-            "dy_m",
-            "dd_m",
-            "dphi_rad",
-            "heading_rad",
-            "fusion_heading_rad",
-        ]);
+        let wanted =
+            channels
+                .iter()
+                .copied()
+                .chain(["dx_m", "dy_m", "heading_rad", "fusion_heading_rad"]);
         for name in wanted {
             columns.insert(name.to_owned(), numeric_column(&table, name)?);
         }
@@ -228,28 +228,38 @@ fn normalise(values: &[f64], norm: &InputNormalisation) -> Vec<f32> {
 pub enum Target {
     /// (dx, dy) in the initial-heading frame.
     Cartesian,
-    /// (dd, dphi).
+    /// (dd, dphi) of the IMU's course per window, from the initial heading.
     Polar,
     /// (dx, dy) in the world frame.
     World,
 }
 
-fn targets(split: &SplitTable, target: Target, window: usize) -> Vec<f32> {
+/// Per-state targets [n, S, 2] of a split: each window's displacement in the target's terms.
+pub fn targets(split: &SplitTable, target: Target, window: usize) -> Vec<f32> {
     let (dx, dy) = (split.column("dx_m"), split.column("dy_m"));
-    let (dd, dphi) = (split.column("dd_m"), split.column("dphi_rad"));
     let mut out = Vec::with_capacity(split.ids.len() * split.length / window * 2);
     for q in 0..split.ids.len() {
-        let rows = split.rows(q);
-        let (s, c) = (-split.initial_heading(q)).sin_cos();
-        for w in rows.step_by(window) {
-            let r = w..w + window;
-            let (sx, sy): (f64, f64) = (dx[r.clone()].iter().sum(), dy[r.clone()].iter().sum());
-            let pair = match target {
-                Target::Cartesian => (c * sx - s * sy, s * sx + c * sy),
-                Target::World => (sx, sy),
-                Target::Polar => (dd[r.clone()].iter().sum(), dphi[r].iter().sum()),
-            };
-            out.extend([pair.0 as f32, pair.1 as f32]);
+        let (wx, wy): (Vec<f64>, Vec<f64>) = split
+            .rows(q)
+            .step_by(window)
+            .map(|w| {
+                let r = w..w + window;
+                (dx[r.clone()].iter().sum::<f64>(), dy[r].iter().sum::<f64>())
+            })
+            .unzip();
+        let heading0 = split.initial_heading(q);
+        let (s, c) = (-heading0).sin_cos();
+        let (a, b): (Vec<f64>, Vec<f64>) = match target {
+            Target::Cartesian => wx
+                .iter()
+                .zip(&wy)
+                .map(|(&x, &y)| (c * x - s * y, s * x + c * y))
+                .unzip(),
+            Target::World => (wx, wy),
+            Target::Polar => polar_from_displacements(&wx, &wy, heading0),
+        };
+        for (a, b) in a.iter().zip(&b) {
+            out.extend([*a as f32, *b as f32]);
         }
     }
     out
@@ -704,7 +714,8 @@ impl Stage for TrainTracker {
     fn version(&self) -> u32 {
         // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
         // 3: AVX-512 products and blocked convolutions sum in another order (other bits).
-        3
+        // 4: Polar targets are each window's displacement along the IMU's course.
+        4
     }
     fn doc(&self) -> &'static str {
         "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
@@ -842,48 +853,43 @@ impl Stage for TrainRonin {
     }
 }
 
-/// Per-state predictions [n, S, 2] of `split` to per-sample world-frame (dx, dy[, dphi]) rows.
+/// Per-state predictions [n, S, 2] of `split` to per-sample world-frame (dx, dy) rows. The
+/// Polar head's dphi is the change of the IMU's course, not of the robot's heading, so no
+/// method here predicts a heading change for `evaluate`.
 pub fn predictions_to_rows(
     split: &SplitTable,
     target: Target,
     window: usize,
     predicted: &[f32],
-) -> (Vec<f64>, Vec<f64>, Option<Vec<f64>>) {
+) -> (Vec<f64>, Vec<f64>) {
     let rows = split.ids.len() * split.length;
     let (mut dx, mut dy) = (Vec::with_capacity(rows), Vec::with_capacity(rows));
-    let mut dphi = (target == Target::Polar).then(|| Vec::with_capacity(rows));
     let states = split.length / window;
     for q in 0..split.ids.len() {
         let heading0 = split.initial_heading(q);
-        let mut heading = heading0;
-        for s in 0..states {
-            let (a, b) = (
-                predicted[(q * states + s) * 2] as f64,
-                predicted[(q * states + s) * 2 + 1] as f64,
-            );
-            let (wx, wy) = match target {
-                Target::World => (a, b),
-                Target::Cartesian => {
-                    let (sin, cos) = heading0.sin_cos();
-                    (cos * a - sin * b, sin * a + cos * b)
-                }
-                Target::Polar => {
-                    // Travel along the mean heading of the window.
-                    let direction = heading + 0.5 * b;
-                    heading = wrap_angle(heading + b);
-                    (a * direction.cos(), a * direction.sin())
-                }
-            };
+        let state = |s: usize, j: usize| predicted[(q * states + s) * 2 + j] as f64;
+        let (a, b): (Vec<f64>, Vec<f64>) = (
+            (0..states).map(|s| state(s, 0)).collect(),
+            (0..states).map(|s| state(s, 1)).collect(),
+        );
+        let (sin, cos) = heading0.sin_cos();
+        let (wx, wy): (Vec<f64>, Vec<f64>) = match target {
+            Target::World => (a, b),
+            Target::Cartesian => a
+                .iter()
+                .zip(&b)
+                .map(|(&a, &b)| (cos * a - sin * b, sin * a + cos * b))
+                .unzip(),
+            Target::Polar => displacements_from_polar(&a, &b, heading0),
+        };
+        for (wx, wy) in wx.iter().zip(&wy) {
             for _ in 0..window {
                 dx.push(wx / window as f64);
                 dy.push(wy / window as f64);
-                if let Some(d) = dphi.as_mut() {
-                    d.push(b / window as f64);
-                }
             }
         }
     }
-    (dx, dy, dphi)
+    (dx, dy)
 }
 
 pub struct Predict;
@@ -895,7 +901,8 @@ impl Stage for Predict {
     fn version(&self) -> u32 {
         // 2: on the CPU inference runs through the host kernels (other bits).
         // 3: host g_loc instead of burn's conv1d, AVX-512 products (other bits).
-        3
+        // 4: the Polar head is integrated along the IMU's course; initial conditions recorded.
+        4
     }
     fn doc(&self) -> &'static str {
         "Runs a trained model (train-tracker or train-ronin) on a segmentation's test split and writes per-sample world-frame displacements for `evaluate`."
@@ -927,7 +934,7 @@ impl Stage for Predict {
         vec![OutputSpec {
             name: "predictions",
             format: "parquet",
-            doc: "sequence, k, t_ns, dx_m, dy_m (world frame, per sample) and dphi_rad for Polar models",
+            doc: "sequence, k, t_ns, dx_m, dy_m (world frame, per sample); the initial conditions given in the schema metadata",
         }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
@@ -956,14 +963,15 @@ impl Stage for Predict {
         )
         .map_err(|e| StagesError::from(e).into_stage_error())?;
         let predicted = train::predict(&model, &params, &data, ctx.int("batch_size")? as usize);
-        let (dx, dy, dphi) = predictions_to_rows(&split, card.target, card.window, &predicted);
+        let (dx, dy) = predictions_to_rows(&split, card.target, card.window, &predicted);
         let table = predictions_table(
             split.sequence.clone(),
             split.k.clone(),
             split.t_ns.clone(),
             dx,
             dy,
-            dphi,
+            None,
+            &InitialConditions::dead_reckoning(),
         )?;
         let path = ctx.create_output("predictions");
         write_table(&path, &table)?;

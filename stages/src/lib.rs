@@ -24,8 +24,12 @@ mod table;
 mod vector_norm;
 
 pub use domain_shift::wasserstein_1d;
+pub use evaluate::{course_error, sequence_errors, SequenceErrors};
 pub use ingest::{ingest_session, IngestReport, TopicQuality};
-pub use label::{anchor_to_com, imu_position};
+pub use label::{
+    anchor_to_com, displacements_from_polar, imu_position, polar_from_displacements,
+    translate_labels, POLAR_MIN_STEP_M,
+};
 pub use streams::Stream;
 pub use sync::synchronise;
 

@@ -212,7 +212,7 @@ impl Stage for Segmentation {
     }
     fn outputs(&self) -> Vec<OutputSpec> {
         vec![
-            OutputSpec { name: "train", format: "parquet", doc: "training sequences, one row per sample: sequence, k, t_ns, channels (float32), dx_m, dy_m, dd_m, dphi_rad, x_m, y_m, heading_rad, fusion_heading_rad (the BNO055 heading)" },
+            OutputSpec { name: "train", format: "parquet", doc: "training sequences, one row per sample: sequence, k, t_ns, channels (float32), dx_m, dy_m, dd_m, dphi_rad (per-sample Polar labels along the session's valid stretch; models make per-window Polar targets from dx_m, dy_m), x_m, y_m, heading_rad, fusion_heading_rad (the BNO055 heading)" },
             OutputSpec { name: "test", format: "parquet", doc: "test sequences, same columns" },
             OutputSpec { name: "sequences", format: "parquet", doc: "sequence, split, block, start_ns" },
             OutputSpec { name: "normalisation", format: "json", doc: "per-channel mean and std over training samples" },

@@ -1,10 +1,15 @@
 //! `simulate`: one xSlider measurement session from the simulator (crate `xslider-sim`), in the
 //! raw recording format, exactly as `ingest` takes real ones.
+//!
+//! One `sim_seed` is one campaign: one robot and one pair of chips in every domain (see the
+//! `xslider_sim::platform` docs). The position effects (lever arm, stepper field) can be
+//! switched off for ablations, one trajectory can be replayed in every domain, and the turning
+//! centre's position on the slider is a parameter (docs/simulator.md).
 
 use std::str::FromStr;
 
 use xslider_pipeline::{InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
-use xslider_sim::{simulate_session, Scale, SessionSpec};
+use xslider_sim::{simulate_session, Scale, SessionSpec, Trajectory, DEFAULT_CENTRE_SLIDER_CM};
 
 pub struct Simulate;
 
@@ -13,7 +18,8 @@ impl Stage for Simulate {
         "simulate"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: one platform per campaign, the centre between indices 3 and 4, position effects.
+        2
     }
     fn doc(&self) -> &'static str {
         "Simulates one xSlider session (robot, two BNO055 IMUs with IMU2 at the domain's slider position, SLAM, MQTT time stamps) as a raw session file and manifest."
@@ -22,7 +28,7 @@ impl Stage for Simulate {
         vec![
             ParamSpec::int(
                 "domain",
-                "slider position index, 0 to 7 (IMU2 at -0.4 + domain cm from the centre of mass)",
+                "slider position index, 0 to 7 (IMU2 at -0.4 + domain cm on the slider)",
             )
             .range(Some(0.0), Some(7.0)),
             ParamSpec::choice(
@@ -37,9 +43,39 @@ impl Stage for Simulate {
             )
             .default_float(0.0)
             .range(Some(0.0), Some(1e6)),
-            ParamSpec::int("sim_seed", "the simulator's seed (not the model seed)")
-                .default_int(0)
-                .range(Some(0.0), None),
+            ParamSpec::int(
+                "sim_seed",
+                "the simulator's seed (not the model seed): one seed is one campaign, one robot and one pair of chips in every domain",
+            )
+            .default_int(0)
+            .range(Some(0.0), None),
+            ParamSpec::int(
+                "repetition",
+                "which session of this domain (0: the campaign's day for it); changes only the per-session draws",
+            )
+            .default_int(0)
+            .range(Some(0.0), Some(1000.0)),
+            ParamSpec::float(
+                "centre_slider_cm",
+                "the turning centre's projection on the slider axis, slider coordinates (cm): 3.1 puts it between indices 3 and 4, 0 at the slider's origin",
+            )
+            .default_float(DEFAULT_CENTRE_SLIDER_CM)
+            .range(Some(-50.0), Some(50.0)),
+            ParamSpec::boolean(
+                "lever_arm",
+                "IMU2 feels the rigid-body terms of its offset from the centre (off: its kinematics are those over the centre)",
+            )
+            .default_bool(true),
+            ParamSpec::boolean(
+                "stepper_field",
+                "the slider's stepper motor adds its field to IMU2's raw magnetometer",
+            )
+            .default_bool(true),
+            ParamSpec::boolean(
+                "replay_trajectory",
+                "every domain drives the trajectory of domain 0's session, for controlled comparisons",
+            )
+            .default_bool(false),
         ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
@@ -67,10 +103,20 @@ impl Stage for Simulate {
             _ => scale.session_duration_s(),
         };
         let spec = SessionSpec {
-            domain_index: ctx.int("domain")? as u32,
-            duration_s,
-            seed: ctx.int("sim_seed")? as u64,
-            compressed: true,
+            repetition: ctx.int("repetition")? as u32,
+            centre_slider_cm: ctx.float("centre_slider_cm")?,
+            lever_arm: ctx.boolean("lever_arm")?,
+            stepper_field: ctx.boolean("stepper_field")?,
+            trajectory: if ctx.boolean("replay_trajectory")? {
+                Trajectory::ReplayDomain0
+            } else {
+                Trajectory::OwnSession
+            },
+            ..SessionSpec::with_duration(
+                ctx.int("domain")? as u32,
+                duration_s,
+                ctx.int("sim_seed")? as u64,
+            )
         };
         let dir = ctx.work_dir().join("session");
         std::fs::create_dir_all(&dir)?;

@@ -1,5 +1,6 @@
 //! `sync`: one uniform time line per session. IMU channels are linearly resampled, the SLAM pose
-//! interpolated (position linearly, heading on the circle), and a sample whose bracketing
+//! interpolated (heading on the circle; position linearly at the point the robot turns about,
+//! the manifest's origin, then moved back to the SLAM anchor), and a sample whose bracketing
 //! source samples are further apart than the gap threshold is masked instead of interpolated
 //! across. Residuals (each source sample against the interpolation from its neighbours) measure
 //! how well the grid represents the stream.
@@ -12,6 +13,9 @@ use arrow::record_batch::RecordBatch;
 use serde::Serialize;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
+use xslider_recording::Offset2;
+
+use crate::label::anchor_to_com;
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
 use crate::table::{nullable_f64, write_table};
 use crate::StagesError;
@@ -149,6 +153,7 @@ pub fn synchronise(
     imus: &[(&str, &Stream)],
     fusions: &[(&str, &Stream)],
     slam: &Stream,
+    slam_anchor: Offset2,
     rate_hz: f64,
     imu_gap_s: f64,
     slam_gap_s: f64,
@@ -246,27 +251,43 @@ pub fn synchronise(
     }
     let slam_gap = (slam_gap_s * 1e9) as i64;
     let mut masked = 0u64;
-    for (channel, values) in SLAM_CHANNELS.iter().zip(&slam.channels) {
-        let source = if *channel == "heading_rad" {
-            unwrap_angles(values)
-        } else {
-            values.clone()
-        };
-        let (mut resampled, ok) = interpolate(&slam.t_ns, &source, &grid, slam_gap);
+    // The position is interpolated at the point the robot turns about: in a turn in place it
+    // stands still while the anchor ahead of it moves on an arc whose chord linear interpolation
+    // would cut (2.4 mm at 2 rad/s for a 12 cm anchor).
+    let heading = unwrap_angles(&slam.channels[2]);
+    let (centre_x, centre_y): (Vec<f64>, Vec<f64>) = (0..slam.len())
+        .map(|i| {
+            anchor_to_com(
+                slam.channels[0][i],
+                slam.channels[1][i],
+                heading[i],
+                slam_anchor,
+            )
+        })
+        .unzip();
+    let mut interpolated = Vec::new();
+    for (channel, source) in SLAM_CHANNELS.iter().zip([&centre_x, &centre_y, &heading]) {
+        let (resampled, ok) = interpolate(&slam.t_ns, source, &grid, slam_gap);
         report.residuals.insert(
             format!("slam.{channel}"),
-            rms_p95(residuals(&slam.t_ns, &source, slam_gap)),
+            rms_p95(residuals(&slam.t_ns, source, slam_gap)),
         );
-        if *channel == "heading_rad" {
-            resampled = resampled.into_iter().map(wrap_angle).collect();
-        }
         masked += mask_into(&mut valid, &ok);
-        add(
-            format!("slam_{channel}"),
-            resampled,
-            &mut fields,
-            &mut columns,
-        );
+        interpolated.push(resampled);
+    }
+    let (mut anchor_x, mut anchor_y) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for ((x, y), h) in interpolated[0]
+        .iter()
+        .zip(&interpolated[1])
+        .zip(&interpolated[2])
+    {
+        let (s, c) = h.sin_cos();
+        anchor_x.push(x + c * slam_anchor.x_m - s * slam_anchor.y_m);
+        anchor_y.push(y + s * slam_anchor.x_m + c * slam_anchor.y_m);
+    }
+    let wrapped = interpolated[2].iter().map(|&h| wrap_angle(h)).collect();
+    for (channel, values) in SLAM_CHANNELS.iter().zip([anchor_x, anchor_y, wrapped]) {
+        add(format!("slam_{channel}"), values, &mut fields, &mut columns);
     }
     report.masked_by_stream.insert("slam".into(), masked);
     report.valid_samples = valid.iter().filter(|v| **v).count() as u64;
@@ -282,10 +303,11 @@ impl Stage for Sync {
         "sync"
     }
     fn version(&self) -> u32 {
-        2
+        // 3: the SLAM position is interpolated at the turning point, not at the anchor.
+        3
     }
     fn doc(&self) -> &'static str {
-        "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (position linearly, heading on the circle), masking gaps."
+        "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (heading on the circle, position linearly at the point the robot turns about), masking gaps."
     }
     fn params(&self) -> Vec<ParamSpec> {
         vec![
@@ -331,7 +353,17 @@ impl Stage for Sync {
             read("fusion2", &FUSION_CHANNELS)?,
         );
         let slam = read("slam", &SLAM_CHANNELS)?;
-        let manifest = std::fs::read(input.path("manifest")?)?;
+        let manifest_path = input.path("manifest")?;
+        let manifest = std::fs::read(manifest_path)?;
+        let slam_anchor = serde_json::from_slice::<xslider_recording::Manifest>(&manifest)
+            .map_err(|e| {
+                StagesError::BadFile {
+                    path: manifest_path.to_path_buf(),
+                    message: e.to_string(),
+                }
+                .into_stage_error()
+            })?
+            .slam_anchor;
         let mut imus: Vec<(&str, &Stream)> = vec![("imu1", &imu1)];
         if !imu2.is_empty() {
             imus.push(("imu2", &imu2));
@@ -346,6 +378,7 @@ impl Stage for Sync {
             &imus,
             &fusions,
             &slam,
+            slam_anchor,
             ctx.float("rate_hz")?,
             ctx.float("imu_max_gap_s")?,
             ctx.float("slam_max_gap_s")?,

@@ -29,7 +29,35 @@ pub enum StoreError {
     Corrupt { path: PathBuf, message: String },
 }
 
+/// What a user can do about a full file system.
+pub const DISK_FULL_ADVICE: &str =
+    "free space on the store's file system and re-run: nothing done is lost";
+/// What a user can do when another process held the registry past the busy timeout.
+pub const BUSY_ADVICE: &str = "another process held the registry's write lock for longer than \
+     the busy timeout (60 s): let it finish or stop it, then re-run: nothing done is lost";
+
 impl StoreError {
+    /// What the user can do about this error, where the cause is one they can remove.
+    pub fn advice(&self) -> Option<&'static str> {
+        match self {
+            StoreError::Io { source, .. } => io_advice(source),
+            StoreError::Database { source, .. } => match source {
+                sqlx::Error::Database(db) => {
+                    // Extended result codes carry the primary code in their low byte.
+                    let code = db.code()?.parse::<i32>().ok()? & 0xff;
+                    match code {
+                        SQLITE_FULL => Some(DISK_FULL_ADVICE),
+                        SQLITE_BUSY | SQLITE_LOCKED => Some(BUSY_ADVICE),
+                        _ => None,
+                    }
+                }
+                sqlx::Error::Io(source) => io_advice(source),
+                _ => None,
+            },
+            _ => None,
+        }
+    }
+
     pub(crate) fn io(
         action: &'static str,
         path: impl Into<PathBuf>,
@@ -40,5 +68,19 @@ impl StoreError {
             path,
             source,
         }
+    }
+}
+
+const SQLITE_BUSY: i32 = 5;
+const SQLITE_LOCKED: i32 = 6;
+const SQLITE_FULL: i32 = 13;
+
+/// Advice for an I/O error, wherever it comes from.
+pub fn io_advice(error: &std::io::Error) -> Option<&'static str> {
+    match error.kind() {
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => {
+            Some(DISK_FULL_ADVICE)
+        }
+        _ => None,
     }
 }

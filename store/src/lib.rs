@@ -11,7 +11,7 @@ pub mod registry;
 pub mod table;
 
 pub use atomic::{fsync_dir, write_atomic};
-pub use error::StoreError;
+pub use error::{io_advice, StoreError, BUSY_ADVICE, DISK_FULL_ADVICE};
 pub use hash::{hash_bytes, hash_file, ContentHash, FileHashMemo, FileStamp};
 pub use objects::{ArtifactCheck, ArtifactStore, CommittedObject};
 pub use registry::Registry;

@@ -21,7 +21,12 @@ use crate::{now_ms, StoreError};
 const MIGRATIONS: &[&str] = &[
     include_str!("../migrations/0001_registry.sql"),
     include_str!("../migrations/0002_execution_reason.sql"),
+    include_str!("../migrations/0003_experiment_overrides.sql"),
 ];
+
+/// How long a statement waits for another runner's write before failing with "database is
+/// locked".
+pub const BUSY_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// How many bound parameters one statement may carry in batched inserts.
 const ROWS_PER_INSERT: usize = 200;
@@ -150,6 +155,8 @@ pub struct ExperimentRow {
     pub name: String,
     pub path: String,
     pub spec_hash: String,
+    /// The `--set PATH=VALUE` overrides of the latest plan, in order.
+    pub overrides: Vec<String>,
     pub updated_at_ms: i64,
 }
 
@@ -218,6 +225,11 @@ const EXECUTION_COLUMNS: &str = "e.id, x.name AS experiment, e.node_id, e.key, e
 
 impl Registry {
     /// Opens (creating if needed) and migrates the registry at `path`.
+    ///
+    /// Creating the file, switching it to WAL and migrating happen under an exclusive lock on
+    /// `PATH.lock`, so runners started at the same instant on a fresh store take turns.
+    /// SQLite's busy timeout does not cover them: the switch to WAL on a new file fails at once
+    /// with "database is locked" while another connection is opening it.
     pub async fn open(path: &Path) -> Result<Registry, StoreError> {
         let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
             .map_err(|source| StoreError::Database {
@@ -228,8 +240,9 @@ impl Registry {
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(Duration::from_secs(60))
+            .busy_timeout(BUSY_TIMEOUT)
             .foreign_keys(true);
+        let lock = Self::lock_for_opening(path).await?;
         let pool = SqlitePoolOptions::new()
             .max_connections(4)
             .connect_with(options)
@@ -244,7 +257,33 @@ impl Registry {
             path: path.to_path_buf(),
         };
         registry.migrate().await?;
+        drop(lock);
         Ok(registry)
+    }
+
+    /// Waits (off the async threads) for the exclusive lock that serialises opening.
+    async fn lock_for_opening(path: &Path) -> Result<std::fs::File, StoreError> {
+        let mut lock_path = path.as_os_str().to_owned();
+        lock_path.push(".lock");
+        let lock_path = PathBuf::from(lock_path);
+        tokio::task::spawn_blocking(move || {
+            let file = std::fs::OpenOptions::new()
+                .create(true)
+                .truncate(false)
+                .write(true)
+                .open(&lock_path)
+                .map_err(StoreError::io(
+                    "creating the registry's lock file",
+                    &lock_path,
+                ))?;
+            file.lock().map_err(StoreError::io(
+                "locking the registry for opening",
+                &lock_path,
+            ))?;
+            Ok(file)
+        })
+        .await
+        .expect("the lock task does not panic")
     }
 
     pub fn path(&self) -> &Path {
@@ -303,23 +342,27 @@ impl Registry {
         name: &str,
         path: &str,
         spec_hash: &str,
+        overrides: &[String],
         nodes: &[NodeRecord],
         groups: &[SeedGroupRecord],
     ) -> Result<i64, StoreError> {
         let now = now_ms();
+        let overrides_json = serde_json::to_string(overrides).expect("strings serialise");
         let mut tx = self
             .pool
             .begin_with("BEGIN IMMEDIATE")
             .await
             .map_err(self.db("recording plan"))?;
         let experiment_id: i64 = sqlx::query_scalar(
-            "INSERT INTO experiments (name, path, spec_hash, created_at_ms, updated_at_ms) VALUES (?, ?, ?, ?, ?)
-             ON CONFLICT(name) DO UPDATE SET path = excluded.path, spec_hash = excluded.spec_hash, updated_at_ms = excluded.updated_at_ms
+            "INSERT INTO experiments (name, path, spec_hash, overrides_json, created_at_ms, updated_at_ms) VALUES (?, ?, ?, ?, ?, ?)
+             ON CONFLICT(name) DO UPDATE SET path = excluded.path, spec_hash = excluded.spec_hash,
+               overrides_json = excluded.overrides_json, updated_at_ms = excluded.updated_at_ms
              RETURNING id",
         )
         .bind(name)
         .bind(path)
         .bind(spec_hash)
+        .bind(&overrides_json)
         .bind(now)
         .bind(now)
         .fetch_one(&mut *tx)
@@ -817,21 +860,38 @@ impl Registry {
 
     pub async fn experiments(&self) -> Result<Vec<ExperimentRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT id, name, path, spec_hash, updated_at_ms FROM experiments ORDER BY name",
+            "SELECT id, name, path, spec_hash, updated_at_ms, overrides_json FROM experiments ORDER BY name",
         )
         .fetch_all(&self.pool)
         .await
         .map_err(self.db("listing experiments"))?;
-        Ok(rows
-            .into_iter()
-            .map(|r| ExperimentRow {
-                id: r.get(0),
-                name: r.get(1),
-                path: r.get(2),
-                spec_hash: r.get(3),
-                updated_at_ms: r.get(4),
+        rows.into_iter()
+            .map(|r| {
+                let overrides_json: String = r.get(5);
+                let overrides =
+                    serde_json::from_str(&overrides_json).map_err(|e| StoreError::Corrupt {
+                        path: self.path.clone(),
+                        message: format!("experiments.overrides_json {overrides_json:?}: {e}"),
+                    })?;
+                Ok(ExperimentRow {
+                    id: r.get(0),
+                    name: r.get(1),
+                    path: r.get(2),
+                    spec_hash: r.get(3),
+                    overrides,
+                    updated_at_ms: r.get(4),
+                })
             })
-            .collect())
+            .collect()
+    }
+
+    /// One recorded experiment by name.
+    pub async fn experiment(&self, name: &str) -> Result<Option<ExperimentRow>, StoreError> {
+        Ok(self
+            .experiments()
+            .await?
+            .into_iter()
+            .find(|e| e.name == name))
     }
 
     /// Progress of every experiment: a node is done when its current key has a done execution.
@@ -1178,6 +1238,52 @@ fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_full_database_says_to_free_space() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("registry.sqlite");
+        Registry::open(&path).await.unwrap().close().await;
+        // One connection, so that the page limit below holds for every statement.
+        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
+            .unwrap()
+            .journal_mode(SqliteJournalMode::Wal);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options)
+            .await
+            .unwrap();
+        let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        sqlx::query(AssertSqlSafe(format!("PRAGMA max_page_count = {pages}")))
+            .execute(&pool)
+            .await
+            .unwrap();
+        let registry = Registry { pool, path };
+        let nodes: Vec<NodeRecord> = (0..2000)
+            .map(|i| NodeRecord {
+                node_id: format!("node-{i}"),
+                stage: "stage".into(),
+                kind: "kind".into(),
+                axes_json: "{}".into(),
+                seed: 0,
+                group_id: format!("group-{i}"),
+                params_json: "{\"padding\": \"".to_owned() + &"x".repeat(200) + "\"}",
+                current_key: None,
+            })
+            .collect();
+        let error = registry
+            .record_plan("full", "full.yaml", "h", &[], &nodes, &[])
+            .await
+            .unwrap_err();
+        assert!(
+            error.to_string().contains("database or disk is full"),
+            "{error}"
+        );
+        assert_eq!(error.advice(), Some(crate::DISK_FULL_ADVICE));
+    }
 
     #[tokio::test]
     async fn an_older_registry_is_migrated_in_place() {

@@ -87,11 +87,14 @@ fn read(
         let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
         builder = builder.with_projection(mask);
     }
+    // The file's schema metadata (what a writer says about the whole table) survives a
+    // projection; the reader's own schema would drop it.
+    let metadata = builder.schema().metadata().clone();
     let reader = builder
         .with_batch_size(64 * 1024)
         .build()
         .map_err(|e| err(e.to_string()))?;
-    let schema = reader.schema();
+    let schema = Arc::new(reader.schema().as_ref().clone().with_metadata(metadata));
     let batches = reader
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| err(e.to_string()))?;

@@ -18,16 +18,8 @@ fn main() {
     let dir = tempfile::tempdir().unwrap();
     let mut results = serde_json::Map::new();
     let started = Instant::now();
-    let summary = simulate_session(
-        &SessionSpec {
-            domain_index: 3,
-            duration_s,
-            seed: 0,
-            compressed: true,
-        },
-        dir.path(),
-    )
-    .unwrap();
+    let summary =
+        simulate_session(&SessionSpec::with_duration(3, duration_s, 0), dir.path()).unwrap();
     results.insert("session_s".into(), duration_s.into());
     results.insert("simulate_s".into(), started.elapsed().as_secs_f64().into());
     results.insert(
@@ -75,7 +67,16 @@ fn main() {
         ("fusion1", &ingested.fusion[0]),
         ("fusion2", &ingested.fusion[1]),
     ];
-    let synced = synchronise(&imus, &fusions, &ingested.slam, 70.0, 0.1, 0.5).unwrap();
+    let synced = synchronise(
+        &imus,
+        &fusions,
+        &ingested.slam,
+        ingested.manifest.slam_anchor,
+        70.0,
+        0.1,
+        0.5,
+    )
+    .unwrap();
     xslider_store::table::write_parquet(
         &out.join("synced.parquet"),
         synced.batch.schema(),

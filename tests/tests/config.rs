@@ -259,3 +259,111 @@ fn data_source_sweeps_become_an_axis_and_are_checked() {
         "no data source `three` (declared: one, two)"
     );
 }
+
+/// Parses `yaml` with `--set` overrides; diagnostics as `line:column key: message (set)`.
+fn diagnostics_with(
+    yaml: &str,
+    sets: &[&str],
+) -> Result<xslider_pipeline::Experiment, Vec<String>> {
+    let kinds = test_stages(&Recorder::default(), 1);
+    let overrides: Vec<xslider_pipeline::Override> = sets
+        .iter()
+        .map(|s| xslider_pipeline::Override::parse(s).unwrap())
+        .collect();
+    xslider_pipeline::parse_experiment_with(Path::new("exp.yaml"), yaml, &kinds, &overrides)
+        .map_err(|e| {
+            e.diagnostics
+                .iter()
+                .map(|d| {
+                    format!(
+                        "{}:{} {}: {} ({})",
+                        d.line,
+                        d.column,
+                        d.key,
+                        d.message,
+                        d.set.as_deref().unwrap_or("file")
+                    )
+                })
+                .collect()
+        })
+}
+
+const OVERRIDABLE: &str = "experiment: over\nstages:\n  a:\n    kind: emit\n    params: { value: v, weight: 2.0 }\n    seeds: 2\n";
+
+#[test]
+fn overrides_change_the_experiment_and_its_spec_hash() {
+    let plain = diagnostics_with(OVERRIDABLE, &[]).unwrap();
+    let set = diagnostics_with(
+        OVERRIDABLE,
+        &[
+            "stages.a.params.weight=3.5",
+            "stages.a.seeds=3",
+            "stages.a.params.mode=fancy",
+        ],
+    )
+    .unwrap();
+    let a = &set.stages["a"];
+    assert_eq!(a.params["weight"], xslider_pipeline::ParamValue::Float(3.5));
+    assert_eq!(
+        a.params["mode"],
+        xslider_pipeline::ParamValue::Str("fancy".into())
+    );
+    assert_eq!(a.sweep[0].1.len(), 3, "three seeds");
+    assert_eq!(
+        set.overrides,
+        [
+            "stages.a.params.weight=3.5",
+            "stages.a.seeds=3",
+            "stages.a.params.mode=fancy"
+        ]
+    );
+    assert!(plain.overrides.is_empty());
+    assert_ne!(plain.spec_hash, set.spec_hash);
+    let later_wins =
+        diagnostics_with(OVERRIDABLE, &["stages.a.seeds=3", "stages.a.seeds=1"]).unwrap();
+    assert_eq!(later_wins.stages["a"].sweep[0].1.len(), 1);
+}
+
+#[test]
+fn bad_overrides_are_validated_like_the_file_and_named() {
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["stages.a.params.weight=11"],
+            &["0:0 stages.a.params.weight: 11 is out of range: expected a number in [0, 10] (stages.a.params.weight=11)"],
+        ),
+        (
+            &["stages.a.params.wieght=1"],
+            &["0:0 stages.a.params.wieght: unknown parameter of `emit`; it takes: value, salt, with_seed, fail, sleep_ms, weight, mode (stages.a.params.wieght=1)"],
+        ),
+        (
+            &["stages.a.params.weight=1", "stages.a.seeds=many"],
+            &["0:0 stages.a.seeds: invalid type: string \"many\", expected u32 (stages.a.seeds=many)"],
+        ),
+        (
+            &["stages.b.seeds=1"],
+            &["0:0 stages.b.seeds: the experiment has no stage `b` (it has: a) (stages.b.seeds=1)"],
+        ),
+        (
+            &["stages.a.kind=nothing"],
+            &["0:0 stages.a.kind: unknown stage kind `nothing`; known kinds: concat, emit, read-file, upper (stages.a.kind=nothing)"],
+        ),
+    ];
+    for (sets, expected) in cases {
+        let found = diagnostics_with(OVERRIDABLE, sets)
+            .err()
+            .unwrap_or_default();
+        assert_eq!(found, *expected, "for {sets:?}");
+    }
+}
+
+#[test]
+fn the_files_own_errors_keep_their_lines_beside_overrides() {
+    let yaml = OVERRIDABLE.replace("weight: 2.0", "weight: 20.0");
+    let found = diagnostics_with(&yaml, &["stages.a.seeds=3"])
+        .err()
+        .unwrap();
+    assert_eq!(
+        found,
+        ["5:33 stages.a.params.weight: 20 is out of range: expected a number in [0, 10] (file)"]
+    );
+}

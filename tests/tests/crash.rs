@@ -224,7 +224,7 @@ async fn a_dead_runners_lease_is_reclaimed_after_its_heartbeat_goes_stale() {
         .await
         .unwrap();
     let id = registry
-        .record_plan("e", "e.yaml", "h", &[], &[])
+        .record_plan("e", "e.yaml", "h", &[], &[], &[])
         .await
         .unwrap();
     let far = Lease {

@@ -434,7 +434,7 @@ async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix
     let file = dir.path().join("sim.yaml");
     std::fs::write(
         &file,
-        "experiment: simulated\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 90 }\n    sweep: { domain: [0, 7] }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { sequence_s: 10, block_sequences: 1 }\n  shift:\n    kind: domain-shift\n    inputs:\n      synced: { from: sync, gather: [domain] }\n  fusion:\n    kind: fusion-baseline\n    inputs: { synced: sync, segments: segments }\n  evaluate:\n    kind: evaluate\n    inputs: { predictions: fusion, segments: segments }\n",
+        "experiment: simulated\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 90 }\n    sweep: { domain: [0, 7] }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  labels:\n    kind: label-translation\n    inputs: { synced: sync }\n  segments:\n    kind: segmentation\n    inputs: { synced: sync, labels: labels }\n    params: { sequence_s: 10, block_sequences: 1 }\n  shift:\n    kind: domain-shift\n    inputs:\n      synced: { from: sync, gather: [domain] }\n    params: { quantities: [acc_norm, horizontal_specific_force, imu_difference, radial_difference] }\n  fusion:\n    kind: fusion-baseline\n    inputs: { synced: sync, segments: segments }\n  evaluate:\n    kind: evaluate\n    inputs: { predictions: fusion, segments: segments }\n",
     )
     .unwrap();
     let (engine, summary) = run_real(&file, &dir.path().join("store")).await;
@@ -505,25 +505,150 @@ async fn simulated_sessions_go_from_raw_messages_to_sequences_and_a_shift_matrix
         .await;
         // Double integration of a biased accelerometer: metres, not centimetres, over 10 s.
         assert!(p50 > 0.05 && p90 >= p50 && p90 < 50.0, "{p50} {p90}");
+        // The baseline predicts heading, so it has a yaw error beside the course error, and it
+        // was handed the true initial velocity (the default).
+        for name in [
+            "heading_error_deg.p90",
+            "yaw_error_deg.p90",
+            "given.initial_velocity",
+        ] {
+            let value = metric(
+                &engine,
+                "simulated",
+                &format!("evaluate[domain={domain}]"),
+                name,
+            )
+            .await;
+            assert!(value.is_finite(), "{name}: {value}");
+        }
+        assert_eq!(
+            metric(
+                &engine,
+                "simulated",
+                &format!("evaluate[domain={domain}]"),
+                "given.initial_velocity",
+            )
+            .await,
+            1.0
+        );
     }
-    let (outputs, _) = xslider_tests::done_node(&engine.registry, "simulated", "shift").await;
+    let matrices = shift_matrices(&engine, "simulated", "shift").await;
+    for quantity in QUANTITIES {
+        let distances = &matrices[quantity];
+        assert_eq!(distances.len(), 4, "{quantity}");
+        assert_eq!((distances[0], distances[3]), (0.0, 0.0), "{quantity}");
+        assert!(
+            distances[1] > 0.0 && (distances[1] - distances[2]).abs() < 1e-12,
+            "{quantity}: {distances:?}"
+        );
+        assert_eq!(
+            metric(&engine, "simulated", "shift", &format!("w1.{quantity}.0_7")).await,
+            distances[1]
+        );
+    }
+}
+
+const QUANTITIES: [&str; 4] = [
+    "acc_norm",
+    "horizontal_specific_force",
+    "imu_difference",
+    "radial_difference",
+];
+
+/// The `wasserstein` output of a `domain-shift` node: per quantity, the distances row by row.
+async fn shift_matrices(
+    engine: &xslider_pipeline::Engine,
+    experiment: &str,
+    node: &str,
+) -> std::collections::BTreeMap<String, Vec<f64>> {
+    let (outputs, _) = xslider_tests::done_node(&engine.registry, experiment, node).await;
     let matrix = outputs.iter().find(|o| o.name == "wasserstein").unwrap();
     let (_, batches) =
         xslider_store::table::read_parquet(&engine.store.object_path(&matrix.hash)).unwrap();
-    let distances: Vec<f64> = batches[0]
-        .column_by_name("distance_ms2")
-        .unwrap()
-        .as_any()
-        .downcast_ref::<arrow::array::Float64Array>()
-        .unwrap()
-        .values()
-        .to_vec();
-    assert_eq!(distances.len(), 4);
-    assert_eq!((distances[0], distances[3]), (0.0, 0.0));
-    assert!(
-        distances[1] > 0.0 && (distances[1] - distances[2]).abs() < 1e-12,
-        "{distances:?}"
-    );
+    let mut out = std::collections::BTreeMap::<String, Vec<f64>>::new();
+    for batch in &batches {
+        let quantity = batch
+            .column_by_name("quantity")
+            .unwrap()
+            .as_any()
+            .downcast_ref::<arrow::array::StringArray>()
+            .unwrap();
+        let distance = batch
+            .column_by_name("distance_ms2")
+            .unwrap()
+            .as_any()
+            .downcast_ref::<arrow::array::Float64Array>()
+            .unwrap();
+        for row in 0..batch.num_rows() {
+            out.entry(quantity.value(row).to_owned())
+                .or_default()
+                .push(distance.value(row));
+        }
+    }
+    out
+}
+
+#[tokio::test]
+async fn domain_shift_reports_every_quantity_and_how_it_grows_deterministically() {
+    let mut runs = Vec::new();
+    for _ in 0..2 {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("shift.yaml");
+        std::fs::write(
+            &file,
+            "experiment: shift\nstages:\n  simulate:\n    kind: simulate\n    params: { duration_s: 30 }\n    sweep: { domain: [0, 3, 7] }\n  ingest:\n    kind: ingest\n    inputs: { recording: simulate }\n  sync:\n    kind: sync\n    inputs: { streams: ingest }\n  shift:\n    kind: domain-shift\n    inputs:\n      synced: { from: sync, gather: [domain] }\n    params: { quantities: [acc_norm, horizontal_specific_force, imu_difference, radial_difference] }\n",
+        )
+        .unwrap();
+        let (engine, summary) = run_real(&file, &dir.path().join("store")).await;
+        assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
+        let (outputs, metrics) = xslider_tests::done_node(&engine.registry, "shift", "shift").await;
+        let matrices = shift_matrices(&engine, "shift", "shift").await;
+        for quantity in QUANTITIES {
+            let w = &matrices[quantity];
+            assert_eq!(w.len(), 9, "{quantity}");
+            for i in 0..3 {
+                assert_eq!(w[i * 3 + i], 0.0, "{quantity}: the diagonal");
+                for j in 0..3 {
+                    assert_eq!(w[i * 3 + j], w[j * 3 + i], "{quantity}: symmetric");
+                }
+            }
+            for growth in ["spearman_index", "spearman_centre_distance"] {
+                let rho = metric(
+                    &engine,
+                    "shift",
+                    "shift",
+                    &format!("w1.{quantity}.{growth}"),
+                )
+                .await;
+                assert!((-1.0..=1.0).contains(&rho), "{quantity} {growth}: {rho}");
+            }
+        }
+        for quantity in ["imu_difference", "radial_difference"] {
+            let name = format!("w1.{quantity}.spearman_baseline");
+            assert!(metrics.iter().any(|(n, _)| *n == name), "{name}");
+        }
+        // IMU2 sits on the slider at its offset from the centre, 2 cm right of the slider's axis.
+        for domain in [0, 3, 7] {
+            let slider_offset_m =
+                xslider_sim::offset_from_centre_cm(domain, xslider_sim::DEFAULT_CENTRE_SLIDER_CM)
+                    / 100.0;
+            let d = metric(
+                &engine,
+                "shift",
+                "shift",
+                &format!("centre_distance_m.{domain}"),
+            )
+            .await;
+            assert!(
+                (d - f64::hypot(slider_offset_m, 0.02)).abs() < 1e-12,
+                "{domain}: {d}"
+            );
+        }
+        let hashes: Vec<_> = outputs.into_iter().map(|o| (o.name, o.hash)).collect();
+        runs.push((hashes, metrics));
+    }
+    assert_eq!(runs[0].0, runs[1].0, "byte-identical in a fresh store");
+    assert_eq!(runs[0].1, runs[1].1, "the same metrics");
 }
 
 #[tokio::test]
@@ -634,12 +759,13 @@ async fn trackers_and_ronin_train_predict_and_evaluate_on_simulated_sessions() {
             assert_eq!(metric(&engine, "learn", &at, "sequences").await, test);
             let p90 = metric(&engine, "learn", &at, "final_distance_m.p90").await;
             assert!(p90.is_finite() && p90 >= 0.0, "{p90}");
-            let heading = engine_has_metric(&engine, &at, "heading_error_deg.p90").await;
-            assert_eq!(
-                heading,
-                head == "polar",
-                "only the Polar head predicts heading"
-            );
+            // Every method has a course error; no learner predicts the robot's heading.
+            assert!(engine_has_metric(&engine, &at, "heading_error_deg.p90").await);
+            assert!(!engine_has_metric(&engine, &at, "yaw_error_deg.p90").await);
+            for (given, value) in [("position", 1.0), ("heading", 1.0), ("velocity", 0.0)] {
+                let name = format!("given.initial_{given}");
+                assert_eq!(metric(&engine, "learn", &at, &name).await, value, "{name}");
+            }
         }
     }
     // Per-epoch figures reach the registry as series.

@@ -3,6 +3,7 @@
 //! kinds' schemas into [`Experiment`], which is all the engine ever sees.
 
 mod locate;
+mod overrides;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
@@ -14,6 +15,7 @@ use serde_yaml::Value;
 use xslider_store::{hash_bytes, ContentHash};
 
 pub use locate::{Location, LocationIndex};
+pub use overrides::Override;
 
 use crate::params::{describe_yaml, ParamType, ParamValue};
 use crate::stage::{Arity, Stage, StageRegistry};
@@ -27,10 +29,23 @@ pub struct Diagnostic {
     /// The dotted path of the key at fault, e.g. `stages.train.params.lr`.
     pub key: String,
     pub message: String,
+    /// The command-line override (`PATH=VALUE`) at fault, when it is one rather than the file;
+    /// line and column are then 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub set: Option<String>,
 }
 
 impl fmt::Display for Diagnostic {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if let Some(arg) = &self.set {
+            return write!(
+                f,
+                "{}: --set {arg}: {}: {}",
+                self.file.display(),
+                self.key,
+                self.message
+            );
+        }
         write!(
             f,
             "{}:{}:{}: {}: {}",
@@ -103,8 +118,11 @@ pub struct Experiment {
     pub name: String,
     pub description: String,
     pub file: PathBuf,
-    /// Hash of the file's text: recorded so the registry knows which version was planned.
+    /// Hash of the file's text and the overrides: recorded so the registry knows which version
+    /// was planned.
     pub spec_hash: ContentHash,
+    /// The command-line overrides applied to the file, as `PATH=VALUE`, in order.
+    pub overrides: Vec<String>,
     pub data: BTreeMap<String, DataSource>,
     pub stages: BTreeMap<String, StageDecl>,
 }
@@ -199,11 +217,25 @@ fn valid_name(name: &str) -> bool {
 struct Lowering<'a> {
     file: &'a Path,
     index: LocationIndex,
+    overrides: &'a [Override],
     diagnostics: Vec<Diagnostic>,
 }
 
 impl Lowering<'_> {
+    /// A problem at `path`: blamed on the last override that set it or an ancestor, otherwise
+    /// on the file at `location`.
     fn error_at(&mut self, location: Location, path: &[&str], message: impl Into<String>) {
+        let set = self
+            .overrides
+            .iter()
+            .rev()
+            .find(|o| o.covers(path))
+            .map(Override::arg);
+        let location = if set.is_some() {
+            Location { line: 0, column: 0 }
+        } else {
+            location
+        };
         self.diagnostics.push(Diagnostic {
             file: self.file.to_path_buf(),
             line: location.line,
@@ -214,6 +246,7 @@ impl Lowering<'_> {
                 path.join(".")
             },
             message: message.into(),
+            set,
         });
     }
     fn key_error(&mut self, path: &[&str], message: impl Into<String>) {
@@ -228,6 +261,15 @@ impl Lowering<'_> {
 
 /// Reads, parses and validates an experiment file against the known stage kinds.
 pub fn load_experiment(file: &Path, kinds: &StageRegistry) -> Result<Experiment, ConfigError> {
+    load_experiment_with(file, kinds, &[])
+}
+
+/// [`load_experiment`] with command-line overrides applied (in order) before validation.
+pub fn load_experiment_with(
+    file: &Path,
+    kinds: &StageRegistry,
+    overrides: &[Override],
+) -> Result<Experiment, ConfigError> {
     let text = std::fs::read_to_string(file).map_err(|e| ConfigError {
         diagnostics: vec![Diagnostic {
             file: file.to_path_buf(),
@@ -235,15 +277,27 @@ pub fn load_experiment(file: &Path, kinds: &StageRegistry) -> Result<Experiment,
             column: 0,
             key: "(file)".into(),
             message: format!("cannot read the experiment file: {e}"),
+            set: None,
         }],
     })?;
-    parse_experiment(file, &text, kinds)
+    parse_experiment_with(file, &text, kinds, overrides)
 }
 
 pub fn parse_experiment(
     file: &Path,
     text: &str,
     kinds: &StageRegistry,
+) -> Result<Experiment, ConfigError> {
+    parse_experiment_with(file, text, kinds, &[])
+}
+
+/// The file's own errors come first, with their lines; then the overrides are applied to the
+/// document and everything is validated again, blaming each remaining error on an override.
+pub fn parse_experiment_with(
+    file: &Path,
+    text: &str,
+    kinds: &StageRegistry,
+    overrides: &[Override],
 ) -> Result<Experiment, ConfigError> {
     let raw: RawExperiment = serde_yaml::from_str(text).map_err(|e| {
         let (line, column) = e
@@ -268,12 +322,19 @@ pub fn parse_experiment(
                 column,
                 key,
                 message,
+                set: None,
             }],
         }
     })?;
+    let raw = if overrides.is_empty() {
+        raw
+    } else {
+        apply_overrides(file, text, overrides)?
+    };
     let mut lowering = Lowering {
         file,
         index: LocationIndex::build(text),
+        overrides: &[],
         diagnostics: Vec::new(),
     };
     for (path, location) in std::mem::take(&mut lowering.index.duplicates) {
@@ -286,6 +347,7 @@ pub fn parse_experiment(
             diagnostics: lowering.diagnostics,
         });
     }
+    lowering.overrides = overrides;
     let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let base_dir = if base_dir.as_os_str().is_empty() {
         PathBuf::from(".")
@@ -346,9 +408,65 @@ pub fn parse_experiment(
         name: raw.experiment,
         description: raw.description,
         file: std::fs::canonicalize(file).unwrap_or_else(|_| file.to_path_buf()),
-        spec_hash: hash_bytes(text.as_bytes()),
+        spec_hash: spec_hash(text, overrides),
+        overrides: overrides.iter().map(Override::arg).collect(),
         data,
         stages,
+    })
+}
+
+/// The hash of what was planned: the file's text and, after it, the overrides in order.
+fn spec_hash(text: &str, overrides: &[Override]) -> ContentHash {
+    if overrides.is_empty() {
+        return hash_bytes(text.as_bytes());
+    }
+    let mut spec = text.to_owned();
+    for o in overrides {
+        spec.push_str("\n# --set ");
+        spec.push_str(&o.arg());
+    }
+    hash_bytes(spec.as_bytes())
+}
+
+/// The raw experiment with every override applied. A type error that serde finds only after
+/// the overrides is blamed on the first override that causes it when applied alone.
+fn apply_overrides(
+    file: &Path,
+    text: &str,
+    overrides: &[Override],
+) -> Result<RawExperiment, ConfigError> {
+    let original: Value = serde_yaml::from_str(text).expect("the file parsed as an experiment");
+    let diagnostic = |o: &Override, message: String| Diagnostic {
+        file: file.to_path_buf(),
+        line: 0,
+        column: 0,
+        key: o.path.join("."),
+        message,
+        set: Some(o.arg()),
+    };
+    let mut document = original.clone();
+    let mut diagnostics = Vec::new();
+    for o in overrides {
+        if let Err(message) = o.apply(&mut document) {
+            diagnostics.push(diagnostic(o, message));
+        }
+    }
+    if !diagnostics.is_empty() {
+        return Err(ConfigError { diagnostics });
+    }
+    serde_yaml::from_value(document).map_err(|error| {
+        let culprit = overrides.iter().find(|o| {
+            let mut alone = original.clone();
+            o.apply(&mut alone).is_ok() && serde_yaml::from_value::<RawExperiment>(alone).is_err()
+        });
+        let diagnostics = match culprit {
+            Some(o) => vec![diagnostic(o, error.to_string())],
+            None => overrides
+                .iter()
+                .map(|o| diagnostic(o, format!("together with the other overrides: {error}")))
+                .collect(),
+        };
+        ConfigError { diagnostics }
     })
 }
 

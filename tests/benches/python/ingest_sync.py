@@ -1,5 +1,6 @@
 """The same work as xslider's `ingest` + `sync` stages, with Python polars (and numpy for the
-interpolation), for the comparison in the data issue's benchmark.
+interpolation), for the comparison in `cargo bench -p xslider-tests --bench data`
+(docs/benchmarks.md), which runs it on the same session file.
 
 usage: python ingest_sync.py SESSION.jsonl[.zst] OUT_DIR
 

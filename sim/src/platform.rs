@@ -1,0 +1,87 @@
+//! One platform, many domains. A simulated campaign is one robot (chassis, planner limits)
+//! carrying one IMU1 chip and one IMU2 chip, all drawn from the campaign seed alone, as in the
+//! paper, where the same robot and the same two BNO055 boards recorded every slider position.
+//! Sessions (one per domain and repetition) differ in what differs between real recording
+//! days: turn-on bias, temperature history, the trajectory, timing and network.
+//!
+//! What differs between domains is the slider position and what follows from it physically,
+//! each switchable for ablations (`SessionSpec`, and the `simulate` stage's parameters):
+//!
+//! - the lever arm (`lever_arm`): IMU2 sits `x_i - x_c` from the turning centre along body x,
+//!   so its specific force carries `alpha x r + omega x (omega x r)` of that offset. Off, IMU2's
+//!   kinematics are evaluated over the centre (its along-slider offset is 0), so every domain
+//!   measures the same motion;
+//! - the stepper field (`stepper_field`): the slider's stepper motor is a permanent magnet at
+//!   the rail's end, and its field at IMU2 (a hard-iron term in the raw magnetometer) falls off
+//!   with the cube of their distance, so it is monotone in the slider index. Off, it is absent.
+//!
+//! The centre: the point the robot turns about (the midpoint of the wheel axle; the paper calls
+//! it the centre of mass) sets every lever arm. Its projection on the slider axis is a platform
+//! parameter in slider coordinates (`DEFAULT_CENTRE_SLIDER_CM`, between indices 3 and 4, so
+//! domains i and 7 - i mirror about it); see docs/simulator.md for the paper's two readings.
+
+use xslider_recording::ImuMounting;
+
+use crate::imu::ChipCalibration;
+use crate::planner::PlannerLimits;
+use crate::rng::{CampaignStream, Rng, Stream};
+use crate::robot::Chassis;
+use crate::{mounting_for_domain, SessionSpec, Trajectory};
+
+/// Everything that is the same in every domain of a campaign.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Platform {
+    pub chassis: Chassis,
+    pub planner_limits: PlannerLimits,
+    pub imu1_chip: ChipCalibration,
+    pub imu2_chip: ChipCalibration,
+    /// The turning centre's projection on the slider axis, slider coordinates, cm.
+    pub centre_slider_cm: f64,
+}
+
+impl Platform {
+    /// The platform of the campaign `seed`, with its turning centre at `centre_slider_cm`.
+    pub fn new(seed: u64, centre_slider_cm: f64) -> Platform {
+        let campaign = |tag| Rng::campaign_stream(seed, tag);
+        Platform {
+            chassis: Chassis::draw(&mut campaign(CampaignStream::Chassis)),
+            planner_limits: PlannerLimits::draw(&mut campaign(CampaignStream::PlannerLimits)),
+            imu1_chip: ChipCalibration::draw(&mut campaign(CampaignStream::Chip1)),
+            imu2_chip: ChipCalibration::draw(&mut campaign(CampaignStream::Chip2)),
+            centre_slider_cm,
+        }
+    }
+
+    /// The platform a session's spec describes (its seed and centre).
+    pub fn of_session(spec: &SessionSpec) -> Platform {
+        Platform::new(spec.seed, spec.centre_slider_cm)
+    }
+}
+
+/// The key of a session's random streams: the domain plus 8 per repetition, so repetition 0
+/// of domain d is the campaign's day d.
+pub(crate) fn session_key(domain_index: u32, repetition: u32) -> u64 {
+    u64::from(domain_index) + 8 * u64::from(repetition)
+}
+
+/// The trajectory's random stream: the session's own, or domain 0's first session when one
+/// trajectory is replayed in every domain (the planner's limits are the platform's anyway, so
+/// the same stream gives the same motion).
+pub(crate) fn plan_rng(spec: &SessionSpec) -> Rng {
+    let key = match spec.trajectory {
+        Trajectory::OwnSession => session_key(spec.domain_index, spec.repetition),
+        Trajectory::ReplayDomain0 => session_key(0, 0),
+    };
+    Rng::stream(spec.seed, key, Stream::Plan)
+}
+
+/// IMU2's mounting as the physics sees it: at its slider position, or over the centre when the
+/// lever arm is switched off (the only position dependence of the kinematics is along body x).
+pub fn imu2_kinematic_mounting(spec: &SessionSpec) -> ImuMounting {
+    let (_, imu2, _) = mounting_for_domain(spec.domain_index, spec.centre_slider_cm);
+    if spec.lever_arm {
+        imu2
+    } else {
+        ImuMounting { x_m: 0.0, ..imu2 }
+    }
+}
