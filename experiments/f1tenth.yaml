@@ -2,7 +2,10 @@
 # shipped with the repository (data/f1tenth-frictionmaps/README.md; MIT licence). The IMU logs
 # acceleration in g and angular rate in deg/s (its upstream README's m/s^2 and rad/s are wrong),
 # has no magnetometer, and samples irregularly at 19 to 33 Hz, so the time line is 30 Hz and
-# windows are 6 samples (0.2 s).
+# windows are 6 samples (0.2 s). Conventions, measured on DS2: at rest az is +1 g and wz
+# follows the pose's counter-clockwise yaw rate (correlation 0.93), so the axes are
+# forward-left-up; the fused yaw `phi_y` turns the other way (correlation -0.93 with the pose's
+# yaw rate), so it is declared clockwise.
 experiment: f1tenth
 description: Import the FrictionMaps runs and take them through sync, label translation and segmentation.
 
@@ -29,6 +32,8 @@ stages:
       gyr_unit: deg/s
       fusion_heading_column: phi_y
       fusion_heading_unit: deg
+      fusion_heading_convention: cw-from-x
+      body_axes: flu
       pose_time_columns: [s, ns]
       pose_time_unit: s+ns
       pose_columns: [x, y]

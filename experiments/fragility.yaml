@@ -2,9 +2,11 @@
 # domain, trained on that domain's training split alone, then tested on the test split of every
 # domain: 8 x 8 cells, each averaged over 8 seeds by `xslider report fragility`. The model's
 # `domain` axis is renamed `source` where it meets the test data, which crosses the two sweeps
-# instead of joining them. The data stages are those of paper.yaml.
+# instead of joining them. The data stages are those of paper.yaml. The `-6dof` stages repeat
+# the matrix without the magnetometer channels, which carry the stepper motor's field, a
+# domain label (docs/simulator.md).
 experiment: fragility
-description: Per-domain trackers tested on all 8 domains (the 8x8 fragility matrix), 8 seeds.
+description: Per-domain trackers tested on all 8 domains (the 8x8 fragility matrix), 8 seeds, with and without the magnetometer channels.
 
 stages:
   simulate:
@@ -44,3 +46,19 @@ stages:
   evaluate:
     kind: evaluate
     inputs: { predictions: predict, segments: segments }
+
+  tracker-6dof:
+    kind: train-tracker
+    inputs: { segments: segments }
+    params: { channels: [acc_x, acc_y, acc_z, gyr_x, gyr_y, gyr_z] }
+    seeds: 8
+
+  predict-6dof:
+    kind: predict
+    inputs:
+      model: { from: tracker-6dof, rename: { domain: source } }
+      segments: segments
+
+  evaluate-6dof:
+    kind: evaluate
+    inputs: { predictions: predict-6dof, segments: segments }

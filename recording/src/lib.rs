@@ -9,7 +9,10 @@ mod message;
 mod reader;
 mod writer;
 
-pub use manifest::{validate_manifest, ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION};
+pub use manifest::{
+    validate_manifest, BodyAxes, Conventions, HeadingConvention, ImuMounting, Manifest, Offset2,
+    Units, FORMAT_VERSION,
+};
 pub use message::{Envelope, Message, Payload, Topic};
 pub use reader::{read_session, LineError, LineOutcome};
 pub use writer::SessionWriter;

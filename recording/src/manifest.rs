@@ -87,6 +87,88 @@ impl Units {
     }
 }
 
+/// How a heading is measured: its sense of rotation seen from above, and the axis of the
+/// position frame it starts from. Inside xslider every heading is `ccw-from-x` in radians (the
+/// robotics convention, REP-103). In an east-north-up frame a compass heading, such as a real
+/// BNO055's Euler heading, is `cw-from-y`; in a frame whose x points north it is `cw-from-x`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HeadingConvention {
+    #[default]
+    CcwFromX,
+    CwFromX,
+    CcwFromY,
+    CwFromY,
+}
+
+impl HeadingConvention {
+    pub const NAMES: [&'static str; 4] = ["ccw-from-x", "cw-from-x", "ccw-from-y", "cw-from-y"];
+
+    pub fn parse(name: &str) -> Option<HeadingConvention> {
+        let all = [Self::CcwFromX, Self::CwFromX, Self::CcwFromY, Self::CwFromY];
+        Self::NAMES.iter().position(|n| *n == name).map(|i| all[i])
+    }
+
+    /// A heading in this convention (radians) as xslider's counter-clockwise one from x.
+    pub fn to_ccw_from_x(self, heading_rad: f64) -> f64 {
+        let quarter = std::f64::consts::FRAC_PI_2;
+        match self {
+            Self::CcwFromX => heading_rad,
+            Self::CwFromX => -heading_rad,
+            Self::CcwFromY => heading_rad + quarter,
+            Self::CwFromY => quarter - heading_rad,
+        }
+    }
+}
+
+/// The axes a sensor's vectors are given in, relative to the sensor's mounting frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BodyAxes {
+    /// x forward, y left, z up: xslider's own.
+    #[default]
+    Flu,
+    /// x forward, y right, z down (aerospace, NED-style bodies).
+    Frd,
+}
+
+impl BodyAxes {
+    pub const NAMES: [&'static str; 2] = ["flu", "frd"];
+
+    pub fn parse(name: &str) -> Option<BodyAxes> {
+        match name {
+            "flu" => Some(BodyAxes::Flu),
+            "frd" => Some(BodyAxes::Frd),
+            _ => None,
+        }
+    }
+
+    /// A vector in these axes as xslider's forward-left-up one.
+    pub fn to_flu(self, v: [f64; 3]) -> [f64; 3] {
+        match self {
+            BodyAxes::Flu => v,
+            // A half turn about x.
+            BodyAxes::Frd => [v[0], -v[1], -v[2]],
+        }
+    }
+}
+
+/// The conventions of a session's headings and sensor vectors. A manifest without them means
+/// xslider's own (`ccw-from-x`, `flu`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Conventions {
+    /// The SLAM (or other ground-truth) pose heading.
+    #[serde(default)]
+    pub pose_heading: HeadingConvention,
+    /// The on-chip fusion's heading.
+    #[serde(default)]
+    pub fusion_heading: HeadingConvention,
+    /// The axes of the IMU vectors (acc, gyr, mag, and fusion's lin_acc and gravity).
+    #[serde(default)]
+    pub body_axes: BodyAxes,
+}
+
 /// One measurement session.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -104,6 +186,8 @@ pub struct Manifest {
     /// The SLAM anchor (front of the robot) relative to the centre of mass.
     pub slam_anchor: Offset2,
     pub units: Units,
+    #[serde(default)]
+    pub conventions: Conventions,
     pub nominal_rate_hz: f64,
     /// Device time of the session's start, ns since the Unix epoch.
     pub start_ns: i64,

@@ -130,7 +130,8 @@ fn main() {
             if (slam[j].0 - t).abs() > 60_000_000 {
                 continue;
             }
-            let e = (h - slam[j].3 - yaw[i]).rem_euclid(360.0);
+            // The fusion heading is a compass heading (clockwise).
+            let e = (-h - slam[j].3 - yaw[i]).rem_euclid(360.0);
             let e = if e > 180.0 { e - 360.0 } else { e };
             errs.push(e.abs());
         }

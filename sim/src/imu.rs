@@ -264,6 +264,7 @@ struct Fusion {
 /// One fusion output, in the BNO055's units.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FusionOutput {
+    /// Compass heading: degrees in [0, 360), clockwise from magnetic north (world x).
     pub heading_deg: f64,
     pub lin_acc: [f64; 3],
     pub gravity: [f64; 3],
@@ -482,8 +483,10 @@ impl Bno055 {
         for v in &mut lin {
             *v += sigma * f.rng.normal();
         }
+        // A compass heading, as a real BNO055 reports it: clockwise from magnetic north, which
+        // is the world's x axis here.
         let mut heading = quantise(
-            (f.heading + wander).to_degrees().rem_euclid(360.0),
+            (-(f.heading + wander)).to_degrees().rem_euclid(360.0),
             HEADING_LSB_DEG,
             1e9,
         );
@@ -503,8 +506,3 @@ fn norm_dot(w: Vec3, up: Vec3) -> f64 {
     w[0] * up[0] + w[1] * up[1] + w[2] * up[2]
 }
 
-/// The true heading of a sensor's axes for a world yaw, as the fusion reports it (degrees in
-/// [0, 360), counter-clockwise from world x = magnetic north).
-pub fn heading_deg(yaw: f64) -> f64 {
-    yaw.to_degrees().rem_euclid(360.0)
-}

@@ -56,8 +56,8 @@ pub use session::{session_id, simulate_session, start_ns_for_domain, start_ns_fo
 
 /// The simulator's model version: bumped whenever the same spec would produce other bytes.
 /// 2: one platform per campaign, the centre between indices 3 and 4, switchable position
-/// effects.
-pub const MODEL_VERSION: u32 = 2;
+/// effects. 3: fusion headings are compass headings (clockwise), as a real BNO055's are.
+pub const MODEL_VERSION: u32 = 3;
 /// The turning centre's projection on the slider axis, slider coordinates (cm): between
 /// indices 3 and 4, so domains i and 7 - i mirror about it (the paper's reading at its line
 /// ~729 and ~650; 0.0 is the reading of its line ~749).

@@ -8,8 +8,8 @@ use std::collections::{BTreeMap, BinaryHeap};
 use std::path::Path;
 
 use xslider_recording::{
-    manifest_file_name, session_file_name, Manifest, Message, SessionWriter, Topic, Units,
-    FORMAT_VERSION,
+    manifest_file_name, session_file_name, BodyAxes, Conventions, HeadingConvention, Manifest,
+    Message, SessionWriter, Topic, Units, FORMAT_VERSION,
 };
 
 use crate::floorplan::MagneticField;
@@ -448,7 +448,7 @@ fn manifest(spec: &SessionSpec, id: &str, start_ns: i64) -> Manifest {
         "domain_index": spec.domain_index,
         "duration_s": spec.duration_s,
         "floor_plan": "flat: living, study, corridor, kitchen, bedroom (74.9 m^2)",
-        "frames": "world x = magnetic north, z up; headings counter-clockwise from world x",
+        "frames": "world x = magnetic north, z up; SLAM headings counter-clockwise from world x, fusion headings clockwise (compass)",
         "fusion_rate_hz": FUSION_OUTPUT_HZ,
         "imu_height_above_com_m": crate::imu::IMU_HEIGHT_ABOVE_COM,
         "imu_rate_hz": IMU_RATE_HZ,
@@ -479,11 +479,17 @@ fn manifest(spec: &SessionSpec, id: &str, start_ns: i64) -> Manifest {
         imus,
         slam_anchor: anchor,
         units: Units::bno055(),
+        conventions: Conventions {
+            pose_heading: HeadingConvention::CcwFromX,
+            fusion_heading: HeadingConvention::CwFromX,
+            body_axes: BodyAxes::Flu,
+        },
         nominal_rate_hz: IMU_RATE_HZ,
         start_ns,
         notes: "Simulated by xslider-sim. SLAM pose is the front anchor's, heading in the \
-                manifest's heading unit, wrapped to (-180, 180]; fusion heading in [0, 360). \
-                Both counter-clockwise from world x (magnetic north)."
+                manifest's heading unit, wrapped to (-180, 180], counter-clockwise from world x \
+                (magnetic north); fusion heading in [0, 360), a compass heading (clockwise from \
+                magnetic north)."
             .to_owned(),
         generator: Some(generator),
     }

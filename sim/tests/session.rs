@@ -347,14 +347,15 @@ fn the_recorded_difference_between_the_imus_is_the_centripetal_term_of_their_off
         "slope {slope} vs offset {dx}"
     );
 
-    // Fusion heading vs SLAM heading (plus the mounting yaw): same convention, a few degrees.
+    // Fusion heading vs SLAM heading (plus the mounting yaw), a few degrees apart once the
+    // compass heading (clockwise) is turned counter-clockwise as the manifest says.
     slam.sort_by_key(|s| s.0);
     for (i, m) in [imu1, imu2].iter().enumerate() {
         let mut errors: Vec<f64> = fusion[i]
             .iter()
             .map(|&(t, h)| {
                 let k = slam.partition_point(|s| s.0 < t).min(slam.len() - 1);
-                let e = (h - slam[k].1 - m.yaw_rad.to_degrees()).rem_euclid(360.0);
+                let e = (-h - slam[k].1 - m.yaw_rad.to_degrees()).rem_euclid(360.0);
                 if e > 180.0 {
                     360.0 - e
                 } else {

@@ -16,7 +16,9 @@ use crate::evaluate::{predictions_table, Given, InitialConditions};
 use crate::label::int_column;
 use crate::streams::FUSION_CHANNELS;
 use crate::sync::{unwrap_angles, wrap_angle};
-use crate::table::{int32_column, numeric_column, read_table, read_table_columns, write_table};
+use crate::table::{
+    int32_column, numeric_column, read_table, read_table_columns, table_columns, write_table,
+};
 use crate::StagesError;
 
 pub struct FusionBaseline;
@@ -95,11 +97,21 @@ impl Stage for FusionBaseline {
         let mut wanted = vec!["t_ns".to_owned()];
         wanted.extend(FUSION_CHANNELS.iter().map(|c| format!("{fusion}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
-        let synced = read_table_columns(ctx.single_input("synced")?.path("synced")?, &wanted)
-            .map_err(bad)?;
+        let synced_path = ctx.single_input("synced")?.path("synced")?;
+        if !table_columns(synced_path).map_err(bad)?.iter().any(|c| *c == wanted[1]) {
+            return Err(StageError::bad_input(format!(
+                "the fusion baseline integrates the BNO055's own fusion outputs (`{fusion}`: heading, linear acceleration, gravity), and this recording has none: it cannot run on this source"
+            )));
+        }
+        let synced = read_table_columns(synced_path, &wanted).map_err(bad)?;
         let test = read_table(ctx.single_input("segments")?.path("test")?)?;
         let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}")).map_err(bad);
         let heading = column("heading_rad")?;
+        if column("lin_acc_x")?.iter().all(|a| !a.is_finite()) {
+            return Err(StageError::bad_input(format!(
+                "the fusion baseline integrates the fusion's linear acceleration, and `{fusion}` has only a heading in this recording: it cannot run on this source"
+            )));
+        }
         let acc = [
             column("lin_acc_x")?,
             column("lin_acc_y")?,

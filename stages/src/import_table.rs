@@ -8,10 +8,16 @@ use std::collections::BTreeMap;
 use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };
-use xslider_recording::{ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION};
+use xslider_recording::{
+    BodyAxes, Conventions, HeadingConvention, ImuMounting, Manifest, Offset2, Units,
+    FORMAT_VERSION,
+};
 
 use crate::csv_import::import_csv;
-use crate::ingest::{stream_outputs, write_ingested, IngestReport, IngestedSession, TopicQuality};
+use crate::ingest::{
+    stream_outputs, write_ingested, CourseHeading, IngestReport, IngestedSession, TopicQuality,
+};
+use crate::sync::wrap_angle;
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
 use crate::table::{file_name, numeric_column};
 use crate::StagesError;
@@ -91,7 +97,8 @@ impl Stage for ImportTable {
         "import-table"
     }
     fn version(&self) -> u32 {
-        2
+        // 3: heading and body-axis conventions; headings wrapped to (-pi, pi].
+        3
     }
     fn doc(&self) -> &'static str {
         "Imports a third-party recording from CSV: an IMU file and a pose file, with the column mapping, units and mounting offsets given as parameters."
@@ -185,6 +192,42 @@ impl Stage for ImportTable {
                 "rad",
                 "unit of the pose heading column",
             ),
+            ParamSpec::choice(
+                "pose_heading_from",
+                &["columns", "course"],
+                "`columns`: the quaternion or heading column; `course`: the course over ground of the positions, for position-only ground truth (RTK, GNSS)",
+            )
+            .default_str("columns"),
+            ParamSpec::float(
+                "course_window_s",
+                "span of the central difference of positions that gives the course",
+            )
+            .default_float(0.5)
+            .range(Some(0.0), Some(60.0)),
+            ParamSpec::float(
+                "course_min_speed_m_s",
+                "below this speed over the span the course is unknown and the last heading is held",
+            )
+            .default_float(0.3)
+            .range(Some(0.0), None),
+            ParamSpec::choice(
+                "pose_heading_convention",
+                &HeadingConvention::NAMES,
+                "sense and zero of the pose heading (its column or its quaternion's yaw)",
+            )
+            .default_str("ccw-from-x"),
+            ParamSpec::choice(
+                "fusion_heading_convention",
+                &HeadingConvention::NAMES,
+                "sense and zero of the fused heading; a real BNO055's Euler heading is a compass heading (`cw-from-y` in an east-north-up frame)",
+            )
+            .default_str("ccw-from-x"),
+            ParamSpec::choice(
+                "body_axes",
+                &BodyAxes::NAMES,
+                "axes of the IMU vectors: `flu` (x forward, y left, z up) or `frd` (x forward, y right, z down)",
+            )
+            .default_str("flu"),
             ParamSpec::float(
                 "imu_x_m",
                 "IMU offset from the reference point of the pose, forward",
@@ -255,6 +298,13 @@ impl Stage for ImportTable {
             heading: ctx.string("pose_heading_unit")?.to_owned(),
             position: ctx.string("pose_unit")?.to_owned(),
         };
+        let conventions = Conventions {
+            pose_heading: HeadingConvention::parse(ctx.string("pose_heading_convention")?)
+                .expect("choice"),
+            fusion_heading: HeadingConvention::parse(ctx.string("fusion_heading_convention")?)
+                .expect("choice"),
+            body_axes: BodyAxes::parse(ctx.string("body_axes")?).expect("choice"),
+        };
         let t = time_ns(
             &imu_batch,
             &ctx.strings("imu_time_columns")?,
@@ -310,20 +360,10 @@ impl Stage for ImportTable {
         let mut imu = Stream::new(&IMU_CHANNELS);
         let mut fusion = Stream::new(&FUSION_CHANNELS);
         for row in 0..imu_batch.num_rows() {
-            let mut values = [
-                acc[0][row],
-                acc[1][row],
-                acc[2][row],
-                gyr[0][row],
-                gyr[1][row],
-                gyr[2][row],
-                f64::NAN,
-                f64::NAN,
-                f64::NAN,
-            ];
-            if let Some(mag) = &mag {
-                values[6..].copy_from_slice(&[mag[0][row], mag[1][row], mag[2][row]]);
-            }
+            let axes = |v: &[Vec<f64>]| conventions.body_axes.to_flu([v[0][row], v[1][row], v[2][row]]);
+            let (a, g) = (axes(&acc), axes(&gyr));
+            let m = mag.as_deref().map(axes).unwrap_or([f64::NAN; 3]);
+            let values = [a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2]];
             let finite = t[row].is_finite()
                 && values[..6].iter().all(|v| v.is_finite())
                 && (mag.is_none() || values[6..].iter().all(|v| v.is_finite()));
@@ -346,7 +386,11 @@ impl Stage for ImportTable {
                         t[row] as i64,
                         t[row] as i64,
                         &[
-                            heading[row] * fusion_scale,
+                            wrap_angle(
+                                conventions
+                                    .fusion_heading
+                                    .to_ccw_from_x(heading[row] * fusion_scale),
+                            ),
                             f64::NAN,
                             f64::NAN,
                             f64::NAN,
@@ -375,7 +419,33 @@ impl Stage for ImportTable {
         let px = numeric_column(&pose_batch, &pose_names[0]).map_err(in_file(&pose_path))?;
         let py = numeric_column(&pose_batch, &pose_names[1]).map_err(in_file(&pose_path))?;
         let quaternion = ctx.strings("pose_quaternion_columns")?;
+        let from_course = ctx.string("pose_heading_from")? == "course";
+        if from_course && !quaternion.is_empty() {
+            return Err(StageError::bad_input(
+                "`pose_heading_from: course` takes the heading from the positions: leave `pose_quaternion_columns` empty",
+            ));
+        }
         let heading: Vec<f64> = match quaternion.as_slice() {
+            [] if from_course => {
+                let x: Vec<f64> = px.iter().map(|v| v * position_scale).collect();
+                let y: Vec<f64> = py.iter().map(|v| v * position_scale).collect();
+                let (heading, course) = course_heading(
+                    &pose_t,
+                    &x,
+                    &y,
+                    ctx.float("course_window_s")?,
+                    ctx.float("course_min_speed_m_s")?,
+                )
+                .map_err(|message| {
+                    StagesError::BadFile {
+                        path: pose_path.clone(),
+                        message,
+                    }
+                    .into_stage_error()
+                })?;
+                report.course_heading = Some(course);
+                heading
+            }
             [qx, qy, qz, qw] => {
                 let q: Vec<Vec<f64>> = [qx, qy, qz, qw]
                     .iter()
@@ -389,7 +459,7 @@ impl Stage for ImportTable {
             [] => {
                 let column = ctx.string("pose_heading_column")?;
                 if column.is_empty() {
-                    return Err(StageError::bad_input("the pose needs a heading: set `pose_quaternion_columns` or `pose_heading_column`"));
+                    return Err(StageError::bad_input("the pose needs a heading: set `pose_quaternion_columns` or `pose_heading_column`, or take it from the course over ground with `pose_heading_from: course` (position-only ground truth such as RTK or GNSS)"));
                 }
                 let scale = units.heading_to_si().expect("choice");
                 numeric_column(&pose_batch, column)
@@ -407,7 +477,13 @@ impl Stage for ImportTable {
         };
         let mut slam = Stream::new(&SLAM_CHANNELS);
         for i in 0..pose_batch.num_rows() {
-            let values = [px[i] * position_scale, py[i] * position_scale, heading[i]];
+            // A course over ground is already counter-clockwise from x.
+            let h = if from_course {
+                heading[i]
+            } else {
+                wrap_angle(conventions.pose_heading.to_ccw_from_x(heading[i]))
+            };
+            let values = [px[i] * position_scale, py[i] * position_scale, h];
             if !pose_t[i].is_finite() || values.iter().any(|v| !v.is_finite()) {
                 *rejected
                     .entry("pose: missing or non-finite value".to_owned())
@@ -449,6 +525,7 @@ impl Stage for ImportTable {
         if mag.is_none() {
             report.missing_optional_topics.push("magnetometer".into());
         }
+        report.source_conventions = conventions;
         let mounting = ImuMounting {
             x_m: ctx.float("imu_x_m")?,
             y_m: ctx.float("imu_y_m")?,
@@ -463,6 +540,8 @@ impl Stage for ImportTable {
             imus: BTreeMap::from([("imu1".to_owned(), mounting), ("imu2".to_owned(), mounting)]),
             slam_anchor: Offset2 { x_m: 0.0, y_m: 0.0 },
             units,
+            // The streams are in xslider's own conventions now; the report keeps the source's.
+            conventions: Conventions::default(),
             nominal_rate_hz: ctx.float("nominal_rate_hz")?,
             start_ns: imu.t_ns[0],
             notes: format!(
@@ -481,4 +560,70 @@ impl Stage for ImportTable {
         };
         write_ingested(ctx, &session)
     }
+}
+
+/// Headings from the course over ground: the direction of the central difference of positions
+/// over `window_s`. Where the pose moves slower than `min_speed` over that span the course is
+/// unknown and the last known heading is held (the first known one before any); samples held are
+/// counted. Assumes forward motion: while a vehicle reverses the course is half a turn from its
+/// heading.
+pub fn course_heading(
+    t_ns: &[f64],
+    x: &[f64],
+    y: &[f64],
+    window_s: f64,
+    min_speed: f64,
+) -> Result<(Vec<f64>, CourseHeading), String> {
+    let n = t_ns.len();
+    if let Some(i) = (1..n).find(|&i| t_ns[i] < t_ns[i - 1]) {
+        // Line numbers count the header as line 1.
+        return Err(format!(
+            "line {}: time goes backwards; a course over ground needs positions in time order",
+            i + 2
+        ));
+    }
+    let half = window_s * 0.5e9;
+    let mut heading = vec![f64::NAN; n];
+    let (mut lo, mut hi) = (0, 0);
+    for i in 0..n {
+        if !(t_ns[i].is_finite() && x[i].is_finite() && y[i].is_finite()) {
+            continue;
+        }
+        while lo < i && t_ns[lo] < t_ns[i] - half {
+            lo += 1;
+        }
+        hi = hi.max(i);
+        while hi + 1 < n && t_ns[hi + 1] <= t_ns[i] + half {
+            hi += 1;
+        }
+        let (a, b) = (lo, hi);
+        let dt = (t_ns[b] - t_ns[a]) / 1e9;
+        let (dx, dy) = (x[b] - x[a], y[b] - y[a]);
+        if dt > 0.0 && dx.hypot(dy) / dt >= min_speed && dx.is_finite() && dy.is_finite() {
+            heading[i] = dy.atan2(dx);
+        }
+    }
+    let known = heading.iter().filter(|h| h.is_finite()).count();
+    let Some(first) = heading.iter().copied().find(|h| h.is_finite()) else {
+        return Err(format!(
+            "the positions never move faster than {min_speed} m/s over {window_s} s: no course over ground to take a heading from"
+        ));
+    };
+    let mut last = first;
+    for h in &mut heading {
+        if h.is_finite() {
+            last = *h;
+        } else {
+            *h = last;
+        }
+    }
+    Ok((
+        heading,
+        CourseHeading {
+            samples: n as u64,
+            held: (n - known) as u64,
+            window_s,
+            min_speed_m_s: min_speed,
+        },
+    ))
 }

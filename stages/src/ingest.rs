@@ -11,9 +11,12 @@ use xslider_pipeline::{
     Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,
     StageContext, StageError,
 };
-use xslider_recording::{read_session, validate_manifest, LineOutcome, Manifest, Message, Topic};
+use xslider_recording::{
+    read_session, validate_manifest, Conventions, LineOutcome, Manifest, Message, Topic,
+};
 
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
+use crate::sync::wrap_angle;
 use crate::StagesError;
 
 pub struct Ingest;
@@ -46,6 +49,21 @@ pub struct IngestReport {
     pub rejected_examples: Vec<(u64, String, String)>,
     pub topics: BTreeMap<String, TopicQuality>,
     pub missing_optional_topics: Vec<String>,
+    /// The source's conventions, which the streams were converted from (the manifest passed
+    /// on states xslider's own).
+    pub source_conventions: Conventions,
+    /// Where the pose heading came from the course over ground (`import-table`).
+    pub course_heading: Option<CourseHeading>,
+}
+
+/// Pose headings taken from the course over ground: how many there are and how many were held
+/// through stretches too slow to have a course.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct CourseHeading {
+    pub samples: u64,
+    pub held: u64,
+    pub window_s: f64,
+    pub min_speed_m_s: f64,
 }
 
 /// The session file and manifest of a recording input: the outputs of `simulate`, or a data
@@ -218,7 +236,7 @@ pub fn ingest_session(
     gap_s: f64,
     jump_s: f64,
 ) -> Result<IngestedSession, StagesError> {
-    let manifest = validate_manifest(manifest_path).map_err(|e| StagesError::BadFile {
+    let mut manifest = validate_manifest(manifest_path).map_err(|e| StagesError::BadFile {
         path: manifest_path.to_path_buf(),
         message: e.to_string(),
     })?;
@@ -230,6 +248,11 @@ pub fn ingest_session(
         units.heading_to_si().expect("validated"),
         units.position_to_si().expect("validated"),
     );
+    let conventions = manifest.conventions;
+    let axes = |v: [f64; 3], si: f64| conventions.body_axes.to_flu(v.map(|x| x * si));
+    let fusion_heading =
+        |h: f64| wrap_angle(conventions.fusion_heading.to_ccw_from_x(h * heading_si));
+    let pose_heading = |h: f64| wrap_angle(conventions.pose_heading.to_ccw_from_x(h * heading_si));
     let mut imu = [Stream::new(&IMU_CHANNELS), Stream::new(&IMU_CHANNELS)];
     let mut fusion = [Stream::new(&FUSION_CHANNELS), Stream::new(&FUSION_CHANNELS)];
     let mut slam = Stream::new(&SLAM_CHANNELS);
@@ -259,18 +282,9 @@ pub fn ingest_session(
             *counts.entry(topic).or_default() += 1;
             match (topic, message) {
                 (Topic::Imu1 | Topic::Imu2, Message::Imu { acc, gyr, mag }) => {
-                    let m = mag.map(|m| m.map(|v| v * mag_si)).unwrap_or([f64::NAN; 3]);
-                    let values = [
-                        acc[0] * acc_si,
-                        acc[1] * acc_si,
-                        acc[2] * acc_si,
-                        gyr[0] * gyr_si,
-                        gyr[1] * gyr_si,
-                        gyr[2] * gyr_si,
-                        m[0],
-                        m[1],
-                        m[2],
-                    ];
+                    let m = mag.map(|m| axes(m, mag_si)).unwrap_or([f64::NAN; 3]);
+                    let (a, g) = (axes(acc, acc_si), axes(gyr, gyr_si));
+                    let values = [a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2]];
                     imu[(topic == Topic::Imu2) as usize].push(t_ns, recv_ns, &values);
                 }
                 (
@@ -281,21 +295,14 @@ pub fn ingest_session(
                         gravity,
                     },
                 ) => {
-                    let values = [
-                        heading * heading_si,
-                        lin_acc[0] * acc_si,
-                        lin_acc[1] * acc_si,
-                        lin_acc[2] * acc_si,
-                        gravity[0] * acc_si,
-                        gravity[1] * acc_si,
-                        gravity[2] * acc_si,
-                    ];
+                    let (l, g) = (axes(lin_acc, acc_si), axes(gravity, acc_si));
+                    let values = [fusion_heading(heading), l[0], l[1], l[2], g[0], g[1], g[2]];
                     fusion[(topic == Topic::Fusion2) as usize].push(t_ns, recv_ns, &values);
                 }
                 (Topic::Slam, Message::Slam { x, y, heading }) => slam.push(
                     t_ns,
                     recv_ns,
-                    &[x * position_si, y * position_si, heading * heading_si],
+                    &[x * position_si, y * position_si, pose_heading(heading)],
                 ),
                 (Topic::Slider, Message::Slider { index, .. }) => slider_index = Some(index),
                 _ => unreachable!("messages are checked against their topic"),
@@ -362,6 +369,8 @@ pub fn ingest_session(
             ..Default::default()
         },
     );
+    report.source_conventions = conventions;
+    manifest.conventions = Conventions::default();
     Ok(IngestedSession {
         manifest,
         imu,
@@ -431,7 +440,8 @@ impl Stage for Ingest {
         "ingest"
     }
     fn version(&self) -> u32 {
-        2
+        // 3: headings and sensor axes converted by the manifest's conventions.
+        3
     }
     fn doc(&self) -> &'static str {
         "Reads a raw xSlider session (JSON Lines, optionally zstd) and its manifest into typed stream tables in SI units, with a quality report."

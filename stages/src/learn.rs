@@ -31,7 +31,8 @@ use xslider_models::tracker::Tracker;
 use xslider_models::train::{self, EpochRecord, SequenceModel, TrainHooks, TrainOutcome};
 use xslider_models::{Head, ModelError, Params, RoninConfig, TrackerConfig, TrainConfig};
 use xslider_pipeline::{
-    Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
+    Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,
+    StageContext, StageError,
 };
 
 use crate::evaluate::{predictions_table, InitialConditions};
@@ -41,10 +42,42 @@ use crate::table::{
 };
 use crate::StagesError;
 
-/// The IMU channels the tracker reads by default (9-DoF).
-pub const IMU_CHANNELS: [&str; 9] = [
-    "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z", "mag_x", "mag_y", "mag_z",
-];
+/// The sensor channels RoNIN rotates into the world frame.
+const RONIN_SENSOR_CHANNELS: [&str; 6] = ["acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z"];
+
+/// The input channels a segmentation gives, from its normalisation (the same for both splits).
+fn segmentation_channels(input: &InputArtifacts) -> Result<Vec<String>, StageError> {
+    let path = input.path("normalisation")?;
+    let normalisation: serde_json::Value = serde_json::from_slice(&std::fs::read(path)?)?;
+    normalisation["channels"]
+        .as_array()
+        .and_then(|a| a.iter().map(|c| c.as_str().map(str::to_owned)).collect())
+        .ok_or_else(|| {
+            StagesError::BadFile {
+                path: path.to_path_buf(),
+                message: "expected `channels`, a list of names".into(),
+            }
+            .into_stage_error()
+        })
+}
+
+/// The channels a model reads from the splits it is given.
+fn split_columns(frame: InputFrame, channels: &[String]) -> Vec<&str> {
+    match frame {
+        InputFrame::Sensor => channels.iter().map(String::as_str).collect(),
+        InputFrame::World => RONIN_SENSOR_CHANNELS.to_vec(),
+    }
+}
+
+/// Inputs rotated with the fused heading need one at every sample.
+fn check_fused_heading(split: &SplitTable, frame: InputFrame) -> Result<(), StageError> {
+    if frame == InputFrame::World && split.column("fusion_heading_rad").iter().any(|h| !h.is_finite()) {
+        return Err(StageError::bad_input(
+            "RoNIN rotates its inputs into the world frame with the device's fused heading, and this segmentation has none (its source has no fusion output): RoNIN cannot run on this source",
+        ));
+    }
+    Ok(())
+}
 
 /// One split of a segmentation, sequence by sequence.
 pub struct SplitTable {
@@ -609,7 +642,7 @@ fn run_training(
     let device_name = ctx.string("device")?.to_owned();
     let device = xslider_models::device::pick(&device_name)
         .map_err(|e| StagesError::from(e).into_stage_error())?;
-    let channel_refs: Vec<&str> = IMU_CHANNELS.to_vec();
+    let channel_refs = split_columns(frame, &channels);
     let (mut raw, mut raw_targets, mut samples) = (Vec::new(), Vec::new(), 0);
     for input in ctx.input("segments")? {
         let split = SplitTable::read(input.path("train")?, &channel_refs)
@@ -617,6 +650,7 @@ fn run_training(
         if split.ids.is_empty() {
             continue;
         }
+        check_fused_heading(&split, frame)?;
         if samples != 0 && split.length != samples {
             return Err(StageError::bad_input(format!(
                 "the pooled segmentations have sequences of {samples} and {} samples",
@@ -715,7 +749,8 @@ impl Stage for TrainTracker {
         // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
         // 3: AVX-512 products and blocked convolutions sum in another order (other bits).
         // 4: Polar targets are each window's displacement along the IMU's course.
-        4
+        // 5: the input channels are the segmentation's (or the `channels` parameter's).
+        5
     }
     fn doc(&self) -> &'static str {
         "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
@@ -750,6 +785,12 @@ impl Stage for TrainTracker {
                 .range(Some(1.0), None),
             ParamSpec::boolean("feedback", "feed R's previous estimate back into it")
                 .default_value(ParamValue::Bool(true)),
+            ParamSpec::list(
+                "channels",
+                ParamType::Str,
+                "input channels, some of those the segmentation gives; empty takes them all",
+            )
+            .default_value(ParamValue::List(Vec::new())),
         ];
         params.extend(training_params(60));
         params
@@ -763,8 +804,9 @@ impl Stage for TrainTracker {
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let head = Head::parse(ctx.string("head")?)
             .map_err(|e| StagesError::from(e).into_stage_error())?;
+        let channels = tracker_channels(ctx)?;
         let config = TrackerConfig {
-            channels: IMU_CHANNELS.len(),
+            channels: channels.len(),
             window: ctx.int("window")? as usize,
             conv_layers: ctx.int("conv_layers")? as usize,
             conv_channels: ctx.int("conv_channels")? as usize,
@@ -789,10 +831,41 @@ impl Stage for TrainTracker {
             Architecture::Tracker(config),
             target,
             InputFrame::Sensor,
-            IMU_CHANNELS.iter().map(|c| c.to_string()).collect(),
+            channels,
             window,
         )
     }
+}
+
+/// The tracker's input channels: the `channels` parameter, or every channel of the pooled
+/// segmentations, which must agree.
+fn tracker_channels(ctx: &StageContext<'_>) -> Result<Vec<String>, StageError> {
+    let mut given: Option<Vec<String>> = None;
+    for input in ctx.input("segments")? {
+        let channels = segmentation_channels(input)?;
+        match &given {
+            Some(g) if *g != channels => {
+                return Err(StageError::bad_input(format!(
+                    "the pooled segmentations give different channels: [{}] and [{}]",
+                    g.join(", "),
+                    channels.join(", ")
+                )))
+            }
+            _ => given = Some(channels),
+        }
+    }
+    let given = given.unwrap_or_default();
+    let wanted = ctx.strings("channels")?;
+    if wanted.is_empty() {
+        return Ok(given);
+    }
+    if let Some(missing) = wanted.iter().find(|c| !given.contains(c)) {
+        return Err(StageError::bad_input(format!(
+            "parameter `channels`: `{missing}` is not among the segmentation's channels [{}]",
+            given.join(", ")
+        )));
+    }
+    Ok(wanted)
 }
 
 pub struct TrainRonin;
@@ -942,11 +1015,18 @@ impl Stage for Predict {
             .map_err(|e| StagesError::from(e).into_stage_error())?;
         let (card, model, params) = load_model(ctx.single_input("model")?.path("model")?, &device)
             .map_err(StagesError::into_stage_error)?;
-        let split = SplitTable::read(ctx.single_input("segments")?.path("test")?, &IMU_CHANNELS)
-            .map_err(StagesError::into_stage_error)?;
+        let columns = split_columns(card.input_frame, &card.normalisation.channels);
+        let split = SplitTable::read(ctx.single_input("segments")?.path("test")?, &columns)
+            .map_err(|e| match e {
+                StagesError::BadColumn { column, .. } => StageError::bad_input(format!(
+                    "the model reads channel `{column}`, which this segmentation does not give"
+                )),
+                other => other.into_stage_error(),
+            })?;
         if split.ids.is_empty() {
             return Err(StageError::bad_input("the test split holds no sequence"));
         }
+        check_fused_heading(&split, card.input_frame)?;
         if split.length != card.samples {
             return Err(StageError::bad_input(format!(
                 "the model was trained on sequences of {} samples, the test split has {}",

@@ -7,6 +7,7 @@
 //! sequence), the input channels (float32), and the per-step labels and positions of the chosen
 //! IMU. A model reads `window_samples` consecutive rows as one state.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float32Array, Float64Array, Int32Array, Int64Array, StringArray};
@@ -19,7 +20,7 @@ use xslider_pipeline::{
 use xslider_store::hash_bytes;
 
 use crate::label::{int_column, valid_column};
-use crate::table::{numeric_column, read_table, read_table_columns, write_table};
+use crate::table::{numeric_column, read_table, read_table_columns, table_columns, write_table};
 use crate::StagesError;
 
 pub struct Segmentation;
@@ -45,6 +46,10 @@ pub struct SegmentReport {
     pub test_sequences: u64,
     pub blocks: u64,
     pub test_blocks: u64,
+    /// Samples each input channel masks that the streams and labels left valid.
+    pub masked_by_channel: BTreeMap<String, u64>,
+    /// Whether the tables carry the device's fused heading (sources without fusion have none).
+    pub fusion_heading: bool,
 }
 
 /// Start indices of non-overlapping sequences of `length` samples inside valid stretches.
@@ -155,7 +160,8 @@ impl Stage for Segmentation {
     }
     fn version(&self) -> u32 {
         // 2: the tables carry the BNO055 fused heading (`fusion_heading_rad`) for RoNIN.
-        2
+        // 3: the report counts what each channel masks and says whether there is a fused heading.
+        3
     }
     fn doc(&self) -> &'static str {
         "Cuts fixed-length sequences from valid stretches, splits them into train and test by blocks deterministically, and computes normalisation statistics on training data only."
@@ -227,15 +233,30 @@ impl Stage for Segmentation {
             "{}_heading_rad",
             if imu == "imu1" { "fusion1" } else { "fusion2" }
         );
-        let mut wanted = vec![
-            "t_ns".to_owned(),
-            "valid".to_owned(),
-            fusion_heading.clone(),
-        ];
+        let synced_path = synced_input.path("synced")?;
+        let available = table_columns(synced_path).map_err(StagesError::into_stage_error)?;
+        let has = |name: &str| available.iter().any(|a| a == name);
+        if !has(&format!("{imu}_acc_x")) {
+            return Err(StageError::bad_input(format!(
+                "`{imu}` is not in this recording (a single-IMU source has only `imu1`): set `imu`"
+            )));
+        }
+        if let Some(missing) = channels.iter().find(|c| !has(&format!("{imu}_{c}"))) {
+            return Err(StageError::bad_input(format!(
+                "parameter `channels`: `{imu}` has no channel `{missing}` (expected some of: {})",
+                crate::streams::IMU_CHANNELS.join(", ")
+            )));
+        }
+        // Fusion outputs are optional: without them the tables carry a null fused heading.
+        let has_fusion_heading = has(&fusion_heading);
+        let mut wanted = vec!["t_ns".to_owned(), "valid".to_owned()];
+        if has_fusion_heading {
+            wanted.push(fusion_heading.clone());
+        }
         wanted.extend(channels.iter().map(|c| format!("{imu}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
-        let synced = read_table_columns(synced_input.path("synced")?, &wanted)
-            .map_err(StagesError::into_stage_error)?;
+        let synced =
+            read_table_columns(synced_path, &wanted).map_err(StagesError::into_stage_error)?;
         let manifest: serde_json::Value =
             serde_json::from_slice(&std::fs::read(synced_input.path("manifest")?)?)?;
         let session_id = manifest["session_id"]
@@ -265,6 +286,27 @@ impl Stage for Segmentation {
         }
         let synced_valid = valid_column(&synced).map_err(StagesError::into_stage_error)?;
         let label_valid = valid_column(&labels).map_err(StagesError::into_stage_error)?;
+        let mut masked_by_channel = BTreeMap::new();
+        for (channel, values) in &inputs {
+            let (mut masked, mut otherwise_valid) = (0u64, 0u64);
+            for i in 0..t.len() {
+                if synced_valid[i] && label_valid[i] {
+                    otherwise_valid += 1;
+                    masked += !values[i].is_finite() as u64;
+                }
+            }
+            if otherwise_valid > 0 && masked == otherwise_valid {
+                let hint = if channel.starts_with("mag") {
+                    " (the source has no magnetometer?)"
+                } else {
+                    ""
+                };
+                return Err(StageError::bad_input(format!(
+                    "channel `{channel}` of `{imu}` holds no value in any valid sample{hint}: leave it out of `channels`"
+                )));
+            }
+            masked_by_channel.insert(channel.clone(), masked);
+        }
         let valid: Vec<bool> = (0..t.len())
             .map(|i| {
                 synced_valid[i] && label_valid[i] && inputs.iter().all(|(_, v)| v[i].is_finite())
@@ -292,7 +334,11 @@ impl Stage for Segmentation {
         // The device's own heading estimate, which RoNIN rotates its inputs with.
         label_columns.push((
             "fusion_heading_rad".to_owned(),
-            numeric_column(&synced, &fusion_heading).map_err(StagesError::into_stage_error)?,
+            if has_fusion_heading {
+                numeric_column(&synced, &fusion_heading).map_err(StagesError::into_stage_error)?
+            } else {
+                vec![f64::NAN; t.len()]
+            },
         ));
 
         let starts = cut_sequences(&valid, length);
@@ -310,6 +356,8 @@ impl Stage for Segmentation {
             sequences: starts.len() as u64,
             blocks: n_blocks as u64,
             test_blocks: is_test_block.iter().filter(|b| **b).count() as u64,
+            masked_by_channel,
+            fusion_heading: has_fusion_heading,
             ..Default::default()
         };
         report.samples_in_sequences = (starts.len() * length) as u64;

@@ -19,7 +19,8 @@ impl Stage for Simulate {
     }
     fn version(&self) -> u32 {
         // 2: one platform per campaign, the centre between indices 3 and 4, position effects.
-        2
+        // 3: compass fusion headings; the manifest states its conventions.
+        3
     }
     fn doc(&self) -> &'static str {
         "Simulates one xSlider session (robot, two BNO055 IMUs with IMU2 at the domain's slider position, SLAM, MQTT time stamps) as a raw session file and manifest."

@@ -21,6 +21,12 @@ pub fn read_table_columns(path: &Path, columns: &[&str]) -> Result<RecordBatch, 
     Ok(concat_batches(&schema, &batches)?)
 }
 
+/// The names of a table's columns, from its footer.
+pub fn table_columns(path: &Path) -> Result<Vec<String>, StagesError> {
+    let schema = xslider_store::table::read_parquet_schema(path)?;
+    Ok(schema.fields().iter().map(|f| f.name().clone()).collect())
+}
+
 pub fn write_table(path: &Path, batch: &RecordBatch) -> Result<(), StagesError> {
     xslider_store::table::write_parquet(path, batch.schema(), std::slice::from_ref(batch))?;
     Ok(())

@@ -56,6 +56,14 @@ pub fn read_parquet(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>), Stor
     read(path, None)
 }
 
+/// The schema of a Parquet file, read from its footer alone.
+pub fn read_parquet_schema(path: &Path) -> Result<Arc<Schema>, StoreError> {
+    let file = fs::File::open(path).map_err(StoreError::io("opening", path))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| parquet_error(path)(e.to_string()))?;
+    Ok(builder.schema().clone())
+}
+
 /// Reads only the named top-level columns of a Parquet file (in the file's column order):
 /// stages that need a few channels of a wide table skip decoding the rest.
 pub fn read_parquet_columns(

@@ -5,7 +5,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use xslider_recording::{
-    ImuMounting, Manifest, Message, Offset2, SessionWriter, Topic, Units, FORMAT_VERSION,
+    BodyAxes, Conventions, HeadingConvention, ImuMounting, Manifest, Message, Offset2,
+    SessionWriter, Topic, Units, FORMAT_VERSION,
 };
 use xslider_stages::ingest_session;
 
@@ -39,6 +40,7 @@ fn manifest(units: Units) -> Manifest {
             y_m: 0.0,
         },
         units,
+        conventions: Default::default(),
         nominal_rate_hz: 70.0,
         start_ns: 0,
         notes: String::new(),
@@ -154,6 +156,41 @@ fn a_clean_session_ingests_every_message() {
     assert!(
         (ingested.fusion[0].channel("heading_rad").unwrap()[0] - std::f64::consts::FRAC_PI_2).abs()
             < 1e-12
+    );
+}
+
+#[test]
+fn compass_headings_and_forward_right_down_vectors_are_turned_into_xslider_s_conventions() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut declared = manifest(Units::bno055());
+    declared.conventions = Conventions {
+        pose_heading: HeadingConvention::CwFromY,
+        fusion_heading: HeadingConvention::CwFromY,
+        body_axes: BodyAxes::Frd,
+    };
+    let (session, manifest_path) = write_session(dir.path(), 2, &declared, &[], &[]);
+    let ingested = ingest_session(&session, &manifest_path, &required(), 0.1, 10.0).unwrap();
+    let first = |stream: &xslider_stages::Stream, name: &str| stream.channel(name).unwrap()[0];
+    // The session's rest message is acc (0, 0, 9.81) and mag (20, 0, -40): in FRD axes z is
+    // down, so up is -z.
+    assert_eq!(first(&ingested.imu[0], "acc_z"), -9.81);
+    assert_eq!(first(&ingested.imu[1], "mag_z"), 40.0);
+    assert_eq!(first(&ingested.fusion[0], "gravity_z"), -9.81);
+    // Compass 90 degrees (east) is 0 counter-clockwise from east; compass 0 (north) is pi/2.
+    assert!(first(&ingested.fusion[0], "heading_rad").abs() < 1e-12);
+    assert!((first(&ingested.slam, "heading_rad") - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    assert_eq!(ingested.report.source_conventions, declared.conventions);
+    assert_eq!(ingested.manifest.conventions, Conventions::default());
+
+    // An unknown convention is refused, naming what is expected.
+    let mut text: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
+    text["conventions"]["fusion_heading"] = "clockwise".into();
+    std::fs::write(&manifest_path, serde_json::to_vec(&text).unwrap()).unwrap();
+    let error = ingest_error(&session, &manifest_path);
+    assert!(
+        error.contains("unknown variant `clockwise`, expected one of `ccw-from-x`, `cw-from-x`, `ccw-from-y`, `cw-from-y`"),
+        "{error}"
     );
 }
 

@@ -48,6 +48,7 @@ fn manifest(imu2: ImuMounting) -> Manifest {
         ]),
         slam_anchor: ANCHOR,
         units: Units::bno055(),
+        conventions: Default::default(),
         nominal_rate_hz: RATE_HZ,
         start_ns: 0,
         notes: String::new(),
