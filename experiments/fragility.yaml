@@ -62,3 +62,21 @@ stages:
   evaluate-6dof:
     kind: evaluate
     inputs: { predictions: predict-6dof, segments: segments }
+
+report:
+  title: Fragility of a deep inertial tracker to the slider position
+  matrices:
+    - name: fragility
+      label: fig:inertial_dl_fragility
+      caption: 90th-percentile final distance error (m) of a tracker trained on one domain (rows) and tested on another (columns), with all nine channels and without the magnetometer, on one colour scale.
+      stages: [evaluate, evaluate-6dof]
+      metric: final_distance_m.p90
+      rows: source
+      columns: domain
+  curves:
+    - name: training
+      stage: tracker
+      series: [validation_loss]
+    - name: training-6dof
+      stage: tracker-6dof
+      series: [validation_loss]

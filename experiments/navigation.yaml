@@ -72,3 +72,31 @@ stages:
   evaluate-ronin:
     kind: evaluate
     inputs: { predictions: predict-ronin, segments: segments }
+
+# The paper states p90 final distance errors of about 10 cm (tracker), 80 cm (RoNIN) and 2 m
+# (fusion), and a heading error on par with fusion's, about 9 degrees.
+report:
+  title: Navigation against the baselines
+  tables:
+    - name: tracker
+      label: fig:navigation_vs_baselines
+      stages: [evaluate-tracker]
+      metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90]
+      paper: { final_distance_m.p90: 0.10, heading_error_deg.p90: 9.0 }
+    - name: ronin
+      label: fig:navigation_vs_baselines
+      stages: [evaluate-ronin]
+      metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90]
+      paper: { final_distance_m.p90: 0.80 }
+    - name: fusion
+      label: fig:navigation_vs_baselines
+      stages: [evaluate-fusion]
+      metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90, yaw_error_deg.p90]
+      paper: { final_distance_m.p90: 2.0, heading_error_deg.p90: 9.0 }
+  curves:
+    - name: training-tracker
+      stage: tracker
+      series: [validation_loss]
+    - name: training-ronin
+      stage: ronin
+      series: [validation_loss]

@@ -73,3 +73,32 @@ stages:
   evaluate-tracker:
     kind: evaluate
     inputs: { predictions: predict-tracker, segments: segments }
+
+# What `xslider report quickstart` shows (`--out DIR` also writes HTML, SVG, CSV, Markdown,
+# LaTeX and JSON): docs/reports.md.
+report:
+  title: Quickstart
+  tables:
+    - name: tracker
+      label: fig:navigation_vs_baselines
+      caption: The deep inertial tracker on each domain's 20 s test sequences; the paper's figure is from 8 seeds of a far larger model and data set.
+      stages: [evaluate-tracker]
+      metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90]
+      paper: { final_distance_m.p90: 0.10 }
+    - name: fusion
+      caption: The conventional fusion baseline, with and without the true initial velocity.
+      stages: [evaluate-fusion]
+      metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90, yaw_error_deg.p90]
+      paper: { final_distance_m.p90: 2.0, heading_error_deg.p90: 9.0 }
+  matrices:
+    - name: fusion-by-domain
+      caption: The fusion baseline's 90th-percentile final distance error per domain, by initial velocity.
+      stages: [evaluate-fusion]
+      metric: final_distance_m.p90
+      rows: initial_velocity
+      columns: domain
+  curves:
+    - name: training
+      caption: The tracker's losses per epoch.
+      stage: tracker
+      series: [train_loss, validation_loss]

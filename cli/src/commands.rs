@@ -83,8 +83,9 @@ pub async fn dispatch(cli: Cli) -> i32 {
         Command::Report {
             experiment,
             set,
+            out,
             json,
-        } => report(&cli.store, &experiment, &set, json).await,
+        } => report(&cli.store, &experiment, &set, out.as_deref(), json).await,
         Command::Gc { dry_run, json } => gc(&cli.store, dry_run, json).await,
         Command::Stages { json } => stages(json),
         Command::Bench {
@@ -388,7 +389,8 @@ async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
         let mut rows = Vec::new();
         for p in &progress {
             let groups = engine.registry.seed_group_progress(p.experiment.id).await?;
-            rows.push(json!({"progress": p, "seed_groups": groups}));
+            let running = engine.registry.running_series(p.experiment.id).await?;
+            rows.push(json!({"progress": p, "seed_groups": groups, "running_series": running}));
         }
         print_json(&rows)?;
         return Ok(0);
@@ -421,6 +423,31 @@ async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
                     g.group.stage, g.group.axes_json, g.n_done, g.group.n_seeds
                 );
             }
+        }
+        // A running training's newest epoch, one line per node.
+        let running = engine.registry.running_series(p.experiment.id).await?;
+        let mut by_node: Vec<(&str, Vec<&xslider_store::registry::RunningSeries>)> = Vec::new();
+        for r in &running {
+            match by_node.last_mut() {
+                Some((node, points)) if *node == r.node_id => points.push(r),
+                _ => by_node.push((&r.node_id, vec![r])),
+            }
+        }
+        for (node, points) in by_node {
+            let step = points.iter().map(|p| p.step).max().unwrap_or(0);
+            let values: Vec<String> = points
+                .iter()
+                .filter(|p| p.step == step)
+                .map(|p| format!("{} {:.5}", p.name, p.value))
+                .collect();
+            let running_for = points[0]
+                .started_at_ms
+                .map(|t| format!(", running {:.0} s", (xslider_store::now_ms() - t) as f64 / 1e3))
+                .unwrap_or_default();
+            println!(
+                "  {node}: {} at step {step}{running_for}",
+                values.join(", ")
+            );
         }
     }
     Ok(0)
@@ -627,11 +654,14 @@ async fn report(
     store: &Path,
     experiment: &str,
     set: &Overrides,
+    out_dir: Option<&Path>,
     json: bool,
 ) -> anyhow::Result<i32> {
     let engine = open_engine(store).await?;
+    let mut loaded_spec = None;
     let (name, asked) = if Path::new(experiment).is_file() {
         let loaded = engine.load_with(Path::new(experiment), &parse_overrides(set)?)?;
+        loaded_spec = Some(report_spec(&loaded));
         (loaded.name, Some(loaded.overrides))
     } else if !set.args.is_empty() {
         return Err(PipelineError::Usage(format!(
@@ -666,30 +696,63 @@ async fn report(
         ))
         .into());
     }
-    let rows = match xslider_reports::seed_group_report(&engine.registry, &name).await {
-        Ok(rows) => rows,
-        Err(xslider_reports::ReportError::UnknownExperiment(_)) => return Err(unknown().into()),
-        Err(e) => return Err(e.into()),
+    // The report section comes from the file last planned, with the overrides it was planned with.
+    let spec = match loaded_spec {
+        Some(spec) => spec,
+        None => {
+            let overrides = recorded
+                .overrides
+                .iter()
+                .map(|o| Override::parse(o))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(PipelineError::Usage)?;
+            match engine.load_with(Path::new(&recorded.path), &overrides) {
+                Ok(loaded) => report_spec(&loaded),
+                Err(e) => {
+                    eprintln!(
+                        "warning: {}: {e}; reporting every metric of every stage",
+                        recorded.path
+                    );
+                    xslider_pipeline::ReportSpec::default()
+                }
+            }
+        }
     };
+    let store_text = engine.store.root().display().to_string();
+    let report = xslider_reports::build_report(&engine.registry, &spec, &name, &store_text).await?;
+    let rows = xslider_reports::seed_group_report(&engine.registry, &name).await?;
+    if let Some(dir) = out_dir {
+        let generated = format!(
+            "Generated {}.",
+            xslider_store::utc_timestamp(xslider_store::now_ms())
+        );
+        let written = xslider_reports::write_report(&report, dir, &generated)?;
+        if !json {
+            println!(
+                "wrote {} files; open {}",
+                written.len(),
+                dir.join("index.html").display()
+            );
+        }
+    }
     if json {
-        print_json(&json!({"experiment": name, "overrides": recorded.overrides, "rows": rows}))?;
+        print_json(
+            &json!({"experiment": name, "overrides": recorded.overrides, "rows": rows, "report": report}),
+        )?;
         return Ok(0);
     }
-    let mut out = std::io::stdout().lock();
-    if !recorded.overrides.is_empty() {
-        writeln!(out, "{name} with {}", overrides_text(&recorded.overrides))?;
-    }
-    for row in &rows {
-        writeln!(
-            out,
-            "{:<18} {:<28} {:<24} {}",
-            row.stage,
-            row.axes.to_string(),
-            row.metric,
-            xslider_reports::format_group_value(row)
-        )?;
+    if out_dir.is_none() || !spec.tables.is_empty() {
+        print!("{}", xslider_reports::terminal(&report));
     }
     Ok(0)
+}
+
+/// The experiment's report section, or the default report where it has none.
+fn report_spec(experiment: &xslider_pipeline::Experiment) -> xslider_pipeline::ReportSpec {
+    experiment
+        .report
+        .clone()
+        .unwrap_or_else(|| xslider_pipeline::ReportSpec::default_for(experiment))
 }
 
 async fn gc(store: &Path, dry_run: bool, json: bool) -> anyhow::Result<i32> {

@@ -117,12 +117,17 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Metrics averaged over each seed group; incomplete groups are marked.
+    /// The experiment's tables, matrices and curves (its `report:` section, or every
+    /// evaluate metric), over each seed group with 95% intervals; incomplete groups are marked.
     Report {
         /// The experiment's name (as in its `experiment:` key), or its file (needed with --set).
         experiment: String,
         #[command(flatten)]
         set: Overrides,
+        /// Also write index.html, report.md, report.tex, report.json, tables/*.csv and
+        /// figures/*.svg here.
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },

@@ -17,7 +17,7 @@ pub mod stage;
 
 pub use config::{
     load_experiment, load_experiment_with, parse_experiment, parse_experiment_with, ConfigError,
-    Diagnostic, Experiment, Override,
+    CurveSpec, Diagnostic, Experiment, MatrixSpec, Override, ReportSpec, TableSpec,
 };
 pub use dag::Dag;
 pub use engine::{Engine, GcMode, GcReport, NodeState, Plan, PlannedNode, DATA_ARTIFACT};

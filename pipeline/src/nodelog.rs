@@ -30,7 +30,7 @@ impl NodeLog {
     }
 
     pub(crate) fn line(&self, level: &str, message: &str) {
-        let now = xslider_store::now_ms();
+        let now = xslider_store::utc_timestamp(xslider_store::now_ms());
         if let Ok(mut file) = self.0.lock() {
             let _ = writeln!(file, "{now} {level:5} {message}");
         }

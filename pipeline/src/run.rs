@@ -181,6 +181,7 @@ struct Job {
     cancel: CancellationToken,
     events: Option<UnboundedSender<RunEvent>>,
     fault_hook: Option<FaultHook>,
+    live_series: (i64, UnboundedSender<(i64, SeriesPoint)>),
 }
 
 fn fault(hook: &Option<FaultHook>, point: FaultPoint, node_id: &str) {
@@ -231,6 +232,7 @@ fn execute(job: Job) -> Result<Executed, StageError> {
         outputs: BTreeMap::new(),
         metrics: Vec::new(),
         series: Vec::new(),
+        live_series: Some(job.live_series.clone()),
     };
     let result = job.stage.run(&mut ctx);
     let StageContext {
@@ -369,6 +371,28 @@ impl Engine {
                 loop {
                     ticker.tick().await;
                     let _ = registry.heartbeat(&runner_id).await;
+                }
+            })
+        };
+
+        // Series points of running nodes, written as they come; a failed write only delays
+        // them until the node's success records them all.
+        let (series_sender, mut series_points) =
+            tokio::sync::mpsc::unbounded_channel::<(i64, SeriesPoint)>();
+        let series_writer = {
+            let registry = self.registry.clone();
+            tokio::spawn(async move {
+                while let Some((id, point)) = series_points.recv().await {
+                    let mut batch: BTreeMap<i64, Vec<SeriesPoint>> = BTreeMap::new();
+                    batch.entry(id).or_default().push(point);
+                    while let Ok((id, point)) = series_points.try_recv() {
+                        batch.entry(id).or_default().push(point);
+                    }
+                    for (id, points) in batch {
+                        if let Err(e) = registry.record_series(id, &points).await {
+                            tracing::warn!("recording series of execution {id}: {e}");
+                        }
+                    }
                 }
             })
         };
@@ -558,6 +582,7 @@ impl Engine {
                             cancel: cancel.clone(),
                             events: events.clone(),
                             fault_hook: options.fault_hook.clone(),
+                            live_series: (execution_id, series_sender.clone()),
                         };
                         state.insert(i, Progress::Running);
                         running.spawn(async move {
@@ -706,6 +731,10 @@ impl Engine {
             }
         }
         heartbeat.abort();
+        drop(series_sender);
+        // Every job has ended, so its sender is gone; the bound only guards against a stage
+        // that leaked its context to a thread of its own.
+        let _ = tokio::time::timeout(Duration::from_secs(10), series_writer).await;
 
         let leftover: Vec<String> = state
             .iter()

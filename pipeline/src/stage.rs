@@ -118,6 +118,8 @@ pub struct StageContext<'a> {
     pub(crate) outputs: BTreeMap<String, PathBuf>,
     pub(crate) metrics: Vec<(String, f64)>,
     pub(crate) series: Vec<SeriesPoint>,
+    /// Where series points go as they come, for the registry: (execution id, sender).
+    pub(crate) live_series: Option<(i64, UnboundedSender<(i64, SeriesPoint)>)>,
 }
 
 impl<'a> StageContext<'a> {
@@ -236,12 +238,19 @@ impl<'a> StageContext<'a> {
     pub fn metric(&mut self, name: &str, value: f64) {
         self.metrics.push((name.to_owned(), value));
     }
+    /// A point of a series (a training's loss per epoch). It reaches the registry at once, so
+    /// that `status` and reports show a running node's curve; the node's success records the
+    /// whole series again.
     pub fn series(&mut self, name: &str, step: i64, value: f64) {
-        self.series.push(SeriesPoint {
+        let point = SeriesPoint {
             name: name.to_owned(),
             step,
             value,
-        });
+        };
+        if let Some((execution_id, sender)) = &self.live_series {
+            let _ = sender.send((*execution_id, point.clone()));
+        }
+        self.series.push(point);
     }
 
     /// Reports progress of a long stage; the binary shows it as a bar on a terminal.

@@ -4,9 +4,19 @@
 //! Architecture invariant: reports only read (the registry and artifacts); they never run
 //! stages, never write to the store, and never print (the binary formats what they return).
 
+mod model;
+mod render;
+mod stats;
+mod svg;
+
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use serde::Serialize;
+
+pub use model::{build_report, Cell, Curve, Matrix, Report, Source, Table};
+pub use render::{csv_files, figures, html, latex, markdown, terminal};
+pub use stats::{student_t_975, SeedStatistics};
 use xslider_store::registry::{NodeMetric, SeedGroupProgress};
 use xslider_store::{Registry, StoreError};
 
@@ -17,6 +27,47 @@ pub enum ReportError {
     UnknownExperiment(String),
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error("{}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// Writes a report's every format under `dir`: `index.html`, `report.md`, `report.tex`,
+/// `report.json`, `tables/*.csv` and `figures/*.svg`. Each file is written beside itself and
+/// renamed, so a reader (a browser refreshing during a batch) never sees half a file.
+/// Returns the files written.
+pub fn write_report(report: &Report, dir: &Path, generated: &str) -> Result<Vec<PathBuf>, ReportError> {
+    let write = |path: PathBuf, text: &str| -> Result<PathBuf, ReportError> {
+        let err = |source| ReportError::Write {
+            path: path.clone(),
+            source,
+        };
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(err)?;
+        }
+        let temp = path.with_extension("partial");
+        std::fs::write(&temp, text).map_err(err)?;
+        std::fs::rename(&temp, &path).map_err(err)?;
+        Ok(path)
+    };
+    let mut written = vec![
+        write(dir.join("index.html"), &html(report, generated))?,
+        write(dir.join("report.md"), &markdown(report))?,
+        write(dir.join("report.tex"), &latex(report))?,
+        write(
+            dir.join("report.json"),
+            &(serde_json::to_string_pretty(report).expect("reports serialise") + "\n"),
+        )?,
+    ];
+    for (name, text) in csv_files(report) {
+        written.push(write(dir.join("tables").join(name), &text)?);
+    }
+    for (name, text) in figures(report) {
+        written.push(write(dir.join("figures").join(name), &text)?);
+    }
+    Ok(written)
 }
 
 /// One metric of one seed group, averaged over the seeds that are done.
@@ -34,6 +85,8 @@ pub struct GroupMetric {
     pub mean: f64,
     /// Sample standard deviation over seeds; None below two seeds.
     pub std: Option<f64>,
+    /// Half-width of the 95% confidence interval of the mean (Student's t over seeds).
+    pub ci95: Option<f64>,
     pub min: f64,
     pub max: f64,
 }
@@ -76,10 +129,7 @@ pub fn aggregate_seed_groups(
             .map(|g| g.group.n_seeds)
             .unwrap_or(vals.len() as i64);
         let n = vals.len();
-        let mean = vals.iter().sum::<f64>() / n as f64;
-        let std = (n > 1).then(|| {
-            (vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
-        });
+        let statistics = SeedStatistics::of(&vals, n_seeds as usize);
         let mut axes: serde_json::Value =
             serde_json::from_str(axes_json).unwrap_or(serde_json::Value::Null);
         if let Some(map) = axes.as_object_mut() {
@@ -93,10 +143,11 @@ pub fn aggregate_seed_groups(
             n_seeds,
             n_done: n as i64,
             complete: n as i64 == n_seeds,
-            mean,
-            std,
-            min: vals.iter().copied().fold(f64::INFINITY, f64::min),
-            max: vals.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            mean: statistics.mean,
+            std: statistics.std,
+            ci95: statistics.ci95,
+            min: statistics.min,
+            max: statistics.max,
         });
     }
     rows
@@ -120,26 +171,16 @@ pub async fn seed_group_report(
 pub fn format_group_value(row: &GroupMetric) -> String {
     let spread = row
         .std
-        .map(|s| format!(" ± {}", significant(s)))
+        .map(|s| format!(" ± {}", stats::significant(s)))
         .unwrap_or_default();
     let completeness = if row.complete {
         format!("{}/{}", row.n_done, row.n_seeds)
     } else {
         format!("{}/{}, INCOMPLETE", row.n_done, row.n_seeds)
     };
-    format!("{}{spread} ({completeness})", significant(row.mean))
+    format!("{}{spread} ({completeness})", stats::significant(row.mean))
 }
 
-fn significant(x: f64) -> String {
-    if x == 0.0 || !x.is_finite() {
-        return format!("{x}");
-    }
-    if x.abs() < 1e-3 || x.abs() >= 1e7 {
-        return format!("{x:.3e}");
-    }
-    let digits = (4 - x.abs().log10().floor() as i32 - 1).clamp(0, 10) as usize;
-    format!("{x:.digits$}")
-}
 
 #[cfg(test)]
 mod tests {
@@ -155,6 +196,8 @@ mod tests {
             seed,
             name: "p90_error_m".into(),
             value,
+            key: format!("k{seed}"),
+            execution_id: seed,
         }
     }
 

@@ -575,6 +575,8 @@ fn model_outputs() -> Vec<OutputSpec> {
 struct StageHooks<'c, 'a> {
     ctx: &'c mut StageContext<'a>,
     epochs: usize,
+    /// When the epoch now running began.
+    epoch_started: std::time::Instant,
 }
 
 impl<M> TrainHooks<M> for StageHooks<'_, '_> {
@@ -592,6 +594,19 @@ impl<M> TrainHooks<M> for StageHooks<'_, '_> {
         self.ctx.series("validation_loss", step, r.validation_loss);
         self.ctx.series("learning_rate", step, r.learning_rate);
         self.ctx.series("grad_norm", step, r.grad_norm_mean);
+        // One readable line per epoch in the node's log.
+        tracing::info!(
+            "epoch {}/{}: train_loss {:.5} validation_loss {:.5} learning_rate {:.2e} grad_norm {:.3} clipped_batches {} ({:.1} s)",
+            r.epoch + 1,
+            self.epochs,
+            r.train_loss,
+            r.validation_loss,
+            r.learning_rate,
+            r.grad_norm_mean,
+            r.clipped_batches,
+            self.epoch_started.elapsed().as_secs_f64()
+        );
+        self.epoch_started = std::time::Instant::now();
         Ok(())
     }
 }
@@ -693,7 +708,11 @@ fn run_training(
     let checkpoint_path = ctx.work_dir().join("checkpoint.safetensors");
     let epochs = cfg.epochs;
     let outcome: TrainOutcome = {
-        let mut hooks = StageHooks { ctx, epochs };
+        let mut hooks = StageHooks {
+            ctx,
+            epochs,
+            epoch_started: std::time::Instant::now(),
+        };
         train::fit(
             &mut model,
             &mut params,

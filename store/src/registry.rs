@@ -149,6 +149,16 @@ pub struct SeriesPoint {
     pub value: f64,
 }
 
+/// The newest point of one series of a running execution.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct RunningSeries {
+    pub node_id: String,
+    pub name: String,
+    pub step: i64,
+    pub value: f64,
+    pub started_at_ms: Option<i64>,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct ExperimentRow {
     pub id: i64,
@@ -218,6 +228,23 @@ pub struct NodeMetric {
     pub seed: i64,
     pub name: String,
     pub value: f64,
+    /// The node's current key and the execution the value is from.
+    pub key: String,
+    pub execution_id: i64,
+}
+
+/// One point of a node's series, with the node's coordinates.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct NodeSeriesPoint {
+    pub node_id: String,
+    pub group_id: String,
+    pub axes_json: String,
+    pub seed: i64,
+    pub name: String,
+    pub step: i64,
+    pub value: f64,
+    /// From an execution still running.
+    pub running: bool,
 }
 
 const EXECUTION_COLUMNS: &str = "e.id, x.name AS experiment, e.node_id, e.key, e.state, e.host, e.pid, e.heartbeat_at_ms, \
@@ -768,22 +795,8 @@ impl Registry {
             .await
             .map_err(self.db("recording metric"))?;
         }
-        for chunk in finished.series.chunks(ROWS_PER_INSERT) {
-            let placeholders = vec!["(?, ?, ?, ?)"; chunk.len()].join(", ");
-            let sql = format!("INSERT OR REPLACE INTO series (execution_id, name, step, value) VALUES {placeholders}");
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for point in chunk {
-                query = query
-                    .bind(execution_id)
-                    .bind(&point.name)
-                    .bind(point.step)
-                    .bind(point.value);
-            }
-            query
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("recording series"))?;
-        }
+        self.insert_series(&mut tx, execution_id, &finished.series)
+            .await?;
         sqlx::query(
             "UPDATE executions SET state = 'done', finished_at_ms = ?, wall_ms = ?, peak_rss_bytes = ?, error = NULL WHERE id = ?",
         )
@@ -795,6 +808,76 @@ impl Registry {
         .await
         .map_err(self.db("recording success"))?;
         tx.commit().await.map_err(self.db("recording success"))
+    }
+
+    async fn insert_series(
+        &self,
+        connection: &mut sqlx::SqliteConnection,
+        execution_id: i64,
+        points: &[SeriesPoint],
+    ) -> Result<(), StoreError> {
+        for chunk in points.chunks(ROWS_PER_INSERT) {
+            let placeholders = vec!["(?, ?, ?, ?)"; chunk.len()].join(", ");
+            let sql = format!("INSERT OR REPLACE INTO series (execution_id, name, step, value) VALUES {placeholders}");
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for point in chunk {
+                query = query
+                    .bind(execution_id)
+                    .bind(&point.name)
+                    .bind(point.step)
+                    .bind(point.value);
+            }
+            query
+                .execute(&mut *connection)
+                .await
+                .map_err(self.db("recording series"))?;
+        }
+        Ok(())
+    }
+
+    /// Records series points of a running execution as they come (a training's epochs), so
+    /// that a report or `status` shows them before the node is done. Points are keyed by
+    /// (name, step): recording them again on success changes nothing.
+    pub async fn record_series(
+        &self,
+        execution_id: i64,
+        points: &[SeriesPoint],
+    ) -> Result<(), StoreError> {
+        let mut tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .map_err(self.db("recording series"))?;
+        self.insert_series(&mut tx, execution_id, points).await?;
+        tx.commit().await.map_err(self.db("recording series"))
+    }
+
+    /// The newest point of each series of every running execution of an experiment, by node.
+    pub async fn running_series(
+        &self,
+        experiment_id: i64,
+    ) -> Result<Vec<RunningSeries>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT e.node_id, s.name, s.step, s.value, e.started_at_ms FROM executions e \
+             JOIN series s ON s.execution_id = e.id \
+             WHERE e.experiment_id = ? AND e.state = 'running' \
+             AND s.step = (SELECT MAX(step) FROM series t WHERE t.execution_id = e.id AND t.name = s.name) \
+             ORDER BY e.node_id, s.name",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading running series"))?;
+        Ok(rows
+            .into_iter()
+            .map(|row| RunningSeries {
+                node_id: row.get(0),
+                name: row.get(1),
+                step: row.get(2),
+                value: row.get(3),
+                started_at_ms: row.get(4),
+            })
+            .collect())
     }
 
     /// Ends an execution that did not succeed (`failed`, `cancelled`).
@@ -958,7 +1041,7 @@ impl Registry {
     /// Scalar metrics of every node of the experiment whose current key is done.
     pub async fn current_metrics(&self, experiment_id: i64) -> Result<Vec<NodeMetric>, StoreError> {
         let rows = sqlx::query(
-            "SELECT n.node_id, n.stage, n.group_id, n.axes_json, n.seed, m.name, m.value
+            "SELECT n.node_id, n.stage, n.group_id, n.axes_json, n.seed, m.name, m.value, n.current_key, e.id
              FROM nodes n
              JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
              JOIN metrics m ON m.execution_id = e.id
@@ -978,6 +1061,46 @@ impl Registry {
                 seed: r.get(4),
                 name: r.get(5),
                 value: r.get(6),
+                key: r.get(7),
+                execution_id: r.get(8),
+            })
+            .collect())
+    }
+
+    /// The series of every node of a stage: its done execution's, or while it runs, the
+    /// running execution's so far.
+    pub async fn stage_series(
+        &self,
+        experiment_id: i64,
+        stage: &str,
+    ) -> Result<Vec<NodeSeriesPoint>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT n.node_id, n.group_id, n.axes_json, n.seed, s.name, s.step, s.value, e.state
+             FROM nodes n
+             JOIN executions e ON e.id = COALESCE(
+                 (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done'),
+                 (SELECT MAX(id) FROM executions r WHERE r.experiment_id = n.experiment_id
+                     AND r.node_id = n.node_id AND r.state = 'running'))
+             JOIN series s ON s.execution_id = e.id
+             WHERE n.experiment_id = ? AND n.stage = ?
+             ORDER BY n.group_id, s.name, s.step, n.seed",
+        )
+        .bind(experiment_id)
+        .bind(stage)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading series"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| NodeSeriesPoint {
+                node_id: r.get(0),
+                group_id: r.get(1),
+                axes_json: r.get(2),
+                seed: r.get(3),
+                name: r.get(4),
+                step: r.get(5),
+                value: r.get(6),
+                running: r.get::<String, _>(7) == "running",
             })
             .collect())
     }
@@ -1097,11 +1220,20 @@ impl Registry {
                 .into_iter()
                 .map(|r| (r.get(0), r.get(1)))
                 .collect();
-        let series = sqlx::query(
+        let series = self.read_series(&mut conn, execution.id).await?;
+        Ok(Some((execution, outputs, metrics, series)))
+    }
+
+    async fn read_series(
+        &self,
+        connection: &mut sqlx::SqliteConnection,
+        execution_id: i64,
+    ) -> Result<Vec<SeriesPoint>, StoreError> {
+        Ok(sqlx::query(
             "SELECT name, step, value FROM series WHERE execution_id = ? ORDER BY name, step",
         )
-        .bind(execution.id)
-        .fetch_all(&mut *conn)
+        .bind(execution_id)
+        .fetch_all(&mut *connection)
         .await
         .map_err(self.db("reading series"))?
         .into_iter()
@@ -1110,8 +1242,21 @@ impl Registry {
             step: r.get(1),
             value: r.get(2),
         })
-        .collect();
-        Ok(Some((execution, outputs, metrics, series)))
+        .collect())
+    }
+
+    /// Every series point of one execution, whatever its state (a failed or running training
+    /// keeps the epochs it reported).
+    pub async fn series_of_execution(
+        &self,
+        execution_id: i64,
+    ) -> Result<Vec<SeriesPoint>, StoreError> {
+        let mut conn = self
+            .pool
+            .acquire()
+            .await
+            .map_err(self.db("reading series"))?;
+        self.read_series(&mut conn, execution_id).await
     }
 
     /// Artifacts that a recorded node still needs: the outputs of the done execution of some

@@ -87,6 +87,9 @@ impl Stage for Emit {
             ParamSpec::boolean("with_seed", "append the seed to the output").default_bool(false),
             ParamSpec::boolean("fail", "fail instead").default_bool(false),
             ParamSpec::int("sleep_ms", "work this long first").default_int(0),
+            ParamSpec::int("series_steps", "points of a `progress` series, one per step")
+                .default_int(0),
+            ParamSpec::int("step_ms", "work this long after each step").default_int(0),
             ParamSpec::float("weight", "a number, for type tests")
                 .default_float(1.0)
                 .range(Some(0.0), Some(10.0)),
@@ -107,6 +110,10 @@ impl Stage for Emit {
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         self.0.record(ctx.node_id());
         sleep_cancellable(ctx, ctx.int("sleep_ms")?)?;
+        for step in 0..ctx.int("series_steps")? {
+            ctx.series("progress", step, step as f64 / 2.0);
+            sleep_cancellable(ctx, ctx.int("step_ms")?)?;
+        }
         if ctx.boolean("fail")? {
             return Err(StageError::failed(format!(
                 "asked to fail (value {})",

@@ -30,10 +30,9 @@ const BANNED: &[(&str, &[&str])] = &[
             "xslider",
         ],
     ),
-    (
-        "xslider-reports",
-        &["xslider-pipeline", "xslider-stages", "xslider"],
-    ),
+    // Reports read the experiment file's `report:` section, whose schema the pipeline's
+    // config owns, but never stages.
+    ("xslider-reports", &["xslider-stages", "xslider"]),
 ];
 
 #[test]

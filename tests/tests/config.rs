@@ -37,14 +37,14 @@ fn a_valid_file_has_no_diagnostics() {
 
 #[test]
 fn unknown_keys_are_rejected_where_they_are() {
-    check("experiment: bad\nstagez: {}\n", &["2:1 (document): unknown field `stagez`, expected one of `experiment`, `description`, `data`, `stages`"]);
+    check("experiment: bad\nstagez: {}\n", &["2:1 (document): unknown field `stagez`, expected one of `experiment`, `description`, `data`, `stages`, `report`"]);
     check(
         &format!("{HEAD}  a:\n    kind: emit\n    parms: {{ value: v }}\n"),
         &["5:5 stages.a: unknown field `parms`, expected one of `kind`, `description`, `params`, `inputs`, `sweep`, `seeds`"],
     );
     check(
         &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v, colour: red }}\n"),
-        &["5:25 stages.a.params.colour: unknown parameter of `emit`; it takes: value, salt, with_seed, fail, sleep_ms, weight, mode"],
+        &["5:25 stages.a.params.colour: unknown parameter of `emit`; it takes: value, salt, with_seed, fail, sleep_ms, series_steps, step_ms, weight, mode"],
     );
     check(
         &format!("{HEAD}  a:\n    kind: emit\n    params: {{ value: v }}\n  b:\n    kind: upper\n    inputs: {{ text: a, extra: a }}\n"),
@@ -333,7 +333,7 @@ fn bad_overrides_are_validated_like_the_file_and_named() {
         ),
         (
             &["stages.a.params.wieght=1"],
-            &["0:0 stages.a.params.wieght: unknown parameter of `emit`; it takes: value, salt, with_seed, fail, sleep_ms, weight, mode (stages.a.params.wieght=1)"],
+            &["0:0 stages.a.params.wieght: unknown parameter of `emit`; it takes: value, salt, with_seed, fail, sleep_ms, series_steps, step_ms, weight, mode (stages.a.params.wieght=1)"],
         ),
         (
             &["stages.a.params.weight=1", "stages.a.seeds=many"],

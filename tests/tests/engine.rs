@@ -522,3 +522,60 @@ async fn the_summary_counts_cache_hits_found_by_early_cutoff() {
         "b was pending at plan time and hit the cache after a re-ran"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_running_node_s_series_reach_the_registry_as_they_come() {
+    let h = Harness::new();
+    let file = h.write(
+        "exp.yaml",
+        "experiment: live\nstages:\n  slow:\n    kind: emit\n    params: { value: a, series_steps: 4, step_ms: 300 }\n  failing:\n    kind: emit\n    params: { value: b, series_steps: 2, fail: true }\n",
+    );
+    let (engine, experiment, dag) = h.load(&file).await;
+    let options = xslider_pipeline::RunOptions {
+        jobs: 2,
+        on_failure: xslider_pipeline::OnFailure::KeepGoing,
+        ..Default::default()
+    };
+    let run = tokio::spawn(async move {
+        engine
+            .run(&experiment, &dag, &options, None, Default::default())
+            .await
+            .unwrap()
+    });
+    // While `slow` runs, its newest point is in the registry.
+    let watcher = h.engine().await;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    let seen = loop {
+        assert!(std::time::Instant::now() < deadline, "no series point seen while running");
+        if let Some(id) = watcher.registry.experiment_id("live").await.unwrap() {
+            let running = watcher.registry.running_series(id).await.unwrap();
+            if let Some(point) = running.iter().find(|p| p.node_id == "slow" && p.step >= 1) {
+                break point.clone();
+            }
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    };
+    assert_eq!(seen.name, "progress");
+    assert_eq!(seen.value, seen.step as f64 / 2.0);
+    let summary = run.await.unwrap();
+    assert_eq!(summary.failed.len(), 1);
+    let id = watcher.registry.experiment_id("live").await.unwrap().unwrap();
+    assert!(watcher.registry.running_series(id).await.unwrap().is_empty());
+    // Done: the whole series, once per step. Failed: what it reported before failing.
+    let series_of = |state: &'static str, node: &'static str| {
+        let registry = watcher.registry.clone();
+        async move {
+            let filter = xslider_store::registry::ExecutionFilter {
+                node_id: Some(node.into()),
+                ..Default::default()
+            };
+            let run = registry.executions(&filter).await.unwrap().remove(0);
+            assert_eq!(run.state, state);
+            registry.series_of_execution(run.id).await.unwrap()
+        }
+    };
+    let done = series_of("done", "slow").await;
+    assert_eq!(done.iter().map(|p| p.step).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+    let failed = series_of("failed", "failing").await;
+    assert_eq!(failed.iter().map(|p| p.step).collect::<Vec<_>>(), vec![0, 1]);
+}

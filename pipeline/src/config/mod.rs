@@ -4,6 +4,7 @@
 
 mod locate;
 mod overrides;
+mod report;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
@@ -16,6 +17,7 @@ use xslider_store::{hash_bytes, ContentHash};
 
 pub use locate::{Location, LocationIndex};
 pub use overrides::Override;
+pub use report::{CurveSpec, MatrixSpec, ReportSpec, TableSpec};
 
 use crate::params::{describe_yaml, ParamType, ParamValue};
 use crate::stage::{Arity, Stage, StageRegistry};
@@ -87,6 +89,7 @@ struct RawExperiment {
     #[serde(default)]
     data: BTreeMap<String, RawDataSource>,
     stages: BTreeMap<String, RawStage>,
+    report: Option<report::RawReport>,
 }
 
 #[derive(Deserialize)]
@@ -125,6 +128,8 @@ pub struct Experiment {
     pub overrides: Vec<String>,
     pub data: BTreeMap<String, DataSource>,
     pub stages: BTreeMap<String, StageDecl>,
+    /// The file's `report:` section, when it has one.
+    pub report: Option<ReportSpec>,
 }
 
 #[derive(Clone, Debug)]
@@ -395,8 +400,13 @@ pub fn parse_experiment_with(
         }
     }
     check_cycles(&mut lowering, &stages);
+    let mut report = None;
     if lowering.diagnostics.is_empty() {
-        check_axes(&mut lowering, &stages);
+        let axes_of = check_axes(&mut lowering, &stages);
+        report = raw
+            .report
+            .as_ref()
+            .map(|r| report::lower_report(&mut lowering, r, &axes_of));
     }
     if !lowering.diagnostics.is_empty() {
         lowering.diagnostics.sort_by_key(|d| (d.line, d.column));
@@ -412,6 +422,7 @@ pub fn parse_experiment_with(
         overrides: overrides.iter().map(Override::arg).collect(),
         data,
         stages,
+        report,
     })
 }
 
@@ -867,7 +878,11 @@ fn check_cycles(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
 
 /// Checks sweep axes across stages: gathered axes must exist upstream, and a stage must not
 /// sweep an axis that it already inherits from an input.
-fn check_axes(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
+/// Checks how axes flow between stages and returns every stage's axes.
+fn check_axes(
+    lw: &mut Lowering<'_>,
+    stages: &BTreeMap<String, StageDecl>,
+) -> BTreeMap<String, BTreeSet<String>> {
     let mut axes_of: BTreeMap<&str, BTreeSet<String>> = BTreeMap::new();
     let order = stage_order(stages);
     for name in order {
@@ -943,6 +958,10 @@ fn check_axes(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
         }
         axes_of.insert(name, axes);
     }
+    axes_of
+        .into_iter()
+        .map(|(name, axes)| (name.to_owned(), axes))
+        .collect()
 }
 
 /// Stage names in dependency order (inputs first), ties broken by name. Assumes no cycles.
