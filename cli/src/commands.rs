@@ -741,9 +741,7 @@ async fn report(
         )?;
         return Ok(0);
     }
-    if out_dir.is_none() || !spec.tables.is_empty() {
-        print!("{}", xslider_reports::terminal(&report));
-    }
+    print!("{}", xslider_reports::terminal(&report));
     Ok(0)
 }
 
