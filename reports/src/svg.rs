@@ -36,6 +36,7 @@ fn colour(value: f64, min: f64, max: f64) -> RGBColor {
 /// One heatmap panel per stage on the matrix's shared scale, and the scale.
 pub fn matrix_svg(matrix: &Matrix) -> String {
     let mut out = String::new();
+    let mut marks: Vec<String> = Vec::new();
     let panels = matrix.panels.len().max(1) as u32;
     let size = (PANEL.0 * panels + COLOUR_BAR, PANEL.1 + 40);
     let result = (|| -> Result<(), String> {
@@ -99,22 +100,36 @@ pub fn matrix_svg(matrix: &Matrix) -> String {
                 .label_style((FONT, 12))
                 .draw()
                 .map_err(|x| e(&x))?;
-            let cells = panel.cells.iter().enumerate().flat_map(|(i, row)| {
-                row.iter().enumerate().filter_map(move |(j, c)| {
-                    c.as_ref().map(|c| {
-                        let style = colour(c.statistics.mean, matrix.min, matrix.max).filled();
-                        let y = rows - 1 - i;
-                        Rectangle::new(
-                            [
-                                (SegmentValue::Exact(j), SegmentValue::Exact(y)),
-                                (SegmentValue::Exact(j + 1), SegmentValue::Exact(y + 1)),
-                            ],
-                            style,
-                        )
-                    })
-                })
-            });
-            chart.draw_series(cells).map_err(|x| e(&x))?;
+            // The cells are written by hand, with what they hold on hover and a class a test
+            // (or a user's script) can count them by; plotters places them.
+            for (i, row) in panel.cells.iter().enumerate() {
+                for (j, c) in row.iter().enumerate() {
+                    let Some(c) = c else { continue };
+                    let y = rows - 1 - i;
+                    let (x0, y0) = chart.backend_coord(&(SegmentValue::Exact(j), SegmentValue::Exact(y + 1)));
+                    let (x1, y1) = chart.backend_coord(&(SegmentValue::Exact(j + 1), SegmentValue::Exact(y)));
+                    let fill = colour(c.statistics.mean, matrix.min, matrix.max);
+                    marks.push(format!(
+                        "<rect class=\"cell\" x=\"{}\" y=\"{}\" width=\"{}\" height=\"{}\" fill=\"#{:02X}{:02X}{:02X}\"><title>{}</title></rect>",
+                        x0.min(x1),
+                        y0.min(y1),
+                        (x1 - x0).abs(),
+                        (y1 - y0).abs(),
+                        fill.0,
+                        fill.1,
+                        fill.2,
+                        crate::render::escape_xml(&format!(
+                            "{} {}={}, {}={}: {}",
+                            panel.stage,
+                            matrix.spec.rows,
+                            coordinate_text(&matrix.row_values[i]),
+                            matrix.spec.columns,
+                            coordinate_text(&matrix.column_values[j]),
+                            crate::render::cell_text(c)
+                        ))
+                    ));
+                }
+            }
         }
         // The shared colour scale.
         let mut scale = ChartBuilder::on(&bar)
@@ -148,12 +163,23 @@ pub fn matrix_svg(matrix: &Matrix) -> String {
         root.present().map_err(|x| e(&x))?;
         Ok(())
     })();
-    drawn(result, out)
+    drawn(result, with_marks(out, &marks))
+}
+
+/// Inserts hand-written marks at the end of a plotters figure, on top of what it drew.
+fn with_marks(mut svg: String, marks: &[String]) -> String {
+    if let Some(end) = svg.rfind("</svg>") {
+        let mut inserted = marks.join("\n");
+        inserted.push('\n');
+        svg.insert_str(end, &inserted);
+    }
+    svg
 }
 
 /// The curve's lines over steps; a line whose nodes still run is dashed in the legend's words.
 pub fn curve_svg(curve: &Curve) -> String {
     let mut out = String::new();
+    let mut marks: Vec<String> = Vec::new();
     let result = (|| -> Result<(), String> {
         let e = |e: &dyn std::fmt::Display| e.to_string();
         let root = SVGBackend::with_string(&mut out, (640, 400)).into_drawing_area();
@@ -192,11 +218,26 @@ pub fn curve_svg(curve: &Curve) -> String {
             } else {
                 line.label.clone()
             };
+            let points: Vec<String> = line
+                .points
+                .iter()
+                .map(|&(step, v, _)| {
+                    let (x, y) = chart.backend_coord(&(step as f64, v));
+                    format!("{x},{y}")
+                })
+                .collect();
+            marks.push(format!(
+                "<polyline class=\"series\" data-points=\"{}\" points=\"{}\" fill=\"none\" stroke=\"#{:02X}{:02X}{:02X}\" stroke-width=\"2\"><title>{}</title></polyline>",
+                line.points.len(),
+                points.join(" "),
+                colour.0,
+                colour.1,
+                colour.2,
+                crate::render::escape_xml(&label)
+            ));
+            // An empty series carries the legend entry; the line itself is the mark above.
             chart
-                .draw_series(LineSeries::new(
-                    line.points.iter().map(|&(s, v, _)| (s as f64, v)),
-                    colour.stroke_width(2),
-                ))
+                .draw_series(LineSeries::new(std::iter::empty::<(f64, f64)>(), colour.stroke_width(2)))
                 .map_err(|x| e(&x))?
                 .label(label)
                 .legend(move |(x, y)| {
@@ -213,5 +254,5 @@ pub fn curve_svg(curve: &Curve) -> String {
         root.present().map_err(|x| e(&x))?;
         Ok(())
     })();
-    drawn(result, out)
+    drawn(result, with_marks(out, &marks))
 }

@@ -1,0 +1,145 @@
+//! A report page in a real browser: headless Chromium opens `index.html` from disk, and the
+//! DOM it renders holds every figure's marks (one per matrix cell, one line per curve with all
+//! its points); its screenshot is not blank. Without Chromium the test says so and passes,
+//! except where `XSLIDER_REQUIRE_BROWSER` is set (`.ci/run` sets it and installs Chromium).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use xslider_tests::Harness;
+
+const EXPERIMENT: &str = r#"experiment: page
+stages:
+  grid:
+    kind: emit
+    params: { series_steps: 4 }
+    seeds: 2
+    sweep:
+      value: [a, bb, ccc]
+      mode: [plain, fancy]
+report:
+  matrices:
+    - name: lengths
+      stages: [grid]
+      metric: length
+      rows: value
+      columns: mode
+  curves:
+    - name: progress
+      stage: grid
+      series: [progress]
+"#;
+
+fn chromium() -> Option<PathBuf> {
+    if let Ok(path) = std::env::var("XSLIDER_CHROMIUM") {
+        return Some(PathBuf::from(path));
+    }
+    let path = std::env::var_os("PATH")?;
+    std::env::split_paths(&path)
+        .flat_map(|dir| {
+            ["chromium", "chromium-browser", "google-chrome"].map(|name| dir.join(name))
+        })
+        .find(|candidate| candidate.is_file())
+}
+
+/// Headless Chromium as root needs `--no-sandbox`; the other flags keep it off this machine's
+/// closed network.
+fn headless(browser: &Path, profile: &Path, args: &[&str]) -> std::process::Output {
+    Command::new(browser)
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+        ])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .args(args)
+        .output()
+        .expect("chromium starts")
+}
+
+/// The text of each `<section ...>` of a class, from the rendered DOM.
+fn sections<'a>(dom: &'a str, class: &str) -> Vec<&'a str> {
+    let opening = format!("<section class=\"{class}\"");
+    dom.match_indices(&opening)
+        .map(|(start, _)| {
+            let end = dom[start..].find("</section>").expect("sections close") + start;
+            &dom[start..end]
+        })
+        .collect()
+}
+
+fn attribute(section: &str, name: &str) -> usize {
+    let key = format!("{name}=\"");
+    let start = section.find(&key).expect("the attribute is there") + key.len();
+    let end = section[start..].find('"').unwrap() + start;
+    section[start..end].parse().unwrap()
+}
+
+#[tokio::test]
+async fn the_report_page_renders_every_mark_in_headless_chromium() {
+    let Some(browser) = chromium() else {
+        assert!(
+            std::env::var_os("XSLIDER_REQUIRE_BROWSER").is_none(),
+            "XSLIDER_REQUIRE_BROWSER is set but no Chromium was found (set XSLIDER_CHROMIUM or put chromium on PATH)"
+        );
+        eprintln!("skipped: no Chromium on PATH (install Debian's chromium, or set XSLIDER_CHROMIUM)");
+        return;
+    };
+    let h = Harness::new();
+    let file = h.write("page.yaml", EXPERIMENT);
+    assert_eq!(h.run(&file).await.exit_code(), 0);
+    let engine = h.engine().await;
+    let experiment = engine.load(&file).unwrap();
+    let report = xslider_reports::build_report(
+        &engine.registry,
+        experiment.report.as_ref().unwrap(),
+        "page",
+        "store",
+    )
+    .await
+    .unwrap();
+    let out = h.path("report");
+    xslider_reports::write_report(&report, &out, "Generated for the browser test.").unwrap();
+    let page = format!("file://{}", out.join("index.html").display());
+
+    let dumped = headless(&browser, &h.path("profile-dom"), &["--dump-dom", &page]);
+    assert!(dumped.status.success(), "{}", String::from_utf8_lossy(&dumped.stderr));
+    let dom = String::from_utf8(dumped.stdout).unwrap();
+    let matrices = sections(&dom, "figure matrix");
+    assert_eq!(matrices.len(), 1, "{dom}");
+    // 3 values x 2 modes, each a rendered <rect class="cell">.
+    assert_eq!(attribute(matrices[0], "data-cells"), 6);
+    assert_eq!(matrices[0].matches("class=\"cell\"").count(), 6);
+    let curves = sections(&dom, "figure curve");
+    assert_eq!(curves.len(), 1);
+    let lines: Vec<&str> = curves[0].split("class=\"series\"").skip(1).collect();
+    assert_eq!(lines.len(), attribute(curves[0], "data-lines"));
+    assert_eq!(lines.len(), 6, "one line per seed group");
+    for line in lines {
+        assert_eq!(attribute(line, "data-points"), 4);
+        let points = &line[line.find(" points=\"").unwrap() + 9..];
+        let points = &points[..points.find('"').unwrap()];
+        assert_eq!(points.split_whitespace().count(), 4, "{points}");
+    }
+
+    let shot = h.path("page.png");
+    let screenshot = headless(
+        &browser,
+        &h.path("profile-shot"),
+        &[
+            &format!("--screenshot={}", shot.display()),
+            "--window-size=1000,1400",
+            &page,
+        ],
+    );
+    assert!(screenshot.status.success(), "{}", String::from_utf8_lossy(&screenshot.stderr));
+    let png = std::fs::read(&shot).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    // A blank 1000 x 1400 page compresses to a few kB; tables and figures do not.
+    assert!(png.len() > 30_000, "the screenshot is {} bytes: blank?", png.len());
+}
