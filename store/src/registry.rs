@@ -1015,11 +1015,17 @@ impl Registry {
         experiment_id: i64,
     ) -> Result<Vec<SeedGroupProgress>, StoreError> {
         let rows = sqlx::query(
-            "SELECT g.group_id, g.stage, g.axes_json, g.n_seeds,
-               (SELECT COUNT(*) FROM nodes n WHERE n.experiment_id = g.experiment_id AND n.group_id = g.group_id
-                  AND EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done'))
-             FROM seed_groups g WHERE g.experiment_id = ? ORDER BY g.stage, g.axes_json",
+            // One pass over the nodes, grouped (nodes have no index by group: a subquery per
+            // group scanned them all, 11 s for 1,250 groups of 8).
+            "SELECT g.group_id, g.stage, g.axes_json, g.n_seeds, COALESCE(d.n_done, 0)
+             FROM seed_groups g
+             LEFT JOIN (SELECT n.group_id, COUNT(*) AS n_done FROM nodes n
+                        WHERE n.experiment_id = ?
+                          AND EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done')
+                        GROUP BY n.group_id) d ON d.group_id = g.group_id
+             WHERE g.experiment_id = ? ORDER BY g.stage, g.axes_json",
         )
+        .bind(experiment_id)
         .bind(experiment_id)
         .fetch_all(&self.pool)
         .await

@@ -1,7 +1,8 @@
 //! Engine benchmarks (run by hand: `cargo bench -p xslider-tests --bench engine`), printed as
 //! JSON: planning a 10,000-node sweep, executing it (scheduling overhead per node, with a stage
-//! that writes a few bytes), re-running it fully cached, and hashing throughput against a plain
-//! read of the same file.
+//! that writes a few bytes), re-running it fully cached, reporting it (every seed group of the
+//! 10,000 nodes: registry read, statistics, every format written), and hashing throughput against
+//! a plain read of the same file.
 
 use std::io::Read;
 use std::time::Instant;
@@ -13,7 +14,7 @@ use xslider_tests::Harness;
 fn experiment(n_salts: usize) -> String {
     let salts: Vec<String> = (0..n_salts).map(|s| s.to_string()).collect();
     format!(
-        "experiment: bench\nstages:\n  emit:\n    kind: emit\n    params: {{ value: v, with_seed: true }}\n    seeds: 8\n    sweep:\n      salt: [{}]\n",
+        "experiment: bench\nstages:\n  emit:\n    kind: emit\n    params: {{ value: v, with_seed: true, series_steps: 4 }}\n    seeds: 8\n    sweep:\n      salt: [{}]\nreport:\n  tables:\n    - {{ name: all, stages: [emit] }}\n  curves:\n    - {{ name: progress, stage: emit, series: [progress] }}\n",
         salts.join(", ")
     )
 }
@@ -70,6 +71,24 @@ fn main() {
             started.elapsed().as_secs_f64().into(),
         );
         assert_eq!(summary.cached, 10_000);
+
+        // The report of the whole batch, as `xslider report bench --out DIR` makes it.
+        let started = Instant::now();
+        let report = xslider_reports::build_report(
+            &engine.registry,
+            exp.report.as_ref().unwrap(),
+            "bench",
+            "store",
+        )
+        .await
+        .unwrap();
+        let built_s = started.elapsed().as_secs_f64();
+        let written = xslider_reports::write_report(&report, &harness.path("report"), "").unwrap();
+        let report_s = started.elapsed().as_secs_f64();
+        assert_eq!(report.tables[0].rows.len(), 1250);
+        assert_eq!(written.len(), 4 + 2 + 1);
+        results.insert("report_build_s".into(), built_s.into());
+        results.insert("report_total_s".into(), report_s.into());
     });
 
     let path = harness.path("blob");
