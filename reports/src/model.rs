@@ -5,7 +5,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use serde::Serialize;
 use xslider_pipeline::{CurveSpec, MatrixSpec, ReportSpec, TableSpec};
-use xslider_store::registry::{NodeMetric, NodeSeriesPoint, SeedGroupProgress};
+use xslider_store::registry::{NodeMetric, NodeNotDone, NodeSeriesPoint, SeedGroupProgress};
 use xslider_store::Registry;
 
 use crate::stats::SeedStatistics;
@@ -44,6 +44,9 @@ pub struct Table {
     /// The metrics shown, in the spec's order (or sorted, where the spec names none).
     pub columns: Vec<String>,
     pub rows: Vec<TableRow>,
+    /// Nodes of the table's stages that are not done: failed (with their error), running, or
+    /// not started; their groups' cells hold the seeds that are done.
+    pub not_done: Vec<NodeNotDone>,
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -170,7 +173,7 @@ fn sort_values(values: &mut [serde_json::Value]) {
     });
 }
 
-fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>) -> Table {
+fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeNotDone]) -> Table {
     let mut axes = BTreeSet::new();
     let mut metric_names = BTreeSet::new();
     let mut rows = Vec::new();
@@ -219,6 +222,11 @@ fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>) -> Table {
             })
             .collect(),
         columns,
+        not_done: not_done
+            .iter()
+            .filter(|n| spec.stages.contains(&n.stage))
+            .cloned()
+            .collect(),
     }
 }
 
@@ -326,6 +334,7 @@ pub async fn build_report(
         .ok_or_else(|| ReportError::UnknownExperiment(experiment.to_owned()))?;
     let metrics = registry.current_metrics(recorded.id).await?;
     let progress = registry.seed_group_progress(recorded.id).await?;
+    let not_done = registry.nodes_not_done(recorded.id).await?;
     let groups = groups(&metrics, &progress);
     let every_stage;
     let spec = if spec.tables.is_empty() && spec.matrices.is_empty() && spec.curves.is_empty() {
@@ -368,7 +377,7 @@ pub async fn build_report(
             store: store.to_owned(),
             xslider_version: env!("CARGO_PKG_VERSION").to_owned(),
         },
-        tables: spec.tables.iter().map(|t| table(t, &groups)).collect(),
+        tables: spec.tables.iter().map(|t| table(t, &groups, &not_done)).collect(),
         matrices: spec.matrices.iter().map(|m| matrix(m, &groups)).collect(),
         curves,
     })

@@ -83,6 +83,27 @@ fn table_grid(table: &Table) -> (Vec<String>, Vec<Vec<String>>) {
     (header, rows)
 }
 
+/// What is missing from a table: failed nodes with their error, and how many are running or
+/// not started.
+fn not_done_lines(table: &Table) -> Vec<String> {
+    let mut lines = Vec::new();
+    let mut waiting = 0;
+    for node in &table.not_done {
+        match node.state.as_deref() {
+            Some("failed") => lines.push(format!(
+                "FAILED {}: {}",
+                node.node_id,
+                node.error.as_deref().unwrap_or("no error recorded")
+            )),
+            _ => waiting += 1,
+        }
+    }
+    if waiting > 0 {
+        lines.push(format!("{waiting} node(s) not done yet (running, cancelled or not started)"));
+    }
+    lines
+}
+
 fn paper_line(table: &Table) -> Option<String> {
     (!table.spec.paper.is_empty()).then(|| {
         table
@@ -168,6 +189,9 @@ pub fn terminal(report: &Report) -> String {
         if let Some(paper) = paper_line(table) {
             let _ = writeln!(out, "paper: {paper}");
         }
+        for line in not_done_lines(table) {
+            let _ = writeln!(out, "{line}");
+        }
     }
     for matrix in &report.matrices {
         for (stage, header, rows) in matrix_grids(matrix) {
@@ -221,6 +245,9 @@ pub fn markdown(report: &Report) -> String {
         }
         if let Some(paper) = paper_line(table) {
             let _ = writeln!(out, "\nThe paper: {paper}.");
+        }
+        for line in not_done_lines(table) {
+            let _ = writeln!(out, "\n{line}");
         }
         out.push('\n');
     }
@@ -492,6 +519,9 @@ pub fn html(report: &Report, generated: &str) -> String {
         if let Some(paper) = paper_line(table) {
             let _ = writeln!(out, "<p class=\"paper\">The paper: {}.</p>", escape_xml(&paper));
         }
+        for line in not_done_lines(table) {
+            let _ = writeln!(out, "<p class=\"not-done\">{}</p>", escape_xml(&line));
+        }
         out.push_str("</section>\n");
     }
     for matrix in &report.matrices {
@@ -555,6 +585,7 @@ th, td { padding: 0.2em 0.7em; border-bottom: 1px solid #ccc; text-align: left; 
 th { border-bottom: 2px solid #333; }
 td.num { font-variant-numeric: tabular-nums; }
 td.incomplete { background: #fde8e8; }
+p.not-done { color: #a00; }
 section { page-break-inside: avoid; }
 svg { max-width: 100%; height: auto; }
 footer { margin-top: 3em; font-size: 0.8em; color: #555; }

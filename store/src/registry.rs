@@ -233,6 +233,16 @@ pub struct NodeMetric {
     pub execution_id: i64,
 }
 
+/// A node without a done execution of its current key.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct NodeNotDone {
+    pub node_id: String,
+    pub stage: String,
+    /// The latest execution's state (`failed`, `running`, `cancelled`, ...), if any.
+    pub state: Option<String>,
+    pub error: Option<String>,
+}
+
 /// One point of a node's series, with the node's coordinates.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct NodeSeriesPoint {
@@ -1069,6 +1079,32 @@ impl Registry {
                 value: r.get(6),
                 key: r.get(7),
                 execution_id: r.get(8),
+            })
+            .collect())
+    }
+
+    /// Every node of an experiment that is not done, with its latest execution's state and
+    /// error (no state: never started, as when a batch ran other targets).
+    pub async fn nodes_not_done(&self, experiment_id: i64) -> Result<Vec<NodeNotDone>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT n.node_id, n.stage, e.state, e.error FROM nodes n
+             LEFT JOIN executions e ON e.id = (SELECT MAX(id) FROM executions x
+                 WHERE x.experiment_id = n.experiment_id AND x.node_id = n.node_id)
+             WHERE n.experiment_id = ?
+               AND NOT EXISTS (SELECT 1 FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
+             ORDER BY n.stage, n.node_id",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading nodes"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| NodeNotDone {
+                node_id: r.get(0),
+                stage: r.get(1),
+                state: r.get(2),
+                error: r.get(3),
             })
             .collect())
     }

@@ -160,6 +160,42 @@ async fn an_incomplete_seed_group_is_marked_in_every_format() {
         assert!(text.contains(marker), "{file}: {text}");
     }
     assert!(xslider_reports::terminal(&report).contains("(2/3, INCOMPLETE)"));
+    // The other ten nodes never started: the table says so.
+    assert_eq!(table.not_done.len(), 10);
+    let markdown = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(markdown.contains("10 node(s) not done yet"), "{markdown}");
+}
+
+#[tokio::test]
+async fn a_failed_node_is_named_with_its_error() {
+    let h = Harness::new();
+    let file = h.write(
+        "broken.yaml",
+        "experiment: broken\nstages:\n  ok:\n    kind: emit\n    params: { value: a }\n  bad:\n    kind: emit\n    params: { value: b, fail: true }\nreport:\n  tables:\n    - { name: all, stages: [ok, bad] }\n",
+    );
+    let options = xslider_pipeline::RunOptions {
+        on_failure: xslider_pipeline::OnFailure::KeepGoing,
+        ..Default::default()
+    };
+    assert_eq!(h.run_with(&file, options).await.exit_code(), 1);
+    let engine = h.engine().await;
+    let experiment = engine.load(&file).unwrap();
+    let report = xslider_reports::build_report(
+        &engine.registry,
+        experiment.report.as_ref().unwrap(),
+        "broken",
+        "store",
+    )
+    .await
+    .unwrap();
+    let table = &report.tables[0];
+    assert_eq!(table.rows.len(), 1, "the node that is done");
+    assert_eq!(table.not_done.len(), 1);
+    assert_eq!(table.not_done[0].state.as_deref(), Some("failed"));
+    let text = xslider_reports::terminal(&report);
+    assert!(text.contains("FAILED bad: "), "{text}");
+    assert!(text.contains("asked to fail (value b)"), "{text}");
+    assert!(xslider_reports::markdown(&report).contains("FAILED bad: "));
 }
 
 #[test]
