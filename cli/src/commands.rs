@@ -442,7 +442,12 @@ async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
                 .collect();
             let running_for = points[0]
                 .started_at_ms
-                .map(|t| format!(", running {:.0} s", (xslider_store::now_ms() - t) as f64 / 1e3))
+                .map(|t| {
+                    format!(
+                        ", running {:.0} s",
+                        (xslider_store::now_ms() - t) as f64 / 1e3
+                    )
+                })
                 .unwrap_or_default();
             println!(
                 "  {node}: {} at step {step}{running_for}",

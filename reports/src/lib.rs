@@ -38,7 +38,11 @@ pub enum ReportError {
 /// `report.json`, `tables/*.csv` and `figures/*.svg`. Each file is written beside itself and
 /// renamed, so a reader (a browser refreshing during a batch) never sees half a file.
 /// Returns the files written.
-pub fn write_report(report: &Report, dir: &Path, generated: &str) -> Result<Vec<PathBuf>, ReportError> {
+pub fn write_report(
+    report: &Report,
+    dir: &Path,
+    generated: &str,
+) -> Result<Vec<PathBuf>, ReportError> {
     let write = |path: PathBuf, text: &str| -> Result<PathBuf, ReportError> {
         let err = |source| ReportError::Write {
             path: path.clone(),
@@ -180,7 +184,6 @@ pub fn format_group_value(row: &GroupMetric) -> String {
     };
     format!("{}{spread} ({completeness})", stats::significant(row.mean))
 }
-
 
 #[cfg(test)]
 mod tests {

@@ -184,7 +184,13 @@ fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeN
             let key = |g: &Group<'_>| {
                 g.coordinates
                     .iter()
-                    .map(|(k, v)| (k.clone(), v.as_f64().unwrap_or(f64::NAN), coordinate_text(v)))
+                    .map(|(k, v)| {
+                        (
+                            k.clone(),
+                            v.as_f64().unwrap_or(f64::NAN),
+                            coordinate_text(v),
+                        )
+                    })
                     .collect::<Vec<_>>()
             };
             let (ka, kb) = (key(a), key(b));
@@ -233,8 +239,14 @@ fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeN
 fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
     let mut row_values = Vec::new();
     let mut column_values = Vec::new();
-    for g in groups.values().filter(|g| spec.stages.iter().any(|s| s == g.stage)) {
-        if let (Some(r), Some(c)) = (g.coordinates.get(&spec.rows), g.coordinates.get(&spec.columns)) {
+    for g in groups
+        .values()
+        .filter(|g| spec.stages.iter().any(|s| s == g.stage))
+    {
+        if let (Some(r), Some(c)) = (
+            g.coordinates.get(&spec.rows),
+            g.coordinates.get(&spec.columns),
+        ) {
             if !row_values.contains(r) {
                 row_values.push(r.clone());
             }
@@ -252,9 +264,10 @@ fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
         .map(|stage| {
             let mut cells = vec![vec![None; column_values.len()]; row_values.len()];
             for g in groups.values().filter(|g| g.stage == stage) {
-                let (Some(r), Some(c)) =
-                    (g.coordinates.get(&spec.rows), g.coordinates.get(&spec.columns))
-                else {
+                let (Some(r), Some(c)) = (
+                    g.coordinates.get(&spec.rows),
+                    g.coordinates.get(&spec.columns),
+                ) else {
                     continue;
                 };
                 let (Some(i), Some(j)) = (
@@ -377,7 +390,11 @@ pub async fn build_report(
             store: store.to_owned(),
             xslider_version: env!("CARGO_PKG_VERSION").to_owned(),
         },
-        tables: spec.tables.iter().map(|t| table(t, &groups, &not_done)).collect(),
+        tables: spec
+            .tables
+            .iter()
+            .map(|t| table(t, &groups, &not_done))
+            .collect(),
         matrices: spec.matrices.iter().map(|m| matrix(m, &groups)).collect(),
         curves,
     })

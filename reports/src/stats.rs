@@ -53,7 +53,8 @@ pub fn student_t_975(df: usize) -> f64 {
     }
     let z: f64 = 1.959_964;
     let d = df.max(1) as f64;
-    z + (z.powi(3) + z) / (4.0 * d) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * d * d)
+    z + (z.powi(3) + z) / (4.0 * d)
+        + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * d * d)
 }
 
 /// A number with four significant digits, as tables print it.

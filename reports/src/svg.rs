@@ -106,8 +106,10 @@ pub fn matrix_svg(matrix: &Matrix) -> String {
                 for (j, c) in row.iter().enumerate() {
                     let Some(c) = c else { continue };
                     let y = rows - 1 - i;
-                    let (x0, y0) = chart.backend_coord(&(SegmentValue::Exact(j), SegmentValue::Exact(y + 1)));
-                    let (x1, y1) = chart.backend_coord(&(SegmentValue::Exact(j + 1), SegmentValue::Exact(y)));
+                    let (x0, y0) =
+                        chart.backend_coord(&(SegmentValue::Exact(j), SegmentValue::Exact(y + 1)));
+                    let (x1, y1) =
+                        chart.backend_coord(&(SegmentValue::Exact(j + 1), SegmentValue::Exact(y)));
                     let fill = colour(c.statistics.mean, matrix.min, matrix.max);
                     marks.push(format!(
                         "<rect class=\"cell\" x=\"{}\" y=\"{}\" width=\"{}\" height=\"{}\" fill=\"#{:02X}{:02X}{:02X}\"><title>{}</title></rect>",
@@ -137,7 +139,10 @@ pub fn matrix_svg(matrix: &Matrix) -> String {
             .margin_bottom(46)
             .margin_right(8)
             .y_label_area_size(52)
-            .build_cartesian_2d(0f64..1f64, matrix.min.min(matrix.max)..matrix.max.max(matrix.min + 1e-12))
+            .build_cartesian_2d(
+                0f64..1f64,
+                matrix.min.min(matrix.max)..matrix.max.max(matrix.min + 1e-12),
+            )
             .map_err(|x| e(&x))?;
         scale
             .configure_mesh()
@@ -157,7 +162,10 @@ pub fn matrix_svg(matrix: &Matrix) -> String {
                     matrix.min + span * k as f64 / steps as f64,
                     matrix.min + span * (k + 1) as f64 / steps as f64,
                 );
-                Rectangle::new([(0.0, a), (1.0, b)], colour(a, matrix.min, matrix.max).filled())
+                Rectangle::new(
+                    [(0.0, a), (1.0, b)],
+                    colour(a, matrix.min, matrix.max).filled(),
+                )
             }))
             .map_err(|x| e(&x))?;
         root.present().map_err(|x| e(&x))?;
@@ -237,7 +245,10 @@ pub fn curve_svg(curve: &Curve) -> String {
             ));
             // An empty series carries the legend entry; the line itself is the mark above.
             chart
-                .draw_series(LineSeries::new(std::iter::empty::<(f64, f64)>(), colour.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    std::iter::empty::<(f64, f64)>(),
+                    colour.stroke_width(2),
+                ))
                 .map_err(|x| e(&x))?
                 .label(label)
                 .legend(move |(x, y)| {

@@ -505,4 +505,3 @@ impl Bno055 {
 fn norm_dot(w: Vec3, up: Vec3) -> f64 {
     w[0] * up[0] + w[1] * up[1] + w[2] * up[2]
 }
-

@@ -98,7 +98,11 @@ impl Stage for FusionBaseline {
         wanted.extend(FUSION_CHANNELS.iter().map(|c| format!("{fusion}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
         let synced_path = ctx.single_input("synced")?.path("synced")?;
-        if !table_columns(synced_path).map_err(bad)?.iter().any(|c| *c == wanted[1]) {
+        if !table_columns(synced_path)
+            .map_err(bad)?
+            .iter()
+            .any(|c| *c == wanted[1])
+        {
             return Err(StageError::bad_input(format!(
                 "the fusion baseline integrates the BNO055's own fusion outputs (`{fusion}`: heading, linear acceleration, gravity), and this recording has none: it cannot run on this source"
             )));

@@ -9,16 +9,15 @@ use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };
 use xslider_recording::{
-    BodyAxes, Conventions, HeadingConvention, ImuMounting, Manifest, Offset2, Units,
-    FORMAT_VERSION,
+    BodyAxes, Conventions, HeadingConvention, ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION,
 };
 
 use crate::csv_import::import_csv;
 use crate::ingest::{
     stream_outputs, write_ingested, CourseHeading, IngestReport, IngestedSession, TopicQuality,
 };
-use crate::sync::wrap_angle;
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
+use crate::sync::wrap_angle;
 use crate::table::{file_name, numeric_column};
 use crate::StagesError;
 
@@ -360,7 +359,11 @@ impl Stage for ImportTable {
         let mut imu = Stream::new(&IMU_CHANNELS);
         let mut fusion = Stream::new(&FUSION_CHANNELS);
         for row in 0..imu_batch.num_rows() {
-            let axes = |v: &[Vec<f64>]| conventions.body_axes.to_flu([v[0][row], v[1][row], v[2][row]]);
+            let axes = |v: &[Vec<f64>]| {
+                conventions
+                    .body_axes
+                    .to_flu([v[0][row], v[1][row], v[2][row]])
+            };
             let (a, g) = (axes(&acc), axes(&gyr));
             let m = mag.as_deref().map(axes).unwrap_or([f64::NAN; 3]);
             let values = [a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2]];

@@ -71,7 +71,12 @@ fn split_columns(frame: InputFrame, channels: &[String]) -> Vec<&str> {
 
 /// Inputs rotated with the fused heading need one at every sample.
 fn check_fused_heading(split: &SplitTable, frame: InputFrame) -> Result<(), StageError> {
-    if frame == InputFrame::World && split.column("fusion_heading_rad").iter().any(|h| !h.is_finite()) {
+    if frame == InputFrame::World
+        && split
+            .column("fusion_heading_rad")
+            .iter()
+            .any(|h| !h.is_finite())
+    {
         return Err(StageError::bad_input(
             "RoNIN rotates its inputs into the world frame with the device's fused heading, and this segmentation has none (its source has no fusion output): RoNIN cannot run on this source",
         ));

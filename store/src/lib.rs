@@ -52,8 +52,14 @@ mod tests {
     fn utc_timestamps_are_rfc3339() {
         assert_eq!(super::utc_timestamp(0), "1970-01-01T00:00:00.000Z");
         // `date -u -d @1797241434.5 +%FT%T.%3NZ`
-        assert_eq!(super::utc_timestamp(1_797_241_434_500), "2026-12-14T09:43:54.500Z");
-        assert_eq!(super::utc_timestamp(951_782_400_000), "2000-02-29T00:00:00.000Z");
+        assert_eq!(
+            super::utc_timestamp(1_797_241_434_500),
+            "2026-12-14T09:43:54.500Z"
+        );
+        assert_eq!(
+            super::utc_timestamp(951_782_400_000),
+            "2000-02-29T00:00:00.000Z"
+        );
         assert_eq!(super::utc_timestamp(-1), "1969-12-31T23:59:59.999Z");
     }
 }

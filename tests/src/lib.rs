@@ -87,8 +87,11 @@ impl Stage for Emit {
             ParamSpec::boolean("with_seed", "append the seed to the output").default_bool(false),
             ParamSpec::boolean("fail", "fail instead").default_bool(false),
             ParamSpec::int("sleep_ms", "work this long first").default_int(0),
-            ParamSpec::int("series_steps", "points of a `progress` series, one per step")
-                .default_int(0),
+            ParamSpec::int(
+                "series_steps",
+                "points of a `progress` series, one per step",
+            )
+            .default_int(0),
             ParamSpec::int("step_ms", "work this long after each step").default_int(0),
             ParamSpec::float("weight", "a number, for type tests")
                 .default_float(1.0)

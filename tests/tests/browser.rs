@@ -87,7 +87,9 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
             std::env::var_os("XSLIDER_REQUIRE_BROWSER").is_none(),
             "XSLIDER_REQUIRE_BROWSER is set but no Chromium was found (set XSLIDER_CHROMIUM or put chromium on PATH)"
         );
-        eprintln!("skipped: no Chromium on PATH (install Debian's chromium, or set XSLIDER_CHROMIUM)");
+        eprintln!(
+            "skipped: no Chromium on PATH (install Debian's chromium, or set XSLIDER_CHROMIUM)"
+        );
         return;
     };
     let h = Harness::new();
@@ -108,7 +110,11 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
     let page = format!("file://{}", out.join("index.html").display());
 
     let dumped = headless(&browser, &h.path("profile-dom"), &["--dump-dom", &page]);
-    assert!(dumped.status.success(), "{}", String::from_utf8_lossy(&dumped.stderr));
+    assert!(
+        dumped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dumped.stderr)
+    );
     let dom = String::from_utf8(dumped.stdout).unwrap();
     let matrices = sections(&dom, "figure matrix");
     assert_eq!(matrices.len(), 1, "{dom}");
@@ -137,9 +143,17 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
             &page,
         ],
     );
-    assert!(screenshot.status.success(), "{}", String::from_utf8_lossy(&screenshot.stderr));
+    assert!(
+        screenshot.status.success(),
+        "{}",
+        String::from_utf8_lossy(&screenshot.stderr)
+    );
     let png = std::fs::read(&shot).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     // A blank 1000 x 1400 page compresses to a few kB; tables and figures do not.
-    assert!(png.len() > 30_000, "the screenshot is {} bytes: blank?", png.len());
+    assert!(
+        png.len() > 30_000,
+        "the screenshot is {} bytes: blank?",
+        png.len()
+    );
 }

@@ -546,7 +546,10 @@ async fn a_running_node_s_series_reach_the_registry_as_they_come() {
     let watcher = h.engine().await;
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
     let seen = loop {
-        assert!(std::time::Instant::now() < deadline, "no series point seen while running");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no series point seen while running"
+        );
         if let Some(id) = watcher.registry.experiment_id("live").await.unwrap() {
             let running = watcher.registry.running_series(id).await.unwrap();
             if let Some(point) = running.iter().find(|p| p.node_id == "slow" && p.step >= 1) {
@@ -559,8 +562,18 @@ async fn a_running_node_s_series_reach_the_registry_as_they_come() {
     assert_eq!(seen.value, seen.step as f64 / 2.0);
     let summary = run.await.unwrap();
     assert_eq!(summary.failed.len(), 1);
-    let id = watcher.registry.experiment_id("live").await.unwrap().unwrap();
-    assert!(watcher.registry.running_series(id).await.unwrap().is_empty());
+    let id = watcher
+        .registry
+        .experiment_id("live")
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(watcher
+        .registry
+        .running_series(id)
+        .await
+        .unwrap()
+        .is_empty());
     // Done: the whole series, once per step. Failed: what it reported before failing.
     let series_of = |state: &'static str, node: &'static str| {
         let registry = watcher.registry.clone();
@@ -575,7 +588,13 @@ async fn a_running_node_s_series_reach_the_registry_as_they_come() {
         }
     };
     let done = series_of("done", "slow").await;
-    assert_eq!(done.iter().map(|p| p.step).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+    assert_eq!(
+        done.iter().map(|p| p.step).collect::<Vec<_>>(),
+        vec![0, 1, 2, 3]
+    );
     let failed = series_of("failed", "failing").await;
-    assert_eq!(failed.iter().map(|p| p.step).collect::<Vec<_>>(), vec![0, 1]);
+    assert_eq!(
+        failed.iter().map(|p| p.step).collect::<Vec<_>>(),
+        vec![0, 1]
+    );
 }

@@ -87,13 +87,19 @@ async fn a_report_holds_seed_statistics_provenance_and_every_format() {
     assert!(seed.sources.iter().all(|s| s.key.len() == 64));
     // A 2 x 2 matrix of the output's length ("a" or "bb", whatever the mode).
     let matrix = &report.matrices[0];
-    assert_eq!(matrix.row_values, [serde_json::json!("a"), serde_json::json!("bb")]);
+    assert_eq!(
+        matrix.row_values,
+        [serde_json::json!("a"), serde_json::json!("bb")]
+    );
     assert_eq!((matrix.min, matrix.max), (1.0, 2.0));
     assert_eq!(matrix.panels[0].cells.iter().flatten().flatten().count(), 4);
     // Per-step series averaged over the three seeds of each group.
     let curve = &report.curves[0];
     assert_eq!(curve.lines.len(), 4);
-    assert_eq!(curve.lines[0].points, vec![(0, 0.0, 3), (1, 0.5, 3), (2, 1.0, 3)]);
+    assert_eq!(
+        curve.lines[0].points,
+        vec![(0, 0.0, 3), (1, 0.5, 3), (2, 1.0, 3)]
+    );
 
     let a = h.path("a");
     let written = xslider_reports::write_report(&report, &a, "Generated today.").unwrap();
@@ -102,11 +108,17 @@ async fn a_report_holds_seed_statistics_provenance_and_every_format() {
     // Self-contained: nothing to fetch, figures inline, provenance on hover and in the footer.
     assert!(!html.contains("src=") && !html.contains("href=") && !html.contains("<script"));
     assert_eq!(html.matches("<svg").count(), 2);
-    assert!(html.contains(&format!("title=\"grid[mode=fancy,seed=0,value=a] (seed 0) key {}", seed_key(&report))));
+    assert!(html.contains(&format!(
+        "title=\"grid[mode=fancy,seed=0,value=a] (seed 0) key {}",
+        seed_key(&report)
+    )));
     assert!(html.contains("Generated today."));
     assert!(html.contains("The paper: length 2.000."));
     let markdown = std::fs::read_to_string(a.join("report.md")).unwrap();
-    assert!(markdown.contains("| grid | fancy | a | 1.000 ± 2.484 (3/3) | 1.000 ± 0 (3/3) |"), "{markdown}");
+    assert!(
+        markdown.contains("| grid | fancy | a | 1.000 ± 2.484 (3/3) | 1.000 ± 0 (3/3) |"),
+        "{markdown}"
+    );
     let csv = std::fs::read_to_string(a.join("tables/by-value.csv")).unwrap();
     assert!(csv.starts_with("stage,mode,value,seed.mean,seed.std,seed.ci95,seed.n,seed.n_seeds,seed.complete,length.mean"));
     let latex = std::fs::read_to_string(a.join("report.tex")).unwrap();
@@ -202,7 +214,10 @@ async fn a_failed_node_is_named_with_its_error() {
 fn a_bad_report_section_is_rejected_with_line_and_key() {
     let h = Harness::new();
     let bad = EXPERIMENT
-        .replace("stages: [grid]\n      metrics", "stages: [grid, nowhere]\n      metrics")
+        .replace(
+            "stages: [grid]\n      metrics",
+            "stages: [grid, nowhere]\n      metrics",
+        )
         .replace("rows: value", "rows: colour")
         .replace("name: progress", "name: lengths");
     let file = h.write("bad.yaml", &bad);
@@ -217,13 +232,14 @@ fn a_bad_report_section_is_rejected_with_line_and_key() {
         .map(|d| (d.line, d.key.as_str(), d.message.as_str()))
         .collect();
     assert_eq!(found.len(), 3, "{found:#?}");
-    assert_eq!(
-        (found[0].0, found[0].1),
-        (16, "report.tables.0.stages.1")
-    );
-    assert!(found[0].2.starts_with("no stage `nowhere`; the experiment has: grid"));
+    assert_eq!((found[0].0, found[0].1), (16, "report.tables.0.stages.1"));
+    assert!(found[0]
+        .2
+        .starts_with("no stage `nowhere`; the experiment has: grid"));
     assert_eq!(found[1].1, "report.matrices.0.stages.0");
-    assert!(found[1].2.contains("is not swept along `colour` (its axes: mode, seed, value)"));
+    assert!(found[1]
+        .2
+        .contains("is not swept along `colour` (its axes: mode, seed, value)"));
     assert_eq!(found[2].1, "report.curves.0.name");
     assert!(found[2].2.contains("`lengths` names two report items"));
 }

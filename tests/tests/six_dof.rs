@@ -213,11 +213,7 @@ fn column(batch: &arrow::record_batch::RecordBatch, name: &str) -> Vec<f64> {
         .collect()
 }
 
-async fn output(
-    engine: &xslider_pipeline::Engine,
-    node: &str,
-    name: &str,
-) -> std::path::PathBuf {
+async fn output(engine: &xslider_pipeline::Engine, node: &str, name: &str) -> std::path::PathBuf {
     let (outputs, _) = xslider_tests::done_node(&engine.registry, "car", node).await;
     let output = outputs.iter().find(|o| o.name == name).unwrap();
     engine.store.object_path(&output.hash)
@@ -235,12 +231,10 @@ async fn a_six_dof_car_without_fusion_trains_predicts_and_evaluates() {
     let truth = write_car_recording(&dir.path().join("car"));
     let file = dir.path().join("car.yaml");
     std::fs::write(&file, EXPERIMENT.replace("IMPORT\n", IMPORT_PARAMS)).unwrap();
-    let engine = xslider_pipeline::Engine::open(
-        &dir.path().join("store"),
-        xslider_stages::builtin_stages(),
-    )
-    .await
-    .unwrap();
+    let engine =
+        xslider_pipeline::Engine::open(&dir.path().join("store"), xslider_stages::builtin_stages())
+            .await
+            .unwrap();
     let exp = engine.load(&file).unwrap_or_else(|e| panic!("{e}"));
     let dag = xslider_pipeline::Dag::expand(&exp);
     let summary = engine
@@ -277,11 +271,7 @@ async fn a_six_dof_car_without_fusion_trains_predicts_and_evaluates() {
         "{failed:#?}"
     );
     for (node, message) in expected {
-        assert!(
-            failed[node].contains(message),
-            "{node}: {}",
-            failed[node]
-        );
+        assert!(failed[node].contains(message), "{node}: {}", failed[node]);
     }
     assert!(failed["import-without-heading"].contains("the pose needs a heading"));
 
@@ -297,10 +287,15 @@ async fn a_six_dof_car_without_fusion_trains_predicts_and_evaluates() {
         let w = yaw_rate((t - t_start) / 1e9);
         agree += (w.abs() < 0.05 || w.signum() == g.signum()) as usize;
     }
-    assert!(agree as f64 > 0.99 * gyr_z.len() as f64, "{agree} of {}", gyr_z.len());
+    assert!(
+        agree as f64 > 0.99 * gyr_z.len() as f64,
+        "{agree} of {}",
+        gyr_z.len()
+    );
 
     // The course over ground gives the heading, held while the car stands still.
-    let slam = xslider_store::table::read_parquet(&output(&engine, "import", "slam").await).unwrap();
+    let slam =
+        xslider_store::table::read_parquet(&output(&engine, "import", "slam").await).unwrap();
     let heading = column(&slam.1[0], "heading_rad");
     assert_eq!(heading.len(), truth.headings.len());
     let mut errors: Vec<f64> = heading
@@ -333,7 +328,12 @@ async fn a_six_dof_car_without_fusion_trains_predicts_and_evaluates() {
     )
     .unwrap();
     assert_eq!(segments["fusion_heading"], false);
-    assert!(metric(&engine, "segments", "train_sequences").await.unwrap() >= 20.0);
+    assert!(
+        metric(&engine, "segments", "train_sequences")
+            .await
+            .unwrap()
+            >= 20.0
+    );
     let (card, _, _) = xslider_stages::learn::load_model(
         &output(&engine, "tracker", "model").await,
         &xslider_models::Device::flex(),

@@ -147,7 +147,10 @@ pub(super) fn lower_report(
         if !valid_name(name) {
             lw.value_error(path, "a report item's name is letters, digits, `-` and `_`");
         } else if !names.insert(name.to_owned()) {
-            lw.value_error(path, format!("`{name}` names two report items; names are file names"));
+            lw.value_error(
+                path,
+                format!("`{name}` names two report items; names are file names"),
+            );
         }
     };
     let check_stage = |lw: &mut Lowering<'_>, path: &[&str], stage: &str| -> bool {
@@ -209,7 +212,11 @@ pub(super) fn lower_report(
                         &path,
                         format!(
                             "stage `{stage}` is not swept along `{axis}` (its axes: {})",
-                            axes_of[stage].iter().cloned().collect::<Vec<_>>().join(", ")
+                            axes_of[stage]
+                                .iter()
+                                .cloned()
+                                .collect::<Vec<_>>()
+                                .join(", ")
                         ),
                     );
                 }
