@@ -56,8 +56,9 @@ pub fn write_report(
         std::fs::rename(&temp, &path).map_err(err)?;
         Ok(path)
     };
+    let figures = figures(report);
     let mut written = vec![
-        write(dir.join("index.html"), &html(report, generated))?,
+        write(dir.join("index.html"), &html(report, &figures, generated))?,
         write(dir.join("report.md"), &markdown(report))?,
         write(dir.join("report.tex"), &latex(report))?,
         write(
@@ -68,8 +69,8 @@ pub fn write_report(
     for (name, text) in csv_files(report) {
         written.push(write(dir.join("tables").join(name), &text)?);
     }
-    for (name, text) in figures(report) {
-        written.push(write(dir.join("figures").join(name), &text)?);
+    for (name, text) in &figures {
+        written.push(write(dir.join("figures").join(name), text)?);
     }
     Ok(written)
 }
@@ -146,7 +147,7 @@ pub fn aggregate_seed_groups(
             metric: metric.to_owned(),
             n_seeds,
             n_done: n as i64,
-            complete: n as i64 == n_seeds,
+            complete: statistics.complete,
             mean: statistics.mean,
             std: statistics.std,
             ci95: statistics.ci95,
@@ -169,20 +170,6 @@ pub async fn seed_group_report(
     let metrics = registry.current_metrics(id).await?;
     let groups = registry.seed_group_progress(id).await?;
     Ok(aggregate_seed_groups(&metrics, &groups))
-}
-
-/// `12.3 ± 0.4 (8/8)` or, for a partial group, `12.3 ± 0.4 (5/8, INCOMPLETE)`.
-pub fn format_group_value(row: &GroupMetric) -> String {
-    let spread = row
-        .std
-        .map(|s| format!(" ± {}", stats::significant(s)))
-        .unwrap_or_default();
-    let completeness = if row.complete {
-        format!("{}/{}", row.n_done, row.n_seeds)
-    } else {
-        format!("{}/{}, INCOMPLETE", row.n_done, row.n_seeds)
-    };
-    format!("{}{spread} ({completeness})", stats::significant(row.mean))
 }
 
 #[cfg(test)]
@@ -225,7 +212,6 @@ mod tests {
         assert_eq!(rows[0].mean, 1.5);
         assert!((rows[0].std.unwrap() - (5.0f64 / 3.0).sqrt()).abs() < 1e-12);
         assert_eq!(rows[0].axes, serde_json::json!({}));
-        assert_eq!(format_group_value(&rows[0]), "1.500 ± 1.291 (4/4)");
     }
 
     #[test]
@@ -234,6 +220,5 @@ mod tests {
         let rows = aggregate_seed_groups(&metrics, &[group("g", 8, 5)]);
         assert!(!rows[0].complete);
         assert_eq!(rows[0].n_done, 5);
-        assert!(format_group_value(&rows[0]).ends_with("(5/8, INCOMPLETE)"));
     }
 }

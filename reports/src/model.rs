@@ -165,12 +165,24 @@ fn cell(values: &[&NodeMetric], n_seeds: usize) -> Cell {
     }
 }
 
-/// Orders sweep values as numbers where they are numbers, else as text.
-fn sort_values(values: &mut [serde_json::Value]) {
-    values.sort_by(|a, b| match (a.as_f64(), b.as_f64()) {
+/// Sweep values in order: as numbers where both are numbers, else as text.
+fn compare_values(a: &serde_json::Value, b: &serde_json::Value) -> std::cmp::Ordering {
+    match (a.as_f64(), b.as_f64()) {
         (Some(x), Some(y)) => x.total_cmp(&y),
         _ => coordinate_text(a).cmp(&coordinate_text(b)),
-    });
+    }
+}
+
+/// Seed groups in sweep order: axis by axis (names sorted), each by its value.
+fn compare_coordinates(
+    a: &BTreeMap<String, serde_json::Value>,
+    b: &BTreeMap<String, serde_json::Value>,
+) -> std::cmp::Ordering {
+    a.iter()
+        .zip(b)
+        .map(|((ka, va), (kb, vb))| ka.cmp(kb).then_with(|| compare_values(va, vb)))
+        .find(|o| o.is_ne())
+        .unwrap_or_else(|| a.len().cmp(&b.len()))
 }
 
 fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeNotDone]) -> Table {
@@ -180,28 +192,7 @@ fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeN
     for stage in &spec.stages {
         let mut stage_groups: Vec<&Group<'_>> =
             groups.values().filter(|g| g.stage == stage).collect();
-        stage_groups.sort_by(|a, b| {
-            let key = |g: &Group<'_>| {
-                g.coordinates
-                    .iter()
-                    .map(|(k, v)| {
-                        (
-                            k.clone(),
-                            v.as_f64().unwrap_or(f64::NAN),
-                            coordinate_text(v),
-                        )
-                    })
-                    .collect::<Vec<_>>()
-            };
-            let (ka, kb) = (key(a), key(b));
-            ka.iter()
-                .zip(&kb)
-                .map(|((na, xa, ta), (nb, xb, tb))| {
-                    na.cmp(nb).then(xa.total_cmp(xb)).then(ta.cmp(tb))
-                })
-                .find(|o| o.is_ne())
-                .unwrap_or(ka.len().cmp(&kb.len()))
-        });
+        stage_groups.sort_by(|a, b| compare_coordinates(&a.coordinates, &b.coordinates));
         for g in stage_groups {
             axes.extend(g.coordinates.keys().cloned());
             metric_names.extend(g.metrics.keys().map(|m| m.to_string()));
@@ -255,8 +246,8 @@ fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
             }
         }
     }
-    sort_values(&mut row_values);
-    sort_values(&mut column_values);
+    row_values.sort_by(compare_values);
+    column_values.sort_by(compare_values);
     let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
     let panels = spec
         .stages
@@ -304,15 +295,17 @@ fn curve(spec: &CurveSpec, points: &[NodeSeriesPoint]) -> Curve {
     let mut lines: BTreeMap<(&str, &str), (String, BTreeMap<i64, Vec<f64>>, bool)> =
         BTreeMap::new();
     for p in points.iter().filter(|p| spec.series.contains(&p.name)) {
-        let label = coordinates(&p.axes_json)
-            .iter()
-            .map(|(k, v)| format!("{k}={}", coordinate_text(v)))
-            .chain([p.name.clone()])
-            .collect::<Vec<_>>()
-            .join(" ");
         let line = lines
             .entry((p.group_id.as_str(), p.name.as_str()))
-            .or_insert_with(|| (label, BTreeMap::new(), false));
+            .or_insert_with(|| {
+                let label = coordinates(&p.axes_json)
+                    .iter()
+                    .map(|(k, v)| format!("{k}={}", coordinate_text(v)))
+                    .chain([p.name.clone()])
+                    .collect::<Vec<_>>()
+                    .join(" ");
+                (label, BTreeMap::new(), false)
+            });
         line.1.entry(p.step).or_default().push(p.value);
         line.2 |= p.running;
     }
@@ -354,17 +347,7 @@ pub async fn build_report(
         let stages: BTreeSet<&str> = metrics.iter().map(|m| m.stage.as_str()).collect();
         every_stage = ReportSpec {
             title: spec.title.clone(),
-            tables: stages
-                .into_iter()
-                .map(|s| TableSpec {
-                    name: s.to_owned(),
-                    label: String::new(),
-                    caption: String::new(),
-                    stages: vec![s.to_owned()],
-                    metrics: Vec::new(),
-                    paper: BTreeMap::new(),
-                })
-                .collect(),
+            tables: stages.into_iter().map(TableSpec::every_metric_of).collect(),
             ..Default::default()
         };
         &every_stage

@@ -445,7 +445,7 @@ pub fn latex(report: &Report) -> String {
     out
 }
 
-/// Every SVG figure: `(file name, svg)`.
+/// Every SVG figure, `(file name, svg)`: the matrices' in order, then the curves'.
 pub fn figures(report: &Report) -> Vec<(String, String)> {
     let mut figures = Vec::new();
     for matrix in &report.matrices {
@@ -503,9 +503,31 @@ fn html_table(out: &mut String, header: &[String], rows: &[(Vec<String>, Vec<Opt
     out.push_str("</tbody>\n</table>\n");
 }
 
+/// A section's opening, heading and caption.
+fn section_start(
+    out: &mut String,
+    class: &str,
+    name: &str,
+    data: &str,
+    title: &str,
+    caption: &str,
+) {
+    let _ = writeln!(
+        out,
+        "<section class=\"{class}\" id=\"{}\"{data}>\n<h2>{}</h2>",
+        escape_xml(name),
+        escape_xml(title)
+    );
+    if !caption.is_empty() {
+        let _ = writeln!(out, "<p>{}</p>", escape_xml(caption));
+    }
+}
+
 /// One self-contained page: inline CSS and SVG, no script, nothing fetched; prints as it shows.
-/// `generated` is the date line, the one thing that differs between two renderings.
-pub fn html(report: &Report, generated: &str) -> String {
+/// `figures` are [`figures`]'s, drawn once for the page and the SVG files. `generated` is the
+/// date line, the one thing that differs between two renderings.
+pub fn html(report: &Report, figures: &[(String, String)], generated: &str) -> String {
+    let (matrix_figures, curve_figures) = figures.split_at(report.matrices.len());
     let mut out = String::new();
     let _ = write!(
         out,
@@ -515,15 +537,9 @@ pub fn html(report: &Report, generated: &str) -> String {
         escape_xml(&report.title)
     );
     for table in &report.tables {
-        let _ = writeln!(
-            out,
-            "<section class=\"table\" id=\"{}\">\n<h2>{}</h2>",
-            escape_xml(&table.spec.name),
-            escape_xml(&heading(&table.spec.name, &table.spec.label))
-        );
-        if !table.spec.caption.is_empty() {
-            let _ = writeln!(out, "<p>{}</p>", escape_xml(&table.spec.caption));
-        }
+        let spec = &table.spec;
+        let title = heading(&spec.name, &spec.label);
+        section_start(&mut out, "table", &spec.name, "", &title, &spec.caption);
         let (header, text_rows) = table_grid(table);
         let leading = 1 + table.axes.len();
         let rows: Vec<_> = text_rows
@@ -548,22 +564,24 @@ pub fn html(report: &Report, generated: &str) -> String {
         }
         out.push_str("</section>\n");
     }
-    for matrix in &report.matrices {
-        let _ = writeln!(
-            out,
-            "<section class=\"figure matrix\" id=\"{}\" data-cells=\"{}\">\n<h2>{}</h2>",
-            escape_xml(&matrix.spec.name),
-            matrix
-                .panels
-                .iter()
-                .map(|p| p.cells.iter().flatten().filter(|c| c.is_some()).count())
-                .sum::<usize>(),
-            escape_xml(&heading(&matrix.spec.name, &matrix.spec.label))
+    for (matrix, (_, figure)) in report.matrices.iter().zip(matrix_figures) {
+        let spec = &matrix.spec;
+        let cells: usize = matrix
+            .panels
+            .iter()
+            .map(|p| p.cells.iter().flatten().filter(|c| c.is_some()).count())
+            .sum();
+        let data = format!(" data-cells=\"{cells}\"");
+        let title = heading(&spec.name, &spec.label);
+        section_start(
+            &mut out,
+            "figure matrix",
+            &spec.name,
+            &data,
+            &title,
+            &spec.caption,
         );
-        if !matrix.spec.caption.is_empty() {
-            let _ = writeln!(out, "<p>{}</p>", escape_xml(&matrix.spec.caption));
-        }
-        out.push_str(&svg::matrix_svg(matrix));
+        out.push_str(figure);
         out.push('\n');
         for (k, (stage, header, text_rows)) in matrix_grids(matrix).into_iter().enumerate() {
             let _ = writeln!(
@@ -585,18 +603,19 @@ pub fn html(report: &Report, generated: &str) -> String {
         }
         out.push_str("</section>\n");
     }
-    for curve in &report.curves {
-        let _ = writeln!(
-            out,
-            "<section class=\"figure curve\" id=\"{}\" data-lines=\"{}\">\n<h2>{}</h2>",
-            escape_xml(&curve.spec.name),
-            curve.lines.len(),
-            escape_xml(&heading(&curve.spec.name, &curve.spec.label))
+    for (curve, (_, figure)) in report.curves.iter().zip(curve_figures) {
+        let spec = &curve.spec;
+        let data = format!(" data-lines=\"{}\"", curve.lines.len());
+        let title = heading(&spec.name, &spec.label);
+        section_start(
+            &mut out,
+            "figure curve",
+            &spec.name,
+            &data,
+            &title,
+            &spec.caption,
         );
-        if !curve.spec.caption.is_empty() {
-            let _ = writeln!(out, "<p>{}</p>", escape_xml(&curve.spec.caption));
-        }
-        out.push_str(&svg::curve_svg(curve));
+        out.push_str(figure);
         out.push_str("\n</section>\n");
     }
     let _ = write!(

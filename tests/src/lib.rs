@@ -358,6 +358,17 @@ impl Harness {
         )
         .await
     }
+    /// The report of an experiment file's `report:` section, from this harness's registry.
+    pub async fn report(&self, file: &Path) -> xslider_reports::Report {
+        let (engine, experiment, _) = self.load(file).await;
+        let spec = experiment
+            .report
+            .as_ref()
+            .expect("the file has a report section");
+        xslider_reports::build_report(&engine.registry, spec, &experiment.name, "store")
+            .await
+            .expect("report")
+    }
     pub async fn plan(&self, file: &Path) -> Plan {
         let (engine, experiment, dag) = self.load(file).await;
         let plan = engine.plan(&experiment, &dag, &[]).await.expect("plan");

@@ -95,16 +95,7 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
     let h = Harness::new();
     let file = h.write("page.yaml", EXPERIMENT);
     assert_eq!(h.run(&file).await.exit_code(), 0);
-    let engine = h.engine().await;
-    let experiment = engine.load(&file).unwrap();
-    let report = xslider_reports::build_report(
-        &engine.registry,
-        experiment.report.as_ref().unwrap(),
-        "page",
-        "store",
-    )
-    .await
-    .unwrap();
+    let report = h.report(&file).await;
     let out = h.path("report");
     xslider_reports::write_report(&report, &out, "Generated for the browser test.").unwrap();
     let page = format!("file://{}", out.join("index.html").display());

@@ -35,19 +35,6 @@ report:
       series: [progress]
 "#;
 
-async fn report_of(h: &Harness, file: &Path) -> xslider_reports::Report {
-    let engine = h.engine().await;
-    let experiment = engine.load(file).unwrap();
-    xslider_reports::build_report(
-        &engine.registry,
-        experiment.report.as_ref().unwrap(),
-        "rep",
-        "the-store",
-    )
-    .await
-    .unwrap()
-}
-
 fn read_dir_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut files = Vec::new();
     for sub in ["", "tables", "figures"] {
@@ -72,7 +59,7 @@ async fn a_report_holds_seed_statistics_provenance_and_every_format() {
     let h = Harness::new();
     let file = h.write("rep.yaml", EXPERIMENT);
     assert_eq!(h.run(&file).await.exit_code(), 0);
-    let report = report_of(&h, &file).await;
+    let report = h.report(&file).await;
 
     // One row per seed group; the seeds 0, 1, 2: mean 1, std 1, Student's t with 2 df.
     let table = &report.tables[0];
@@ -131,7 +118,7 @@ async fn a_report_holds_seed_statistics_provenance_and_every_format() {
 
     // The same store gives the same bytes; only the date line may differ.
     let b = h.path("b");
-    xslider_reports::write_report(&report_of(&h, &file).await, &b, "Generated today.").unwrap();
+    xslider_reports::write_report(&h.report(&file).await, &b, "Generated today.").unwrap();
     assert_eq!(read_dir_files(&a), read_dir_files(&b));
 }
 
@@ -153,7 +140,7 @@ async fn an_incomplete_seed_group_is_marked_in_every_format() {
         ..Default::default()
     };
     assert_eq!(h.run_with(&file, options).await.exit_code(), 0);
-    let report = report_of(&h, &file).await;
+    let report = h.report(&file).await;
     let table = &report.tables[0];
     assert_eq!(table.rows.len(), 1, "only the group that ran has values");
     let cell = table.rows[0].cells[0].as_ref().unwrap();
@@ -190,16 +177,7 @@ async fn a_failed_node_is_named_with_its_error() {
         ..Default::default()
     };
     assert_eq!(h.run_with(&file, options).await.exit_code(), 1);
-    let engine = h.engine().await;
-    let experiment = engine.load(&file).unwrap();
-    let report = xslider_reports::build_report(
-        &engine.registry,
-        experiment.report.as_ref().unwrap(),
-        "broken",
-        "store",
-    )
-    .await
-    .unwrap();
+    let report = h.report(&file).await;
     let table = &report.tables[0];
     assert_eq!(table.rows.len(), 1, "the node that is done");
     assert_eq!(table.not_done.len(), 1);

@@ -109,6 +109,20 @@ pub struct CurveSpec {
     pub series: Vec<String>,
 }
 
+impl TableSpec {
+    /// A table of every metric of one stage, named after it.
+    pub fn every_metric_of(stage: &str) -> TableSpec {
+        TableSpec {
+            name: stage.to_owned(),
+            label: String::new(),
+            caption: String::new(),
+            stages: vec![stage.to_owned()],
+            metrics: Vec::new(),
+            paper: BTreeMap::new(),
+        }
+    }
+}
+
 impl ReportSpec {
     /// The report of an experiment without a `report:` section: a table of every metric of
     /// each stage of kind `evaluate` (one row per method and domain), or of every stage where
@@ -119,14 +133,7 @@ impl ReportSpec {
             .stages
             .values()
             .filter(|s| !evaluates || s.kind == "evaluate")
-            .map(|s| TableSpec {
-                name: s.name.clone(),
-                label: String::new(),
-                caption: String::new(),
-                stages: vec![s.name.clone()],
-                metrics: Vec::new(),
-                paper: BTreeMap::new(),
-            })
+            .map(|s| TableSpec::every_metric_of(&s.name))
             .collect();
         ReportSpec {
             title: experiment.name.clone(),
