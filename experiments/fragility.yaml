@@ -73,6 +73,11 @@ report:
       metric: final_distance_m.p90
       rows: source
       columns: domain
+  tables:
+    - name: training-time
+      caption: Training time of one per-domain tracker (mean over seeds, 95% interval).
+      stages: [tracker, tracker-6dof]
+      metrics: [run.wall_time_s, epochs_run, best_epoch]
   curves:
     - name: training
       stage: tracker

@@ -93,6 +93,46 @@ report:
       stages: [evaluate-fusion]
       metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90, yaw_error_deg.p90]
       paper: { final_distance_m.p90: 2.0, heading_error_deg.p90: 9.0 }
+    - name: training-time
+      caption: Training time per method on the machine that ran it (mean over seeds, 95% interval), with its epochs and size.
+      stages: [tracker, ronin]
+      metrics: [run.wall_time_s, run.peak_rss_mib, epochs_run, best_epoch, parameters]
+  cdfs:
+    - name: distance-cdf
+      label: fig:navigation_vs_baselines
+      caption: Final distance error of every 20 s test sequence, pooled over the 8 domains and 8 seeds.
+      stages: [evaluate-tracker, evaluate-ronin, evaluate-fusion]
+      output: errors
+      column: final_distance_m
+      unit: m
+      pool: [domain]
+      select: { initial_velocity: zero }
+      paper:
+        evaluate-tracker: { p90: 0.10 }
+        evaluate-ronin: { p90: 0.80 }
+        evaluate-fusion: { p90: 2.0 }
+    - name: heading-cdf
+      label: fig:navigation_vs_baselines
+      caption: Course error at the end of every test sequence, pooled over domains and seeds.
+      stages: [evaluate-tracker, evaluate-ronin, evaluate-fusion]
+      output: errors
+      column: heading_error_deg
+      unit: deg
+      pool: [domain]
+      select: { initial_velocity: zero }
+      paper: { evaluate-fusion: { p90: 9.0 } }
+  bars:
+    - name: training-time-bars
+      caption: Wall time of one training per method (mean over seeds, 95% interval).
+      stages: [tracker, ronin]
+      metric: run.wall_time_s
+      unit: s
+  trajectories:
+    - name: test-tracks
+      caption: The first three test sequences of domain 3, from their start, seed 0 of each learner; the fusion baseline without the true initial velocity.
+      stages: [evaluate-tracker, evaluate-ronin, evaluate-fusion]
+      first: 3
+      select: { domain: 3, initial_velocity: zero }
   curves:
     - name: training-tracker
       stage: tracker

@@ -90,6 +90,10 @@ report:
       stages: [evaluate-fusion]
       metrics: [final_distance_m.p50, final_distance_m.p90, heading_error_deg.p90, yaw_error_deg.p90]
       paper: { final_distance_m.p90: 2.0, heading_error_deg.p90: 9.0 }
+    - name: training-time
+      caption: What training took on this machine (wall time of the node, its peak memory) and how long it trained.
+      stages: [tracker]
+      metrics: [run.wall_time_s, run.peak_rss_mib, epochs_run, best_epoch, parameters]
   matrices:
     - name: fusion-by-domain
       caption: The fusion baseline's 90th-percentile final distance error per domain, by initial velocity.
@@ -97,6 +101,60 @@ report:
       metric: final_distance_m.p90
       rows: initial_velocity
       columns: domain
+    - name: raw-wasserstein
+      label: fig:raw_wasserstein
+      caption: Wasserstein distance (m/s^2) between the acceleration-norm distributions of every two domains.
+      stages: [domain-shift]
+      metric: "w1.acc_norm.{domain_a}_{domain_b}"
+      rows: domain_a
+      columns: domain_b
+      symmetric: true
+  cdfs:
+    - name: distance-cdf
+      label: fig:navigation_vs_baselines
+      caption: Final distance error of every 20 s test sequence, pooled over domains and seeds.
+      stages: [evaluate-tracker, evaluate-fusion]
+      output: errors
+      column: final_distance_m
+      unit: m
+      pool: [domain]
+      percentiles: [50, 90]
+      paper: { evaluate-tracker: { p90: 0.10 }, evaluate-fusion: { p90: 2.0 } }
+    - name: heading-cdf
+      label: fig:navigation_vs_baselines
+      caption: Course error at the end of every test sequence, pooled over domains and seeds.
+      stages: [evaluate-tracker, evaluate-fusion]
+      output: errors
+      column: heading_error_deg
+      unit: deg
+      pool: [domain]
+      percentiles: [50, 90]
+      paper: { evaluate-fusion: { p90: 9.0 } }
+    - name: raw-accel
+      label: fig:raw_accel
+      caption: CDFs of the acceleration norm of IMU2 in each domain.
+      stages: [domain-shift]
+      output: cdf
+      column: value_ms2
+      probability: probability
+      split: domain
+      where: { quantity: acc_norm }
+      unit: m/s^2
+      percentiles: [10, 50, 90]
+      clip: 0.002
+  bars:
+    - name: run-time
+      caption: Where the quickstart's time goes, per node of domain 0 (mean over seeds, 95% interval); the tracker trains once on all domains.
+      stages: [simulate, ingest, sync, labels, segments, domain-shift, fusion, tracker, predict-tracker, evaluate-tracker]
+      metric: run.wall_time_s
+      unit: s
+      select: { domain: 0, initial_velocity: zero }
+  trajectories:
+    - name: test-tracks
+      caption: Three test sequences of domain 0 (one of each of its test blocks), from their start; the fusion baseline without the true initial velocity.
+      stages: [evaluate-tracker, evaluate-fusion]
+      sequences: [2, 14, 26]
+      select: { domain: 0, initial_velocity: zero }
   curves:
     - name: training
       caption: The tracker's losses per epoch.

@@ -723,8 +723,8 @@ async fn report(
             }
         }
     };
-    let store_text = engine.store.root().display().to_string();
-    let report = xslider_reports::build_report(&engine.registry, &spec, &name, &store_text).await?;
+    let report =
+        xslider_reports::build_report(&engine.registry, &engine.store, &spec, &name).await?;
     let rows = xslider_reports::seed_group_report(&engine.registry, &name).await?;
     if let Some(dir) = out_dir {
         let generated = format!(

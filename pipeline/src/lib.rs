@@ -16,8 +16,9 @@ pub mod run;
 pub mod stage;
 
 pub use config::{
-    load_experiment, load_experiment_with, parse_experiment, parse_experiment_with, ConfigError,
-    CurveSpec, Diagnostic, Experiment, MatrixSpec, Override, ReportSpec, TableSpec,
+    load_experiment, load_experiment_with, parse_experiment, parse_experiment_with, BarSpec,
+    CdfSpec, ConfigError, CurveSpec, Diagnostic, Experiment, MatrixSpec, Override, ReportSpec,
+    TableSpec, TrajectorySpec,
 };
 pub use dag::Dag;
 pub use engine::{Engine, GcMode, GcReport, NodeState, Plan, PlannedNode, DATA_ARTIFACT};

@@ -236,6 +236,11 @@ impl<'a> StageContext<'a> {
     }
 
     pub fn metric(&mut self, name: &str, value: f64) {
+        // The registry measures `run.*` itself (wall time, peak memory) for every node.
+        debug_assert!(
+            !name.starts_with("run."),
+            "`{name}`: `run.` names are the registry's"
+        );
         self.metrics.push((name.to_owned(), value));
     }
     /// A point of a series (a training's loss per epoch). It reaches the registry at once, so

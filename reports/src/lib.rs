@@ -4,6 +4,7 @@
 //! Architecture invariant: reports only read (the registry and artifacts); they never run
 //! stages, never write to the store, and never print (the binary formats what they return).
 
+mod artifacts;
 mod model;
 mod render;
 mod stats;
@@ -14,9 +15,14 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-pub use model::{build_report, Cell, Curve, Matrix, Report, Source, Table};
+pub use artifacts::{
+    percentile_name, Cdf, CdfLine, TrackLine, TrackPanel, Trajectories, CDF_POINTS,
+};
+pub use model::{
+    build_report, coordinate_text, Bar, Bars, Cell, Curve, Matrix, Report, Source, Table,
+};
 pub use render::{csv_files, figures, html, latex, markdown, terminal};
-pub use stats::{student_t_975, SeedStatistics};
+pub use stats::{quantile_sorted, student_t_975, SeedStatistics};
 use xslider_store::registry::{NodeMetric, SeedGroupProgress};
 use xslider_store::{Registry, StoreError};
 
@@ -27,6 +33,13 @@ pub enum ReportError {
     UnknownExperiment(String),
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error("node `{node}`, output `{output}` ({}): {message}", path.display())]
+    Artifact {
+        node: String,
+        output: String,
+        path: PathBuf,
+        message: String,
+    },
     #[error("{}: {source}", path.display())]
     Write {
         path: PathBuf,

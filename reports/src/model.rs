@@ -4,10 +4,11 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use serde::Serialize;
-use xslider_pipeline::{CurveSpec, MatrixSpec, ReportSpec, TableSpec};
+use xslider_pipeline::{BarSpec, CurveSpec, MatrixSpec, ReportSpec, TableSpec};
 use xslider_store::registry::{NodeMetric, NodeNotDone, NodeSeriesPoint, SeedGroupProgress};
-use xslider_store::Registry;
+use xslider_store::{ArtifactStore, Registry};
 
+use crate::artifacts::{Cdf, Trajectories};
 use crate::stats::SeedStatistics;
 use crate::ReportError;
 
@@ -51,6 +52,7 @@ pub struct Table {
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct MatrixPanel {
+    /// The stage, and for a metric pattern the seed group's coordinates.
     pub stage: String,
     /// `cells[row][column]`; None where no node is done.
     pub cells: Vec<Vec<Option<Cell>>>,
@@ -87,6 +89,22 @@ pub struct Curve {
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Bar {
+    /// The stage and the seed group's coordinates.
+    pub label: String,
+    pub stage: String,
+    pub coordinates: BTreeMap<String, serde_json::Value>,
+    pub cell: Cell,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Bars {
+    #[serde(flatten)]
+    pub spec: BarSpec,
+    pub bars: Vec<Bar>,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Provenance {
     pub experiment: String,
     pub experiment_file: String,
@@ -104,9 +122,12 @@ pub struct Report {
     pub tables: Vec<Table>,
     pub matrices: Vec<Matrix>,
     pub curves: Vec<Curve>,
+    pub cdfs: Vec<Cdf>,
+    pub bars: Vec<Bars>,
+    pub trajectories: Vec<Trajectories>,
 }
 
-fn coordinates(axes_json: &str) -> BTreeMap<String, serde_json::Value> {
+pub(crate) fn coordinates(axes_json: &str) -> BTreeMap<String, serde_json::Value> {
     let mut map: BTreeMap<String, serde_json::Value> =
         serde_json::from_str(axes_json).unwrap_or_default();
     map.remove("seed");
@@ -119,6 +140,31 @@ pub fn coordinate_text(value: &serde_json::Value) -> String {
         serde_json::Value::String(s) => s.clone(),
         other => other.to_string(),
     }
+}
+
+/// Whether a seed group's coordinates hold every selected value; an axis the group is not
+/// swept along does not apply to it (one item may show stages of different sweeps).
+pub(crate) fn selected(
+    coordinates: &BTreeMap<String, serde_json::Value>,
+    select: &BTreeMap<String, serde_json::Value>,
+) -> bool {
+    select.iter().all(|(axis, v)| {
+        coordinates
+            .get(axis)
+            .is_none_or(|c| compare_values(c, v).is_eq())
+    })
+}
+
+/// `stage a=1 b=x`: a seed group's name in a legend or a panel title.
+fn group_label(stage: &str, coordinates: &BTreeMap<String, serde_json::Value>) -> String {
+    std::iter::once(stage.to_owned())
+        .chain(
+            coordinates
+                .iter()
+                .map(|(k, v)| format!("{k}={}", coordinate_text(v))),
+        )
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Metrics of one seed group, by metric name.
@@ -166,7 +212,7 @@ fn cell(values: &[&NodeMetric], n_seeds: usize) -> Cell {
 }
 
 /// Sweep values in order: as numbers where both are numbers, else as text.
-fn compare_values(a: &serde_json::Value, b: &serde_json::Value) -> std::cmp::Ordering {
+pub(crate) fn compare_values(a: &serde_json::Value, b: &serde_json::Value) -> std::cmp::Ordering {
     match (a.as_f64(), b.as_f64()) {
         (Some(x), Some(y)) => x.total_cmp(&y),
         _ => coordinate_text(a).cmp(&coordinate_text(b)),
@@ -174,7 +220,7 @@ fn compare_values(a: &serde_json::Value, b: &serde_json::Value) -> std::cmp::Ord
 }
 
 /// Seed groups in sweep order: axis by axis (names sorted), each by its value.
-fn compare_coordinates(
+pub(crate) fn compare_coordinates(
     a: &BTreeMap<String, serde_json::Value>,
     b: &BTreeMap<String, serde_json::Value>,
 ) -> std::cmp::Ordering {
@@ -185,15 +231,26 @@ fn compare_coordinates(
         .unwrap_or_else(|| a.len().cmp(&b.len()))
 }
 
+/// A stage's selected seed groups in sweep order.
+fn stage_groups<'g, 'a>(
+    groups: &'g BTreeMap<&str, Group<'a>>,
+    stage: &str,
+    select: &BTreeMap<String, serde_json::Value>,
+) -> Vec<&'g Group<'a>> {
+    let mut found: Vec<&Group<'_>> = groups
+        .values()
+        .filter(|g| g.stage == stage && selected(&g.coordinates, select))
+        .collect();
+    found.sort_by(|a, b| compare_coordinates(&a.coordinates, &b.coordinates));
+    found
+}
+
 fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeNotDone]) -> Table {
     let mut axes = BTreeSet::new();
     let mut metric_names = BTreeSet::new();
     let mut rows = Vec::new();
     for stage in &spec.stages {
-        let mut stage_groups: Vec<&Group<'_>> =
-            groups.values().filter(|g| g.stage == stage).collect();
-        stage_groups.sort_by(|a, b| compare_coordinates(&a.coordinates, &b.coordinates));
-        for g in stage_groups {
+        for g in stage_groups(groups, stage, &BTreeMap::new()) {
             axes.extend(g.coordinates.keys().cloned());
             metric_names.extend(g.metrics.keys().map(|m| m.to_string()));
             rows.push(g);
@@ -227,57 +284,141 @@ fn table(spec: &TableSpec, groups: &BTreeMap<&str, Group<'_>>, not_done: &[NodeN
     }
 }
 
-fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
-    let mut row_values = Vec::new();
-    let mut column_values = Vec::new();
-    for g in groups
-        .values()
-        .filter(|g| spec.stages.iter().any(|s| s == g.stage))
-    {
-        if let (Some(r), Some(c)) = (
-            g.coordinates.get(&spec.rows),
-            g.coordinates.get(&spec.columns),
-        ) {
-            if !row_values.contains(r) {
-                row_values.push(r.clone());
+/// The row and column values a metric name takes in a `{ROWS}`/`{COLUMNS}` pattern, if it
+/// matches: literal parts must match exactly, a placeholder takes a number (domain indices),
+/// the shortest up to the next literal part; so `w1.q.spearman_index` is not a cell of
+/// `w1.q.{a}_{b}`.
+fn match_pattern(
+    pattern: &str,
+    rows: &str,
+    name: &str,
+) -> Option<(serde_json::Value, serde_json::Value)> {
+    let mut literals = Vec::new();
+    let mut holes = Vec::new();
+    let mut rest = pattern;
+    while let Some(open) = rest.find('{') {
+        let close = open + rest[open..].find('}')?;
+        literals.push(&rest[..open]);
+        holes.push(&rest[open + 1..close]);
+        rest = &rest[close + 1..];
+    }
+    literals.push(rest);
+    let mut text = name.strip_prefix(literals[0])?;
+    let (mut row, mut column) = (None, None);
+    for (k, hole) in holes.iter().enumerate() {
+        let next = literals[k + 1];
+        let end = if next.is_empty() {
+            if k + 1 == holes.len() {
+                text.len()
+            } else {
+                return None;
             }
-            if !column_values.contains(c) {
-                column_values.push(c.clone());
+        } else {
+            text.find(next)?
+        };
+        let captured = &text[..end];
+        let value = match captured.parse::<i64>() {
+            Ok(i) => serde_json::Value::from(i),
+            Err(_) => serde_json::Value::from(captured.parse::<f64>().ok()?),
+        };
+        if *hole == rows {
+            row = Some(value);
+        } else {
+            column = Some(value);
+        }
+        text = &text[end + next.len()..];
+    }
+    if !text.is_empty() {
+        return None;
+    }
+    Some((row?, column?))
+}
+
+fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
+    // Each panel's cells by (row value, column value), with the panel's name.
+    let mut panels_cells: Vec<(String, Vec<(serde_json::Value, serde_json::Value, Cell)>)> =
+        Vec::new();
+    for stage in &spec.stages {
+        let stage_groups = stage_groups(groups, stage, &spec.select);
+        if spec.is_pattern() {
+            // One panel per seed group: its metrics' names hold the rows and columns.
+            for g in &stage_groups {
+                let cells = g
+                    .metrics
+                    .iter()
+                    .filter_map(|(name, values)| {
+                        let (r, c) = match_pattern(&spec.metric, &spec.rows, name)?;
+                        Some((r, c, cell(values, g.n_seeds)))
+                    })
+                    .collect();
+                let name = if stage_groups.len() > 1 {
+                    group_label(stage, &g.coordinates)
+                } else {
+                    stage.clone()
+                };
+                panels_cells.push((name, cells));
+            }
+        } else {
+            let cells = stage_groups
+                .iter()
+                .filter_map(|g| {
+                    let r = g.coordinates.get(&spec.rows)?;
+                    let c = g.coordinates.get(&spec.columns)?;
+                    let values = g.metrics.get(spec.metric.as_str())?;
+                    Some((r.clone(), c.clone(), cell(values, g.n_seeds)))
+                })
+                .collect();
+            panels_cells.push((stage.clone(), cells));
+        }
+    }
+    let mut row_values: Vec<serde_json::Value> = Vec::new();
+    let mut column_values: Vec<serde_json::Value> = Vec::new();
+    for (r, c, _) in panels_cells.iter().flat_map(|(_, cells)| cells) {
+        for (values, v) in [(&mut row_values, r), (&mut column_values, c)] {
+            if !values.contains(v) {
+                values.push(v.clone());
+            }
+        }
+        if spec.symmetric {
+            for (values, v) in [(&mut row_values, c), (&mut column_values, r)] {
+                if !values.contains(v) {
+                    values.push(v.clone());
+                }
             }
         }
     }
     row_values.sort_by(compare_values);
     column_values.sort_by(compare_values);
     let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
-    let panels = spec
-        .stages
-        .iter()
-        .map(|stage| {
+    let panels = panels_cells
+        .into_iter()
+        .map(|(stage, entries)| {
             let mut cells = vec![vec![None; column_values.len()]; row_values.len()];
-            for g in groups.values().filter(|g| g.stage == stage) {
-                let (Some(r), Some(c)) = (
-                    g.coordinates.get(&spec.rows),
-                    g.coordinates.get(&spec.columns),
-                ) else {
-                    continue;
-                };
-                let (Some(i), Some(j)) = (
-                    row_values.iter().position(|v| v == r),
-                    column_values.iter().position(|v| v == c),
-                ) else {
-                    continue;
-                };
-                if let Some(values) = g.metrics.get(spec.metric.as_str()) {
-                    let c = cell(values, g.n_seeds);
-                    min = min.min(c.statistics.mean);
-                    max = max.max(c.statistics.mean);
-                    cells[i][j] = Some(c);
+            let position = |values: &[serde_json::Value], v: &serde_json::Value| {
+                values.iter().position(|x| x == v)
+            };
+            for (r, c, value) in &entries {
+                if let (Some(i), Some(j)) = (position(&row_values, r), position(&column_values, c))
+                {
+                    cells[i][j] = Some(value.clone());
                 }
             }
-            MatrixPanel {
-                stage: stage.clone(),
-                cells,
+            if spec.symmetric {
+                for (r, c, value) in &entries {
+                    if let (Some(i), Some(j)) =
+                        (position(&row_values, c), position(&column_values, r))
+                    {
+                        if cells[i][j].is_none() {
+                            cells[i][j] = Some(value.clone());
+                        }
+                    }
+                }
             }
+            for c in cells.iter().flatten().flatten() {
+                min = min.min(c.statistics.mean);
+                max = max.max(c.statistics.mean);
+            }
+            MatrixPanel { stage, cells }
         })
         .collect();
     Matrix {
@@ -287,6 +428,26 @@ fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
         panels,
         min,
         max,
+    }
+}
+
+fn bars(spec: &BarSpec, groups: &BTreeMap<&str, Group<'_>>) -> Bars {
+    let mut bars = Vec::new();
+    for stage in &spec.stages {
+        for g in stage_groups(groups, stage, &spec.select) {
+            if let Some(values) = g.metrics.get(spec.metric.as_str()) {
+                bars.push(Bar {
+                    label: group_label(stage, &g.coordinates),
+                    stage: stage.clone(),
+                    coordinates: g.coordinates.clone(),
+                    cell: cell(values, g.n_seeds),
+                });
+            }
+        }
+    }
+    Bars {
+        spec: spec.clone(),
+        bars,
     }
 }
 
@@ -330,9 +491,9 @@ fn curve(spec: &CurveSpec, points: &[NodeSeriesPoint]) -> Curve {
 /// of every stage that recorded metrics.
 pub async fn build_report(
     registry: &Registry,
+    store: &ArtifactStore,
     spec: &ReportSpec,
     experiment: &str,
-    store: &str,
 ) -> Result<Report, ReportError> {
     let recorded = registry
         .experiment(experiment)
@@ -343,7 +504,13 @@ pub async fn build_report(
     let not_done = registry.nodes_not_done(recorded.id).await?;
     let groups = groups(&metrics, &progress);
     let every_stage;
-    let spec = if spec.tables.is_empty() && spec.matrices.is_empty() && spec.curves.is_empty() {
+    let spec = if spec.tables.is_empty()
+        && spec.matrices.is_empty()
+        && spec.curves.is_empty()
+        && spec.cdfs.is_empty()
+        && spec.bars.is_empty()
+        && spec.trajectories.is_empty()
+    {
         let stages: BTreeSet<&str> = metrics.iter().map(|m| m.stage.as_str()).collect();
         every_stage = ReportSpec {
             title: spec.title.clone(),
@@ -359,6 +526,44 @@ pub async fn build_report(
         let points = registry.stage_series(recorded.id, &c.stage).await?;
         curves.push(curve(c, &points));
     }
+    // Each (stage, output) the artifact items read, listed once.
+    let mut outputs: BTreeMap<(String, String), Vec<xslider_store::registry::NodeOutput>> =
+        BTreeMap::new();
+    let wanted = spec
+        .cdfs
+        .iter()
+        .flat_map(|c| c.stages.iter().map(|s| (s.clone(), c.output.clone())))
+        .chain(
+            spec.trajectories
+                .iter()
+                .flat_map(|t| t.stages.iter().map(|s| (s.clone(), "tracks".to_owned()))),
+        );
+    for (stage, output) in wanted {
+        if !outputs.contains_key(&(stage.clone(), output.clone())) {
+            let found = registry.stage_outputs(recorded.id, &stage, &output).await?;
+            outputs.insert((stage, output), found);
+        }
+    }
+    let of_output = |output: &str, stages: &[String]| -> BTreeMap<String, Vec<_>> {
+        stages
+            .iter()
+            .filter_map(|s| {
+                outputs
+                    .get(&(s.clone(), output.to_owned()))
+                    .map(|o| (s.clone(), o.clone()))
+            })
+            .collect()
+    };
+    let cdfs = spec
+        .cdfs
+        .iter()
+        .map(|c| crate::artifacts::cdf(c, store, &of_output(&c.output, &c.stages), &progress))
+        .collect::<Result<Vec<_>, _>>()?;
+    let trajectories = spec
+        .trajectories
+        .iter()
+        .map(|t| crate::artifacts::trajectories(t, store, &of_output("tracks", &t.stages)))
+        .collect::<Result<Vec<_>, _>>()?;
     Ok(Report {
         title: if spec.title.is_empty() {
             experiment.to_owned()
@@ -370,7 +575,7 @@ pub async fn build_report(
             experiment_file: recorded.path.clone(),
             spec_hash: recorded.spec_hash.clone(),
             overrides: recorded.overrides.clone(),
-            store: store.to_owned(),
+            store: store.root().display().to_string(),
             xslider_version: env!("CARGO_PKG_VERSION").to_owned(),
         },
         tables: spec
@@ -380,5 +585,41 @@ pub async fn build_report(
             .collect(),
         matrices: spec.matrices.iter().map(|m| matrix(m, &groups)).collect(),
         curves,
+        cdfs,
+        bars: spec.bars.iter().map(|b| bars(b, &groups)).collect(),
+        trajectories,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_metric_pattern_takes_numbers_between_its_literal_parts() {
+        let pattern = "w1.acc_norm.{a}_{b}";
+        let cell = |name| match_pattern(pattern, "a", name);
+        assert_eq!(
+            cell("w1.acc_norm.0_3"),
+            Some((serde_json::json!(0), serde_json::json!(3)))
+        );
+        assert_eq!(
+            cell("w1.acc_norm.12_7"),
+            Some((serde_json::json!(12), serde_json::json!(7)))
+        );
+        // Rows may come second in the name.
+        assert_eq!(
+            match_pattern("m.{b}.{a}", "a", "m.2.5"),
+            Some((serde_json::json!(5), serde_json::json!(2)))
+        );
+        for other in [
+            "w1.acc_norm.spearman_index",
+            "w1.acc_norm.0_3_extra",
+            "w1.imu_difference.0_3",
+            "w1.acc_norm.0",
+            "w_0_1",
+        ] {
+            assert_eq!(cell(other), None, "{other}");
+        }
+    }
 }

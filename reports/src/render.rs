@@ -5,7 +5,8 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use crate::model::{coordinate_text, Cell, Matrix, Report, Table};
+use crate::artifacts::{percentile_name, Cdf, Trajectories};
+use crate::model::{coordinate_text, Bars, Cell, Matrix, Report, Table};
 use crate::stats::significant;
 use crate::svg;
 
@@ -177,6 +178,79 @@ fn matrix_grids(matrix: &Matrix) -> Vec<(String, Vec<String>, Vec<Vec<String>>)>
         .collect()
 }
 
+/// A CDF item's percentile table: a row per line (samples, nodes, each percentile, and the
+/// paper's where it states one).
+fn cdf_grid(cdf: &Cdf) -> (Vec<String>, Vec<Vec<String>>) {
+    let with_paper: Vec<bool> = (0..cdf.spec.percentiles.len())
+        .map(|k| cdf.lines.iter().any(|l| l.paper[k].is_some()))
+        .collect();
+    let mut header = vec![
+        "line".to_owned(),
+        if cdf.spec.probability.is_some() {
+            "quantile functions".to_owned()
+        } else {
+            "values".to_owned()
+        },
+        "nodes".to_owned(),
+    ];
+    for (k, p) in cdf.spec.percentiles.iter().enumerate() {
+        header.push(format!("{}.{}", cdf.spec.column, percentile_name(*p)));
+        if with_paper[k] {
+            header.push(format!("paper {}", percentile_name(*p)));
+        }
+    }
+    let rows = cdf
+        .lines
+        .iter()
+        .map(|line| {
+            let mut row = vec![
+                line.label.clone(),
+                line.samples.to_string(),
+                if line.complete {
+                    format!("{}/{}", line.nodes, line.nodes_expected)
+                } else {
+                    format!("{}/{}, INCOMPLETE", line.nodes, line.nodes_expected)
+                },
+            ];
+            for (k, value) in line.percentiles.iter().enumerate() {
+                row.push(significant(*value));
+                if with_paper[k] {
+                    row.push(line.paper[k].map(significant).unwrap_or_else(|| "—".into()));
+                }
+            }
+            row
+        })
+        .collect();
+    (header, rows)
+}
+
+fn bars_grid(bars: &Bars) -> (Vec<String>, Vec<Vec<String>>) {
+    let header = vec!["seed group".to_owned(), bars.spec.metric.clone()];
+    let rows = bars
+        .bars
+        .iter()
+        .map(|b| vec![b.label.clone(), cell_text(&b.cell)])
+        .collect();
+    (header, rows)
+}
+
+fn trajectory_lines(plot: &Trajectories) -> Vec<String> {
+    let mut lines: Vec<String> = plot
+        .panels
+        .iter()
+        .map(|panel| {
+            let methods: Vec<String> = panel
+                .lines
+                .iter()
+                .map(|l| format!("{} (seed {})", l.source.node_id, l.source.seed))
+                .collect();
+            format!("{}: {}", panel.title, methods.join(", "))
+        })
+        .collect();
+    lines.extend(plot.missing.iter().map(|m| format!("MISSING {m}")));
+    lines
+}
+
 /// Aligned tables for the terminal.
 pub fn terminal(report: &Report) -> String {
     let mut out = report.title.clone();
@@ -208,6 +282,22 @@ pub fn terminal(report: &Report) -> String {
                 matrix.spec.metric
             );
             out.push_str(&aligned(&header, &rows));
+        }
+    }
+    for cdf in &report.cdfs {
+        let _ = writeln!(out, "\n{}", heading(&cdf.spec.name, &cdf.spec.label));
+        let (header, rows) = cdf_grid(cdf);
+        out.push_str(&aligned(&header, &rows));
+    }
+    for bars in &report.bars {
+        let _ = writeln!(out, "\n{}", heading(&bars.spec.name, &bars.spec.label));
+        let (header, rows) = bars_grid(bars);
+        out.push_str(&aligned(&header, &rows));
+    }
+    for plot in &report.trajectories {
+        let _ = writeln!(out, "\n{}", heading(&plot.spec.name, &plot.spec.label));
+        for line in trajectory_lines(plot) {
+            let _ = writeln!(out, "{line}");
         }
     }
     for curve in &report.curves {
@@ -275,6 +365,35 @@ pub fn markdown(report: &Report) -> String {
             }
             out.push('\n');
         }
+    }
+    let sections = report
+        .cdfs
+        .iter()
+        .map(|c| (&c.spec.name, &c.spec.label, &c.spec.caption, cdf_grid(c)))
+        .chain(
+            report
+                .bars
+                .iter()
+                .map(|b| (&b.spec.name, &b.spec.label, &b.spec.caption, bars_grid(b))),
+        );
+    for (name, label, caption, (header, rows)) in sections {
+        let _ = writeln!(out, "## {}\n", heading(name, label));
+        if !caption.is_empty() {
+            let _ = writeln!(out, "{caption}\n");
+        }
+        out.push_str(&md_row(&header));
+        out.push_str(&md_row(&vec!["---".to_owned(); header.len()]));
+        for row in &rows {
+            out.push_str(&md_row(row));
+        }
+        out.push('\n');
+    }
+    for plot in &report.trajectories {
+        let _ = writeln!(out, "## {}\n", heading(&plot.spec.name, &plot.spec.label));
+        for line in trajectory_lines(plot) {
+            let _ = writeln!(out, "- {line}");
+        }
+        out.push('\n');
     }
     out.push_str(&provenance_text(report));
     out
@@ -395,6 +514,73 @@ pub fn csv_files(report: &Report) -> Vec<(String, String)> {
         }
         files.push((format!("{}.csv", curve.spec.name), text));
     }
+    for cdf in &report.cdfs {
+        let mut text = join(vec!["line".into(), "value".into(), "probability".into()]);
+        for line in &cdf.lines {
+            for (value, p) in &line.points {
+                text.push_str(&join(vec![
+                    line.label.clone(),
+                    value.to_string(),
+                    p.to_string(),
+                ]));
+            }
+        }
+        files.push((format!("{}.csv", cdf.spec.name), text));
+        let (header, rows) = cdf_grid(cdf);
+        let mut text = join(header);
+        for row in rows {
+            text.push_str(&join(row));
+        }
+        files.push((format!("{}-percentiles.csv", cdf.spec.name), text));
+    }
+    for bars in &report.bars {
+        let mut header = vec!["stage".to_owned(), "seed_group".to_owned()];
+        header.extend(stats_header(&bars.spec.metric));
+        let mut text = join(header);
+        for bar in &bars.bars {
+            let mut line = vec![bar.stage.clone(), bar.label.clone()];
+            line.extend(stats(&Some(bar.cell.clone())));
+            text.push_str(&join(line));
+        }
+        files.push((format!("{}.csv", bars.spec.name), text));
+    }
+    for plot in &report.trajectories {
+        let mut text = join(
+            ["panel", "line", "node", "seed", "k", "x_m", "y_m"]
+                .map(String::from)
+                .to_vec(),
+        );
+        for panel in &plot.panels {
+            let truth = std::iter::once((
+                "ground truth".to_owned(),
+                String::new(),
+                String::new(),
+                &panel.truth,
+            ));
+            let lines = panel.lines.iter().map(|l| {
+                (
+                    l.label.clone(),
+                    l.source.node_id.clone(),
+                    l.source.seed.to_string(),
+                    &l.points,
+                )
+            });
+            for (label, node, seed, points) in truth.chain(lines) {
+                for (k, (x, y)) in points.iter().enumerate() {
+                    text.push_str(&join(vec![
+                        panel.title.clone(),
+                        label.clone(),
+                        node.clone(),
+                        seed.clone(),
+                        k.to_string(),
+                        x.to_string(),
+                        y.to_string(),
+                    ]));
+                }
+            }
+        }
+        files.push((format!("{}.csv", plot.spec.name), text));
+    }
     files
 }
 
@@ -442,6 +628,14 @@ pub fn latex(report: &Report) -> String {
             environment(&header, &rows, caption.trim(), &matrix.spec.label);
         }
     }
+    for cdf in &report.cdfs {
+        let (header, rows) = cdf_grid(cdf);
+        environment(&header, &rows, cdf.spec.caption.trim(), &cdf.spec.label);
+    }
+    for bars in &report.bars {
+        let (header, rows) = bars_grid(bars);
+        environment(&header, &rows, bars.spec.caption.trim(), &bars.spec.label);
+    }
     out
 }
 
@@ -453,6 +647,18 @@ pub fn figures(report: &Report) -> Vec<(String, String)> {
     }
     for curve in &report.curves {
         figures.push((format!("{}.svg", curve.spec.name), svg::curve_svg(curve)));
+    }
+    for cdf in &report.cdfs {
+        figures.push((format!("{}.svg", cdf.spec.name), svg::cdf_svg(cdf)));
+    }
+    for bars in &report.bars {
+        figures.push((format!("{}.svg", bars.spec.name), svg::bars_svg(bars)));
+    }
+    for plot in &report.trajectories {
+        figures.push((
+            format!("{}.svg", plot.spec.name),
+            svg::trajectories_svg(plot),
+        ));
     }
     figures
 }
@@ -527,7 +733,10 @@ fn section_start(
 /// `figures` are [`figures`]'s, drawn once for the page and the SVG files. `generated` is the
 /// date line, the one thing that differs between two renderings.
 pub fn html(report: &Report, figures: &[(String, String)], generated: &str) -> String {
-    let (matrix_figures, curve_figures) = figures.split_at(report.matrices.len());
+    let (matrix_figures, rest) = figures.split_at(report.matrices.len());
+    let (curve_figures, rest) = rest.split_at(report.curves.len());
+    let (cdf_figures, rest) = rest.split_at(report.cdfs.len());
+    let (bar_figures, trajectory_figures) = rest.split_at(report.bars.len());
     let mut out = String::new();
     let _ = write!(
         out,
@@ -536,31 +745,54 @@ pub fn html(report: &Report, figures: &[(String, String)], generated: &str) -> S
         STYLE,
         escape_xml(&report.title)
     );
-    for table in &report.tables {
-        let spec = &table.spec;
+    // Figures first, as a reader looks at them, then the tables they summarise.
+    let plain = |text: Vec<String>| (text, Vec::<Option<&Cell>>::new());
+    for (cdf, (_, figure)) in report.cdfs.iter().zip(cdf_figures) {
+        let spec = &cdf.spec;
+        let points: usize = cdf.lines.iter().map(|l| l.points.len()).sum();
+        let data = format!(
+            " data-lines=\"{}\" data-points=\"{points}\"",
+            cdf.lines.len()
+        );
         let title = heading(&spec.name, &spec.label);
-        section_start(&mut out, "table", &spec.name, "", &title, &spec.caption);
-        let (header, text_rows) = table_grid(table);
-        let leading = 1 + table.axes.len();
-        let rows: Vec<_> = text_rows
-            .into_iter()
-            .zip(&table.rows)
-            .map(|(text, row)| {
-                let mut provenance: Vec<Option<&Cell>> = vec![None; leading];
-                provenance.extend(row.cells.iter().map(Option::as_ref));
-                (text, provenance)
-            })
-            .collect();
-        html_table(&mut out, &header, &rows);
-        if let Some(paper) = paper_line(table) {
-            let _ = writeln!(
-                out,
-                "<p class=\"paper\">The paper: {}.</p>",
-                escape_xml(&paper)
-            );
-        }
-        for line in not_done_lines(table) {
-            let _ = writeln!(out, "<p class=\"not-done\">{}</p>", escape_xml(&line));
+        section_start(
+            &mut out,
+            "figure cdf",
+            &spec.name,
+            &data,
+            &title,
+            &spec.caption,
+        );
+        out.push_str(figure);
+        out.push('\n');
+        let (header, rows) = cdf_grid(cdf);
+        html_table(
+            &mut out,
+            &header,
+            &rows.into_iter().map(plain).collect::<Vec<_>>(),
+        );
+        out.push_str("</section>\n");
+    }
+    for (plot, (_, figure)) in report.trajectories.iter().zip(trajectory_figures) {
+        let spec = &plot.spec;
+        let lines: usize = plot.panels.iter().map(|p| 1 + p.lines.len()).sum();
+        let data = format!(
+            " data-panels=\"{}\" data-lines=\"{lines}\"",
+            plot.panels.len()
+        );
+        let title = heading(&spec.name, &spec.label);
+        section_start(
+            &mut out,
+            "figure trajectories",
+            &spec.name,
+            &data,
+            &title,
+            &spec.caption,
+        );
+        out.push_str(figure);
+        out.push('\n');
+        for m in &plot.missing {
+            let _ = writeln!(out, "<p class=\"not-done\">MISSING {}</p>", escape_xml(m));
         }
         out.push_str("</section>\n");
     }
@@ -617,6 +849,57 @@ pub fn html(report: &Report, figures: &[(String, String)], generated: &str) -> S
         );
         out.push_str(figure);
         out.push_str("\n</section>\n");
+    }
+    for (bars, (_, figure)) in report.bars.iter().zip(bar_figures) {
+        let spec = &bars.spec;
+        let data = format!(" data-bars=\"{}\"", bars.bars.len());
+        let title = heading(&spec.name, &spec.label);
+        section_start(
+            &mut out,
+            "figure bars",
+            &spec.name,
+            &data,
+            &title,
+            &spec.caption,
+        );
+        out.push_str(figure);
+        out.push('\n');
+        let (header, text_rows) = bars_grid(bars);
+        let rows: Vec<_> = text_rows
+            .into_iter()
+            .zip(&bars.bars)
+            .map(|(text, bar)| (text, vec![None, Some(&bar.cell)]))
+            .collect();
+        html_table(&mut out, &header, &rows);
+        out.push_str("</section>\n");
+    }
+    for table in &report.tables {
+        let spec = &table.spec;
+        let title = heading(&spec.name, &spec.label);
+        section_start(&mut out, "table", &spec.name, "", &title, &spec.caption);
+        let (header, text_rows) = table_grid(table);
+        let leading = 1 + table.axes.len();
+        let rows: Vec<_> = text_rows
+            .into_iter()
+            .zip(&table.rows)
+            .map(|(text, row)| {
+                let mut provenance: Vec<Option<&Cell>> = vec![None; leading];
+                provenance.extend(row.cells.iter().map(Option::as_ref));
+                (text, provenance)
+            })
+            .collect();
+        html_table(&mut out, &header, &rows);
+        if let Some(paper) = paper_line(table) {
+            let _ = writeln!(
+                out,
+                "<p class=\"paper\">The paper: {}.</p>",
+                escape_xml(&paper)
+            );
+        }
+        for line in not_done_lines(table) {
+            let _ = writeln!(out, "<p class=\"not-done\">{}</p>", escape_xml(&line));
+        }
+        out.push_str("</section>\n");
     }
     let _ = write!(
         out,

@@ -69,6 +69,16 @@ pub fn significant(x: f64) -> String {
     format!("{x:.digits$}")
 }
 
+/// An axis tick: [`significant`] without trailing zeros (`1`, `0.25`, not `1.000`).
+pub fn tick(x: f64) -> String {
+    let text = significant(x);
+    if text.contains('.') && !text.contains('e') {
+        text.trim_end_matches('0').trim_end_matches('.').to_owned()
+    } else {
+        text
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -94,4 +104,35 @@ mod tests {
         assert!((student_t_975(120) - 1.979_930).abs() < 2e-4);
         assert!(student_t_975(30) > student_t_975(31));
     }
+}
+
+/// The `q` quantile (0 to 1) of sorted values, interpolated linearly between order statistics
+/// (NumPy's default, `method="linear"`), so pooled percentiles match `evaluate`'s per node.
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let position = q.clamp(0.0, 1.0) * (sorted.len() - 1) as f64;
+    let (below, above) = (position.floor() as usize, position.ceil() as usize);
+    sorted[below] + (sorted[above] - sorted[below]) * (position - below as f64)
+}
+
+/// A quantile function given at increasing probabilities, read at `p` by linear interpolation
+/// (held flat beyond its ends).
+pub fn interpolate_quantile(probabilities: &[f64], values: &[f64], p: f64) -> f64 {
+    let Some(&first) = probabilities.first() else {
+        return f64::NAN;
+    };
+    if p <= first {
+        return values[0];
+    }
+    let k = probabilities.partition_point(|&x| x < p);
+    if k >= probabilities.len() {
+        return values[values.len() - 1];
+    }
+    let (p0, p1) = (probabilities[k - 1], probabilities[k]);
+    if p1 <= p0 {
+        return values[k];
+    }
+    values[k - 1] + (values[k] - values[k - 1]) * (p - p0) / (p1 - p0)
 }

@@ -206,7 +206,8 @@ impl Stage for Evaluate {
     fn version(&self) -> u32 {
         // 2: a course error for every method, the yaw error for heading predictions, the same
         // test samples enforced, the initial conditions as metrics.
-        2
+        // 3: the `tracks` output.
+        3
     }
     fn doc(&self) -> &'static str {
         "Integrates predicted per-step displacements over each test sequence and reports final distance error, absolute trajectory error, the course error of every method and the yaw error of methods that predict heading: percentiles and CDFs, and the initial conditions each method was given."
@@ -225,6 +226,12 @@ impl Stage for Evaluate {
             )
             .default_float(0.5)
             .range(Some(0.01), None),
+            ParamSpec::int(
+                "track_stride",
+                "every how many samples a point of the `tracks` output is kept (7: 10 Hz at 70 Hz); each sequence's last point is always kept",
+            )
+            .default_value(ParamValue::Int(7))
+            .range(Some(1.0), Some(100000.0)),
         ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
@@ -244,6 +251,11 @@ impl Stage for Evaluate {
                 name: "cdf",
                 format: "parquet",
                 doc: "metric, probability, value",
+            },
+            OutputSpec {
+                name: "tracks",
+                format: "parquet",
+                doc: "sequence, k (samples from the start), x_true_m, y_true_m, x_m, y_m: the true and predicted trajectories from the sequence's start, every `track_stride` samples and the last",
             },
         ]
     }
@@ -283,16 +295,26 @@ impl Stage for Evaluate {
             ));
         }
         let course_distance_m = ctx.float("course_distance_m")?;
+        let stride = ctx.int("track_stride")? as usize;
         let mut errors = Vec::new();
+        let mut tracks = TrackColumns::default();
         for (sequence, rows) in by_sequence(&truth_ids) {
             let pick = |v: &[f64]| rows.iter().map(|&r| v[r]).collect::<Vec<f64>>();
             let phi = pdphi.as_ref().map(|p| pick(p));
+            let (true_dx, true_dy, pred_dx, pred_dy) =
+                (pick(&tdx), pick(&tdy), pick(&pdx), pick(&pdy));
             errors.push(sequence_errors(
                 sequence,
-                (&pick(&tdx), &pick(&tdy), &pick(&theading)),
-                (&pick(&pdx), &pick(&pdy), phi.as_deref()),
+                (&true_dx, &true_dy, &pick(&theading)),
+                (&pred_dx, &pred_dy, phi.as_deref()),
                 course_distance_m,
             ));
+            tracks.push(
+                sequence,
+                &track(&true_dx, &true_dy),
+                &track(&pred_dx, &pred_dy),
+                stride,
+            );
         }
         if errors.is_empty() {
             return Err(StageError::bad_input("the test split has no sequence"));
@@ -405,7 +427,63 @@ impl Stage for Evaluate {
         write_table(&path, &table)?;
         let path = ctx.create_output("cdf");
         write_table(&path, &cdf)?;
+        let path = ctx.create_output("tracks");
+        write_table(&path, &tracks.into_batch()?)?;
         Ok(())
+    }
+}
+
+/// The `tracks` output's columns, sequence after sequence.
+#[derive(Default)]
+struct TrackColumns {
+    sequence: Vec<i32>,
+    k: Vec<i32>,
+    true_x: Vec<f64>,
+    true_y: Vec<f64>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+}
+
+impl TrackColumns {
+    /// Every `stride`-th point of one sequence's two tracks, and its last.
+    fn push(
+        &mut self,
+        sequence: i32,
+        truth: &[(f64, f64)],
+        predicted: &[(f64, f64)],
+        stride: usize,
+    ) {
+        let last = truth.len() - 1;
+        for k in (0..=last).filter(|&k| k % stride == 0 || k == last) {
+            self.sequence.push(sequence);
+            self.k.push(k as i32);
+            self.true_x.push(truth[k].0);
+            self.true_y.push(truth[k].1);
+            self.x.push(predicted[k].0);
+            self.y.push(predicted[k].1);
+        }
+    }
+
+    fn into_batch(self) -> Result<RecordBatch, StagesError> {
+        let float = |name: &str| Field::new(name, DataType::Float64, false);
+        Ok(RecordBatch::try_new(
+            Arc::new(Schema::new(vec![
+                Field::new("sequence", DataType::Int32, false),
+                Field::new("k", DataType::Int32, false),
+                float("x_true_m"),
+                float("y_true_m"),
+                float("x_m"),
+                float("y_m"),
+            ])),
+            vec![
+                Arc::new(Int32Array::from(self.sequence)) as ArrayRef,
+                Arc::new(Int32Array::from(self.k)),
+                Arc::new(Float64Array::from(self.true_x)),
+                Arc::new(Float64Array::from(self.true_y)),
+                Arc::new(Float64Array::from(self.x)),
+                Arc::new(Float64Array::from(self.y)),
+            ],
+        )?)
     }
 }
 

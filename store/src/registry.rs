@@ -233,6 +233,24 @@ pub struct NodeMetric {
     pub execution_id: i64,
 }
 
+/// One output artifact of a node's done execution.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct NodeOutput {
+    pub node_id: String,
+    pub stage: String,
+    pub group_id: String,
+    pub axes_json: String,
+    pub seed: i64,
+    pub key: String,
+    pub output: String,
+    pub hash: ContentHash,
+}
+
+/// Metrics the registry itself knows of every done execution, beside the ones its stage
+/// records: wall time and peak memory. Stages never record names under `run.`.
+pub const RUN_WALL_TIME_METRIC: &str = "run.wall_time_s";
+pub const RUN_PEAK_RSS_METRIC: &str = "run.peak_rss_mib";
+
 /// A node without a done execution of its current key.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct NodeNotDone {
@@ -1067,7 +1085,7 @@ impl Registry {
         .fetch_all(&self.pool)
         .await
         .map_err(self.db("reading metrics"))?;
-        Ok(rows
+        let mut metrics: Vec<NodeMetric> = rows
             .into_iter()
             .map(|r| NodeMetric {
                 node_id: r.get(0),
@@ -1080,7 +1098,88 @@ impl Registry {
                 key: r.get(7),
                 execution_id: r.get(8),
             })
-            .collect())
+            .collect();
+        // The run's own measures, as metrics of the execution that did the work (a cached
+        // node reports the time its result took to make).
+        let runs = sqlx::query(
+            "SELECT n.node_id, n.stage, n.group_id, n.axes_json, n.seed, e.wall_ms, e.peak_rss_bytes, n.current_key, e.id
+             FROM nodes n
+             JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
+             WHERE n.experiment_id = ?",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading run times"))?;
+        for r in runs {
+            let measures = [
+                (
+                    RUN_WALL_TIME_METRIC,
+                    r.get::<Option<i64>, _>(5).map(|ms| ms as f64 / 1000.0),
+                ),
+                (
+                    RUN_PEAK_RSS_METRIC,
+                    r.get::<Option<i64>, _>(6)
+                        .map(|b| b as f64 / (1024.0 * 1024.0)),
+                ),
+            ];
+            for (name, value) in measures {
+                let Some(value) = value else { continue };
+                metrics.push(NodeMetric {
+                    node_id: r.get(0),
+                    stage: r.get(1),
+                    group_id: r.get(2),
+                    axes_json: r.get(3),
+                    seed: r.get(4),
+                    name: name.to_owned(),
+                    value,
+                    key: r.get(7),
+                    execution_id: r.get(8),
+                });
+            }
+        }
+        metrics.sort_by(|a, b| {
+            (&a.stage, &a.group_id, &a.name, a.seed).cmp(&(&b.stage, &b.group_id, &b.name, b.seed))
+        });
+        Ok(metrics)
+    }
+
+    /// The named output of every done node of a stage, in seed group and seed order.
+    pub async fn stage_outputs(
+        &self,
+        experiment_id: i64,
+        stage: &str,
+        output: &str,
+    ) -> Result<Vec<NodeOutput>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT n.node_id, n.stage, n.group_id, n.axes_json, n.seed, n.current_key, o.name, o.artifact_hash
+             FROM nodes n
+             JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
+             JOIN outputs o ON o.execution_id = e.id
+             WHERE n.experiment_id = ? AND n.stage = ? AND o.name = ?
+             ORDER BY n.group_id, n.seed",
+        )
+        .bind(experiment_id)
+        .bind(stage)
+        .bind(output)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading outputs"))?;
+        rows.into_iter()
+            .map(|r| {
+                let hash: String = r.get(7);
+                Ok(NodeOutput {
+                    node_id: r.get(0),
+                    stage: r.get(1),
+                    group_id: r.get(2),
+                    axes_json: r.get(3),
+                    seed: r.get(4),
+                    key: r.get(5),
+                    output: r.get(6),
+                    hash: self.parse_hash(&hash)?,
+                })
+            })
+            .collect()
     }
 
     /// Every node of an experiment that is not done, with its latest execution's state and

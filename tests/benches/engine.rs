@@ -76,9 +76,9 @@ fn main() {
         let started = Instant::now();
         let report = xslider_reports::build_report(
             &engine.registry,
+            &engine.store,
             exp.report.as_ref().unwrap(),
             "bench",
-            "store",
         )
         .await
         .unwrap();

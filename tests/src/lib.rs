@@ -365,7 +365,7 @@ impl Harness {
             .report
             .as_ref()
             .expect("the file has a report section");
-        xslider_reports::build_report(&engine.registry, spec, &experiment.name, "store")
+        xslider_reports::build_report(&engine.registry, &engine.store, spec, &experiment.name)
             .await
             .expect("report")
     }
@@ -460,4 +460,107 @@ pub async fn done_node(
         .expect("execution lookup")
         .unwrap_or_else(|| panic!("{node} is not done"));
     (outputs, metrics)
+}
+
+/// A small real pipeline whose report reads artifacts: three simulated domains, the fusion
+/// baseline (two seeds, with and without the true initial velocity) evaluated on each, and the
+/// domain-shift analysis; its report has one item of every artifact kind.
+pub const SIMULATED_REPORT_EXPERIMENT: &str = r#"experiment: artifacts
+stages:
+  simulate:
+    kind: simulate
+    params: { duration_s: 90 }
+    sweep: { domain: [0, 3, 7] }
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { sequence_s: 10, block_sequences: 1 }
+  shift:
+    kind: domain-shift
+    inputs:
+      synced: { from: sync, gather: [domain] }
+    params: { quantities: [acc_norm, imu_difference] }
+  fusion:
+    kind: fusion-baseline
+    inputs: { synced: sync, segments: segments }
+    seeds: 2
+    sweep: { initial_velocity: [ground-truth, zero] }
+  evaluate:
+    kind: evaluate
+    inputs: { predictions: fusion, segments: segments }
+report:
+  tables:
+    - name: shift
+      stages: [shift]
+      metrics: [w1.acc_norm.0_3, w1.acc_norm.3_7]
+  matrices:
+    - name: raw-wasserstein
+      stages: [shift]
+      metric: "w1.acc_norm.{domain_a}_{domain_b}"
+      rows: domain_a
+      columns: domain_b
+      symmetric: true
+  cdfs:
+    - name: distance
+      stages: [evaluate]
+      output: errors
+      column: final_distance_m
+      unit: m
+      pool: [domain]
+      percentiles: [50, 90]
+      paper: { evaluate: { p90: 2.0 } }
+    - name: raw-accel
+      stages: [shift]
+      output: cdf
+      column: value_ms2
+      probability: probability
+      split: domain
+      where: { quantity: acc_norm }
+      percentiles: [10, 50, 90]
+  bars:
+    - name: run-time
+      stages: [fusion]
+      metric: run.wall_time_s
+      unit: s
+  trajectories:
+    - name: tracks
+      stages: [evaluate]
+      first: 2
+      select: { domain: 3, initial_velocity: zero }
+"#;
+
+/// Runs an experiment file with the built-in stages into `store` and builds its report.
+pub async fn run_and_report_builtin(file: &Path, store: &Path) -> xslider_reports::Report {
+    let engine = Engine::open(store, xslider_stages::builtin_stages())
+        .await
+        .expect("open engine");
+    let experiment = engine
+        .load(file)
+        .unwrap_or_else(|e| panic!("experiment should load: {e}"));
+    let dag = Dag::expand(&experiment);
+    let options = RunOptions {
+        jobs: 2,
+        ..RunOptions::default()
+    };
+    let summary = engine
+        .run(&experiment, &dag, &options, None, CancellationToken::new())
+        .await
+        .expect("run");
+    assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
+    let spec = experiment.report.as_ref().expect("a report section");
+    let report =
+        xslider_reports::build_report(&engine.registry, &engine.store, spec, &experiment.name)
+            .await
+            .expect("report");
+    engine.registry.close().await;
+    report
 }

@@ -42,6 +42,22 @@ fn chromium() -> Option<PathBuf> {
         .find(|candidate| candidate.is_file())
 }
 
+/// Chromium, or None after saying the test is skipped; where `XSLIDER_REQUIRE_BROWSER` is set
+/// (in CI) a missing browser fails the test instead.
+fn chromium_or_skip() -> Option<PathBuf> {
+    let found = chromium();
+    if found.is_none() {
+        assert!(
+            std::env::var_os("XSLIDER_REQUIRE_BROWSER").is_none(),
+            "XSLIDER_REQUIRE_BROWSER is set but no Chromium was found (set XSLIDER_CHROMIUM or put chromium on PATH)"
+        );
+        eprintln!(
+            "skipped: no Chromium on PATH (install Debian's chromium, or set XSLIDER_CHROMIUM)"
+        );
+    }
+    found
+}
+
 /// Headless Chromium as root needs `--no-sandbox`; the other flags keep it off this machine's
 /// closed network.
 fn headless(browser: &Path, profile: &Path, args: &[&str]) -> std::process::Output {
@@ -82,14 +98,7 @@ fn attribute(section: &str, name: &str) -> usize {
 
 #[tokio::test]
 async fn the_report_page_renders_every_mark_in_headless_chromium() {
-    let Some(browser) = chromium() else {
-        assert!(
-            std::env::var_os("XSLIDER_REQUIRE_BROWSER").is_none(),
-            "XSLIDER_REQUIRE_BROWSER is set but no Chromium was found (set XSLIDER_CHROMIUM or put chromium on PATH)"
-        );
-        eprintln!(
-            "skipped: no Chromium on PATH (install Debian's chromium, or set XSLIDER_CHROMIUM)"
-        );
+    let Some(browser) = chromium_or_skip() else {
         return;
     };
     let h = Harness::new();
@@ -146,5 +155,76 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
         png.len() > 30_000,
         "the screenshot is {} bytes: blank?",
         png.len()
+    );
+}
+
+/// The polylines of a class in a section, each with its `data-points` and its drawn points.
+fn polylines<'a>(section: &'a str, class: &str) -> Vec<(usize, usize)> {
+    let marker = format!("<polyline class=\"{class}\"");
+    section
+        .match_indices(&marker)
+        .map(|(start, _)| {
+            let line = &section[start..];
+            let line = &line[..line.find('>').unwrap()];
+            let points = &line[line.find(" points=\"").unwrap() + 9..];
+            let points = &points[..points.find('"').unwrap()];
+            (
+                attribute(line, "data-points"),
+                points.split_whitespace().count(),
+            )
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn cdfs_bars_and_tracks_read_from_artifacts_render_in_headless_chromium() {
+    let Some(browser) = chromium_or_skip() else {
+        return;
+    };
+    let h = Harness::new();
+    let file = h.write("artifacts.yaml", xslider_tests::SIMULATED_REPORT_EXPERIMENT);
+    let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
+    let out = h.path("report");
+    xslider_reports::write_report(&report, &out, "Generated for the browser test.").unwrap();
+    let page = format!("file://{}", out.join("index.html").display());
+    let dumped = headless(&browser, &h.path("profile-dom"), &["--dump-dom", &page]);
+    assert!(
+        dumped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dumped.stderr)
+    );
+    let dom = String::from_utf8(dumped.stdout).unwrap();
+
+    let cdfs = sections(&dom, "figure cdf");
+    assert_eq!(cdfs.len(), 2);
+    for (section, cdf) in cdfs.iter().zip(&report.cdfs) {
+        let lines = polylines(section, "cdf");
+        assert_eq!(lines.len(), attribute(section, "data-lines"));
+        assert_eq!(lines.len(), cdf.lines.len());
+        for ((declared, drawn), line) in lines.iter().zip(&cdf.lines) {
+            assert_eq!((*declared, *drawn), (line.points.len(), line.points.len()));
+        }
+    }
+    let bars = sections(&dom, "figure bars");
+    assert_eq!(bars.len(), 1);
+    assert_eq!(bars[0].matches("<rect class=\"bar\"").count(), 6);
+    assert_eq!(attribute(bars[0], "data-bars"), 6);
+    let tracks = sections(&dom, "figure trajectories");
+    assert_eq!(tracks.len(), 1);
+    let truths = polylines(tracks[0], "track truth");
+    let predicted = polylines(tracks[0], "track");
+    assert_eq!(truths.len(), 2, "one true track per panel");
+    assert_eq!(
+        truths.len() + predicted.len(),
+        attribute(tracks[0], "data-lines")
+    );
+    for ((declared, drawn), panel) in truths.iter().zip(&report.trajectories[0].panels) {
+        assert_eq!((*declared, *drawn), (panel.truth.len(), panel.truth.len()));
+    }
+    let matrices = sections(&dom, "figure matrix");
+    assert_eq!(
+        matrices[0].matches("class=\"cell\"").count(),
+        6,
+        "the mirrored 3 x 3 without its diagonal"
     );
 }

@@ -221,3 +221,214 @@ fn a_bad_report_section_is_rejected_with_line_and_key() {
     assert_eq!(found[2].1, "report.curves.0.name");
     assert!(found[2].2.contains("`lengths` names two report items"));
 }
+
+/// A column of a Parquet artifact, as numbers (nulls left out).
+fn artifact_column(dir: &Path, bytes: &[u8], column: &str) -> Vec<f64> {
+    let path = dir.join("artifact.parquet");
+    std::fs::write(&path, bytes).unwrap();
+    let (_, batches) = xslider_store::table::read_parquet(&path).unwrap();
+    let mut values = Vec::new();
+    for batch in batches {
+        let array = batch.column_by_name(column).unwrap();
+        let floats = arrow::compute::cast(array, &arrow::datatypes::DataType::Float64).unwrap();
+        let floats = floats
+            .as_any()
+            .downcast_ref::<arrow::array::Float64Array>()
+            .unwrap();
+        values.extend(floats.iter().flatten());
+    }
+    values
+}
+
+#[tokio::test]
+async fn artifact_items_pool_sequences_read_quantile_tables_and_draw_tracks() {
+    let h = Harness::new();
+    let file = h.write("artifacts.yaml", xslider_tests::SIMULATED_REPORT_EXPERIMENT);
+    let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
+    let artifacts = xslider_tests::artifacts_by_node(&h.store(), "artifacts").await;
+    let scratch = h.path("scratch");
+    std::fs::create_dir_all(&scratch).unwrap();
+
+    // The pooled CDF: one line per initial velocity, holding every test sequence of the three
+    // domains and both seeds, its percentiles those of the pooled sample (NumPy's linear).
+    let distance = &report.cdfs[0];
+    assert_eq!(distance.lines.len(), 2, "{:?}", distance.lines);
+    for line in &distance.lines {
+        let velocity = xslider_reports::coordinate_text(&line.coordinates["initial_velocity"]);
+        let mut pooled: Vec<f64> = artifacts
+            .iter()
+            .filter(|(node, output, _)| {
+                output == "errors"
+                    && node.starts_with("evaluate[")
+                    && node.contains(&format!("initial_velocity={velocity}"))
+            })
+            .flat_map(|(_, _, bytes)| artifact_column(&scratch, bytes, "final_distance_m"))
+            .collect();
+        assert!(pooled.len() >= 6, "{}", pooled.len());
+        assert_eq!(line.samples, pooled.len());
+        assert_eq!((line.nodes, line.nodes_expected), (6, 6));
+        assert!(line.complete);
+        pooled.sort_by(f64::total_cmp);
+        let numpy_linear = |q: f64| {
+            let position = q * (pooled.len() - 1) as f64;
+            let (lo, hi) = (position.floor() as usize, position.ceil() as usize);
+            pooled[lo] + (pooled[hi] - pooled[lo]) * (position - lo as f64)
+        };
+        assert!((line.percentiles[0] - numpy_linear(0.5)).abs() < 1e-12);
+        assert!((line.percentiles[1] - numpy_linear(0.9)).abs() < 1e-12);
+        assert_eq!(line.paper, [None, Some(2.0)]);
+        // Every value drawn, on a non-decreasing staircase that ends at probability 1.
+        assert_eq!(line.points.len(), pooled.len());
+        assert!(line
+            .points
+            .windows(2)
+            .all(|w| w[0].0 <= w[1].0 && w[0].1 < w[1].1));
+        assert_eq!(line.points.last().unwrap().1, 1.0);
+    }
+
+    // A quantile table split by domain: one line per domain, read at the table's own
+    // probabilities (the median is the row at probability 0.5).
+    let accel = &report.cdfs[1];
+    assert_eq!(accel.lines.len(), 3);
+    let shift_cdf = &artifacts
+        .iter()
+        .find(|(node, output, _)| node == "shift" && output == "cdf")
+        .unwrap()
+        .2;
+    let probability = artifact_column(&scratch, shift_cdf, "probability");
+    let value = artifact_column(&scratch, shift_cdf, "value_ms2");
+    let domain = artifact_column(&scratch, shift_cdf, "domain");
+    for line in &accel.lines {
+        let d = line.split.as_ref().unwrap().as_f64().unwrap();
+        // acc_norm is the first quantity the table holds: its rows come first.
+        let median = (0..probability.len())
+            .find(|&k| domain[k] == d && (probability[k] - 0.5).abs() < 1e-12)
+            .map(|k| value[k])
+            .unwrap();
+        assert!((line.percentiles[1] - median).abs() < 1e-12, "domain {d}");
+        assert!(
+            line.percentiles[0] < line.percentiles[1] && line.percentiles[1] < line.percentiles[2]
+        );
+        assert!((9.0..10.5).contains(&line.percentiles[1]), "|f| is about g");
+    }
+
+    // The metric-pattern matrix: 3 x 3 over the domains, the upper triangle as recorded, the
+    // lower mirrored, the diagonal empty.
+    let matrix = &report.matrices[0];
+    let domains: Vec<serde_json::Value> = [0, 3, 7].map(serde_json::Value::from).to_vec();
+    assert_eq!(
+        (&matrix.row_values, &matrix.column_values),
+        (&domains, &domains)
+    );
+    let cells = &matrix.panels[0].cells;
+    let shift_table = &report.tables[0];
+    let recorded = shift_table.rows[0].cells[0]
+        .as_ref()
+        .unwrap()
+        .statistics
+        .mean;
+    assert_eq!(cells[0][1].as_ref().unwrap().statistics.mean, recorded);
+    assert_eq!(cells[1][0].as_ref().unwrap().statistics.mean, recorded);
+    for i in 0..3 {
+        assert!(cells[i][i].is_none());
+    }
+    assert_eq!(cells.iter().flatten().filter(|c| c.is_some()).count(), 6);
+
+    // Run times: one bar per seed group of the fusion baseline, both seeds in each.
+    let bars = &report.bars[0];
+    assert_eq!(bars.bars.len(), 6);
+    assert!(bars
+        .bars
+        .iter()
+        .all(|b| b.cell.statistics.n == 2 && b.cell.statistics.mean > 0.0));
+
+    // Tracks: the first two test sequences of domain 3, from their start; the distance
+    // between the ends is the sequence's final distance error.
+    let tracks = &report.trajectories[0];
+    assert_eq!(tracks.panels.len(), 2, "{:?}", tracks.missing);
+    assert!(tracks.missing.is_empty());
+    let errors = &artifacts
+        .iter()
+        .find(|(node, output, _)| {
+            node == "evaluate[domain=3,initial_velocity=zero,seed=0]" && output == "errors"
+        })
+        .unwrap()
+        .2;
+    let sequences = artifact_column(&scratch, errors, "sequence");
+    let finals = artifact_column(&scratch, errors, "final_distance_m");
+    for panel in &tracks.panels {
+        assert_eq!(panel.truth[0], (0.0, 0.0));
+        assert_eq!(panel.lines.len(), 1, "seed 0 only");
+        let line = &panel.lines[0];
+        assert_eq!(line.source.seed, 0);
+        assert_eq!(line.points.len(), panel.truth.len());
+        let (t, p) = (panel.truth.last().unwrap(), line.points.last().unwrap());
+        let k = sequences
+            .iter()
+            .position(|&s| s == panel.sequence as f64)
+            .unwrap();
+        assert!(((p.0 - t.0).hypot(p.1 - t.1) - finals[k]).abs() < 1e-9);
+        assert!(panel.title.contains("domain=3"), "{}", panel.title);
+    }
+
+    // Every format carries them.
+    let out = h.path("out");
+    let written = xslider_reports::write_report(&report, &out, "").unwrap();
+    for name in [
+        "figures/distance.svg",
+        "figures/raw-accel.svg",
+        "figures/run-time.svg",
+        "figures/tracks.svg",
+        "tables/distance-percentiles.csv",
+        "tables/tracks.csv",
+    ] {
+        assert!(written.contains(&out.join(name)), "{name}: {written:?}");
+    }
+    let svg = std::fs::read_to_string(out.join("figures/distance.svg")).unwrap();
+    assert_eq!(svg.matches("class=\"cdf\"").count(), 2);
+    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        markdown.contains("final_distance_m.p90 | paper p90"),
+        "{markdown}"
+    );
+    let text = xslider_reports::terminal(&report);
+    assert!(text.contains("evaluate initial_velocity=zero"), "{text}");
+}
+
+#[test]
+fn artifact_items_are_checked_against_the_stages_outputs_and_axes() {
+    let h = Harness::new();
+    let bad = xslider_tests::SIMULATED_REPORT_EXPERIMENT
+        .replace("output: errors", "output: erors")
+        .replace(
+            "\"w1.acc_norm.{domain_a}_{domain_b}\"",
+            "\"w1.acc_norm.{domain_a}_{b}\"",
+        )
+        .replace("pool: [domain]", "pool: [domian]")
+        .replace("first: 2", "first: 2\n      sequences: [1]")
+        .replace("select: { domain: 3,", "select: { domain: 3, head: polar,");
+    let file = h.write("bad.yaml", &bad);
+    let error = match xslider_pipeline::load_experiment(&file, &xslider_stages::builtin_stages()) {
+        Ok(_) => panic!("the report section is wrong"),
+        Err(e) => e,
+    };
+    let found: Vec<(&str, &str)> = error
+        .diagnostics
+        .iter()
+        .map(|d| (d.key.as_str(), d.message.as_str()))
+        .collect();
+    let expect = [
+        ("report.matrices.0.metric", "names its rows and columns once each, as `{domain_a}` and `{domain_b}`; found `{domain_a}`, `{b}`"),
+        ("report.cdfs.0.output", "stage `evaluate` has no output `erors` (its outputs: errors, cdf, tracks)"),
+        ("report.cdfs.0.stages.0", "stage `evaluate` is not swept along `domian`"),
+        ("report.trajectories.0.first", "`first` and `sequences` each choose the sequences; give one"),
+        ("report.trajectories.0.select.head", "none of the stages evaluate is swept along `head`"),
+    ];
+    for (key, message) in expect {
+        assert!(
+            found.iter().any(|(k, m)| *k == key && m.contains(message)),
+            "{key}: {message}\n{found:#?}"
+        );
+    }
+    assert_eq!(found.len(), expect.len(), "{found:#?}");
+}

@@ -17,7 +17,7 @@ use xslider_store::{hash_bytes, ContentHash};
 
 pub use locate::{Location, LocationIndex};
 pub use overrides::Override;
-pub use report::{CurveSpec, MatrixSpec, ReportSpec, TableSpec};
+pub use report::{BarSpec, CdfSpec, CurveSpec, MatrixSpec, ReportSpec, TableSpec, TrajectorySpec};
 
 use crate::params::{describe_yaml, ParamType, ParamValue};
 use crate::stage::{Arity, Stage, StageRegistry};
@@ -403,10 +403,20 @@ pub fn parse_experiment_with(
     let mut report = None;
     if lowering.diagnostics.is_empty() {
         let axes_of = check_axes(&mut lowering, &stages);
+        let outputs_of: BTreeMap<String, Vec<String>> = stages
+            .iter()
+            .map(|(name, decl)| {
+                let outputs = kinds
+                    .get(&decl.kind)
+                    .map(|k| k.outputs().iter().map(|o| o.name.to_owned()).collect())
+                    .unwrap_or_default();
+                (name.clone(), outputs)
+            })
+            .collect();
         report = raw
             .report
             .as_ref()
-            .map(|r| report::lower_report(&mut lowering, r, &axes_of));
+            .map(|r| report::lower_report(&mut lowering, r, &axes_of, &outputs_of));
     }
     if !lowering.diagnostics.is_empty() {
         lowering.diagnostics.sort_by_key(|d| (d.line, d.column));
