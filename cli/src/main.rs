@@ -2,6 +2,7 @@
 
 mod commands;
 mod progress;
+mod sinkhorn;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -175,6 +176,32 @@ enum Command {
         warmup: usize,
         #[arg(long, default_value_t = 20)]
         iters: usize,
+    },
+    /// Entropic OT between two point clouds (CSV or Parquet files, one row a point): the full
+    /// entropic value, its linear part and, with --debias, the debiased Sinkhorn divergence,
+    /// with the squared Euclidean cost and uniform weights, as POT's `ot.solve` and
+    /// `ot.sinkhorn2` define them. Exits 3 where a solve did not converge.
+    Sinkhorn {
+        x: PathBuf,
+        y: PathBuf,
+        /// The entropic regularisation, in the cost's units (with --relative: times the mean cost).
+        #[arg(long)]
+        epsilon: f64,
+        #[arg(long)]
+        relative: bool,
+        /// Also solve the two self problems and print the debiased divergence.
+        #[arg(long)]
+        debias: bool,
+        #[arg(long, default_value_t = 1000)]
+        max_iterations: usize,
+        /// Marginal error (Euclidean norm) at which a solve stops.
+        #[arg(long, default_value_t = 1e-9)]
+        tolerance: f64,
+        /// Keep the cost matrices in f32, as training does (potentials stay f64).
+        #[arg(long = "f32")]
+        f32_costs: bool,
+        #[arg(long)]
+        json: bool,
     },
     /// List the stage kinds with their parameters, inputs and outputs.
     Stages {

@@ -519,3 +519,63 @@ fn a_full_disk_is_reported_once_with_what_to_do() {
         "{err}"
     );
 }
+
+#[test]
+fn sinkhorn_reads_two_clouds_and_says_what_it_computed() {
+    let dir = tempfile::tempdir().unwrap();
+    // A translation by (0.5, 0.5): the debiased divergence is the squared shift, 0.5, at any
+    // epsilon; POT's ot.solve gives OT_eps = 1.0546049143388203 at epsilon 0.6944444444444444
+    // (tests/pot/vectors.json, case 2d_3x3).
+    let x = dir.path().join("x.csv");
+    std::fs::write(&x, "a,b\n0,0\n1,0\n0,1\n").unwrap();
+    let y = dir.path().join("y.csv");
+    std::fs::write(&y, "0.5,0.5\n1.5,0.5\n0.5,1.5\n").unwrap();
+    let (xs, ys) = (x.to_str().unwrap(), y.to_str().unwrap());
+    let out = xslider(
+        dir.path(),
+        &[
+            "sinkhorn",
+            xs,
+            ys,
+            "--epsilon",
+            "0.5",
+            "--relative",
+            "--debias",
+            "--tolerance",
+            "1e-13",
+            "--max-iterations",
+            "100000",
+            "--json",
+        ],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let result = json_of(&out);
+    assert!((result["epsilon"].as_f64().unwrap() - 0.6944444444444444).abs() < 1e-15);
+    assert!((result["ot_value"].as_f64().unwrap() - 1.0546049143388203).abs() < 1e-9);
+    assert!((result["divergence"].as_f64().unwrap() - 0.5).abs() < 1e-9);
+    assert_eq!(result["convergence"]["cross"]["converged"], true);
+    // Two iterations cannot converge: it says so and exits 3.
+    let out = xslider(
+        dir.path(),
+        &[
+            "sinkhorn",
+            xs,
+            ys,
+            "--epsilon",
+            "0.01",
+            "--max-iterations",
+            "2",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(3));
+    assert!(stdout(&out).contains("not converged"), "{}", stdout(&out));
+    // A bad value is named with its file, line and column.
+    std::fs::write(&y, "0.5,0.5\n1.5,oops\n").unwrap();
+    let out = xslider(dir.path(), &["sinkhorn", xs, ys, "--epsilon", "1"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        stderr(&out).contains("y.csv:2: column 2: `oops` is not a finite number"),
+        "{}",
+        stderr(&out)
+    );
+}

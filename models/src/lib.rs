@@ -27,6 +27,7 @@ pub mod lstm;
 pub mod params;
 pub mod rng;
 pub mod ronin;
+pub mod sinkhorn;
 pub mod tracker;
 pub mod train;
 

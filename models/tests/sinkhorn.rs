@@ -1,0 +1,206 @@
+//! The Sinkhorn module against POT (vectors from `tests/pot/make_vectors.py`), against finite
+//! differences, at a small epsilon in f32 against f64, and on identical clouds.
+
+use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig, Transport};
+
+const VECTORS: &str = include_str!("pot/vectors.json");
+
+fn tight(epsilon: f64) -> SinkhornConfig {
+    SinkhornConfig {
+        epsilon,
+        max_iterations: 200_000,
+        tolerance: 1e-14,
+        check_every: 10,
+    }
+}
+
+fn relative(a: f64, b: f64) -> f64 {
+    (a - b).abs() / b.abs().max(1e-300)
+}
+
+fn floats(value: &serde_json::Value) -> Vec<f64> {
+    value
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn values_plans_and_divergences_equal_pot() {
+    let vectors: serde_json::Value = serde_json::from_str(VECTORS).unwrap();
+    for case in vectors["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let dim = case["dim"].as_u64().unwrap() as usize;
+        let (xs, ys) = (floats(&case["x"]), floats(&case["y"]));
+        let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+        let epsilon = case["epsilon"].as_f64().unwrap();
+        let solved = Transport::<f64>::solve(&x, &y, &tight(epsilon));
+        let expected = case["solve_value_xy"].as_f64().unwrap();
+        assert!(
+            relative(solved.value(), expected) < 1e-9,
+            "{name}: OT {} vs POT {expected}",
+            solved.value()
+        );
+        let linear = case["sinkhorn2_linear"].as_f64().unwrap();
+        assert!(
+            relative(solved.linear_value(), linear) < 1e-9,
+            "{name}: <P, C> {} vs sinkhorn2 {linear}",
+            solved.linear_value()
+        );
+        let plan = solved.plan();
+        let pot_plan = floats(&case["plan"]);
+        let largest = pot_plan.iter().copied().fold(0.0, f64::max);
+        for (k, (p, q)) in plan.iter().zip(&pot_plan).enumerate() {
+            // Entries far below the largest carry no weight; compare them on its scale.
+            assert!(
+                (p - q).abs() <= 1e-9 * q.abs().max(largest * 1e-6),
+                "{name}: plan entry {k}: {p} vs {q}"
+            );
+        }
+        // The update order: exactly three (column, row) updates from zero.
+        let three = Transport::<f64>::solve(
+            &x,
+            &y,
+            &SinkhornConfig {
+                epsilon,
+                max_iterations: 3,
+                tolerance: 0.0,
+                check_every: 10,
+            },
+        );
+        assert_eq!(three.convergence.iterations, 3);
+        for (p, q) in three
+            .plan()
+            .iter()
+            .zip(floats(&case["plan_after_3_iterations"]))
+        {
+            assert!(
+                (p - q).abs() <= 1e-12 * q.abs().max(1e-300) + 1e-300,
+                "{name}: {p} vs {q}"
+            );
+        }
+        let divergence = sinkhorn_divergence::<f64>(&x, &y, &tight(epsilon), false);
+        let expected = case["divergence_full"].as_f64().unwrap();
+        let scale = case["solve_value_xy"].as_f64().unwrap();
+        assert!(
+            (divergence.value - expected).abs() <= 1e-9 * expected.abs().max(scale * 1e-6),
+            "{name}: S {} vs {expected}",
+            divergence.value
+        );
+        for (ours, key) in [
+            (divergence.x_value, "solve_value_xx"),
+            (divergence.y_value, "solve_value_yy"),
+        ] {
+            let pot = case[key].as_f64().unwrap();
+            assert!(relative(ours, pot) < 1e-9, "{name}: {key} {ours} vs {pot}");
+        }
+        assert!(divergence.cross.converged && divergence.x_self.converged);
+    }
+}
+
+/// Deterministic points for the tests that need no reference values.
+fn cloud(n: usize, dim: usize, seed: u64, shift: f64) -> Vec<f64> {
+    let mut state = seed;
+    (0..n * dim)
+        .map(|k| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let u = (state >> 11) as f64 / (1u64 << 53) as f64;
+            (u - 0.5) * 2.0 + shift * ((k % dim) as f64 / dim as f64)
+        })
+        .collect()
+}
+
+#[test]
+fn the_gradient_equals_central_finite_differences() {
+    let dim = 3;
+    let (xs, ys) = (cloud(9, dim, 1, 0.0), cloud(7, dim, 2, 1.5));
+    let config = tight(0.3);
+    let divergence = |xs: &[f64], ys: &[f64]| {
+        sinkhorn_divergence::<f64>(&Cloud::new(xs, dim), &Cloud::new(ys, dim), &config, false).value
+    };
+    let at =
+        sinkhorn_divergence::<f64>(&Cloud::new(&xs, dim), &Cloud::new(&ys, dim), &config, true);
+    let h = 1e-5;
+    for (points, gradient, which) in [(&xs, &at.gradient_x, 0), (&ys, &at.gradient_y, 1)] {
+        for k in 0..points.len() {
+            let (mut plus, mut minus) = (points.clone(), points.clone());
+            plus[k] += h;
+            minus[k] -= h;
+            let numeric = if which == 0 {
+                (divergence(&plus, &ys) - divergence(&minus, &ys)) / (2.0 * h)
+            } else {
+                (divergence(&xs, &plus) - divergence(&xs, &minus)) / (2.0 * h)
+            };
+            assert!(
+                (numeric - gradient[k]).abs() < 1e-6 * numeric.abs().max(1.0),
+                "cloud {which}, coordinate {k}: analytic {} vs numeric {numeric}",
+                gradient[k]
+            );
+        }
+    }
+    // A translation by t: S = |t|^2 exactly, and its gradient pulls x towards y.
+    let shifted: Vec<f64> = xs
+        .iter()
+        .enumerate()
+        .map(|(k, v)| v + [0.5, -0.25, 0.0][k % dim])
+        .collect();
+    let translated = sinkhorn_divergence::<f64>(
+        &Cloud::new(&xs, dim),
+        &Cloud::new(&shifted, dim),
+        &config,
+        false,
+    );
+    assert!(
+        (translated.value - 0.3125).abs() < 1e-9,
+        "{}",
+        translated.value
+    );
+}
+
+#[test]
+fn a_small_epsilon_in_f32_costs_stays_finite_and_close_to_f64() {
+    let dim = 66;
+    let (xs, ys) = (cloud(512, dim, 3, 0.0), cloud(512, dim, 4, 1.0));
+    let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+    let mean = CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    let config = SinkhornConfig {
+        epsilon: 1e-3 * mean,
+        // So small an epsilon converges slowly (the marginal error is ~3e-5 after 1,000
+        // iterations); what is tested here is that f32 costs follow f64 ones iteration by
+        // iteration without overflow, so both run the same 200.
+        max_iterations: 200,
+        tolerance: 0.0,
+        check_every: 10,
+    };
+    let single = sinkhorn_divergence::<f32>(&x, &y, &config, true);
+    let double = sinkhorn_divergence::<f64>(&x, &y, &config, true);
+    assert!(single.value.is_finite() && single.gradient_x.iter().all(|g| g.is_finite()));
+    assert!(
+        relative(single.value, double.value) < 1e-4,
+        "f32 costs {} vs f64 {}",
+        single.value,
+        double.value
+    );
+    assert!(relative(single.cross_value, double.cross_value) < 1e-4);
+    assert_eq!(single.cross.iterations, double.cross.iterations);
+    assert!(
+        relative(single.cross.marginal_error, double.cross.marginal_error) < 1e-2,
+        "{:?} {:?}",
+        single.cross,
+        double.cross
+    );
+}
+
+#[test]
+fn identical_clouds_have_no_divergence_and_no_gradient() {
+    let dim = 4;
+    let xs = cloud(30, dim, 5, 0.0);
+    let x = Cloud::new(&xs, dim);
+    let divergence = sinkhorn_divergence::<f64>(&x, &x, &tight(0.2), true);
+    assert!(divergence.value.abs() < 1e-10, "{}", divergence.value);
+    assert!(divergence.gradient_x.iter().all(|g| g.abs() < 1e-8));
+}
