@@ -110,6 +110,12 @@ pub async fn dispatch(cli: Cli) -> i32 {
             json,
         }),
         Command::Bench {
+            what: crate::BenchTarget::Sinkhorn,
+            warmup,
+            iters,
+            ..
+        } => bench_sinkhorn(warmup, iters),
+        Command::Bench {
             what: crate::BenchTarget::Model,
             device,
             train_batch,
@@ -801,6 +807,16 @@ async fn gc(store: &Path, dry_run: bool, json: bool) -> anyhow::Result<i32> {
             report.work_dirs_removed
         );
     }
+    Ok(0)
+}
+
+fn bench_sinkhorn(warmup: usize, iters: usize) -> anyhow::Result<i32> {
+    let cases = xslider_models::bench::sinkhorn(512, 66, 0.1, 100, warmup, iters);
+    print_json(&json!({
+        "available_parallelism": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        "rayon_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+        "cases": cases,
+    }))?;
     Ok(0)
 }
 

@@ -42,6 +42,7 @@ pub enum DagFormat {
 #[derive(Clone, Copy, ValueEnum)]
 pub enum BenchTarget {
     Model,
+    Sinkhorn,
 }
 
 #[derive(Subcommand)]
@@ -161,7 +162,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Benchmarks: `model` times training and inference of the canonical tracker and prints JSON.
+    /// Benchmarks, as JSON: `model` times training and inference of the canonical tracker;
+    /// `sinkhorn` the debiased Sinkhorn divergence with its gradient (n = m = 512, d = 66).
     Bench {
         #[arg(value_enum)]
         what: BenchTarget,

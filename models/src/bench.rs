@@ -133,3 +133,86 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
         infer,
     }
 }
+
+/// One case of `xslider bench sinkhorn`: the debiased divergence and its gradient.
+#[derive(Clone, Debug, Serialize)]
+pub struct SinkhornCase {
+    pub case: String,
+    pub n: usize,
+    pub dim: usize,
+    pub epsilon_relative: f64,
+    /// Iterations of the cross problem (each self problem runs its own).
+    pub cross_iterations: usize,
+    pub self_iterations: [usize; 2],
+    pub median_s: f64,
+    pub min_s: f64,
+    pub max_s: f64,
+    pub divergence: f64,
+}
+
+/// Times the debiased Sinkhorn divergence with its gradient on two random clouds (uniform in a
+/// unit cube, the second shifted by 0.25 along every axis) with f32 costs: `fixed` iterations
+/// per problem, and to a marginal error of 1e-6 (f32 costs' floor is about 1e-7).
+pub fn sinkhorn(
+    n: usize,
+    dim: usize,
+    epsilon_relative: f64,
+    fixed: usize,
+    warmup: usize,
+    iters: usize,
+) -> Vec<SinkhornCase> {
+    use crate::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+    let mut rng = crate::rng::SplitMix64::new(7);
+    let xs: Vec<f64> = (0..n * dim).map(|_| rng.uniform()).collect();
+    let ys: Vec<f64> = (0..n * dim).map(|_| rng.uniform() + 0.25).collect();
+    let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+    let epsilon = epsilon_relative * CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    let cases = [
+        (
+            format!("divergence+gradient, {fixed} iterations"),
+            fixed,
+            0.0,
+        ),
+        (
+            "divergence+gradient, converged to 1e-6".to_owned(),
+            100_000,
+            1e-6,
+        ),
+    ];
+    cases
+        .into_iter()
+        .map(|(name, max_iterations, tolerance)| {
+            let config = SinkhornConfig {
+                epsilon,
+                max_iterations,
+                tolerance,
+                check_every: 10,
+            };
+            let mut times = Vec::new();
+            let mut last = None;
+            for k in 0..warmup + iters {
+                let started = Instant::now();
+                let d = sinkhorn_divergence::<f32>(&x, &y, &config, true);
+                let elapsed = started.elapsed().as_secs_f64();
+                if k >= warmup {
+                    times.push(elapsed);
+                }
+                last = Some(d);
+            }
+            times.sort_by(f64::total_cmp);
+            let d = last.expect("at least one run");
+            SinkhornCase {
+                case: name,
+                n,
+                dim,
+                epsilon_relative,
+                cross_iterations: d.cross.iterations,
+                self_iterations: [d.x_self.iterations, d.y_self.iterations],
+                median_s: times[times.len() / 2],
+                min_s: times[0],
+                max_s: times[times.len() - 1],
+                divergence: d.value,
+            }
+        })
+        .collect()
+}

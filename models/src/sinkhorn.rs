@@ -27,10 +27,13 @@
 
 use rayon::prelude::*;
 
-/// The element type of a cost matrix.
+/// The element type of a cost matrix, and the log-sum-exp over one of its rows in that precision.
 pub trait CostScalar: Copy + Send + Sync + 'static {
     fn from_f64(value: f64) -> Self;
     fn to_f64(self) -> f64;
+    /// `log sum_k exp(h_k - c_k / eps)` for `h` already less its maximum (so `h_k <= 0`),
+    /// max-subtracted again inside; the sum accumulates in f64.
+    fn log_sum_exp(shifted_h: &[Self], costs: &[Self], inverse_epsilon: f64) -> f64;
 }
 
 impl CostScalar for f32 {
@@ -39,6 +42,11 @@ impl CostScalar for f32 {
     }
     fn to_f64(self) -> f64 {
         f64::from(self)
+    }
+    fn log_sum_exp(shifted_h: &[f32], costs: &[f32], inverse_epsilon: f64) -> f64 {
+        let mut out = 0.0;
+        log_sum_exp_f32(shifted_h, costs, inverse_epsilon as f32, &mut out);
+        out
     }
 }
 
@@ -49,6 +57,95 @@ impl CostScalar for f64 {
     fn to_f64(self) -> f64 {
         self
     }
+    fn log_sum_exp(shifted_h: &[f64], costs: &[f64], inverse_epsilon: f64) -> f64 {
+        let mut max = f64::NEG_INFINITY;
+        for (h, c) in shifted_h.iter().zip(costs) {
+            max = max.max(h - c * inverse_epsilon);
+        }
+        if !max.is_finite() {
+            return max;
+        }
+        let sum: f64 = shifted_h
+            .iter()
+            .zip(costs)
+            .map(|(h, c)| (h - c * inverse_epsilon - max).exp())
+            .sum();
+        max + sum.ln()
+    }
+}
+
+/// `e^x` for `x <= 0` in f32 without a branch or a library call, so that a loop of it
+/// vectorises: Cephes' `expf` (range reduction by ln 2 in two parts, a degree-6 polynomial),
+/// relative error below 2e-7; arguments below -87 give about 1e-38, not 0.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    // Adding and taking away 1.5 * 2^23 rounds to the nearest integer (|t| < 2^22).
+    const ROUND: f32 = 12_582_912.0;
+    let x = if x < -87.0 { -87.0 } else { x };
+    let rounded = x * LOG2E + ROUND;
+    let k = rounded - ROUND;
+    // The integer sits in the low mantissa bits of `rounded`: 2^k without a conversion.
+    // Wrapping: the values cannot overflow, and a checked operation would keep the loop scalar.
+    let k_bits = rounded.to_bits().wrapping_sub(ROUND.to_bits());
+    let r = x - k * 0.693_359_4 - k * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1;
+    let p = p * r * r + r + 1.0;
+    f32::from_bits(k_bits.wrapping_add(127) << 23) * p
+}
+
+/// Lanes of the loops below: one AVX-512 vector of f32.
+const LANES: usize = 16;
+
+crate::host_gemm::multiversioned! {
+    /// The f32 log-sum-exp: the maximum and the exponentials in 16 lanes of f32, the sum of
+    /// each lane in f64.
+    fn log_sum_exp_f32(h: &[f32], c: &[f32], inverse_epsilon: f32, out: &mut f64) {
+        let n = h.len().min(c.len());
+        let (h, c) = (&h[..n], &c[..n]);
+        let split = n - n % LANES;
+        let mut lanes = [f32::NEG_INFINITY; LANES];
+        for (hc, cc) in h[..split].chunks_exact(LANES).zip(c[..split].chunks_exact(LANES)) {
+            let (hc, cc): (&[f32; LANES], &[f32; LANES]) =
+                (hc.try_into().expect("a chunk"), cc.try_into().expect("a chunk"));
+            for l in 0..LANES {
+                let z = hc[l] - cc[l] * inverse_epsilon;
+                lanes[l] = if z > lanes[l] { z } else { lanes[l] };
+            }
+        }
+        let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for k in split..n {
+            max = max.max(h[k] - c[k] * inverse_epsilon);
+        }
+        if !max.is_finite() {
+            *out = f64::from(max);
+            return;
+        }
+        let mut sums = [0.0f64; LANES];
+        for (hc, cc) in h[..split].chunks_exact(LANES).zip(c[..split].chunks_exact(LANES)) {
+            let (hc, cc): (&[f32; LANES], &[f32; LANES]) =
+                (hc.try_into().expect("a chunk"), cc.try_into().expect("a chunk"));
+            for l in 0..LANES {
+                sums[l] += f64::from(exp_nonpositive(hc[l] - cc[l] * inverse_epsilon - max));
+            }
+        }
+        let mut sum: f64 = sums.iter().sum();
+        for k in split..n {
+            sum += f64::from(exp_nonpositive(h[k] - c[k] * inverse_epsilon - max));
+        }
+        *out = f64::from(max) + sum.ln();
+    }
+}
+
+/// `h` less its maximum, in the cost's precision, and that maximum: what
+/// [`CostScalar::log_sum_exp`] takes.
+fn shifted<C: CostScalar>(h: &[f64]) -> (f64, Vec<C>) {
+    let max = h.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let max = if max.is_finite() { max } else { 0.0 };
+    (max, h.iter().map(|v| C::from_f64(v - max)).collect())
 }
 
 /// `n` points of dimension `dim`, row after row.
@@ -111,21 +208,54 @@ pub struct CostMatrix<C: CostScalar> {
 }
 
 impl<C: CostScalar> CostMatrix<C> {
+    /// `|x_i|^2 + |y_j|^2 - 2 x_i . y_j` by one matrix product in f64, clamped at 0 (round-off),
+    /// as POT's `ot.dist` computes it; a cloud against itself has an exact zero diagonal.
     pub fn squared_euclidean(x: &Cloud<'_>, y: &Cloud<'_>) -> CostMatrix<C> {
         assert_eq!(x.dim, y.dim, "both clouds have the same dimension");
-        let (rows, columns) = (x.len(), y.len());
+        let (rows, columns, d) = (x.len(), y.len(), x.dim);
+        let mut products = vec![0.0f64; rows * columns];
+        let times = |a: &[f64], b: &[f64], out: &mut [f64], alpha: f64| {
+            // SAFETY: a is rows x d, b is columns x d (read transposed), out rows x columns,
+            // all row-major and of those lengths.
+            unsafe {
+                matrixmultiply::dgemm(
+                    rows,
+                    d,
+                    columns,
+                    alpha,
+                    a.as_ptr(),
+                    d as isize,
+                    1,
+                    b.as_ptr(),
+                    1,
+                    d as isize,
+                    0.0,
+                    out.as_mut_ptr(),
+                    columns as isize,
+                    1,
+                );
+            }
+        };
+        times(x.points, y.points, &mut products, -2.0);
+        let norms = |c: &Cloud<'_>| -> Vec<f64> {
+            (0..c.len())
+                .map(|i| c.point(i).iter().map(|v| v * v).sum())
+                .collect()
+        };
+        let (nx, ny) = (norms(x), norms(y));
+        let same = std::ptr::eq(x.points, y.points);
         let mut values = vec![C::from_f64(0.0); rows * columns];
         values
             .par_chunks_mut(columns.max(1))
+            .zip(products.par_chunks(columns.max(1)))
             .enumerate()
-            .for_each(|(i, row)| {
-                let xi = x.point(i);
-                for (j, c) in row.iter_mut().enumerate() {
-                    let d: f64 = xi
-                        .iter()
-                        .zip(y.point(j))
-                        .map(|(a, b)| (a - b) * (a - b))
-                        .sum();
+            .for_each(|(i, (row, product))| {
+                for (j, (c, p)) in row.iter_mut().zip(product).enumerate() {
+                    let d = if same && i == j {
+                        0.0
+                    } else {
+                        (nx[i] + ny[j] + p).max(0.0)
+                    };
                     *c = C::from_f64(d);
                 }
             });
@@ -155,23 +285,6 @@ impl<C: CostScalar> CostMatrix<C> {
     pub fn mean(&self) -> f64 {
         self.values.iter().map(|c| c.to_f64()).sum::<f64>() / self.values.len().max(1) as f64
     }
-}
-
-/// `log sum_k exp(h_k - c_k / eps)`, max-subtracted, in f64.
-fn log_sum_exp<C: CostScalar>(h: &[f64], costs: &[C], inverse_epsilon: f64) -> f64 {
-    let mut max = f64::NEG_INFINITY;
-    for (hk, c) in h.iter().zip(costs) {
-        max = max.max(hk - c.to_f64() * inverse_epsilon);
-    }
-    if !max.is_finite() {
-        return max;
-    }
-    let sum: f64 = h
-        .iter()
-        .zip(costs)
-        .map(|(hk, c)| (hk - c.to_f64() * inverse_epsilon - max).exp())
-        .sum();
-    max + sum.ln()
 }
 
 /// How a solve ended.
@@ -211,21 +324,24 @@ impl<C: CostScalar> Transport<C> {
             converged: false,
         };
         for iteration in 0..config.max_iterations {
+            let (u_max, u_shifted) = shifted::<C>(&log_u);
             log_v.par_iter_mut().enumerate().for_each(|(j, v)| {
-                *v = log_b - log_sum_exp(&log_u, cost.column(j), inverse_epsilon);
+                *v = log_b - u_max - C::log_sum_exp(&u_shifted, cost.column(j), inverse_epsilon);
             });
+            let (v_max, v_shifted) = shifted::<C>(&log_v);
             log_u.par_iter_mut().enumerate().for_each(|(i, u)| {
-                *u = log_a - log_sum_exp(&log_v, cost.row(i), inverse_epsilon);
+                *u = log_a - v_max - C::log_sum_exp(&v_shifted, cost.row(i), inverse_epsilon);
             });
             convergence.iterations = iteration + 1;
             if iteration % config.check_every.max(1) == 0 {
                 // After the row update the rows are exact: the error is in the columns.
+                let (u_max, u_shifted) = shifted::<C>(&log_u);
                 let squared: f64 = (0..m)
                     .into_par_iter()
                     .map(|j| {
-                        let column =
-                            (log_v[j] + log_sum_exp(&log_u, cost.column(j), inverse_epsilon)).exp();
-                        (column - 1.0 / m as f64).powi(2)
+                        let lse =
+                            u_max + C::log_sum_exp(&u_shifted, cost.column(j), inverse_epsilon);
+                        ((log_v[j] + lse).exp() - 1.0 / m as f64).powi(2)
                     })
                     .sum();
                 convergence.marginal_error = squared.sqrt();
@@ -285,44 +401,75 @@ impl<C: CostScalar> Transport<C> {
 
     /// `<P, C>`, the transport cost without the entropy.
     pub fn linear_value(&self) -> f64 {
-        (0..self.cost.rows)
-            .into_par_iter()
-            .map(|i| {
-                (0..self.cost.columns)
-                    .map(|j| self.plan_entry(i, j) * self.cost.get(i, j))
-                    .sum::<f64>()
-            })
-            .sum()
+        linear(&self.plan(), &self.cost)
     }
 
-    /// The gradient of the value through the fixed plan: `d/dx_i = 2 sum_j P_ij (x_i - y_j)`,
-    /// `d/dy_j = 2 sum_i P_ij (y_j - x_i)`.
+    /// The gradient of the value through the fixed plan: `d/dx_i = 2 (r_i x_i - (P y)_i)` and
+    /// `d/dy_j = 2 (c_j y_j - (P^T x)_j)`, with `r` and `c` the plan's row and column sums.
     pub fn gradients(&self, x: &Cloud<'_>, y: &Cloud<'_>) -> (Vec<f64>, Vec<f64>) {
-        let d = x.dim;
-        let (n, m) = (self.cost.rows, self.cost.columns);
         let plan = self.plan();
-        let mut gx = vec![0.0; n * d];
-        gx.par_chunks_mut(d).enumerate().for_each(|(i, g)| {
-            let xi = x.point(i);
-            for j in 0..m {
-                let p = 2.0 * plan[i * m + j];
-                for ((g, a), b) in g.iter_mut().zip(xi).zip(y.point(j)) {
-                    *g += p * (a - b);
-                }
-            }
-        });
-        let mut gy = vec![0.0; m * d];
-        gy.par_chunks_mut(d).enumerate().for_each(|(j, g)| {
-            let yj = y.point(j);
-            for i in 0..n {
-                let p = 2.0 * plan[i * m + j];
-                for ((g, b), a) in g.iter_mut().zip(yj).zip(x.point(i)) {
-                    *g += p * (b - a);
-                }
-            }
-        });
-        (gx, gy)
+        (
+            plan_gradient(&plan, x, y, false, 2.0),
+            plan_gradient(&plan, y, x, true, 2.0),
+        )
     }
+}
+
+/// `<P, C>` of a plan.
+fn linear<C: CostScalar>(plan: &[f64], cost: &CostMatrix<C>) -> f64 {
+    plan.par_chunks(cost.columns.max(1))
+        .zip(cost.values.par_chunks(cost.columns.max(1)))
+        .map(|(p, c)| p.iter().zip(c).map(|(p, c)| p * c.to_f64()).sum::<f64>())
+        .sum()
+}
+
+/// `scale (r_i a_i - (P b)_i)` for every point `a_i` of the plan's rows (or, `transposed`,
+/// of its columns), by one matrix product: the envelope gradient of a squared Euclidean cost.
+fn plan_gradient(
+    plan: &[f64],
+    a: &Cloud<'_>,
+    b: &Cloud<'_>,
+    transposed: bool,
+    scale: f64,
+) -> Vec<f64> {
+    let (na, nb, d) = (a.len(), b.len(), a.dim);
+    // The plan as na x nb, read through its strides.
+    let (row_stride, column_stride) = if transposed {
+        (1, na as isize)
+    } else {
+        (nb as isize, 1)
+    };
+    let mut out = vec![0.0f64; na * d];
+    // SAFETY: the plan holds na x nb entries at those strides, b is nb x d, out na x d.
+    unsafe {
+        matrixmultiply::dgemm(
+            na,
+            nb,
+            d,
+            -scale,
+            plan.as_ptr(),
+            row_stride,
+            column_stride,
+            b.points.as_ptr(),
+            d as isize,
+            1,
+            0.0,
+            out.as_mut_ptr(),
+            d as isize,
+            1,
+        );
+    }
+    out.par_chunks_mut(d).enumerate().for_each(|(i, g)| {
+        let mass: f64 = if transposed {
+            (0..nb).map(|j| plan[j * na + i]).sum()
+        } else {
+            plan[i * nb..(i + 1) * nb].iter().sum()
+        };
+        for (g, v) in g.iter_mut().zip(a.point(i)) {
+            *g += scale * mass * v;
+        }
+    });
+    out
 }
 
 /// The solution of a self problem `OT(x, x)`: one symmetric potential.
@@ -348,9 +495,10 @@ impl<C: CostScalar> SelfTransport<C> {
         };
         let softmin = |f: &[f64]| -> Vec<f64> {
             let h: Vec<f64> = f.iter().map(|fk| log_a + fk / eps).collect();
+            let (h_max, h_shifted) = shifted::<C>(&h);
             (0..n)
                 .into_par_iter()
-                .map(|i| -eps * log_sum_exp(&h, cost.row(i), 1.0 / eps))
+                .map(|i| -eps * (h_max + C::log_sum_exp(&h_shifted, cost.row(i), 1.0 / eps)))
                 .collect()
         };
         for iteration in 0..config.max_iterations {
@@ -392,33 +540,28 @@ impl<C: CostScalar> SelfTransport<C> {
         2.0 * self.potential.iter().sum::<f64>() / self.potential.len() as f64
     }
 
-    pub fn linear_value(&self) -> f64 {
+    /// The plan, `n x n` row-major.
+    pub fn plan(&self) -> Vec<f64> {
         let n = self.cost.rows;
-        (0..n)
-            .into_par_iter()
-            .map(|i| {
-                (0..n)
-                    .map(|k| self.plan_entry(i, k) * self.cost.get(i, k))
-                    .sum::<f64>()
-            })
-            .sum()
+        let mut plan = vec![0.0; n * n];
+        plan.par_chunks_mut(n.max(1))
+            .enumerate()
+            .for_each(|(i, row)| {
+                for (k, p) in row.iter_mut().enumerate() {
+                    *p = self.plan_entry(i, k);
+                }
+            });
+        plan
+    }
+
+    pub fn linear_value(&self) -> f64 {
+        linear(&self.plan(), &self.cost)
     }
 
     /// The gradient of the value through the fixed plan; every point is in both arguments, so
-    /// `d/dx_i = 4 sum_k P_ik (x_i - x_k)` for the symmetric plan.
+    /// `d/dx_i = 4 (r_i x_i - (P x)_i)` for the symmetric plan.
     pub fn gradient(&self, x: &Cloud<'_>) -> Vec<f64> {
-        let (n, d) = (self.cost.rows, x.dim);
-        let mut g = vec![0.0; n * d];
-        g.par_chunks_mut(d).enumerate().for_each(|(i, gi)| {
-            let xi = x.point(i);
-            for k in 0..n {
-                let p = 4.0 * self.plan_entry(i, k);
-                for ((g, a), b) in gi.iter_mut().zip(xi).zip(x.point(k)) {
-                    *g += p * (a - b);
-                }
-            }
-        });
-        g
+        plan_gradient(&self.plan(), x, x, false, 4.0)
     }
 }
 
@@ -456,11 +599,16 @@ pub fn sinkhorn_divergence<C: CostScalar>(
     let xx = SelfTransport::<C>::solve(x, config);
     let yy = SelfTransport::<C>::solve(y, config);
     let (cross_value, x_value, y_value) = (cross.value(), xx.value(), yy.value());
-    let cross_linear = cross.linear_value();
+    // Each plan is formed once, for its linear part and its share of the gradient.
+    let (cross_plan, x_plan, y_plan) = (cross.plan(), xx.plan(), yy.plan());
+    let cross_linear = linear(&cross_plan, &cross.cost);
+    let self_linear = linear(&x_plan, &xx.cost) + linear(&y_plan, &yy.cost);
     let (mut gradient_x, mut gradient_y) = (Vec::new(), Vec::new());
     if with_gradient {
-        let (gx, gy) = cross.gradients(x, y);
-        let (sx, sy) = (xx.gradient(x), yy.gradient(y));
+        let gx = plan_gradient(&cross_plan, x, y, false, 2.0);
+        let gy = plan_gradient(&cross_plan, y, x, true, 2.0);
+        let sx = plan_gradient(&x_plan, x, x, false, 4.0);
+        let sy = plan_gradient(&y_plan, y, y, false, 4.0);
         gradient_x = gx.iter().zip(&sx).map(|(a, b)| a - 0.5 * b).collect();
         gradient_y = gy.iter().zip(&sy).map(|(a, b)| a - 0.5 * b).collect();
     }
@@ -470,7 +618,7 @@ pub fn sinkhorn_divergence<C: CostScalar>(
         x_value,
         y_value,
         cross_linear,
-        linear_combination: cross_linear - 0.5 * (xx.linear_value() + yy.linear_value()),
+        linear_combination: cross_linear - 0.5 * self_linear,
         epsilon: config.epsilon,
         cross: cross.convergence,
         x_self: xx.convergence,
