@@ -48,6 +48,13 @@ pub struct HeadTape {
     tanh_u1: Vec<f32>,
 }
 
+impl HeadTape {
+    /// The latents z = L(h) of every state, [S, B, Z] time major.
+    pub fn latents(&self) -> &[f32] {
+        &self.z
+    }
+}
+
 fn add_rows(values: &mut [f32], bias: &[f32]) {
     for row in values.chunks_exact_mut(bias.len()) {
         row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
@@ -152,6 +159,17 @@ impl HeadWeights {
 
     /// Given dL/d(prediction) [S, B, 2], returns dL/dh [S, B, H] and the parameter gradients.
     pub fn backward(&self, tape: &HeadTape, d_out: &[f32]) -> (Vec<f32>, HeadGrads) {
+        self.backward_with_latent(tape, d_out, None)
+    }
+
+    /// [`HeadWeights::backward`] with a loss term on the latents too: `d_latent` [S, B, Z] is
+    /// added to what reaches them from the regressor (an adaptation objective's gradient).
+    pub fn backward_with_latent(
+        &self,
+        tape: &HeadTape,
+        d_out: &[f32],
+        d_latent: Option<&[f32]>,
+    ) -> (Vec<f32>, HeadGrads) {
         let (hd, zd, rd) = (self.hidden, self.latent, self.width);
         let (steps, batch) = (tape.steps, tape.batch);
         let rows = steps * batch;
@@ -228,6 +246,9 @@ impl HeadWeights {
             0.0,
             &mut d_z,
         );
+        if let Some(extra) = d_latent {
+            d_z.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
+        }
         let mut latent_w = vec![0.0f32; zd * hd];
         gemm(
             zd,

@@ -12,6 +12,7 @@
 //! `load_state_dict` after `safetensors.torch.load_file`.
 
 pub mod adam;
+pub mod adapt;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;

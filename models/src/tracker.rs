@@ -64,6 +64,30 @@ struct HostTapes {
     steps: usize,
 }
 
+/// One batch through the whole tracker on the host, kept for its backward pass: what an
+/// adaptation objective sees (latents and predictions) and what [`Tracker::host_gradients`]
+/// takes back.
+pub struct HostPass {
+    tapes: HostTapes,
+    head: HeadWeights,
+    head_tape: host_head::HeadTape,
+    /// [S, B, 2] time major, physical units.
+    pub prediction: Vec<f32>,
+}
+
+impl HostPass {
+    pub fn steps(&self) -> usize {
+        self.tapes.steps
+    }
+    pub fn batch(&self) -> usize {
+        self.tapes.batch
+    }
+    /// [S, B, Z] time major.
+    pub fn latents(&self) -> &[f32] {
+        self.head_tape.latents()
+    }
+}
+
 /// The CPU backend, where the host LSTM is faster than tensor operations.
 pub fn is_cpu(device: &Device) -> bool {
     device.clone().without_autodiff() == Device::flex()
@@ -341,19 +365,48 @@ impl crate::train::SequenceModel for Tracker {
         if !self.host_lstm {
             return crate::train::default_step(self, p, x, y, extra);
         }
-        let (top, tapes) = self.host_encoder(p, x);
-        let (b, s) = (tapes.batch, tapes.steps);
-        let head = self.host_head(p);
-        let (prediction, head_tape) = head.forward(top, s, b);
-        let target = swap_batch_and_time(&tensor_to_vec(y), b, s, 2);
+        let [b, t, _] = x.dims();
+        let target = swap_batch_and_time(&tensor_to_vec(y), b, t / self.config.window, 2);
+        let pass = self.host_pass(p, x);
         let (mut value, d_prediction) =
-            host_head::scaled_mse(&prediction, &target, self.target_scale);
+            host_head::scaled_mse(&pass.prediction, &target, self.target_scale);
         // Extra terms are burn graphs on the tracked parameters; their gradients join ours.
         let extra_grads = extra(p).map(|term| {
             value += term.clone().into_scalar::<f32>() as f64;
             term.backward()
         });
-        let (upstream, head_grads) = head.backward(&head_tape, &d_prediction);
+        let host = self.host_gradients(&pass, &d_prediction, None);
+        let grads = combine_gradients(p, extra_grads.as_ref(), host);
+        crate::train::Step { loss: value, grads }
+    }
+}
+
+impl Tracker {
+    /// One batch [B, T, C] forward on the host, kept for [`Tracker::host_gradients`].
+    pub fn host_pass(&self, p: &Params, x: Tensor<3>) -> HostPass {
+        let (top, tapes) = self.host_encoder(p, x);
+        let head = self.host_head(p);
+        let (prediction, head_tape) = head.forward(top, tapes.steps, tapes.batch);
+        HostPass {
+            tapes,
+            head,
+            head_tape,
+            prediction,
+        }
+    }
+
+    /// Every parameter's gradient (by index) from the loss's gradients at the predictions
+    /// [S, B, 2] and, where an objective has one, at the latents [S, B, Z].
+    pub fn host_gradients(
+        &self,
+        pass: &HostPass,
+        d_prediction: &[f32],
+        d_latent: Option<&[f32]>,
+    ) -> Vec<(usize, Vec<f32>)> {
+        let tapes = &pass.tapes;
+        let (upstream, head_grads) =
+            pass.head
+                .backward_with_latent(&pass.head_tape, d_prediction, d_latent);
         let (d_summaries, lstm_grads) = stack_backward(&tapes.weights, &tapes.lstm_tape, &upstream);
         let mut host = self.lstm.host_grads(lstm_grads);
         let conv_grads = host_conv::backward(&tapes.convs, &tapes.conv_tape, &d_summaries);
@@ -369,7 +422,62 @@ impl crate::train::SequenceModel for Tracker {
             (self.r2.0, head_grads.w2),
             (self.r2.1, head_grads.b2),
         ]);
-        let grads = combine_gradients(p, extra_grads.as_ref(), host);
-        crate::train::Step { loss: value, grads }
+        host
+    }
+
+    /// An adapted training step on the host: the source batch's scaled MSE plus an adaptation
+    /// objective over both batches' latents and predictions, backward through both passes.
+    /// Returns the total loss, the objective's share, and every parameter's gradient.
+    pub fn adapted_step(
+        &self,
+        p: &Params,
+        source: (Tensor<3>, Tensor<3>),
+        target_inputs: Tensor<3>,
+        objective: &mut dyn crate::adapt::AdaptationObjective,
+    ) -> (crate::train::Step, f64) {
+        let (x, y) = source;
+        let [b, t, _] = x.dims();
+        let labels = swap_batch_and_time(&tensor_to_vec(y), b, t / self.config.window, 2);
+        let source_pass = self.host_pass(p, x);
+        let target_pass = self.host_pass(p, target_inputs);
+        let (source_loss, mut d_source) =
+            host_head::scaled_mse(&source_pass.prediction, &labels, self.target_scale);
+        let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
+            latent: self.config.latent,
+            target_scale: self.target_scale,
+            source_steps: source_pass.steps(),
+            source_batch: source_pass.batch(),
+            target_steps: target_pass.steps(),
+            target_batch: target_pass.batch(),
+            source_latents: source_pass.latents(),
+            source_predictions: &source_pass.prediction,
+            source_labels: &labels,
+            target_latents: target_pass.latents(),
+            target_predictions: &target_pass.prediction,
+        });
+        if let Some(extra) = &terms.d_source_predictions {
+            d_source.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
+        }
+        let zeros = vec![0.0f32; target_pass.prediction.len()];
+        let d_target = terms.d_target_predictions.as_deref().unwrap_or(&zeros);
+        let mut host =
+            self.host_gradients(&source_pass, &d_source, terms.d_source_latents.as_deref());
+        // The target pass shares the parameters: its gradients add to the source pass's.
+        for ((index, sum), (other, g)) in host.iter_mut().zip(self.host_gradients(
+            &target_pass,
+            d_target,
+            terms.d_target_latents.as_deref(),
+        )) {
+            debug_assert_eq!(*index, other);
+            sum.iter_mut().zip(g).for_each(|(s, g)| *s += g);
+        }
+        let grads = combine_gradients(p, None, host);
+        (
+            crate::train::Step {
+                loss: source_loss + terms.loss,
+                grads,
+            },
+            terms.loss,
+        )
     }
 }

@@ -511,3 +511,119 @@ fn the_host_encoder_step_equals_the_tensor_step() {
     let host = model.clone().with_host_lstm(true);
     assert_same_steps(&model, &host, &params, &toy_data(3, 6, 4, 18), 3, "RoNIN");
 }
+
+/// The adapted step's loss at the given parameter values: source MSE plus the OT objective.
+fn adapted_loss(
+    model: &Tracker,
+    params: &Params,
+    data: &SequenceSet,
+    config: &xslider_models::adapt::JointOtConfig,
+) -> (train::Step, f64) {
+    let (source, target): (Vec<usize>, Vec<usize>) = ((0..4).collect(), (4..8).collect());
+    let mut objective = xslider_models::adapt::JointOt::new(config.clone());
+    model.adapted_step(
+        params,
+        (
+            data.input_batch(&source, &cpu()),
+            data.target_batch(&source, &cpu()),
+        ),
+        data.input_batch(&target, &cpu()),
+        &mut objective,
+    )
+}
+
+#[test]
+fn the_adapted_step_gradient_equals_finite_differences_through_the_whole_model() {
+    let data = toy_data(8, 6, 4, 31);
+    let (model, params) = Tracker::new(tiny(Head::Cartesian), 15, &cpu());
+    let mut model = model.with_host_lstm(true);
+    model.set_target_scale([0.05, 0.1]);
+    // The latent alignment alone (target latents and source latents), then the joint cost
+    // whose label part pulls the target predictions; each term would dwarf the other's
+    // gradient in one combined check.
+    for (alpha, lambda_t) in [(200.0, 0.0), (0.5, 0.5)] {
+        let config = xslider_models::adapt::JointOtConfig {
+            // A fixed epsilon: a relative one follows the points, and its change is (by design)
+            // not differentiated.
+            epsilon: Some(0.05),
+            max_iterations: 20_000,
+            max_points: 1000,
+            alpha,
+            lambda_t,
+            ..Default::default()
+        };
+        check_adapted_gradient(&model, &params, &data, &config);
+    }
+}
+
+fn check_adapted_gradient(
+    model: &Tracker,
+    params: &Params,
+    data: &SequenceSet,
+    config: &xslider_models::adapt::JointOtConfig,
+) {
+    let (step, ot_loss) = adapted_loss(model, params, data, config);
+    assert!(ot_loss > 0.0 && ot_loss.is_finite(), "{ot_loss}");
+    // The plain step's loss is the source MSE alone; the adapted one adds the objective.
+    let plain = model.train_step(
+        &params,
+        data.input_batch(&[0, 1, 2, 3], &cpu()),
+        data.target_batch(&[0, 1, 2, 3], &cpu()),
+        &mut |_| None,
+    );
+    assert!((step.loss - plain.loss - ot_loss).abs() < 1e-9 * step.loss.max(1.0));
+    // The objective moves the gradient: a do-nothing objective (or one whose gradients do not
+    // reach the encoder) fails here before the finite differences.
+    // Per tensor, the largest change against the tensor's largest plain gradient; the
+    // encoder's tensors must move.
+    let mut moved = 0.0f32;
+    for (a, b) in step.grads.iter().zip(&plain.grads) {
+        let (a, b) = (
+            tensor_to_vec(a.clone().unwrap()),
+            tensor_to_vec(b.clone().unwrap()),
+        );
+        let change = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        let scale = b.iter().map(|y| y.abs()).fold(1e-12, f32::max);
+        moved = moved.max(change / scale);
+    }
+    assert!(
+        moved > 0.2,
+        "{config:?}: the objective moves the gradient by {moved} at most"
+    );
+    let host = params.to_host();
+    let mut checked = 0;
+    for (i, values) in host.iter().enumerate() {
+        let analytic = tensor_to_vec(step.grads[i].clone().unwrap());
+        let plain_grad = tensor_to_vec(plain.grads[i].clone().unwrap());
+        // The coordinates where the objective moves the gradient most.
+        let mut order: Vec<usize> = (0..values.len()).collect();
+        order.sort_by(|&a, &b| {
+            let d = |k: usize| (analytic[k] - plain_grad[k]).abs();
+            d(b).total_cmp(&d(a))
+        });
+        for &k in order.iter().take(2) {
+            let h = 1e-2 * values[k].abs().max(0.1);
+            let at = |delta: f32| {
+                let mut moved = host.clone();
+                moved[i][k] += delta;
+                let mut p = params.clone();
+                p.set_host(moved).unwrap();
+                adapted_loss(model, &p, data, config).0.loss
+            };
+            let numeric = (at(h) - at(-h)) / (2.0 * f64::from(h));
+            let g = f64::from(analytic[k]);
+            assert!(
+                (numeric - g).abs() < 0.03 * numeric.abs().max(g.abs()) + 2e-4,
+                "{config:?}: {} [{k}]: analytic {g}, numeric {numeric} (plain {})",
+                params.entries[i].name,
+                plain_grad[k]
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 2 * host.len());
+}
