@@ -55,7 +55,10 @@ pub trait AdaptationObjective {
     }
 }
 
-/// The hyper-parameters of [`JointOt`].
+/// The hyper-parameters of [`JointOt`]. The paper gives none; the defaults are DeepJDOT's own
+/// (its `Deepjdot.py`: `jdot_alpha = 0.01`, `tloss = 1`), with the label part in the units of
+/// the source loss (the scaled MSE), so that `lambda_t = 1` weighs the transported target loss
+/// as the source loss. Epsilon is a tenth of the batch's mean cross cost.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JointOtConfig {
     /// Weight of the latent distance in the joint cost.
@@ -81,7 +84,7 @@ pub struct JointOtConfig {
 impl Default for JointOtConfig {
     fn default() -> Self {
         JointOtConfig {
-            alpha: 1.0,
+            alpha: 0.01,
             lambda_t: 1.0,
             epsilon_relative: 0.1,
             epsilon: None,

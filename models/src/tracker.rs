@@ -379,6 +379,27 @@ impl crate::train::SequenceModel for Tracker {
         let grads = combine_gradients(p, extra_grads.as_ref(), host);
         crate::train::Step { loss: value, grads }
     }
+
+    fn adapted_step(
+        &self,
+        p: &Params,
+        source: (Tensor<3>, Tensor<3>),
+        target_inputs: Tensor<3>,
+        objective: &mut dyn crate::adapt::AdaptationObjective,
+    ) -> Result<(crate::train::Step, f64), crate::ModelError> {
+        if !self.host_lstm {
+            return Err(crate::ModelError::Config(
+                "adapted training runs on the host kernels (the CPU device) in this build".into(),
+            ));
+        }
+        Ok(Tracker::adapted_step(
+            self,
+            p,
+            source,
+            target_inputs,
+            objective,
+        ))
+    }
 }
 
 impl Tracker {

@@ -38,6 +38,20 @@ pub trait SequenceModel {
     ) -> Step {
         default_step(self, p, x, y, extra)
     }
+    /// A step on a labelled source batch and an unlabelled target batch with an adaptation
+    /// objective: the loss (source loss plus the objective's), the gradients, and the
+    /// objective's share of the loss. Models without one say so.
+    fn adapted_step(
+        &self,
+        _p: &Params,
+        _source: (Tensor<3>, Tensor<3>),
+        _target_inputs: Tensor<3>,
+        _objective: &mut dyn crate::adapt::AdaptationObjective,
+    ) -> Result<(Step, f64), ModelError> {
+        Err(ModelError::Config(
+            "this model has no adapted training step".into(),
+        ))
+    }
     /// Transforms a training batch's host values ([B, T, C] inputs, [B, S, 2] targets) before
     /// the step (RoNIN's random yaw), drawing from `rng`. Training only.
     fn augment(
@@ -297,6 +311,8 @@ struct Checkpointed {
     adam_v: Vec<Vec<f32>>,
     adam_step: u64,
     state: LoopState,
+    /// An adaptation objective's state, where the training had one.
+    objective: Option<serde_json::Value>,
 }
 
 fn save_checkpoint(
@@ -305,6 +321,7 @@ fn save_checkpoint(
     best: &[Vec<f32>],
     adam: &Adam,
     state: &LoopState,
+    objective: Option<&serde_json::Value>,
 ) -> Result<(), ModelError> {
     let mut tensors = host_tensors("model.", params, &params.to_host());
     tensors.extend(host_tensors("best.", params, best));
@@ -317,6 +334,9 @@ fn save_checkpoint(
         "loop".into(),
         serde_json::to_string(state).expect("serialises"),
     );
+    if let Some(objective) = objective {
+        metadata.insert("objective".into(), objective.to_string());
+    }
     checkpoint::write(path, &tensors, metadata)
 }
 
@@ -361,6 +381,11 @@ fn load_checkpoint(path: &Path, params: &Params) -> Result<Checkpointed, ModelEr
             .and_then(|s| s.parse().ok())
             .ok_or_else(|| bad("no adam_step".into()))?,
         state,
+        objective: metadata
+            .get("objective")
+            .map(|text| serde_json::from_str(text))
+            .transpose()
+            .map_err(|e| bad(format!("objective state: {e}")))?,
     })
 }
 
@@ -382,6 +407,53 @@ pub fn fit<M: SequenceModel>(
     checkpoint: Option<&Path>,
     hooks: &mut dyn TrainHooks<M>,
 ) -> Result<TrainOutcome, ModelError> {
+    fit_with(
+        model,
+        params,
+        data,
+        None,
+        cfg,
+        fingerprint,
+        checkpoint,
+        hooks,
+    )
+}
+
+/// What an adapted training adds: unlabelled target sequences and the objective.
+pub struct Adaptation<'a> {
+    pub target: &'a SequenceSet,
+    pub objective: &'a mut dyn crate::adapt::AdaptationObjective,
+}
+
+/// The target sequences of batch `b` of an epoch: a shuffle of all of them drawn from the seed
+/// and the epoch alone (so a resumed run draws the same), taken `size` at a time, cyclically.
+fn target_batch(n: usize, size: usize, seed: u64, epoch: usize, b: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    SplitMix64::new(seed ^ 0x7461_7267_6574_0000 ^ (epoch as u64).wrapping_mul(0x9E37_79B9))
+        .shuffle(&mut order);
+    (0..size).map(|k| order[(b * size + k) % n]).collect()
+}
+
+/// [`fit`] with an adaptation: every training batch of `data` (the labelled sources) is paired
+/// with a batch of the target's sequences and the step is the model's adapted step. The
+/// objective's state is checkpointed with the rest. Validation (and so model selection) is on
+/// the sources' validation split alone: no target label is read.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_with<M: SequenceModel>(
+    model: &mut M,
+    params: &mut Params,
+    data: &SequenceSet,
+    mut adaptation: Option<Adaptation<'_>>,
+    cfg: &TrainConfig,
+    fingerprint: &str,
+    checkpoint: Option<&Path>,
+    hooks: &mut dyn TrainHooks<M>,
+) -> Result<TrainOutcome, ModelError> {
+    if let Some(a) = &adaptation {
+        if a.target.is_empty() {
+            return Err(ModelError::Data("no target sequence to adapt to".into()));
+        }
+    }
     cfg.validate()?;
     if data.is_empty() {
         return Err(ModelError::Data("no training sequence".into()));
@@ -407,6 +479,9 @@ pub fn fit<M: SequenceModel>(
     if let Some(path) = checkpoint.filter(|p| p.exists()) {
         let saved = load_checkpoint(path, params)?;
         if saved.state.fingerprint == fingerprint {
+            if let (Some(a), Some(objective)) = (adaptation.as_mut(), &saved.objective) {
+                a.objective.restore(objective)?;
+            }
             params.set_host(saved.params)?;
             best = saved.best;
             adam.m = to_device(saved.adam_m, params)?;
@@ -432,10 +507,19 @@ pub fn fit<M: SequenceModel>(
             model.augment(&mut inputs, &mut targets, chunk.len(), &mut rng);
             let x = data.to_input_tensor(inputs, chunk.len(), &tracked.device);
             let y = data.to_target_tensor(targets, chunk.len(), &tracked.device);
-            let step = {
-                let model_ref: &M = model;
-                let mut extra = |p: &Params| hooks.extra_loss(model_ref, p, epoch);
-                model.train_step(&tracked, x, y, &mut extra)
+            let step = match adaptation.as_mut() {
+                None => {
+                    let model_ref: &M = model;
+                    let mut extra = |p: &Params| hooks.extra_loss(model_ref, p, epoch);
+                    model.train_step(&tracked, x, y, &mut extra)
+                }
+                Some(a) => {
+                    let chosen = target_batch(a.target.len(), chunk.len(), cfg.seed, epoch, b);
+                    let xt = a.target.input_batch(&chosen, &tracked.device);
+                    model
+                        .adapted_step(&tracked, (x, y), xt, &mut *a.objective)?
+                        .0
+                }
             };
             let value = step.loss;
             if !value.is_finite() {
@@ -515,7 +599,8 @@ pub fn fit<M: SequenceModel>(
         state.rng_state = rng.state();
         state.epoch += 1;
         if let Some(path) = checkpoint {
-            save_checkpoint(path, params, &best, &adam, &state)?;
+            let objective = adaptation.as_ref().map(|a| a.objective.state());
+            save_checkpoint(path, params, &best, &adam, &state, objective.as_ref())?;
         }
         hooks.epoch(&record)?;
     }

@@ -35,6 +35,19 @@ fn tiny(head: Head) -> TrackerConfig {
 
 /// Sequences whose targets are a smooth function of the inputs (learnable).
 fn toy_data(n: usize, states: usize, window: usize, seed: u64) -> SequenceSet {
+    shifted_toy_data(n, states, window, seed, 1.0, 0.0)
+}
+
+/// The same sequences seen by another sensor: its speed channel reads `gain * speed + offset`
+/// (a known transformation of the inputs); the targets are the same function of the motion.
+fn shifted_toy_data(
+    n: usize,
+    states: usize,
+    window: usize,
+    seed: u64,
+    gain: f32,
+    offset: f32,
+) -> SequenceSet {
     let mut rng = SplitMix64::new(seed);
     let samples = states * window;
     let mut inputs = Vec::new();
@@ -45,7 +58,7 @@ fn toy_data(n: usize, states: usize, window: usize, seed: u64) -> SequenceSet {
         for _ in 0..samples {
             for c in 0..9 {
                 let signal = match c {
-                    0 => speed,
+                    0 => gain * speed + offset,
                     5 => turn,
                     _ => 0.0,
                 };
@@ -626,4 +639,139 @@ fn check_adapted_gradient(
         }
     }
     assert!(checked >= 2 * host.len());
+}
+
+/// The debiased Sinkhorn divergence between the latents of two sets under one model.
+fn latent_divergence(model: &Tracker, params: &Params, a: &SequenceSet, b: &SequenceSet) -> f64 {
+    use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+    let latents = |data: &SequenceSet| -> Vec<f64> {
+        let all: Vec<usize> = (0..data.len()).collect();
+        let pass = model.host_pass(params, data.input_batch(&all, &cpu()));
+        pass.latents().iter().map(|&v| f64::from(v)).collect()
+    };
+    let (xs, ys) = (latents(a), latents(b));
+    let dim = model.config.latent;
+    let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+    let epsilon = 0.05 * CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    sinkhorn_divergence::<f64>(&x, &y, &SinkhornConfig::new(epsilon), false).value
+}
+
+#[test]
+fn ot_adaptation_aligns_latents_and_lowers_the_target_error_under_a_known_input_shift() {
+    let (states, window) = (6, 4);
+    let source = toy_data(48, states, window, 41);
+    // The target domain's sensor reads the speed channel with another gain and an offset.
+    let target = shifted_toy_data(48, states, window, 42, 1.6, 0.4);
+    let cfg = TrainConfig {
+        epochs: 40,
+        batch_size: 8,
+        learning_rate: 3e-3,
+        seed: 5,
+        early_stopping_patience: 0,
+        ..TrainConfig::default()
+    };
+    let train = |adapt: bool| {
+        let (model, mut params) = Tracker::new(tiny(Head::Cartesian), 9, &cpu());
+        let mut model = model.with_host_lstm(true);
+        // The defaults (DeepJDOT's): nothing here is chosen for this data.
+        let mut objective = xslider_models::adapt::JointOt::new(Default::default());
+        let adaptation = adapt.then(|| train::Adaptation {
+            target: &target,
+            objective: &mut objective,
+        });
+        train::fit_with(
+            &mut model,
+            &mut params,
+            &source,
+            adaptation,
+            &cfg,
+            "shift",
+            None,
+            &mut NoHooks,
+        )
+        .unwrap();
+        let all: Vec<usize> = (0..target.len()).collect();
+        let target_loss = train::evaluate_loss(&model, &params, &target, &all, 256);
+        let divergence = latent_divergence(&model, &params, &source, &target);
+        (target_loss, divergence)
+    };
+    let (augment_loss, augment_divergence) = train(false);
+    let (ot_loss, ot_divergence) = train(true);
+    eprintln!(
+        "target loss: source only {augment_loss}, OT {ot_loss}; latent divergence: {augment_divergence}, {ot_divergence}"
+    );
+    assert!(ot_divergence < augment_divergence, "OT aligns the latents");
+    assert!(ot_loss < augment_loss, "OT lowers the target error");
+}
+
+/// An objective with state: the OT alignment whose weight decays with the steps it has taken,
+/// so that a resumed training that lost the count would not reproduce the bits.
+struct DecayingOt {
+    inner: xslider_models::adapt::JointOt,
+    steps: u64,
+}
+
+impl xslider_models::adapt::AdaptationObjective for DecayingOt {
+    fn evaluate(
+        &mut self,
+        batch: &xslider_models::adapt::AdaptationBatch<'_>,
+    ) -> xslider_models::adapt::AdaptationTerms {
+        self.inner.config.weight = 1.0 / (1.0 + self.steps as f64 / 4.0);
+        self.steps += 1;
+        self.inner.evaluate(batch)
+    }
+    fn state(&self) -> serde_json::Value {
+        serde_json::json!({ "steps": self.steps })
+    }
+    fn restore(&mut self, state: &serde_json::Value) -> Result<(), ModelError> {
+        self.steps = state["steps"]
+            .as_u64()
+            .ok_or(ModelError::Config("no steps".into()))?;
+        Ok(())
+    }
+}
+
+#[test]
+fn a_killed_adapted_training_resumes_with_its_objective_state_to_the_same_bits() {
+    let source = toy_data(10, 5, 4, 8);
+    let target = shifted_toy_data(10, 5, 4, 9, 1.6, 0.4);
+    let cfg = quick_config(4);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("checkpoint.safetensors");
+    let run = |checkpoint: Option<&std::path::Path>, hooks: &mut dyn TrainHooks<Tracker>| {
+        let (model, mut params) = Tracker::new(tiny(Head::Cartesian), 9, &cpu());
+        let mut model = model.with_host_lstm(true);
+        let mut objective = DecayingOt {
+            inner: xslider_models::adapt::JointOt::new(Default::default()),
+            steps: 0,
+        };
+        let outcome = train::fit_with(
+            &mut model,
+            &mut params,
+            &source,
+            Some(train::Adaptation {
+                target: &target,
+                objective: &mut objective,
+            }),
+            &cfg,
+            "adapted",
+            checkpoint,
+            hooks,
+        );
+        outcome.map(|o| (o, params.to_host(), objective.steps))
+    };
+    let (once, uninterrupted, steps) = run(None, &mut NoHooks).unwrap();
+    let killed = run(Some(&path), &mut KillAfter { after: 2 });
+    assert!(matches!(killed, Err(ModelError::Cancelled)));
+    let (resumed, resumed_params, resumed_steps) = run(Some(&path), &mut NoHooks).unwrap();
+    assert_eq!(resumed.resumed_from_epoch, Some(2));
+    assert_eq!(
+        resumed_steps, steps,
+        "the objective's count came back from the checkpoint"
+    );
+    assert_eq!(
+        resumed_params, uninterrupted,
+        "resumed == uninterrupted, bit for bit"
+    );
+    assert_eq!(resumed.history, once.history);
 }
