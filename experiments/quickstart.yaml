@@ -74,6 +74,32 @@ stages:
     kind: evaluate
     inputs: { predictions: predict-tracker, segments: segments }
 
+  # Adaptation in miniature: the same small tracker trained on domains 0-3 alone (augment)
+  # and adapted by optimal transport to domains 4-7, whose labels it never reads (ot).
+  adapted:
+    kind: adapt-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params:
+      sources: [0, 1, 2, 3]
+      conv_channels: 32
+      lstm_hidden: 64
+      latent: 32
+      regressor_hidden: 32
+      epochs: 10
+      batch_size: 16
+      learning_rate: 0.003
+    sweep:
+      method: [augment, ot]
+
+  predict-adapted:
+    kind: predict
+    inputs: { model: adapted, segments: segments }
+
+  evaluate-adapted:
+    kind: evaluate
+    inputs: { predictions: predict-adapted, segments: segments }
+
 # What `xslider report quickstart` shows (`--out DIR` also writes HTML, SVG, CSV, Markdown,
 # LaTeX and JSON): docs/reports.md.
 report:
@@ -109,6 +135,13 @@ report:
       rows: domain_a
       columns: domain_b
       symmetric: true
+    - name: adaptation
+      label: fig:DistErrorMatrix
+      caption: 90th-percentile final distance error per test domain of the small tracker trained on domains 0-3 (augment) and adapted to 4-7 by optimal transport (ot); one seed, 10 epochs.
+      stages: [evaluate-adapted]
+      metric: final_distance_m.p90
+      rows: method
+      columns: domain
   cdfs:
     - name: distance-cdf
       label: fig:navigation_vs_baselines

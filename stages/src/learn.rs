@@ -381,6 +381,20 @@ impl SequenceModel for AnyModel {
             AnyModel::Ronin(m) => m.train_step(p, x, y, extra),
         }
     }
+    fn adapted_step(
+        &self,
+        p: &Params,
+        source: (xslider_models::Tensor<3>, xslider_models::Tensor<3>),
+        target_inputs: xslider_models::Tensor<3>,
+        objective: &mut dyn xslider_models::adapt::AdaptationObjective,
+    ) -> Result<(train::Step, f64), ModelError> {
+        match self {
+            AnyModel::Tracker(m) => {
+                SequenceModel::adapted_step(m, p, source, target_inputs, objective)
+            }
+            AnyModel::Ronin(m) => m.adapted_step(p, source, target_inputs, objective),
+        }
+    }
     fn augment(
         &self,
         inputs: &mut [f32],
@@ -649,6 +663,40 @@ fn history_table(history: &[EpochRecord]) -> Result<RecordBatch, StagesError> {
     )?)
 }
 
+/// How an adapted training uses the gathered domains: which are labelled sources, and the
+/// method that uses the rest.
+#[derive(Clone, Debug, Serialize)]
+struct AdaptationPlan {
+    method: AdaptationMethod,
+    /// The labelled domains (values of the inputs' `domain` axis).
+    sources: Vec<i64>,
+    ot: xslider_models::adapt::JointOtConfig,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+enum AdaptationMethod {
+    /// The tracker on the pooled labelled domains alone.
+    Augment,
+    /// The paper's optimal-transport adaptation to the unlabelled domains.
+    Ot,
+}
+
+/// The domain of a gathered segmentation input.
+fn input_domain(input: &InputArtifacts) -> Result<i64, StageError> {
+    match input.axes.get("domain") {
+        Some(ParamValue::Int(d)) => Ok(*d),
+        Some(other) => Err(StageError::bad_input(format!(
+            "input `{}` has domain {other:?}, not a whole number",
+            input.source
+        ))),
+        None => Err(StageError::bad_input(format!(
+            "input `{}` has no `domain` axis: gather the segmentations over `domain`",
+            input.source
+        ))),
+    }
+}
+
 /// The shared body of the two training stages.
 fn run_training(
     ctx: &mut StageContext<'_>,
@@ -658,13 +706,21 @@ fn run_training(
     channels: Vec<String>,
     window: usize,
 ) -> Result<(), StageError> {
-    let cfg = train_config(ctx)?;
-    let device_name = ctx.string("device")?.to_owned();
-    let device = xslider_models::device::pick(&device_name)
-        .map_err(|e| StagesError::from(e).into_stage_error())?;
-    let channel_refs = split_columns(frame, &channels);
+    run_training_with(ctx, architecture, target, frame, channels, window, None)
+}
+
+/// The pooled training splits of some segmentation inputs: raw inputs, targets and the
+/// sequence length (0 where none holds a sequence).
+fn pooled_splits(
+    inputs: &[&InputArtifacts],
+    frame: InputFrame,
+    channels: &[String],
+    target: Target,
+    window: usize,
+) -> Result<(Vec<f64>, Vec<f32>, usize), StageError> {
+    let channel_refs = split_columns(frame, channels);
     let (mut raw, mut raw_targets, mut samples) = (Vec::new(), Vec::new(), 0);
-    for input in ctx.input("segments")? {
+    for input in inputs {
         let split = SplitTable::read(input.path("train")?, &channel_refs)
             .map_err(StagesError::into_stage_error)?;
         if split.ids.is_empty() {
@@ -683,9 +739,52 @@ fn run_training(
                 "sequences of {samples} samples are not a whole number of {window}-sample windows"
             )));
         }
-        raw.extend(raw_inputs(&split, frame, &channels));
+        raw.extend(raw_inputs(&split, frame, channels));
         raw_targets.extend(targets(&split, target, window));
     }
+    Ok((raw, raw_targets, samples))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_training_with(
+    ctx: &mut StageContext<'_>,
+    architecture: Architecture,
+    target: Target,
+    frame: InputFrame,
+    channels: Vec<String>,
+    window: usize,
+    adaptation: Option<AdaptationPlan>,
+) -> Result<(), StageError> {
+    let cfg = train_config(ctx)?;
+    let device_name = ctx.string("device")?.to_owned();
+    let device = xslider_models::device::pick(&device_name)
+        .map_err(|e| StagesError::from(e).into_stage_error())?;
+    let inputs: Vec<&InputArtifacts> = ctx.input("segments")?.iter().collect();
+    // Adapted: the labelled sources train as usual; the other domains' training splits are
+    // read for their inputs alone (their labels are never read into the target set).
+    let (labelled, unlabelled): (Vec<&InputArtifacts>, Vec<&InputArtifacts>) = match &adaptation {
+        None => (inputs, Vec::new()),
+        Some(plan) => {
+            let mut labelled = Vec::new();
+            let mut unlabelled = Vec::new();
+            for input in inputs {
+                if plan.sources.contains(&input_domain(input)?) {
+                    labelled.push(input);
+                } else {
+                    unlabelled.push(input);
+                }
+            }
+            if labelled.is_empty() {
+                return Err(StageError::bad_input(format!(
+                    "none of the gathered domains is a source {:?}",
+                    plan.sources
+                )));
+            }
+            (labelled, unlabelled)
+        }
+    };
+    let unlabelled_domains = unlabelled.len();
+    let (raw, raw_targets, samples) = pooled_splits(&labelled, frame, &channels, target, window)?;
     if samples == 0 {
         return Err(StageError::bad_input(
             "the training splits hold no sequence",
@@ -701,13 +800,62 @@ fn run_training(
     )
     .map_err(|e| StagesError::from(e).into_stage_error())?;
     drop(raw);
+    let target_data = match &adaptation {
+        Some(plan) if plan.method == AdaptationMethod::Ot => {
+            let (raw, _, target_samples) =
+                pooled_splits(&unlabelled, frame, &channels, target, window)?;
+            if target_samples == 0 {
+                return Err(StageError::bad_input(
+                    "the unlabelled domains' training splits hold no sequence to adapt to",
+                ));
+            }
+            if target_samples != samples {
+                return Err(StageError::bad_input(format!(
+                    "source sequences have {samples} samples, target sequences {target_samples}"
+                )));
+            }
+            let n = raw.len() / (channels.len() * samples);
+            let states = samples / window;
+            Some(
+                SequenceSet::new(
+                    channels.len(),
+                    samples,
+                    states,
+                    normalise(&raw, &normalisation),
+                    vec![0.0; n * states * 2],
+                )
+                .map_err(|e| StagesError::from(e).into_stage_error())?,
+            )
+        }
+        _ => None,
+    };
+    if let Some(plan) = &adaptation {
+        ctx.metric("source_domains", plan.sources.len() as f64);
+        ctx.metric("target_domains", unlabelled_domains as f64);
+        if let Some(t) = &target_data {
+            ctx.metric("target_sequences", t.len() as f64);
+        }
+    }
     let (mut model, mut params) = AnyModel::new(&architecture, cfg.seed, &device);
     // The work directory is per cache key (inputs, parameters, seed, version), so this only
     // guards against a checkpoint left by other code under the same key.
-    let fingerprint = xslider_store::hash_bytes(
-        &serde_json::to_vec(&(&architecture, &cfg, &normalisation, data.len()))
+    let fingerprint = match &adaptation {
+        None => xslider_store::hash_bytes(
+            &serde_json::to_vec(&(&architecture, &cfg, &normalisation, data.len()))
+                .expect("serialises"),
+        ),
+        Some(plan) => xslider_store::hash_bytes(
+            &serde_json::to_vec(&(
+                &architecture,
+                &cfg,
+                &normalisation,
+                data.len(),
+                plan,
+                target_data.as_ref().map(|t| t.len()),
+            ))
             .expect("serialises"),
-    )
+        ),
+    }
     .to_string();
     std::fs::create_dir_all(ctx.work_dir())?;
     let checkpoint_path = ctx.work_dir().join("checkpoint.safetensors");
@@ -718,10 +866,21 @@ fn run_training(
             epochs,
             epoch_started: std::time::Instant::now(),
         };
-        train::fit(
+        let mut objective = xslider_models::adapt::JointOt::new(
+            adaptation
+                .as_ref()
+                .map(|a| a.ot.clone())
+                .unwrap_or_default(),
+        );
+        let with = target_data.as_ref().map(|target| train::Adaptation {
+            target,
+            objective: &mut objective,
+        });
+        train::fit_with(
             &mut model,
             &mut params,
             &data,
+            with,
             &cfg,
             &fingerprint,
             Some(&checkpoint_path),
@@ -826,6 +985,24 @@ impl Stage for TrainTracker {
         model_outputs()
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let (config, channels, target) = tracker_setup(ctx)?;
+        let window = config.window;
+        run_training(
+            ctx,
+            Architecture::Tracker(config),
+            target,
+            InputFrame::Sensor,
+            channels,
+            window,
+        )
+    }
+}
+
+/// The tracker's architecture, input channels and targets from a stage's parameters.
+fn tracker_setup(
+    ctx: &StageContext<'_>,
+) -> Result<(TrackerConfig, Vec<String>, Target), StageError> {
+    {
         let head = Head::parse(ctx.string("head")?)
             .map_err(|e| StagesError::from(e).into_stage_error())?;
         let channels = tracker_channels(ctx)?;
@@ -845,18 +1022,133 @@ impl Stage for TrainTracker {
         config
             .validate()
             .map_err(|e| StagesError::from(e).into_stage_error())?;
-        let window = config.window;
         let target = match head {
             Head::Cartesian => Target::Cartesian,
             Head::Polar => Target::Polar,
         };
-        run_training(
+        Ok((config, channels, target))
+    }
+}
+
+/// `adapt-tracker`: the tracker trained on labelled source domains and adapted to the other
+/// gathered domains, whose labels it never reads.
+pub struct AdaptTracker;
+
+impl Stage for AdaptTracker {
+    fn kind(&self) -> &'static str {
+        "adapt-tracker"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "The deep inertial tracker trained on the labelled source domains (`sources`, values of the gathered segmentations' `domain` axis) and, with `method: ot`, adapted to the other domains' unlabelled training sequences by the paper's Algorithm 1 (the debiased Sinkhorn divergence on DeepJDOT's joint cost); `method: augment` is the multi-domain augmentation baseline on the sources alone. Normalisation and model selection use the sources' data only."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        let mut params = TrainTracker.params();
+        let defaults = xslider_models::adapt::JointOtConfig::default();
+        params.extend([
+            ParamSpec::choice(
+                "method",
+                &["augment", "ot"],
+                "augment: the pooled sources alone; ot: optimal-transport adaptation to the other domains",
+            )
+            .default_str("ot"),
+            ParamSpec::list(
+                "sources",
+                ParamType::Int {
+                    min: None,
+                    max: None,
+                },
+                "the labelled domains; every other gathered domain is an unlabelled target",
+            ),
+            ParamSpec::float("alpha", "weight of the latent distance in the joint cost")
+                .default_float(defaults.alpha)
+                .range(Some(0.0), None),
+            ParamSpec::float(
+                "lambda_t",
+                "weight of the transported target loss in the joint cost",
+            )
+            .default_float(defaults.lambda_t)
+            .range(Some(0.0), None),
+            ParamSpec::float(
+                "epsilon_relative",
+                "Sinkhorn's epsilon as a share of each batch's mean cross cost",
+            )
+            .default_float(defaults.epsilon_relative)
+            .range(Some(1e-6), None),
+            ParamSpec::int(
+                "ot_points",
+                "states of each batch that take part (every k-th, time major)",
+            )
+            .default_int(defaults.max_points as i64)
+            .range(Some(2.0), None),
+            ParamSpec::int("ot_iterations", "Sinkhorn iterations per problem at most")
+                .default_int(defaults.max_iterations as i64)
+                .range(Some(1.0), None),
+            ParamSpec::float("ot_weight", "weight of the divergence in the loss")
+                .default_float(defaults.weight)
+                .range(Some(0.0), None),
+            ParamSpec::choice(
+                "debias",
+                &["joint", "latents"],
+                "the self problems on the joint points, or on the latents alone",
+            )
+            .default_str("joint"),
+        ]);
+        params
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec {
+            name: "segments",
+            arity: Arity::Many,
+            doc: "`segmentation` nodes gathered over `domain`: the sources' training splits are labelled, the others' are not",
+        }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        model_outputs()
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let (config, channels, target) = tracker_setup(ctx)?;
+        let window = config.window;
+        let method = match ctx.string("method")? {
+            "augment" => AdaptationMethod::Augment,
+            _ => AdaptationMethod::Ot,
+        };
+        let sources: Vec<i64> = ctx.floats("sources")?.iter().map(|v| *v as i64).collect();
+        if sources.is_empty() {
+            return Err(StageError::bad_input("`sources` names no labelled domain"));
+        }
+        let plan = AdaptationPlan {
+            method,
+            sources,
+            ot: xslider_models::adapt::JointOtConfig {
+                alpha: ctx.float("alpha")?,
+                lambda_t: ctx.float("lambda_t")?,
+                epsilon_relative: ctx.float("epsilon_relative")?,
+                epsilon: None,
+                max_points: ctx.int("ot_points")? as usize,
+                max_iterations: ctx.int("ot_iterations")? as usize,
+                debias_latents_only: ctx.string("debias")? == "latents",
+                weight: ctx.float("ot_weight")?,
+            },
+        };
+        ctx.metric(
+            "adapted",
+            if method == AdaptationMethod::Ot {
+                1.0
+            } else {
+                0.0
+            },
+        );
+        run_training_with(
             ctx,
             Architecture::Tracker(config),
             target,
             InputFrame::Sensor,
             channels,
             window,
+            Some(plan),
         )
     }
 }

@@ -55,6 +55,7 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(fusion_baseline::FusionBaseline);
     registry.register(evaluate::Evaluate);
     registry.register(learn::TrainTracker);
+    registry.register(learn::AdaptTracker);
     registry.register(learn::TrainRonin);
     registry.register(learn::Predict);
 }

@@ -1,0 +1,126 @@
+//! `adapt-tracker` end to end on simulated domains: which domains are labelled, what the
+//! adapted training reads of the others, and its errors.
+
+use xslider_tests::Harness;
+
+fn experiment(sources: &str, methods: &str) -> String {
+    format!(
+        r#"experiment: adapt
+stages:
+  simulate:
+    kind: simulate
+    params: {{ duration_s: 120 }}
+    sweep: {{ domain: [0, 3, 7] }}
+  ingest:
+    kind: ingest
+    inputs: {{ recording: simulate }}
+  sync:
+    kind: sync
+    inputs: {{ streams: ingest }}
+  labels:
+    kind: label-translation
+    inputs: {{ synced: sync }}
+  segments:
+    kind: segmentation
+    inputs: {{ synced: sync, labels: labels }}
+    params: {{ sequence_s: 10, block_sequences: 1 }}
+  adapted:
+    kind: adapt-tracker
+    inputs:
+      segments: {{ from: segments, gather: [domain] }}
+    params:
+      sources: {sources}
+      conv_channels: 8
+      lstm_hidden: 16
+      latent: 8
+      regressor_hidden: 8
+      epochs: 2
+      batch_size: 4
+      ot_points: 64
+    sweep: {{ method: {methods} }}
+  predict:
+    kind: predict
+    inputs: {{ model: adapted, segments: segments }}
+  evaluate:
+    kind: evaluate
+    inputs: {{ predictions: predict, segments: segments }}
+report:
+  matrices:
+    - name: adaptation
+      stages: [evaluate]
+      metric: final_distance_m.p90
+      rows: method
+      columns: domain
+"#
+    )
+}
+
+#[tokio::test]
+async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_evaluated() {
+    let h = Harness::new();
+    let file = h.write("adapt.yaml", &experiment("[0]", "[augment, ot]"));
+    let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
+    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
+        .await
+        .unwrap();
+    let metric = |node: &str, name: &str| {
+        let registry = &engine.registry;
+        let node = node.to_owned();
+        let name = name.to_owned();
+        async move {
+            let (_, metrics) = xslider_tests::done_node(registry, "adapt", &node).await;
+            metrics
+                .iter()
+                .find(|(n, _)| *n == name)
+                .unwrap_or_else(|| panic!("{node} has no metric {name}: {metrics:?}"))
+                .1
+        }
+    };
+    // The labelled training sequences are domain 0's alone (less its validation share).
+    let source_train = metric("segments[domain=0]", "train_sequences").await;
+    for method in ["augment", "ot"] {
+        let node = format!("adapted[method={method}]");
+        assert_eq!(metric(&node, "source_domains").await, 1.0);
+        assert_eq!(metric(&node, "target_domains").await, 2.0);
+        let (train, validation) = (
+            metric(&node, "train_sequences").await,
+            metric(&node, "validation_sequences").await,
+        );
+        assert_eq!(train + validation, source_train, "{method}");
+    }
+    // Only OT reads the targets' sequences, and it reads both unlabelled domains'.
+    let targets = metric("segments[domain=3]", "train_sequences").await
+        + metric("segments[domain=7]", "train_sequences").await;
+    assert_eq!(
+        metric("adapted[method=ot]", "target_sequences").await,
+        targets
+    );
+    assert_eq!(metric("adapted[method=ot]", "adapted").await, 1.0);
+    assert_eq!(metric("adapted[method=augment]", "adapted").await, 0.0);
+    // Both models are evaluated on all three domains: a 2 x 3 matrix.
+    let matrix = &report.matrices[0];
+    assert_eq!(matrix.panels[0].cells.iter().flatten().flatten().count(), 6);
+    engine.registry.close().await;
+}
+
+#[tokio::test]
+async fn sources_that_are_not_among_the_gathered_domains_are_refused() {
+    let h = Harness::new();
+    let file = h.write("adapt.yaml", &experiment("[5]", "[ot]"));
+    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
+        .await
+        .unwrap();
+    let exp = engine.load(&file).unwrap();
+    let dag = xslider_pipeline::Dag::expand(&exp);
+    let summary = engine
+        .run(&exp, &dag, &Default::default(), None, Default::default())
+        .await
+        .unwrap();
+    assert_eq!(summary.exit_code(), 1);
+    let failed = format!("{:?}", summary.failed);
+    assert!(
+        failed.contains("none of the gathered domains is a source [5]"),
+        "{failed}"
+    );
+    engine.registry.close().await;
+}
