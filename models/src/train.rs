@@ -3,8 +3,9 @@
 //! split of the training sequences, divergence checks, and a checkpoint after every epoch from
 //! which a killed run resumes to the same result as an uninterrupted one.
 //!
-//! The loop is open to the next steps: [`TrainHooks::extra_loss`] adds terms (an adaptation
-//! loss drawing its own batches from other domains) to each batch's loss.
+//! [`TrainHooks::extra_loss`] adds terms built from burn operations to each batch's loss;
+//! [`fit_with`] pairs each batch with a target batch for an adaptation objective
+//! ([`crate::adapt`]).
 
 use std::collections::HashMap;
 use std::path::Path;
