@@ -2,7 +2,8 @@
 # domain, trained on that domain's training split alone, then tested on the test split of every
 # domain: 8 x 8 cells, each averaged over 8 seeds by `xslider report fragility`. The model's
 # `domain` axis is renamed `source` where it meets the test data, which crosses the two sweeps
-# instead of joining them. The data stages are those of paper.yaml. The `-6dof` stages repeat
+# instead of joining them. The data stages are those of paper.yaml. `latent-shift` is the
+# paper's latent Wasserstein matrix over the same models. The `-6dof` stages repeat
 # the matrix without the magnetometer channels, which carry the stepper motor's field, a
 # domain label (docs/simulator.md).
 experiment: fragility
@@ -63,6 +64,14 @@ stages:
     kind: evaluate
     inputs: { predictions: predict-6dof, segments: segments }
 
+  # The paper's latent Wasserstein matrix: under each domain's tracker, the debiased Sinkhorn
+  # divergence between its own domain's test latents and every other domain's.
+  latent-shift:
+    kind: latent-shift
+    inputs:
+      models: { from: tracker, gather: [domain] }
+      segments: { from: segments, gather: [domain] }
+
 report:
   title: Fragility of a deep inertial tracker to the slider position
   matrices:
@@ -73,6 +82,13 @@ report:
       metric: final_distance_m.p90
       rows: source
       columns: domain
+    - name: latent-wasserstein
+      label: fig:latent_wasserstein
+      caption: Debiased Sinkhorn divergence between the test latents of the model's own domain (rows) and another domain (columns), under that model (epsilon 0.05 x each pair's mean cost, 512 states per domain).
+      stages: [latent-shift]
+      metric: "latent_w.{model}_{data}"
+      rows: model
+      columns: data
   tables:
     - name: training-time
       caption: Training time of one per-domain tracker (mean over seeds, 95% interval).

@@ -96,7 +96,7 @@ report:
     - name: training-time
       caption: Training time per method on the machine that ran it (mean over seeds, 95% interval), with its epochs and size.
       stages: [tracker, ronin]
-      metrics: [run.wall_time_s, run.peak_rss_mib, epochs_run, best_epoch, parameters]
+      metrics: [run.wall_time_s, epoch_time_s, time_to_best_epoch_s, epochs_run, best_epoch, run.peak_rss_mib, parameters]
   cdfs:
     - name: distance-cdf
       label: fig:navigation_vs_baselines

@@ -118,8 +118,8 @@ report:
       paper: { final_distance_m.p90: 2.0, heading_error_deg.p90: 9.0 }
     - name: training-time
       caption: What training took on this machine (wall time of the node, its peak memory) and how long it trained.
-      stages: [tracker]
-      metrics: [run.wall_time_s, run.peak_rss_mib, epochs_run, best_epoch, parameters]
+      stages: [tracker, adapted]
+      metrics: [run.wall_time_s, epoch_time_s, time_to_best_epoch_s, epochs_run, best_epoch, run.peak_rss_mib, parameters]
   matrices:
     - name: fusion-by-domain
       caption: The fusion baseline's 90th-percentile final distance error per domain, by initial velocity.

@@ -449,6 +449,41 @@ pub fn save_model(path: &Path, card: &ModelCard, params: &Params) -> Result<(), 
     Ok(())
 }
 
+/// A segmentation split as a model sees it: its channels normalised with the model's
+/// normalisation, its targets in the model's form.
+pub(crate) fn model_inputs(
+    card: &ModelCard,
+    split_path: &Path,
+) -> Result<(SplitTable, SequenceSet), StageError> {
+    let columns = split_columns(card.input_frame, &card.normalisation.channels);
+    let split = SplitTable::read(split_path, &columns).map_err(|e| match e {
+        StagesError::BadColumn { column, .. } => StageError::bad_input(format!(
+            "the model reads channel `{column}`, which this segmentation does not give"
+        )),
+        other => other.into_stage_error(),
+    })?;
+    if split.ids.is_empty() {
+        return Err(StageError::bad_input("the test split holds no sequence"));
+    }
+    check_fused_heading(&split, card.input_frame)?;
+    if split.length != card.samples {
+        return Err(StageError::bad_input(format!(
+            "the model was trained on sequences of {} samples, the test split has {}",
+            card.samples, split.length
+        )));
+    }
+    let raw = raw_inputs(&split, card.input_frame, &card.normalisation.channels);
+    let data = SequenceSet::new(
+        card.normalisation.channels.len(),
+        split.length,
+        split.length / card.window,
+        normalise(&raw, &card.normalisation),
+        targets(&split, card.target, card.window),
+    )
+    .map_err(|e| StagesError::from(e).into_stage_error())?;
+    Ok((split, data))
+}
+
 pub fn load_model(
     path: &Path,
     device: &xslider_models::Device,
@@ -596,6 +631,8 @@ struct StageHooks<'c, 'a> {
     epochs: usize,
     /// When the epoch now running began.
     epoch_started: std::time::Instant,
+    /// Wall time of each epoch this execution ran, by epoch.
+    epoch_seconds: Vec<(usize, f64)>,
 }
 
 impl<M> TrainHooks<M> for StageHooks<'_, '_> {
@@ -625,6 +662,8 @@ impl<M> TrainHooks<M> for StageHooks<'_, '_> {
             r.clipped_batches,
             self.epoch_started.elapsed().as_secs_f64()
         );
+        self.epoch_seconds
+            .push((r.epoch, self.epoch_started.elapsed().as_secs_f64()));
         self.epoch_started = std::time::Instant::now();
         Ok(())
     }
@@ -860,11 +899,12 @@ fn run_training_with(
     std::fs::create_dir_all(ctx.work_dir())?;
     let checkpoint_path = ctx.work_dir().join("checkpoint.safetensors");
     let epochs = cfg.epochs;
-    let outcome: TrainOutcome = {
+    let (outcome, epoch_seconds): (TrainOutcome, Vec<(usize, f64)>) = {
         let mut hooks = StageHooks {
             ctx,
             epochs,
             epoch_started: std::time::Instant::now(),
+            epoch_seconds: Vec::new(),
         };
         let mut objective = xslider_models::adapt::JointOt::new(
             adaptation
@@ -886,10 +926,24 @@ fn run_training_with(
             Some(&checkpoint_path),
             &mut hooks,
         )
+        .map(|outcome| (outcome, hooks.epoch_seconds))
         .map_err(|e| StagesError::from(e).into_stage_error())?
     };
     if let Some(epoch) = outcome.resumed_from_epoch {
         tracing::info!(epoch, "resumed from checkpoint");
+    }
+    // Training cost, of the epochs this execution ran (a resumed one did not see the others).
+    if !epoch_seconds.is_empty() {
+        let total: f64 = epoch_seconds.iter().map(|(_, s)| s).sum();
+        ctx.metric("epoch_time_s", total / epoch_seconds.len() as f64);
+        if outcome.resumed_from_epoch.is_none() {
+            let to_best: f64 = epoch_seconds
+                .iter()
+                .filter(|(e, _)| *e <= outcome.best_epoch)
+                .map(|(_, s)| s)
+                .sum();
+            ctx.metric("time_to_best_epoch_s", to_best);
+        }
     }
     ctx.metric("epochs_run", outcome.epochs_run as f64);
     ctx.metric("best_epoch", outcome.best_epoch as f64);
@@ -1331,33 +1385,7 @@ impl Stage for Predict {
             .map_err(|e| StagesError::from(e).into_stage_error())?;
         let (card, model, params) = load_model(ctx.single_input("model")?.path("model")?, &device)
             .map_err(StagesError::into_stage_error)?;
-        let columns = split_columns(card.input_frame, &card.normalisation.channels);
-        let split = SplitTable::read(ctx.single_input("segments")?.path("test")?, &columns)
-            .map_err(|e| match e {
-                StagesError::BadColumn { column, .. } => StageError::bad_input(format!(
-                    "the model reads channel `{column}`, which this segmentation does not give"
-                )),
-                other => other.into_stage_error(),
-            })?;
-        if split.ids.is_empty() {
-            return Err(StageError::bad_input("the test split holds no sequence"));
-        }
-        check_fused_heading(&split, card.input_frame)?;
-        if split.length != card.samples {
-            return Err(StageError::bad_input(format!(
-                "the model was trained on sequences of {} samples, the test split has {}",
-                card.samples, split.length
-            )));
-        }
-        let raw = raw_inputs(&split, card.input_frame, &card.normalisation.channels);
-        let data = SequenceSet::new(
-            card.normalisation.channels.len(),
-            split.length,
-            split.length / card.window,
-            normalise(&raw, &card.normalisation),
-            targets(&split, card.target, card.window),
-        )
-        .map_err(|e| StagesError::from(e).into_stage_error())?;
+        let (split, data) = model_inputs(&card, ctx.single_input("segments")?.path("test")?)?;
         let predicted = train::predict(&model, &params, &data, ctx.int("batch_size")? as usize);
         let (dx, dy) = predictions_to_rows(&split, card.target, card.window, &predicted);
         let table = predictions_table(

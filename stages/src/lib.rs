@@ -14,6 +14,7 @@ mod fusion_baseline;
 mod import_table;
 mod ingest;
 mod label;
+mod latent_shift;
 pub mod learn;
 mod rng;
 mod segment;
@@ -58,6 +59,7 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(learn::AdaptTracker);
     registry.register(learn::TrainRonin);
     registry.register(learn::Predict);
+    registry.register(latent_shift::LatentShift);
 }
 
 pub fn builtin_stages() -> StageRegistry {

@@ -87,6 +87,14 @@ async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_eval
             metric(&node, "validation_sequences").await,
         );
         assert_eq!(train + validation, source_train, "{method}");
+        // What the training cost: per epoch, and to the epoch whose model is kept.
+        let (per_epoch, to_best) = (
+            metric(&node, "epoch_time_s").await,
+            metric(&node, "time_to_best_epoch_s").await,
+        );
+        let best = metric(&node, "best_epoch").await;
+        assert!(per_epoch > 0.0 && to_best > 0.0, "{method}");
+        assert!(to_best <= per_epoch * (best + 1.0) * 1.5 + 1e-3, "{method}");
     }
     // Only OT reads the targets' sequences, and it reads both unlabelled domains'.
     let targets = metric("segments[domain=3]", "train_sequences").await
@@ -123,4 +131,62 @@ async fn sources_that_are_not_among_the_gathered_domains_are_refused() {
         "{failed}"
     );
     engine.registry.close().await;
+}
+
+#[tokio::test]
+async fn latent_shift_compares_each_domain_with_the_others_under_its_own_model() {
+    let h = Harness::new();
+    let text = r#"experiment: latent
+stages:
+  simulate:
+    kind: simulate
+    params: { duration_s: 120 }
+    sweep: { domain: [0, 3, 7] }
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { sequence_s: 10, block_sequences: 1 }
+  tracker:
+    kind: train-tracker
+    inputs: { segments: segments }
+    params: { conv_channels: 8, lstm_hidden: 16, latent: 8, regressor_hidden: 8, epochs: 2, batch_size: 4 }
+  shift:
+    kind: latent-shift
+    inputs:
+      models: { from: tracker, gather: [domain] }
+      segments: { from: segments, gather: [domain] }
+    params: { points: 200 }
+report:
+  matrices:
+    - name: latent
+      stages: [shift]
+      metric: "latent_w.{model}_{data}"
+      rows: model
+      columns: data
+"#;
+    let file = h.write("latent.yaml", text);
+    let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
+    let matrix = &report.matrices[0];
+    let domains: Vec<serde_json::Value> = [0, 3, 7].map(serde_json::Value::from).to_vec();
+    assert_eq!(matrix.row_values, domains);
+    let cells = &matrix.panels[0].cells;
+    for (i, row) in cells.iter().enumerate() {
+        for (j, cell) in row.iter().enumerate() {
+            if i == j {
+                assert!(cell.is_none(), "no cell compares a domain with itself");
+            } else {
+                let value = cell.as_ref().expect("every other pair").statistics.mean;
+                assert!(value.is_finite() && value > -1e-6, "({i}, {j}): {value}");
+            }
+        }
+    }
 }

@@ -1,0 +1,215 @@
+//! `latent-shift`: the paper's latent Wasserstein matrix (Fig. latent_wasserstein). Cell
+//! (i, j) is the debiased Sinkhorn divergence between the latents of domain i's and of domain
+//! j's test sequences, both under domain i's model: latents of different models share no
+//! coordinates, so each row is one model's view. The raw counterpart is `domain-shift`.
+//!
+//! Points: the latents z = L(h) of every state of every test sequence, `points` of them per
+//! domain taken evenly (every k-th state in sequence order). Epsilon is `epsilon_relative` times
+//! the mean cross cost of each pair, so that cells of models whose latents have other scales
+//! compare.
+//!
+//! Metrics: `latent_w.<i>_<j>` for every model domain i and data domain j != i, and
+//! `latent_w.mean_adjacent`, `latent_w.mean_far` (|i - j| = 1 and >= 4).
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, Int64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+use xslider_pipeline::{
+    Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext,
+    StageError,
+};
+
+use crate::learn::{load_model, model_inputs, AnyModel};
+use crate::table::write_table;
+use crate::StagesError;
+
+pub struct LatentShift;
+
+fn domain_of(input: &InputArtifacts) -> Result<i64, StageError> {
+    match input.axes.get("domain") {
+        Some(ParamValue::Int(d)) => Ok(*d),
+        _ => Err(StageError::bad_input(format!(
+            "input `{}` has no whole-number `domain` axis: gather over `domain`",
+            input.source
+        ))),
+    }
+}
+
+/// Every `stride`-th of the latents [n * S, Z] (sequence major), at most `points`.
+fn latents(
+    model: &AnyModel,
+    params: &xslider_models::Params,
+    data: &xslider_models::data::SequenceSet,
+    points: usize,
+) -> Result<(Vec<f64>, usize), StageError> {
+    let AnyModel::Tracker(tracker) = model else {
+        return Err(StageError::bad_input(
+            "latent-shift reads a tracker's latents; this model is RoNIN's",
+        ));
+    };
+    let z = tracker.config.latent;
+    let states = data.states;
+    let total = data.len() * states;
+    let stride = total.div_ceil(points.max(1)).max(1);
+    let mut out = Vec::new();
+    let all: Vec<usize> = (0..data.len()).collect();
+    for (c, chunk) in all.chunks(64).enumerate() {
+        let pass = tracker.host_pass(params, data.input_batch(chunk, &params.device));
+        let (b, latent) = (chunk.len(), pass.latents());
+        // The pass is time major: row s * b + q is state s of the chunk's sequence q.
+        for q in 0..b {
+            for s in 0..states {
+                let global = (c * 64 + q) * states + s;
+                if global % stride == 0 {
+                    let row = s * b + q;
+                    out.extend(latent[row * z..(row + 1) * z].iter().map(|&v| f64::from(v)));
+                }
+            }
+        }
+    }
+    Ok((out, z))
+}
+
+impl Stage for LatentShift {
+    fn kind(&self) -> &'static str {
+        "latent-shift"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "The latent Wasserstein matrix: under each domain's tracker, the debiased Sinkhorn divergence between the latents of its own domain's test sequences and every other domain's."
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        vec![
+            ParamSpec::int("points", "latents per domain (evenly over its test states)")
+                .default_int(512)
+                .range(Some(2.0), Some(100_000.0)),
+            ParamSpec::float(
+                "epsilon_relative",
+                "Sinkhorn's epsilon as a share of each pair's mean cross cost",
+            )
+            .default_float(0.05)
+            .range(Some(1e-6), None),
+            ParamSpec::int("max_iterations", "Sinkhorn iterations per problem at most")
+                .default_int(1000)
+                .range(Some(1.0), None),
+        ]
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![
+            InputSpec {
+                name: "models",
+                arity: Arity::Many,
+                doc: "`train-tracker` nodes gathered over `domain`, one per domain",
+            },
+            InputSpec {
+                name: "segments",
+                arity: Arity::Many,
+                doc: "`segmentation` nodes gathered over `domain`, whose test splits are compared",
+            },
+        ]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec {
+            name: "matrix",
+            format: "parquet",
+            doc: "model_domain, data_domain, divergence, epsilon, points",
+        }]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let points = ctx.int("points")? as usize;
+        let epsilon_relative = ctx.float("epsilon_relative")?;
+        let max_iterations = ctx.int("max_iterations")? as usize;
+        let device = xslider_models::Device::flex();
+        let mut segments: Vec<(i64, std::path::PathBuf)> = ctx
+            .input("segments")?
+            .iter()
+            .map(|i| Ok((domain_of(i)?, i.path("test")?.to_owned())))
+            .collect::<Result<_, StageError>>()?;
+        segments.sort();
+        let mut models: Vec<(i64, std::path::PathBuf)> = ctx
+            .input("models")?
+            .iter()
+            .map(|i| Ok((domain_of(i)?, i.path("model")?.to_owned())))
+            .collect::<Result<_, StageError>>()?;
+        models.sort();
+        let (mut a_col, mut b_col, mut w_col, mut e_col, mut n_col) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut adjacent, mut far) = (Vec::new(), Vec::new());
+        for (i, model_path) in &models {
+            let (card, model, params) =
+                load_model(model_path, &device).map_err(StagesError::into_stage_error)?;
+            let clouds: Vec<(i64, Vec<f64>, usize)> = segments
+                .iter()
+                .map(|(j, path)| {
+                    let (_, data) = model_inputs(&card, path)?;
+                    let (z, dim) = latents(&model, &params, &data, points)?;
+                    Ok((*j, z, dim))
+                })
+                .collect::<Result<_, StageError>>()?;
+            let Some((_, own, dim)) = clouds.iter().find(|(j, _, _)| j == i) else {
+                return Err(StageError::bad_input(format!(
+                    "no segmentation of domain {i}, the domain of one of the models"
+                )));
+            };
+            for (j, other, _) in clouds.iter().filter(|(j, _, _)| j != i) {
+                ctx.check_cancelled()?;
+                let (x, y) = (Cloud::new(own, *dim), Cloud::new(other, *dim));
+                let epsilon = epsilon_relative
+                    * CostMatrix::<f64>::squared_euclidean(&x, &y)
+                        .mean()
+                        .max(1e-12);
+                let config = SinkhornConfig {
+                    epsilon,
+                    max_iterations,
+                    tolerance: 1e-6,
+                    check_every: 10,
+                };
+                let d = sinkhorn_divergence::<f32>(&x, &y, &config, false);
+                ctx.metric(&format!("latent_w.{i}_{j}"), d.value);
+                if (i - j).abs() == 1 {
+                    adjacent.push(d.value);
+                }
+                if (i - j).abs() >= 4 {
+                    far.push(d.value);
+                }
+                a_col.push(*i);
+                b_col.push(*j);
+                w_col.push(d.value);
+                e_col.push(epsilon);
+                n_col.push((x.len().min(y.len())) as i64);
+            }
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        if !adjacent.is_empty() {
+            ctx.metric("latent_w.mean_adjacent", mean(&adjacent));
+        }
+        if !far.is_empty() {
+            ctx.metric("latent_w.mean_far", mean(&far));
+        }
+        let table = RecordBatch::try_new(
+            Arc::new(Schema::new(vec![
+                Field::new("model_domain", DataType::Int64, false),
+                Field::new("data_domain", DataType::Int64, false),
+                Field::new("divergence", DataType::Float64, false),
+                Field::new("epsilon", DataType::Float64, false),
+                Field::new("points", DataType::Int64, false),
+            ])),
+            vec![
+                Arc::new(Int64Array::from(a_col)) as ArrayRef,
+                Arc::new(Int64Array::from(b_col)),
+                Arc::new(Float64Array::from(w_col)),
+                Arc::new(Float64Array::from(e_col)),
+                Arc::new(Int64Array::from(n_col)),
+            ],
+        )
+        .map_err(StagesError::from)?;
+        let path = ctx.create_output("matrix");
+        write_table(&path, &table)?;
+        Ok(())
+    }
+}
