@@ -1114,8 +1114,15 @@ impl Stage for AdaptTracker {
                     min: None,
                     max: None,
                 },
-                "the labelled domains; every other gathered domain is an unlabelled target",
-            ),
+                "the labelled domains; every other gathered domain is an unlabelled target (or give `labelled`)",
+            )
+            .default_value(ParamValue::List(Vec::new())),
+            ParamSpec::int(
+                "labelled",
+                "the paper's protocol: the k lowest gathered domains are labelled (0: use `sources`)",
+            )
+            .default_int(0)
+            .range(Some(0.0), None),
             ParamSpec::float("alpha", "weight of the latent distance in the joint cost")
                 .default_float(defaults.alpha)
                 .range(Some(0.0), None),
@@ -1169,9 +1176,36 @@ impl Stage for AdaptTracker {
             "augment" => AdaptationMethod::Augment,
             _ => AdaptationMethod::Ot,
         };
-        let sources: Vec<i64> = ctx.floats("sources")?.iter().map(|v| *v as i64).collect();
-        if sources.is_empty() {
-            return Err(StageError::bad_input("`sources` names no labelled domain"));
+        let mut sources: Vec<i64> = ctx.floats("sources")?.iter().map(|v| *v as i64).collect();
+        let labelled = ctx.int("labelled")? as usize;
+        match (sources.is_empty(), labelled) {
+            (true, 0) => {
+                return Err(StageError::bad_input(
+                    "no labelled domain: give `sources` (domains) or `labelled` (how many of the lowest)",
+                ))
+            }
+            (false, k) if k > 0 => {
+                return Err(StageError::bad_input(
+                    "`sources` and `labelled` each choose the labelled domains; give one",
+                ))
+            }
+            (true, k) => {
+                let mut domains = ctx
+                    .input("segments")?
+                    .iter()
+                    .map(input_domain)
+                    .collect::<Result<Vec<_>, _>>()?;
+                domains.sort_unstable();
+                domains.dedup();
+                if k > domains.len() {
+                    return Err(StageError::bad_input(format!(
+                        "`labelled: {k}` but only {} domains are gathered",
+                        domains.len()
+                    )));
+                }
+                sources = domains[..k].to_vec();
+            }
+            _ => {}
         }
         let plan = AdaptationPlan {
             method,

@@ -112,6 +112,46 @@ async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_eval
 }
 
 #[tokio::test]
+async fn the_k_lowest_domains_are_labelled_and_a_choice_made_twice_is_refused() {
+    let h = Harness::new();
+    let text = experiment("[]", "[augment]").replace("      sources: []\n", "      labelled: 2\n");
+    assert!(text.contains("labelled: 2"));
+    let file = h.write("adapt.yaml", &text);
+    xslider_tests::run_and_report_builtin(&file, &h.store()).await;
+    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
+        .await
+        .unwrap();
+    let (_, metrics) =
+        xslider_tests::done_node(&engine.registry, "adapt", "adapted[method=augment]").await;
+    let get = |name: &str| metrics.iter().find(|(n, _)| n == name).unwrap().1;
+    assert_eq!((get("source_domains"), get("target_domains")), (2.0, 1.0));
+    engine.registry.close().await;
+
+    let h = Harness::new();
+    let both = experiment("[0]", "[augment]").replace(
+        "      sources: [0]\n",
+        "      sources: [0]\n      labelled: 1\n",
+    );
+    let file = h.write("adapt.yaml", &both);
+    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
+        .await
+        .unwrap();
+    let exp = engine.load(&file).unwrap();
+    let dag = xslider_pipeline::Dag::expand(&exp);
+    let summary = engine
+        .run(&exp, &dag, &Default::default(), None, Default::default())
+        .await
+        .unwrap();
+    assert_eq!(summary.exit_code(), 1);
+    assert!(
+        format!("{:?}", summary.failed).contains("give one"),
+        "{:?}",
+        summary.failed
+    );
+    engine.registry.close().await;
+}
+
+#[tokio::test]
 async fn sources_that_are_not_among_the_gathered_domains_are_refused() {
     let h = Harness::new();
     let file = h.write("adapt.yaml", &experiment("[5]", "[ot]"));

@@ -1,0 +1,94 @@
+# The paper's adaptation experiment (section "Adaptation", Fig. DistErrorMatrix): for k = 1..7
+# labelled source domains (0..k-1), the remaining domains unlabelled targets, each method trains
+# on the simulated xSlider data at paper scale, 8 seeds, and is evaluated on all 8 domains'
+# test splits: per method a k x test-domain matrix of the 90th-percentile final distance error,
+# on one colour scale. `augment` at k = 8 is the oracle (every domain labelled). The Cartesian
+# head, as the paper adapts. The data stages are those of paper.yaml, so one store serves both.
+# CIDA and PCIDA join as further stages of kind adapt-tracker once they exist.
+#
+# Hyper-parameters are adapt-tracker's defaults (DeepJDOT's alpha and lambda_t, epsilon a tenth
+# of each batch's mean cost); models are selected on the sources' validation split only, for
+# every method alike. Sweeps over alpha, lambda_t or epsilon belong beside it, never in it.
+experiment: adaptation
+description: Augmentation and OT adaptation with 1-7 labelled domains (and the all-labelled oracle), 8 seeds, evaluated on every domain.
+
+stages:
+  simulate:
+    kind: simulate
+    params: { scale: paper }
+    sweep:
+      domain: [0, 1, 2, 3, 4, 5, 6, 7]
+
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { block_sequences: 10 }
+
+  augment:
+    kind: adapt-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { method: augment }
+    seeds: 8
+    sweep:
+      labelled: [1, 2, 3, 4, 5, 6, 7, 8]
+
+  ot:
+    kind: adapt-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { method: ot }
+    seeds: 8
+    sweep:
+      labelled: [1, 2, 3, 4, 5, 6, 7]
+
+  predict-augment:
+    kind: predict
+    inputs: { model: augment, segments: segments }
+
+  evaluate-augment:
+    kind: evaluate
+    inputs: { predictions: predict-augment, segments: segments }
+
+  predict-ot:
+    kind: predict
+    inputs: { model: ot, segments: segments }
+
+  evaluate-ot:
+    kind: evaluate
+    inputs: { predictions: predict-ot, segments: segments }
+
+report:
+  title: Adaptation across the slider domains
+  matrices:
+    - name: dist-error
+      label: fig:DistErrorMatrix
+      caption: 90th-percentile final distance error (m) with the k lowest domains labelled (rows) on each domain's test split (columns); the cells right of the diagonal are domains the model saw unlabelled (OT) or not at all (augment). One colour scale for both methods.
+      stages: [evaluate-ot, evaluate-augment]
+      metric: final_distance_m.p90
+      rows: labelled
+      columns: domain
+  tables:
+    - name: training-time
+      caption: Training cost per method and number of labelled domains.
+      stages: [ot, augment]
+      metrics: [run.wall_time_s, epoch_time_s, time_to_best_epoch_s, epochs_run, best_epoch]
+  curves:
+    - name: training-ot
+      stage: ot
+      series: [validation_loss]
+    - name: training-augment
+      stage: augment
+      series: [validation_loss]
