@@ -53,6 +53,11 @@ pub struct BenchReport {
     pub parameters: usize,
     pub samples_per_sequence: usize,
     pub train: CaseResult,
+    /// An adapted step (the paper's OT alignment with its defaults): a source batch as `train`'s
+    /// and a target batch of the same size, on the host path.
+    pub adapt: CaseResult,
+    /// `adapt.median_s / train.median_s`: an adapted step runs two batches, so 2 is the floor.
+    pub adapt_over_train: f64,
     pub infer: CaseResult,
 }
 
@@ -117,6 +122,25 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
         adam.update(&mut params, grads, 1e-3, 0.0, 0.0);
         value
     });
+    let target = Tensor::<3>::random(
+        [options.train_batch, samples, channels],
+        Distribution::Normal(0.5, 1.2),
+        &training,
+    );
+    let mut adam = Adam::new(&params);
+    let mut objective = crate::adapt::JointOt::new(Default::default());
+    let adapt = case("adapt", options.train_batch, options, || {
+        let tracked = params.tracked();
+        let (step, _) = model.adapted_step(
+            &tracked,
+            (x.clone(), y.clone()),
+            target.clone(),
+            &mut objective,
+        );
+        let (value, grads) = (step.loss, step.grads);
+        adam.update(&mut params, grads, 1e-3, 0.0, 0.0);
+        value
+    });
     let x = Tensor::<3>::random(
         [options.infer_batch, samples, channels],
         Distribution::Normal(0.0, 1.0),
@@ -129,7 +153,9 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
     BenchReport {
         parameters: params.count(),
         samples_per_sequence: samples,
+        adapt_over_train: adapt.median_s / train.median_s,
         train,
+        adapt,
         infer,
     }
 }
