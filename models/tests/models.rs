@@ -552,10 +552,13 @@ fn the_adapted_step_gradient_equals_finite_differences_through_the_whole_model()
     let mut model = model.with_host_lstm(true);
     model.set_target_scale([0.05, 0.1]);
     // The latent alignment alone (target latents and source latents), then the joint cost
-    // whose label part pulls the target predictions; each term would dwarf the other's
-    // gradient in one combined check.
-    for (alpha, lambda_t) in [(200.0, 0.0), (0.5, 0.5)] {
+    // whose label part pulls the target predictions (each term would dwarf the other's
+    // gradient in one combined check), then the joint cost debiased on the latents alone.
+    for (alpha, lambda_t, latents_only) in
+        [(200.0, 0.0, false), (0.5, 0.5, false), (0.5, 0.5, true)]
+    {
         let config = xslider_models::adapt::JointOtConfig {
+            debias_latents_only: latents_only,
             // A fixed epsilon: a relative one follows the points, and its change is (by design)
             // not differentiated.
             epsilon: Some(0.05),
