@@ -97,6 +97,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             max_iterations,
             tolerance,
             f32_costs,
+            scaling,
             json,
         } => crate::sinkhorn::run(&crate::sinkhorn::SinkhornArgs {
             x: &x,
@@ -107,6 +108,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             max_iterations,
             tolerance,
             f32_costs,
+            scaling,
             json,
         }),
         Command::Bench {

@@ -202,6 +202,10 @@ enum Command {
         /// Keep the cost matrices in f32, as training does (potentials stay f64).
         #[arg(long = "f32")]
         f32_costs: bool,
+        /// Epsilon scaling: one update per stage at epsilons falling from the largest cost by
+        /// this factor (for example 0.9) before iterating at --epsilon.
+        #[arg(long)]
+        scaling: Option<f64>,
         #[arg(long)]
         json: bool,
     },

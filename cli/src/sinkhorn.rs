@@ -123,6 +123,7 @@ pub struct SinkhornArgs<'a> {
     pub max_iterations: usize,
     pub tolerance: f64,
     pub f32_costs: bool,
+    pub scaling: Option<f64>,
     pub json: bool,
 }
 
@@ -151,6 +152,7 @@ pub fn run(args: &SinkhornArgs<'_>) -> anyhow::Result<i32> {
         max_iterations: args.max_iterations,
         tolerance: args.tolerance,
         check_every: 10,
+        scaling: args.scaling,
     };
     let started = std::time::Instant::now();
     let result = if args.debias {

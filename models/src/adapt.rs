@@ -191,6 +191,7 @@ impl AdaptationObjective for JointOt {
             max_iterations: self.config.max_iterations,
             tolerance: 1e-6,
             check_every: 10,
+            scaling: None,
         };
         let divergence = if self.config.debias_latents_only {
             latent_debiased(&xs, &ys, d, z, &sinkhorn)

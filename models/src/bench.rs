@@ -213,6 +213,7 @@ pub fn sinkhorn(
                 max_iterations,
                 tolerance,
                 check_every: 10,
+                scaling: None,
             };
             let mut times = Vec::new();
             let mut last = None;

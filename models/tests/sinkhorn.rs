@@ -11,6 +11,7 @@ fn tight(epsilon: f64) -> SinkhornConfig {
         max_iterations: 200_000,
         tolerance: 1e-14,
         check_every: 10,
+        scaling: None,
     }
 }
 
@@ -68,6 +69,7 @@ fn values_plans_and_divergences_equal_pot() {
                 max_iterations: 3,
                 tolerance: 0.0,
                 check_every: 10,
+                scaling: None,
             },
         );
         assert_eq!(three.convergence.iterations, 3);
@@ -175,6 +177,7 @@ fn a_small_epsilon_in_f32_costs_stays_finite_and_close_to_f64() {
         max_iterations: 200,
         tolerance: 0.0,
         check_every: 10,
+        scaling: None,
     };
     let single = sinkhorn_divergence::<f32>(&x, &y, &config, true);
     let double = sinkhorn_divergence::<f64>(&x, &y, &config, true);
@@ -203,4 +206,51 @@ fn identical_clouds_have_no_divergence_and_no_gradient() {
     let divergence = sinkhorn_divergence::<f64>(&x, &x, &tight(0.2), true);
     assert!(divergence.value.abs() < 1e-10, "{}", divergence.value);
     assert!(divergence.gradient_x.iter().all(|g| g.abs() < 1e-8));
+}
+
+#[test]
+fn epsilon_scaling_reaches_the_same_optimum_in_fewer_iterations() {
+    let dim = 4;
+    let (xs, ys) = (cloud(96, dim, 6, 0.0), cloud(80, dim, 7, 2.0));
+    let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+    let epsilon = 2e-3 * CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    let plain = SinkhornConfig {
+        epsilon,
+        max_iterations: 200_000,
+        tolerance: 1e-10,
+        check_every: 10,
+        scaling: None,
+    };
+    let scaled = SinkhornConfig {
+        scaling: Some(0.9),
+        ..plain
+    };
+    let a = sinkhorn_divergence::<f64>(&x, &y, &plain, true);
+    let b = sinkhorn_divergence::<f64>(&x, &y, &scaled, true);
+    assert!(
+        a.cross.converged && b.cross.converged,
+        "{:?} {:?}",
+        a.cross,
+        b.cross
+    );
+    assert!(
+        relative(b.value, a.value) < 1e-8,
+        "{} vs {}",
+        b.value,
+        a.value
+    );
+    assert!(relative(b.cross_value, a.cross_value) < 1e-9);
+    for (p, q) in a.gradient_x.iter().zip(&b.gradient_x) {
+        assert!((p - q).abs() < 1e-6 * a.gradient_x.iter().fold(1e-12f64, |m, g| m.max(g.abs())));
+    }
+    let total = |c: &xslider_models::sinkhorn::Convergence| c.iterations + c.annealing_stages;
+    assert!(b.cross.annealing_stages > 0);
+    // One update per stage is a warm start, not a solve: the tail at the final epsilon sets the
+    // count (here 2,223 against 3,061 to 1e-10; 1,351 + 72 against 2,261 to 1e-8).
+    assert!(
+        total(&b.cross) < total(&a.cross),
+        "scaled {:?}, plain {:?}",
+        b.cross,
+        a.cross
+    );
 }

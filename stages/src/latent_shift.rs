@@ -168,6 +168,7 @@ impl Stage for LatentShift {
                     max_iterations,
                     tolerance: 1e-6,
                     check_every: 10,
+                    scaling: None,
                 };
                 let d = sinkhorn_divergence::<f32>(&x, &y, &config, false);
                 ctx.metric(&format!("latent_w.{i}_{j}"), d.value);
