@@ -4,9 +4,8 @@
 # paper's "index 3" point from which OT's error flattens. Both are evaluated (a) on the IMU2 test
 # splits of all 8 domains and (b) on the stationary IMU1's test splits, a sensor neither saw:
 # final-distance CDFs pooled over domains and seeds. The IMU1 segmentation cuts the same synced
-# sessions with the same block split and seed as IMU2's; that none of its test sequences
-# overlaps an IMU2 training sequence in time is not checked by a stage yet. Data stages as in
-# paper.yaml.
+# sessions with the same block split and seed as IMU2's; `imu1-leakage` fails if any IMU1 test
+# sequence overlaps an IMU2 training sequence in time. Data stages as in paper.yaml.
 experiment: generalisation
 description: OT vs augmentation (domains 0-3 labelled) on all IMU2 domains and on the unseen IMU1, 8 seeds.
 
@@ -38,6 +37,10 @@ stages:
     kind: segmentation
     inputs: { synced: sync, labels: labels }
     params: { block_sequences: 10, imu: imu1 }
+
+  imu1-leakage:
+    kind: split-overlap
+    inputs: { test: segments-imu1, train: segments }
 
   model:
     kind: adapt-tracker

@@ -19,6 +19,7 @@ pub mod learn;
 mod rng;
 mod segment;
 mod simulate;
+mod split_overlap;
 mod streams;
 mod sync;
 mod table;
@@ -60,6 +61,7 @@ pub fn register_all(registry: &mut StageRegistry) {
     registry.register(learn::TrainRonin);
     registry.register(learn::Predict);
     registry.register(latent_shift::LatentShift);
+    registry.register(split_overlap::SplitOverlap);
 }
 
 pub fn builtin_stages() -> StageRegistry {

@@ -230,3 +230,76 @@ report:
         }
     }
 }
+
+#[tokio::test]
+async fn imu1_test_sequences_overlap_no_imu2_training_sequence_and_an_overlap_is_caught() {
+    let h = Harness::new();
+    let text = r#"experiment: overlap
+stages:
+  simulate:
+    kind: simulate
+    params: { duration_s: 240 }
+    sweep: { domain: [0, 5] }
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { sequence_s: 10, block_sequences: 2 }
+  segments-imu1:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { sequence_s: 10, block_sequences: 2, imu: imu1 }
+  leakage:
+    kind: split-overlap
+    inputs: { test: segments-imu1, train: segments }
+    params: { fail: false }
+  # A split cut with other blocks: its test sequences fall on the first one's training time.
+  segments-other:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { sequence_s: 10, block_sequences: 3 }
+  leakage-other:
+    kind: split-overlap
+    inputs: { test: segments-other, train: segments }
+    params: { fail: false }
+report:
+  tables:
+    - name: leakage
+      stages: [leakage]
+      metrics: [test_sequences, train_sequences, overlapping, overlap_s]
+    - name: other
+      stages: [leakage-other]
+      metrics: [overlapping, overlap_s]
+"#;
+    let file = h.write("overlap.yaml", text);
+    let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
+    let table = &report.tables[0];
+    assert_eq!(table.rows.len(), 2);
+    for row in &table.rows {
+        let value = |k: usize| row.cells[k].as_ref().unwrap().statistics.mean;
+        assert!(value(0) > 0.0 && value(1) > 0.0);
+        assert_eq!(
+            value(2),
+            0.0,
+            "IMU1's test sequences overlap IMU2's training ones"
+        );
+    }
+    let other = &report.tables[1];
+    let caught: f64 = other
+        .rows
+        .iter()
+        .map(|row| row.cells[0].as_ref().unwrap().statistics.mean)
+        .sum();
+    assert!(
+        caught > 0.0,
+        "other blocks put test sequences on training time"
+    );
+}
