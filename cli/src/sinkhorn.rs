@@ -8,7 +8,7 @@ use anyhow::{bail, Context as _};
 use arrow::array::Array;
 use arrow::datatypes::DataType;
 use serde_json::json;
-use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig, Transport};
+use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig, Transport};
 
 /// Points of a file: one row a point, every column a coordinate. CSV may open with a header
 /// line; Parquet takes its numeric columns (every column must be numeric).
@@ -138,7 +138,7 @@ pub fn run(args: &SinkhornArgs<'_>) -> anyhow::Result<i32> {
         );
     }
     let (x, y) = (Cloud::new(&xs, dx), Cloud::new(&ys, dy));
-    let mean_cost = CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    let mean_cost = x.mean_squared_distance(&y);
     let epsilon = if args.relative {
         args.epsilon * mean_cost
     } else {

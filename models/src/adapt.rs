@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+use crate::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
 
 /// Both batches of an adapted step, time major ([S, B, ...]), predictions and labels in
 /// physical units.
@@ -181,10 +181,7 @@ impl AdaptationObjective for JointOt {
         );
         let (x, y) = (Cloud::new(&xs, d), Cloud::new(&ys, d));
         let epsilon = self.config.epsilon.unwrap_or_else(|| {
-            self.config.epsilon_relative
-                * CostMatrix::<f64>::squared_euclidean(&x, &y)
-                    .mean()
-                    .max(1e-12)
+            self.config.epsilon_relative * x.mean_squared_distance(&y).max(1e-12)
         });
         let sinkhorn = SinkhornConfig {
             epsilon,

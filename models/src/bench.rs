@@ -187,12 +187,12 @@ pub fn sinkhorn(
     warmup: usize,
     iters: usize,
 ) -> Vec<SinkhornCase> {
-    use crate::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+    use crate::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
     let mut rng = crate::rng::SplitMix64::new(7);
     let xs: Vec<f64> = (0..n * dim).map(|_| rng.uniform()).collect();
     let ys: Vec<f64> = (0..n * dim).map(|_| rng.uniform() + 0.25).collect();
     let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
-    let epsilon = epsilon_relative * CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    let epsilon = epsilon_relative * x.mean_squared_distance(&y);
     let cases = [
         (
             format!("divergence+gradient, {fixed} iterations"),

@@ -172,6 +172,29 @@ impl<'a> Cloud<'a> {
     fn point(&self, i: usize) -> &[f64] {
         &self.points[i * self.dim..(i + 1) * self.dim]
     }
+
+    /// The mean squared distance between this cloud's points and another's (the mean of their
+    /// cost matrix) without forming it: `mean |x|^2 + mean |y|^2 - 2 mean(x) . mean(y)`. The
+    /// scale relative epsilons are taken against, once per step.
+    pub fn mean_squared_distance(&self, other: &Cloud<'_>) -> f64 {
+        assert_eq!(self.dim, other.dim, "both clouds have the same dimension");
+        let moments = |c: &Cloud<'_>| {
+            let mut mean = vec![0.0; c.dim];
+            let mut norms = 0.0;
+            for i in 0..c.len() {
+                for (m, v) in mean.iter_mut().zip(c.point(i)) {
+                    *m += v;
+                    norms += v * v;
+                }
+            }
+            let n = c.len().max(1) as f64;
+            mean.iter_mut().for_each(|m| *m /= n);
+            (mean, norms / n)
+        };
+        let ((mx, nx), (my, ny)) = (moments(self), moments(other));
+        let cross: f64 = mx.iter().zip(&my).map(|(a, b)| a * b).sum();
+        (nx + ny - 2.0 * cross).max(0.0)
+    }
 }
 
 /// How a Sinkhorn solve runs and when it stops.
@@ -310,6 +333,62 @@ impl<C: CostScalar> CostMatrix<C> {
     }
 }
 
+/// Which way a half update runs: over the columns (one new value per column) or the rows.
+#[derive(Clone, Copy)]
+enum Along {
+    Columns,
+    Rows,
+}
+
+/// One half of a log-domain Sinkhorn update: for every column (or row) k,
+/// `log_marginal - LSE(h - C_k / eps)` with `h` the other side's log-scalings.
+fn half_update<C: CostScalar>(
+    cost: &CostMatrix<C>,
+    h: &[f64],
+    log_marginal: f64,
+    inverse_epsilon: f64,
+    along: Along,
+) -> Vec<f64> {
+    let (h_max, h_shifted) = shifted::<C>(h);
+    let count = match along {
+        Along::Columns => cost.columns,
+        Along::Rows => cost.rows,
+    };
+    (0..count)
+        .into_par_iter()
+        .map(|k| {
+            let line = match along {
+                Along::Columns => cost.column(k),
+                Along::Rows => cost.row(k),
+            };
+            log_marginal - h_max - C::log_sum_exp(&h_shifted, line, inverse_epsilon)
+        })
+        .collect()
+}
+
+/// The softmin of a self problem at `eps`: `-eps LSE_k(log a + (f_k - C_ik) / eps)` per row.
+fn softmin<C: CostScalar>(cost: &CostMatrix<C>, f: &[f64], eps: f64) -> Vec<f64> {
+    let log_a = -(cost.rows as f64).ln();
+    let h: Vec<f64> = f.iter().map(|fk| log_a + fk / eps).collect();
+    half_update(cost, &h, 0.0, 1.0 / eps, Along::Rows)
+        .into_iter()
+        .map(|minus_lse| eps * minus_lse)
+        .collect()
+}
+
+/// A plan from its entries, `rows x columns` row-major.
+fn plan_of(rows: usize, columns: usize, entry: impl Fn(usize, usize) -> f64 + Sync) -> Vec<f64> {
+    let mut plan = vec![0.0; rows * columns];
+    plan.par_chunks_mut(columns.max(1))
+        .enumerate()
+        .for_each(|(i, row)| {
+            for (j, p) in row.iter_mut().enumerate() {
+                *p = entry(i, j);
+            }
+        });
+    plan
+}
+
 /// How a solve ended.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct Convergence {
@@ -349,18 +428,9 @@ impl<C: CostScalar> Transport<C> {
             // Potentials f = eps (lu - log a), g = eps (lv - log b) carry across epsilons.
             let (mut f, mut g) = (vec![0.0; n], vec![0.0; m]);
             for &eps in &stages {
-                let inverse = 1.0 / eps;
                 let lu: Vec<f64> = f.iter().map(|fi| fi / eps + log_a).collect();
-                let (u_max, u_shifted) = shifted::<C>(&lu);
-                let lv: Vec<f64> = (0..m)
-                    .into_par_iter()
-                    .map(|j| log_b - u_max - C::log_sum_exp(&u_shifted, cost.column(j), inverse))
-                    .collect();
-                let (v_max, v_shifted) = shifted::<C>(&lv);
-                let lu: Vec<f64> = (0..n)
-                    .into_par_iter()
-                    .map(|i| log_a - v_max - C::log_sum_exp(&v_shifted, cost.row(i), inverse))
-                    .collect();
+                let lv = half_update(&cost, &lu, log_b, 1.0 / eps, Along::Columns);
+                let lu = half_update(&cost, &lv, log_a, 1.0 / eps, Along::Rows);
                 f = lu.iter().map(|u| eps * (u - log_a)).collect();
                 g = lv.iter().map(|v| eps * (v - log_b)).collect();
             }
@@ -375,25 +445,17 @@ impl<C: CostScalar> Transport<C> {
         };
         convergence.annealing_stages = stages.len();
         for iteration in 0..config.max_iterations {
-            let (u_max, u_shifted) = shifted::<C>(&log_u);
-            log_v.par_iter_mut().enumerate().for_each(|(j, v)| {
-                *v = log_b - u_max - C::log_sum_exp(&u_shifted, cost.column(j), inverse_epsilon);
-            });
-            let (v_max, v_shifted) = shifted::<C>(&log_v);
-            log_u.par_iter_mut().enumerate().for_each(|(i, u)| {
-                *u = log_a - v_max - C::log_sum_exp(&v_shifted, cost.row(i), inverse_epsilon);
-            });
+            log_v = half_update(&cost, &log_u, log_b, inverse_epsilon, Along::Columns);
+            log_u = half_update(&cost, &log_v, log_a, inverse_epsilon, Along::Rows);
             convergence.iterations = iteration + 1;
             if iteration % config.check_every.max(1) == 0 {
-                // After the row update the rows are exact: the error is in the columns.
-                let (u_max, u_shifted) = shifted::<C>(&log_u);
-                let squared: f64 = (0..m)
-                    .into_par_iter()
-                    .map(|j| {
-                        let lse =
-                            u_max + C::log_sum_exp(&u_shifted, cost.column(j), inverse_epsilon);
-                        ((log_v[j] + lse).exp() - 1.0 / m as f64).powi(2)
-                    })
+                // After the row update the rows are exact: the error is in the columns, whose
+                // sums are exp(lv_j + LSE_i(lu_i - C_ij / eps)).
+                let minus_lse = half_update(&cost, &log_u, 0.0, inverse_epsilon, Along::Columns);
+                let squared: f64 = log_v
+                    .iter()
+                    .zip(&minus_lse)
+                    .map(|(v, l)| ((v - l).exp() - 1.0 / m as f64).powi(2))
                     .sum();
                 convergence.marginal_error = squared.sqrt();
                 if convergence.marginal_error < config.tolerance {
@@ -417,16 +479,9 @@ impl<C: CostScalar> Transport<C> {
 
     /// The plan, `n x m` row-major.
     pub fn plan(&self) -> Vec<f64> {
-        let (n, m) = (self.cost.rows, self.cost.columns);
-        let mut plan = vec![0.0; n * m];
-        plan.par_chunks_mut(m.max(1))
-            .enumerate()
-            .for_each(|(i, row)| {
-                for (j, p) in row.iter_mut().enumerate() {
-                    *p = self.plan_entry(i, j);
-                }
-            });
-        plan
+        plan_of(self.cost.rows, self.cost.columns, |i, j| {
+            self.plan_entry(i, j)
+        })
     }
 
     /// The dual potentials, geomloss's convention: `P_ij = a_i b_j exp((f_i + g_j - C_ij) / eps)`.
@@ -545,30 +600,17 @@ impl<C: CostScalar> SelfTransport<C> {
             marginal_error: f64::INFINITY,
             converged: false,
         };
-        let softmin = |f: &[f64]| -> Vec<f64> {
-            let h: Vec<f64> = f.iter().map(|fk| log_a + fk / eps).collect();
-            let (h_max, h_shifted) = shifted::<C>(&h);
-            (0..n)
-                .into_par_iter()
-                .map(|i| -eps * (h_max + C::log_sum_exp(&h_shifted, cost.row(i), 1.0 / eps)))
-                .collect()
-        };
         // Annealing: one averaged update per stage, at epsilons falling to `eps`.
         let stages = config.stages(cost.max());
         for &stage in &stages {
-            let h: Vec<f64> = f.iter().map(|fk| log_a + fk / stage).collect();
-            let (h_max, h_shifted) = shifted::<C>(&h);
-            let s: Vec<f64> = (0..n)
-                .into_par_iter()
-                .map(|i| -stage * (h_max + C::log_sum_exp(&h_shifted, cost.row(i), 1.0 / stage)))
-                .collect();
+            let s = softmin(&cost, &f, stage);
             for (fi, si) in f.iter_mut().zip(&s) {
                 *fi = 0.5 * (*fi + si);
             }
         }
         convergence.annealing_stages = stages.len();
         for iteration in 0..config.max_iterations {
-            let s = softmin(&f);
+            let s = softmin(&cost, &f, eps);
             convergence.iterations = iteration + 1;
             if iteration % config.check_every.max(1) == 0 {
                 // Row i of the plan sums to a_i exp((f_i - softmin_i) / eps).
@@ -608,16 +650,7 @@ impl<C: CostScalar> SelfTransport<C> {
 
     /// The plan, `n x n` row-major.
     pub fn plan(&self) -> Vec<f64> {
-        let n = self.cost.rows;
-        let mut plan = vec![0.0; n * n];
-        plan.par_chunks_mut(n.max(1))
-            .enumerate()
-            .for_each(|(i, row)| {
-                for (k, p) in row.iter_mut().enumerate() {
-                    *p = self.plan_entry(i, k);
-                }
-            });
-        plan
+        plan_of(self.cost.rows, self.cost.rows, |i, k| self.plan_entry(i, k))
     }
 
     pub fn linear_value(&self) -> f64 {

@@ -646,7 +646,7 @@ fn check_adapted_gradient(
 
 /// The debiased Sinkhorn divergence between the latents of two sets under one model.
 fn latent_divergence(model: &Tracker, params: &Params, a: &SequenceSet, b: &SequenceSet) -> f64 {
-    use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+    use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
     let latents = |data: &SequenceSet| -> Vec<f64> {
         let all: Vec<usize> = (0..data.len()).collect();
         let pass = model.host_pass(params, data.input_batch(&all, &cpu()));
@@ -655,7 +655,7 @@ fn latent_divergence(model: &Tracker, params: &Params, a: &SequenceSet, b: &Sequ
     let (xs, ys) = (latents(a), latents(b));
     let dim = model.config.latent;
     let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
-    let epsilon = 0.05 * CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    let epsilon = 0.05 * x.mean_squared_distance(&y);
     sinkhorn_divergence::<f64>(&x, &y, &SinkhornConfig::new(epsilon), false).value
 }
 

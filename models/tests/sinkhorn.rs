@@ -254,3 +254,12 @@ fn epsilon_scaling_reaches_the_same_optimum_in_fewer_iterations() {
         a.cross
     );
 }
+
+#[test]
+fn the_mean_squared_distance_is_the_cost_matrix_mean() {
+    let dim = 5;
+    let (xs, ys) = (cloud(37, dim, 8, 0.0), cloud(23, dim, 9, 3.0));
+    let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+    let full = CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
+    assert!(relative(x.mean_squared_distance(&y), full) < 1e-12);
+}

@@ -241,13 +241,7 @@ pub fn curve_svg(curve: &Curve) -> String {
             ));
             legend_entry(&mut chart, label, colour)?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FONT, 11))
-            .draw()
-            .map_err(|x| e(&x))?;
+        legend(&mut chart, SeriesLabelPosition::MiddleRight)?;
         root.present().map_err(|x| e(&x))?;
         Ok(())
     })();
@@ -303,6 +297,21 @@ fn legend_entry<DB: DrawingBackend, CT: CoordTranslate<From = (f64, f64)>>(
         .label(label)
         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2)));
     Ok(())
+}
+
+/// The legend of a chart's labelled series, in the figures' one style.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FONT, 11))
+        .draw()
+        .map_err(|x| x.to_string())
 }
 
 /// The empirical CDFs of a CDF item: value on x, cumulative probability on y.
@@ -374,14 +383,7 @@ pub fn cdf_svg(cdf: &crate::artifacts::Cdf) -> String {
             };
             legend_entry(&mut chart, label, colour)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FONT, 11))
-            .draw()
-            .map_err(|x| e(&x))?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         root.present().map_err(|x| e(&x))?;
         Ok(())
     })();

@@ -16,7 +16,7 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, Float64Array, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
-use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig};
+use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
 use xslider_pipeline::{
     Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext,
     StageError,
@@ -159,10 +159,7 @@ impl Stage for LatentShift {
             for (j, other, _) in clouds.iter().filter(|(j, _, _)| j != i) {
                 ctx.check_cancelled()?;
                 let (x, y) = (Cloud::new(own, *dim), Cloud::new(other, *dim));
-                let epsilon = epsilon_relative
-                    * CostMatrix::<f64>::squared_euclidean(&x, &y)
-                        .mean()
-                        .max(1e-12);
+                let epsilon = epsilon_relative * x.mean_squared_distance(&y).max(1e-12);
                 let config = SinkhornConfig {
                     epsilon,
                     max_iterations,

@@ -538,23 +538,40 @@ report:
       select: { domain: 3, initial_velocity: zero }
 "#;
 
-/// Runs an experiment file with the built-in stages into `store` and builds its report.
-pub async fn run_and_report_builtin(file: &Path, store: &Path) -> xslider_reports::Report {
-    let engine = Engine::open(store, xslider_stages::builtin_stages())
+/// An engine on `store` with the built-in stages, as the binary opens one.
+pub async fn builtin_engine(store: &Path) -> Engine {
+    Engine::open(store, xslider_stages::builtin_stages())
         .await
-        .expect("open engine");
+        .expect("open engine")
+}
+
+/// Runs an experiment file with the built-in stages into `store`; the engine stays open so the
+/// test can read the registry.
+pub async fn run_builtin(
+    file: &Path,
+    store: &Path,
+    options: &RunOptions,
+) -> (Engine, Experiment, RunSummary) {
+    let engine = builtin_engine(store).await;
     let experiment = engine
         .load(file)
         .unwrap_or_else(|e| panic!("experiment should load: {e}"));
     let dag = Dag::expand(&experiment);
+    let summary = engine
+        .run(&experiment, &dag, options, None, CancellationToken::new())
+        .await
+        .expect("run");
+    (engine, experiment, summary)
+}
+
+/// Runs an experiment file with the built-in stages into `store` (2 jobs; every node must
+/// succeed) and builds its report.
+pub async fn run_and_report_builtin(file: &Path, store: &Path) -> xslider_reports::Report {
     let options = RunOptions {
         jobs: 2,
         ..RunOptions::default()
     };
-    let summary = engine
-        .run(&experiment, &dag, &options, None, CancellationToken::new())
-        .await
-        .expect("run");
+    let (engine, experiment, summary) = run_builtin(file, store, &options).await;
     assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
     let spec = experiment.report.as_ref().expect("a report section");
     let report =

@@ -60,9 +60,7 @@ async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_eval
     let h = Harness::new();
     let file = h.write("adapt.yaml", &experiment("[0]", "[augment, ot]"));
     let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
-    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
-        .await
-        .unwrap();
+    let engine = xslider_tests::builtin_engine(&h.store()).await;
     let metric = |node: &str, name: &str| {
         let registry = &engine.registry;
         let node = node.to_owned();
@@ -118,9 +116,7 @@ async fn the_k_lowest_domains_are_labelled_and_a_choice_made_twice_is_refused() 
     assert!(text.contains("labelled: 2"));
     let file = h.write("adapt.yaml", &text);
     xslider_tests::run_and_report_builtin(&file, &h.store()).await;
-    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
-        .await
-        .unwrap();
+    let engine = xslider_tests::builtin_engine(&h.store()).await;
     let (_, metrics) =
         xslider_tests::done_node(&engine.registry, "adapt", "adapted[method=augment]").await;
     let get = |name: &str| metrics.iter().find(|(n, _)| n == name).unwrap().1;
@@ -133,15 +129,8 @@ async fn the_k_lowest_domains_are_labelled_and_a_choice_made_twice_is_refused() 
         "      sources: [0]\n      labelled: 1\n",
     );
     let file = h.write("adapt.yaml", &both);
-    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
-        .await
-        .unwrap();
-    let exp = engine.load(&file).unwrap();
-    let dag = xslider_pipeline::Dag::expand(&exp);
-    let summary = engine
-        .run(&exp, &dag, &Default::default(), None, Default::default())
-        .await
-        .unwrap();
+    let (engine, _, summary) =
+        xslider_tests::run_builtin(&file, &h.store(), &Default::default()).await;
     assert_eq!(summary.exit_code(), 1);
     assert!(
         format!("{:?}", summary.failed).contains("give one"),
@@ -155,15 +144,8 @@ async fn the_k_lowest_domains_are_labelled_and_a_choice_made_twice_is_refused() 
 async fn sources_that_are_not_among_the_gathered_domains_are_refused() {
     let h = Harness::new();
     let file = h.write("adapt.yaml", &experiment("[5]", "[ot]"));
-    let engine = xslider_pipeline::Engine::open(&h.store(), xslider_stages::builtin_stages())
-        .await
-        .unwrap();
-    let exp = engine.load(&file).unwrap();
-    let dag = xslider_pipeline::Dag::expand(&exp);
-    let summary = engine
-        .run(&exp, &dag, &Default::default(), None, Default::default())
-        .await
-        .unwrap();
+    let (engine, _, summary) =
+        xslider_tests::run_builtin(&file, &h.store(), &Default::default()).await;
     assert_eq!(summary.exit_code(), 1);
     let failed = format!("{:?}", summary.failed);
     assert!(

@@ -78,6 +78,21 @@ fn headless(browser: &Path, profile: &Path, args: &[&str]) -> std::process::Outp
         .expect("chromium starts")
 }
 
+/// Writes the report's files and opens `index.html` in headless Chromium: the page's URL and
+/// the DOM Chromium rendered.
+fn rendered(browser: &Path, h: &Harness, report: &xslider_reports::Report) -> (String, String) {
+    let out = h.path("report");
+    xslider_reports::write_report(report, &out, "Generated for the browser test.").unwrap();
+    let page = format!("file://{}", out.join("index.html").display());
+    let dumped = headless(browser, &h.path("profile-dom"), &["--dump-dom", &page]);
+    assert!(
+        dumped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dumped.stderr)
+    );
+    (page, String::from_utf8(dumped.stdout).unwrap())
+}
+
 /// The text of each `<section ...>` of a class, from the rendered DOM.
 fn sections<'a>(dom: &'a str, class: &str) -> Vec<&'a str> {
     let opening = format!("<section class=\"{class}\"");
@@ -105,17 +120,7 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
     let file = h.write("page.yaml", EXPERIMENT);
     assert_eq!(h.run(&file).await.exit_code(), 0);
     let report = h.report(&file).await;
-    let out = h.path("report");
-    xslider_reports::write_report(&report, &out, "Generated for the browser test.").unwrap();
-    let page = format!("file://{}", out.join("index.html").display());
-
-    let dumped = headless(&browser, &h.path("profile-dom"), &["--dump-dom", &page]);
-    assert!(
-        dumped.status.success(),
-        "{}",
-        String::from_utf8_lossy(&dumped.stderr)
-    );
-    let dom = String::from_utf8(dumped.stdout).unwrap();
+    let (page, dom) = rendered(&browser, &h, &report);
     let matrices = sections(&dom, "figure matrix");
     assert_eq!(matrices.len(), 1, "{dom}");
     // 3 values x 2 modes, each a rendered <rect class="cell">.
@@ -184,16 +189,7 @@ async fn cdfs_bars_and_tracks_read_from_artifacts_render_in_headless_chromium() 
     let h = Harness::new();
     let file = h.write("artifacts.yaml", xslider_tests::SIMULATED_REPORT_EXPERIMENT);
     let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
-    let out = h.path("report");
-    xslider_reports::write_report(&report, &out, "Generated for the browser test.").unwrap();
-    let page = format!("file://{}", out.join("index.html").display());
-    let dumped = headless(&browser, &h.path("profile-dom"), &["--dump-dom", &page]);
-    assert!(
-        dumped.status.success(),
-        "{}",
-        String::from_utf8_lossy(&dumped.stderr)
-    );
-    let dom = String::from_utf8(dumped.stdout).unwrap();
+    let (_, dom) = rendered(&browser, &h, &report);
 
     let cdfs = sections(&dom, "figure cdf");
     assert_eq!(cdfs.len(), 2);

@@ -339,21 +339,8 @@ async fn run_real(
     experiment: &Path,
     store: &Path,
 ) -> (xslider_pipeline::Engine, xslider_pipeline::RunSummary) {
-    let engine = xslider_pipeline::Engine::open(store, xslider_stages::builtin_stages())
-        .await
-        .unwrap();
-    let exp = engine.load(experiment).unwrap_or_else(|e| panic!("{e}"));
-    let dag = xslider_pipeline::Dag::expand(&exp);
-    let summary = engine
-        .run(
-            &exp,
-            &dag,
-            &xslider_pipeline::RunOptions::default(),
-            None,
-            Default::default(),
-        )
-        .await
-        .unwrap();
+    let (engine, _, summary) =
+        xslider_tests::run_builtin(experiment, store, &Default::default()).await;
     (engine, summary)
 }
 
