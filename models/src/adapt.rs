@@ -30,6 +30,10 @@ pub struct AdaptationBatch<'a> {
     pub source_labels: &'a [f32],
     pub target_latents: &'a [f32],
     pub target_predictions: &'a [f32],
+    /// The continuous domain index of each sequence ([B]), where the model takes one; empty
+    /// otherwise.
+    pub source_index: &'a [f32],
+    pub target_index: &'a [f32],
 }
 
 /// An objective's loss and its gradients (None: zero) in the batch's layouts.

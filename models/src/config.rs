@@ -53,6 +53,11 @@ pub struct TrackerConfig {
     pub head: Head,
     /// Feed the previous estimate back into the regressor (the paper's explicit feedback).
     pub feedback: bool,
+    /// The last input channel is the sequence's continuous domain index `u`, constant over the
+    /// sequence (CIDA's encoder E(x, u)); an adapted step hands it to the objective. It enters
+    /// with the raw samples, where the lever arm acts on every one of them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub domain_index: bool,
 }
 
 impl Default for TrackerConfig {
@@ -69,6 +74,7 @@ impl Default for TrackerConfig {
             regressor_hidden: 64,
             head: Head::Cartesian,
             feedback: true,
+            domain_index: false,
         }
     }
 }
@@ -89,6 +95,11 @@ impl TrackerConfig {
             if value == 0 {
                 return Err(ModelError::Config(format!("{name} must be at least 1")));
             }
+        }
+        if self.domain_index && self.channels < 2 {
+            return Err(ModelError::Config(
+                "a domain index needs a sensor channel beside it".into(),
+            ));
         }
         if self.kernel.is_multiple_of(2) {
             return Err(ModelError::Config(format!(

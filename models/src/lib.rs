@@ -18,6 +18,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod device;
+pub mod discriminator;
 mod error;
 pub mod host_conv;
 pub mod host_gemm;

@@ -388,9 +388,7 @@ impl crate::train::SequenceModel for Tracker {
         objective: &mut dyn crate::adapt::AdaptationObjective,
     ) -> Result<(crate::train::Step, f64), crate::ModelError> {
         if !self.host_lstm {
-            return Err(crate::ModelError::Config(
-                "adapted training runs on the host kernels (the CPU device) in this build".into(),
-            ));
+            return Ok(self.tensor_adapted_step(p, source, target_inputs, objective));
         }
         Ok(Tracker::adapted_step(
             self,
@@ -403,6 +401,16 @@ impl crate::train::SequenceModel for Tracker {
 }
 
 impl Tracker {
+    /// Each sequence's domain index (the last channel of its first sample) where the tracker
+    /// takes one; empty otherwise.
+    pub fn domain_index(&self, x: &Tensor<3>) -> Vec<f32> {
+        if !self.config.domain_index {
+            return Vec::new();
+        }
+        let [b, _, c] = x.dims();
+        tensor_to_vec(x.clone().narrow(1, 0, 1).narrow(2, c - 1, 1).reshape([b]))
+    }
+
     /// One batch [B, T, C] forward on the host, kept for [`Tracker::host_gradients`].
     pub fn host_pass(&self, p: &Params, x: Tensor<3>) -> HostPass {
         let (top, tapes) = self.host_encoder(p, x);
@@ -459,6 +467,8 @@ impl Tracker {
         let (x, y) = source;
         let [b, t, _] = x.dims();
         let labels = swap_batch_and_time(&tensor_to_vec(y), b, t / self.config.window, 2);
+        let (source_index, target_index) =
+            (self.domain_index(&x), self.domain_index(&target_inputs));
         let source_pass = self.host_pass(p, x);
         let target_pass = self.host_pass(p, target_inputs);
         let (source_loss, mut d_source) =
@@ -475,6 +485,8 @@ impl Tracker {
             source_labels: &labels,
             target_latents: target_pass.latents(),
             target_predictions: &target_pass.prediction,
+            source_index: &source_index,
+            target_index: &target_index,
         });
         if let Some(extra) = &terms.d_source_predictions {
             d_source.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
@@ -497,6 +509,98 @@ impl Tracker {
             crate::train::Step {
                 loss: source_loss + terms.loss,
                 grads,
+            },
+            terms.loss,
+        )
+    }
+
+    /// The same step as tensor operations through burn's autodiff (the reference the host step
+    /// is tested against, and the path of devices without the host kernels): the objective sees
+    /// the same host values, and its gradients enter the backward pass as the constant
+    /// coefficients of a linear term, `sum(z * dL/dz)`, whose gradient they are.
+    pub fn tensor_adapted_step(
+        &self,
+        p: &Params,
+        source: (Tensor<3>, Tensor<3>),
+        target_inputs: Tensor<3>,
+        objective: &mut dyn crate::adapt::AdaptationObjective,
+    ) -> (crate::train::Step, f64) {
+        let (x, y) = source;
+        let (source_index, target_index) =
+            (self.domain_index(&x), self.domain_index(&target_inputs));
+        let states = x.dims()[1] / self.config.window;
+        let (b, bt) = (x.dims()[0], target_inputs.dims()[0]);
+        let source_latents = self.encode(p, x);
+        let target_latents = self.encode(p, target_inputs);
+        let source_prediction = self.regress(p, source_latents.clone());
+        let target_prediction = self.regress(p, target_latents.clone());
+        let time_major = |latents: &[Tensor<2>]| -> Vec<f32> {
+            latents
+                .iter()
+                .flat_map(|z| tensor_to_vec(z.clone()))
+                .collect()
+        };
+        let (zs, zt) = (time_major(&source_latents), time_major(&target_latents));
+        let ps = swap_batch_and_time(&tensor_to_vec(source_prediction.clone()), b, states, 2);
+        let pt = swap_batch_and_time(&tensor_to_vec(target_prediction.clone()), bt, states, 2);
+        let labels = swap_batch_and_time(&tensor_to_vec(y.clone()), b, states, 2);
+        let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
+            latent: self.config.latent,
+            target_scale: self.target_scale,
+            source_steps: states,
+            source_batch: b,
+            target_steps: states,
+            target_batch: bt,
+            source_latents: &zs,
+            source_predictions: &ps,
+            source_labels: &labels,
+            target_latents: &zt,
+            target_predictions: &pt,
+            source_index: &source_index,
+            target_index: &target_index,
+        });
+        let mut loss = crate::train::scaled_mse(source_prediction.clone(), y, self.target_scale);
+        let source_value = loss.clone().into_scalar::<f32>() as f64;
+        let z = self.config.latent;
+        let linear_in_latents = |latents: &[Tensor<2>], g: &Option<Vec<f32>>, batch: usize| {
+            g.as_ref().map(|g| {
+                step_tensors(g, states, batch, z, &p.device)
+                    .into_iter()
+                    .zip(latents)
+                    .map(|(g, z)| (z.clone() * g).sum())
+                    .reduce(|a, b| a + b)
+                    .expect("at least one state")
+            })
+        };
+        let linear_in_predictions = |prediction: &Tensor<3>, g: &Option<Vec<f32>>, batch: usize| {
+            g.as_ref().map(|g| {
+                let g = Tensor::<3>::from_data(
+                    TensorData::new(swap_batch_and_time(g, states, batch, 2), [batch, states, 2]),
+                    &p.device,
+                );
+                (prediction.clone() * g).sum()
+            })
+        };
+        for term in [
+            linear_in_latents(&source_latents, &terms.d_source_latents, b),
+            linear_in_latents(&target_latents, &terms.d_target_latents, bt),
+            linear_in_predictions(&source_prediction, &terms.d_source_predictions, b),
+            linear_in_predictions(&target_prediction, &terms.d_target_predictions, bt),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            loss = loss + term;
+        }
+        let grads = loss.backward();
+        (
+            crate::train::Step {
+                loss: source_value + terms.loss,
+                grads: p
+                    .entries
+                    .iter()
+                    .map(|param| param.value.grad(&grads).map(|g| g.without_autodiff()))
+                    .collect(),
             },
             terms.loss,
         )

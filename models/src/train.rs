@@ -177,6 +177,9 @@ pub struct EpochRecord {
     pub grad_norm_mean: f64,
     /// Batches whose gradient norm exceeded the clipping threshold.
     pub clipped_batches: usize,
+    /// The adaptation objective's share of the training loss (0 without one).
+    #[serde(default)]
+    pub adaptation_loss: f64,
 }
 
 /// The loop's state between epochs: everything a resumed run needs besides the tensors.
@@ -501,6 +504,7 @@ pub fn fit_with<M: SequenceModel>(
         let mut order = train_idx.clone();
         rng.shuffle(&mut order);
         let (mut loss_sum, mut norm_sum, mut clipped) = (0.0, 0.0, 0);
+        let mut adaptation_sum = 0.0;
         for (b, chunk) in order.chunks(cfg.batch_size).enumerate() {
             hooks.batch(epoch, b, batches)?;
             let tracked = params.tracked();
@@ -517,9 +521,10 @@ pub fn fit_with<M: SequenceModel>(
                 Some(a) => {
                     let chosen = target_batch(a.target.len(), chunk.len(), cfg.seed, epoch, b);
                     let xt = a.target.input_batch(&chosen, &tracked.device);
-                    model
-                        .adapted_step(&tracked, (x, y), xt, &mut *a.objective)?
-                        .0
+                    let (step, share) =
+                        model.adapted_step(&tracked, (x, y), xt, &mut *a.objective)?;
+                    adaptation_sum += share * chunk.len() as f64;
+                    step
                 }
             };
             let value = step.loss;
@@ -595,6 +600,7 @@ pub fn fit_with<M: SequenceModel>(
             learning_rate: lr,
             grad_norm_mean: norm_sum / batches as f64,
             clipped_batches: clipped,
+            adaptation_loss: adaptation_sum / train_idx.len() as f64,
         };
         state.history.push(record.clone());
         state.rng_state = rng.state();

@@ -1,9 +1,11 @@
 //! Behaviour of the learners: shapes, gradient flow, fitting, determinism, checkpoints.
 
 use burn::tensor::{Distribution, TensorData};
+use xslider_models::adapt::{AdaptationBatch, AdaptationObjective};
 use xslider_models::checkpoint;
 use xslider_models::config::Schedule;
 use xslider_models::data::SequenceSet;
+use xslider_models::discriminator::{DomainDiscriminator, DomainDiscriminatorConfig};
 use xslider_models::params::tensor_to_vec;
 use xslider_models::rng::SplitMix64;
 use xslider_models::ronin::Ronin;
@@ -30,6 +32,7 @@ fn tiny(head: Head) -> TrackerConfig {
         regressor_hidden: 8,
         head,
         feedback: true,
+        domain_index: false,
     }
 }
 
@@ -525,15 +528,15 @@ fn the_host_encoder_step_equals_the_tensor_step() {
     assert_same_steps(&model, &host, &params, &toy_data(3, 6, 4, 18), 3, "RoNIN");
 }
 
-/// The adapted step's loss at the given parameter values: source MSE plus the OT objective.
+/// The adapted step's loss at the given parameter values: source MSE plus a fresh objective.
 fn adapted_loss(
     model: &Tracker,
     params: &Params,
     data: &SequenceSet,
-    config: &xslider_models::adapt::JointOtConfig,
+    objective: &dyn Fn() -> Box<dyn AdaptationObjective>,
 ) -> (train::Step, f64) {
     let (source, target): (Vec<usize>, Vec<usize>) = ((0..4).collect(), (4..8).collect());
-    let mut objective = xslider_models::adapt::JointOt::new(config.clone());
+    let mut objective = objective();
     model.adapted_step(
         params,
         (
@@ -541,8 +544,45 @@ fn adapted_loss(
             data.target_batch(&source, &cpu()),
         ),
         data.input_batch(&target, &cpu()),
-        &mut objective,
+        &mut *objective,
     )
+}
+
+fn joint_ot(
+    config: xslider_models::adapt::JointOtConfig,
+) -> impl Fn() -> Box<dyn AdaptationObjective> {
+    move || Box::new(xslider_models::adapt::JointOt::new(config.clone()))
+}
+
+/// The sequences with one more input channel: each one's domain index.
+fn with_index(data: &SequenceSet, index: impl Fn(usize) -> f32) -> SequenceSet {
+    let mut inputs = Vec::with_capacity(data.inputs.len() / data.channels * (data.channels + 1));
+    for (q, sequence) in data
+        .inputs
+        .chunks_exact(data.channels * data.samples)
+        .enumerate()
+    {
+        for sample in sequence.chunks_exact(data.channels) {
+            inputs.extend_from_slice(sample);
+            inputs.push(index(q));
+        }
+    }
+    SequenceSet::new(
+        data.channels + 1,
+        data.samples,
+        data.states,
+        inputs,
+        data.targets.clone(),
+    )
+    .unwrap()
+}
+
+fn indexed_tiny() -> TrackerConfig {
+    TrackerConfig {
+        channels: 10,
+        domain_index: true,
+        ..tiny(Head::Cartesian)
+    }
 }
 
 #[test]
@@ -568,7 +608,37 @@ fn the_adapted_step_gradient_equals_finite_differences_through_the_whole_model()
             lambda_t,
             ..Default::default()
         };
-        check_adapted_gradient(&model, &params, &data, &config);
+        let name = format!("{config:?}");
+        check_adapted_gradient(&model, &params, &data, &joint_ot(config), &name);
+    }
+}
+
+#[test]
+fn the_cida_and_pcida_gradients_equal_finite_differences_through_the_whole_model() {
+    // Sources at index 0 and 0.25, targets at 0.75 and 1: the discriminator (fixed: no update
+    // inside the step, so that the loss is a function of the tracker's parameters) regresses
+    // the index from latents of an encoder that also reads it.
+    let data = with_index(&toy_data(8, 6, 4, 31), |q| [0.0, 0.25, 0.75, 1.0][q / 2]);
+    let (model, params) = Tracker::new(indexed_tiny(), 15, &cpu());
+    let mut model = model.with_host_lstm(true);
+    model.set_target_scale([0.05, 0.1]);
+    for probabilistic in [false, true] {
+        let config = DomainDiscriminatorConfig {
+            probabilistic,
+            steps: 0,
+            max_points: 1000,
+            hidden: 12,
+            // A weight that makes the adversarial term's gradient comparable with the source
+            // loss's, so that the check sees it.
+            weight: 50.0,
+            seed: 3,
+            ..Default::default()
+        };
+        let name = format!("{config:?}");
+        let make = move || -> Box<dyn AdaptationObjective> {
+            Box::new(DomainDiscriminator::new(config.clone()))
+        };
+        check_adapted_gradient(&model, &params, &data, &make, &name);
     }
 }
 
@@ -576,10 +646,11 @@ fn check_adapted_gradient(
     model: &Tracker,
     params: &Params,
     data: &SequenceSet,
-    config: &xslider_models::adapt::JointOtConfig,
+    objective: &dyn Fn() -> Box<dyn AdaptationObjective>,
+    config: &str,
 ) {
-    let (step, ot_loss) = adapted_loss(model, params, data, config);
-    assert!(ot_loss > 0.0 && ot_loss.is_finite(), "{ot_loss}");
+    let (step, ot_loss) = adapted_loss(model, params, data, objective);
+    assert!(ot_loss != 0.0 && ot_loss.is_finite(), "{ot_loss}");
     // The plain step's loss is the source MSE alone; the adapted one adds the objective.
     let plain = model.train_step(
         &params,
@@ -628,7 +699,7 @@ fn check_adapted_gradient(
                 moved[i][k] += delta;
                 let mut p = params.clone();
                 p.set_host(moved).unwrap();
-                adapted_loss(model, &p, data, config).0.loss
+                adapted_loss(model, &p, data, objective).0.loss
             };
             let numeric = (at(h) - at(-h)) / (2.0 * f64::from(h));
             let g = f64::from(analytic[k]);
@@ -777,4 +848,215 @@ fn a_killed_adapted_training_resumes_with_its_objective_state_to_the_same_bits()
         "resumed == uninterrupted, bit for bit"
     );
     assert_eq!(resumed.history, once.history);
+}
+
+/// A batch of free latents (no encoder): `n` source states at index 0 and `n` target states at
+/// index 1, one state per sequence.
+fn free_batch<'a>(
+    latents: &'a (Vec<f32>, Vec<f32>),
+    labels: &'a [f32],
+    index: &'a (Vec<f32>, Vec<f32>),
+    dim: usize,
+) -> AdaptationBatch<'a> {
+    let n = index.0.len();
+    AdaptationBatch {
+        latent: dim,
+        target_scale: [1.0, 1.0],
+        source_steps: 1,
+        source_batch: n,
+        target_steps: 1,
+        target_batch: n,
+        source_latents: &latents.0,
+        source_predictions: labels,
+        source_labels: labels,
+        target_latents: &latents.1,
+        target_predictions: labels,
+        source_index: &index.0,
+        target_index: &index.1,
+    }
+}
+
+/// A fresh discriminator fitted for `steps` on fixed latents: its `L_D` before and after.
+fn probe_fit(batch: &AdaptationBatch<'_>, probabilistic: bool, steps: usize) -> (f64, f64) {
+    let mut probe = DomainDiscriminator::new(DomainDiscriminatorConfig {
+        probabilistic,
+        weight: 0.0,
+        learning_rate: 3e-3,
+        seed: 99,
+        ..Default::default()
+    });
+    let mut first = f64::NAN;
+    for k in 0..steps {
+        probe.evaluate(batch);
+        if k == 0 {
+            first = probe.last.as_ref().unwrap().loss_before;
+        }
+    }
+    (first, probe.last.unwrap().loss_after)
+}
+
+#[test]
+fn the_discriminators_learn_the_index_from_latents_that_carry_it_and_a_fixed_one_stays_fixed() {
+    // Latents that carry the index along their first axis, beside noise.
+    let (n, dim) = (64, 8);
+    let mut rng = SplitMix64::new(4);
+    let mut draw = |u: f32| -> Vec<f32> {
+        (0..n * dim)
+            .map(|i| {
+                let noise = rng.uniform() as f32 - 0.5;
+                if i % dim == 0 {
+                    u + 0.3 * noise
+                } else {
+                    noise
+                }
+            })
+            .collect()
+    };
+    let latents = (draw(0.0), draw(1.0));
+    let index = (vec![0.0f32; n], vec![1.0f32; n]);
+    let labels = vec![0.0f32; 2 * n];
+    let batch = free_batch(&latents, &labels, &index, dim);
+    for probabilistic in [false, true] {
+        let (before, fitted) = probe_fit(&batch, probabilistic, 400);
+        assert!(
+            fitted < before - 0.1,
+            "probabilistic {probabilistic}: a discriminator learns the index: {before} -> {fitted}"
+        );
+        let mut fixed = DomainDiscriminator::new(DomainDiscriminatorConfig {
+            probabilistic,
+            steps: 0,
+            ..Default::default()
+        });
+        let first = fixed.evaluate(&batch).loss;
+        for _ in 0..3 {
+            assert_eq!(fixed.evaluate(&batch).loss, first);
+        }
+    }
+}
+
+#[test]
+fn a_killed_cida_training_resumes_with_its_discriminator_to_the_same_bits() {
+    let source = with_index(&toy_data(10, 5, 4, 8), |_| 0.0);
+    let target = with_index(&shifted_toy_data(10, 5, 4, 9, 1.6, 0.4), |_| 1.0);
+    let cfg = quick_config(4);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("checkpoint.safetensors");
+    let run = |checkpoint: Option<&std::path::Path>, hooks: &mut dyn TrainHooks<Tracker>| {
+        let (model, mut params) = Tracker::new(indexed_tiny(), 9, &cpu());
+        let mut model = model.with_host_lstm(true);
+        let mut objective = DomainDiscriminator::new(DomainDiscriminatorConfig {
+            probabilistic: true,
+            ..Default::default()
+        });
+        let outcome = train::fit_with(
+            &mut model,
+            &mut params,
+            &source,
+            Some(train::Adaptation {
+                target: &target,
+                objective: &mut objective,
+            }),
+            &cfg,
+            "cida",
+            checkpoint,
+            hooks,
+        );
+        outcome.map(|o| (o, params.to_host(), objective.state()))
+    };
+    let (once, uninterrupted, state) = run(None, &mut NoHooks).unwrap();
+    assert!(!state.is_null());
+    let killed = run(Some(&path), &mut KillAfter { after: 2 });
+    assert!(matches!(killed, Err(ModelError::Cancelled)));
+    let (resumed, resumed_params, resumed_state) = run(Some(&path), &mut NoHooks).unwrap();
+    assert_eq!(resumed.resumed_from_epoch, Some(2));
+    assert_eq!(
+        resumed_state, state,
+        "the discriminator came back from the checkpoint"
+    );
+    assert_eq!(
+        resumed_params, uninterrupted,
+        "resumed == uninterrupted, bit for bit"
+    );
+    assert_eq!(resumed.history, once.history);
+    assert!(
+        once.history.iter().all(|r| r.adaptation_loss != 0.0),
+        "{:?}",
+        once.history
+    );
+}
+
+#[test]
+fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
+    let data = with_index(&toy_data(8, 6, 4, 31), |q| [0.0, 0.25, 0.75, 1.0][q / 2]);
+    let (reference, params) = Tracker::new(indexed_tiny(), 15, &cpu());
+    let mut reference = reference.with_host_lstm(false);
+    reference.set_target_scale([0.05, 0.1]);
+    let host = reference.clone().with_host_lstm(true);
+    let objectives: Vec<(&str, Box<dyn Fn() -> Box<dyn AdaptationObjective>>)> = vec![
+        ("ot", Box::new(joint_ot(Default::default()))),
+        (
+            "ot, latents debiased",
+            Box::new(joint_ot(xslider_models::adapt::JointOtConfig {
+                debias_latents_only: true,
+                ..Default::default()
+            })),
+        ),
+        (
+            "cida",
+            Box::new(|| Box::new(DomainDiscriminator::new(Default::default()))),
+        ),
+        (
+            "pcida",
+            Box::new(|| {
+                Box::new(DomainDiscriminator::new(DomainDiscriminatorConfig {
+                    probabilistic: true,
+                    ..Default::default()
+                }))
+            }),
+        ),
+    ];
+    let (source, target): (Vec<usize>, Vec<usize>) = ((0..4).collect(), (4..8).collect());
+    for (what, objective) in objectives {
+        let step = |model: &Tracker| {
+            let tracked = params.tracked();
+            let mut objective = objective();
+            SequenceModel::adapted_step(
+                model,
+                &tracked,
+                (
+                    data.input_batch(&source, &tracked.device),
+                    data.target_batch(&source, &tracked.device),
+                ),
+                data.input_batch(&target, &tracked.device),
+                &mut *objective,
+            )
+            .unwrap()
+        };
+        let ((expected, expected_share), (got, got_share)) = (step(&reference), step(&host));
+        assert!(expected_share != 0.0, "{what}: the objective adds a term");
+        assert!(
+            (expected_share - got_share).abs() < 1e-5 * expected_share.abs().max(1.0),
+            "{what}: objective {expected_share} vs {got_share}"
+        );
+        assert!(
+            (expected.loss - got.loss).abs() < 1e-5 * expected.loss.abs().max(1.0),
+            "{what}: loss {} vs {}",
+            expected.loss,
+            got.loss
+        );
+        for (i, (r, o)) in expected.grads.into_iter().zip(got.grads).enumerate() {
+            let (r, o) = (tensor_to_vec(r.unwrap()), tensor_to_vec(o.unwrap()));
+            let scale = r.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
+            let worst = r
+                .iter()
+                .zip(&o)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst / scale < 1e-3,
+                "{what}: gradient of {} differs by {worst} (scale {scale})",
+                params.entries[i].name
+            );
+        }
+    }
 }

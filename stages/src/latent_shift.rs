@@ -125,12 +125,12 @@ impl Stage for LatentShift {
         let epsilon_relative = ctx.float("epsilon_relative")?;
         let max_iterations = ctx.int("max_iterations")? as usize;
         let device = xslider_models::Device::flex();
-        let mut segments: Vec<(i64, std::path::PathBuf)> = ctx
+        let mut segments: Vec<(i64, xslider_pipeline::InputArtifacts)> = ctx
             .input("segments")?
             .iter()
-            .map(|i| Ok((domain_of(i)?, i.path("test")?.to_owned())))
+            .map(|i| Ok((domain_of(i)?, i.clone())))
             .collect::<Result<_, StageError>>()?;
-        segments.sort();
+        segments.sort_by_key(|(d, _)| *d);
         let mut models: Vec<(i64, std::path::PathBuf)> = ctx
             .input("models")?
             .iter()
@@ -145,8 +145,8 @@ impl Stage for LatentShift {
                 load_model(model_path, &device).map_err(StagesError::into_stage_error)?;
             let clouds: Vec<(i64, Vec<f64>, usize)> = segments
                 .iter()
-                .map(|(j, path)| {
-                    let (_, data) = model_inputs(&card, path)?;
+                .map(|(j, segmentation)| {
+                    let (_, data) = model_inputs(&card, segmentation, "test")?;
                     let (z, dim) = latents(&model, &params, &data, points)?;
                     Ok((*j, z, dim))
                 })

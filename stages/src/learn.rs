@@ -26,6 +26,7 @@ use arrow::record_batch::RecordBatch;
 use serde::{Deserialize, Serialize};
 use xslider_models::checkpoint::{self, HostTensor};
 use xslider_models::data::SequenceSet;
+use xslider_models::discriminator::{DomainDiscriminator, DomainDiscriminatorConfig};
 use xslider_models::ronin::Ronin;
 use xslider_models::tracker::Tracker;
 use xslider_models::train::{self, EpochRecord, SequenceModel, TrainHooks, TrainOutcome};
@@ -314,6 +315,39 @@ pub struct ModelCard {
     pub window: usize,
     pub samples: usize,
     pub training: TrainingSummary,
+    /// The domain index the model takes as its last input channel (CIDA, PCIDA).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub domain_index: Option<DomainIndex>,
+}
+
+/// The continuous domain index a model takes: the slider index mapped linearly onto [0, 1]
+/// over the domains its training gathered (`first` to 0, `last` to 1), so that it is
+/// normalised as in CIDA's reference (`angle / 360`, `domain / 8`). Other domains extrapolate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DomainIndex {
+    pub first: i64,
+    pub last: i64,
+}
+
+impl DomainIndex {
+    pub fn of(&self, domain: i64) -> f32 {
+        if self.last == self.first {
+            return 0.0;
+        }
+        ((domain - self.first) as f64 / (self.last - self.first) as f64) as f32
+    }
+}
+
+/// Normalised inputs [n, T, C] with one more channel: each sequence's domain index.
+fn with_domain_index(values: &[f32], channels: usize, samples: usize, index: &[f32]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(values.len() + index.len() * samples);
+    for (sequence, &u) in values.chunks_exact(channels * samples).zip(index) {
+        for sample in sequence.chunks_exact(channels) {
+            out.extend_from_slice(sample);
+            out.push(u);
+        }
+    }
+    out
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -453,8 +487,10 @@ pub fn save_model(path: &Path, card: &ModelCard, params: &Params) -> Result<(), 
 /// normalisation, its targets in the model's form.
 pub(crate) fn model_inputs(
     card: &ModelCard,
-    split_path: &Path,
+    segments: &InputArtifacts,
+    split_name: &str,
 ) -> Result<(SplitTable, SequenceSet), StageError> {
+    let split_path = segments.path(split_name)?;
     let columns = split_columns(card.input_frame, &card.normalisation.channels);
     let split = SplitTable::read(split_path, &columns).map_err(|e| match e {
         StagesError::BadColumn { column, .. } => StageError::bad_input(format!(
@@ -473,11 +509,23 @@ pub(crate) fn model_inputs(
         )));
     }
     let raw = raw_inputs(&split, card.input_frame, &card.normalisation.channels);
+    let mut channels = card.normalisation.channels.len();
+    let mut values = normalise(&raw, &card.normalisation);
+    if let Some(index) = &card.domain_index {
+        let domain = input_domain(segments).map_err(|e| {
+            StageError::bad_input(format!(
+                "the model takes the domain index as an input (CIDA, PCIDA): {e}"
+            ))
+        })?;
+        let u = vec![index.of(domain); split.ids.len()];
+        values = with_domain_index(&values, channels, split.length, &u);
+        channels += 1;
+    }
     let data = SequenceSet::new(
-        card.normalisation.channels.len(),
+        channels,
         split.length,
         split.length / card.window,
-        normalise(&raw, &card.normalisation),
+        values,
         targets(&split, card.target, card.window),
     )
     .map_err(|e| StagesError::from(e).into_stage_error())?;
@@ -633,6 +681,8 @@ struct StageHooks<'c, 'a> {
     epoch_started: std::time::Instant,
     /// Wall time of each epoch this execution ran, by epoch.
     epoch_seconds: Vec<(usize, f64)>,
+    /// An adapted training, whose objective's share of the loss is a series too.
+    adapted: bool,
 }
 
 impl<M> TrainHooks<M> for StageHooks<'_, '_> {
@@ -650,6 +700,9 @@ impl<M> TrainHooks<M> for StageHooks<'_, '_> {
         self.ctx.series("validation_loss", step, r.validation_loss);
         self.ctx.series("learning_rate", step, r.learning_rate);
         self.ctx.series("grad_norm", step, r.grad_norm_mean);
+        if self.adapted {
+            self.ctx.series("adaptation_loss", step, r.adaptation_loss);
+        }
         // One readable line per epoch in the node's log.
         tracing::info!(
             "epoch {}/{}: train_loss {:.5} validation_loss {:.5} learning_rate {:.2e} grad_norm {:.3} clipped_batches {} ({:.1} s)",
@@ -710,6 +763,7 @@ struct AdaptationPlan {
     /// The labelled domains (values of the inputs' `domain` axis).
     sources: Vec<i64>,
     ot: xslider_models::adapt::JointOtConfig,
+    discriminator: DomainDiscriminatorConfig,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -719,6 +773,21 @@ enum AdaptationMethod {
     Augment,
     /// The paper's optimal-transport adaptation to the unlabelled domains.
     Ot,
+    /// Continuously indexed domain adaptation: a discriminator regresses the domain index.
+    Cida,
+    /// Its probabilistic variant: the discriminator predicts the index's mean and variance.
+    Pcida,
+}
+
+impl AdaptationMethod {
+    /// Whether the method trains on the unlabelled domains' inputs.
+    fn uses_targets(self) -> bool {
+        self != AdaptationMethod::Augment
+    }
+    /// Whether the encoder takes the domain index.
+    fn indexed(self) -> bool {
+        matches!(self, AdaptationMethod::Cida | AdaptationMethod::Pcida)
+    }
 }
 
 /// The domain of a gathered segmentation input.
@@ -748,18 +817,28 @@ fn run_training(
     run_training_with(ctx, architecture, target, frame, channels, window, None)
 }
 
-/// The pooled training splits of some segmentation inputs: raw inputs, targets and the
-/// sequence length (0 where none holds a sequence).
+/// The pooled training splits of some segmentation inputs.
+struct Pooled {
+    /// Raw inputs [n, T, C].
+    raw: Vec<f64>,
+    targets: Vec<f32>,
+    /// Samples per sequence (0 where no input holds a sequence).
+    samples: usize,
+    /// Each sequence's input, by its position in the inputs.
+    input_of: Vec<usize>,
+}
+
 fn pooled_splits(
     inputs: &[&InputArtifacts],
     frame: InputFrame,
     channels: &[String],
     target: Target,
     window: usize,
-) -> Result<(Vec<f64>, Vec<f32>, usize), StageError> {
+) -> Result<Pooled, StageError> {
     let channel_refs = split_columns(frame, channels);
     let (mut raw, mut raw_targets, mut samples) = (Vec::new(), Vec::new(), 0);
-    for input in inputs {
+    let mut input_of = Vec::new();
+    for (position, input) in inputs.iter().enumerate() {
         let split = SplitTable::read(input.path("train")?, &channel_refs)
             .map_err(StagesError::into_stage_error)?;
         if split.ids.is_empty() {
@@ -780,14 +859,20 @@ fn pooled_splits(
         }
         raw.extend(raw_inputs(&split, frame, channels));
         raw_targets.extend(targets(&split, target, window));
+        input_of.extend(std::iter::repeat_n(position, split.ids.len()));
     }
-    Ok((raw, raw_targets, samples))
+    Ok(Pooled {
+        raw,
+        targets: raw_targets,
+        samples,
+        input_of,
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
 fn run_training_with(
     ctx: &mut StageContext<'_>,
-    architecture: Architecture,
+    mut architecture: Architecture,
     target: Target,
     frame: InputFrame,
     channels: Vec<String>,
@@ -823,44 +908,88 @@ fn run_training_with(
         }
     };
     let unlabelled_domains = unlabelled.len();
-    let (raw, raw_targets, samples) = pooled_splits(&labelled, frame, &channels, target, window)?;
+    let pooled = pooled_splits(&labelled, frame, &channels, target, window)?;
+    let samples = pooled.samples;
     if samples == 0 {
         return Err(StageError::bad_input(
             "the training splits hold no sequence",
         ));
     }
-    let normalisation = normalisation_of(&raw, &channels, frame);
+    let normalisation = normalisation_of(&pooled.raw, &channels, frame);
+    // CIDA's encoder takes the domain index: one more input channel, mapped onto [0, 1] over
+    // every gathered domain, labelled or not.
+    let domain_index = match &adaptation {
+        Some(plan) if plan.method.indexed() => {
+            let domains = labelled
+                .iter()
+                .chain(&unlabelled)
+                .map(|i| input_domain(i))
+                .collect::<Result<Vec<_>, _>>()?;
+            let index = DomainIndex {
+                first: *domains.iter().min().expect("a labelled input"),
+                last: *domains.iter().max().expect("a labelled input"),
+            };
+            if let Architecture::Tracker(config) = &mut architecture {
+                config.channels += 1;
+                config.domain_index = true;
+            }
+            Some(index)
+        }
+        _ => None,
+    };
+    // Normalised inputs, with the index channel where the model takes one.
+    let model_values =
+        |pooled: &Pooled, inputs: &[&InputArtifacts]| -> Result<Vec<f32>, StageError> {
+            let values = normalise(&pooled.raw, &normalisation);
+            match &domain_index {
+                None => Ok(values),
+                Some(index) => {
+                    let u = pooled
+                        .input_of
+                        .iter()
+                        .map(|&i| Ok(index.of(input_domain(inputs[i])?)))
+                        .collect::<Result<Vec<f32>, StageError>>()?;
+                    Ok(with_domain_index(
+                        &values,
+                        channels.len(),
+                        pooled.samples,
+                        &u,
+                    ))
+                }
+            }
+        };
+    let model_channels = channels.len() + usize::from(domain_index.is_some());
     let data = SequenceSet::new(
-        channels.len(),
+        model_channels,
         samples,
         samples / window,
-        normalise(&raw, &normalisation),
-        raw_targets,
+        model_values(&pooled, &labelled)?,
+        pooled.targets.clone(),
     )
     .map_err(|e| StagesError::from(e).into_stage_error())?;
-    drop(raw);
+    drop(pooled);
     let target_data = match &adaptation {
-        Some(plan) if plan.method == AdaptationMethod::Ot => {
-            let (raw, _, target_samples) =
-                pooled_splits(&unlabelled, frame, &channels, target, window)?;
-            if target_samples == 0 {
+        Some(plan) if plan.method.uses_targets() => {
+            let pooled = pooled_splits(&unlabelled, frame, &channels, target, window)?;
+            if pooled.samples == 0 {
                 return Err(StageError::bad_input(
                     "the unlabelled domains' training splits hold no sequence to adapt to",
                 ));
             }
-            if target_samples != samples {
+            if pooled.samples != samples {
                 return Err(StageError::bad_input(format!(
-                    "source sequences have {samples} samples, target sequences {target_samples}"
+                    "source sequences have {samples} samples, target sequences {}",
+                    pooled.samples
                 )));
             }
-            let n = raw.len() / (channels.len() * samples);
+            let n = pooled.input_of.len();
             let states = samples / window;
             Some(
                 SequenceSet::new(
-                    channels.len(),
+                    model_channels,
                     samples,
                     states,
-                    normalise(&raw, &normalisation),
+                    model_values(&pooled, &unlabelled)?,
                     vec![0.0; n * states * 2],
                 )
                 .map_err(|e| StagesError::from(e).into_stage_error())?,
@@ -905,16 +1034,22 @@ fn run_training_with(
             epochs,
             epoch_started: std::time::Instant::now(),
             epoch_seconds: Vec::new(),
+            adapted: target_data.is_some(),
         };
-        let mut objective = xslider_models::adapt::JointOt::new(
-            adaptation
-                .as_ref()
-                .map(|a| a.ot.clone())
-                .unwrap_or_default(),
-        );
+        let mut objective: Box<dyn xslider_models::adapt::AdaptationObjective> = match &adaptation {
+            Some(plan) if plan.method.indexed() => {
+                Box::new(DomainDiscriminator::new(DomainDiscriminatorConfig {
+                    probabilistic: plan.method == AdaptationMethod::Pcida,
+                    seed: cfg.seed,
+                    ..plan.discriminator.clone()
+                }))
+            }
+            Some(plan) => Box::new(xslider_models::adapt::JointOt::new(plan.ot.clone())),
+            None => Box::new(xslider_models::adapt::JointOt::new(Default::default())),
+        };
         let with = target_data.as_ref().map(|target| train::Adaptation {
             target,
-            objective: &mut objective,
+            objective: &mut *objective,
         });
         train::fit_with(
             &mut model,
@@ -959,6 +1094,7 @@ fn run_training_with(
         target_scale: model.target_scale(),
         window,
         samples,
+        domain_index,
         training: TrainingSummary {
             config: cfg,
             epochs_run: outcome.epochs_run,
@@ -1072,6 +1208,7 @@ fn tracker_setup(
             regressor_hidden: ctx.int("regressor_hidden")? as usize,
             head,
             feedback: ctx.boolean("feedback")?,
+            domain_index: false,
         };
         config
             .validate()
@@ -1093,7 +1230,8 @@ impl Stage for AdaptTracker {
         "adapt-tracker"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: CIDA and PCIDA; the objective's share of the loss per epoch.
+        2
     }
     fn doc(&self) -> &'static str {
         "The deep inertial tracker trained on the labelled source domains (`sources`, values of the gathered segmentations' `domain` axis) and, with `method: ot`, adapted to the other domains' unlabelled training sequences by the paper's Algorithm 1 (the debiased Sinkhorn divergence on DeepJDOT's joint cost); `method: augment` is the multi-domain augmentation baseline on the sources alone. Normalisation and model selection use the sources' data only."
@@ -1101,11 +1239,12 @@ impl Stage for AdaptTracker {
     fn params(&self) -> Vec<ParamSpec> {
         let mut params = TrainTracker.params();
         let defaults = xslider_models::adapt::JointOtConfig::default();
+        let discriminator = DomainDiscriminatorConfig::default();
         params.extend([
             ParamSpec::choice(
                 "method",
-                &["augment", "ot"],
-                "augment: the pooled sources alone; ot: optimal-transport adaptation to the other domains",
+                &["augment", "ot", "cida", "pcida"],
+                "augment: the pooled sources alone; ot: optimal-transport adaptation to the other domains; cida, pcida: a discriminator regresses the domain index the encoder also takes (PCIDA: its mean and variance)",
             )
             .default_str("ot"),
             ParamSpec::list(
@@ -1156,6 +1295,46 @@ impl Stage for AdaptTracker {
                 "the self problems on the joint points, or on the latents alone",
             )
             .default_str("joint"),
+            ParamSpec::float(
+                "cida_weight",
+                "CIDA's lambda: the encoder minimises the source loss minus this times the discriminator's loss",
+            )
+            .default_float(discriminator.weight)
+            .range(Some(0.0), None),
+            ParamSpec::int("discriminator_hidden", "width of the discriminator's hidden layers")
+                .default_int(discriminator.hidden as i64)
+                .range(Some(1.0), None),
+            ParamSpec::int("discriminator_layers", "hidden layers of the discriminator")
+                .default_int(discriminator.hidden_layers as i64)
+                .range(Some(0.0), None),
+            ParamSpec::float(
+                "discriminator_learning_rate",
+                "the discriminator's Adam learning rate",
+            )
+            .default_float(discriminator.learning_rate)
+            .range(Some(0.0), None),
+            ParamSpec::int(
+                "discriminator_steps",
+                "discriminator updates per training step",
+            )
+            .default_int(discriminator.steps as i64)
+            .range(Some(0.0), None),
+            ParamSpec::int(
+                "discriminator_points",
+                "states of each batch the discriminator sees (every k-th, time major)",
+            )
+            .default_int(discriminator.max_points as i64)
+            .range(Some(1.0), None),
+            ParamSpec::float(
+                "log_variance_min",
+                "PCIDA: the lowest log-variance of the index the discriminator may predict",
+            )
+            .default_float(discriminator.log_variance[0]),
+            ParamSpec::float(
+                "log_variance_max",
+                "PCIDA: the highest",
+            )
+            .default_float(discriminator.log_variance[1]),
         ]);
         params
     }
@@ -1174,6 +1353,8 @@ impl Stage for AdaptTracker {
         let window = config.window;
         let method = match ctx.string("method")? {
             "augment" => AdaptationMethod::Augment,
+            "cida" => AdaptationMethod::Cida,
+            "pcida" => AdaptationMethod::Pcida,
             _ => AdaptationMethod::Ot,
         };
         let mut sources: Vec<i64> = ctx.floats("sources")?.iter().map(|v| *v as i64).collect();
@@ -1220,15 +1401,28 @@ impl Stage for AdaptTracker {
                 debias_latents_only: ctx.string("debias")? == "latents",
                 weight: ctx.float("ot_weight")?,
             },
-        };
-        ctx.metric(
-            "adapted",
-            if method == AdaptationMethod::Ot {
-                1.0
-            } else {
-                0.0
+            discriminator: DomainDiscriminatorConfig {
+                probabilistic: method == AdaptationMethod::Pcida,
+                weight: ctx.float("cida_weight")?,
+                hidden: ctx.int("discriminator_hidden")? as usize,
+                hidden_layers: ctx.int("discriminator_layers")? as usize,
+                learning_rate: ctx.float("discriminator_learning_rate")?,
+                steps: ctx.int("discriminator_steps")? as usize,
+                max_points: ctx.int("discriminator_points")? as usize,
+                log_variance: [
+                    ctx.float("log_variance_min")?,
+                    ctx.float("log_variance_max")?,
+                ],
+                seed: 0,
             },
-        );
+        };
+        if !(plan.discriminator.log_variance[0] < plan.discriminator.log_variance[1]) {
+            return Err(StageError::bad_input(format!(
+                "log_variance_min {} must be below log_variance_max {}",
+                plan.discriminator.log_variance[0], plan.discriminator.log_variance[1]
+            )));
+        }
+        ctx.metric("adapted", f64::from(u8::from(method.uses_targets())));
         run_training_with(
             ctx,
             Architecture::Tracker(config),
@@ -1419,7 +1613,7 @@ impl Stage for Predict {
             .map_err(|e| StagesError::from(e).into_stage_error())?;
         let (card, model, params) = load_model(ctx.single_input("model")?.path("model")?, &device)
             .map_err(StagesError::into_stage_error)?;
-        let (split, data) = model_inputs(&card, ctx.single_input("segments")?.path("test")?)?;
+        let (split, data) = model_inputs(&card, ctx.single_input("segments")?, "test")?;
         let predicted = train::predict(&model, &params, &data, ctx.int("batch_size")? as usize);
         let (dx, dy) = predictions_to_rows(&split, card.target, card.window, &predicted);
         let table = predictions_table(

@@ -58,7 +58,10 @@ report:
 #[tokio::test]
 async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_evaluated() {
     let h = Harness::new();
-    let file = h.write("adapt.yaml", &experiment("[0]", "[augment, ot]"));
+    let file = h.write(
+        "adapt.yaml",
+        &experiment("[0]", "[augment, ot, cida, pcida]"),
+    );
     let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
     let engine = xslider_tests::builtin_engine(&h.store()).await;
     let metric = |node: &str, name: &str| {
@@ -76,7 +79,7 @@ async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_eval
     };
     // The labelled training sequences are domain 0's alone (less its validation share).
     let source_train = metric("segments[domain=0]", "train_sequences").await;
-    for method in ["augment", "ot"] {
+    for method in ["augment", "ot", "cida", "pcida"] {
         let node = format!("adapted[method={method}]");
         assert_eq!(metric(&node, "source_domains").await, 1.0);
         assert_eq!(metric(&node, "target_domains").await, 2.0);
@@ -94,18 +97,55 @@ async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_eval
         assert!(per_epoch > 0.0 && to_best > 0.0, "{method}");
         assert!(to_best <= per_epoch * (best + 1.0) * 1.5 + 1e-3, "{method}");
     }
-    // Only OT reads the targets' sequences, and it reads both unlabelled domains'.
+    // The adapting methods read the targets' sequences, both unlabelled domains'.
     let targets = metric("segments[domain=3]", "train_sequences").await
         + metric("segments[domain=7]", "train_sequences").await;
-    assert_eq!(
-        metric("adapted[method=ot]", "target_sequences").await,
-        targets
-    );
-    assert_eq!(metric("adapted[method=ot]", "adapted").await, 1.0);
+    for method in ["ot", "cida", "pcida"] {
+        let node = format!("adapted[method={method}]");
+        assert_eq!(metric(&node, "target_sequences").await, targets);
+        assert_eq!(metric(&node, "adapted").await, 1.0);
+    }
     assert_eq!(metric("adapted[method=augment]", "adapted").await, 0.0);
-    // Both models are evaluated on all three domains: a 2 x 3 matrix.
+    // CIDA's encoder takes the domain index: 0, 3 and 7 map onto [0, 1], one more channel.
+    for (method, indexed) in [
+        ("augment", false),
+        ("ot", false),
+        ("cida", true),
+        ("pcida", true),
+    ] {
+        let (outputs, _) = xslider_tests::done_node(
+            &engine.registry,
+            "adapt",
+            &format!("adapted[method={method}]"),
+        )
+        .await;
+        let model = outputs.iter().find(|o| o.name == "model").unwrap();
+        let (card, _, _) = xslider_stages::learn::load_model(
+            &engine.store.object_path(&model.hash),
+            &xslider_models::Device::flex(),
+        )
+        .unwrap();
+        let xslider_stages::learn::Architecture::Tracker(config) = &card.architecture else {
+            panic!("a tracker")
+        };
+        let sensors = card.normalisation.channels.len();
+        if indexed {
+            let index = card.domain_index.expect("an index");
+            assert_eq!((index.first, index.last), (0, 7));
+            assert!((index.of(3) - 3.0 / 7.0).abs() < 1e-7);
+            assert_eq!(config.channels, sensors + 1, "{method}");
+            assert!(config.domain_index);
+        } else {
+            assert!(card.domain_index.is_none(), "{method}");
+            assert_eq!(config.channels, sensors, "{method}");
+        }
+    }
+    // Every model is evaluated on all three domains (CIDA's with each domain's index): 4 x 3.
     let matrix = &report.matrices[0];
-    assert_eq!(matrix.panels[0].cells.iter().flatten().flatten().count(), 6);
+    assert_eq!(
+        matrix.panels[0].cells.iter().flatten().flatten().count(),
+        12
+    );
     engine.registry.close().await;
 }
 
