@@ -4,13 +4,14 @@
 # test splits: per method a k x test-domain matrix of the 90th-percentile final distance error,
 # on one colour scale. `augment` at k = 8 is the oracle (every domain labelled). The Cartesian
 # head, as the paper adapts. The data stages are those of paper.yaml, so one store serves both.
-# CIDA and PCIDA join as further stages of kind adapt-tracker once they exist.
+# CIDA and PCIDA's encoders also take the domain index (the slider index mapped onto [0, 1]); a
+# discriminator on the latents regresses it (PCIDA: its mean and variance) against the encoder.
 #
 # Hyper-parameters are adapt-tracker's defaults (DeepJDOT's alpha and lambda_t, epsilon a tenth
-# of each batch's mean cost); models are selected on the sources' validation split only, for
+# of each batch's mean cost; CIDA's weight 1, one discriminator step per step); models are selected on the sources' validation split only, for
 # every method alike. Sweeps over alpha, lambda_t or epsilon belong beside it, never in it.
 experiment: adaptation
-description: Augmentation and OT adaptation with 1-7 labelled domains (and the all-labelled oracle), 8 seeds, evaluated on every domain.
+description: Augmentation, OT, CIDA and PCIDA with 1-7 labelled domains (and the all-labelled oracle), 8 seeds, evaluated on every domain.
 
 stages:
   simulate:
@@ -54,6 +55,24 @@ stages:
     sweep:
       labelled: [1, 2, 3, 4, 5, 6, 7]
 
+  cida:
+    kind: adapt-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { method: cida }
+    seeds: 8
+    sweep:
+      labelled: [1, 2, 3, 4, 5, 6, 7]
+
+  pcida:
+    kind: adapt-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { method: pcida }
+    seeds: 8
+    sweep:
+      labelled: [1, 2, 3, 4, 5, 6, 7]
+
   predict-augment:
     kind: predict
     inputs: { model: augment, segments: segments }
@@ -70,25 +89,48 @@ stages:
     kind: evaluate
     inputs: { predictions: predict-ot, segments: segments }
 
+  predict-cida:
+    kind: predict
+    inputs: { model: cida, segments: segments }
+
+  evaluate-cida:
+    kind: evaluate
+    inputs: { predictions: predict-cida, segments: segments }
+
+  predict-pcida:
+    kind: predict
+    inputs: { model: pcida, segments: segments }
+
+  evaluate-pcida:
+    kind: evaluate
+    inputs: { predictions: predict-pcida, segments: segments }
+
 report:
   title: Adaptation across the slider domains
   matrices:
     - name: dist-error
       label: fig:DistErrorMatrix
-      caption: 90th-percentile final distance error (m) with the k lowest domains labelled (rows) on each domain's test split (columns); the cells right of the diagonal are domains the model saw unlabelled (OT) or not at all (augment). One colour scale for both methods.
-      stages: [evaluate-ot, evaluate-augment]
+      caption: 90th-percentile final distance error (m) with the k lowest domains labelled (rows) on each domain's test split (columns); the cells right of the diagonal are domains the model saw unlabelled (OT, CIDA, PCIDA) or not at all (augment). One colour scale for all methods; each cell the mean over seeds with its 95% interval, and per row the means over the seen (labelled) and unseen domains.
+      stages: [evaluate-ot, evaluate-augment, evaluate-pcida, evaluate-cida]
       metric: final_distance_m.p90
       rows: labelled
       columns: domain
+      seen_unseen: true
   tables:
     - name: training-time
       caption: Training cost per method and number of labelled domains.
-      stages: [ot, augment]
+      stages: [ot, augment, cida, pcida]
       metrics: [run.wall_time_s, epoch_time_s, time_to_best_epoch_s, epochs_run, best_epoch]
   curves:
     - name: training-ot
       stage: ot
-      series: [validation_loss]
+      series: [validation_loss, adaptation_loss]
     - name: training-augment
       stage: augment
       series: [validation_loss]
+    - name: training-cida
+      stage: cida
+      series: [validation_loss, adaptation_loss]
+    - name: training-pcida
+      stage: pcida
+      series: [validation_loss, adaptation_loss]

@@ -74,8 +74,9 @@ stages:
     kind: evaluate
     inputs: { predictions: predict-tracker, segments: segments }
 
-  # Adaptation in miniature: the same small tracker trained on domains 0-3 alone (augment)
-  # and adapted by optimal transport to domains 4-7, whose labels it never reads (ot).
+  # Adaptation in miniature: the same small tracker trained on domains 0-3 alone (augment),
+  # adapted by optimal transport to domains 4-7, whose labels it never reads (ot), and by
+  # CIDA's domain-index discriminator (cida).
   adapted:
     kind: adapt-tracker
     inputs:
@@ -90,7 +91,7 @@ stages:
       batch_size: 16
       learning_rate: 0.003
     sweep:
-      method: [augment, ot]
+      method: [augment, ot, cida]
 
   predict-adapted:
     kind: predict

@@ -58,6 +58,10 @@ pub struct BenchReport {
     pub adapt: CaseResult,
     /// `adapt.median_s / train.median_s`: an adapted step runs two batches, so 2 is the floor.
     pub adapt_over_train: f64,
+    /// An adapted step with CIDA's discriminator (its defaults), on the tracker that also takes
+    /// the domain index (one more input channel).
+    pub cida: CaseResult,
+    pub cida_over_train: f64,
     pub infer: CaseResult,
 }
 
@@ -141,6 +145,34 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
         adam.update(&mut params, grads, 1e-3, 0.0, 0.0);
         value
     });
+    // CIDA: the same tracker with the index channel; sources at 0, targets at 1.
+    let indexed = crate::TrackerConfig {
+        channels: channels + 1,
+        domain_index: true,
+        ..options.config.clone()
+    };
+    let (mut cida_model, mut cida_params) = Tracker::new(indexed, 0, device);
+    cida_model.set_target_scale([0.05, 0.05]);
+    let with_index = |inputs: &Tensor<3>, u: f32| {
+        let index = Tensor::<3>::full([options.train_batch, samples, 1], u, &training);
+        Tensor::cat(vec![inputs.clone(), index], 2)
+    };
+    let (xi, ti) = (with_index(&x, 0.0), with_index(&target, 1.0));
+    let mut adam = Adam::new(&cida_params);
+    let mut discriminator =
+        crate::discriminator::DomainDiscriminator::new(Default::default());
+    let cida = case("cida", options.train_batch, options, || {
+        let tracked = cida_params.tracked();
+        let (step, _) = cida_model.adapted_step(
+            &tracked,
+            (xi.clone(), y.clone()),
+            ti.clone(),
+            &mut discriminator,
+        );
+        let (value, grads) = (step.loss, step.grads);
+        adam.update(&mut cida_params, grads, 1e-3, 0.0, 0.0);
+        value
+    });
     let x = Tensor::<3>::random(
         [options.infer_batch, samples, channels],
         Distribution::Normal(0.0, 1.0),
@@ -154,8 +186,10 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
         parameters: params.count(),
         samples_per_sequence: samples,
         adapt_over_train: adapt.median_s / train.median_s,
+        cida_over_train: cida.median_s / train.median_s,
         train,
         adapt,
+        cida,
         infer,
     }
 }

@@ -12,13 +12,14 @@ pub mod key;
 pub mod lease;
 pub mod nodelog;
 pub mod params;
+pub mod rank;
 pub mod run;
 pub mod stage;
 
 pub use config::{
     load_experiment, load_experiment_with, parse_experiment, parse_experiment_with, BarSpec,
-    CdfSpec, ConfigError, CurveSpec, Diagnostic, Experiment, MatrixSpec, Override, ReportSpec,
-    TableSpec, TrajectorySpec,
+    CdfSpec, ConfigError, CorrelationSpec, CurveSpec, Diagnostic, Experiment, MatrixSpec, Override,
+    ReportSpec, TableSpec, TrajectorySpec,
 };
 pub use dag::Dag;
 pub use engine::{Engine, GcMode, GcReport, NodeState, Plan, PlannedNode, DATA_ARTIFACT};

@@ -4,7 +4,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use serde::Serialize;
-use xslider_pipeline::{BarSpec, CurveSpec, MatrixSpec, ReportSpec, TableSpec};
+use xslider_pipeline::{BarSpec, CorrelationSpec, CurveSpec, MatrixSpec, ReportSpec, TableSpec};
 use xslider_store::registry::{NodeMetric, NodeNotDone, NodeSeriesPoint, SeedGroupProgress};
 use xslider_store::{ArtifactStore, Registry};
 
@@ -68,6 +68,38 @@ pub struct Matrix {
     /// The colour scale every panel shares, so that panels compare.
     pub min: f64,
     pub max: f64,
+    /// With `seen_unseen`: per panel and row, the means over its seen and unseen cells.
+    pub seen_unseen: Vec<SeenUnseen>,
+}
+
+/// One row of a panel split at its row value: columns below it (seen) and the others.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SeenUnseen {
+    pub stage: String,
+    pub row: serde_json::Value,
+    /// The mean of the seen cells' seed means, and how many cells it averages.
+    pub seen: Option<f64>,
+    pub seen_cells: usize,
+    pub unseen: Option<f64>,
+    pub unseen_cells: usize,
+}
+
+/// Spearman's rank correlation of two matrix panels over the off-diagonal cells both hold.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct RankCorrelation {
+    /// `matrix/stage` of each side.
+    pub a: String,
+    pub b: String,
+    /// None below two common cells (or where one side is constant).
+    pub rho: Option<f64>,
+    pub cells: usize,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Correlations {
+    #[serde(flatten)]
+    pub spec: CorrelationSpec,
+    pub pairs: Vec<RankCorrelation>,
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -125,6 +157,7 @@ pub struct Report {
     pub cdfs: Vec<Cdf>,
     pub bars: Vec<Bars>,
     pub trajectories: Vec<Trajectories>,
+    pub correlations: Vec<Correlations>,
 }
 
 pub(crate) fn coordinates(axes_json: &str) -> BTreeMap<String, serde_json::Value> {
@@ -390,7 +423,7 @@ fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
     row_values.sort_by(compare_values);
     column_values.sort_by(compare_values);
     let (mut min, mut max) = (f64::INFINITY, f64::NEG_INFINITY);
-    let panels = panels_cells
+    let panels: Vec<MatrixPanel> = panels_cells
         .into_iter()
         .map(|(stage, entries)| {
             let mut cells = vec![vec![None; column_values.len()]; row_values.len()];
@@ -421,6 +454,11 @@ fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
             MatrixPanel { stage, cells }
         })
         .collect();
+    let seen_unseen = if spec.seen_unseen {
+        seen_and_unseen(&panels, &row_values, &column_values)
+    } else {
+        Vec::new()
+    };
     Matrix {
         spec: spec.clone(),
         row_values,
@@ -428,6 +466,93 @@ fn matrix(spec: &MatrixSpec, groups: &BTreeMap<&str, Group<'_>>) -> Matrix {
         panels,
         min,
         max,
+        seen_unseen,
+    }
+}
+
+fn seen_and_unseen(
+    panels: &[MatrixPanel],
+    rows: &[serde_json::Value],
+    columns: &[serde_json::Value],
+) -> Vec<SeenUnseen> {
+    let mean = |values: &[f64]| {
+        (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+    };
+    let mut out = Vec::new();
+    for panel in panels {
+        for (row, cells) in rows.iter().zip(&panel.cells) {
+            let (mut seen, mut unseen) = (Vec::new(), Vec::new());
+            for (column, c) in columns.iter().zip(cells) {
+                if let Some(c) = c {
+                    if compare_values(column, row).is_lt() {
+                        seen.push(c.statistics.mean);
+                    } else {
+                        unseen.push(c.statistics.mean);
+                    }
+                }
+            }
+            out.push(SeenUnseen {
+                stage: panel.stage.clone(),
+                row: row.clone(),
+                seen: mean(&seen),
+                seen_cells: seen.len(),
+                unseen: mean(&unseen),
+                unseen_cells: unseen.len(),
+            });
+        }
+    }
+    out
+}
+
+/// A coordinate as a key that equates the numbers 1 and 1.0 (an int axis and a float one).
+fn numeric_text(value: &serde_json::Value) -> String {
+    match value.as_f64() {
+        Some(x) => format!("{x:?}"),
+        None => coordinate_text(value),
+    }
+}
+
+fn correlations(spec: &CorrelationSpec, matrices: &[Matrix]) -> Correlations {
+    // Every panel of the named matrices: its off-diagonal cells by (row, column) text.
+    let mut panels: Vec<(String, BTreeMap<(String, String), f64>)> = Vec::new();
+    for name in &spec.matrices {
+        let Some(m) = matrices.iter().find(|m| &m.spec.name == name) else {
+            continue;
+        };
+        for panel in &m.panels {
+            let mut cells = BTreeMap::new();
+            for (row, values) in m.row_values.iter().zip(&panel.cells) {
+                for (column, c) in m.column_values.iter().zip(values) {
+                    let (r, k) = (numeric_text(row), numeric_text(column));
+                    if let (Some(c), false) = (c, r == k) {
+                        cells.insert((r, k), c.statistics.mean);
+                    }
+                }
+            }
+            panels.push((format!("{name}/{}", panel.stage), cells));
+        }
+    }
+    let mut pairs = Vec::new();
+    for (i, (a, cells_a)) in panels.iter().enumerate() {
+        for (b, cells_b) in &panels[i + 1..] {
+            let (mut xs, mut ys) = (Vec::new(), Vec::new());
+            for (at, x) in cells_a {
+                if let Some(y) = cells_b.get(at) {
+                    xs.push(*x);
+                    ys.push(*y);
+                }
+            }
+            pairs.push(RankCorrelation {
+                a: a.clone(),
+                b: b.clone(),
+                rho: xslider_pipeline::rank::spearman(&xs, &ys),
+                cells: xs.len(),
+            });
+        }
+    }
+    Correlations {
+        spec: spec.clone(),
+        pairs,
     }
 }
 
@@ -510,6 +635,7 @@ pub async fn build_report(
         && spec.cdfs.is_empty()
         && spec.bars.is_empty()
         && spec.trajectories.is_empty()
+        && spec.correlations.is_empty()
     {
         let stages: BTreeSet<&str> = metrics.iter().map(|m| m.stage.as_str()).collect();
         every_stage = ReportSpec {
@@ -564,6 +690,7 @@ pub async fn build_report(
         .iter()
         .map(|t| crate::artifacts::trajectories(t, store, &of_output("tracks", &t.stages)))
         .collect::<Result<Vec<_>, _>>()?;
+    let matrices: Vec<Matrix> = spec.matrices.iter().map(|m| matrix(m, &groups)).collect();
     Ok(Report {
         title: if spec.title.is_empty() {
             experiment.to_owned()
@@ -583,7 +710,12 @@ pub async fn build_report(
             .iter()
             .map(|t| table(t, &groups, &not_done))
             .collect(),
-        matrices: spec.matrices.iter().map(|m| matrix(m, &groups)).collect(),
+        correlations: spec
+            .correlations
+            .iter()
+            .map(|c| correlations(c, &matrices))
+            .collect(),
+        matrices,
         curves,
         cdfs,
         bars: spec.bars.iter().map(|b| bars(b, &groups)).collect(),
@@ -594,6 +726,89 @@ pub async fn build_report(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn cell_of(mean: f64) -> Option<Cell> {
+        Some(Cell {
+            statistics: SeedStatistics::of(&[mean], 1),
+            sources: Vec::new(),
+        })
+    }
+
+    #[test]
+    fn seen_cells_are_the_columns_below_the_row_and_correlations_skip_the_diagonal() {
+        let values = |v: &[i64]| v.iter().map(|&x| serde_json::json!(x)).collect::<Vec<_>>();
+        let (rows, columns) = (values(&[1, 2]), values(&[0, 1, 2]));
+        let panel = MatrixPanel {
+            stage: "ot".into(),
+            cells: vec![
+                vec![cell_of(1.0), cell_of(2.0), cell_of(4.0)],
+                vec![cell_of(1.0), cell_of(3.0), None],
+            ],
+        };
+        let split = seen_and_unseen(std::slice::from_ref(&panel), &rows, &columns);
+        assert_eq!((split[0].seen, split[0].seen_cells), (Some(1.0), 1));
+        assert_eq!((split[0].unseen, split[0].unseen_cells), (Some(3.0), 2));
+        assert_eq!((split[1].seen, split[1].seen_cells), (Some(2.0), 2));
+        assert_eq!((split[1].unseen, split[1].unseen_cells), (None, 0));
+
+        let matrix = |name: &str, cells: Vec<Vec<Option<Cell>>>| Matrix {
+            spec: MatrixSpec {
+                name: name.into(),
+                label: String::new(),
+                caption: String::new(),
+                stages: vec!["s".into()],
+                metric: "m".into(),
+                rows: "a".into(),
+                columns: "b".into(),
+                symmetric: false,
+                seen_unseen: false,
+                select: BTreeMap::new(),
+            },
+            row_values: values(&[0, 1, 2]),
+            column_values: values(&[0, 1, 2]),
+            panels: vec![MatrixPanel {
+                stage: "s".into(),
+                cells,
+            }],
+            min: 0.0,
+            max: 0.0,
+            seen_unseen: Vec::new(),
+        };
+        // The diagonals disagree wildly; off the diagonal b = a^2, a monotone map: rho = 1.
+        let grid = |f: &dyn Fn(f64) -> f64, diagonal: f64| {
+            (0..3)
+                .map(|i| {
+                    (0..3)
+                        .map(|j| {
+                            cell_of(if i == j {
+                                diagonal
+                            } else {
+                                f((3 * i + j) as f64)
+                            })
+                        })
+                        .collect()
+                })
+                .collect()
+        };
+        let (a, b) = (
+            matrix("a", grid(&|x| x, 100.0)),
+            matrix("b", grid(&|x| x * x, -100.0)),
+        );
+        let spec = CorrelationSpec {
+            name: "c".into(),
+            label: String::new(),
+            caption: String::new(),
+            matrices: vec!["a".into(), "b".into()],
+        };
+        let c = correlations(&spec, &[a, b]);
+        assert_eq!(c.pairs.len(), 1);
+        assert_eq!(
+            (c.pairs[0].a.as_str(), c.pairs[0].b.as_str()),
+            ("a/s", "b/s")
+        );
+        assert_eq!(c.pairs[0].cells, 6);
+        assert!((c.pairs[0].rho.unwrap() - 1.0).abs() < 1e-12);
+    }
 
     #[test]
     fn a_metric_pattern_takes_numbers_between_its_literal_parts() {

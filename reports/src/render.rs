@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use crate::artifacts::{percentile_name, Cdf, Trajectories};
-use crate::model::{coordinate_text, Bars, Cell, Matrix, Report, Table};
+use crate::model::{coordinate_text, Bars, Cell, Correlations, Matrix, Report, Table};
 use crate::stats::significant;
 use crate::svg;
 
@@ -146,6 +146,58 @@ fn aligned(header: &[String], rows: &[Vec<String>]) -> String {
     out
 }
 
+/// A matrix's seen and unseen means per panel and row, where it asks for them.
+fn seen_unseen_grid(matrix: &Matrix) -> Option<(Vec<String>, Vec<Vec<String>>)> {
+    if matrix.seen_unseen.is_empty() {
+        return None;
+    }
+    let header = vec![
+        "stage".to_owned(),
+        matrix.spec.rows.clone(),
+        format!("seen ({} below)", matrix.spec.columns),
+        "unseen".to_owned(),
+    ];
+    let mean = |v: Option<f64>, n: usize| match v {
+        Some(v) => format!("{} ({n})", significant(v)),
+        None => "—".into(),
+    };
+    let rows = matrix
+        .seen_unseen
+        .iter()
+        .map(|r| {
+            vec![
+                r.stage.clone(),
+                coordinate_text(&r.row),
+                mean(r.seen, r.seen_cells),
+                mean(r.unseen, r.unseen_cells),
+            ]
+        })
+        .collect();
+    Some((header, rows))
+}
+
+/// Rank correlations, one row per pair of panels.
+fn correlation_grid(c: &Correlations) -> (Vec<String>, Vec<Vec<String>>) {
+    let header = ["a", "b", "Spearman rho", "cells"]
+        .map(String::from)
+        .to_vec();
+    let rows = c
+        .pairs
+        .iter()
+        .map(|p| {
+            vec![
+                p.a.clone(),
+                p.b.clone(),
+                p.rho
+                    .map(|r| format!("{r:.3}"))
+                    .unwrap_or_else(|| "—".into()),
+                p.cells.to_string(),
+            ]
+        })
+        .collect();
+    (header, rows)
+}
+
 /// Matrix panels as grids of means (rows by columns), with the seeds each cell holds.
 fn matrix_grids(matrix: &Matrix) -> Vec<(String, Vec<String>, Vec<Vec<String>>)> {
     matrix
@@ -160,11 +212,20 @@ fn matrix_grids(matrix: &Matrix) -> Vec<(String, Vec<String>, Vec<Vec<String>>)>
                 .zip(&matrix.row_values)
                 .map(|(cells, r)| {
                     let mut line = vec![coordinate_text(r)];
+                    // The seed mean with its 95% interval where there are seeds to spread.
+                    let mean = |c: &Cell| {
+                        let spread = c
+                            .statistics
+                            .ci95
+                            .map(|w| format!(" ± {}", significant(w)))
+                            .unwrap_or_default();
+                        format!("{}{spread}", significant(c.statistics.mean))
+                    };
                     line.extend(cells.iter().map(|c| match c {
-                        Some(c) if c.statistics.complete => significant(c.statistics.mean),
+                        Some(c) if c.statistics.complete => mean(c),
                         Some(c) => format!(
                             "{} ({}/{}, INCOMPLETE)",
-                            significant(c.statistics.mean),
+                            mean(c),
                             c.statistics.n,
                             c.statistics.n_seeds
                         ),
@@ -283,6 +344,20 @@ pub fn terminal(report: &Report) -> String {
             );
             out.push_str(&aligned(&header, &rows));
         }
+        if let Some((header, rows)) = seen_unseen_grid(matrix) {
+            let _ = writeln!(
+                out,
+                "\n{} (seen and unseen, {})",
+                heading(&matrix.spec.name, &matrix.spec.label),
+                matrix.spec.metric
+            );
+            out.push_str(&aligned(&header, &rows));
+        }
+    }
+    for c in &report.correlations {
+        let _ = writeln!(out, "\n{}", heading(&c.spec.name, &c.spec.label));
+        let (header, rows) = correlation_grid(c);
+        out.push_str(&aligned(&header, &rows));
     }
     for cdf in &report.cdfs {
         let _ = writeln!(out, "\n{}", heading(&cdf.spec.name, &cdf.spec.label));
@@ -365,6 +440,28 @@ pub fn markdown(report: &Report) -> String {
             }
             out.push('\n');
         }
+        if let Some((header, rows)) = seen_unseen_grid(matrix) {
+            let _ = writeln!(out, "Seen and unseen, {}:\n", matrix.spec.metric);
+            out.push_str(&md_row(&header));
+            out.push_str(&md_row(&vec!["---".to_owned(); header.len()]));
+            for row in &rows {
+                out.push_str(&md_row(row));
+            }
+            out.push('\n');
+        }
+    }
+    for c in &report.correlations {
+        let _ = writeln!(out, "## {}\n", heading(&c.spec.name, &c.spec.label));
+        if !c.spec.caption.is_empty() {
+            let _ = writeln!(out, "{}\n", c.spec.caption);
+        }
+        let (header, rows) = correlation_grid(c);
+        out.push_str(&md_row(&header));
+        out.push_str(&md_row(&vec!["---".to_owned(); header.len()]));
+        for row in &rows {
+            out.push_str(&md_row(row));
+        }
+        out.push('\n');
     }
     let sections = report
         .cdfs
@@ -492,6 +589,25 @@ pub fn csv_files(report: &Report) -> Vec<(String, String)> {
             }
         }
         files.push((format!("{}.csv", matrix.spec.name), text));
+        if let Some((header, rows)) = seen_unseen_grid(matrix) {
+            let mut text = join(header);
+            for row in rows {
+                text.push_str(&join(row));
+            }
+            files.push((format!("{}-seen-unseen.csv", matrix.spec.name), text));
+        }
+    }
+    for c in &report.correlations {
+        let mut text = join(vec!["a".into(), "b".into(), "rho".into(), "cells".into()]);
+        for p in &c.pairs {
+            text.push_str(&join(vec![
+                p.a.clone(),
+                p.b.clone(),
+                p.rho.map(|r| r.to_string()).unwrap_or_default(),
+                p.cells.to_string(),
+            ]));
+        }
+        files.push((format!("{}.csv", c.spec.name), text));
     }
     for curve in &report.curves {
         let mut text = join(vec![
@@ -627,6 +743,17 @@ pub fn latex(report: &Report) -> String {
             let caption = format!("{} ({stage}, {})", matrix.spec.caption, matrix.spec.metric);
             environment(&header, &rows, caption.trim(), &matrix.spec.label);
         }
+        if let Some((header, rows)) = seen_unseen_grid(matrix) {
+            let caption = format!(
+                "{} Seen and unseen domains, {}.",
+                matrix.spec.caption, matrix.spec.metric
+            );
+            environment(&header, &rows, caption.trim(), "");
+        }
+    }
+    for c in &report.correlations {
+        let (header, rows) = correlation_grid(c);
+        environment(&header, &rows, c.spec.caption.trim(), &c.spec.label);
     }
     for cdf in &report.cdfs {
         let (header, rows) = cdf_grid(cdf);
@@ -833,6 +960,37 @@ pub fn html(report: &Report, figures: &[(String, String)], generated: &str) -> S
                 .collect();
             html_table(&mut out, &header, &rows);
         }
+        if let Some((header, rows)) = seen_unseen_grid(matrix) {
+            let _ = writeln!(
+                out,
+                "<h3>seen and unseen ({})</h3>",
+                escape_xml(&matrix.spec.metric)
+            );
+            html_table(
+                &mut out,
+                &header,
+                &rows.into_iter().map(plain).collect::<Vec<_>>(),
+            );
+        }
+        out.push_str("</section>\n");
+    }
+    for c in &report.correlations {
+        let spec = &c.spec;
+        let title = heading(&spec.name, &spec.label);
+        section_start(
+            &mut out,
+            "correlations",
+            &spec.name,
+            "",
+            &title,
+            &spec.caption,
+        );
+        let (header, rows) = correlation_grid(c);
+        html_table(
+            &mut out,
+            &header,
+            &rows.into_iter().map(plain).collect::<Vec<_>>(),
+        );
         out.push_str("</section>\n");
     }
     for (curve, (_, figure)) in report.curves.iter().zip(curve_figures) {

@@ -432,3 +432,84 @@ fn artifact_items_are_checked_against_the_stages_outputs_and_axes() {
     }
     assert_eq!(found.len(), expect.len(), "{found:#?}");
 }
+
+const SEEN_UNSEEN: &str = r#"experiment: seen
+stages:
+  grid:
+    kind: emit
+    params: { value: abc }
+    sweep:
+      salt: [1, 2]
+      weight: [0, 1, 2]
+report:
+  matrices:
+    - name: lengths
+      stages: [grid]
+      metric: length
+      rows: salt
+      columns: weight
+      seen_unseen: true
+    - name: seeds
+      stages: [grid]
+      metric: seed
+      rows: salt
+      columns: weight
+  correlations:
+    - name: rank
+      caption: Whether one matrix follows the other.
+      matrices: [lengths, seeds]
+"#;
+
+#[tokio::test]
+async fn matrices_split_into_seen_and_unseen_cells_and_correlate_off_their_diagonal() {
+    let h = Harness::new();
+    let file = h.write("seen.yaml", SEEN_UNSEEN);
+    assert_eq!(h.run(&file).await.exit_code(), 0);
+    let report = h.report(&file).await;
+    // Row k: the columns below k are seen.
+    let split = &report.matrices[0].seen_unseen;
+    let counts: Vec<(usize, usize)> = split
+        .iter()
+        .map(|r| (r.seen_cells, r.unseen_cells))
+        .collect();
+    assert_eq!(counts, [(1, 2), (2, 1)]);
+    assert!(split
+        .iter()
+        .all(|r| r.seen == Some(3.0) && r.unseen == Some(3.0)));
+    assert!(report.matrices[1].seen_unseen.is_empty());
+    // Off the diagonal (salt != weight): four common cells; constant metrics have no ranks.
+    let pair = &report.correlations[0].pairs[0];
+    assert_eq!(
+        (pair.a.as_str(), pair.b.as_str()),
+        ("lengths/grid", "seeds/grid")
+    );
+    assert_eq!((pair.cells, pair.rho), (4, None));
+    let dir = h.path("out");
+    xslider_reports::write_report(&report, &dir, "today").unwrap();
+    let markdown = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(
+        markdown.contains("| grid | 2 | 3.000 (2) | 3.000 (1) |"),
+        "{markdown}"
+    );
+    assert!(
+        markdown.contains("| lengths/grid | seeds/grid | — | 4 |"),
+        "{markdown}"
+    );
+    let html = std::fs::read_to_string(dir.join("index.html")).unwrap();
+    assert!(html.contains("Whether one matrix follows the other."));
+    assert!(dir.join("tables/lengths-seen-unseen.csv").is_file());
+    assert!(dir.join("tables/rank.csv").is_file());
+
+    let bad = SEEN_UNSEEN.replace("matrices: [lengths, seeds]", "matrices: [lengths, nowhere]");
+    let file = h.write("bad.yaml", &bad);
+    let registry = xslider_tests::test_stages(&h.recorder, 1);
+    let error = match xslider_pipeline::load_experiment(&file, &registry) {
+        Ok(_) => panic!("no matrix `nowhere`"),
+        Err(e) => e,
+    };
+    assert_eq!(error.diagnostics.len(), 1);
+    assert_eq!(error.diagnostics[0].key, "report.correlations.0.matrices.1");
+    assert!(error.diagnostics[0]
+        .message
+        .contains("no matrix `nowhere` in this report (its matrices: lengths, seeds)"));
+}

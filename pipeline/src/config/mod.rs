@@ -17,7 +17,9 @@ use xslider_store::{hash_bytes, ContentHash};
 
 pub use locate::{Location, LocationIndex};
 pub use overrides::Override;
-pub use report::{BarSpec, CdfSpec, CurveSpec, MatrixSpec, ReportSpec, TableSpec, TrajectorySpec};
+pub use report::{
+    BarSpec, CdfSpec, CorrelationSpec, CurveSpec, MatrixSpec, ReportSpec, TableSpec, TrajectorySpec,
+};
 
 use crate::params::{describe_yaml, ParamType, ParamValue};
 use crate::stage::{Arity, Stage, StageRegistry};

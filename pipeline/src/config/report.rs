@@ -25,6 +25,19 @@ pub(super) struct RawReport {
     bars: Vec<RawBars>,
     #[serde(default)]
     trajectories: Vec<RawTrajectories>,
+    #[serde(default)]
+    correlations: Vec<RawCorrelation>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCorrelation {
+    name: String,
+    #[serde(default)]
+    label: String,
+    #[serde(default)]
+    caption: String,
+    matrices: Vec<String>,
 }
 
 /// A sweep coordinate or a table cell a report item picks: a number or a text.
@@ -79,6 +92,8 @@ struct RawMatrix {
     columns: String,
     #[serde(default)]
     symmetric: bool,
+    #[serde(default)]
+    seen_unseen: bool,
     #[serde(default)]
     select: BTreeMap<String, RawValue>,
 }
@@ -176,6 +191,18 @@ pub struct ReportSpec {
     pub cdfs: Vec<CdfSpec>,
     pub bars: Vec<BarSpec>,
     pub trajectories: Vec<TrajectorySpec>,
+    pub correlations: Vec<CorrelationSpec>,
+}
+
+/// Spearman's rank correlation between matrices of the same report, over the off-diagonal
+/// cells (row != column) each pair of panels holds: whether one shift follows another.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct CorrelationSpec {
+    pub name: String,
+    pub label: String,
+    pub caption: String,
+    /// Names of matrices of this report; every panel of each takes part.
+    pub matrices: Vec<String>,
 }
 
 /// One row per seed group of each stage (a method), one column per metric.
@@ -208,6 +235,10 @@ pub struct MatrixSpec {
     pub columns: String,
     /// A cell missing at (i, j) takes the value at (j, i): for distances recorded once a pair.
     pub symmetric: bool,
+    /// Rows count the labelled domains (the k lowest) and columns are domains: per row, the
+    /// mean over the columns below the row's value (seen, labelled) and over the others
+    /// (unseen by augmentation; seen unlabelled by the adapting methods).
+    pub seen_unseen: bool,
     /// Only seed groups at these sweep coordinates (each applies to the stages swept along it).
     pub select: BTreeMap<String, serde_json::Value>,
 }
@@ -523,6 +554,7 @@ pub(super) fn lower_report(
             rows: matrix.rows.clone(),
             columns: matrix.columns.clone(),
             symmetric: matrix.symmetric,
+            seen_unseen: matrix.seen_unseen,
             select: json_map(&matrix.select),
         });
     }
@@ -655,6 +687,37 @@ pub(super) fn lower_report(
             caption: curve.caption.clone(),
             stage: curve.stage.clone(),
             series: curve.series.clone(),
+        });
+    }
+    for (i, correlation) in raw.correlations.iter().enumerate() {
+        let i = i.to_string();
+        let at = |key: &'static str| ["report", "correlations", i.as_str(), key];
+        check_name(lw, &at("name"), &correlation.name);
+        if correlation.matrices.len() < 2 {
+            lw.value_error(&at("matrices"), "a correlation needs at least two matrices");
+        }
+        for (j, name) in correlation.matrices.iter().enumerate() {
+            let j = j.to_string();
+            if !raw.matrices.iter().any(|m| &m.name == name) {
+                let known: Vec<&str> = raw.matrices.iter().map(|m| m.name.as_str()).collect();
+                lw.value_error(
+                    &["report", "correlations", &i, "matrices", &j],
+                    format!(
+                        "no matrix `{name}` in this report (its matrices: {})",
+                        if known.is_empty() {
+                            "none".to_owned()
+                        } else {
+                            known.join(", ")
+                        }
+                    ),
+                );
+            }
+        }
+        spec.correlations.push(CorrelationSpec {
+            name: correlation.name.clone(),
+            label: correlation.label.clone(),
+            caption: correlation.caption.clone(),
+            matrices: correlation.matrices.clone(),
         });
     }
     spec
