@@ -36,6 +36,16 @@ pub struct AdaptationBatch<'a> {
     pub target_index: &'a [f32],
 }
 
+impl AdaptationBatch<'_> {
+    /// The time-major states of each batch that take part: every k-th, at most `max` a side.
+    pub fn chosen_rows(&self, max: usize) -> (Vec<usize>, Vec<usize>) {
+        (
+            chosen_rows(self.source_steps * self.source_batch, max),
+            chosen_rows(self.target_steps * self.target_batch, max),
+        )
+    }
+}
+
 /// An objective's loss and its gradients (None: zero) in the batch's layouts.
 #[derive(Default)]
 pub struct AdaptationTerms {
@@ -161,14 +171,7 @@ impl AdaptationObjective for JointOt {
     fn evaluate(&mut self, batch: &AdaptationBatch<'_>) -> AdaptationTerms {
         let z = batch.latent;
         let d = z + 2;
-        let source_rows = chosen_rows(
-            batch.source_steps * batch.source_batch,
-            self.config.max_points,
-        );
-        let target_rows = chosen_rows(
-            batch.target_steps * batch.target_batch,
-            self.config.max_points,
-        );
+        let (source_rows, target_rows) = batch.chosen_rows(self.config.max_points);
         let (xs, za, ya) = self.joint_points(
             &source_rows,
             batch.source_latents,

@@ -159,8 +159,7 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
     };
     let (xi, ti) = (with_index(&x, 0.0), with_index(&target, 1.0));
     let mut adam = Adam::new(&cida_params);
-    let mut discriminator =
-        crate::discriminator::DomainDiscriminator::new(Default::default());
+    let mut discriminator = crate::discriminator::DomainDiscriminator::new(Default::default());
     let cida = case("cida", options.train_batch, options, || {
         let tracked = cida_params.tracked();
         let (step, _) = cida_model.adapted_step(

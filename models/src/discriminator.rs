@@ -20,7 +20,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::adapt::{chosen_rows, AdaptationBatch, AdaptationObjective, AdaptationTerms};
+use crate::adapt::{AdaptationBatch, AdaptationObjective, AdaptationTerms};
 use crate::host_gemm::gemm;
 use crate::rng::SplitMix64;
 use crate::ModelError;
@@ -212,14 +212,7 @@ impl DomainDiscriminator {
                 && batch.target_index.len() == batch.target_batch,
             "a domain discriminator needs the domain index of every sequence: the tracker must take it as its last input channel"
         );
-        let source_rows = chosen_rows(
-            batch.source_steps * batch.source_batch,
-            self.config.max_points,
-        );
-        let target_rows = chosen_rows(
-            batch.target_steps * batch.target_batch,
-            self.config.max_points,
-        );
+        let (source_rows, target_rows) = batch.chosen_rows(self.config.max_points);
         // The two groups' means, averaged; the source alone where there is no target.
         let groups = if target_rows.is_empty() { 1.0 } else { 2.0 };
         let mut rows = Rows {

@@ -466,7 +466,19 @@ fn assert_same_steps<M: SequenceModel>(
         (expected.loss - got.loss).abs() < 1e-6 * expected.loss.abs().max(1.0),
         "{what}: loss"
     );
-    for (i, (r, o)) in expected.grads.into_iter().zip(got.grads).enumerate() {
+    assert_same_gradients(expected.grads, got.grads, params, 1e-4, what);
+}
+
+/// Every parameter's gradient within `tolerance` of the reference's, relative to the tensor's
+/// largest.
+fn assert_same_gradients(
+    expected: Vec<Option<burn::tensor::Tensor<1>>>,
+    got: Vec<Option<burn::tensor::Tensor<1>>>,
+    params: &Params,
+    tolerance: f32,
+    what: &str,
+) {
+    for (i, (r, o)) in expected.into_iter().zip(got).enumerate() {
         let (r, o) = (tensor_to_vec(r.unwrap()), tensor_to_vec(o.unwrap()));
         let scale = r.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
         let worst = r
@@ -475,7 +487,7 @@ fn assert_same_steps<M: SequenceModel>(
             .map(|(p, q)| (p - q).abs())
             .fold(0.0f32, f32::max);
         assert!(
-            worst / scale < 1e-4,
+            worst / scale < tolerance,
             "{what}: gradient of {} differs by {worst} (scale {scale})",
             params.entries[i].name
         );
@@ -1044,19 +1056,6 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
             expected.loss,
             got.loss
         );
-        for (i, (r, o)) in expected.grads.into_iter().zip(got.grads).enumerate() {
-            let (r, o) = (tensor_to_vec(r.unwrap()), tensor_to_vec(o.unwrap()));
-            let scale = r.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
-            let worst = r
-                .iter()
-                .zip(&o)
-                .map(|(p, q)| (p - q).abs())
-                .fold(0.0f32, f32::max);
-            assert!(
-                worst / scale < 1e-3,
-                "{what}: gradient of {} differs by {worst} (scale {scale})",
-                params.entries[i].name
-            );
-        }
+        assert_same_gradients(expected.grads, got.grads, &params, 1e-4, what);
     }
 }
