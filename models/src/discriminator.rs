@@ -129,6 +129,9 @@ pub struct DiscriminatorStep {
     pub target_points: usize,
 }
 
+/// Each layer's (weight, bias) gradients.
+type LayerGradients = Vec<(Vec<f32>, Vec<f32>)>;
+
 /// The CIDA / PCIDA objective (module doc).
 pub struct DomainDiscriminator {
     pub config: DomainDiscriminatorConfig,
@@ -310,7 +313,7 @@ impl DomainDiscriminator {
         inputs: &[Vec<f32>],
         d_out: Vec<f32>,
         n: usize,
-    ) -> (Vec<(Vec<f32>, Vec<f32>)>, Vec<f32>) {
+    ) -> (LayerGradients, Vec<f32>) {
         let mut grads = vec![(Vec::new(), Vec::new()); layers.len()];
         let mut d = d_out;
         for l in (0..layers.len()).rev() {
@@ -359,7 +362,7 @@ impl DomainDiscriminator {
     }
 
     /// One Adam step (PyTorch's defaults) of the discriminator.
-    fn update(state: &mut DiscriminatorState, grads: &[(Vec<f32>, Vec<f32>)], lr: f64) {
+    fn update(state: &mut DiscriminatorState, grads: &LayerGradients, lr: f64) {
         use crate::adam::{BETA1, BETA2, EPSILON};
         state.step += 1;
         let t = state.step as i32;

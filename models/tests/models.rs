@@ -1004,7 +1004,8 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
     let mut reference = reference.with_host_lstm(false);
     reference.set_target_scale([0.05, 0.1]);
     let host = reference.clone().with_host_lstm(true);
-    let objectives: Vec<(&str, Box<dyn Fn() -> Box<dyn AdaptationObjective>>)> = vec![
+    type MakeObjective = Box<dyn Fn() -> Box<dyn AdaptationObjective>>;
+    let objectives: Vec<(&str, MakeObjective)> = vec![
         ("ot", Box::new(joint_ot(Default::default()))),
         (
             "ot, latents debiased",

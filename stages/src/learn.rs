@@ -1416,7 +1416,8 @@ impl Stage for AdaptTracker {
                 seed: 0,
             },
         };
-        if !(plan.discriminator.log_variance[0] < plan.discriminator.log_variance[1]) {
+        let [lo, hi] = plan.discriminator.log_variance;
+        if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
             return Err(StageError::bad_input(format!(
                 "log_variance_min {} must be below log_variance_max {}",
                 plan.discriminator.log_variance[0], plan.discriminator.log_variance[1]

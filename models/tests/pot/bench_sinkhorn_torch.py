@@ -62,7 +62,7 @@ def torch_divergence():
     y = y0.clone().requires_grad_(True)
     s = entropic(x, y) - 0.5 * entropic(x, x) - 0.5 * entropic(y, y)
     s.backward()
-    return float(s)
+    return s.item()
 
 
 def timed(name, fn, **extra):
@@ -96,7 +96,7 @@ if geomloss is not None:
             s = loss(x, y)
             s.backward()
             # geomloss's cost is half of ours: twice its value is our divergence.
-            return 2.0 * float(s)
+            return 2.0 * s.item()
 
         timed(f"geomloss tensorized, scaling {scaling}, divergence+gradient", geomloss_divergence,
               geomloss_version=geomloss.__version__)
