@@ -2,7 +2,8 @@
 # tracker trained on each slider domain, the debiased Sinkhorn divergence between its own
 # domain's test latents and every other domain's, beside the raw acceleration-norm Wasserstein
 # matrix (Fig. raw_wasserstein) and the fragility matrix (Fig. inertial_dl_fragility), with the
-# Spearman rank correlation of every two of them over their off-diagonal cells: the paper's
+# Spearman rank correlation of every two of them over their off-diagonal cells (all together,
+# and within each row, since each row of the latent matrix is a model's own scale): the paper's
 # claim is that the latent shifts "follow broadly" the raw shifts and the performance loss.
 # The data stages are those of paper.yaml and the models those of fragility.yaml (the same
 # node keys), so one store serves all three files and nothing trains twice.
@@ -88,5 +89,12 @@ report:
       columns: domain
   correlations:
     - name: shift-rank-correlations
-      caption: Spearman's rank correlation over the off-diagonal cells (model or source domain, other domain) of every two matrices.
+      caption: Spearman's rank correlation over the off-diagonal cells (model or source domain, other domain) of every two matrices, all cells ranked together.
       matrices: [latent-wasserstein, raw-wasserstein, fragility]
+    # Each row of the latent matrix is one model's latent space, on a scale of its own: ranked
+    # within each row, the question is whether, under one model, the domains whose latents lie
+    # further are those whose raw signals differ more and on which the model fails more.
+    - name: shift-rank-correlations-within-rows
+      caption: The same, ranked within each row (one model, or one source domain) and averaged over the rows.
+      matrices: [latent-wasserstein, raw-wasserstein, fragility]
+      within_rows: true

@@ -202,6 +202,8 @@ pub struct SinkhornCase {
     pub epsilon_relative: f64,
     /// Iterations of the cross problem (each self problem runs its own).
     pub cross_iterations: usize,
+    /// Epsilon-scaling stages before them (one update each).
+    pub annealing_stages: usize,
     pub self_iterations: [usize; 2],
     pub median_s: f64,
     pub min_s: f64,
@@ -226,27 +228,44 @@ pub fn sinkhorn(
     let ys: Vec<f64> = (0..n * dim).map(|_| rng.uniform() + 0.25).collect();
     let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
     let epsilon = epsilon_relative * x.mean_squared_distance(&y);
+    // The last two anneal as geomloss does (one update per epsilon, halving from the largest
+    // cost): then one update at epsilon (geomloss's schedule, whose value is off by its
+    // annealing's error), or on to the tolerance.
     let cases = [
         (
             format!("divergence+gradient, {fixed} iterations"),
             fixed,
             0.0,
+            None,
         ),
         (
             "divergence+gradient, converged to 1e-6".to_owned(),
             100_000,
             1e-6,
+            None,
+        ),
+        (
+            "divergence+gradient, epsilon-scaling 0.5 then 1 iteration".to_owned(),
+            1,
+            0.0,
+            Some(0.5),
+        ),
+        (
+            "divergence+gradient, epsilon-scaling 0.5 then converged to 1e-6".to_owned(),
+            100_000,
+            1e-6,
+            Some(0.5),
         ),
     ];
     cases
         .into_iter()
-        .map(|(name, max_iterations, tolerance)| {
+        .map(|(name, max_iterations, tolerance, scaling)| {
             let config = SinkhornConfig {
                 epsilon,
                 max_iterations,
                 tolerance,
                 check_every: 10,
-                scaling: None,
+                scaling,
             };
             let mut times = Vec::new();
             let mut last = None;
@@ -267,6 +286,7 @@ pub fn sinkhorn(
                 dim,
                 epsilon_relative,
                 cross_iterations: d.cross.iterations,
+                annealing_stages: d.cross.annealing_stages,
                 self_iterations: [d.x_self.iterations, d.y_self.iterations],
                 median_s: times[times.len() / 2],
                 min_s: times[0],

@@ -90,9 +90,12 @@ pub struct RankCorrelation {
     /// `matrix/stage` of each side.
     pub a: String,
     pub b: String,
-    /// None below two common cells (or where one side is constant).
+    /// None below two common cells (or where one side is constant); `within_rows`: the mean
+    /// of the rows' correlations, over the rows where one is defined.
     pub rho: Option<f64>,
     pub cells: usize,
+    /// `within_rows`: the rows averaged.
+    pub rows: Option<usize>,
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -535,18 +538,27 @@ fn correlations(spec: &CorrelationSpec, matrices: &[Matrix]) -> Correlations {
     let mut pairs = Vec::new();
     for (i, (a, cells_a)) in panels.iter().enumerate() {
         for (b, cells_b) in &panels[i + 1..] {
-            let (mut xs, mut ys) = (Vec::new(), Vec::new());
+            // The common cells, by row (one group of all rows unless ranked within rows).
+            let mut groups: BTreeMap<&str, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
             for (at, x) in cells_a {
                 if let Some(y) = cells_b.get(at) {
+                    let group = if spec.within_rows { at.0.as_str() } else { "" };
+                    let (xs, ys) = groups.entry(group).or_default();
                     xs.push(*x);
                     ys.push(*y);
                 }
             }
+            let cells = groups.values().map(|(xs, _)| xs.len()).sum();
+            let rhos: Vec<f64> = groups
+                .values()
+                .filter_map(|(xs, ys)| xslider_pipeline::rank::spearman(xs, ys))
+                .collect();
             pairs.push(RankCorrelation {
                 a: a.clone(),
                 b: b.clone(),
-                rho: xslider_pipeline::rank::spearman(&xs, &ys),
-                cells: xs.len(),
+                rho: (!rhos.is_empty()).then(|| rhos.iter().sum::<f64>() / rhos.len() as f64),
+                cells,
+                rows: spec.within_rows.then_some(rhos.len()),
             });
         }
     }
@@ -799,6 +811,7 @@ mod tests {
             label: String::new(),
             caption: String::new(),
             matrices: vec!["a".into(), "b".into()],
+            within_rows: false,
         };
         let c = correlations(&spec, &[a, b]);
         assert_eq!(c.pairs.len(), 1);
@@ -808,6 +821,24 @@ mod tests {
         );
         assert_eq!(c.pairs[0].cells, 6);
         assert!((c.pairs[0].rho.unwrap() - 1.0).abs() < 1e-12);
+        assert_eq!(c.pairs[0].rows, None);
+        // Within rows: row 0 ranks (1, 2) against (1, 4), row 1 (3, 5) against (9, 25)...
+        // each monotone again, so each row's rho is 1; reversing one row's order in `b` makes
+        // that row -1 and the mean 1/3.
+        let mut reversed = grid(&|x| x * x, -100.0);
+        reversed[2].swap(0, 1);
+        let (a, b) = (matrix("a", grid(&|x| x, 100.0)), matrix("b", reversed));
+        let within = CorrelationSpec {
+            within_rows: true,
+            ..spec
+        };
+        let c = correlations(&within, &[a, b]);
+        assert_eq!((c.pairs[0].cells, c.pairs[0].rows), (6, Some(3)));
+        assert!(
+            (c.pairs[0].rho.unwrap() - 1.0 / 3.0).abs() < 1e-12,
+            "{:?}",
+            c.pairs[0].rho
+        );
     }
 
     #[test]

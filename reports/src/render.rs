@@ -178,7 +178,7 @@ fn seen_unseen_grid(matrix: &Matrix) -> Option<(Vec<String>, Vec<Vec<String>>)> 
 
 /// Rank correlations, one row per pair of panels.
 fn correlation_grid(c: &Correlations) -> (Vec<String>, Vec<Vec<String>>) {
-    let header = ["a", "b", "Spearman rho", "cells"]
+    let header = ["a", "b", "Spearman rho", "cells", "rows averaged"]
         .map(String::from)
         .to_vec();
     let rows = c
@@ -192,6 +192,7 @@ fn correlation_grid(c: &Correlations) -> (Vec<String>, Vec<Vec<String>>) {
                     .map(|r| format!("{r:.3}"))
                     .unwrap_or_else(|| "—".into()),
                 p.cells.to_string(),
+                p.rows.map(|r| r.to_string()).unwrap_or_else(|| "—".into()),
             ]
         })
         .collect();
@@ -598,13 +599,20 @@ pub fn csv_files(report: &Report) -> Vec<(String, String)> {
         }
     }
     for c in &report.correlations {
-        let mut text = join(vec!["a".into(), "b".into(), "rho".into(), "cells".into()]);
+        let mut text = join(vec![
+            "a".into(),
+            "b".into(),
+            "rho".into(),
+            "cells".into(),
+            "rows".into(),
+        ]);
         for p in &c.pairs {
             text.push_str(&join(vec![
                 p.a.clone(),
                 p.b.clone(),
                 p.rho.map(|r| r.to_string()).unwrap_or_default(),
                 p.cells.to_string(),
+                p.rows.map(|r| r.to_string()).unwrap_or_default(),
             ]));
         }
         files.push((format!("{}.csv", c.spec.name), text));

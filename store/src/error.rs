@@ -27,6 +27,11 @@ pub enum StoreError {
     Parquet { path: PathBuf, message: String },
     #[error("registry {path}: corrupt record: {message}")]
     Corrupt { path: PathBuf, message: String },
+    #[error("registry {path} is on a network file system ({file_system}): SQLite's locks and its write-ahead log's shared memory do not work across machines there, so runners could corrupt it; put the store on a local disk (--store DIR)")]
+    NetworkFileSystem {
+        path: PathBuf,
+        file_system: &'static str,
+    },
 }
 
 /// What a user can do about a full file system.

@@ -286,6 +286,13 @@ impl Registry {
     /// SQLite's busy timeout does not cover them: the switch to WAL on a new file fails at once
     /// with "database is locked" while another connection is opening it.
     pub async fn open(path: &Path) -> Result<Registry, StoreError> {
+        let directory = path.parent().filter(|p| !p.as_os_str().is_empty());
+        if let Some(file_system) = network_file_system(directory.unwrap_or(Path::new("."))) {
+            return Err(StoreError::NetworkFileSystem {
+                path: path.to_path_buf(),
+                file_system,
+            });
+        }
         let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
             .map_err(|source| StoreError::Database {
                 action: "parsing path",
@@ -1500,6 +1507,38 @@ impl Registry {
     }
 }
 
+/// The network file system `directory` is on, by its `statfs` magic number; None for a local
+/// one (or where it cannot be told).
+pub fn network_file_system(directory: &Path) -> Option<&'static str> {
+    use std::os::unix::ffi::OsStrExt;
+    let path = std::ffi::CString::new(directory.as_os_str().as_bytes()).ok()?;
+    let mut stat: libc::statfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `path` is a NUL-terminated string and `stat` a writable statfs.
+    if unsafe { libc::statfs(path.as_ptr(), &mut stat) } != 0 {
+        return None;
+    }
+    network_file_system_of(stat.f_type as i64)
+}
+
+/// Network and cluster file systems by `statfs`'s `f_type` (Linux's magic numbers).
+pub fn network_file_system_of(magic: i64) -> Option<&'static str> {
+    // The magic numbers are u32 in the kernel; `f_type` may carry them sign-extended.
+    Some(match magic as u32 {
+        0x6969 => "nfs",
+        0x517B => "smb",
+        0xFF53_4D42 => "cifs",
+        0xFE53_4D42 => "smb2",
+        0x0BD0_0BD0 => "lustre",
+        0x4750_4653 => "gpfs",
+        0x1983_0326 => "beegfs",
+        0x00C3_6400 => "ceph",
+        0x5346_414F => "afs",
+        0x0102_1997 => "9p",
+        0x6B41_4653 => "afs (kafs)",
+        _ => return None,
+    })
+}
+
 fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
     ExecutionRow {
         id: r.get(0),
@@ -1524,6 +1563,30 @@ fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn network_file_systems_are_told_from_local_ones() {
+        assert_eq!(network_file_system_of(0x6969), Some("nfs"));
+        // CIFS's magic as a sign-extended 32-bit f_type.
+        assert_eq!(
+            network_file_system_of(0xFF53_4D42u32 as i32 as i64),
+            Some("cifs")
+        );
+        assert_eq!(network_file_system_of(0x0BD0_0BD0), Some("lustre"));
+        // ext4, tmpfs, xfs, btrfs, overlayfs.
+        for local in [0xEF53, 0x0102_1994, 0x5846_5342, 0x9123_683E, 0x794C_7630] {
+            assert_eq!(network_file_system_of(local), None, "{local:#x}");
+        }
+        // The test's own temporary directory is local.
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(network_file_system(dir.path()), None);
+        let error = StoreError::NetworkFileSystem {
+            path: dir.path().join("registry.sqlite"),
+            file_system: "nfs",
+        }
+        .to_string();
+        assert!(error.contains("is on a network file system (nfs)") && error.contains("--store"));
+    }
 
     #[tokio::test]
     async fn a_full_database_says_to_free_space() {

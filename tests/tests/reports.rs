@@ -492,7 +492,7 @@ async fn matrices_split_into_seen_and_unseen_cells_and_correlate_off_their_diago
         "{markdown}"
     );
     assert!(
-        markdown.contains("| lengths/grid | seeds/grid | — | 4 |"),
+        markdown.contains("| lengths/grid | seeds/grid | — | 4 | — |"),
         "{markdown}"
     );
     let html = std::fs::read_to_string(dir.join("index.html")).unwrap();

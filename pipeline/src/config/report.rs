@@ -38,6 +38,8 @@ struct RawCorrelation {
     #[serde(default)]
     caption: String,
     matrices: Vec<String>,
+    #[serde(default)]
+    within_rows: bool,
 }
 
 /// A sweep coordinate or a table cell a report item picks: a number or a text.
@@ -203,6 +205,9 @@ pub struct CorrelationSpec {
     pub caption: String,
     /// Names of matrices of this report; every panel of each takes part.
     pub matrices: Vec<String>,
+    /// Rank within each row and average the rows' correlations, for matrices whose rows are on
+    /// scales of their own (the latents of one model per row).
+    pub within_rows: bool,
 }
 
 /// One row per seed group of each stage (a method), one column per metric.
@@ -718,6 +723,7 @@ pub(super) fn lower_report(
             label: correlation.label.clone(),
             caption: correlation.caption.clone(),
             matrices: correlation.matrices.clone(),
+            within_rows: correlation.within_rows,
         });
     }
     spec
