@@ -589,6 +589,15 @@ fn with_index(data: &SequenceSet, index: impl Fn(usize) -> f32) -> SequenceSet {
     .unwrap()
 }
 
+/// Eight toy sequences, sources at index 0 and 0.25, targets at 0.75 and 1, and a tiny
+/// tracker that reads the index.
+fn indexed_setup() -> (SequenceSet, Tracker, Params) {
+    let data = with_index(&toy_data(8, 6, 4, 31), |q| [0.0, 0.25, 0.75, 1.0][q / 2]);
+    let (mut model, params) = Tracker::new(indexed_tiny(), 15, &cpu());
+    model.set_target_scale([0.05, 0.1]);
+    (data, model, params)
+}
+
 fn indexed_tiny() -> TrackerConfig {
     TrackerConfig {
         channels: 10,
@@ -630,10 +639,8 @@ fn the_cida_and_pcida_gradients_equal_finite_differences_through_the_whole_model
     // Sources at index 0 and 0.25, targets at 0.75 and 1: the discriminator (fixed: no update
     // inside the step, so that the loss is a function of the tracker's parameters) regresses
     // the index from latents of an encoder that also reads it.
-    let data = with_index(&toy_data(8, 6, 4, 31), |q| [0.0, 0.25, 0.75, 1.0][q / 2]);
-    let (model, params) = Tracker::new(indexed_tiny(), 15, &cpu());
-    let mut model = model.with_host_lstm(true);
-    model.set_target_scale([0.05, 0.1]);
+    let (data, model, params) = indexed_setup();
+    let model = model.with_host_lstm(true);
     for probabilistic in [false, true] {
         let config = DomainDiscriminatorConfig {
             probabilistic,
@@ -999,10 +1006,8 @@ fn a_killed_cida_training_resumes_with_its_discriminator_to_the_same_bits() {
 
 #[test]
 fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
-    let data = with_index(&toy_data(8, 6, 4, 31), |q| [0.0, 0.25, 0.75, 1.0][q / 2]);
-    let (reference, params) = Tracker::new(indexed_tiny(), 15, &cpu());
-    let mut reference = reference.with_host_lstm(false);
-    reference.set_target_scale([0.05, 0.1]);
+    let (data, reference, params) = indexed_setup();
+    let reference = reference.with_host_lstm(false);
     let host = reference.clone().with_host_lstm(true);
     type MakeObjective = Box<dyn Fn() -> Box<dyn AdaptationObjective>>;
     let objectives: Vec<(&str, MakeObjective)> = vec![
