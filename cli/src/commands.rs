@@ -124,7 +124,15 @@ pub async fn dispatch(cli: Cli) -> i32 {
             infer_batch,
             warmup,
             iters,
+            ..
         } => bench_model(&device, train_batch, infer_batch, warmup, iters),
+        Command::Bench {
+            what: crate::BenchTarget::Training,
+            device,
+            epochs,
+            tolerance,
+            ..
+        } => bench_training(&device, epochs, tolerance),
         Command::Simulate {
             out,
             scale,
@@ -819,6 +827,21 @@ fn bench_sinkhorn(warmup: usize, iters: usize) -> anyhow::Result<i32> {
         "rayon_threads": std::env::var("RAYON_NUM_THREADS").ok(),
         "cases": cases,
     }))?;
+    Ok(0)
+}
+
+fn bench_training(device: &str, epochs: usize, tolerance: f64) -> anyhow::Result<i32> {
+    let device_handle = xslider_models::device::pick(device)?;
+    let check =
+        xslider_models::bench::training_check(&device_handle, device, epochs, tolerance)?;
+    println!("{}", serde_json::to_string(&check)?);
+    if !check.agrees {
+        eprintln!(
+            "error: training on {device} differs from the CPU's by {:.3e} (relative), beyond {tolerance:.1e}",
+            check.max_relative_difference
+        );
+        return Ok(1);
+    }
     Ok(0)
 }
 

@@ -43,6 +43,9 @@ pub enum DagFormat {
 pub enum BenchTarget {
     Model,
     Sinkhorn,
+    /// The canonical tracker trained on `--device` (burn's tensor path) against the CPU's host
+    /// kernels, epoch by epoch; exits 1 where the losses disagree beyond `--tolerance`.
+    Training,
 }
 
 #[derive(Subcommand)]
@@ -163,7 +166,8 @@ enum Command {
         json: bool,
     },
     /// Benchmarks, as JSON: `model` times training and inference of the canonical tracker;
-    /// `sinkhorn` the debiased Sinkhorn divergence with its gradient (n = m = 512, d = 66).
+    /// `sinkhorn` the debiased Sinkhorn divergence with its gradient (n = m = 512, d = 66);
+    /// `training` trains it on a device and on the CPU and compares the loss curves.
     Bench {
         #[arg(value_enum)]
         what: BenchTarget,
@@ -178,6 +182,12 @@ enum Command {
         warmup: usize,
         #[arg(long, default_value_t = 20)]
         iters: usize,
+        /// `training`: epochs of each run.
+        #[arg(long, default_value_t = 3)]
+        epochs: usize,
+        /// `training`: the largest relative difference of an epoch's loss that agrees.
+        #[arg(long, default_value_t = 1e-3)]
+        tolerance: f64,
     },
     /// Entropic OT between two point clouds (CSV or Parquet files, one row a point): the full
     /// entropic value, its linear part and, with --debias, the debiased Sinkhorn divergence,

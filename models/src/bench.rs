@@ -296,3 +296,114 @@ pub fn sinkhorn(
         })
         .collect()
 }
+
+/// `xslider bench training`: the canonical tracker trained for a few epochs on one device and
+/// on the CPU's host kernels from the same seed and data, epoch by epoch: the check that a
+/// device (a GPU, through burn's tensor path) trains as the CPU does. On the CPU itself the
+/// device side is the tensor path, so the check runs (and is tested) where no GPU is.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainingCheck {
+    pub device: String,
+    pub sequences: usize,
+    pub epochs: usize,
+    /// Mean training loss per epoch, on the CPU's host kernels and on the device.
+    pub cpu_losses: Vec<f64>,
+    pub device_losses: Vec<f64>,
+    /// The largest `|device - cpu| / cpu` over the epochs.
+    pub max_relative_difference: f64,
+    pub tolerance: f64,
+    pub agrees: bool,
+    pub cpu_s: f64,
+    pub device_s: f64,
+}
+
+/// Learnable sequences: the targets are a fixed smooth function of the motion, a speed and a
+/// turn rate, which the first and sixth of 9 channels read (the speed channel as
+/// `gain * speed + offset`: another sensor's view of the same motion).
+pub fn toy_sequences(
+    n: usize,
+    states: usize,
+    window: usize,
+    seed: u64,
+    gain: f32,
+    offset: f32,
+) -> crate::data::SequenceSet {
+    let mut rng = crate::rng::SplitMix64::new(seed);
+    let samples = states * window;
+    let (mut inputs, mut targets) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let speed = rng.uniform() as f32;
+        let turn = rng.uniform() as f32 - 0.5;
+        for _ in 0..samples {
+            for c in 0..9 {
+                let signal = match c {
+                    0 => gain * speed + offset,
+                    5 => turn,
+                    _ => 0.0,
+                };
+                inputs.push(signal + 0.05 * (rng.uniform() as f32 - 0.5));
+            }
+        }
+        for s in 0..states {
+            targets.push(0.05 * speed * (1.0 + 0.1 * s as f32));
+            targets.push(0.3 * turn);
+        }
+    }
+    crate::data::SequenceSet::new(9, samples, states, inputs, targets)
+        .expect("well-formed toy sequences")
+}
+
+pub fn training_check(
+    device: &Device,
+    device_name: &str,
+    epochs: usize,
+    tolerance: f64,
+) -> Result<TrainingCheck, crate::ModelError> {
+    let config = TrackerConfig::default();
+    let data = toy_sequences(64, 20, config.window, 11, 1.0, 0.0);
+    let cfg = crate::TrainConfig {
+        epochs,
+        batch_size: 16,
+        learning_rate: 1e-3,
+        early_stopping_patience: 0,
+        seed: 3,
+        ..crate::TrainConfig::default()
+    };
+    let run = |device: &Device, host: bool| -> Result<(Vec<f64>, f64), crate::ModelError> {
+        let (model, mut params) = Tracker::new(config.clone(), 7, device);
+        let mut model = model.with_host_lstm(host);
+        let started = Instant::now();
+        let outcome = crate::train::fit(
+            &mut model,
+            &mut params,
+            &data,
+            &cfg,
+            "training-check",
+            None,
+            &mut crate::train::NoHooks,
+        )?;
+        let losses = outcome.history.iter().map(|r| r.train_loss).collect();
+        Ok((losses, started.elapsed().as_secs_f64()))
+    };
+    let (cpu_losses, cpu_s) = run(&Device::flex(), true)?;
+    let (device_losses, device_s) = run(device, false)?;
+    let max_relative_difference = cpu_losses
+        .iter()
+        .zip(&device_losses)
+        .map(|(c, d)| (d - c).abs() / c.abs().max(1e-12))
+        .fold(0.0, f64::max);
+    Ok(TrainingCheck {
+        device: device_name.to_owned(),
+        sequences: data.len(),
+        epochs,
+        agrees: max_relative_difference <= tolerance
+            && device_losses.len() == cpu_losses.len()
+            && device_losses.iter().all(|l| l.is_finite()),
+        cpu_losses,
+        device_losses,
+        max_relative_difference,
+        tolerance,
+        cpu_s,
+        device_s,
+    })
+}

@@ -51,29 +51,7 @@ fn shifted_toy_data(
     gain: f32,
     offset: f32,
 ) -> SequenceSet {
-    let mut rng = SplitMix64::new(seed);
-    let samples = states * window;
-    let mut inputs = Vec::new();
-    let mut targets = Vec::new();
-    for _ in 0..n {
-        let speed = rng.uniform() as f32;
-        let turn = rng.uniform() as f32 - 0.5;
-        for _ in 0..samples {
-            for c in 0..9 {
-                let signal = match c {
-                    0 => gain * speed + offset,
-                    5 => turn,
-                    _ => 0.0,
-                };
-                inputs.push(signal + 0.05 * (rng.uniform() as f32 - 0.5));
-            }
-        }
-        for s in 0..states {
-            targets.push(0.05 * speed * (1.0 + 0.1 * s as f32));
-            targets.push(0.3 * turn);
-        }
-    }
-    SequenceSet::new(9, samples, states, inputs, targets).unwrap()
+    xslider_models::bench::toy_sequences(n, states, window, seed, gain, offset)
 }
 
 fn quick_config(epochs: usize) -> TrainConfig {
@@ -1002,6 +980,16 @@ fn a_killed_cida_training_resumes_with_its_discriminator_to_the_same_bits() {
         "{:?}",
         once.history
     );
+}
+
+#[test]
+fn the_training_check_agrees_on_the_cpu_and_says_what_it_compared() {
+    let check = xslider_models::bench::training_check(&cpu(), "cpu", 2, 1e-3).unwrap();
+    assert!(check.agrees, "{check:?}");
+    assert_eq!((check.cpu_losses.len(), check.device_losses.len()), (2, 2));
+    assert!(check.cpu_losses[1] < check.cpu_losses[0], "it trains: {check:?}");
+    // Two implementations, not one run twice: the losses differ in their last bits.
+    assert!(check.max_relative_difference > 0.0, "{check:?}");
 }
 
 #[test]
