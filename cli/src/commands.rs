@@ -832,8 +832,7 @@ fn bench_sinkhorn(warmup: usize, iters: usize) -> anyhow::Result<i32> {
 
 fn bench_training(device: &str, epochs: usize, tolerance: f64) -> anyhow::Result<i32> {
     let device_handle = xslider_models::device::pick(device)?;
-    let check =
-        xslider_models::bench::training_check(&device_handle, device, epochs, tolerance)?;
+    let check = xslider_models::bench::training_check(&device_handle, device, epochs, tolerance)?;
     println!("{}", serde_json::to_string(&check)?);
     if !check.agrees {
         eprintln!(

@@ -987,7 +987,10 @@ fn the_training_check_agrees_on_the_cpu_and_says_what_it_compared() {
     let check = xslider_models::bench::training_check(&cpu(), "cpu", 2, 1e-3).unwrap();
     assert!(check.agrees, "{check:?}");
     assert_eq!((check.cpu_losses.len(), check.device_losses.len()), (2, 2));
-    assert!(check.cpu_losses[1] < check.cpu_losses[0], "it trains: {check:?}");
+    assert!(
+        check.cpu_losses[1] < check.cpu_losses[0],
+        "it trains: {check:?}"
+    );
     // Two implementations, not one run twice: the losses differ in their last bits.
     assert!(check.max_relative_difference > 0.0, "{check:?}");
 }
