@@ -643,8 +643,8 @@ fn training_params(epochs: i64) -> Vec<ParamSpec> {
             .range(Some(0.0), None),
         ParamSpec::choice(
             "device",
-            &["cpu", "cuda"],
-            "cpu: burn's flex backend (deterministic); cuda needs a build with --features cuda",
+            &["cpu", "cuda", "libtorch", "libtorch-cuda"],
+            "cpu: burn's flex backend (deterministic); cuda needs a build with --features cuda, libtorch and libtorch-cuda one with --features tch (docs/gpu.md)",
         )
         .default_str("cpu"),
     ]
@@ -1584,8 +1584,12 @@ impl Stage for Predict {
             ParamSpec::int("batch_size", "sequences per inference batch")
                 .default_int(256)
                 .range(Some(1.0), None),
-            ParamSpec::choice("device", &["cpu", "cuda"], "where inference runs")
-                .default_str("cpu"),
+            ParamSpec::choice(
+                "device",
+                &["cpu", "cuda", "libtorch", "libtorch-cuda"],
+                "where inference runs",
+            )
+            .default_str("cpu"),
         ]
     }
     fn inputs(&self) -> Vec<InputSpec> {
