@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
+use crate::sinkhorn::{sinkhorn_divergence_debiased_on, Cloud, SinkhornConfig};
 
 /// Both batches of an adapted step, time major ([S, B, ...]), predictions and labels in
 /// physical units.
@@ -197,11 +197,13 @@ impl AdaptationObjective for JointOt {
             check_every: 10,
             scaling: None,
         };
-        let divergence = if self.config.debias_latents_only {
-            latent_debiased(&xs, &ys, d, z, &sinkhorn)
+        // Debiased on the joint points, or on their latent coordinates alone.
+        let self_dim = if self.config.debias_latents_only {
+            z
         } else {
-            sinkhorn_divergence::<f32>(&x, &y, &sinkhorn, true)
+            d
         };
+        let divergence = sinkhorn_divergence_debiased_on::<f32>(&x, &y, self_dim, &sinkhorn, true);
         let w = self.config.weight;
         let mut d_source_latents = vec![0.0f32; batch.source_latents.len()];
         for (k, &r) in source_rows.iter().enumerate() {
@@ -234,60 +236,5 @@ impl AdaptationObjective for JointOt {
             d_target_latents: Some(d_target_latents),
             d_target_predictions: Some(d_target_predictions),
         }
-    }
-}
-
-/// The cross problem on the joint points, debiased by self problems on the latent coordinates
-/// alone: `OT(x, y) - OT(x_z, x_z) / 2 - OT(y_z, y_z) / 2`.
-fn latent_debiased(
-    xs: &[f64],
-    ys: &[f64],
-    d: usize,
-    z: usize,
-    config: &SinkhornConfig,
-) -> crate::sinkhorn::Divergence {
-    use crate::sinkhorn::SelfTransport;
-    let latents = |points: &[f64]| -> Vec<f64> {
-        points
-            .chunks_exact(d)
-            .flat_map(|p| p[..z].iter().copied())
-            .collect()
-    };
-    let (x, y) = (Cloud::new(xs, d), Cloud::new(ys, d));
-    let cross = crate::sinkhorn::Transport::<f32>::solve(&x, &y, config);
-    let (xz, yz) = (latents(xs), latents(ys));
-    let (cx, cy) = (Cloud::new(&xz, z), Cloud::new(&yz, z));
-    let (sx, sy) = (
-        SelfTransport::<f32>::solve(&cx, config),
-        SelfTransport::<f32>::solve(&cy, config),
-    );
-    let (gx, gy) = cross.gradients(&x, &y);
-    let (hx, hy) = (sx.gradient(&cx), sy.gradient(&cy));
-    let mut gradient_x = gx;
-    let mut gradient_y = gy;
-    for (k, p) in gradient_x.chunks_exact_mut(d).enumerate() {
-        for c in 0..z {
-            p[c] -= 0.5 * hx[k * z + c];
-        }
-    }
-    for (k, p) in gradient_y.chunks_exact_mut(d).enumerate() {
-        for c in 0..z {
-            p[c] -= 0.5 * hy[k * z + c];
-        }
-    }
-    let (cross_value, x_value, y_value) = (cross.value(), sx.value(), sy.value());
-    crate::sinkhorn::Divergence {
-        value: cross_value - 0.5 * (x_value + y_value),
-        cross_value,
-        x_value,
-        y_value,
-        cross_linear: cross.linear_value(),
-        linear_combination: f64::NAN,
-        epsilon: config.epsilon,
-        cross: cross.convergence,
-        x_self: sx.convergence,
-        y_self: sy.convergence,
-        gradient_x,
-        gradient_y,
     }
 }

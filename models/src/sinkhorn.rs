@@ -694,9 +694,44 @@ pub fn sinkhorn_divergence<C: CostScalar>(
     config: &SinkhornConfig,
     with_gradient: bool,
 ) -> Divergence {
+    sinkhorn_divergence_debiased_on::<C>(x, y, x.dim, config, with_gradient)
+}
+
+/// The same with the self problems on the first `self_dim` coordinates of every point alone
+/// (the latents of DeepJDOT's joint points, say): `OT(x, y) - OT(x', x') / 2 - OT(y', y') / 2`;
+/// the self terms' gradients fall on those coordinates. `self_dim = dim` is the divergence.
+pub fn sinkhorn_divergence_debiased_on<C: CostScalar>(
+    x: &Cloud<'_>,
+    y: &Cloud<'_>,
+    self_dim: usize,
+    config: &SinkhornConfig,
+    with_gradient: bool,
+) -> Divergence {
+    assert!(
+        self_dim > 0 && self_dim <= x.dim,
+        "the self problems take 1 to dim coordinates"
+    );
+    let leading = |cloud: &Cloud<'_>| -> Vec<f64> {
+        cloud
+            .points
+            .chunks_exact(cloud.dim)
+            .flat_map(|p| p[..self_dim].iter().copied())
+            .collect()
+    };
+    let (x_leading, y_leading);
+    let (xs, ys) = if self_dim == x.dim {
+        (*x, *y)
+    } else {
+        x_leading = leading(x);
+        y_leading = leading(y);
+        (
+            Cloud::new(&x_leading, self_dim),
+            Cloud::new(&y_leading, self_dim),
+        )
+    };
     let cross = Transport::<C>::solve(x, y, config);
-    let xx = SelfTransport::<C>::solve(x, config);
-    let yy = SelfTransport::<C>::solve(y, config);
+    let xx = SelfTransport::<C>::solve(&xs, config);
+    let yy = SelfTransport::<C>::solve(&ys, config);
     let (cross_value, x_value, y_value) = (cross.value(), xx.value(), yy.value());
     // Each plan is formed once, for its linear part and its share of the gradient.
     let (cross_plan, x_plan, y_plan) = (cross.plan(), xx.plan(), yy.plan());
@@ -704,12 +739,20 @@ pub fn sinkhorn_divergence<C: CostScalar>(
     let self_linear = linear(&x_plan, &xx.cost) + linear(&y_plan, &yy.cost);
     let (mut gradient_x, mut gradient_y) = (Vec::new(), Vec::new());
     if with_gradient {
-        let gx = plan_gradient(&cross_plan, x, y, false, 2.0);
-        let gy = plan_gradient(&cross_plan, y, x, true, 2.0);
-        let sx = plan_gradient(&x_plan, x, x, false, 4.0);
-        let sy = plan_gradient(&y_plan, y, y, false, 4.0);
-        gradient_x = gx.iter().zip(&sx).map(|(a, b)| a - 0.5 * b).collect();
-        gradient_y = gy.iter().zip(&sy).map(|(a, b)| a - 0.5 * b).collect();
+        gradient_x = plan_gradient(&cross_plan, x, y, false, 2.0);
+        gradient_y = plan_gradient(&cross_plan, y, x, true, 2.0);
+        let sx = plan_gradient(&x_plan, &xs, &xs, false, 4.0);
+        let sy = plan_gradient(&y_plan, &ys, &ys, false, 4.0);
+        for (gradient, own, dim) in [(&mut gradient_x, &sx, x.dim), (&mut gradient_y, &sy, y.dim)] {
+            for (point, own) in gradient
+                .chunks_exact_mut(dim)
+                .zip(own.chunks_exact(self_dim))
+            {
+                for (g, o) in point.iter_mut().zip(own) {
+                    *g -= 0.5 * o;
+                }
+            }
+        }
     }
     Divergence {
         value: cross_value - 0.5 * (x_value + y_value),

@@ -2,6 +2,9 @@
 
 use burn::tensor::{Distribution, TensorData};
 use xslider_models::adapt::{AdaptationBatch, AdaptationObjective};
+// The same sequences seen by another sensor: its speed channel reads `gain * speed + offset`
+// (a known transformation of the inputs); the targets are the same function of the motion.
+use xslider_models::bench::toy_sequences as shifted_toy_data;
 use xslider_models::checkpoint;
 use xslider_models::config::Schedule;
 use xslider_models::data::SequenceSet;
@@ -39,19 +42,6 @@ fn tiny(head: Head) -> TrackerConfig {
 /// Sequences whose targets are a smooth function of the inputs (learnable).
 fn toy_data(n: usize, states: usize, window: usize, seed: u64) -> SequenceSet {
     shifted_toy_data(n, states, window, seed, 1.0, 0.0)
-}
-
-/// The same sequences seen by another sensor: its speed channel reads `gain * speed + offset`
-/// (a known transformation of the inputs); the targets are the same function of the motion.
-fn shifted_toy_data(
-    n: usize,
-    states: usize,
-    window: usize,
-    seed: u64,
-    gain: f32,
-    offset: f32,
-) -> SequenceSet {
-    xslider_models::bench::toy_sequences(n, states, window, seed, gain, offset)
 }
 
 fn quick_config(epochs: usize) -> TrainConfig {
@@ -802,26 +792,28 @@ impl xslider_models::adapt::AdaptationObjective for DecayingOt {
     }
 }
 
-#[test]
-fn a_killed_adapted_training_resumes_with_its_objective_state_to_the_same_bits() {
-    let source = toy_data(10, 5, 4, 8);
-    let target = shifted_toy_data(10, 5, 4, 9, 1.6, 0.4);
+/// Trains with an objective three ways: uninterrupted, killed after two epochs, resumed from
+/// the checkpoint; asserts that the resumed run ends with the uninterrupted one's parameters,
+/// history and objective state, bit for bit, and returns that history and state.
+fn assert_adapted_training_resumes<O: AdaptationObjective>(
+    config: TrackerConfig,
+    source: &SequenceSet,
+    target: &SequenceSet,
+    make: impl Fn() -> O,
+) -> (Vec<EpochRecord>, serde_json::Value) {
     let cfg = quick_config(4);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("checkpoint.safetensors");
     let run = |checkpoint: Option<&std::path::Path>, hooks: &mut dyn TrainHooks<Tracker>| {
-        let (model, mut params) = Tracker::new(tiny(Head::Cartesian), 9, &cpu());
+        let (model, mut params) = Tracker::new(config.clone(), 9, &cpu());
         let mut model = model.with_host_lstm(true);
-        let mut objective = DecayingOt {
-            inner: xslider_models::adapt::JointOt::new(Default::default()),
-            steps: 0,
-        };
+        let mut objective = make();
         let outcome = train::fit_with(
             &mut model,
             &mut params,
-            &source,
+            source,
             Some(train::Adaptation {
-                target: &target,
+                target,
                 objective: &mut objective,
             }),
             &cfg,
@@ -829,22 +821,38 @@ fn a_killed_adapted_training_resumes_with_its_objective_state_to_the_same_bits()
             checkpoint,
             hooks,
         );
-        outcome.map(|o| (o, params.to_host(), objective.steps))
+        outcome.map(|o| (o, params.to_host(), objective.state()))
     };
-    let (once, uninterrupted, steps) = run(None, &mut NoHooks).unwrap();
+    let (once, uninterrupted, state) = run(None, &mut NoHooks).unwrap();
     let killed = run(Some(&path), &mut KillAfter { after: 2 });
     assert!(matches!(killed, Err(ModelError::Cancelled)));
-    let (resumed, resumed_params, resumed_steps) = run(Some(&path), &mut NoHooks).unwrap();
+    let (resumed, resumed_params, resumed_state) = run(Some(&path), &mut NoHooks).unwrap();
     assert_eq!(resumed.resumed_from_epoch, Some(2));
     assert_eq!(
-        resumed_steps, steps,
-        "the objective's count came back from the checkpoint"
+        resumed_state, state,
+        "the objective's state came back from the checkpoint"
     );
     assert_eq!(
         resumed_params, uninterrupted,
         "resumed == uninterrupted, bit for bit"
     );
     assert_eq!(resumed.history, once.history);
+    (once.history, state)
+}
+
+#[test]
+fn a_killed_adapted_training_resumes_with_its_objective_state_to_the_same_bits() {
+    let (_, state) = assert_adapted_training_resumes(
+        tiny(Head::Cartesian),
+        &toy_data(10, 5, 4, 8),
+        &shifted_toy_data(10, 5, 4, 9, 1.6, 0.4),
+        || DecayingOt {
+            inner: xslider_models::adapt::JointOt::new(Default::default()),
+            steps: 0,
+        },
+    );
+    // Four epochs of two batches (10 sequences less the validation share, in batches of 4).
+    assert_eq!(state["steps"], 4 * 2);
 }
 
 /// A batch of free latents (no encoder): `n` source states at index 0 and `n` target states at
@@ -933,52 +941,21 @@ fn the_discriminators_learn_the_index_from_latents_that_carry_it_and_a_fixed_one
 
 #[test]
 fn a_killed_cida_training_resumes_with_its_discriminator_to_the_same_bits() {
-    let source = with_index(&toy_data(10, 5, 4, 8), |_| 0.0);
-    let target = with_index(&shifted_toy_data(10, 5, 4, 9, 1.6, 0.4), |_| 1.0);
-    let cfg = quick_config(4);
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("checkpoint.safetensors");
-    let run = |checkpoint: Option<&std::path::Path>, hooks: &mut dyn TrainHooks<Tracker>| {
-        let (model, mut params) = Tracker::new(indexed_tiny(), 9, &cpu());
-        let mut model = model.with_host_lstm(true);
-        let mut objective = DomainDiscriminator::new(DomainDiscriminatorConfig {
-            probabilistic: true,
-            ..Default::default()
-        });
-        let outcome = train::fit_with(
-            &mut model,
-            &mut params,
-            &source,
-            Some(train::Adaptation {
-                target: &target,
-                objective: &mut objective,
-            }),
-            &cfg,
-            "cida",
-            checkpoint,
-            hooks,
-        );
-        outcome.map(|o| (o, params.to_host(), objective.state()))
-    };
-    let (once, uninterrupted, state) = run(None, &mut NoHooks).unwrap();
-    assert!(!state.is_null());
-    let killed = run(Some(&path), &mut KillAfter { after: 2 });
-    assert!(matches!(killed, Err(ModelError::Cancelled)));
-    let (resumed, resumed_params, resumed_state) = run(Some(&path), &mut NoHooks).unwrap();
-    assert_eq!(resumed.resumed_from_epoch, Some(2));
-    assert_eq!(
-        resumed_state, state,
-        "the discriminator came back from the checkpoint"
+    let (history, state) = assert_adapted_training_resumes(
+        indexed_tiny(),
+        &with_index(&toy_data(10, 5, 4, 8), |_| 0.0),
+        &with_index(&shifted_toy_data(10, 5, 4, 9, 1.6, 0.4), |_| 1.0),
+        || {
+            DomainDiscriminator::new(DomainDiscriminatorConfig {
+                probabilistic: true,
+                ..Default::default()
+            })
+        },
     );
-    assert_eq!(
-        resumed_params, uninterrupted,
-        "resumed == uninterrupted, bit for bit"
-    );
-    assert_eq!(resumed.history, once.history);
+    assert!(!state.is_null(), "the discriminator has a state to carry");
     assert!(
-        once.history.iter().all(|r| r.adaptation_loss != 0.0),
-        "{:?}",
-        once.history
+        history.iter().all(|r| r.adaptation_loss != 0.0),
+        "{history:?}"
     );
 }
 

@@ -17,26 +17,13 @@ use arrow::array::{ArrayRef, Float64Array, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
-use xslider_pipeline::{
-    Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext,
-    StageError,
-};
+use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
-use crate::learn::{load_model, model_inputs, AnyModel};
+use crate::learn::{input_domain, load_model, model_inputs, AnyModel};
 use crate::table::write_table;
 use crate::StagesError;
 
 pub struct LatentShift;
-
-fn domain_of(input: &InputArtifacts) -> Result<i64, StageError> {
-    match input.axes.get("domain") {
-        Some(ParamValue::Int(d)) => Ok(*d),
-        _ => Err(StageError::bad_input(format!(
-            "input `{}` has no whole-number `domain` axis: gather over `domain`",
-            input.source
-        ))),
-    }
-}
 
 /// Every `stride`-th of the latents [n * S, Z] (sequence major), at most `points`.
 fn latents(
@@ -128,13 +115,13 @@ impl Stage for LatentShift {
         let mut segments: Vec<(i64, xslider_pipeline::InputArtifacts)> = ctx
             .input("segments")?
             .iter()
-            .map(|i| Ok((domain_of(i)?, i.clone())))
+            .map(|i| Ok((input_domain(i)?, i.clone())))
             .collect::<Result<_, StageError>>()?;
         segments.sort_by_key(|(d, _)| *d);
         let mut models: Vec<(i64, std::path::PathBuf)> = ctx
             .input("models")?
             .iter()
-            .map(|i| Ok((domain_of(i)?, i.path("model")?.to_owned())))
+            .map(|i| Ok((input_domain(i)?, i.path("model")?.to_owned())))
             .collect::<Result<_, StageError>>()?;
         models.sort();
         let (mut a_col, mut b_col, mut w_col, mut e_col, mut n_col) =

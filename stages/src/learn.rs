@@ -791,7 +791,7 @@ impl AdaptationMethod {
 }
 
 /// The domain of a gathered segmentation input.
-fn input_domain(input: &InputArtifacts) -> Result<i64, StageError> {
+pub(crate) fn input_domain(input: &InputArtifacts) -> Result<i64, StageError> {
     match input.axes.get("domain") {
         Some(ParamValue::Int(d)) => Ok(*d),
         Some(other) => Err(StageError::bad_input(format!(
@@ -959,15 +959,15 @@ fn run_training_with(
             }
         };
     let model_channels = channels.len() + usize::from(domain_index.is_some());
+    let values = model_values(&pooled, &labelled)?;
     let data = SequenceSet::new(
         model_channels,
         samples,
         samples / window,
-        model_values(&pooled, &labelled)?,
-        pooled.targets.clone(),
+        values,
+        pooled.targets,
     )
     .map_err(|e| StagesError::from(e).into_stage_error())?;
-    drop(pooled);
     let target_data = match &adaptation {
         Some(plan) if plan.method.uses_targets() => {
             let pooled = pooled_splits(&unlabelled, frame, &channels, target, window)?;
@@ -1036,21 +1036,24 @@ fn run_training_with(
             epoch_seconds: Vec::new(),
             adapted: target_data.is_some(),
         };
-        let mut objective: Box<dyn xslider_models::adapt::AdaptationObjective> = match &adaptation {
-            Some(plan) if plan.method.indexed() => {
-                Box::new(DomainDiscriminator::new(DomainDiscriminatorConfig {
-                    probabilistic: plan.method == AdaptationMethod::Pcida,
-                    seed: cfg.seed,
-                    ..plan.discriminator.clone()
-                }))
-            }
-            Some(plan) => Box::new(xslider_models::adapt::JointOt::new(plan.ot.clone())),
-            None => Box::new(xslider_models::adapt::JointOt::new(Default::default())),
-        };
-        let with = target_data.as_ref().map(|target| train::Adaptation {
-            target,
-            objective: &mut *objective,
-        });
+        // Augmentation trains on the sources alone: no target set, no objective.
+        let mut objective: Option<Box<dyn xslider_models::adapt::AdaptationObjective>> =
+            match &adaptation {
+                Some(plan) if plan.method.indexed() => Some(Box::new(DomainDiscriminator::new(
+                    DomainDiscriminatorConfig {
+                        seed: cfg.seed,
+                        ..plan.discriminator.clone()
+                    },
+                ))),
+                Some(plan) if plan.method.uses_targets() => Some(Box::new(
+                    xslider_models::adapt::JointOt::new(plan.ot.clone()),
+                )),
+                _ => None,
+            };
+        let with = target_data
+            .as_ref()
+            .zip(objective.as_deref_mut())
+            .map(|(target, objective)| train::Adaptation { target, objective });
         train::fit_with(
             &mut model,
             &mut params,
@@ -1192,33 +1195,31 @@ impl Stage for TrainTracker {
 fn tracker_setup(
     ctx: &StageContext<'_>,
 ) -> Result<(TrackerConfig, Vec<String>, Target), StageError> {
-    {
-        let head = Head::parse(ctx.string("head")?)
-            .map_err(|e| StagesError::from(e).into_stage_error())?;
-        let channels = tracker_channels(ctx)?;
-        let config = TrackerConfig {
-            channels: channels.len(),
-            window: ctx.int("window")? as usize,
-            conv_layers: ctx.int("conv_layers")? as usize,
-            conv_channels: ctx.int("conv_channels")? as usize,
-            kernel: ctx.int("kernel")? as usize,
-            lstm_layers: ctx.int("lstm_layers")? as usize,
-            lstm_hidden: ctx.int("lstm_hidden")? as usize,
-            latent: ctx.int("latent")? as usize,
-            regressor_hidden: ctx.int("regressor_hidden")? as usize,
-            head,
-            feedback: ctx.boolean("feedback")?,
-            domain_index: false,
-        };
-        config
-            .validate()
-            .map_err(|e| StagesError::from(e).into_stage_error())?;
-        let target = match head {
-            Head::Cartesian => Target::Cartesian,
-            Head::Polar => Target::Polar,
-        };
-        Ok((config, channels, target))
-    }
+    let head =
+        Head::parse(ctx.string("head")?).map_err(|e| StagesError::from(e).into_stage_error())?;
+    let channels = tracker_channels(ctx)?;
+    let config = TrackerConfig {
+        channels: channels.len(),
+        window: ctx.int("window")? as usize,
+        conv_layers: ctx.int("conv_layers")? as usize,
+        conv_channels: ctx.int("conv_channels")? as usize,
+        kernel: ctx.int("kernel")? as usize,
+        lstm_layers: ctx.int("lstm_layers")? as usize,
+        lstm_hidden: ctx.int("lstm_hidden")? as usize,
+        latent: ctx.int("latent")? as usize,
+        regressor_hidden: ctx.int("regressor_hidden")? as usize,
+        head,
+        feedback: ctx.boolean("feedback")?,
+        domain_index: false,
+    };
+    config
+        .validate()
+        .map_err(|e| StagesError::from(e).into_stage_error())?;
+    let target = match head {
+        Head::Cartesian => Target::Cartesian,
+        Head::Polar => Target::Polar,
+    };
+    Ok((config, channels, target))
 }
 
 /// `adapt-tracker`: the tracker trained on labelled source domains and adapted to the other
@@ -1234,7 +1235,7 @@ impl Stage for AdaptTracker {
         2
     }
     fn doc(&self) -> &'static str {
-        "The deep inertial tracker trained on the labelled source domains (`sources`, values of the gathered segmentations' `domain` axis) and, with `method: ot`, adapted to the other domains' unlabelled training sequences by the paper's Algorithm 1 (the debiased Sinkhorn divergence on DeepJDOT's joint cost); `method: augment` is the multi-domain augmentation baseline on the sources alone. Normalisation and model selection use the sources' data only."
+        "The deep inertial tracker trained on the labelled source domains (`sources`, values of the gathered segmentations' `domain` axis) and adapted to the other domains' unlabelled training sequences: `method: ot` by the paper's Algorithm 1 (the debiased Sinkhorn divergence on DeepJDOT's joint cost), `cida` and `pcida` by a discriminator regressing the domain index the encoder also takes; `method: augment` is the multi-domain augmentation baseline on the sources alone. Normalisation and model selection use the sources' data only."
     }
     fn params(&self) -> Vec<ParamSpec> {
         let mut params = TrainTracker.params();

@@ -3,14 +3,17 @@
 
 use xslider_tests::Harness;
 
-fn experiment(sources: &str, methods: &str) -> String {
+/// `experiment: NAME` and the data stages every test here starts from: simulated sessions of
+/// `duration_s` in `domains`, synced, labelled and cut into 10 s sequences (`block_sequences` a
+/// block of the split), for the test's own stages to follow.
+fn with_data(name: &str, duration_s: u32, domains: &str, block_sequences: u32) -> String {
     format!(
-        r#"experiment: adapt
+        "experiment: {name}
 stages:
   simulate:
     kind: simulate
-    params: {{ duration_s: 120 }}
-    sweep: {{ domain: [0, 3, 7] }}
+    params: {{ duration_s: {duration_s} }}
+    sweep: {{ domain: {domains} }}
   ingest:
     kind: ingest
     inputs: {{ recording: simulate }}
@@ -23,8 +26,15 @@ stages:
   segments:
     kind: segmentation
     inputs: {{ synced: sync, labels: labels }}
-    params: {{ sequence_s: 10, block_sequences: 1 }}
-  adapted:
+    params: {{ sequence_s: 10, block_sequences: {block_sequences} }}
+"
+    )
+}
+
+fn experiment(sources: &str, methods: &str) -> String {
+    let data = with_data("adapt", 120, "[0, 3, 7]", 1);
+    format!(
+        r#"{data}  adapted:
     kind: adapt-tracker
     inputs:
       segments: {{ from: segments, gather: [domain] }}
@@ -198,26 +208,8 @@ async fn sources_that_are_not_among_the_gathered_domains_are_refused() {
 #[tokio::test]
 async fn latent_shift_compares_each_domain_with_the_others_under_its_own_model() {
     let h = Harness::new();
-    let text = r#"experiment: latent
-stages:
-  simulate:
-    kind: simulate
-    params: { duration_s: 120 }
-    sweep: { domain: [0, 3, 7] }
-  ingest:
-    kind: ingest
-    inputs: { recording: simulate }
-  sync:
-    kind: sync
-    inputs: { streams: ingest }
-  labels:
-    kind: label-translation
-    inputs: { synced: sync }
-  segments:
-    kind: segmentation
-    inputs: { synced: sync, labels: labels }
-    params: { sequence_s: 10, block_sequences: 1 }
-  tracker:
+    let text = with_data("latent", 120, "[0, 3, 7]", 1)
+        + r#"  tracker:
     kind: train-tracker
     inputs: { segments: segments }
     params: { conv_channels: 8, lstm_hidden: 16, latent: 8, regressor_hidden: 8, epochs: 2, batch_size: 4 }
@@ -235,7 +227,7 @@ report:
       rows: model
       columns: data
 "#;
-    let file = h.write("latent.yaml", text);
+    let file = h.write("latent.yaml", &text);
     let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
     let matrix = &report.matrices[0];
     let domains: Vec<serde_json::Value> = [0, 3, 7].map(serde_json::Value::from).to_vec();
@@ -256,26 +248,8 @@ report:
 #[tokio::test]
 async fn imu1_test_sequences_overlap_no_imu2_training_sequence_and_an_overlap_is_caught() {
     let h = Harness::new();
-    let text = r#"experiment: overlap
-stages:
-  simulate:
-    kind: simulate
-    params: { duration_s: 240 }
-    sweep: { domain: [0, 5] }
-  ingest:
-    kind: ingest
-    inputs: { recording: simulate }
-  sync:
-    kind: sync
-    inputs: { streams: ingest }
-  labels:
-    kind: label-translation
-    inputs: { synced: sync }
-  segments:
-    kind: segmentation
-    inputs: { synced: sync, labels: labels }
-    params: { sequence_s: 10, block_sequences: 2 }
-  segments-imu1:
+    let text = with_data("overlap", 240, "[0, 5]", 2)
+        + r#"  segments-imu1:
     kind: segmentation
     inputs: { synced: sync, labels: labels }
     params: { sequence_s: 10, block_sequences: 2, imu: imu1 }
@@ -301,7 +275,7 @@ report:
       stages: [leakage-other]
       metrics: [overlapping, overlap_s]
 "#;
-    let file = h.write("overlap.yaml", text);
+    let file = h.write("overlap.yaml", &text);
     let report = xslider_tests::run_and_report_builtin(&file, &h.store()).await;
     let table = &report.tables[0];
     assert_eq!(table.rows.len(), 2);
