@@ -1,7 +1,7 @@
 //! One function per subcommand; each returns the process exit code.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicI32, Ordering};
 use std::sync::Arc;
 
@@ -12,13 +12,36 @@ use xslider_pipeline::{
     Dag, DirtyReason, Engine, GcMode, KeyPreimage, NodeState, OnFailure, Override, PipelineError,
     RunOptions,
 };
-use xslider_store::registry::ExecutionFilter;
+use xslider_store::registry::{ExecutionFilter, RegistryLocation};
 
 use crate::{Cli, Command, DagFormat, Overrides};
 
 const EXIT_BAD_INPUT: i32 = 2;
 
+/// Where a command finds its store and registry.
+pub struct Place {
+    pub store: PathBuf,
+    /// Elsewhere than the SQLite file in the store.
+    pub registry: Option<RegistryLocation>,
+}
+
 pub async fn dispatch(cli: Cli) -> i32 {
+    let registry = match cli
+        .registry
+        .as_deref()
+        .map(RegistryLocation::parse)
+        .transpose()
+    {
+        Ok(registry) => registry,
+        Err(e) => {
+            eprintln!("error: --registry: {e}");
+            return EXIT_BAD_INPUT;
+        }
+    };
+    let place = Place {
+        store: cli.store,
+        registry,
+    };
     let result = match cli.command {
         Command::Run {
             experiment,
@@ -37,20 +60,20 @@ pub async fn dispatch(cli: Cli) -> i32 {
                 },
                 ..RunOptions::default()
             };
-            run(&cli.store, &experiment, &set, options, jobs, json).await
+            run(&place, &experiment, &set, options, jobs, json).await
         }
         Command::Plan {
             experiment,
             targets,
             set,
             json,
-        } => plan(&cli.store, &experiment, &set, &targets, json).await,
+        } => plan(&place, &experiment, &set, &targets, json).await,
         Command::Dag {
             experiment,
             set,
             format,
-        } => dag(&cli.store, &experiment, &set, format).await,
-        Command::Status { json } => status(&cli.store, json).await,
+        } => dag(&place, &experiment, &set, format).await,
+        Command::Status { json } => status(&place, json).await,
         Command::Runs {
             experiment,
             state,
@@ -67,26 +90,26 @@ pub async fn dispatch(cli: Cli) -> i32 {
                 since_ms: None,
                 limit: Some(limit),
             };
-            runs(&cli.store, &filter, json).await
+            runs(&place, &filter, json).await
         }
         Command::Show {
             node,
             experiment,
             json,
-        } => show(&cli.store, &node, experiment.as_deref(), json).await,
+        } => show(&place, &node, experiment.as_deref(), json).await,
         Command::Diff {
             a,
             b,
             experiment,
             json,
-        } => diff(&cli.store, &a, &b, experiment.as_deref(), json).await,
+        } => diff(&place, &a, &b, experiment.as_deref(), json).await,
         Command::Report {
             experiment,
             set,
             out,
             json,
-        } => report(&cli.store, &experiment, &set, out.as_deref(), json).await,
-        Command::Gc { dry_run, json } => gc(&cli.store, dry_run, json).await,
+        } => report(&place, &experiment, &set, out.as_deref(), json).await,
+        Command::Gc { dry_run, json } => gc(&place, dry_run, json).await,
         Command::Stages { json } => stages(json),
         Command::Sinkhorn {
             x,
@@ -204,8 +227,13 @@ fn advice(error: &anyhow::Error) -> Option<&'static str> {
     })
 }
 
-async fn open_engine(store: &Path) -> anyhow::Result<Engine> {
-    Ok(Engine::open(store, xslider_stages::builtin_stages()).await?)
+async fn open_engine(place: &Place) -> anyhow::Result<Engine> {
+    Ok(Engine::open_with_registry(
+        &place.store,
+        xslider_stages::builtin_stages(),
+        place.registry.as_ref(),
+    )
+    .await?)
 }
 
 fn parse_overrides(set: &Overrides) -> Result<Vec<Override>, PipelineError> {
@@ -216,7 +244,7 @@ fn parse_overrides(set: &Overrides) -> Result<Vec<Override>, PipelineError> {
 }
 
 async fn load(
-    store: &Path,
+    store: &Place,
     experiment: &Path,
     set: &Overrides,
 ) -> anyhow::Result<(Engine, xslider_pipeline::Experiment, Dag)> {
@@ -244,7 +272,7 @@ fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
 }
 
 async fn run(
-    store: &Path,
+    store: &Place,
     experiment: &Path,
     set: &Overrides,
     mut options: RunOptions,
@@ -296,11 +324,14 @@ async fn run(
 /// The store and the commands that look at what a run left there.
 fn print_where_results_are(engine: &Engine, experiment: &xslider_pipeline::Experiment) {
     let root = engine.store.root();
-    let store = if root == Path::new(".xslider") {
+    let mut store = if root == Path::new(".xslider") {
         String::new()
     } else {
         format!(" --store {}", root.display())
     };
+    if engine.registry.path().is_none() {
+        store.push_str(&format!(" --registry {}", engine.registry.location()));
+    }
     let commands = [
         (
             format!("report {}", experiment.name),
@@ -356,7 +387,7 @@ async fn cancel_on_signals(cancel: CancellationToken, stop_signal: Arc<AtomicI32
 }
 
 async fn plan(
-    store: &Path,
+    store: &Place,
     experiment: &Path,
     set: &Overrides,
     targets: &[String],
@@ -394,7 +425,7 @@ async fn plan(
 }
 
 async fn dag(
-    store: &Path,
+    store: &Place,
     experiment: &Path,
     set: &Overrides,
     format: DagFormat,
@@ -419,7 +450,7 @@ async fn dag(
     Ok(0)
 }
 
-async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
+async fn status(store: &Place, json: bool) -> anyhow::Result<i32> {
     let engine = open_engine(store).await?;
     let progress = engine.registry.progress().await?;
     if json {
@@ -495,7 +526,7 @@ async fn status(store: &Path, json: bool) -> anyhow::Result<i32> {
     Ok(0)
 }
 
-async fn runs(store: &Path, filter: &ExecutionFilter, json: bool) -> anyhow::Result<i32> {
+async fn runs(store: &Place, filter: &ExecutionFilter, json: bool) -> anyhow::Result<i32> {
     let engine = open_engine(store).await?;
     let rows = engine.registry.executions(filter).await?;
     if json {
@@ -529,7 +560,7 @@ async fn runs(store: &Path, filter: &ExecutionFilter, json: bool) -> anyhow::Res
 }
 
 async fn show(
-    store: &Path,
+    store: &Place,
     node_id: &str,
     experiment: Option<&str>,
     json: bool,
@@ -668,7 +699,7 @@ async fn resolve_preimage(
 }
 
 async fn diff(
-    store: &Path,
+    store: &Place,
     a: &str,
     b: &str,
     experiment: Option<&str>,
@@ -693,7 +724,7 @@ async fn diff(
 /// `experiment` is a recorded experiment's name, or its file; with a file, `--set` names the
 /// overrides the report is for, and they must be those of the experiment's latest plan.
 async fn report(
-    store: &Path,
+    store: &Place,
     experiment: &str,
     set: &Overrides,
     out_dir: Option<&Path>,
@@ -795,7 +826,7 @@ fn report_spec(experiment: &xslider_pipeline::Experiment) -> xslider_pipeline::R
         .unwrap_or_else(|| xslider_pipeline::ReportSpec::default_for(experiment))
 }
 
-async fn gc(store: &Path, dry_run: bool, json: bool) -> anyhow::Result<i32> {
+async fn gc(store: &Place, dry_run: bool, json: bool) -> anyhow::Result<i32> {
     let engine = open_engine(store).await?;
     let report = engine
         .gc(if dry_run {

@@ -19,6 +19,11 @@ struct Cli {
     /// Store directory: artifacts, registry and logs.
     #[arg(long, global = true, env = "XSLIDER_STORE", default_value = ".xslider")]
     store: PathBuf,
+    /// Run registry, if not the SQLite file in the store: a PostgreSQL database that runners on
+    /// many machines share, `postgres://USER@HOST:PORT/DATABASE` (the password from PGPASSWORD
+    /// or a password file, PGPASSFILE or ~/.pgpass; never shown).
+    #[arg(long, global = true, env = "XSLIDER_REGISTRY", hide_env_values = true)]
+    registry: Option<String>,
     #[command(subcommand)]
     command: Command,
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
-use xslider_store::registry::{Lease, OutputRecord};
+use xslider_store::registry::{Lease, OutputRecord, RegistryLocation};
 use xslider_store::{
     hash_bytes, ArtifactCheck, ArtifactStore, ContentHash, FileHashMemo, Registry,
 };
@@ -87,8 +87,21 @@ pub(crate) enum Assessment {
 impl Engine {
     /// Opens the store at `root` (created if missing) and its registry.
     pub async fn open(root: &Path, kinds: StageRegistry) -> Result<Engine, PipelineError> {
+        Self::open_with_registry(root, kinds, None).await
+    }
+
+    /// [`Engine::open`] with the registry elsewhere than the SQLite file beside the store: a
+    /// PostgreSQL database that runners on many machines share.
+    pub async fn open_with_registry(
+        root: &Path,
+        kinds: StageRegistry,
+        registry: Option<&RegistryLocation>,
+    ) -> Result<Engine, PipelineError> {
         let store = ArtifactStore::open(root)?;
-        let registry = Registry::open(&store.registry_path()).await?;
+        let registry = match registry {
+            Some(location) => Registry::open_at(location).await?,
+            None => Registry::open(&store.registry_path()).await?,
+        };
         let memo = FileHashMemo::from_entries(registry.load_file_hashes().await?);
         Ok(Engine {
             store,

@@ -10,23 +10,26 @@ pub enum StoreError {
         #[source]
         source: std::io::Error,
     },
-    #[error("registry {path}: {action}: {source}")]
+    #[error("registry {registry}: {action}: {source}")]
     Database {
         action: &'static str,
-        path: PathBuf,
+        /// The registry's path or URL, never with a password.
+        registry: String,
         #[source]
         source: sqlx::Error,
     },
-    #[error("registry {path} has schema version {found}, newer than this xslider understands ({supported}); upgrade xslider")]
+    #[error("registry {registry} has schema version {found}, newer than this xslider understands ({supported}); upgrade xslider")]
     SchemaTooNew {
-        path: PathBuf,
+        registry: String,
         found: i64,
         supported: i64,
     },
     #[error("parquet {path}: {message}")]
     Parquet { path: PathBuf, message: String },
-    #[error("registry {path}: corrupt record: {message}")]
-    Corrupt { path: PathBuf, message: String },
+    #[error("registry {registry}: corrupt record: {message}")]
+    Corrupt { registry: String, message: String },
+    #[error("registry location {location:?}: {message}")]
+    RegistryLocation { location: String, message: String },
     #[error("registry {path} is on a network file system ({file_system}): SQLite's locks and its write-ahead log's shared memory do not work across machines there, so runners could corrupt it; put the store on a local disk (--store DIR)")]
     NetworkFileSystem {
         path: PathBuf,
@@ -48,7 +51,17 @@ impl StoreError {
             StoreError::Io { source, .. } => io_advice(source),
             StoreError::Database { source, .. } => match source {
                 sqlx::Error::Database(db) => {
-                    // Extended result codes carry the primary code in their low byte.
+                    if let Some(postgres) = db.try_downcast_ref::<sqlx::postgres::PgDatabaseError>()
+                    {
+                        // SQLSTATE class 53: insufficient resources; 55P03: lock timeout.
+                        let code = postgres.code();
+                        return match code {
+                            "53100" => Some(DISK_FULL_ADVICE),
+                            "55P03" => Some(BUSY_ADVICE),
+                            _ => None,
+                        };
+                    }
+                    // SQLite's extended result codes carry the primary code in their low byte.
                     let code = db.code()?.parse::<i32>().ok()? & 0xff;
                     match code {
                         SQLITE_FULL => Some(DISK_FULL_ADVICE),

@@ -1,40 +1,160 @@
-//! The run registry: one SQLite database, reached only through [`Registry`].
+//! The run registry, reached only through [`Registry`]: one SQLite file beside the store (the
+//! embedded default) or a PostgreSQL database shared by runners on many machines.
 //!
-//! The schema is documented in `docs/registry.md`; migrations are append-only and tracked in
-//! `PRAGMA user_version` (as cargo's `util/sqlite.rs` does). Every read-then-write transaction
-//! starts with `BEGIN IMMEDIATE`, so that two runners serialise instead of failing with
-//! "database is locked" half-way through.
+//! Both back ends hold the same schema (`docs/registry.md`) and run the same statements through
+//! sqlx's `Any` driver; what differs is confined to [`Backend`]: the DDL of the migrations, where
+//! the schema version lives (`PRAGMA user_version` in SQLite, as cargo's `util/sqlite.rs` does;
+//! a one-row table in PostgreSQL) and how a write transaction takes the registry's one write
+//! lock. Every read-then-write transaction takes that lock first (`BEGIN IMMEDIATE` in SQLite, a
+//! transaction-scoped advisory lock in PostgreSQL), so that runners serialise instead of failing
+//! half-way through: a claim reads and writes under one lock, which is what makes it
+//! exactly-once per key on either back end.
 
 use std::collections::{HashMap, HashSet};
+use std::fmt;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 use std::time::Duration;
 
 use serde::Serialize;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{AssertSqlSafe, Row, SqlitePool};
+use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::AnyConnection;
+use sqlx::{AnyPool, AssertSqlSafe, Executor, Row};
 
 use crate::hash::{ContentHash, FileStamp};
 use crate::{now_ms, StoreError};
 
-/// Append-only: a released migration is never edited, a change is a new entry.
-const MIGRATIONS: &[&str] = &[
+/// Append-only: a released migration is never edited, a change is a new entry. Entry `i` of
+/// both lists makes schema version `i + 1`; the lists stay the same length.
+const SQLITE_MIGRATIONS: &[&str] = &[
     include_str!("../migrations/0001_registry.sql"),
+    include_str!("../migrations/0002_execution_reason.sql"),
+    include_str!("../migrations/0003_experiment_overrides.sql"),
+];
+const POSTGRES_MIGRATIONS: &[&str] = &[
+    include_str!("../migrations/postgres/0001_registry.sql"),
+    // Portable statements: the same file serves both.
     include_str!("../migrations/0002_execution_reason.sql"),
     include_str!("../migrations/0003_experiment_overrides.sql"),
 ];
 
 /// How long a statement waits for another runner's write before failing with "database is
-/// locked".
+/// locked" (SQLite), and the lock timeout of a PostgreSQL session.
 pub const BUSY_TIMEOUT: Duration = Duration::from_secs(60);
 
-/// How many bound parameters one statement may carry in batched inserts.
+/// How many rows one batched insert carries (SQLite allows 32,766 bound parameters per
+/// statement, PostgreSQL 65,535).
 const ROWS_PER_INSERT: usize = 200;
+
+/// The key of the advisory lock every PostgreSQL write transaction takes: the registry's one
+/// write lock ("xslider" in ASCII).
+const POSTGRES_WRITE_LOCK: i64 = 0x78_736c_6964_6572;
+
+/// Which database a [`Registry`] talks to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// Where the registry lives. Its `Display` and `Debug` never show a password.
+#[derive(Clone, PartialEq, Eq)]
+pub enum RegistryLocation {
+    /// One SQLite file on a local disk.
+    Sqlite(PathBuf),
+    /// A PostgreSQL database: `postgres://USER@HOST:PORT/DATABASE`. The password comes from
+    /// `PGPASSWORD` or a password file (`PGPASSFILE`, default `~/.pgpass`), as libpq's do; one
+    /// written in the URL works too but shows in the process list.
+    Postgres(url::Url),
+}
+
+impl RegistryLocation {
+    /// `postgres://...` or `postgresql://...` is a PostgreSQL database, `sqlite://PATH` or a
+    /// plain path a SQLite file.
+    pub fn parse(text: &str) -> Result<RegistryLocation, StoreError> {
+        let invalid = |message: String| StoreError::RegistryLocation {
+            location: redact_url_text(text),
+            message,
+        };
+        let Some((scheme, rest)) = text.split_once("://") else {
+            return Ok(RegistryLocation::Sqlite(PathBuf::from(text)));
+        };
+        match scheme {
+            "postgres" | "postgresql" => {
+                let url = url::Url::parse(text).map_err(|e| invalid(e.to_string()))?;
+                if url.host_str().is_none_or(str::is_empty) {
+                    return Err(invalid("a PostgreSQL URL names its host".into()));
+                }
+                Ok(RegistryLocation::Postgres(url))
+            }
+            "sqlite" if !rest.is_empty() => Ok(RegistryLocation::Sqlite(PathBuf::from(rest))),
+            _ => Err(invalid(format!(
+                "expected postgres://USER@HOST:PORT/DATABASE, sqlite://PATH or a path, not a {scheme}:// URL"
+            ))),
+        }
+    }
+
+    pub fn backend(&self) -> Backend {
+        match self {
+            RegistryLocation::Sqlite(_) => Backend::Sqlite,
+            RegistryLocation::Postgres(_) => Backend::Postgres,
+        }
+    }
+}
+
+impl fmt::Display for RegistryLocation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RegistryLocation::Sqlite(path) => write!(f, "{}", path.display()),
+            RegistryLocation::Postgres(url) => f.write_str(&redact_url(url)),
+        }
+    }
+}
+
+impl fmt::Debug for RegistryLocation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "RegistryLocation({self})")
+    }
+}
+
+/// The URL with its password, if any, replaced by `***`.
+pub fn redact_url(url: &url::Url) -> String {
+    let mut shown = url.clone();
+    if shown.password().is_some() {
+        let _ = shown.set_password(Some("***"));
+    }
+    shown.to_string()
+}
+
+/// [`redact_url`] for text that may not parse as a URL: everything between `://USER:` and the
+/// last `@` of the authority is hidden.
+pub fn redact_url_text(text: &str) -> String {
+    if let Ok(url) = url::Url::parse(text) {
+        return redact_url(&url);
+    }
+    let Some((scheme, rest)) = text.split_once("://") else {
+        return text.to_owned();
+    };
+    let authority_end = rest.find('/').unwrap_or(rest.len());
+    let (authority, path) = rest.split_at(authority_end);
+    match (authority.rfind('@'), authority.find(':')) {
+        (Some(at), Some(colon)) if colon < at => {
+            format!(
+                "{scheme}://{}:***{}{path}",
+                &authority[..colon],
+                &authority[at..]
+            )
+        }
+        _ => text.to_owned(),
+    }
+}
 
 #[derive(Clone, Debug)]
 pub struct Registry {
-    pool: SqlitePool,
-    path: PathBuf,
+    pool: AnyPool,
+    backend: Backend,
+    /// The location as errors and `status` show it: never with a password.
+    shown: String,
+    path: Option<PathBuf>,
 }
 
 /// One expanded stage instance of an experiment, as the pipeline planned it.
@@ -279,13 +399,24 @@ const EXECUTION_COLUMNS: &str = "e.id, x.name AS experiment, e.node_id, e.key, e
      e.queued_at_ms, e.started_at_ms, e.finished_at_ms, e.wall_ms, e.peak_rss_bytes, e.error, e.log_path, e.reason";
 
 impl Registry {
-    /// Opens (creating if needed) and migrates the registry at `path`.
+    /// Opens (creating if needed) and migrates the registry at `location`.
+    pub async fn open_at(location: &RegistryLocation) -> Result<Registry, StoreError> {
+        sqlx::any::install_default_drivers();
+        match location {
+            RegistryLocation::Sqlite(path) => Self::open(path).await,
+            RegistryLocation::Postgres(url) => Self::open_postgres(url).await,
+        }
+    }
+
+    /// Opens (creating if needed) and migrates the SQLite registry at `path`.
     ///
     /// Creating the file, switching it to WAL and migrating happen under an exclusive lock on
     /// `PATH.lock`, so runners started at the same instant on a fresh store take turns.
     /// SQLite's busy timeout does not cover them: the switch to WAL on a new file fails at once
     /// with "database is locked" while another connection is opening it.
     pub async fn open(path: &Path) -> Result<Registry, StoreError> {
+        sqlx::any::install_default_drivers();
+        let shown = path.display().to_string();
         let directory = path.parent().filter(|p| !p.as_os_str().is_empty());
         if let Some(file_system) = network_file_system(directory.unwrap_or(Path::new("."))) {
             return Err(StoreError::NetworkFileSystem {
@@ -293,33 +424,74 @@ impl Registry {
                 file_system,
             });
         }
-        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
-            .map_err(|source| StoreError::Database {
-                action: "parsing path",
-                path: path.to_path_buf(),
-                source,
-            })?
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .busy_timeout(BUSY_TIMEOUT)
-            .foreign_keys(true);
+        let url = sqlite_url(path);
         let lock = Self::lock_for_opening(path).await?;
-        let pool = SqlitePoolOptions::new()
+        let busy_ms = BUSY_TIMEOUT.as_millis();
+        let pool = AnyPoolOptions::new()
             .max_connections(4)
-            .connect_with(options)
+            .after_connect(move |connection, _| {
+                Box::pin(async move {
+                    connection
+                        .execute(AssertSqlSafe(format!(
+                            "PRAGMA busy_timeout = {busy_ms}; PRAGMA foreign_keys = ON; PRAGMA synchronous = NORMAL"
+                        )))
+                        .await
+                        .map(|_| ())
+                })
+            })
+            .connect(&url)
             .await
             .map_err(|source| StoreError::Database {
                 action: "opening",
-                path: path.to_path_buf(),
+                registry: shown.clone(),
                 source,
             })?;
         let registry = Registry {
             pool,
-            path: path.to_path_buf(),
+            backend: Backend::Sqlite,
+            shown,
+            path: Some(path.to_path_buf()),
         };
+        // The journal mode is the file's, kept across connections.
+        sqlx::query("PRAGMA journal_mode = WAL")
+            .execute(&registry.pool)
+            .await
+            .map_err(registry.db("switching to write-ahead logging"))?;
         registry.migrate().await?;
         drop(lock);
+        Ok(registry)
+    }
+
+    async fn open_postgres(url: &url::Url) -> Result<Registry, StoreError> {
+        let shown = redact_url(url);
+        let lock_timeout_ms = BUSY_TIMEOUT.as_millis();
+        let pool = AnyPoolOptions::new()
+            .max_connections(4)
+            .acquire_timeout(Duration::from_secs(30))
+            .after_connect(move |connection, _| {
+                Box::pin(async move {
+                    connection
+                        .execute(AssertSqlSafe(format!(
+                            "SET lock_timeout = {lock_timeout_ms}; SET client_min_messages = warning"
+                        )))
+                        .await
+                        .map(|_| ())
+                })
+            })
+            .connect(url.as_str())
+            .await
+            .map_err(|source| StoreError::Database {
+                action: "connecting",
+                registry: shown.clone(),
+                source: redact_error(source),
+            })?;
+        let registry = Registry {
+            pool,
+            backend: Backend::Postgres,
+            shown,
+            path: None,
+        };
+        registry.migrate().await?;
         Ok(registry)
     }
 
@@ -348,47 +520,113 @@ impl Registry {
         .expect("the lock task does not panic")
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
+    /// The SQLite file, for a SQLite registry.
+    pub fn path(&self) -> Option<&Path> {
+        self.path.as_deref()
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// Where the registry is, as it may be shown: a path, or a URL without its password.
+    pub fn location(&self) -> &str {
+        &self.shown
     }
 
     fn db(&self, action: &'static str) -> impl FnOnce(sqlx::Error) -> StoreError + '_ {
         move |source| StoreError::Database {
             action,
-            path: self.path.clone(),
-            source,
+            registry: self.shown.clone(),
+            source: redact_error(source),
         }
     }
 
+    /// Starts a transaction that holds the registry's write lock from its first statement.
+    async fn begin_write(
+        &self,
+        action: &'static str,
+    ) -> Result<sqlx::Transaction<'static, sqlx::Any>, StoreError> {
+        match self.backend {
+            Backend::Sqlite => self
+                .pool
+                .begin_with("BEGIN IMMEDIATE")
+                .await
+                .map_err(self.db(action)),
+            Backend::Postgres => {
+                let mut tx = self.pool.begin().await.map_err(self.db(action))?;
+                sqlx::query("SELECT pg_advisory_xact_lock($1)")
+                    .bind(POSTGRES_WRITE_LOCK)
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(self.db(action))?;
+                Ok(tx)
+            }
+        }
+    }
+
+    async fn schema_version(&self, tx: &mut AnyConnection) -> Result<i64, StoreError> {
+        match self.backend {
+            Backend::Sqlite => sqlx::query_scalar("PRAGMA user_version")
+                .fetch_one(&mut *tx)
+                .await
+                .map_err(self.db("reading schema version")),
+            Backend::Postgres => {
+                sqlx::query("CREATE TABLE IF NOT EXISTS schema_version (version BIGINT NOT NULL)")
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(self.db("reading schema version"))?;
+                let version: Option<i64> =
+                    sqlx::query_scalar("SELECT MAX(version) FROM schema_version")
+                        .fetch_one(&mut *tx)
+                        .await
+                        .map_err(self.db("reading schema version"))?;
+                Ok(version.unwrap_or(0))
+            }
+        }
+    }
+
+    async fn set_schema_version(
+        &self,
+        tx: &mut AnyConnection,
+        version: i64,
+    ) -> Result<(), StoreError> {
+        let statement = match self.backend {
+            Backend::Sqlite => format!("PRAGMA user_version = {version}"),
+            Backend::Postgres => {
+                format!("DELETE FROM schema_version; INSERT INTO schema_version VALUES ({version})")
+            }
+        };
+        sqlx::raw_sql(AssertSqlSafe(statement))
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("writing schema version"))?;
+        Ok(())
+    }
+
     async fn migrate(&self) -> Result<(), StoreError> {
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("starting migration"))?;
-        let version: i64 = sqlx::query_scalar("PRAGMA user_version")
-            .fetch_one(&mut *tx)
-            .await
-            .map_err(self.db("reading schema version"))?;
-        let supported = MIGRATIONS.len() as i64;
+        let migrations = match self.backend {
+            Backend::Sqlite => SQLITE_MIGRATIONS,
+            Backend::Postgres => POSTGRES_MIGRATIONS,
+        };
+        let mut tx = self.begin_write("starting migration").await?;
+        let version = self.schema_version(&mut tx).await?;
+        let supported = migrations.len() as i64;
         if version > supported {
             return Err(StoreError::SchemaTooNew {
-                path: self.path.clone(),
+                registry: self.shown.clone(),
                 found: version,
                 supported,
             });
         }
-        for migration in &MIGRATIONS[version as usize..] {
+        for migration in &migrations[version as usize..] {
             sqlx::raw_sql(AssertSqlSafe(*migration))
                 .execute(&mut *tx)
                 .await
                 .map_err(self.db("migrating"))?;
         }
         if version < supported {
-            sqlx::query(AssertSqlSafe(format!("PRAGMA user_version = {supported}")))
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("writing schema version"))?;
+            self.set_schema_version(&mut tx, supported).await?;
         }
         tx.commit().await.map_err(self.db("committing migration"))
     }
@@ -410,13 +648,9 @@ impl Registry {
     ) -> Result<i64, StoreError> {
         let now = now_ms();
         let overrides_json = serde_json::to_string(overrides).expect("strings serialise");
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("recording plan"))?;
+        let mut tx = self.begin_write("recording plan").await?;
         let experiment_id: i64 = sqlx::query_scalar(
-            "INSERT INTO experiments (name, path, spec_hash, overrides_json, created_at_ms, updated_at_ms) VALUES (?, ?, ?, ?, ?, ?)
+            "INSERT INTO experiments (name, path, spec_hash, overrides_json, created_at_ms, updated_at_ms) VALUES ($1, $2, $3, $4, $5, $6)
              ON CONFLICT(name) DO UPDATE SET path = excluded.path, spec_hash = excluded.spec_hash,
                overrides_json = excluded.overrides_json, updated_at_ms = excluded.updated_at_ms
              RETURNING id",
@@ -430,18 +664,18 @@ impl Registry {
         .fetch_one(&mut *tx)
         .await
         .map_err(self.db("recording experiment"))?;
-        sqlx::query("DELETE FROM nodes WHERE experiment_id = ?")
+        sqlx::query("DELETE FROM nodes WHERE experiment_id = $1")
             .bind(experiment_id)
             .execute(&mut *tx)
             .await
             .map_err(self.db("replacing nodes"))?;
-        sqlx::query("DELETE FROM seed_groups WHERE experiment_id = ?")
+        sqlx::query("DELETE FROM seed_groups WHERE experiment_id = $1")
             .bind(experiment_id)
             .execute(&mut *tx)
             .await
             .map_err(self.db("replacing seed groups"))?;
         for chunk in groups.chunks(ROWS_PER_INSERT) {
-            let placeholders = vec!["(?, ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let placeholders = numbered_rows("(?, ?, ?, ?, ?)", chunk.len());
             let sql = format!("INSERT INTO seed_groups (group_id, experiment_id, stage, axes_json, n_seeds) VALUES {placeholders}");
             let mut query = sqlx::query(AssertSqlSafe(sql));
             for g in chunk {
@@ -458,7 +692,7 @@ impl Registry {
                 .map_err(self.db("recording seed groups"))?;
         }
         for chunk in nodes.chunks(ROWS_PER_INSERT) {
-            let placeholders = vec!["(?, ?, ?, ?, ?, ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let placeholders = numbered_rows("(?, ?, ?, ?, ?, ?, ?, ?, ?)", chunk.len());
             let sql = format!(
                 "INSERT INTO nodes (experiment_id, node_id, stage, kind, axes_json, seed, group_id, params_json, current_key) VALUES {placeholders}"
             );
@@ -490,7 +724,7 @@ impl Registry {
         node_id: &str,
         key: &str,
     ) -> Result<(), StoreError> {
-        sqlx::query("UPDATE nodes SET current_key = ? WHERE experiment_id = ? AND node_id = ?")
+        sqlx::query("UPDATE nodes SET current_key = $1 WHERE experiment_id = $2 AND node_id = $3")
             .bind(key)
             .bind(experiment_id)
             .bind(node_id)
@@ -534,7 +768,7 @@ impl Registry {
 
     fn parse_hash(&self, hex: &str) -> Result<ContentHash, StoreError> {
         ContentHash::from_hex(hex).ok_or_else(|| StoreError::Corrupt {
-            path: self.path.clone(),
+            registry: self.shown.clone(),
             message: format!("artifact hash {hex:?} is not 64 hex digits"),
         })
     }
@@ -547,7 +781,7 @@ impl Registry {
     ) -> Result<HashMap<String, (String, String)>, StoreError> {
         let rows = sqlx::query(
             "SELECT e.node_id, e.key, k.preimage_json FROM executions e JOIN cache_keys k ON k.key = e.key
-             WHERE e.experiment_id = ? AND e.state IN ('done', 'invalidated') ORDER BY e.id",
+             WHERE e.experiment_id = $1 AND e.state IN ('done', 'invalidated') ORDER BY e.id",
         )
         .bind(experiment_id)
         .fetch_all(&self.pool)
@@ -566,7 +800,7 @@ impl Registry {
         experiment_id: i64,
     ) -> Result<HashMap<String, (String, Option<String>)>, StoreError> {
         let rows = sqlx::query(
-            "SELECT node_id, state, error FROM executions WHERE experiment_id = ? ORDER BY id",
+            "SELECT node_id, state, error FROM executions WHERE experiment_id = $1 ORDER BY id",
         )
         .bind(experiment_id)
         .fetch_all(&self.pool)
@@ -579,7 +813,7 @@ impl Registry {
     }
 
     pub async fn experiment_id(&self, name: &str) -> Result<Option<i64>, StoreError> {
-        sqlx::query_scalar("SELECT id FROM experiments WHERE name = ?")
+        sqlx::query_scalar("SELECT id FROM experiments WHERE name = $1")
             .bind(name)
             .fetch_optional(&self.pool)
             .await
@@ -587,7 +821,7 @@ impl Registry {
     }
 
     pub async fn preimage(&self, key: &str) -> Result<Option<String>, StoreError> {
-        sqlx::query_scalar("SELECT preimage_json FROM cache_keys WHERE key = ?")
+        sqlx::query_scalar("SELECT preimage_json FROM cache_keys WHERE key = $1")
             .bind(key)
             .fetch_optional(&self.pool)
             .await
@@ -602,13 +836,9 @@ impl Registry {
         lease: &Lease,
     ) -> Result<(), StoreError> {
         let now = now_ms();
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("queueing nodes"))?;
+        let mut tx = self.begin_write("queueing nodes").await?;
         for chunk in node_ids.chunks(ROWS_PER_INSERT) {
-            let placeholders = vec!["(?, ?, 'queued', ?, ?, ?, ?)"; chunk.len()].join(", ");
+            let placeholders = numbered_rows("(?, ?, 'queued', ?, ?, ?, ?)", chunk.len());
             let sql = format!("INSERT INTO executions (experiment_id, node_id, state, host, pid, runner_id, queued_at_ms) VALUES {placeholders}");
             let mut query = sqlx::query(AssertSqlSafe(sql));
             for node_id in chunk {
@@ -636,20 +866,16 @@ impl Registry {
         liveness: &Liveness<'_>,
     ) -> Result<Claim, StoreError> {
         let now = now_ms();
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("claiming node"))?;
+        let mut tx = self.begin_write("claiming node").await?;
         let done: Option<i64> =
-            sqlx::query_scalar("SELECT MAX(id) FROM executions WHERE key = ? AND state = 'done'")
+            sqlx::query_scalar("SELECT MAX(id) FROM executions WHERE key = $1 AND state = 'done'")
                 .bind(request.key)
                 .fetch_one(&mut *tx)
                 .await
                 .map_err(self.db("claiming node"))?;
         if let Some(execution_id) = done {
             let outputs = self.outputs_of(&mut tx, execution_id).await?;
-            sqlx::query("UPDATE executions SET state = 'cached', finished_at_ms = ? WHERE experiment_id = ? AND node_id = ? AND runner_id = ? AND state = 'queued'")
+            sqlx::query("UPDATE executions SET state = 'cached', finished_at_ms = $1 WHERE experiment_id = $2 AND node_id = $3 AND runner_id = $4 AND state = 'queued'")
                 .bind(now)
                 .bind(request.experiment_id)
                 .bind(request.node_id)
@@ -663,7 +889,7 @@ impl Registry {
                 outputs,
             });
         }
-        let running = sqlx::query("SELECT id, host, pid, runner_id, heartbeat_at_ms FROM executions WHERE key = ? AND state = 'running'")
+        let running = sqlx::query("SELECT id, host, pid, runner_id, heartbeat_at_ms FROM executions WHERE key = $1 AND state = 'running'")
             .bind(request.key)
             .fetch_optional(&mut *tx)
             .await
@@ -683,7 +909,7 @@ impl Registry {
                 tx.commit().await.map_err(self.db("claiming node"))?;
                 return Ok(Claim::HeldBy(held));
             }
-            sqlx::query("UPDATE executions SET state = 'abandoned', finished_at_ms = ?, error = ? WHERE id = ?")
+            sqlx::query("UPDATE executions SET state = 'abandoned', finished_at_ms = $1, error = $2 WHERE id = $3")
                 .bind(now)
                 .bind(format!(
                     "lease of {}:{} (runner {}) expired; reclaimed by {}:{}",
@@ -696,7 +922,7 @@ impl Registry {
             reclaimed = Some(held);
         }
         sqlx::query(
-            "INSERT INTO cache_keys (key, preimage_json) VALUES (?, ?) ON CONFLICT(key) DO NOTHING",
+            "INSERT INTO cache_keys (key, preimage_json) VALUES ($1, $2) ON CONFLICT(key) DO NOTHING",
         )
         .bind(request.key)
         .bind(request.preimage_json)
@@ -704,7 +930,7 @@ impl Registry {
         .await
         .map_err(self.db("recording key"))?;
         let queued: Option<i64> = sqlx::query_scalar(
-            "SELECT MIN(id) FROM executions WHERE experiment_id = ? AND node_id = ? AND runner_id = ? AND state = 'queued'",
+            "SELECT MIN(id) FROM executions WHERE experiment_id = $1 AND node_id = $2 AND runner_id = $3 AND state = 'queued'",
         )
         .bind(request.experiment_id)
         .bind(request.node_id)
@@ -715,7 +941,7 @@ impl Registry {
         let execution_id = match queued {
             Some(id) => {
                 sqlx::query(
-                    "UPDATE executions SET state = 'running', key = ?, started_at_ms = ?, heartbeat_at_ms = ?, log_path = ?, reason = ? WHERE id = ?",
+                    "UPDATE executions SET state = 'running', key = $1, started_at_ms = $2, heartbeat_at_ms = $3, log_path = $4, reason = $5 WHERE id = $6",
                 )
                 .bind(request.key)
                 .bind(now)
@@ -730,7 +956,7 @@ impl Registry {
             }
             None => sqlx::query_scalar(
                 "INSERT INTO executions (experiment_id, node_id, key, state, host, pid, runner_id, heartbeat_at_ms, queued_at_ms, started_at_ms, log_path, reason)
-                 VALUES (?, ?, ?, 'running', ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                 VALUES ($1, $2, $3, 'running', $4, $5, $6, $7, $8, $9, $10, $11) RETURNING id",
             )
             .bind(request.experiment_id)
             .bind(request.node_id)
@@ -756,11 +982,11 @@ impl Registry {
 
     async fn outputs_of(
         &self,
-        tx: &mut sqlx::SqliteConnection,
+        tx: &mut AnyConnection,
         execution_id: i64,
     ) -> Result<Vec<OutputRecord>, StoreError> {
         let rows = sqlx::query(
-            "SELECT name, artifact_hash FROM outputs WHERE execution_id = ? ORDER BY name",
+            "SELECT name, artifact_hash FROM outputs WHERE execution_id = $1 ORDER BY name",
         )
         .bind(execution_id)
         .fetch_all(&mut *tx)
@@ -779,7 +1005,7 @@ impl Registry {
     /// Renews the leases of every execution this runner holds.
     pub async fn heartbeat(&self, runner_id: &str) -> Result<(), StoreError> {
         sqlx::query(
-            "UPDATE executions SET heartbeat_at_ms = ? WHERE runner_id = ? AND state = 'running'",
+            "UPDATE executions SET heartbeat_at_ms = $1 WHERE runner_id = $2 AND state = 'running'",
         )
         .bind(now_ms())
         .bind(runner_id)
@@ -797,13 +1023,9 @@ impl Registry {
         finished: &FinishedExecution,
     ) -> Result<(), StoreError> {
         let now = now_ms();
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("recording success"))?;
+        let mut tx = self.begin_write("recording success").await?;
         for output in &finished.outputs {
-            sqlx::query("INSERT INTO artifacts (hash, size_bytes, format, created_at_ms) VALUES (?, ?, ?, ?) ON CONFLICT(hash) DO NOTHING")
+            sqlx::query("INSERT INTO artifacts (hash, size_bytes, format, created_at_ms) VALUES ($1, $2, $3, $4) ON CONFLICT(hash) DO NOTHING")
                 .bind(output.hash.as_str())
                 .bind(output.size_bytes as i64)
                 .bind(&output.format)
@@ -811,17 +1033,20 @@ impl Registry {
                 .execute(&mut *tx)
                 .await
                 .map_err(self.db("recording artifact"))?;
-            sqlx::query("INSERT INTO outputs (execution_id, name, artifact_hash) VALUES (?, ?, ?)")
-                .bind(execution_id)
-                .bind(&output.name)
-                .bind(output.hash.as_str())
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("recording output"))?;
+            sqlx::query(
+                "INSERT INTO outputs (execution_id, name, artifact_hash) VALUES ($1, $2, $3)",
+            )
+            .bind(execution_id)
+            .bind(&output.name)
+            .bind(output.hash.as_str())
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("recording output"))?;
         }
         for (name, value) in &finished.metrics {
             sqlx::query(
-                "INSERT OR REPLACE INTO metrics (execution_id, name, value) VALUES (?, ?, ?)",
+                "INSERT INTO metrics (execution_id, name, value) VALUES ($1, $2, $3)
+                 ON CONFLICT (execution_id, name) DO UPDATE SET value = excluded.value",
             )
             .bind(execution_id)
             .bind(name)
@@ -833,7 +1058,7 @@ impl Registry {
         self.insert_series(&mut tx, execution_id, &finished.series)
             .await?;
         sqlx::query(
-            "UPDATE executions SET state = 'done', finished_at_ms = ?, wall_ms = ?, peak_rss_bytes = ?, error = NULL WHERE id = ?",
+            "UPDATE executions SET state = 'done', finished_at_ms = $1, wall_ms = $2, peak_rss_bytes = $3, error = NULL WHERE id = $4",
         )
         .bind(now)
         .bind(finished.wall_ms)
@@ -847,13 +1072,16 @@ impl Registry {
 
     async fn insert_series(
         &self,
-        connection: &mut sqlx::SqliteConnection,
+        connection: &mut AnyConnection,
         execution_id: i64,
         points: &[SeriesPoint],
     ) -> Result<(), StoreError> {
         for chunk in points.chunks(ROWS_PER_INSERT) {
-            let placeholders = vec!["(?, ?, ?, ?)"; chunk.len()].join(", ");
-            let sql = format!("INSERT OR REPLACE INTO series (execution_id, name, step, value) VALUES {placeholders}");
+            let placeholders = numbered_rows("(?, ?, ?, ?)", chunk.len());
+            let sql = format!(
+                "INSERT INTO series (execution_id, name, step, value) VALUES {placeholders} \
+                 ON CONFLICT (execution_id, name, step) DO UPDATE SET value = excluded.value"
+            );
             let mut query = sqlx::query(AssertSqlSafe(sql));
             for point in chunk {
                 query = query
@@ -878,11 +1106,7 @@ impl Registry {
         execution_id: i64,
         points: &[SeriesPoint],
     ) -> Result<(), StoreError> {
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("recording series"))?;
+        let mut tx = self.begin_write("recording series").await?;
         self.insert_series(&mut tx, execution_id, points).await?;
         tx.commit().await.map_err(self.db("recording series"))
     }
@@ -895,7 +1119,7 @@ impl Registry {
         let rows = sqlx::query(
             "SELECT e.node_id, s.name, s.step, s.value, e.started_at_ms FROM executions e \
              JOIN series s ON s.execution_id = e.id \
-             WHERE e.experiment_id = ? AND e.state = 'running' \
+             WHERE e.experiment_id = $1 AND e.state = 'running' \
              AND s.step = (SELECT MAX(step) FROM series t WHERE t.execution_id = e.id AND t.name = s.name) \
              ORDER BY e.node_id, s.name",
         )
@@ -923,7 +1147,7 @@ impl Registry {
         error: &str,
         wall_ms: i64,
     ) -> Result<(), StoreError> {
-        sqlx::query("UPDATE executions SET state = ?, finished_at_ms = ?, wall_ms = ?, error = ? WHERE id = ?")
+        sqlx::query("UPDATE executions SET state = $1, finished_at_ms = $2, wall_ms = $3, error = $4 WHERE id = $5")
             .bind(state)
             .bind(now_ms())
             .bind(wall_ms)
@@ -945,13 +1169,9 @@ impl Registry {
         reason: &str,
     ) -> Result<(), StoreError> {
         let now = now_ms();
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("ending queued nodes"))?;
+        let mut tx = self.begin_write("ending queued nodes").await?;
         for node_id in node_ids {
-            sqlx::query("UPDATE executions SET state = ?, finished_at_ms = ?, error = ? WHERE runner_id = ? AND node_id = ? AND state = 'queued'")
+            sqlx::query("UPDATE executions SET state = $1, finished_at_ms = $2, error = $3 WHERE runner_id = $4 AND node_id = $5 AND state = 'queued'")
                 .bind(state)
                 .bind(now)
                 .bind(reason)
@@ -967,7 +1187,7 @@ impl Registry {
     /// Marks the done executions of a key whose artifacts are missing or corrupt, so that the key
     /// is computed again instead of trusted.
     pub async fn invalidate_key(&self, key: &str, reason: &str) -> Result<(), StoreError> {
-        sqlx::query("UPDATE executions SET state = 'invalidated', error = ? WHERE key = ? AND state = 'done'")
+        sqlx::query("UPDATE executions SET state = 'invalidated', error = $1 WHERE key = $2 AND state = 'done'")
             .bind(reason)
             .bind(key)
             .execute(&self.pool)
@@ -988,7 +1208,7 @@ impl Registry {
                 let overrides_json: String = r.get(5);
                 let overrides =
                     serde_json::from_str(&overrides_json).map_err(|e| StoreError::Corrupt {
-                        path: self.path.clone(),
+                        registry: self.shown.clone(),
                         message: format!("experiments.overrides_json {overrides_json:?}: {e}"),
                     })?;
                 Ok(ExperimentRow {
@@ -1018,10 +1238,10 @@ impl Registry {
         for experiment in self.experiments().await? {
             let row = sqlx::query(
                 "SELECT COUNT(*),
-                   SUM(EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done')),
-                   SUM(EXISTS (SELECT 1 FROM executions e WHERE e.experiment_id = n.experiment_id AND e.node_id = n.node_id AND e.state = 'running')),
-                   SUM((SELECT e.state FROM executions e WHERE e.experiment_id = n.experiment_id AND e.node_id = n.node_id ORDER BY e.id DESC LIMIT 1) = 'failed')
-                 FROM nodes n WHERE n.experiment_id = ?",
+                   SUM(CASE WHEN EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done') THEN 1 ELSE 0 END),
+                   SUM(CASE WHEN EXISTS (SELECT 1 FROM executions e WHERE e.experiment_id = n.experiment_id AND e.node_id = n.node_id AND e.state = 'running') THEN 1 ELSE 0 END),
+                   SUM(CASE WHEN (SELECT e.state FROM executions e WHERE e.experiment_id = n.experiment_id AND e.node_id = n.node_id ORDER BY e.id DESC LIMIT 1) = 'failed' THEN 1 ELSE 0 END)
+                 FROM nodes n WHERE n.experiment_id = $1",
             )
             .bind(experiment.id)
             .fetch_one(&self.pool)
@@ -1055,10 +1275,10 @@ impl Registry {
             "SELECT g.group_id, g.stage, g.axes_json, g.n_seeds, COALESCE(d.n_done, 0)
              FROM seed_groups g
              LEFT JOIN (SELECT n.group_id, COUNT(*) AS n_done FROM nodes n
-                        WHERE n.experiment_id = ?
+                        WHERE n.experiment_id = $1
                           AND EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done')
                         GROUP BY n.group_id) d ON d.group_id = g.group_id
-             WHERE g.experiment_id = ? ORDER BY g.stage, g.axes_json",
+             WHERE g.experiment_id = $2 ORDER BY g.stage, g.axes_json",
         )
         .bind(experiment_id)
         .bind(experiment_id)
@@ -1086,7 +1306,7 @@ impl Registry {
              FROM nodes n
              JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
              JOIN metrics m ON m.execution_id = e.id
-             WHERE n.experiment_id = ? ORDER BY n.stage, n.group_id, m.name, n.seed",
+             WHERE n.experiment_id = $1 ORDER BY n.stage, n.group_id, m.name, n.seed",
         )
         .bind(experiment_id)
         .fetch_all(&self.pool)
@@ -1112,7 +1332,7 @@ impl Registry {
             "SELECT n.node_id, n.stage, n.group_id, n.axes_json, n.seed, e.wall_ms, e.peak_rss_bytes, n.current_key, e.id
              FROM nodes n
              JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
-             WHERE n.experiment_id = ?",
+             WHERE n.experiment_id = $1",
         )
         .bind(experiment_id)
         .fetch_all(&self.pool)
@@ -1163,7 +1383,7 @@ impl Registry {
              FROM nodes n
              JOIN executions e ON e.id = (SELECT MAX(id) FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
              JOIN outputs o ON o.execution_id = e.id
-             WHERE n.experiment_id = ? AND n.stage = ? AND o.name = ?
+             WHERE n.experiment_id = $1 AND n.stage = $2 AND o.name = $3
              ORDER BY n.group_id, n.seed",
         )
         .bind(experiment_id)
@@ -1196,7 +1416,7 @@ impl Registry {
             "SELECT n.node_id, n.stage, e.state, e.error FROM nodes n
              LEFT JOIN executions e ON e.id = (SELECT MAX(id) FROM executions x
                  WHERE x.experiment_id = n.experiment_id AND x.node_id = n.node_id)
-             WHERE n.experiment_id = ?
+             WHERE n.experiment_id = $1
                AND NOT EXISTS (SELECT 1 FROM executions d WHERE d.key = n.current_key AND d.state = 'done')
              ORDER BY n.stage, n.node_id",
         )
@@ -1230,7 +1450,7 @@ impl Registry {
                  (SELECT MAX(id) FROM executions r WHERE r.experiment_id = n.experiment_id
                      AND r.node_id = n.node_id AND r.state = 'running'))
              JOIN series s ON s.execution_id = e.id
-             WHERE n.experiment_id = ? AND n.stage = ?
+             WHERE n.experiment_id = $1 AND n.stage = $2
              ORDER BY n.group_id, s.name, s.step, n.seed",
         )
         .bind(experiment_id)
@@ -1269,8 +1489,8 @@ impl Registry {
             ("e.node_id", &filter.node_id),
         ] {
             if let Some(value) = value {
-                sql.push_str(&format!(" AND {column} = ?"));
                 binds.push(value.clone());
+                sql.push_str(&format!(" AND {column} = ${}", binds.len()));
             }
         }
         if let Some(since) = filter.since_ms {
@@ -1299,7 +1519,7 @@ impl Registry {
         let rows = sqlx::query(
             "SELECT x.name, n.node_id, n.stage, n.kind, n.axes_json, n.seed, n.group_id, n.params_json, n.current_key
              FROM nodes n JOIN experiments x ON x.id = n.experiment_id
-             WHERE n.node_id = ? AND (? IS NULL OR x.name = ?) ORDER BY x.name",
+             WHERE n.node_id = $1 AND ($2 IS NULL OR x.name = $3) ORDER BY x.name",
         )
         .bind(node_id)
         .bind(experiment)
@@ -1342,7 +1562,7 @@ impl Registry {
     > {
         let sql = format!(
             "SELECT {EXECUTION_COLUMNS} FROM executions e JOIN experiments x ON x.id = e.experiment_id
-             WHERE e.key = ? AND e.state = 'done' ORDER BY e.id DESC LIMIT 1"
+             WHERE e.key = $1 AND e.state = 'done' ORDER BY e.id DESC LIMIT 1"
         );
         let Some(row) = sqlx::query(AssertSqlSafe(sql))
             .bind(key)
@@ -1360,7 +1580,7 @@ impl Registry {
             .map_err(self.db("reading execution"))?;
         let outputs = self.outputs_of(&mut conn, execution.id).await?;
         let metrics =
-            sqlx::query("SELECT name, value FROM metrics WHERE execution_id = ? ORDER BY name")
+            sqlx::query("SELECT name, value FROM metrics WHERE execution_id = $1 ORDER BY name")
                 .bind(execution.id)
                 .fetch_all(&mut *conn)
                 .await
@@ -1374,11 +1594,11 @@ impl Registry {
 
     async fn read_series(
         &self,
-        connection: &mut sqlx::SqliteConnection,
+        connection: &mut AnyConnection,
         execution_id: i64,
     ) -> Result<Vec<SeriesPoint>, StoreError> {
         Ok(sqlx::query(
-            "SELECT name, step, value FROM series WHERE execution_id = ? ORDER BY name, step",
+            "SELECT name, step, value FROM series WHERE execution_id = $1 ORDER BY name, step",
         )
         .bind(execution_id)
         .fetch_all(&mut *connection)
@@ -1423,26 +1643,22 @@ impl Registry {
     /// Records that garbage collection deleted these artifacts: executions that produced them
     /// are no longer cache entries (`invalidated`), and their rows go.
     pub async fn forget_artifacts(&self, hashes: &[String]) -> Result<(), StoreError> {
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("forgetting artifacts"))?;
+        let mut tx = self.begin_write("forgetting artifacts").await?;
         for hash in hashes {
             sqlx::query(
                 "UPDATE executions SET state = 'invalidated', error = 'artifacts removed by gc'
-                 WHERE state = 'done' AND id IN (SELECT execution_id FROM outputs WHERE artifact_hash = ?)",
+                 WHERE state = 'done' AND id IN (SELECT execution_id FROM outputs WHERE artifact_hash = $1)",
             )
             .bind(hash)
             .execute(&mut *tx)
             .await
             .map_err(self.db("forgetting artifacts"))?;
-            sqlx::query("DELETE FROM outputs WHERE artifact_hash = ?")
+            sqlx::query("DELETE FROM outputs WHERE artifact_hash = $1")
                 .bind(hash)
                 .execute(&mut *tx)
                 .await
                 .map_err(self.db("forgetting artifacts"))?;
-            sqlx::query("DELETE FROM artifacts WHERE hash = ?")
+            sqlx::query("DELETE FROM artifacts WHERE hash = $1")
                 .bind(hash)
                 .execute(&mut *tx)
                 .await
@@ -1481,14 +1697,12 @@ impl Registry {
         if entries.is_empty() {
             return Ok(());
         }
-        let mut tx = self
-            .pool
-            .begin_with("BEGIN IMMEDIATE")
-            .await
-            .map_err(self.db("writing file hashes"))?;
+        let mut tx = self.begin_write("writing file hashes").await?;
         for chunk in entries.chunks(ROWS_PER_INSERT) {
-            let placeholders = vec!["(?, ?, ?, ?, ?)"; chunk.len()].join(", ");
-            let sql = format!("INSERT OR REPLACE INTO file_hashes (path, size_bytes, mtime_ns, inode, hash) VALUES {placeholders}");
+            let placeholders = numbered_rows("(?, ?, ?, ?, ?)", chunk.len());
+            let sql = format!("INSERT INTO file_hashes (path, size_bytes, mtime_ns, inode, hash) VALUES {placeholders} \
+                 ON CONFLICT (path) DO UPDATE SET size_bytes = excluded.size_bytes, mtime_ns = excluded.mtime_ns, \
+                 inode = excluded.inode, hash = excluded.hash");
             let mut query = sqlx::query(AssertSqlSafe(sql));
             for (path, stamp, hash) in chunk {
                 query = query
@@ -1504,6 +1718,50 @@ impl Registry {
                 .map_err(self.db("writing file hashes"))?;
         }
         tx.commit().await.map_err(self.db("writing file hashes"))
+    }
+}
+
+/// `rows` copies of a row of `?` placeholders, numbered `$1, $2, ...` across the rows: the one
+/// placeholder syntax both back ends accept.
+fn numbered_rows(row: &str, rows: usize) -> String {
+    let mut next = 0;
+    let mut out = String::with_capacity(row.len() * rows * 2);
+    for i in 0..rows {
+        if i > 0 {
+            out.push_str(", ");
+        }
+        for c in row.chars() {
+            if c == '?' {
+                next += 1;
+                out.push_str(&format!("${next}"));
+            } else {
+                out.push(c);
+            }
+        }
+    }
+    out
+}
+
+/// A `sqlite://` URL for `path`, with the characters a URL gives meaning to escaped.
+fn sqlite_url(path: &Path) -> String {
+    let mut url = String::from("sqlite://");
+    for c in path.to_string_lossy().chars() {
+        match c {
+            '%' | '?' | '#' | ' ' => url.push_str(&format!("%{:02X}", c as u32)),
+            _ => url.push(c),
+        }
+    }
+    url.push_str("?mode=rwc");
+    url
+}
+
+/// A database error whose text may repeat the connection URL, with any password hidden.
+fn redact_error(error: sqlx::Error) -> sqlx::Error {
+    match error {
+        sqlx::Error::Configuration(source) => {
+            sqlx::Error::Configuration(redact_url_text(&source.to_string()).into())
+        }
+        other => other,
     }
 }
 
@@ -1539,7 +1797,7 @@ pub fn network_file_system_of(magic: i64) -> Option<&'static str> {
     })
 }
 
-fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
+fn execution_row(r: &AnyRow) -> ExecutionRow {
     ExecutionRow {
         id: r.get(0),
         experiment: r.get(1),
@@ -1563,6 +1821,8 @@ fn execution_row(r: &sqlx::sqlite::SqliteRow) -> ExecutionRow {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
+    use std::str::FromStr;
 
     #[test]
     fn network_file_systems_are_told_from_local_ones() {
@@ -1594,12 +1854,9 @@ mod tests {
         let path = dir.path().join("registry.sqlite");
         Registry::open(&path).await.unwrap().close().await;
         // One connection, so that the page limit below holds for every statement.
-        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
-            .unwrap()
-            .journal_mode(SqliteJournalMode::Wal);
-        let pool = SqlitePoolOptions::new()
+        let pool = AnyPoolOptions::new()
             .max_connections(1)
-            .connect_with(options)
+            .connect(&sqlite_url(&path))
             .await
             .unwrap();
         let pages: i64 = sqlx::query_scalar("PRAGMA page_count")
@@ -1610,7 +1867,12 @@ mod tests {
             .execute(&pool)
             .await
             .unwrap();
-        let registry = Registry { pool, path };
+        let registry = Registry {
+            pool,
+            backend: Backend::Sqlite,
+            shown: path.display().to_string(),
+            path: Some(path),
+        };
         let nodes: Vec<NodeRecord> = (0..2000)
             .map(|i| NodeRecord {
                 node_id: format!("node-{i}"),
@@ -1647,7 +1909,7 @@ mod tests {
                 .connect_with(options)
                 .await
                 .unwrap();
-            sqlx::raw_sql(AssertSqlSafe(MIGRATIONS[0]))
+            sqlx::raw_sql(AssertSqlSafe(SQLITE_MIGRATIONS[0]))
                 .execute(&pool)
                 .await
                 .unwrap();
@@ -1663,7 +1925,7 @@ mod tests {
             .fetch_one(&registry.pool)
             .await
             .unwrap();
-        assert_eq!(version, MIGRATIONS.len() as i64);
+        assert_eq!(version, SQLITE_MIGRATIONS.len() as i64);
         assert_eq!(
             registry.experiments().await.unwrap()[0].name,
             "kept",

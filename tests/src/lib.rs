@@ -11,6 +11,7 @@ use xslider_pipeline::{
     Arity, Dag, Engine, Experiment, InputSpec, OutputSpec, ParamSpec, Plan, RunOptions, RunSummary,
     Stage, StageContext, StageError, StageRegistry,
 };
+use xslider_store::registry::RegistryLocation;
 
 /// Records which nodes executed: in memory for in-process tests, in a file (one line per
 /// execution, appended) for tests that run several processes.
@@ -296,6 +297,8 @@ pub struct Harness {
     pub dir: tempfile::TempDir,
     pub recorder: Recorder,
     pub emit_version: u32,
+    /// Elsewhere than the SQLite file in the store.
+    pub registry: Option<RegistryLocation>,
 }
 
 impl Default for Harness {
@@ -310,6 +313,7 @@ impl Harness {
             dir: tempfile::tempdir().expect("temp dir"),
             recorder: Recorder::default(),
             emit_version: 1,
+            registry: None,
         }
     }
     pub fn store(&self) -> PathBuf {
@@ -324,9 +328,10 @@ impl Harness {
         path
     }
     pub async fn engine(&self) -> Engine {
-        Engine::open(
+        Engine::open_with_registry(
             &self.store(),
             test_stages(&self.recorder, self.emit_version),
+            self.registry.as_ref(),
         )
         .await
         .expect("open engine")
@@ -580,4 +585,47 @@ pub async fn run_and_report_builtin(file: &Path, store: &Path) -> xslider_report
             .expect("report");
     engine.registry.close().await;
     report
+}
+
+/// The PostgreSQL server that registry tests use, `XSLIDER_TEST_POSTGRES` (a URL of a database
+/// on it whose user may create databases; `scripts/postgres-test-server.sh` starts one), or None
+/// after saying the test is skipped. Where `XSLIDER_REQUIRE_POSTGRES` is set (as in CI), a
+/// missing server fails the test instead.
+pub fn postgres_server() -> Option<String> {
+    match std::env::var("XSLIDER_TEST_POSTGRES") {
+        Ok(url) => Some(url),
+        Err(_) => {
+            assert!(
+                std::env::var_os("XSLIDER_REQUIRE_POSTGRES").is_none(),
+                "XSLIDER_REQUIRE_POSTGRES is set but XSLIDER_TEST_POSTGRES names no server"
+            );
+            eprintln!(
+                "skipped on PostgreSQL: no server (set XSLIDER_TEST_POSTGRES; scripts/postgres-test-server.sh starts one)"
+            );
+            None
+        }
+    }
+}
+
+/// A new, empty database on the test server, for one test's registry.
+pub async fn fresh_postgres_database(server: &str) -> RegistryLocation {
+    use sqlx::Executor as _;
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let name = format!(
+        "xslider_test_{}_{}_{}",
+        std::process::id(),
+        xslider_store::now_ms(),
+        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    );
+    sqlx::any::install_default_drivers();
+    let mut admin = <sqlx::AnyConnection as sqlx::Connection>::connect(server)
+        .await
+        .expect("connect to the test server");
+    admin
+        .execute(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+        .await
+        .expect("create a test database");
+    let mut url = url::Url::parse(server).expect("server URL");
+    url.set_path(&name);
+    RegistryLocation::Postgres(url)
 }

@@ -1,6 +1,7 @@
 //! Runs an experiment of test stages in its own process, for crash and concurrency tests.
 //! `XSLIDER_TEST_EXEC_LOG` appends one line per stage execution; `XSLIDER_TEST_CRASH=POINT:NODE`
-//! aborts the process (as `kill -9` would: no cleanup) at that fault point of that node.
+//! aborts the process (as `kill -9` would: no cleanup) at that fault point of that node;
+//! `XSLIDER_REGISTRY` puts the registry elsewhere than the store, as the CLI's does.
 //!
 //! usage: xslider-test-runner STORE EXPERIMENT.yaml [JOBS]
 
@@ -9,6 +10,7 @@ use std::sync::Arc;
 
 use tokio_util::sync::CancellationToken;
 use xslider_pipeline::{Dag, Engine, FaultPoint, RunOptions};
+use xslider_store::registry::RegistryLocation;
 use xslider_tests::{test_stages, Recorder};
 
 fn parse_point(name: &str) -> FaultPoint {
@@ -30,9 +32,19 @@ async fn main() {
     let recorder = std::env::var("XSLIDER_TEST_EXEC_LOG")
         .map(|p| Recorder::to_file(p.into()))
         .unwrap_or_default();
-    let engine = Engine::open(&store, test_stages(&recorder, 1))
-        .await
-        .expect("open engine");
+    let registry = std::env::var("XSLIDER_REGISTRY")
+        .ok()
+        .map(|text| RegistryLocation::parse(&text).expect("registry location"));
+    let engine = match Engine::open_with_registry(
+        &store,
+        test_stages(&recorder, 1),
+        registry.as_ref(),
+    )
+    .await
+    {
+        Ok(engine) => engine,
+        Err(e) => fail(e),
+    };
     let experiment = engine.load(&file).expect("experiment loads");
     let dag = Dag::expand(&experiment);
     let mut options = RunOptions {
@@ -48,13 +60,22 @@ async fn main() {
             }
         }));
     }
-    let summary = engine
+    let summary = match engine
         .run(&experiment, &dag, &options, None, CancellationToken::new())
         .await
-        .expect("run");
+    {
+        Ok(summary) => summary,
+        Err(e) => fail(e),
+    };
     println!(
         "{}",
         serde_json::to_string(&summary).expect("summary serialises")
     );
     std::process::exit(summary.exit_code());
+}
+
+/// Ends the process as the CLI does on an error: its message on stderr, exit status 1.
+fn fail(error: xslider_pipeline::PipelineError) -> ! {
+    eprintln!("error: {error}");
+    std::process::exit(1)
 }
