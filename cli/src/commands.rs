@@ -14,7 +14,7 @@ use xslider_pipeline::{
 };
 use xslider_store::registry::{ExecutionFilter, RegistryLocation};
 
-use crate::{Cli, Command, DagFormat, Overrides};
+use crate::{Cli, Command, DagFormat, Executor, Overrides};
 
 const EXIT_BAD_INPUT: i32 = 2;
 
@@ -47,9 +47,43 @@ pub async fn dispatch(cli: Cli) -> i32 {
             experiment,
             targets,
             set,
+            json,
+            executor: Executor::Slurm,
+            dry_run,
+            detach,
+            slurm,
+            ..
+        } => {
+            crate::batch::run_on_slurm(
+                &place,
+                &experiment,
+                &set,
+                &targets,
+                &slurm,
+                dry_run,
+                detach,
+                json,
+            )
+            .await
+        }
+        Command::Cancel { experiment, json } => {
+            crate::batch::cancel(&place, &experiment, json).await
+        }
+        Command::NodeJob {
+            experiment,
+            node,
+            build,
+            spec_hash,
+            set,
+        } => crate::batch::node_job(&place, &experiment, &node, &build, &spec_hash, &set).await,
+        Command::Run {
+            experiment,
+            targets,
+            set,
             jobs,
             keep_going,
             json,
+            ..
         } => {
             let options = RunOptions {
                 targets,
@@ -227,7 +261,7 @@ fn advice(error: &anyhow::Error) -> Option<&'static str> {
     })
 }
 
-async fn open_engine(place: &Place) -> anyhow::Result<Engine> {
+pub(crate) async fn open_engine(place: &Place) -> anyhow::Result<Engine> {
     Ok(Engine::open_with_registry(
         &place.store,
         xslider_stages::builtin_stages(),
@@ -243,7 +277,7 @@ fn parse_overrides(set: &Overrides) -> Result<Vec<Override>, PipelineError> {
         .collect()
 }
 
-async fn load(
+pub(crate) async fn load(
     store: &Place,
     experiment: &Path,
     set: &Overrides,
@@ -264,7 +298,7 @@ fn overrides_text(overrides: &[String]) -> String {
         .join(" ")
 }
 
-fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
+pub(crate) fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
     let mut out = std::io::stdout().lock();
     serde_json::to_writer_pretty(&mut out, value)?;
     writeln!(out)?;
@@ -350,7 +384,7 @@ fn print_where_results_are(engine: &Engine, experiment: &xslider_pipeline::Exper
 /// Ctrl-C and SIGTERM (service managers, containers and batch schedulers stop with it) both
 /// stop launching and cancel running stages through their token; the same signal a second time
 /// exits at once. `stop_signal` records which signal it was, for the exit code.
-async fn cancel_on_signals(cancel: CancellationToken, stop_signal: Arc<AtomicI32>) {
+pub(crate) async fn cancel_on_signals(cancel: CancellationToken, stop_signal: Arc<AtomicI32>) {
     #[cfg(unix)]
     let mut terminate =
         match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {

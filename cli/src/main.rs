@@ -1,5 +1,6 @@
 //! `xslider`: the only place that prints, installs logging and (later) picks the burn backend.
 
+mod batch;
 mod commands;
 mod progress;
 mod sinkhorn;
@@ -37,6 +38,30 @@ pub struct Overrides {
     pub args: Vec<String>,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Executor {
+    Local,
+    Slurm,
+}
+
+/// Where Slurm jobs go: the site's partition, account and QoS, and any other `sbatch` option.
+#[derive(clap::Args, Clone, Default)]
+pub struct SlurmArgs {
+    #[arg(long, env = "XSLIDER_SLURM_PARTITION")]
+    pub slurm_partition: Option<String>,
+    #[arg(long, env = "XSLIDER_SLURM_ACCOUNT")]
+    pub slurm_account: Option<String>,
+    #[arg(long, env = "XSLIDER_SLURM_QOS")]
+    pub slurm_qos: Option<String>,
+    /// One more `sbatch` option for every job, e.g. `--slurm-option=--constraint=a100`
+    /// (repeatable).
+    #[arg(long = "slurm-option", value_name = "OPTION")]
+    pub slurm_options: Vec<String>,
+    /// The cluster's MaxArraySize (`scontrol show config`): arrays hold one task fewer.
+    #[arg(long, default_value_t = 1001)]
+    pub slurm_max_array_size: usize,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DagFormat {
     Dot,
@@ -71,6 +96,39 @@ enum Command {
         /// Print the run summary as JSON.
         #[arg(long)]
         json: bool,
+        /// Where nodes run: `local` (this process) or `slurm` (one batch job per node, or
+        /// job arrays, chained by Slurm's dependencies).
+        #[arg(long, value_enum, env = "XSLIDER_EXECUTOR", default_value = "local")]
+        executor: Executor,
+        /// With `--executor slurm`: print the job scripts it would submit, submit nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// With `--executor slurm`: exit once the jobs are submitted (`xslider status` and
+        /// `xslider run` again pick up).
+        #[arg(long)]
+        detach: bool,
+        #[command(flatten)]
+        slurm: SlurmArgs,
+    },
+    /// Cancel an experiment's batch jobs that are still queued or running (`scancel`).
+    Cancel {
+        experiment: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run one node as a batch job does (what the Slurm executor's jobs run).
+    #[command(hide = true)]
+    NodeJob {
+        experiment: PathBuf,
+        #[arg(long, env = "XSLIDER_NODE")]
+        node: String,
+        /// The build of the binary that submitted the job: a job run by another refuses.
+        #[arg(long)]
+        build: String,
+        #[arg(long)]
+        spec_hash: String,
+        #[command(flatten)]
+        set: Overrides,
     },
     /// List every node and whether it is cached or must run, and why.
     Plan {

@@ -579,3 +579,82 @@ fn sinkhorn_reads_two_clouds_and_says_what_it_computed() {
         stderr(&out)
     );
 }
+
+#[test]
+fn a_node_job_run_by_another_build_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = experiment(dir.path(), CSV);
+    let out = xslider(
+        &store,
+        &[
+            "node-job",
+            file.to_str().unwrap(),
+            "--node",
+            "import",
+            "--build",
+            "0000",
+            "--spec-hash",
+            "ffff",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("but its batch was submitted by build 0000"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+#[test]
+fn an_experiment_runs_through_slurm_from_the_command_line() {
+    if std::env::var_os("XSLIDER_TEST_SLURM").is_none() {
+        assert!(
+            std::env::var_os("XSLIDER_REQUIRE_SLURM").is_none(),
+            "XSLIDER_REQUIRE_SLURM is set but XSLIDER_TEST_SLURM is not"
+        );
+        eprintln!("skipped: no Slurm cluster (scripts/slurm-test-cluster.sh starts one)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = experiment(dir.path(), CSV);
+    let file = file.to_str().unwrap();
+    let dry = xslider(
+        &store,
+        &[
+            "run",
+            file,
+            "--executor",
+            "slurm",
+            "--dry-run",
+            "--slurm-partition",
+            "debug",
+        ],
+    );
+    assert_eq!(dry.status.code(), Some(0), "{}", stderr(&dry));
+    assert!(
+        stdout(&dry).contains("#SBATCH --partition=debug"),
+        "{}",
+        stdout(&dry)
+    );
+    assert!(
+        stdout(&dry).contains("# dry run: 3 jobs for 4 nodes"),
+        "{}",
+        stdout(&dry)
+    );
+    let run = xslider(&store, &["run", file, "--executor", "slurm", "--json"]);
+    assert_eq!(run.status.code(), Some(0), "{}", stderr(&run));
+    let summary: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(summary["outcome"]["done"], 4, "{summary}");
+    // Everything is done: the same run here finds it cached.
+    let local = xslider(&store, &["run", file]);
+    assert!(
+        stdout(&local).starts_with("cli: 4 nodes, 4 cached, 0 ran"),
+        "{}",
+        stdout(&local)
+    );
+    let cancel = xslider(&store, &["cancel", "cli", "--json"]);
+    let cancel: serde_json::Value = serde_json::from_slice(&cancel.stdout).unwrap();
+    assert_eq!(cancel["cancelled"], serde_json::json!([]));
+}

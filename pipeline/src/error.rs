@@ -12,6 +12,9 @@ pub enum PipelineError {
     Store(#[from] xslider_store::StoreError),
     #[error("internal error: {0}")]
     Internal(String),
+    /// A batch scheduler's command failed (`sbatch`, `squeue`, `scancel`).
+    #[error("{program}: {message}")]
+    Scheduler { program: String, message: String },
 }
 
 impl PipelineError {
@@ -20,7 +23,9 @@ impl PipelineError {
     pub fn exit_code(&self) -> i32 {
         match self {
             PipelineError::Config(_) | PipelineError::Usage(_) => 2,
-            PipelineError::Store(_) | PipelineError::Internal(_) => 1,
+            PipelineError::Store(_)
+            | PipelineError::Internal(_)
+            | PipelineError::Scheduler { .. } => 1,
         }
     }
 

@@ -14,6 +14,7 @@ pub mod nodelog;
 pub mod params;
 pub mod rank;
 pub mod run;
+pub mod slurm;
 pub mod stage;
 
 pub use config::{
@@ -28,6 +29,6 @@ pub use key::{DirtyReason, KeyPreimage};
 pub use params::{ParamSpec, ParamType, ParamValue, Params};
 pub use run::{FaultHook, FaultPoint, OnFailure, RunEvent, RunOptions, RunSummary};
 pub use stage::{
-    Arity, InputArtifacts, InputSpec, OutputSpec, Stage, StageContext, StageError, StageErrorKind,
-    StageRegistry,
+    Arity, InputArtifacts, InputSpec, OutputSpec, Resources, Stage, StageContext, StageError,
+    StageErrorKind, StageRegistry,
 };

@@ -312,6 +312,30 @@ enum Progress {
 }
 
 impl Engine {
+    /// Records the experiment and its nodes as planned; returns the experiment's id.
+    pub(crate) async fn record_plan_of(
+        &self,
+        experiment: &Experiment,
+        dag: &Dag,
+        planned: &[crate::engine::PlannedNode],
+    ) -> Result<i64, PipelineError> {
+        let planned_by_id: HashMap<&str, &crate::engine::PlannedNode> =
+            planned.iter().map(|p| (p.node_id.as_str(), p)).collect();
+        let (nodes, groups) = node_records(dag, &planned_by_id);
+        Ok(self
+            .registry
+            .record_partial_plan(
+                &experiment.name,
+                &experiment.file.display().to_string(),
+                experiment.spec_hash.as_str(),
+                &experiment.overrides,
+                &nodes,
+                &groups,
+                planned.len() < dag.nodes.len(),
+            )
+            .await?)
+    }
+
     /// Runs what the targets need. Node failures are in the summary; `Err` is for bad input or a
     /// broken store.
     pub async fn run(
@@ -335,18 +359,7 @@ impl Engine {
         let planned_by_id: HashMap<&str, &crate::engine::PlannedNode> =
             planned.iter().map(|p| (p.node_id.as_str(), p)).collect();
 
-        let (nodes, groups) = node_records(dag, &planned_by_id);
-        let experiment_id = self
-            .registry
-            .record_plan(
-                &experiment.name,
-                &experiment.file.display().to_string(),
-                experiment.spec_hash.as_str(),
-                &experiment.overrides,
-                &nodes,
-                &groups,
-            )
-            .await?;
+        let experiment_id = self.record_plan_of(experiment, dag, &planned).await?;
         let to_run: Vec<String> = planned
             .iter()
             .filter(|p| p.state != crate::engine::NodeState::Cached)

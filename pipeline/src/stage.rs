@@ -48,6 +48,31 @@ pub trait Stage: Send + Sync + 'static {
     fn inputs(&self) -> Vec<InputSpec>;
     fn outputs(&self) -> Vec<OutputSpec>;
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError>;
+    /// What one execution with these parameters needs of a machine, for a batch scheduler.
+    fn resources(&self, _params: &Params) -> Resources {
+        Resources::default()
+    }
+}
+
+/// What a stage execution asks a batch scheduler for (Slurm's `--cpus-per-task`, `--mem`,
+/// `--gres=gpu:N`, `--time`). The default fits the data stages: one core, 2 GiB, an hour.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct Resources {
+    pub cpus: u32,
+    pub memory_mib: u64,
+    pub gpus: u32,
+    pub time_limit_min: u32,
+}
+
+impl Default for Resources {
+    fn default() -> Self {
+        Resources {
+            cpus: 1,
+            memory_mib: 2048,
+            gpus: 0,
+            time_limit_min: 60,
+        }
+    }
 }
 
 /// The stage kinds an engine knows, by name.

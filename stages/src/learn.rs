@@ -32,8 +32,8 @@ use xslider_models::tracker::Tracker;
 use xslider_models::train::{self, EpochRecord, SequenceModel, TrainHooks, TrainOutcome};
 use xslider_models::{Head, ModelError, Params, RoninConfig, TrackerConfig, TrainConfig};
 use xslider_pipeline::{
-    Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,
-    StageContext, StageError,
+    Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Resources,
+    Stage, StageContext, StageError,
 };
 
 use crate::evaluate::{predictions_table, InitialConditions};
@@ -1121,6 +1121,9 @@ impl Stage for TrainTracker {
     fn kind(&self) -> &'static str {
         "train-tracker"
     }
+    fn resources(&self, params: &xslider_pipeline::Params) -> Resources {
+        model_resources(params, 240)
+    }
     fn version(&self) -> u32 {
         // 2: the CPU kernels (host g_loc, LSTM and regressor) replace the tensor path.
         // 3: AVX-512 products and blocked convolutions sum in another order (other bits).
@@ -1229,6 +1232,9 @@ pub struct AdaptTracker;
 impl Stage for AdaptTracker {
     fn kind(&self) -> &'static str {
         "adapt-tracker"
+    }
+    fn resources(&self, params: &xslider_pipeline::Params) -> Resources {
+        model_resources(params, 240)
     }
     fn version(&self) -> u32 {
         // 2: CIDA and PCIDA; the objective's share of the loss per epoch.
@@ -1474,6 +1480,9 @@ impl Stage for TrainRonin {
     fn kind(&self) -> &'static str {
         "train-ronin"
     }
+    fn resources(&self, params: &xslider_pipeline::Params) -> Resources {
+        model_resources(params, 240)
+    }
     fn version(&self) -> u32 {
         // 2: on the CPU the LSTM runs as host kernels instead of tensor operations.
         // 3: AVX-512 products and cell loops (other bits).
@@ -1571,6 +1580,9 @@ impl Stage for Predict {
     fn kind(&self) -> &'static str {
         "predict"
     }
+    fn resources(&self, params: &xslider_pipeline::Params) -> Resources {
+        model_resources(params, 30)
+    }
     fn version(&self) -> u32 {
         // 2: on the CPU inference runs through the host kernels (other bits).
         // 3: host g_loc instead of burn's conv1d, AVX-512 products (other bits).
@@ -1635,5 +1647,19 @@ impl Stage for Predict {
         write_table(&path, &table)?;
         ctx.metric("sequences", split.ids.len() as f64);
         Ok(())
+    }
+}
+
+/// A model stage asks for two cores, 8 GiB and, where its `device` is a GPU, one GPU.
+fn model_resources(params: &xslider_pipeline::Params, time_limit_min: u32) -> Resources {
+    let on_gpu = matches!(
+        params.get("device"),
+        Some(ParamValue::Str(device)) if device.starts_with("cuda") || device.starts_with("libtorch-cuda")
+    );
+    Resources {
+        cpus: 2,
+        memory_mib: 8192,
+        gpus: u32::from(on_gpu),
+        time_limit_min,
     }
 }

@@ -29,12 +29,14 @@ const SQLITE_MIGRATIONS: &[&str] = &[
     include_str!("../migrations/0001_registry.sql"),
     include_str!("../migrations/0002_execution_reason.sql"),
     include_str!("../migrations/0003_experiment_overrides.sql"),
+    include_str!("../migrations/0004_batch_jobs.sql"),
 ];
 const POSTGRES_MIGRATIONS: &[&str] = &[
     include_str!("../migrations/postgres/0001_registry.sql"),
     // Portable statements: the same file serves both.
     include_str!("../migrations/0002_execution_reason.sql"),
     include_str!("../migrations/0003_experiment_overrides.sql"),
+    include_str!("../migrations/0004_batch_jobs.sql"),
 ];
 
 /// How long a statement waits for another runner's write before failing with "database is
@@ -381,6 +383,21 @@ pub struct NodeNotDone {
     pub error: Option<String>,
 }
 
+/// A job a batch scheduler holds for a node.
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct BatchJob {
+    pub node_id: String,
+    /// `slurm`.
+    pub scheduler: String,
+    /// The scheduler's id of the job.
+    pub job_id: String,
+    /// The experiment's spec hash and the build of the binary that submitted it: the job
+    /// refuses to run anything else.
+    pub spec_hash: String,
+    pub build: String,
+    pub submitted_at_ms: i64,
+}
+
 /// One point of a node's series, with the node's coordinates.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct NodeSeriesPoint {
@@ -646,6 +663,23 @@ impl Registry {
         nodes: &[NodeRecord],
         groups: &[SeedGroupRecord],
     ) -> Result<i64, StoreError> {
+        self.record_partial_plan(name, path, spec_hash, overrides, nodes, groups, false)
+            .await
+    }
+
+    /// [`Registry::record_plan`] of a plan of some targets only: a node without a key keeps
+    /// the one recorded before (a run of one node does not forget the others' keys).
+    #[allow(clippy::too_many_arguments)]
+    pub async fn record_partial_plan(
+        &self,
+        name: &str,
+        path: &str,
+        spec_hash: &str,
+        overrides: &[String],
+        nodes: &[NodeRecord],
+        groups: &[SeedGroupRecord],
+        keep_missing_keys: bool,
+    ) -> Result<i64, StoreError> {
         let now = now_ms();
         let overrides_json = serde_json::to_string(overrides).expect("strings serialise");
         let mut tx = self.begin_write("recording plan").await?;
@@ -664,6 +698,20 @@ impl Registry {
         .fetch_one(&mut *tx)
         .await
         .map_err(self.db("recording experiment"))?;
+        let kept: HashMap<String, String> = if keep_missing_keys {
+            sqlx::query(
+                "SELECT node_id, current_key FROM nodes WHERE experiment_id = $1 AND current_key IS NOT NULL",
+            )
+            .bind(experiment_id)
+            .fetch_all(&mut *tx)
+            .await
+            .map_err(self.db("reading node keys"))?
+            .into_iter()
+            .map(|r| (r.get(0), r.get(1)))
+            .collect()
+        } else {
+            HashMap::new()
+        };
         sqlx::query("DELETE FROM nodes WHERE experiment_id = $1")
             .bind(experiment_id)
             .execute(&mut *tx)
@@ -707,7 +755,7 @@ impl Registry {
                     .bind(n.seed)
                     .bind(&n.group_id)
                     .bind(&n.params_json)
-                    .bind(&n.current_key);
+                    .bind(n.current_key.as_ref().or_else(|| kept.get(&n.node_id)));
             }
             query
                 .execute(&mut *tx)
@@ -1665,6 +1713,62 @@ impl Registry {
                 .map_err(self.db("forgetting artifacts"))?;
         }
         tx.commit().await.map_err(self.db("forgetting artifacts"))
+    }
+
+    /// Records jobs submitted to a batch scheduler for nodes of an experiment.
+    pub async fn record_batch_jobs(
+        &self,
+        experiment_id: i64,
+        jobs: &[BatchJob],
+    ) -> Result<(), StoreError> {
+        let mut tx = self.begin_write("recording batch jobs").await?;
+        for chunk in jobs.chunks(ROWS_PER_INSERT) {
+            let placeholders = numbered_rows("(?, ?, ?, ?, ?, ?, ?)", chunk.len());
+            let sql = format!(
+                "INSERT INTO batch_jobs (experiment_id, node_id, scheduler, job_id, spec_hash, build, submitted_at_ms) VALUES {placeholders}"
+            );
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for job in chunk {
+                query = query
+                    .bind(experiment_id)
+                    .bind(&job.node_id)
+                    .bind(&job.scheduler)
+                    .bind(&job.job_id)
+                    .bind(&job.spec_hash)
+                    .bind(&job.build)
+                    .bind(job.submitted_at_ms);
+            }
+            query
+                .execute(&mut *tx)
+                .await
+                .map_err(self.db("recording batch jobs"))?;
+        }
+        tx.commit().await.map_err(self.db("recording batch jobs"))
+    }
+
+    /// The newest batch job of each node of an experiment that has one.
+    pub async fn batch_jobs(&self, experiment_id: i64) -> Result<Vec<BatchJob>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT node_id, scheduler, job_id, spec_hash, build, submitted_at_ms FROM batch_jobs b
+             WHERE experiment_id = $1 AND submitted_at_ms = (SELECT MAX(submitted_at_ms) FROM batch_jobs c
+                 WHERE c.experiment_id = b.experiment_id AND c.node_id = b.node_id)
+             ORDER BY node_id, job_id",
+        )
+        .bind(experiment_id)
+        .fetch_all(&self.pool)
+        .await
+        .map_err(self.db("reading batch jobs"))?;
+        Ok(rows
+            .into_iter()
+            .map(|r| BatchJob {
+                node_id: r.get(0),
+                scheduler: r.get(1),
+                job_id: r.get(2),
+                spec_hash: r.get(3),
+                build: r.get(4),
+                submitted_at_ms: r.get(5),
+            })
+            .collect())
     }
 
     pub async fn load_file_hashes(

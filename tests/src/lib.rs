@@ -629,3 +629,19 @@ pub async fn fresh_postgres_database(server: &str) -> RegistryLocation {
     url.set_path(&name);
     RegistryLocation::Postgres(url)
 }
+
+/// Whether a Slurm cluster takes jobs here (`XSLIDER_TEST_SLURM`, which
+/// `scripts/slurm-test-cluster.sh` prints with the cluster's `SLURM_CONF`), after saying the
+/// test is skipped where none does. Where `XSLIDER_REQUIRE_SLURM` is set (as in CI), a missing
+/// cluster fails the test instead.
+pub fn slurm_cluster() -> bool {
+    if std::env::var_os("XSLIDER_TEST_SLURM").is_some() {
+        return true;
+    }
+    assert!(
+        std::env::var_os("XSLIDER_REQUIRE_SLURM").is_none(),
+        "XSLIDER_REQUIRE_SLURM is set but XSLIDER_TEST_SLURM is not"
+    );
+    eprintln!("skipped: no Slurm cluster (scripts/slurm-test-cluster.sh starts one)");
+    false
+}

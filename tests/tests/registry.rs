@@ -548,7 +548,7 @@ async fn both_back_ends_hold_the_same_schema() {
         schemas.push((backend.name, schema(&backend.location).await));
     }
     let (_, sqlite) = &schemas[0];
-    assert_eq!(sqlite.len(), 10, "{:?}", sqlite.keys());
+    assert_eq!(sqlite.len(), 11, "{:?}", sqlite.keys());
     assert!(sqlite["executions"].contains(&("reason".into(), false)));
     for (name, other) in &schemas[1..] {
         assert_eq!(other, sqlite, "{name}");
@@ -581,7 +581,7 @@ async fn a_registry_of_a_newer_schema_is_refused_on_both_back_ends() {
             .unwrap_err()
             .to_string();
         assert!(
-            error.contains("schema version 99, newer than this xslider understands (3)"),
+            error.contains("schema version 99, newer than this xslider understands (4)"),
             "{}: {error}",
             backend.name
         );

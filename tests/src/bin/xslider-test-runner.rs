@@ -4,6 +4,8 @@
 //! `XSLIDER_REGISTRY` puts the registry elsewhere than the store, as the CLI's does.
 //!
 //! usage: xslider-test-runner STORE EXPERIMENT.yaml [JOBS]
+//!        xslider-test-runner node-job STORE EXPERIMENT.yaml SPEC_HASH   (node from XSLIDER_NODE,
+//!        as the Slurm executor's jobs run it; SIGTERM cancels the node)
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -25,10 +27,17 @@ fn parse_point(name: &str) -> FaultPoint {
 
 #[tokio::main]
 async fn main() {
-    let args: Vec<String> = std::env::args().collect();
+    let mut args: Vec<String> = std::env::args().collect();
+    let node_job = args.get(1).map(String::as_str) == Some("node-job");
+    if node_job {
+        args.remove(1);
+    }
     let store = PathBuf::from(&args[1]);
     let file = PathBuf::from(&args[2]);
-    let jobs = args.get(3).map(|j| j.parse().expect("jobs")).unwrap_or(2);
+    let jobs = match node_job {
+        true => 1,
+        false => args.get(3).map(|j| j.parse().expect("jobs")).unwrap_or(2),
+    };
     let recorder = std::env::var("XSLIDER_TEST_EXEC_LOG")
         .map(|p| Recorder::to_file(p.into()))
         .unwrap_or_default();
@@ -47,6 +56,37 @@ async fn main() {
     };
     let experiment = engine.load(&file).expect("experiment loads");
     let dag = Dag::expand(&experiment);
+    if node_job {
+        let node = std::env::var("XSLIDER_NODE").expect("XSLIDER_NODE names the node");
+        let cancel = CancellationToken::new();
+        let on_term = cancel.clone();
+        tokio::spawn(async move {
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    .expect("SIGTERM handler");
+            term.recv().await;
+            on_term.cancel();
+        });
+        let summary = match engine
+            .run_node_job(
+                &experiment,
+                &dag,
+                &node,
+                &args[3],
+                &RunOptions::default(),
+                cancel,
+            )
+            .await
+        {
+            Ok(summary) => summary,
+            Err(e) => fail(e),
+        };
+        println!(
+            "{}",
+            serde_json::to_string(&summary).expect("summary serialises")
+        );
+        std::process::exit(summary.exit_code());
+    }
     let mut options = RunOptions {
         jobs,
         ..RunOptions::default()

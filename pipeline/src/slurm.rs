@@ -1,0 +1,819 @@
+//! The Slurm executor: the nodes of a batch that must run become `sbatch` jobs, chained with
+//! `--dependency=afterok` in the DAG's order, so that Slurm, not a process of ours, drives the
+//! batch: `xslider run` may exit once they are submitted, and be started again to pick up.
+//!
+//! Each job runs its node with the local executor in a process of its own (the binary's
+//! `node-job`): it computes the node's key from the outputs its inputs recorded, claims the key
+//! and records the result, exactly as a local run does, so a node runs the same way wherever it
+//! runs. The state lives in the registry: the jobs each node was given (`batch_jobs`) and its
+//! executions. Nodes of one stage in one wave of the DAG (the same depth, the same resources)
+//! go out as one job array, each task one node; the array waits for the union of its tasks'
+//! upstream jobs, which costs a task that could start early its wait for its siblings'
+//! upstream, and saves one `sbatch` call per node.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+
+use serde::Serialize;
+use xslider_store::registry::{BatchJob, NodeNotDone};
+use xslider_store::{now_ms, write_atomic};
+
+use crate::config::Experiment;
+use crate::dag::Dag;
+use crate::engine::{Engine, NodeState};
+use crate::stage::Resources;
+use crate::PipelineError;
+
+/// The scheduler name batch jobs are recorded under.
+pub const SLURM: &str = "slurm";
+
+/// Slurm states in which a job may still run its node.
+const LIVE_STATES: &[&str] = &[
+    "PENDING",
+    "RUNNING",
+    "CONFIGURING",
+    "COMPLETING",
+    "REQUEUED",
+    "REQUEUE_FED",
+    "REQUEUE_HOLD",
+    "RESIZING",
+    "SUSPENDED",
+    "STAGE_OUT",
+];
+
+/// Where and how jobs are submitted: the site's partition, account and QoS, and the programs.
+#[derive(Clone, Debug)]
+pub struct SlurmConfig {
+    pub partition: Option<String>,
+    pub account: Option<String>,
+    pub qos: Option<String>,
+    /// More `sbatch` options, one per `#SBATCH` line, verbatim (`--constraint=a100`).
+    pub extra: Vec<String>,
+    /// The largest job array the cluster takes (its `MaxArraySize` less one task).
+    pub max_array_tasks: usize,
+    pub sbatch: PathBuf,
+    pub squeue: PathBuf,
+    pub scancel: PathBuf,
+}
+
+impl Default for SlurmConfig {
+    fn default() -> Self {
+        SlurmConfig {
+            partition: None,
+            account: None,
+            qos: None,
+            extra: Vec::new(),
+            // Slurm's default MaxArraySize is 1001: task indices 0..=1000.
+            max_array_tasks: 1000,
+            sbatch: "sbatch".into(),
+            squeue: "squeue".into(),
+            scancel: "scancel".into(),
+        }
+    }
+}
+
+/// How a job starts its node: a command line run with `XSLIDER_NODE` set to the node id, and
+/// the build and spec hash it must find (the submitting binary's and the experiment's).
+#[derive(Clone, Debug)]
+pub struct NodeJobCommand {
+    pub argv: Vec<String>,
+    /// Environment the jobs need but the scripts must not show (a registry password), given
+    /// to `sbatch`, which hands its environment to the job.
+    pub secret_env: Vec<(String, String)>,
+    pub build: String,
+}
+
+/// One `sbatch` call: a job, or an array whose task `i` runs `nodes[i]`.
+#[derive(Clone, Debug, Serialize)]
+pub struct SlurmSubmission {
+    pub stage: String,
+    pub nodes: Vec<String>,
+    pub script_path: PathBuf,
+    pub script: String,
+    /// The scheduler's id (`123`; tasks are `123_0`, `123_1`, ...); None in a dry run.
+    pub job_id: Option<String>,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SlurmBatch {
+    pub experiment: String,
+    pub cached: usize,
+    pub submitted: Vec<SlurmSubmission>,
+    /// Nodes whose job from an earlier submission is still queued or running, with its id.
+    pub still_queued: Vec<(String, String)>,
+    /// Jobs of an earlier submission for another version of the experiment or another build,
+    /// cancelled before their nodes were submitted again.
+    pub replaced: Vec<String>,
+}
+
+impl SlurmBatch {
+    pub fn n_submitted_nodes(&self) -> usize {
+        self.submitted.iter().map(|s| s.nodes.len()).sum()
+    }
+}
+
+/// The state of one node's job, as Slurm reports it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct JobState {
+    pub node_id: String,
+    pub job_id: String,
+    /// `PENDING`, `RUNNING`, `COMPLETED`, `FAILED`, `CANCELLED`, `TIMEOUT`, ...; `UNKNOWN` for
+    /// a job Slurm no longer knows.
+    pub state: String,
+    /// Why a pending job waits (`Dependency`, `Resources`, `DependencyNeverSatisfied`).
+    pub reason: String,
+}
+
+impl JobState {
+    pub fn is_live(&self) -> bool {
+        LIVE_STATES.contains(&self.state.as_str()) && self.reason != "DependencyNeverSatisfied"
+    }
+}
+
+impl Engine {
+    /// Submits every node of the targets that must run and has no live job yet, in waves of the
+    /// DAG; `dry_run` writes nothing, submits nothing and returns the scripts it would submit.
+    pub async fn submit_to_slurm(
+        &self,
+        experiment: &Experiment,
+        dag: &Dag,
+        targets: &[String],
+        config: &SlurmConfig,
+        command: &NodeJobCommand,
+        dry_run: bool,
+    ) -> Result<SlurmBatch, PipelineError> {
+        let selected = dag.select(targets).map_err(PipelineError::Usage)?;
+        // Slurm first, the registry second: a job that is no longer live has recorded its node
+        // before it ended, so the plan below sees it done rather than submitting it again.
+        let earlier = match self.registry.experiment_id(&experiment.name).await? {
+            Some(id) => self.registry.batch_jobs(id).await?,
+            None => Vec::new(),
+        };
+        let earlier_states = slurm_job_states(config, &earlier)?;
+        let snapshot = self.snapshot(experiment).await?;
+        let planned = self.plan_with(dag, &selected, &snapshot)?;
+        let must_run: BTreeSet<&str> = planned
+            .iter()
+            .filter(|p| p.state != NodeState::Cached)
+            .map(|p| p.node_id.as_str())
+            .collect();
+        let mut batch = SlurmBatch {
+            experiment: experiment.name.clone(),
+            cached: planned.len() - must_run.len(),
+            ..SlurmBatch::default()
+        };
+        if must_run.is_empty() {
+            return Ok(batch);
+        }
+        let experiment_id = if dry_run {
+            self.registry.experiment_id(&experiment.name).await?
+        } else {
+            Some(self.record_plan_of(experiment, dag, &planned).await?)
+        };
+        // The node's job id, for its dependents: a live earlier job, or the one submitted now.
+        let mut job_of: HashMap<String, String> = HashMap::new();
+        {
+            let mut stale = Vec::new();
+            for (job, state) in earlier.iter().zip(&earlier_states) {
+                if !must_run.contains(job.node_id.as_str()) || !state.is_live() {
+                    continue;
+                }
+                if job.spec_hash == experiment.spec_hash.as_str() && job.build == command.build {
+                    batch
+                        .still_queued
+                        .push((job.node_id.clone(), job.job_id.clone()));
+                    job_of.insert(job.node_id.clone(), job.job_id.clone());
+                } else {
+                    stale.push(job.job_id.clone());
+                }
+            }
+            if !stale.is_empty() && !dry_run {
+                scancel(config, &stale)?;
+            }
+            batch.replaced = stale;
+        }
+        // Waves: a node's depth is one more than its deepest upstream node that must run.
+        let mut depth: HashMap<usize, usize> = HashMap::new();
+        let mut waves: BTreeMap<(usize, String, ResourcesKey), Vec<usize>> = BTreeMap::new();
+        for &i in &dag.order {
+            let node = &dag.nodes[i];
+            if !selected.contains(&i) || !must_run.contains(node.id.as_str()) {
+                continue;
+            }
+            let d = dag
+                .upstream(i)
+                .filter_map(|u| depth.get(&u).map(|d| d + 1))
+                .max()
+                .unwrap_or(0);
+            depth.insert(i, d);
+            if job_of.contains_key(&node.id) {
+                continue;
+            }
+            let resources = self
+                .kinds
+                .get(&node.kind)
+                .expect("validated kinds exist")
+                .resources(&node.params);
+            waves
+                .entry((d, node.stage.clone(), ResourcesKey(resources)))
+                .or_default()
+                .push(i);
+        }
+        let script_dir = self.store.logs_dir().join(&experiment.name).join("slurm");
+        let stamp = now_ms();
+        let mut recorded = Vec::new();
+        let mut arrays: Vec<(String, Vec<String>)> = Vec::new();
+        for ((_, stage, resources), members) in waves {
+            for (part, chunk) in members.chunks(config.max_array_tasks.max(1)).enumerate() {
+                let mut after: BTreeSet<String> = BTreeSet::new();
+                for &i in chunk {
+                    for u in dag.upstream(i) {
+                        if let Some(job) = job_of.get(&dag.nodes[u].id) {
+                            after.insert(job.clone());
+                        } else if must_run.contains(dag.nodes[u].id.as_str()) {
+                            return Err(PipelineError::Internal(format!(
+                                "upstream {} of {} has no job",
+                                dag.nodes[u].id, dag.nodes[i].id
+                            )));
+                        }
+                    }
+                }
+                // A dependency on every task of an array is one on the array.
+                for (array, tasks) in &arrays {
+                    if tasks.iter().all(|t| after.contains(t)) {
+                        for t in tasks {
+                            after.remove(t);
+                        }
+                        after.insert(array.clone());
+                    }
+                }
+                let nodes: Vec<String> = chunk.iter().map(|&i| dag.nodes[i].id.clone()).collect();
+                let base = format!("{}.{stamp}.{part}", sanitize(&stage));
+                let script_path = script_dir.join(format!("{base}.sbatch"));
+                let nodes_path = script_dir.join(format!("{base}.nodes"));
+                let script = job_script(&JobScript {
+                    name: &format!("xslider:{}:{stage}", experiment.name),
+                    output: &script_dir.join(if nodes.len() == 1 {
+                        format!("{base}.%j.out")
+                    } else {
+                        format!("{base}.%A_%a.out")
+                    }),
+                    resources: resources.0,
+                    after: &after,
+                    config,
+                    nodes: &nodes,
+                    nodes_path: &nodes_path,
+                    argv: &command.argv,
+                });
+                let job_id = if dry_run {
+                    // Dependents of a job not submitted name it by its script.
+                    let array = format!("<{base}>");
+                    let tasks = task_ids(&array, nodes.len());
+                    for (node, task) in nodes.iter().zip(&tasks) {
+                        job_of.insert(node.clone(), task.clone());
+                    }
+                    arrays.push((array, tasks));
+                    None
+                } else {
+                    write_atomic(&nodes_path, (nodes.join("\n") + "\n").as_bytes())?;
+                    write_atomic(&script_path, script.as_bytes())?;
+                    let id = sbatch(config, &script_path, &command.secret_env)?;
+                    let tasks = task_ids(&id, nodes.len());
+                    for (node, task_id) in nodes.iter().zip(tasks.iter().cloned()) {
+                        job_of.insert(node.clone(), task_id.clone());
+                        recorded.push(BatchJob {
+                            node_id: node.clone(),
+                            scheduler: SLURM.into(),
+                            job_id: task_id,
+                            spec_hash: experiment.spec_hash.to_string(),
+                            build: command.build.clone(),
+                            submitted_at_ms: stamp,
+                        });
+                    }
+                    arrays.push((id.clone(), tasks));
+                    Some(id)
+                };
+                batch.submitted.push(SlurmSubmission {
+                    stage: stage.clone(),
+                    nodes,
+                    script_path,
+                    script,
+                    job_id,
+                });
+            }
+        }
+        if let (Some(id), false) = (experiment_id, recorded.is_empty()) {
+            self.registry.record_batch_jobs(id, &recorded).await?;
+        }
+        Ok(batch)
+    }
+
+    /// The Slurm state of the newest job of every node of the experiment that has one.
+    pub async fn slurm_jobs(
+        &self,
+        experiment: &str,
+        config: &SlurmConfig,
+    ) -> Result<Vec<JobState>, PipelineError> {
+        let Some(id) = self.registry.experiment_id(experiment).await? else {
+            return Ok(Vec::new());
+        };
+        let jobs = self.registry.batch_jobs(id).await?;
+        slurm_job_states(config, &jobs)
+    }
+
+    /// Cancels the experiment's jobs that are still queued or running; returns their ids.
+    pub async fn cancel_slurm_jobs(
+        &self,
+        experiment: &str,
+        config: &SlurmConfig,
+    ) -> Result<Vec<String>, PipelineError> {
+        let live: Vec<String> = self
+            .slurm_jobs(experiment, config)
+            .await?
+            .into_iter()
+            .filter(JobState::is_live)
+            .map(|j| j.job_id)
+            .collect();
+        if !live.is_empty() {
+            scancel(config, &live)?;
+        }
+        Ok(live)
+    }
+}
+
+/// How a watched Slurm batch ended (or stood when the watcher stopped).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SlurmOutcome {
+    pub experiment: String,
+    pub selected: usize,
+    pub done: usize,
+    /// Nodes whose job ended without the node done, with the reason.
+    pub failed: Vec<(String, String)>,
+    /// Nodes whose job Slurm cancelled because an upstream job failed.
+    pub skipped: usize,
+    /// Jobs still queued or running when the watcher stopped.
+    pub live_jobs: usize,
+    /// The watcher's caller cancelled the live jobs.
+    pub cancelled: bool,
+}
+
+impl SlurmOutcome {
+    /// 0 all done, 1 some node failed or was skipped, 130 cancelled, 3 detached with jobs live.
+    pub fn exit_code(&self) -> i32 {
+        if self.cancelled {
+            130
+        } else if !self.failed.is_empty() || self.skipped > 0 {
+            1
+        } else if self.live_jobs > 0 {
+            3
+        } else {
+            0
+        }
+    }
+}
+
+impl Engine {
+    /// Runs one node as a batch job does: its experiment must be the one submitted (same spec
+    /// hash) and every node upstream of it done, so that the job computes its key from the
+    /// outputs they recorded and runs nothing but its node.
+    pub async fn run_node_job(
+        &self,
+        experiment: &Experiment,
+        dag: &Dag,
+        node_id: &str,
+        spec_hash: &str,
+        options: &crate::RunOptions,
+        cancel: tokio_util::sync::CancellationToken,
+    ) -> Result<crate::RunSummary, PipelineError> {
+        if experiment.spec_hash.as_str() != spec_hash {
+            return Err(PipelineError::Usage(format!(
+                "{} changed since the batch was submitted (spec hash {} now, {spec_hash} then): \
+                 submit it again (`xslider run --executor slurm`) to run the new version",
+                experiment.file.display(),
+                experiment.spec_hash
+            )));
+        }
+        if dag.index_of(node_id).is_none() {
+            return Err(PipelineError::Usage(format!(
+                "node `{node_id}` is not in {}",
+                experiment.file.display()
+            )));
+        }
+        let targets = vec![node_id.to_owned()];
+        let plan = self.plan(experiment, dag, &targets).await?;
+        if let Some(upstream) = plan
+            .nodes
+            .iter()
+            .find(|n| n.node_id != node_id && n.state != NodeState::Cached)
+        {
+            return Err(PipelineError::Usage(format!(
+                "upstream node `{}` of `{node_id}` is not done: its job must succeed first",
+                upstream.node_id
+            )));
+        }
+        let options = crate::RunOptions {
+            targets,
+            jobs: 1,
+            ..options.clone()
+        };
+        self.run(experiment, dag, &options, None, cancel).await
+    }
+
+    /// Waits on a submitted batch, polling Slurm and the registry, until no job of it is live
+    /// or `stop` fires (the jobs go on: cancelling them is the caller's choice). A node whose job ended without it done is failed; one whose job Slurm
+    /// cancelled for a failed upstream job is recorded `skipped`, as a local run records it.
+    pub async fn watch_slurm(
+        &self,
+        experiment: &Experiment,
+        dag: &Dag,
+        targets: &[String],
+        config: &SlurmConfig,
+        poll: std::time::Duration,
+        stop: &tokio_util::sync::CancellationToken,
+    ) -> Result<SlurmOutcome, PipelineError> {
+        let selected: BTreeSet<String> = dag
+            .select(targets)
+            .map_err(PipelineError::Usage)?
+            .into_iter()
+            .map(|i| dag.nodes[i].id.clone())
+            .collect();
+        let mut outcome = SlurmOutcome {
+            experiment: experiment.name.clone(),
+            selected: selected.len(),
+            ..SlurmOutcome::default()
+        };
+        let Some(experiment_id) = self.registry.experiment_id(&experiment.name).await? else {
+            return Ok(outcome);
+        };
+        let mut recorded: BTreeSet<String> = BTreeSet::new();
+        loop {
+            let jobs = self.slurm_jobs(&experiment.name, config).await?;
+            let not_done: HashMap<String, NodeNotDone> = self
+                .registry
+                .nodes_not_done(experiment_id)
+                .await?
+                .into_iter()
+                .filter(|n| selected.contains(&n.node_id))
+                .map(|n| (n.node_id.clone(), n))
+                .collect();
+            let live: Vec<&JobState> = jobs
+                .iter()
+                .filter(|j| selected.contains(&j.node_id) && j.is_live())
+                .collect();
+            outcome.done = selected.len() - not_done.len();
+            outcome.live_jobs = live.len();
+            let mut skipped = Vec::new();
+            outcome.failed.clear();
+            outcome.skipped = 0;
+            for job in jobs.iter().filter(|j| !j.is_live()) {
+                let Some(node) = not_done.get(&job.node_id) else {
+                    continue;
+                };
+                match node.state.as_deref() {
+                    Some("failed") | Some("cancelled") | Some("abandoned") => {
+                        outcome.failed.push((
+                            job.node_id.clone(),
+                            node.error.clone().unwrap_or_else(|| job.state.clone()),
+                        ));
+                    }
+                    Some("skipped") => outcome.skipped += 1,
+                    _ if job.state == "CANCELLED" || job.reason.starts_with("Dependency") => {
+                        outcome.skipped += 1;
+                        if recorded.insert(job.node_id.clone()) {
+                            skipped.push(job.node_id.clone());
+                        }
+                    }
+                    _ => outcome.failed.push((
+                        job.node_id.clone(),
+                        format!(
+                            "Slurm job {} ended {} without recording the node (its log: `xslider runs --node {}`)",
+                            job.job_id, job.state, job.node_id
+                        ),
+                    )),
+                }
+            }
+            if !skipped.is_empty() {
+                let reason = "upstream job failed: Slurm cancelled this node's job";
+                self.registry
+                    .enqueue(experiment_id, &skipped, &self.lease)
+                    .await?;
+                self.registry
+                    .end_queued(&self.lease.runner_id, &skipped, "skipped", reason)
+                    .await?;
+            }
+            if live.is_empty() {
+                return Ok(outcome);
+            }
+            tokio::select! {
+                _ = tokio::time::sleep(poll) => {}
+                _ = stop.cancelled() => {}
+            }
+            if stop.is_cancelled() {
+                return Ok(outcome);
+            }
+        }
+    }
+}
+
+/// The ids of a job's tasks: the job itself, or `ID_0`, `ID_1`, ... for an array.
+fn task_ids(job: &str, n: usize) -> Vec<String> {
+    if n == 1 {
+        vec![job.to_owned()]
+    } else {
+        (0..n).map(|t| format!("{job}_{t}")).collect()
+    }
+}
+
+/// Resources as a map key: waves group nodes that ask for the same.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct ResourcesKey(Resources);
+
+impl Ord for ResourcesKey {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        let key = |r: &Resources| (r.cpus, r.memory_mib, r.gpus, r.time_limit_min);
+        key(&self.0).cmp(&key(&other.0))
+    }
+}
+
+impl PartialOrd for ResourcesKey {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+struct JobScript<'a> {
+    name: &'a str,
+    output: &'a Path,
+    resources: Resources,
+    after: &'a BTreeSet<String>,
+    config: &'a SlurmConfig,
+    nodes: &'a [String],
+    nodes_path: &'a Path,
+    argv: &'a [String],
+}
+
+/// The batch script of one submission: `#SBATCH` lines from the stage's resources and the
+/// site's configuration, then the node job, with `XSLIDER_NODE` from the array task's line.
+fn job_script(job: &JobScript<'_>) -> String {
+    let r = job.resources;
+    let mut lines = vec![
+        "#!/bin/bash".to_owned(),
+        format!("#SBATCH --job-name={}", job.name),
+        format!("#SBATCH --output={}", job.output.display()),
+        format!("#SBATCH --cpus-per-task={}", r.cpus),
+        format!("#SBATCH --mem={}M", r.memory_mib),
+        format!("#SBATCH --time={}", r.time_limit_min),
+        // A job whose upstream failed is cancelled by Slurm rather than left pending forever.
+        "#SBATCH --kill-on-invalid-dep=yes".to_owned(),
+        // Preemption and node failure put the job back in the queue; the node resumes from
+        // its checkpoint in the store.
+        "#SBATCH --requeue".to_owned(),
+        // SIGTERM a minute before the time limit, so that the node checkpoints and requeues.
+        "#SBATCH --signal=TERM@60".to_owned(),
+    ];
+    if r.gpus > 0 {
+        lines.push(format!("#SBATCH --gres=gpu:{}", r.gpus));
+    }
+    if job.nodes.len() > 1 {
+        lines.push(format!("#SBATCH --array=0-{}", job.nodes.len() - 1));
+    }
+    if !job.after.is_empty() {
+        let ids: Vec<&str> = job.after.iter().map(String::as_str).collect();
+        lines.push(format!("#SBATCH --dependency=afterok:{}", ids.join(":")));
+    }
+    for (option, value) in [
+        ("partition", &job.config.partition),
+        ("account", &job.config.account),
+        ("qos", &job.config.qos),
+    ] {
+        if let Some(value) = value {
+            lines.push(format!("#SBATCH --{option}={value}"));
+        }
+    }
+    for extra in &job.config.extra {
+        lines.push(format!("#SBATCH {extra}"));
+    }
+    lines.push("set -euo pipefail".into());
+    if job.nodes.len() > 1 {
+        lines.push(format!(
+            "XSLIDER_NODE=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})",
+            shell_quote(&job.nodes_path.display().to_string())
+        ));
+    } else {
+        lines.push(format!("XSLIDER_NODE={}", shell_quote(&job.nodes[0])));
+    }
+    lines.push("export XSLIDER_NODE".into());
+    // `exec`: Slurm's signals (preemption, `--signal`, scancel) reach the node job itself.
+    lines.push(format!(
+        "exec {}",
+        job.argv
+            .iter()
+            .map(|a| shell_quote(a))
+            .collect::<Vec<_>>()
+            .join(" ")
+    ));
+    lines.join("\n") + "\n"
+}
+
+fn shell_quote(text: &str) -> String {
+    if !text.is_empty()
+        && text
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_./=:,@+%".contains(c))
+    {
+        return text.to_owned();
+    }
+    format!("'{}'", text.replace('\'', "'\\''"))
+}
+
+fn sanitize(text: &str) -> String {
+    text.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+fn scheduler_error(program: &Path, message: String) -> PipelineError {
+    PipelineError::Scheduler {
+        program: program.display().to_string(),
+        message,
+    }
+}
+
+fn run_program(
+    program: &Path,
+    args: &[String],
+    env: &[(String, String)],
+) -> Result<String, PipelineError> {
+    let output = std::process::Command::new(program)
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| scheduler_error(program, format!("cannot start it: {e}")))?;
+    if !output.status.success() {
+        return Err(scheduler_error(
+            program,
+            format!(
+                "{}: {}",
+                output.status,
+                String::from_utf8_lossy(&output.stderr).trim()
+            ),
+        ));
+    }
+    Ok(String::from_utf8_lossy(&output.stdout).into_owned())
+}
+
+/// Submits a script; returns the job id (`sbatch --parsable` prints `ID` or `ID;CLUSTER`).
+fn sbatch(
+    config: &SlurmConfig,
+    script: &Path,
+    env: &[(String, String)],
+) -> Result<String, PipelineError> {
+    let out = run_program(
+        &config.sbatch,
+        &["--parsable".into(), script.display().to_string()],
+        env,
+    )?;
+    let id = out.trim().split(';').next().unwrap_or("").to_owned();
+    if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit()) {
+        return Err(scheduler_error(
+            &config.sbatch,
+            format!("expected a job id, got {out:?}"),
+        ));
+    }
+    Ok(id)
+}
+
+fn scancel(config: &SlurmConfig, jobs: &[String]) -> Result<(), PipelineError> {
+    for chunk in jobs.chunks(500) {
+        run_program(&config.scancel, chunk, &[])?;
+    }
+    Ok(())
+}
+
+/// The state of each job, in the order given, from one `squeue` call over the user's jobs
+/// (finished ones included while Slurm keeps them).
+fn slurm_job_states(
+    config: &SlurmConfig,
+    jobs: &[BatchJob],
+) -> Result<Vec<JobState>, PipelineError> {
+    if jobs.is_empty() {
+        return Ok(Vec::new());
+    }
+    let out = run_program(
+        &config.squeue,
+        &[
+            "--me".into(),
+            "--noheader".into(),
+            "--array".into(),
+            "--states=all".into(),
+            "--format=%i|%T|%r".into(),
+        ],
+        &[],
+    )?;
+    let mut known: HashMap<&str, (&str, &str)> = HashMap::new();
+    for line in out.lines() {
+        let mut fields = line.trim().splitn(3, '|');
+        if let (Some(id), Some(state), reason) = (fields.next(), fields.next(), fields.next()) {
+            known.insert(id, (state, reason.unwrap_or("")));
+        }
+    }
+    Ok(jobs
+        .iter()
+        .map(|job| {
+            let (state, reason) = known
+                .get(job.job_id.as_str())
+                .copied()
+                .unwrap_or(("UNKNOWN", ""));
+            JobState {
+                node_id: job.node_id.clone(),
+                job_id: job.job_id.clone(),
+                state: state.to_owned(),
+                reason: reason.to_owned(),
+            }
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_job_script_asks_for_the_stages_resources_and_the_sites_options() {
+        let config = SlurmConfig {
+            partition: Some("gpu".into()),
+            account: Some("lab".into()),
+            qos: None,
+            extra: vec!["--constraint=a100".into()],
+            ..SlurmConfig::default()
+        };
+        let after: BTreeSet<String> = ["12_0".to_owned(), "13".to_owned()].into();
+        let nodes = vec!["train[seed=0]".to_owned(), "train[seed=1]".to_owned()];
+        let script = job_script(&JobScript {
+            name: "xslider:exp:train",
+            output: Path::new("/s/logs/exp/slurm/train.1.0.%A_%a.out"),
+            resources: Resources {
+                cpus: 2,
+                memory_mib: 8192,
+                gpus: 1,
+                time_limit_min: 240,
+            },
+            after: &after,
+            config: &config,
+            nodes: &nodes,
+            nodes_path: Path::new("/s/logs/exp/slurm/train.1.0.nodes"),
+            argv: &[
+                "/opt/xslider".into(),
+                "--store".into(),
+                "/s".into(),
+                "node-job".into(),
+                "it's.yaml".into(),
+            ],
+        });
+        for line in [
+            "#SBATCH --cpus-per-task=2",
+            "#SBATCH --mem=8192M",
+            "#SBATCH --time=240",
+            "#SBATCH --gres=gpu:1",
+            "#SBATCH --array=0-1",
+            "#SBATCH --dependency=afterok:12_0:13",
+            "#SBATCH --partition=gpu",
+            "#SBATCH --account=lab",
+            "#SBATCH --constraint=a100",
+            "#SBATCH --kill-on-invalid-dep=yes",
+        ] {
+            assert!(script.lines().any(|l| l == line), "{line} in\n{script}");
+        }
+        assert!(!script.contains("--qos"));
+        assert!(
+            script.contains("exec /opt/xslider --store /s node-job 'it'\\''s.yaml'\n"),
+            "{script}"
+        );
+        assert!(script.contains(
+            "sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" /s/logs/exp/slurm/train.1.0.nodes"
+        ));
+    }
+
+    #[test]
+    fn dependency_failures_are_not_live() {
+        let state = |state: &str, reason: &str| JobState {
+            node_id: "n".into(),
+            job_id: "1".into(),
+            state: state.into(),
+            reason: reason.into(),
+        };
+        assert!(state("PENDING", "Dependency").is_live());
+        assert!(state("RUNNING", "None").is_live());
+        assert!(!state("PENDING", "DependencyNeverSatisfied").is_live());
+        assert!(!state("FAILED", "NonZeroExitCode").is_live());
+        assert!(!state("UNKNOWN", "").is_live());
+    }
+}
