@@ -7,7 +7,9 @@
 # Debian's slurm-wlm and munge, run without systemd as root: state, spool, logs and pid files
 # live under DIR (wiped on start, so job ids restart at 1); the node advertises 8 CPUs so that
 # jobs run side by side; nothing enforces CPU or memory limits (no cgroups here). An afterok
-# dependent of a failed job is cancelled, not left pending (kill_invalid_depend).
+# dependent of a failed job is cancelled, not left pending (kill_invalid_depend). Job credentials
+# expire after 10 s instead of 120 s: a requeued job (preemption, the time limit's warning)
+# waits that long before it may start again, and a test should not wait two minutes.
 set -euo pipefail
 action=${1:?usage: slurm-test-cluster.sh start|stop DIR}
 dir=${2:?usage: slurm-test-cluster.sh start|stop DIR}
@@ -29,6 +31,7 @@ ClusterName=xslider-ci
 SlurmctldHost=localhost
 SlurmUser=root
 AuthType=auth/munge
+AuthInfo=cred_expire=10
 StateSaveLocation=$dir/state
 SlurmdSpoolDir=$dir/spool
 SlurmctldPidFile=$dir/slurmctld.pid

@@ -606,14 +606,22 @@ fn a_node_job_run_by_another_build_is_refused() {
     );
 }
 
+/// Whether a Slurm cluster takes jobs here (`XSLIDER_TEST_SLURM`), as `xslider_tests` tells it.
+fn slurm_cluster() -> bool {
+    if std::env::var_os("XSLIDER_TEST_SLURM").is_some() {
+        return true;
+    }
+    assert!(
+        std::env::var_os("XSLIDER_REQUIRE_SLURM").is_none(),
+        "XSLIDER_REQUIRE_SLURM is set but XSLIDER_TEST_SLURM is not"
+    );
+    eprintln!("skipped: no Slurm cluster (scripts/slurm-test-cluster.sh starts one)");
+    false
+}
+
 #[test]
 fn an_experiment_runs_through_slurm_from_the_command_line() {
-    if std::env::var_os("XSLIDER_TEST_SLURM").is_none() {
-        assert!(
-            std::env::var_os("XSLIDER_REQUIRE_SLURM").is_none(),
-            "XSLIDER_REQUIRE_SLURM is set but XSLIDER_TEST_SLURM is not"
-        );
-        eprintln!("skipped: no Slurm cluster (scripts/slurm-test-cluster.sh starts one)");
+    if !slurm_cluster() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -657,4 +665,144 @@ fn an_experiment_runs_through_slurm_from_the_command_line() {
     let cancel = xslider(&store, &["cancel", "cli", "--json"]);
     let cancel: serde_json::Value = serde_json::from_slice(&cancel.stdout).unwrap();
     assert_eq!(cancel["cancelled"], serde_json::json!([]));
+}
+
+/// A training small enough for a test and long enough to be stopped half-way.
+const PREEMPTED: &str = "experiment: preempted
+stages:
+  simulate:
+    kind: simulate
+    params: { scale: smoke, duration_s: 300 }
+    sweep:
+      domain: [0, 1]
+  ingest:
+    kind: ingest
+    inputs: { recording: simulate }
+  sync:
+    kind: sync
+    inputs: { streams: ingest }
+  labels:
+    kind: label-translation
+    inputs: { synced: sync }
+  segments:
+    kind: segmentation
+    inputs: { synced: sync, labels: labels }
+    params: { block_sequences: 2 }
+  tracker:
+    kind: train-tracker
+    inputs:
+      segments: { from: segments, gather: [domain] }
+    params: { conv_channels: 16, lstm_hidden: 32, latent: 16, regressor_hidden: 16, epochs: 60, batch_size: 16, early_stopping_patience: 1000 }
+";
+
+/// The tracker's artifacts, (name, content hash).
+fn tracker_model(store: &Path) -> Vec<(String, String)> {
+    let show = xslider(store, &["show", "tracker", "--json"]);
+    assert_eq!(show.status.code(), Some(0), "{}", stderr(&show));
+    let show: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
+    show["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| (a["name"].to_string(), a["hash"].to_string()))
+        .collect()
+}
+
+#[test]
+fn a_preempted_training_requeues_and_resumes_from_its_checkpoint_to_the_same_bits() {
+    if !slurm_cluster() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("preempted.yaml");
+    std::fs::write(&file, PREEMPTED).unwrap();
+    let file = file.to_str().unwrap();
+    // Uninterrupted, here.
+    let here = dir.path().join("here");
+    let run = xslider(&here, &["run", file]);
+    assert_eq!(run.status.code(), Some(0), "{}", stderr(&run));
+    // Through Slurm, with the training's job sent SIGTERM (as Slurm preempts) once it has
+    // checkpointed an epoch.
+    let store = dir.path().join("slurm");
+    let submit = xslider(&store, &["run", file, "--executor", "slurm", "--detach"]);
+    assert_eq!(submit.status.code(), Some(0), "{}", stderr(&submit));
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(240);
+    let checkpoint = loop {
+        let found = std::fs::read_dir(store.join("work"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.path().join("checkpoint.safetensors"))
+            .find(|p| p.exists());
+        if let Some(found) = found {
+            break found;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the training never checkpointed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let squeue = Command::new("squeue")
+        .args(["--me", "-h", "-o", "%i", "-n", "xslider:preempted:tracker"])
+        .output()
+        .unwrap();
+    let job = stdout(&squeue).trim().to_owned();
+    assert!(!job.is_empty(), "the training's job is running");
+    let term = Command::new("scancel")
+        .args(["--batch", "--signal=TERM", &job])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    // The job requeues itself; Slurm holds a requeued job until its credential has expired
+    // (the test cluster's cred_expire: 10 s), then the test lets it start.
+    let requeued = loop {
+        let state = Command::new("squeue")
+            .args(["-h", "-j", &job, "-o", "%T %r"])
+            .output()
+            .unwrap();
+        let state = stdout(&state);
+        if state.starts_with("PENDING") {
+            break state;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the job was not requeued: {state}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    assert!(requeued.contains("BeginTime"), "{requeued}");
+    Command::new("scontrol")
+        .args(["update", &format!("JobId={job}"), "StartTime=now+11"])
+        .status()
+        .unwrap();
+    let watch = xslider(&store, &["run", file, "--executor", "slurm", "--json"]);
+    assert_eq!(
+        watch.status.code(),
+        Some(0),
+        "{}\n{}",
+        stderr(&watch),
+        stdout(&watch)
+    );
+    let runs = xslider(&store, &["runs", "--node", "tracker", "--json"]);
+    let runs: serde_json::Value = serde_json::from_slice(&runs.stdout).unwrap();
+    let states: Vec<&str> = runs
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["state"].as_str().unwrap())
+        .collect();
+    assert_eq!(states, ["done", "cancelled"], "stopped once, then done");
+    let log = std::fs::read_to_string(runs[0]["log_path"].as_str().unwrap()).unwrap();
+    assert!(log.contains("resumed from checkpoint"), "{log}");
+    assert!(
+        !checkpoint.exists(),
+        "the work directory goes once the node is done"
+    );
+    let (resumed, uninterrupted) = (tracker_model(&store), tracker_model(&here));
+    assert!(!resumed.is_empty());
+    assert_eq!(
+        resumed, uninterrupted,
+        "resumed == uninterrupted, bit for bit"
+    );
 }

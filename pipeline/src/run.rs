@@ -1,11 +1,12 @@
-//! Executing a plan: one coordinator (this function's loop) owns the registry writes and the
-//! scheduling state; stages run on blocking threads, at most `jobs` at a time.
+//! Executing a plan: one walker (`Engine::run`'s loop) decides what is ready, claims it, and owns
+//! the registry writes and the scheduling state; the local executor (`LocalExecutor`) runs the
+//! claimed nodes' stages on blocking threads, at most `jobs` at a time.
 //!
 //! One run, step by step:
 //! 1. snapshot the registry, record the experiment's nodes, queue the nodes that must run;
 //! 2. walk nodes in dependency order: a node whose inputs are known gets its key; a cached key
 //!    with intact artifacts is done at once, otherwise the node is claimed in the registry
-//!    (`BEGIN IMMEDIATE`) and handed to a blocking thread;
+//!    (under the registry's write lock) and handed to the executor;
 //! 3. a finished stage's outputs are committed to the store (temp, fsync, rename), then recorded
 //!    as done; only then do dependents see its output hashes and get their own keys;
 //! 4. a key held by another live runner is polled until that runner finishes it; a dead
@@ -300,6 +301,47 @@ fn execute(job: Job) -> Result<Executed, StageError> {
     })
 }
 
+/// The local executor: claimed nodes run in this process, each stage on a blocking thread, at
+/// most `jobs` at a time. The walker in [`Engine::run`] decides what is ready, claims it and
+/// records what comes back; this only runs. (The Slurm executor, `slurm.rs`, runs each node
+/// through this one too, in a process of its own on the cluster.)
+struct LocalExecutor {
+    running: JoinSet<JobOutcome>,
+    jobs: usize,
+}
+
+impl LocalExecutor {
+    fn new(jobs: usize) -> Self {
+        LocalExecutor {
+            running: JoinSet::new(),
+            jobs: jobs.max(1),
+        }
+    }
+
+    fn has_room(&self) -> bool {
+        self.running.len() < self.jobs
+    }
+
+    fn is_empty(&self) -> bool {
+        self.running.is_empty()
+    }
+
+    fn launch(&mut self, i: usize, execution_id: i64, key: ContentHash, job: Job) {
+        self.running.spawn(async move {
+            let outcome = tokio::task::spawn_blocking(move || execute(job))
+                .await
+                .map_err(panic_message);
+            (i, execution_id, key, outcome)
+        });
+    }
+
+    /// The next job to end, None when none runs.
+    async fn next_finished(&mut self) -> Option<Result<JobOutcome, PipelineError>> {
+        let joined = self.running.join_next().await?;
+        Some(joined.map_err(|e| PipelineError::Internal(format!("scheduler task failed: {e}"))))
+    }
+}
+
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
 enum Progress {
     Waiting,
@@ -437,7 +479,7 @@ impl Engine {
         }
         let mut known: HashMap<usize, BTreeMap<String, ContentHash>> = HashMap::new();
         let mut held_elsewhere: Vec<usize> = Vec::new();
-        let mut running: JoinSet<JobOutcome> = JoinSet::new();
+        let mut running = LocalExecutor::new(options.jobs);
         let mut stop_launching = false;
         let local_host = self.lease.host.clone();
         let liveness = Liveness {
@@ -445,14 +487,13 @@ impl Engine {
             stale_after_ms: options.lease_timeout.as_millis() as i64,
             pid_alive: &pid_alive,
         };
-        let jobs = options.jobs.max(1);
 
         loop {
             if cancel.is_cancelled() {
                 stop_launching = true;
                 summary.cancelled = true;
             }
-            while !stop_launching && running.len() < jobs {
+            while !stop_launching && running.has_room() {
                 let Some(i) = ready.pop_front() else { break };
                 let node = &dag.nodes[i];
                 let (preimage, pending) = self.preimage(node, &known, &snapshot);
@@ -598,12 +639,7 @@ impl Engine {
                             live_series: (execution_id, series_sender.clone()),
                         };
                         state.insert(i, Progress::Running);
-                        running.spawn(async move {
-                            let outcome = tokio::task::spawn_blocking(move || execute(job))
-                                .await
-                                .map_err(panic_message);
-                            (i, execution_id, key, outcome)
-                        });
+                        running.launch(i, execution_id, key, job);
                     }
                 }
             }
@@ -635,7 +671,7 @@ impl Engine {
                 continue;
             }
             let joined = tokio::select! {
-                joined = running.join_next() => joined,
+                joined = running.next_finished() => joined,
                 _ = tokio::time::sleep(options.poll_interval), if !held_elsewhere.is_empty() => {
                     for i in held_elsewhere.drain(..) {
                         state.insert(i, Progress::Ready);
@@ -646,8 +682,7 @@ impl Engine {
                 _ = cancel.cancelled(), if !summary.cancelled => continue,
             };
             let Some(joined) = joined else { continue };
-            let (i, execution_id, key, outcome) = joined
-                .map_err(|e| PipelineError::Internal(format!("scheduler task failed: {e}")))?;
+            let (i, execution_id, key, outcome) = joined?;
             let node = &dag.nodes[i];
             match outcome {
                 Ok(Ok(executed)) => {

@@ -264,7 +264,7 @@ async fn batch(location: &RegistryLocation) -> (Value, Value) {
         inode: 42,
     };
     registry
-        .save_file_hashes(&[("data/a.bin".into(), stamp.clone(), hash_bytes(b"a"))])
+        .save_file_hashes(&[("data/a.bin".into(), stamp, hash_bytes(b"a"))])
         .await
         .unwrap();
     let newer = FileStamp {
@@ -711,7 +711,7 @@ fn connections_dropped_mid_batch_are_replaced_or_fail_the_runner_clearly() {
         // A session ended inside a statement fails the runner, naming the registry (without
         // its password) and what it was doing.
         assert!(
-            first_stderr.contains(&format!("registry postgres://xslider@127.0.0.1")),
+            first_stderr.contains("registry postgres://xslider@127.0.0.1"),
             "{first_stderr}"
         );
         assert!(first_stderr.contains(&database), "{first_stderr}");

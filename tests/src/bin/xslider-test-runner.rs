@@ -67,7 +67,7 @@ async fn main() {
             term.recv().await;
             on_term.cancel();
         });
-        let summary = match engine
+        let summary = engine
             .run_node_job(
                 &experiment,
                 &dag,
@@ -76,16 +76,8 @@ async fn main() {
                 &RunOptions::default(),
                 cancel,
             )
-            .await
-        {
-            Ok(summary) => summary,
-            Err(e) => fail(e),
-        };
-        println!(
-            "{}",
-            serde_json::to_string(&summary).expect("summary serialises")
-        );
-        std::process::exit(summary.exit_code());
+            .await;
+        finish(summary);
     }
     let mut options = RunOptions {
         jobs,
@@ -100,13 +92,16 @@ async fn main() {
             }
         }));
     }
-    let summary = match engine
-        .run(&experiment, &dag, &options, None, CancellationToken::new())
-        .await
-    {
-        Ok(summary) => summary,
-        Err(e) => fail(e),
-    };
+    finish(
+        engine
+            .run(&experiment, &dag, &options, None, CancellationToken::new())
+            .await,
+    );
+}
+
+/// Prints the summary as JSON and exits with its code.
+fn finish(summary: Result<xslider_pipeline::RunSummary, xslider_pipeline::PipelineError>) -> ! {
+    let summary = summary.unwrap_or_else(|e| fail(e));
     println!(
         "{}",
         serde_json::to_string(&summary).expect("summary serialises")
