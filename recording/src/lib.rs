@@ -7,6 +7,7 @@
 mod manifest;
 mod message;
 mod reader;
+mod sequence;
 mod writer;
 
 pub use manifest::{
@@ -15,6 +16,7 @@ pub use manifest::{
 };
 pub use message::{Envelope, Message, Payload, Topic};
 pub use reader::{read_session, LineError, LineOutcome};
+pub use sequence::{SequenceCount, SequenceQuality, REORDER_WINDOW};
 pub use writer::SessionWriter;
 
 use std::path::PathBuf;

@@ -74,6 +74,10 @@ pub struct Envelope {
     pub recv_ns: i64,
     /// The device's NTP-synchronised time stamp, ns since the Unix epoch.
     pub t_ns: i64,
+    /// The device's count of messages on this topic (0, 1, 2, ...; back to 0 when it restarts),
+    /// so that a loss can be counted; absent in files of sources that send none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seq: Option<u64>,
     pub payload: Payload,
 }
 

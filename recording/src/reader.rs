@@ -19,6 +19,8 @@ pub enum LineOutcome {
         topic: Topic,
         recv_ns: i64,
         t_ns: i64,
+        /// The device's sequence number, where the line has one.
+        seq: Option<u64>,
         message: Message,
     },
     Rejected(LineError),
@@ -84,6 +86,7 @@ fn read_lines(
                         topic: envelope.topic,
                         recv_ns: envelope.recv_ns,
                         t_ns: envelope.t_ns,
+                        seq: envelope.seq,
                         message,
                     },
                     Some(field) => LineOutcome::Rejected(LineError {

@@ -45,11 +45,24 @@ impl SessionWriter {
         t_ns: i64,
         message: &Message,
     ) -> Result<(), RecordingError> {
+        self.write_sequenced(topic, recv_ns, t_ns, None, message)
+    }
+
+    /// [`SessionWriter::write`] with the device's sequence number of the message.
+    pub fn write_sequenced(
+        &mut self,
+        topic: Topic,
+        recv_ns: i64,
+        t_ns: i64,
+        seq: Option<u64>,
+        message: &Message,
+    ) -> Result<(), RecordingError> {
         self.line.clear();
         let envelope = Envelope {
             topic,
             recv_ns,
             t_ns,
+            seq,
             payload: message.to_payload(),
         };
         serde_json::to_writer(&mut self.line, &envelope).expect("envelopes serialise");
@@ -160,6 +173,7 @@ mod tests {
                     recv_ns,
                     t_ns,
                     message,
+                    ..
                 } => read.push((topic, recv_ns, t_ns, message)),
                 LineOutcome::Rejected(e) => panic!("{e:?}"),
             })

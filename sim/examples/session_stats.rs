@@ -48,6 +48,7 @@ fn main() {
             recv_ns,
             t_ns,
             message,
+            ..
         } => {
             if recv_ns < last_recv {
                 out_of_order += 1;

@@ -26,6 +26,7 @@ fn read(path: &Path) -> Read {
             recv_ns,
             t_ns,
             message,
+            ..
         } => messages.push((topic, recv_ns, t_ns, message)),
         LineOutcome::Rejected(e) => {
             eprintln!("{e:?}");

@@ -12,7 +12,8 @@ use xslider_pipeline::{
     StageContext, StageError,
 };
 use xslider_recording::{
-    read_session, validate_manifest, Conventions, LineOutcome, Manifest, Message, Topic,
+    read_session, validate_manifest, Conventions, LineOutcome, Manifest, Message, SequenceCount,
+    SequenceQuality, Topic,
 };
 
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
@@ -38,6 +39,9 @@ pub struct TopicQuality {
     pub mean_rate_hz: f64,
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
+    /// Loss accounting by the devices' sequence numbers, where the messages carry them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<SequenceQuality>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -262,6 +266,7 @@ pub fn ingest_session(
         ..Default::default()
     };
     let mut counts: BTreeMap<Topic, u64> = BTreeMap::new();
+    let mut sequences: BTreeMap<Topic, SequenceCount> = BTreeMap::new();
     let mut slider_index = None;
     let lines = read_session(session, |_, outcome| match outcome {
         LineOutcome::Rejected(e) => {
@@ -277,9 +282,11 @@ pub fn ingest_session(
             topic,
             recv_ns,
             t_ns,
+            seq,
             message,
         } => {
             *counts.entry(topic).or_default() += 1;
+            sequences.entry(topic).or_default().observe(seq);
             match (topic, message) {
                 (Topic::Imu1 | Topic::Imu2, Message::Imu { acc, gyr, mag }) => {
                     let m = mag.map(|m| axes(m, mag_si)).unwrap_or([f64::NAN; 3]);
@@ -369,6 +376,13 @@ pub fn ingest_session(
             ..Default::default()
         },
     );
+    for topic in Topic::ALL {
+        if let (Some(quality), Some(count)) =
+            (report.topics.get_mut(topic.name()), sequences.get(&topic))
+        {
+            quality.sequence = count.quality();
+        }
+    }
     report.source_conventions = conventions;
     manifest.conventions = Conventions::default();
     Ok(IngestedSession {
@@ -419,6 +433,9 @@ pub fn write_ingested(
             &format!("{topic}.out_of_order"),
             q.out_of_order_repaired as f64,
         );
+        if let Some(sequence) = &q.sequence {
+            ctx.metric(&format!("{topic}.lost"), sequence.lost as f64);
+        }
     }
     Ok(())
 }

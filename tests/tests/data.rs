@@ -140,6 +140,51 @@ fn ingest_error(session: &Path, manifest: &Path) -> String {
 }
 
 #[test]
+fn sequence_numbers_count_what_was_lost_and_what_came_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = manifest(Units::bno055());
+    // A file without sequence numbers (format version 1 as it was) reports none.
+    let (plain, manifest_path) = write_session(dir.path(), 2, &manifest, &[], &[]);
+    let report = ingest_session(&plain, &manifest_path, &required(), 0.1, 10.0)
+        .unwrap()
+        .report;
+    assert_eq!(report.topics["imu2"].sequence, None);
+    let json = serde_json::to_string(&report).unwrap();
+    assert!(
+        !json.contains("sequence"),
+        "a version 1 report is unchanged"
+    );
+    // The same session with imu2 sequenced: 5 and 9 never arrive, 7 arrives twice (a QoS 1
+    // redelivery, the same device time stamp), 3 arrives late.
+    let mut extra = Vec::new();
+    for seq in [0u64, 1, 2, 4, 3, 6, 7, 7, 8, 10] {
+        let t = 100_000 * MS + seq as i64 * 14 * MS;
+        extra.push(format!(
+            "{{\"topic\":\"imu2\",\"recv_ns\":{},\"t_ns\":{t},\"seq\":{seq},\"payload\":{{\"acc\":[0.0,0.0,9.81],\"gyr\":[0.0,0.0,0.0]}}}}\n",
+            t + 3 * MS
+        ));
+    }
+    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+    let (session, manifest_path) = write_session(dir.path(), 2, &manifest, &[], &extra);
+    let ingested = ingest_session(&session, &manifest_path, &required(), 0.1, 10.0).unwrap();
+    let sequence = ingested.report.topics["imu2"].sequence.clone().unwrap();
+    assert_eq!(
+        (
+            sequence.received,
+            sequence.unsequenced,
+            sequence.duplicates,
+            sequence.lost,
+            sequence.restarts
+        ),
+        (10, 140, 1, 2, 0),
+        "{sequence:?}"
+    );
+    // The duplicate is removed as ingest removes any: one of the two copies is kept.
+    assert_eq!(ingested.report.topics["imu2"].kept, 140 + 9);
+    assert_eq!(ingested.report.topics["imu1"].sequence, None);
+}
+
+#[test]
 fn a_clean_session_ingests_every_message() {
     let dir = tempfile::tempdir().unwrap();
     let (session, manifest) = write_session(dir.path(), 10, &manifest(Units::bno055()), &[], &[]);
