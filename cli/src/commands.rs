@@ -190,6 +190,33 @@ pub async fn dispatch(cli: Cli) -> i32 {
             tolerance,
             ..
         } => bench_training(&device, epochs, tolerance),
+        Command::Record {
+            broker,
+            manifest,
+            out,
+            duration,
+            prefix,
+            client_id,
+            username,
+            json,
+        } => {
+            crate::acquire::record(
+                &broker, &manifest, &out, duration, prefix, client_id, username, json,
+            )
+            .await
+        }
+        Command::Replay {
+            session,
+            broker,
+            speed,
+            prefix,
+            client_id,
+            username,
+            json,
+        } => {
+            crate::acquire::replay(&session, &broker, &speed, prefix, client_id, username, json)
+                .await
+        }
         Command::Simulate {
             out,
             scale,

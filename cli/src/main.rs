@@ -1,5 +1,6 @@
 //! `xslider`: the only place that prints, installs logging and (later) picks the burn backend.
 
+mod acquire;
 mod batch;
 mod commands;
 mod progress;
@@ -203,6 +204,51 @@ enum Command {
     Gc {
         #[arg(long)]
         dry_run: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Record a session from an MQTT broker into the raw recording format (QoS 1, a
+    /// persistent session, reconnecting; a live per-topic summary on stderr). Stops on Ctrl-C
+    /// or after --duration. The password, if the broker wants one, comes from
+    /// XSLIDER_MQTT_PASSWORD and is written nowhere.
+    Record {
+        /// `mqtt://HOST:PORT`.
+        #[arg(long)]
+        broker: String,
+        /// The session's manifest (docs/recording-format.md); its `session_id` names the files.
+        #[arg(long)]
+        manifest: PathBuf,
+        /// Where the session and its manifest go.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seconds to record (default: until Ctrl-C).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// The rig's topic prefix: topics are PREFIX/imu1, ... (default: the bare names).
+        #[arg(long, default_value = "")]
+        prefix: String,
+        /// MQTT client id: the broker keeps this id's session while the recorder is away.
+        #[arg(long, default_value = "xslider-recorder")]
+        client_id: String,
+        #[arg(long)]
+        username: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Publish a recorded or simulated session into a broker as its sensors would.
+    Replay {
+        session: PathBuf,
+        #[arg(long)]
+        broker: String,
+        /// 1 is real time, 10 ten times faster, `max` as fast as the broker takes it.
+        #[arg(long, default_value = "1")]
+        speed: String,
+        #[arg(long, default_value = "")]
+        prefix: String,
+        #[arg(long, default_value = "xslider-replay")]
+        client_id: String,
+        #[arg(long)]
+        username: Option<String>,
         #[arg(long)]
         json: bool,
     },

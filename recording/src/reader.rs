@@ -50,18 +50,38 @@ pub fn read_session(
     } else {
         Box::new(BufReader::with_capacity(1 << 20, file))
     };
-    read_lines(reader, &mut on_line).map_err(io)
+    read_lines(reader, n == 4 && magic == ZSTD_MAGIC, &mut on_line).map_err(io)
 }
 
 fn read_lines(
     mut reader: Box<dyn BufRead>,
+    compressed: bool,
     on_line: &mut impl FnMut(u64, LineOutcome),
 ) -> std::io::Result<u64> {
     let mut buffer = Vec::with_capacity(256);
     let mut line_no = 0u64;
     loop {
         buffer.clear();
-        let n = reader.read_until(b'\n', &mut buffer)?;
+        let n = match reader.read_until(b'\n', &mut buffer) {
+            Ok(n) => n,
+            // A recording cut short (a crash, a full disk) ends mid zstd frame: what was
+            // flushed before is read, the rest is counted as one truncated line.
+            Err(e) if compressed => {
+                line_no += 1;
+                on_line(
+                    line_no,
+                    LineOutcome::Rejected(LineError {
+                        line: line_no,
+                        kind: "truncated",
+                        message: format!(
+                            "the compressed stream ends mid-frame ({e}); what came before is read"
+                        ),
+                    }),
+                );
+                return Ok(line_no);
+            }
+            Err(e) => return Err(e),
+        };
         if n == 0 {
             return Ok(line_no);
         }

@@ -70,6 +70,47 @@ impl SessionWriter {
         self.write_raw(&self.line.clone())
     }
 
+    /// Writes one line as received (a recorder's: with the device's sequence number).
+    pub fn write_envelope(&mut self, envelope: &Envelope) -> Result<(), RecordingError> {
+        self.line.clear();
+        serde_json::to_writer(&mut self.line, envelope).expect("envelopes serialise");
+        self.line.push(b'\n');
+        self.write_raw(&self.line.clone())
+    }
+
+    /// Writes a line for a message that is not one of the format, so that nothing received is
+    /// lost: `ingest` rejects and counts it, with its line number.
+    pub fn write_malformed(
+        &mut self,
+        mqtt_topic: &str,
+        recv_ns: i64,
+        payload: &[u8],
+        reason: &str,
+    ) -> Result<(), RecordingError> {
+        let line = serde_json::json!({
+            "topic": mqtt_topic,
+            "recv_ns": recv_ns,
+            "malformed": String::from_utf8_lossy(payload),
+            "reason": reason,
+        });
+        let mut bytes = serde_json::to_vec(&line).expect("JSON serialises");
+        bytes.push(b'\n');
+        self.write_raw(&bytes)
+    }
+
+    /// Makes everything written so far readable from the file, as one complete zstd block,
+    /// and hands it to the operating system: a crash after this loses nothing before it.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        let result = match &mut self.sink {
+            Sink::Plain(w) => w.flush(),
+            Sink::Zstd(w) => w.flush(),
+        };
+        result.map_err(|source| RecordingError::Io {
+            path: self.path.clone(),
+            source,
+        })
+    }
+
     /// Writes bytes as they are: for tests that need broken lines.
     pub fn write_raw(&mut self, bytes: &[u8]) -> Result<(), RecordingError> {
         let result = match &mut self.sink {
@@ -218,5 +259,49 @@ mod tests {
                 (7, "truncated")
             ]
         );
+    }
+
+    #[test]
+    fn a_recording_killed_mid_frame_reads_up_to_its_last_flush() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("killed.jsonl.zst");
+        let message = Message::Imu {
+            acc: [0.0, 0.0, 9.81],
+            gyr: [0.0, 0.0, 0.0],
+            mag: None,
+        };
+        let mut writer = SessionWriter::create(&path, true).unwrap();
+        for i in 0..100 {
+            writer
+                .write_sequenced(Topic::Imu1, i, i, Some(i as u64), &message)
+                .unwrap();
+        }
+        writer.flush().unwrap();
+        let flushed = std::fs::metadata(&path).unwrap().len();
+        for i in 100..200 {
+            writer
+                .write_sequenced(Topic::Imu1, i, i, Some(i as u64), &message)
+                .unwrap();
+        }
+        writer.flush().unwrap();
+        let later = std::fs::metadata(&path).unwrap().len();
+        // The process dies (SIGKILL: no frame end) with half the second block on disk.
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.path().join("cut.jsonl.zst");
+        std::fs::write(&cut, &bytes[..(flushed + (later - flushed) / 2) as usize]).unwrap();
+        std::mem::forget(writer);
+        let (mut messages, mut rejected) = (Vec::new(), Vec::new());
+        read_session(&cut, |_, outcome| match outcome {
+            LineOutcome::Message { seq, .. } => messages.push(seq.unwrap()),
+            LineOutcome::Rejected(e) => rejected.push(e.kind),
+        })
+        .expect("a file cut mid-frame is read, not refused");
+        assert!(
+            messages.len() >= 100,
+            "everything before the last flush: {}",
+            messages.len()
+        );
+        assert_eq!(messages, (0..messages.len() as u64).collect::<Vec<_>>());
+        assert_eq!(rejected, ["truncated"]);
     }
 }

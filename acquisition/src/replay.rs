@@ -1,0 +1,193 @@
+//! `xslider replay`: publishes a recorded or simulated session as its sensors would, on their
+//! topics, with the device time stamps in the payloads, at QoS 1, with the original timing
+//! between messages (by receive time) scaled by a speed, or as fast as the broker takes them.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use rumqttc::{AsyncClient, Event, Packet, QoS};
+use serde::Serialize;
+use xslider_recording::{read_session, LineOutcome, Message, Topic};
+
+use crate::wire::{encode, mqtt_topic};
+use crate::{mqtt_options, AcquisitionError, Broker, Credentials};
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Speed {
+    /// The original timing divided by this factor (1: real time).
+    Times(f64),
+    /// No waiting: as fast as the broker acknowledges.
+    Max,
+}
+
+impl Speed {
+    pub fn parse(text: &str) -> Result<Speed, AcquisitionError> {
+        if text == "max" {
+            return Ok(Speed::Max);
+        }
+        match text.parse::<f64>() {
+            Ok(x) if x > 0.0 && x.is_finite() => Ok(Speed::Times(x)),
+            _ => Err(AcquisitionError::Usage(format!(
+                "speed {text:?}: expected a positive number (1 is real time) or `max`"
+            ))),
+        }
+    }
+}
+
+pub struct ReplayOptions {
+    pub broker: Broker,
+    pub credentials: Credentials,
+    pub prefix: String,
+    pub client_id: String,
+    pub speed: Speed,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ReplayOutcome {
+    /// Messages published per topic.
+    pub published: BTreeMap<String, u64>,
+    /// Acknowledged by the broker (QoS 1).
+    pub acknowledged: u64,
+    /// Lines of the file that were not messages (skipped, as ingest would reject them).
+    pub skipped_lines: u64,
+    pub wall_s: f64,
+}
+
+/// One message to publish.
+type Outgoing = (Topic, i64, i64, Option<u64>, Message);
+
+pub async fn replay(
+    session: &Path,
+    options: &ReplayOptions,
+) -> Result<ReplayOutcome, AcquisitionError> {
+    let started = Instant::now();
+    let broker = options.broker.to_string();
+    let mqtt = mqtt_options(&options.client_id, &options.broker, &options.credentials)?;
+    let (client, mut eventloop) = AsyncClient::new(mqtt, 1024);
+    // The file streams in on a blocking thread; the broker's acknowledgements are counted as
+    // the event loop turns.
+    let (lines, mut outgoing) = tokio::sync::mpsc::channel::<Outgoing>(4096);
+    let path = session.to_path_buf();
+    let reader = tokio::task::spawn_blocking(move || {
+        let mut skipped = 0u64;
+        let read = read_session(&path, |_, outcome| match outcome {
+            LineOutcome::Message {
+                topic,
+                recv_ns,
+                t_ns,
+                seq,
+                message,
+            } => {
+                let _ = lines.blocking_send((topic, recv_ns, t_ns, seq, message));
+            }
+            LineOutcome::Rejected(_) => skipped += 1,
+        });
+        read.map(|_| skipped)
+    });
+    let (acks, mut acknowledged) = tokio::sync::watch::channel(0u64);
+    let (connected, mut connection) = tokio::sync::watch::channel(Ok::<bool, String>(false));
+    let poller = tokio::spawn(async move {
+        let mut count = 0u64;
+        loop {
+            match eventloop.poll().await {
+                Ok(Event::Incoming(Packet::PubAck(_))) => {
+                    count += 1;
+                    let _ = acks.send(count);
+                }
+                Ok(Event::Incoming(Packet::ConnAck(_))) => {
+                    let _ = connected.send(Ok(true));
+                }
+                Ok(_) => {}
+                Err(rumqttc::ConnectionError::ConnectionRefused(code)) => {
+                    let _ = connected
+                        .send(Err(format!("the broker refused the connection ({code:?})")));
+                    return;
+                }
+                Err(e) => {
+                    tracing::warn!("replay connection: {e}; reconnecting");
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+            }
+        }
+    });
+    // Wait for the connection before the clock of the replay starts.
+    loop {
+        match &*connection.borrow_and_update() {
+            Ok(true) => break,
+            Err(message) => {
+                return Err(AcquisitionError::Broker {
+                    broker,
+                    message: message.clone(),
+                })
+            }
+            Ok(false) => {}
+        }
+        if tokio::time::timeout(Duration::from_secs(30), connection.changed())
+            .await
+            .is_err()
+        {
+            return Err(AcquisitionError::Broker {
+                broker,
+                message: "no connection within 30 s".into(),
+            });
+        }
+    }
+    let mut published: BTreeMap<String, u64> = BTreeMap::new();
+    let mut next_seq: BTreeMap<Topic, u64> = BTreeMap::new();
+    let mut first_recv = None;
+    let clock = tokio::time::Instant::now();
+    let mut total = 0u64;
+    while let Some((topic, recv_ns, t_ns, seq, message)) = outgoing.recv().await {
+        if let Speed::Times(factor) = options.speed {
+            let first = *first_recv.get_or_insert(recv_ns);
+            let offset = Duration::from_nanos(((recv_ns - first).max(0) as f64 / factor) as u64);
+            tokio::time::sleep_until(clock + offset).await;
+        }
+        // A file without sequence numbers is numbered as its sensors would have.
+        let counter = next_seq.entry(topic).or_insert(0);
+        let seq = seq.unwrap_or(*counter);
+        *counter = seq + 1;
+        client
+            .publish(
+                mqtt_topic(&options.prefix, topic),
+                QoS::AtLeastOnce,
+                false,
+                encode(t_ns, seq, &message),
+            )
+            .await
+            .map_err(|e| AcquisitionError::Broker {
+                broker: broker.clone(),
+                message: format!("publishing: {e}"),
+            })?;
+        *published.entry(topic.name().to_owned()).or_default() += 1;
+        total += 1;
+    }
+    let skipped_lines = reader
+        .await
+        .map_err(|e| AcquisitionError::Usage(format!("reading the session: {e}")))??;
+    // Every message acknowledged before the client goes.
+    let all_acked = tokio::time::timeout(Duration::from_secs(60), async {
+        while *acknowledged.borrow_and_update() < total {
+            if acknowledged.changed().await.is_err() {
+                break;
+            }
+        }
+    })
+    .await;
+    let acked = *acknowledged.borrow();
+    let _ = client.disconnect().await;
+    poller.abort();
+    if all_acked.is_err() {
+        return Err(AcquisitionError::Broker {
+            broker,
+            message: format!("{acked} of {total} messages acknowledged within 60 s"),
+        });
+    }
+    Ok(ReplayOutcome {
+        published,
+        acknowledged: acked,
+        skipped_lines,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}

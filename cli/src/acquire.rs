@@ -1,0 +1,119 @@
+//! `record` and `replay`: the acquisition commands, and their live summary on the terminal.
+
+use std::io::Write as _;
+use std::path::Path;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use xslider_acquisition::record::{RecordOptions, RecordOutcome};
+use xslider_acquisition::replay::{ReplayOptions, Speed};
+use xslider_acquisition::summary::render;
+use xslider_acquisition::{Broker, Credentials};
+
+use crate::commands::print_json;
+
+fn credentials(username: Option<String>) -> Credentials {
+    Credentials {
+        username,
+        password: std::env::var("XSLIDER_MQTT_PASSWORD").ok(),
+        ca_file: None,
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+pub async fn record(
+    broker: &str,
+    manifest: &Path,
+    out: &Path,
+    duration: Option<f64>,
+    prefix: String,
+    client_id: String,
+    username: Option<String>,
+    json: bool,
+) -> anyhow::Result<i32> {
+    let broker = Broker::parse(broker)?;
+    let text =
+        std::fs::read(manifest).with_context(|| format!("reading {}", manifest.display()))?;
+    let manifest: xslider_recording::Manifest = serde_json::from_slice(&text)
+        .with_context(|| format!("{}: not a session manifest", manifest.display()))?;
+    let options = RecordOptions {
+        broker,
+        credentials: credentials(username),
+        prefix,
+        client_id,
+        manifest,
+        out_dir: out.to_path_buf(),
+        duration: duration.map(Duration::from_secs_f64),
+        flush_every: Duration::from_secs(1),
+    };
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let outcome: RecordOutcome = xslider_acquisition::record::record(
+        &options,
+        async {
+            let _ = tokio::signal::ctrl_c().await;
+        },
+        |live| {
+            if terminal {
+                // Redraw the block of topic lines in place.
+                let text = render(live.topics);
+                let lines = text.lines().count();
+                eprint!("{text}\n\x1b[{lines}A");
+                let _ = std::io::stderr().flush();
+            }
+        },
+    )
+    .await?;
+    if terminal {
+        eprintln!("{}", render(&outcome.topics));
+    }
+    if json {
+        print_json(&outcome)?;
+    } else {
+        let messages: u64 = outcome.topics.values().map(|t| t.messages).sum();
+        let lost: u64 = outcome
+            .topics
+            .values()
+            .filter_map(|t| t.sequence.as_ref())
+            .map(|s| s.lost)
+            .sum();
+        println!(
+            "{}: {messages} messages in {:.1} s, {lost} lost by sequence number, {} reconnections",
+            outcome.session_path.display(),
+            outcome.wall_s,
+            outcome.disconnections
+        );
+    }
+    Ok(0)
+}
+
+pub async fn replay(
+    session: &Path,
+    broker: &str,
+    speed: &str,
+    prefix: String,
+    client_id: String,
+    username: Option<String>,
+    json: bool,
+) -> anyhow::Result<i32> {
+    let options = ReplayOptions {
+        broker: Broker::parse(broker)?,
+        credentials: credentials(username),
+        prefix,
+        client_id,
+        speed: Speed::parse(speed)?,
+    };
+    let outcome = xslider_acquisition::replay::replay(session, &options).await?;
+    if json {
+        print_json(&outcome)?;
+    } else {
+        let published: u64 = outcome.published.values().sum();
+        println!(
+            "{}: {published} messages published, {} acknowledged, in {:.2} s ({:.0} per second)",
+            session.display(),
+            outcome.acknowledged,
+            outcome.wall_s,
+            published as f64 / outcome.wall_s.max(1e-9)
+        );
+    }
+    Ok(0)
+}
