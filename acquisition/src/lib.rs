@@ -115,9 +115,26 @@ pub(crate) fn mqtt_options(
         options.set_credentials(user, credentials.password.clone().unwrap_or_default());
     }
     if broker.tls || credentials.ca_file.is_some() {
-        return Err(AcquisitionError::Usage(format!(
-            "broker {broker}: TLS is not in this build (it has no TLS back end); use mqtt:// on a trusted network"
-        )));
+        let Some(ca_file) = &credentials.ca_file else {
+            return Err(AcquisitionError::Usage(format!(
+                "broker {broker}: TLS needs the certificate authority that signed the broker's certificate (--ca-file PEM)"
+            )));
+        };
+        let ca = std::fs::read(ca_file).map_err(|e| AcquisitionError::File {
+            path: ca_file.clone(),
+            message: format!("reading the CA certificate: {e}"),
+        })?;
+        // One process-wide provider; a second install (another client) is a no-op. ring,
+        // though rustls now marks it as lacking post-quantum key exchange (which mosquitto does
+        // not offer either): aws-lc, the alternative, does not build from the registries alone
+        // everywhere this does.
+        #[allow(deprecated)]
+        let _ = rustls::crypto::ring::default_provider().install_default();
+        options.set_transport(rumqttc::Transport::Tls(rumqttc::TlsConfiguration::Simple {
+            ca,
+            alpn: None,
+            client_auth: None,
+        }));
     }
     Ok(options)
 }

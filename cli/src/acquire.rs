@@ -12,35 +12,42 @@ use xslider_acquisition::{Broker, Credentials};
 
 use crate::commands::print_json;
 
-fn credentials(username: Option<String>) -> Credentials {
-    Credentials {
-        username,
-        password: std::env::var("XSLIDER_MQTT_PASSWORD").ok(),
-        ca_file: None,
+/// How to reach the broker, from the command line.
+pub struct Link {
+    pub broker: String,
+    pub prefix: String,
+    pub client_id: String,
+    pub username: Option<String>,
+    pub ca_file: Option<std::path::PathBuf>,
+}
+
+impl Link {
+    fn credentials(&self) -> Credentials {
+        Credentials {
+            username: self.username.clone(),
+            password: std::env::var("XSLIDER_MQTT_PASSWORD").ok(),
+            ca_file: self.ca_file.clone(),
+        }
     }
 }
 
-#[allow(clippy::too_many_arguments)]
 pub async fn record(
-    broker: &str,
+    link: &Link,
     manifest: &Path,
     out: &Path,
     duration: Option<f64>,
-    prefix: String,
-    client_id: String,
-    username: Option<String>,
     json: bool,
 ) -> anyhow::Result<i32> {
-    let broker = Broker::parse(broker)?;
+    let broker = Broker::parse(&link.broker)?;
     let text =
         std::fs::read(manifest).with_context(|| format!("reading {}", manifest.display()))?;
     let manifest: xslider_recording::Manifest = serde_json::from_slice(&text)
         .with_context(|| format!("{}: not a session manifest", manifest.display()))?;
     let options = RecordOptions {
         broker,
-        credentials: credentials(username),
-        prefix,
-        client_id,
+        credentials: link.credentials(),
+        prefix: link.prefix.clone(),
+        client_id: link.client_id.clone(),
         manifest,
         out_dir: out.to_path_buf(),
         duration: duration.map(Duration::from_secs_f64),
@@ -86,20 +93,12 @@ pub async fn record(
     Ok(0)
 }
 
-pub async fn replay(
-    session: &Path,
-    broker: &str,
-    speed: &str,
-    prefix: String,
-    client_id: String,
-    username: Option<String>,
-    json: bool,
-) -> anyhow::Result<i32> {
+pub async fn replay(session: &Path, link: &Link, speed: &str, json: bool) -> anyhow::Result<i32> {
     let options = ReplayOptions {
-        broker: Broker::parse(broker)?,
-        credentials: credentials(username),
-        prefix,
-        client_id,
+        broker: Broker::parse(&link.broker)?,
+        credentials: link.credentials(),
+        prefix: link.prefix.clone(),
+        client_id: link.client_id.clone(),
         speed: Speed::parse(speed)?,
     };
     let outcome = xslider_acquisition::replay::replay(session, &options).await?;

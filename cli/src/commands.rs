@@ -198,12 +198,17 @@ pub async fn dispatch(cli: Cli) -> i32 {
             prefix,
             client_id,
             username,
+            ca_file,
             json,
         } => {
-            crate::acquire::record(
-                &broker, &manifest, &out, duration, prefix, client_id, username, json,
-            )
-            .await
+            let link = crate::acquire::Link {
+                broker,
+                prefix,
+                client_id,
+                username,
+                ca_file,
+            };
+            crate::acquire::record(&link, &manifest, &out, duration, json).await
         }
         Command::Replay {
             session,
@@ -212,10 +217,17 @@ pub async fn dispatch(cli: Cli) -> i32 {
             prefix,
             client_id,
             username,
+            ca_file,
             json,
         } => {
-            crate::acquire::replay(&session, &broker, &speed, prefix, client_id, username, json)
-                .await
+            let link = crate::acquire::Link {
+                broker,
+                prefix,
+                client_id,
+                username,
+                ca_file,
+            };
+            crate::acquire::replay(&session, &link, &speed, json).await
         }
         Command::Simulate {
             out,

@@ -210,7 +210,7 @@ enum Command {
     /// Record a session from an MQTT broker into the raw recording format (QoS 1, a
     /// persistent session, reconnecting; a live per-topic summary on stderr). Stops on Ctrl-C
     /// or after --duration. The password, if the broker wants one, comes from
-    /// XSLIDER_MQTT_PASSWORD and is written nowhere.
+    /// XSLIDER_MQTT_PASSWORD and is written nowhere; `mqtts://` with --ca-file for TLS.
     Record {
         /// `mqtt://HOST:PORT`.
         #[arg(long)]
@@ -232,6 +232,9 @@ enum Command {
         client_id: String,
         #[arg(long)]
         username: Option<String>,
+        /// PEM certificate of the authority that signed a TLS broker's (`mqtts://`) certificate.
+        #[arg(long)]
+        ca_file: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -249,6 +252,8 @@ enum Command {
         client_id: String,
         #[arg(long)]
         username: Option<String>,
+        #[arg(long)]
+        ca_file: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },

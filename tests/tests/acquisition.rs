@@ -466,3 +466,124 @@ async fn a_broker_restart_mid_recording_reconnects_and_the_file_stays_whole() {
         a.published["imu2"] + b.published["imu2"] + imu2.duplicates
     );
 }
+
+/// A certificate authority and a broker certificate for `localhost` and 127.0.0.1, made with
+/// openssl in `dir`: (ca.crt, server.crt, server.key).
+fn certificates(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let run = |args: &[&str]| {
+        let out = Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "openssl {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    run(&[
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.crt",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=xslider test CA",
+    ]);
+    run(&[
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "server.key",
+        "-out",
+        "server.csr",
+        "-subj",
+        "/CN=localhost",
+    ]);
+    std::fs::write(
+        dir.join("san.ext"),
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\n",
+    )
+    .unwrap();
+    run(&[
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "ca.crt",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "server.crt",
+        "-days",
+        "2",
+        "-extfile",
+        "san.ext",
+    ]);
+    (
+        dir.join("ca.crt"),
+        dir.join("server.crt"),
+        dir.join("server.key"),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_goes_over_tls_with_the_brokers_ca() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ca, cert, key) = certificates(dir.path());
+    let Some(broker) = Mosquitto::start(
+        dir.path(),
+        &format!(
+            "allow_anonymous true\ncafile {}\ncertfile {}\nkeyfile {}",
+            ca.display(),
+            cert.display(),
+            key.display()
+        ),
+    ) else {
+        return;
+    };
+    let tls = Broker::parse(&format!("mqtts://localhost:{}", broker.port)).unwrap();
+    let with_ca = Credentials {
+        ca_file: Some(ca.clone()),
+        ..Credentials::default()
+    };
+    let (session, manifest) = simulated(&dir.path().join("sim"), 5, 5.0);
+    // Without the CA, TLS is refused before anything is sent.
+    let error = replay(&session, &replay_options(tls.clone()))
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("--ca-file"), "{error}");
+    let recording = start_recording(recorder_options(
+        tls.clone(),
+        &dir.path().join("rec"),
+        manifest,
+        with_ca.clone(),
+    ));
+    recording.subscribed(1).await;
+    let mut options = replay_options(tls);
+    options.credentials = with_ca;
+    let replayed = replay(&session, &options).await.unwrap();
+    let published: u64 = replayed.published.values().sum();
+    recording.wait_for(published).await;
+    let outcome = recording.finish().await;
+    let lost: u64 = outcome
+        .topics
+        .values()
+        .filter_map(|t| t.sequence.as_ref())
+        .map(|s| s.lost)
+        .sum();
+    assert_eq!(lost, 0);
+    assert_eq!(outcome.connections, 1);
+}
