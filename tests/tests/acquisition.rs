@@ -587,3 +587,99 @@ async fn a_session_goes_over_tls_with_the_brokers_ca() {
     assert_eq!(lost, 0);
     assert_eq!(outcome.connections, 1);
 }
+
+/// Not a test of its own: the recorder process that the SIGKILL test starts (and kills), run as
+/// this test binary with `--ignored --exact recorder_process`.
+#[tokio::test]
+#[ignore]
+async fn recorder_process() {
+    let Ok(spec) = std::env::var("XSLIDER_TEST_RECORDER") else {
+        return;
+    };
+    let (port, manifest, out) = {
+        let mut parts = spec.splitn(3, '|');
+        (
+            parts.next().unwrap().parse::<u16>().unwrap(),
+            PathBuf::from(parts.next().unwrap()),
+            PathBuf::from(parts.next().unwrap()),
+        )
+    };
+    let manifest: Manifest = serde_json::from_slice(&std::fs::read(manifest).unwrap()).unwrap();
+    let broker = Broker::parse(&format!("mqtt://127.0.0.1:{port}")).unwrap();
+    let mut options = recorder_options(broker, &out, manifest, Credentials::default());
+    options.flush_every = Duration::from_secs(1);
+    let ready = out.join("subscribed");
+    record(&options, std::future::pending(), |live| {
+        if live.subscribed {
+            let _ = std::fs::write(&ready, b"");
+        }
+    })
+    .await
+    .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorder_killed_with_sigkill_leaves_a_file_ingestible_up_to_its_last_flush() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(broker) = Mosquitto::start(dir.path(), "allow_anonymous true") else {
+        return;
+    };
+    let (session, manifest) = simulated(&dir.path().join("sim"), 6, 60.0);
+    let manifest_path = dir
+        .path()
+        .join("sim")
+        .join(xslider_recording::manifest_file_name(&manifest.session_id));
+    let out = dir.path().join("rec");
+    std::fs::create_dir_all(&out).unwrap();
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--ignored", "--exact", "recorder_process", "--nocapture"])
+        .env(
+            "XSLIDER_TEST_RECORDER",
+            format!(
+                "{}|{}|{}",
+                broker.port,
+                manifest_path.display(),
+                out.display()
+            ),
+        )
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !out.join("subscribed").exists() {
+        assert!(Instant::now() < deadline, "the recorder never subscribed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Real time, so that the kill lands mid-session: a minute of messages, killed after 2.5 s.
+    let mut options = replay_options(broker.broker());
+    options.speed = Speed::Times(1.0);
+    let replaying = tokio::spawn(async move { replay(&session, &options).await });
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    replaying.abort();
+    let file = out.join(xslider_recording::session_file_name(
+        &manifest.session_id,
+        true,
+    ));
+    let required = vec!["imu1".to_owned(), "imu2".to_owned(), "slam".to_owned()];
+    let ingested = ingest_session(
+        &file,
+        &out.join(xslider_recording::manifest_file_name(&manifest.session_id)),
+        &required,
+        0.1,
+        10.0,
+    )
+    .expect("a killed recorder's file ingests");
+    let imu2 = &ingested.report.topics["imu2"];
+    // At least the first flush (after a second of messages at 70 Hz), and none lost before it.
+    assert!(imu2.messages >= 70, "{imu2:?}");
+    assert_eq!(imu2.sequence.as_ref().unwrap().lost, 0, "{imu2:?}");
+    let truncated = ingested
+        .report
+        .rejected_lines
+        .get("truncated")
+        .copied()
+        .unwrap_or(0);
+    assert!(truncated <= 1, "{:?}", ingested.report.rejected_lines);
+}
