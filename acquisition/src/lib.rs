@@ -139,6 +139,16 @@ pub(crate) fn mqtt_options(
     Ok(options)
 }
 
+/// A task that ends when its handle goes, on every way out of the function that spawned it (an
+/// MQTT event loop must not go on polling the broker after its client is done).
+pub(crate) struct AbortOnDrop<T>(pub tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// Nanoseconds since the Unix epoch on this machine's clock.
 pub(crate) fn now_ns() -> i64 {
     std::time::SystemTime::now()

@@ -13,7 +13,7 @@ use xslider_recording::{manifest_file_name, session_file_name, Manifest, Session
 
 use crate::summary::{TopicSummary, TopicTracker};
 use crate::wire::{decode, mqtt_topic, session_topic};
-use crate::{mqtt_options, now_ns, AcquisitionError, Broker, Credentials};
+use crate::{mqtt_options, now_ns, AbortOnDrop, AcquisitionError, Broker, Credentials};
 
 pub struct RecordOptions {
     pub broker: Broker,
@@ -65,7 +65,7 @@ pub async fn record(
     // The event loop turns in a task of its own, so that nothing cancels a poll half-way
     // through a packet; its events (and errors, after which it backs off) come through here.
     let (events, mut incoming) = tokio::sync::mpsc::channel(4096);
-    let poller = tokio::spawn(async move {
+    let _poller = AbortOnDrop(tokio::spawn(async move {
         let mut backoff = Duration::from_millis(100);
         loop {
             let event = eventloop.poll().await;
@@ -81,7 +81,7 @@ pub async fn record(
                 backoff = (backoff * 2).min(Duration::from_secs(5));
             }
         }
-    });
+    }));
     std::fs::create_dir_all(&options.out_dir).map_err(|e| AcquisitionError::File {
         path: options.out_dir.clone(),
         message: e.to_string(),
@@ -163,12 +163,10 @@ pub async fn record(
                         ConnectReturnCode::NotAuthorized => "the broker refused the user name or password (not authorised)",
                         _ => "the broker refused the connection",
                     };
-                    poller.abort();
                     return Err(AcquisitionError::Broker { broker, message: format!("{reason} ({code:?})") });
                 }
                 Err(error) => {
                     if connections == 0 && started.elapsed() > Duration::from_secs(30) {
-                        poller.abort();
                         return Err(AcquisitionError::Broker { broker, message: format!("cannot connect for 30 s: {error}") });
                     }
                     if connections > disconnections {
@@ -180,7 +178,6 @@ pub async fn record(
             },
         }
     }
-    poller.abort();
     writer.finish()?;
     let topics = trackers
         .iter_mut()

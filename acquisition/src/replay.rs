@@ -11,7 +11,7 @@ use serde::Serialize;
 use xslider_recording::{read_session, LineOutcome, Message, Topic};
 
 use crate::wire::{encode, mqtt_topic};
-use crate::{mqtt_options, AcquisitionError, Broker, Credentials};
+use crate::{mqtt_options, AbortOnDrop, AcquisitionError, Broker, Credentials};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Speed {
@@ -87,7 +87,7 @@ pub async fn replay(
     });
     let (acks, mut acknowledged) = tokio::sync::watch::channel(0u64);
     let (connected, mut connection) = tokio::sync::watch::channel(Ok::<bool, String>(false));
-    let poller = tokio::spawn(async move {
+    let _poller = AbortOnDrop(tokio::spawn(async move {
         let mut count = 0u64;
         loop {
             match eventloop.poll().await {
@@ -110,7 +110,7 @@ pub async fn replay(
                 }
             }
         }
-    });
+    }));
     // Wait for the connection before the clock of the replay starts.
     loop {
         match &*connection.borrow_and_update() {
@@ -177,7 +177,6 @@ pub async fn replay(
     .await;
     let acked = *acknowledged.borrow();
     let _ = client.disconnect().await;
-    poller.abort();
     if all_acked.is_err() {
         return Err(AcquisitionError::Broker {
             broker,

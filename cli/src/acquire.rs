@@ -11,28 +11,18 @@ use xslider_acquisition::summary::render;
 use xslider_acquisition::{Broker, Credentials};
 
 use crate::commands::print_json;
+use crate::BrokerArgs;
 
-/// How to reach the broker, from the command line.
-pub struct Link {
-    pub broker: String,
-    pub prefix: String,
-    pub client_id: String,
-    pub username: Option<String>,
-    pub ca_file: Option<std::path::PathBuf>,
-}
-
-impl Link {
-    fn credentials(&self) -> Credentials {
-        Credentials {
-            username: self.username.clone(),
-            password: std::env::var("XSLIDER_MQTT_PASSWORD").ok(),
-            ca_file: self.ca_file.clone(),
-        }
+fn credentials(link: &BrokerArgs) -> Credentials {
+    Credentials {
+        username: link.username.clone(),
+        password: std::env::var("XSLIDER_MQTT_PASSWORD").ok(),
+        ca_file: link.ca_file.clone(),
     }
 }
 
 pub async fn record(
-    link: &Link,
+    link: &BrokerArgs,
     manifest: &Path,
     out: &Path,
     duration: Option<f64>,
@@ -45,9 +35,12 @@ pub async fn record(
         .with_context(|| format!("{}: not a session manifest", manifest.display()))?;
     let options = RecordOptions {
         broker,
-        credentials: link.credentials(),
+        credentials: credentials(link),
         prefix: link.prefix.clone(),
-        client_id: link.client_id.clone(),
+        client_id: link
+            .client_id
+            .clone()
+            .unwrap_or_else(|| "xslider-recorder".into()),
         manifest,
         out_dir: out.to_path_buf(),
         duration: duration.map(Duration::from_secs_f64),
@@ -93,12 +86,20 @@ pub async fn record(
     Ok(0)
 }
 
-pub async fn replay(session: &Path, link: &Link, speed: &str, json: bool) -> anyhow::Result<i32> {
+pub async fn replay(
+    session: &Path,
+    link: &BrokerArgs,
+    speed: &str,
+    json: bool,
+) -> anyhow::Result<i32> {
     let options = ReplayOptions {
         broker: Broker::parse(&link.broker)?,
-        credentials: link.credentials(),
+        credentials: credentials(link),
         prefix: link.prefix.clone(),
-        client_id: link.client_id.clone(),
+        client_id: link
+            .client_id
+            .clone()
+            .unwrap_or_else(|| "xslider-replay".into()),
         speed: Speed::parse(speed)?,
     };
     let outcome = xslider_acquisition::replay::replay(session, &options).await?;

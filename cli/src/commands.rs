@@ -191,44 +191,18 @@ pub async fn dispatch(cli: Cli) -> i32 {
             ..
         } => bench_training(&device, epochs, tolerance),
         Command::Record {
-            broker,
+            link,
             manifest,
             out,
             duration,
-            prefix,
-            client_id,
-            username,
-            ca_file,
             json,
-        } => {
-            let link = crate::acquire::Link {
-                broker,
-                prefix,
-                client_id,
-                username,
-                ca_file,
-            };
-            crate::acquire::record(&link, &manifest, &out, duration, json).await
-        }
+        } => crate::acquire::record(&link, &manifest, &out, duration, json).await,
         Command::Replay {
             session,
-            broker,
+            link,
             speed,
-            prefix,
-            client_id,
-            username,
-            ca_file,
             json,
-        } => {
-            let link = crate::acquire::Link {
-                broker,
-                prefix,
-                client_id,
-                username,
-                ca_file,
-            };
-            crate::acquire::replay(&session, &link, &speed, json).await
-        }
+        } => crate::acquire::replay(&session, &link, &speed, json).await,
         Command::Simulate {
             out,
             scale,

@@ -63,6 +63,26 @@ pub struct SlurmArgs {
     pub slurm_max_array_size: usize,
 }
 
+/// How `record` and `replay` reach the broker.
+#[derive(clap::Args, Clone)]
+pub struct BrokerArgs {
+    /// `mqtt://HOST:PORT`, or `mqtts://HOST:PORT` for TLS.
+    #[arg(long)]
+    pub broker: String,
+    /// The rig's topic prefix: topics are PREFIX/imu1, ... (default: the bare names).
+    #[arg(long, default_value = "")]
+    pub prefix: String,
+    /// MQTT client id (default `xslider-recorder` or `xslider-replay`): the broker keeps a
+    /// recorder's session under it while the recorder is away.
+    #[arg(long)]
+    pub client_id: Option<String>,
+    #[arg(long)]
+    pub username: Option<String>,
+    /// PEM certificate of the authority that signed a TLS broker's (`mqtts://`) certificate.
+    #[arg(long)]
+    pub ca_file: Option<PathBuf>,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 pub enum DagFormat {
     Dot,
@@ -212,9 +232,8 @@ enum Command {
     /// or after --duration. The password, if the broker wants one, comes from
     /// XSLIDER_MQTT_PASSWORD and is written nowhere; `mqtts://` with --ca-file for TLS.
     Record {
-        /// `mqtt://HOST:PORT`.
-        #[arg(long)]
-        broker: String,
+        #[command(flatten)]
+        link: BrokerArgs,
         /// The session's manifest (docs/recording-format.md); its `session_id` names the files.
         #[arg(long)]
         manifest: PathBuf,
@@ -224,36 +243,17 @@ enum Command {
         /// Seconds to record (default: until Ctrl-C).
         #[arg(long)]
         duration: Option<f64>,
-        /// The rig's topic prefix: topics are PREFIX/imu1, ... (default: the bare names).
-        #[arg(long, default_value = "")]
-        prefix: String,
-        /// MQTT client id: the broker keeps this id's session while the recorder is away.
-        #[arg(long, default_value = "xslider-recorder")]
-        client_id: String,
-        #[arg(long)]
-        username: Option<String>,
-        /// PEM certificate of the authority that signed a TLS broker's (`mqtts://`) certificate.
-        #[arg(long)]
-        ca_file: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
     /// Publish a recorded or simulated session into a broker as its sensors would.
     Replay {
         session: PathBuf,
-        #[arg(long)]
-        broker: String,
+        #[command(flatten)]
+        link: BrokerArgs,
         /// 1 is real time, 10 ten times faster, `max` as fast as the broker takes it.
         #[arg(long, default_value = "1")]
         speed: String,
-        #[arg(long, default_value = "")]
-        prefix: String,
-        #[arg(long, default_value = "xslider-replay")]
-        client_id: String,
-        #[arg(long)]
-        username: Option<String>,
-        #[arg(long)]
-        ca_file: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },

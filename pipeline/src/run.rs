@@ -104,6 +104,9 @@ pub struct RunOptions {
     pub jobs: usize,
     pub on_failure: OnFailure,
     pub targets: Vec<String>,
+    /// Run the targets alone: every other node they need must be done already, or the run
+    /// refuses before recording anything (a batch job runs its node so).
+    pub targets_only: bool,
     pub heartbeat_interval: Duration,
     /// A lease not renewed for this long is dead, wherever its holder runs.
     pub lease_timeout: Duration,
@@ -120,6 +123,7 @@ impl Default for RunOptions {
                 .unwrap_or(1),
             on_failure: OnFailure::Stop,
             targets: Vec::new(),
+            targets_only: false,
             heartbeat_interval: Duration::from_secs(5),
             lease_timeout: Duration::from_secs(60),
             poll_interval: Duration::from_millis(250),
@@ -398,6 +402,17 @@ impl Engine {
         self.store.sweep_temp(pid_alive)?;
         let snapshot = self.snapshot(experiment).await?;
         let planned = self.plan_with(dag, &selected, &snapshot)?;
+        if options.targets_only {
+            if let Some(upstream) = planned.iter().find(|p| {
+                p.state != crate::engine::NodeState::Cached && !options.targets.contains(&p.node_id)
+            }) {
+                return Err(PipelineError::Usage(format!(
+                    "node `{}`, upstream of {}, is not done: its job must succeed first",
+                    upstream.node_id,
+                    options.targets.join(", ")
+                )));
+            }
+        }
         let planned_by_id: HashMap<&str, &crate::engine::PlannedNode> =
             planned.iter().map(|p| (p.node_id.as_str(), p)).collect();
 

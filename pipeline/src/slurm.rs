@@ -146,7 +146,8 @@ impl Engine {
         let selected = dag.select(targets).map_err(PipelineError::Usage)?;
         // Slurm first, the registry second: a job that is no longer live has recorded its node
         // before it ended, so the plan below sees it done rather than submitting it again.
-        let earlier = match self.registry.experiment_id(&experiment.name).await? {
+        let known_id = self.registry.experiment_id(&experiment.name).await?;
+        let earlier = match known_id {
             Some(id) => self.registry.batch_jobs(id).await?,
             None => Vec::new(),
         };
@@ -167,7 +168,7 @@ impl Engine {
             return Ok(batch);
         }
         let experiment_id = if dry_run {
-            self.registry.experiment_id(&experiment.name).await?
+            known_id
         } else {
             Some(self.record_plan_of(experiment, dag, &planned).await?)
         };
@@ -195,7 +196,7 @@ impl Engine {
         }
         // Waves: a node's depth is one more than its deepest upstream node that must run.
         let mut depth: HashMap<usize, usize> = HashMap::new();
-        let mut waves: BTreeMap<(usize, String, ResourcesKey), Vec<usize>> = BTreeMap::new();
+        let mut waves: BTreeMap<(usize, String, Resources), Vec<usize>> = BTreeMap::new();
         for &i in &dag.order {
             let node = &dag.nodes[i];
             if !selected.contains(&i) || !must_run.contains(node.id.as_str()) {
@@ -216,7 +217,7 @@ impl Engine {
                 .expect("validated kinds exist")
                 .resources(&node.params);
             waves
-                .entry((d, node.stage.clone(), ResourcesKey(resources)))
+                .entry((d, node.stage.clone(), resources))
                 .or_default()
                 .push(i);
         }
@@ -259,41 +260,37 @@ impl Engine {
                     } else {
                         format!("{base}.%A_%a.out")
                     }),
-                    resources: resources.0,
+                    resources,
                     after: &after,
                     config,
                     nodes: &nodes,
                     nodes_path: &nodes_path,
                     argv: &command.argv,
                 });
-                let job_id = if dry_run {
-                    // Dependents of a job not submitted name it by its script.
-                    let array = format!("<{base}>");
-                    let tasks = task_ids(&array, nodes.len());
-                    for (node, task) in nodes.iter().zip(&tasks) {
-                        job_of.insert(node.clone(), task.clone());
-                    }
-                    arrays.push((array, tasks));
-                    None
+                // In a dry run, dependents name a job not submitted by its script.
+                let id = if dry_run {
+                    format!("<{base}>")
                 } else {
                     write_atomic(&nodes_path, (nodes.join("\n") + "\n").as_bytes())?;
                     write_atomic(&script_path, script.as_bytes())?;
-                    let id = sbatch(config, &script_path, &command.secret_env)?;
-                    let tasks = task_ids(&id, nodes.len());
-                    for (node, task_id) in nodes.iter().zip(tasks.iter().cloned()) {
-                        job_of.insert(node.clone(), task_id.clone());
+                    sbatch(config, &script_path, &command.secret_env)?
+                };
+                let tasks = task_ids(&id, nodes.len());
+                for (node, task) in nodes.iter().zip(&tasks) {
+                    job_of.insert(node.clone(), task.clone());
+                    if !dry_run {
                         recorded.push(BatchJob {
                             node_id: node.clone(),
                             scheduler: SLURM.into(),
-                            job_id: task_id,
+                            job_id: task.clone(),
                             spec_hash: experiment.spec_hash.to_string(),
                             build: command.build.clone(),
                             submitted_at_ms: stamp,
                         });
                     }
-                    arrays.push((id.clone(), tasks));
-                    Some(id)
-                };
+                }
+                arrays.push((id.clone(), tasks));
+                let job_id = (!dry_run).then_some(id);
                 batch.submitted.push(SlurmSubmission {
                     stage: stage.clone(),
                     nodes,
@@ -375,8 +372,8 @@ impl SlurmOutcome {
 
 impl Engine {
     /// Runs one node as a batch job does: its experiment must be the one submitted (same spec
-    /// hash) and every node upstream of it done, so that the job computes its key from the
-    /// outputs they recorded and runs nothing but its node.
+    /// hash) and every node upstream of it done (`RunOptions::targets_only`), so that the job
+    /// computes its key from the outputs they recorded and runs nothing but its node.
     pub async fn run_node_job(
         &self,
         experiment: &Experiment,
@@ -400,20 +397,9 @@ impl Engine {
                 experiment.file.display()
             )));
         }
-        let targets = vec![node_id.to_owned()];
-        let plan = self.plan(experiment, dag, &targets).await?;
-        if let Some(upstream) = plan
-            .nodes
-            .iter()
-            .find(|n| n.node_id != node_id && n.state != NodeState::Cached)
-        {
-            return Err(PipelineError::Usage(format!(
-                "upstream node `{}` of `{node_id}` is not done: its job must succeed first",
-                upstream.node_id
-            )));
-        }
         let options = crate::RunOptions {
-            targets,
+            targets: vec![node_id.to_owned()],
+            targets_only: true,
             jobs: 1,
             ..options.clone()
         };
@@ -421,8 +407,9 @@ impl Engine {
     }
 
     /// Waits on a submitted batch, polling Slurm and the registry, until no job of it is live
-    /// or `stop` fires (the jobs go on: cancelling them is the caller's choice). A node whose job ended without it done is failed; one whose job Slurm
-    /// cancelled for a failed upstream job is recorded `skipped`, as a local run records it.
+    /// or `stop` fires (the jobs go on: cancelling them is the caller's choice). A node whose
+    /// job ended without it done is failed; one whose job Slurm cancelled for a failed upstream
+    /// job is recorded `skipped`, as a local run records it.
     pub async fn watch_slurm(
         &self,
         experiment: &Experiment,
@@ -448,7 +435,7 @@ impl Engine {
         };
         let mut recorded: BTreeSet<String> = BTreeSet::new();
         loop {
-            let jobs = self.slurm_jobs(&experiment.name, config).await?;
+            let jobs = slurm_job_states(config, &self.registry.batch_jobs(experiment_id).await?)?;
             let not_done: HashMap<String, NodeNotDone> = self
                 .registry
                 .nodes_not_done(experiment_id)
@@ -522,23 +509,6 @@ fn task_ids(job: &str, n: usize) -> Vec<String> {
         vec![job.to_owned()]
     } else {
         (0..n).map(|t| format!("{job}_{t}")).collect()
-    }
-}
-
-/// Resources as a map key: waves group nodes that ask for the same.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-struct ResourcesKey(Resources);
-
-impl Ord for ResourcesKey {
-    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
-        let key = |r: &Resources| (r.cpus, r.memory_mib, r.gpus, r.time_limit_min);
-        key(&self.0).cmp(&key(&other.0))
-    }
-}
-
-impl PartialOrd for ResourcesKey {
-    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(other))
     }
 }
 

@@ -56,7 +56,8 @@ pub trait Stage: Send + Sync + 'static {
 
 /// What a stage execution asks a batch scheduler for (Slurm's `--cpus-per-task`, `--mem`,
 /// `--gres=gpu:N`, `--time`). The default fits the data stages: one core, 2 GiB, an hour.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+/// Ordered so that a batch scheduler can group nodes that ask for the same.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
 pub struct Resources {
     pub cpus: u32,
     pub memory_mib: u64,

@@ -57,25 +57,29 @@ impl SessionWriter {
         seq: Option<u64>,
         message: &Message,
     ) -> Result<(), RecordingError> {
-        self.line.clear();
-        let envelope = Envelope {
+        self.write_envelope(&Envelope {
             topic,
             recv_ns,
             t_ns,
             seq,
             payload: message.to_payload(),
-        };
-        serde_json::to_writer(&mut self.line, &envelope).expect("envelopes serialise");
-        self.line.push(b'\n');
-        self.write_raw(&self.line.clone())
+        })
     }
 
     /// Writes one line as received (a recorder's: with the device's sequence number).
     pub fn write_envelope(&mut self, envelope: &Envelope) -> Result<(), RecordingError> {
-        self.line.clear();
-        serde_json::to_writer(&mut self.line, envelope).expect("envelopes serialise");
-        self.line.push(b'\n');
-        self.write_raw(&self.line.clone())
+        self.write_line(envelope)
+    }
+
+    /// One JSON line, serialised into the writer's reused buffer.
+    fn write_line(&mut self, value: &impl serde::Serialize) -> Result<(), RecordingError> {
+        let mut line = std::mem::take(&mut self.line);
+        line.clear();
+        serde_json::to_writer(&mut line, value).expect("lines serialise");
+        line.push(b'\n');
+        let written = self.write_raw(&line);
+        self.line = line;
+        written
     }
 
     /// Writes a line for a message that is not one of the format, so that nothing received is
@@ -87,15 +91,12 @@ impl SessionWriter {
         payload: &[u8],
         reason: &str,
     ) -> Result<(), RecordingError> {
-        let line = serde_json::json!({
+        self.write_line(&serde_json::json!({
             "topic": mqtt_topic,
             "recv_ns": recv_ns,
             "malformed": String::from_utf8_lossy(payload),
             "reason": reason,
-        });
-        let mut bytes = serde_json::to_vec(&line).expect("JSON serialises");
-        bytes.push(b'\n');
-        self.write_raw(&bytes)
+        }))
     }
 
     /// Makes everything written so far readable from the file, as one complete zstd block,

@@ -27,7 +27,7 @@ mod vector_norm;
 
 pub use domain_shift::wasserstein_1d;
 pub use evaluate::{course_error, sequence_errors, SequenceErrors};
-pub use ingest::{ingest_session, IngestReport, TopicQuality};
+pub use ingest::{ingest_session, IngestReport, IngestedSession, TopicQuality};
 pub use label::{
     anchor_to_com, displacements_from_polar, imu_position, polar_from_displacements,
     translate_labels, POLAR_MIN_STEP_M,

@@ -2,7 +2,7 @@
 //! embedded default) or a PostgreSQL database shared by runners on many machines.
 //!
 //! Both back ends hold the same schema (`docs/registry.md`) and run the same statements through
-//! sqlx's `Any` driver; what differs is confined to [`Backend`]: the DDL of the migrations, where
+//! sqlx's `Any` driver; what differs is confined to `Backend`: the DDL of the migrations, where
 //! the schema version lives (`PRAGMA user_version` in SQLite, as cargo's `util/sqlite.rs` does;
 //! a one-row table in PostgreSQL) and how a write transaction takes the registry's one write
 //! lock. Every read-then-write transaction takes that lock first (`BEGIN IMMEDIATE` in SQLite, a
@@ -52,8 +52,8 @@ const ROWS_PER_INSERT: usize = 200;
 const POSTGRES_WRITE_LOCK: i64 = 0x78_736c_6964_6572;
 
 /// Which database a [`Registry`] talks to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-pub enum Backend {
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Backend {
     Sqlite,
     Postgres,
 }
@@ -94,13 +94,6 @@ impl RegistryLocation {
             ))),
         }
     }
-
-    pub fn backend(&self) -> Backend {
-        match self {
-            RegistryLocation::Sqlite(_) => Backend::Sqlite,
-            RegistryLocation::Postgres(_) => Backend::Postgres,
-        }
-    }
 }
 
 impl fmt::Display for RegistryLocation {
@@ -119,7 +112,7 @@ impl fmt::Debug for RegistryLocation {
 }
 
 /// The URL with its password, if any, replaced by `***`.
-pub fn redact_url(url: &url::Url) -> String {
+fn redact_url(url: &url::Url) -> String {
     let mut shown = url.clone();
     if shown.password().is_some() {
         let _ = shown.set_password(Some("***"));
@@ -129,7 +122,7 @@ pub fn redact_url(url: &url::Url) -> String {
 
 /// [`redact_url`] for text that may not parse as a URL: everything between `://USER:` and the
 /// last `@` of the authority is hidden.
-pub fn redact_url_text(text: &str) -> String {
+fn redact_url_text(text: &str) -> String {
     if let Ok(url) = url::Url::parse(text) {
         return redact_url(&url);
     }
@@ -418,7 +411,6 @@ const EXECUTION_COLUMNS: &str = "e.id, x.name AS experiment, e.node_id, e.key, e
 impl Registry {
     /// Opens (creating if needed) and migrates the registry at `location`.
     pub async fn open_at(location: &RegistryLocation) -> Result<Registry, StoreError> {
-        sqlx::any::install_default_drivers();
         match location {
             RegistryLocation::Sqlite(path) => Self::open(path).await,
             RegistryLocation::Postgres(url) => Self::open_postgres(url).await,
@@ -480,6 +472,7 @@ impl Registry {
     }
 
     async fn open_postgres(url: &url::Url) -> Result<Registry, StoreError> {
+        sqlx::any::install_default_drivers();
         let shown = redact_url(url);
         let lock_timeout_ms = BUSY_TIMEOUT.as_millis();
         let pool = AnyPoolOptions::new()
@@ -540,10 +533,6 @@ impl Registry {
     /// The SQLite file, for a SQLite registry.
     pub fn path(&self) -> Option<&Path> {
         self.path.as_deref()
-    }
-
-    pub fn backend(&self) -> Backend {
-        self.backend
     }
 
     /// Where the registry is, as it may be shown: a path, or a URL without its password.
@@ -1326,9 +1315,8 @@ impl Registry {
                         WHERE n.experiment_id = $1
                           AND EXISTS (SELECT 1 FROM executions e WHERE e.key = n.current_key AND e.state = 'done')
                         GROUP BY n.group_id) d ON d.group_id = g.group_id
-             WHERE g.experiment_id = $2 ORDER BY g.stage, g.axes_json",
+             WHERE g.experiment_id = $1 ORDER BY g.stage, g.axes_json",
         )
-        .bind(experiment_id)
         .bind(experiment_id)
         .fetch_all(&self.pool)
         .await
@@ -1567,10 +1555,9 @@ impl Registry {
         let rows = sqlx::query(
             "SELECT x.name, n.node_id, n.stage, n.kind, n.axes_json, n.seed, n.group_id, n.params_json, n.current_key
              FROM nodes n JOIN experiments x ON x.id = n.experiment_id
-             WHERE n.node_id = $1 AND ($2 IS NULL OR x.name = $3) ORDER BY x.name",
+             WHERE n.node_id = $1 AND ($2 IS NULL OR x.name = $2) ORDER BY x.name",
         )
         .bind(node_id)
-        .bind(experiment)
         .bind(experiment)
         .fetch_all(&self.pool)
         .await

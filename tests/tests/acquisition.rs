@@ -14,10 +14,10 @@ use xslider_acquisition::replay::{replay, ReplayOptions, Speed};
 use xslider_acquisition::{Broker, Credentials};
 use xslider_recording::Manifest;
 use xslider_sim::{simulate_session, SessionSpec};
-use xslider_stages::ingest_session;
+use xslider_stages::{ingest_session, IngestedSession};
 
 struct Mosquitto {
-    child: Child,
+    child: Option<Child>,
     port: u16,
     dir: PathBuf,
     config: String,
@@ -58,7 +58,7 @@ impl Mosquitto {
             if root { "user root\n" } else { "" },
         );
         let mut broker = Mosquitto {
-            child: Command::new("true").spawn().unwrap(),
+            child: None,
             port,
             dir: dir.to_path_buf(),
             config,
@@ -71,19 +71,21 @@ impl Mosquitto {
         let binary = mosquitto_binary()?;
         let config_path = self.dir.join("mosquitto.conf");
         std::fs::write(&config_path, &self.config).unwrap();
-        self.child = Command::new(binary)
-            .arg("-c")
-            .arg(&config_path)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::fs::File::create(self.dir.join("mosquitto.log")).unwrap())
-            .spawn()
-            .unwrap();
+        let child = self.child.insert(
+            Command::new(binary)
+                .arg("-c")
+                .arg(&config_path)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::fs::File::create(self.dir.join("mosquitto.log")).unwrap())
+                .spawn()
+                .unwrap(),
+        );
         let deadline = Instant::now() + Duration::from_secs(10);
         // Listening, and it is this broker that listens (not another test's on the same port).
         while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err()
-            || self.child.try_wait().unwrap().is_some()
+            || child.try_wait().unwrap().is_some()
         {
-            if self.child.try_wait().unwrap().is_some() {
+            if child.try_wait().unwrap().is_some() {
                 panic!(
                     "mosquitto exited: {}",
                     std::fs::read_to_string(self.dir.join("mosquitto.log")).unwrap_or_default()
@@ -100,8 +102,10 @@ impl Mosquitto {
     }
 
     fn stop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
     }
 
     fn broker(&self) -> Broker {
@@ -170,7 +174,8 @@ struct Recording {
     task: tokio::task::JoinHandle<Result<RecordOutcome, xslider_acquisition::AcquisitionError>>,
 }
 
-fn start_recording(options: RecordOptions) -> Recording {
+/// Starts a recorder and waits until it has subscribed.
+async fn start_recording(options: RecordOptions) -> Recording {
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let received = Arc::new(AtomicU64::new(0));
     let ready = Arc::new(AtomicU64::new(0));
@@ -192,12 +197,14 @@ fn start_recording(options: RecordOptions) -> Recording {
         )
         .await
     });
-    Recording {
+    let recording = Recording {
         stop,
         received,
         ready,
         task,
-    }
+    };
+    recording.subscribed(1).await;
+    recording
 }
 
 impl Recording {
@@ -228,10 +235,15 @@ impl Recording {
     }
 }
 
+/// The session ingested as the `ingest` stage does by default.
+fn ingest(session: &Path, manifest: &Path) -> IngestedSession {
+    let required = vec!["imu1".to_owned(), "imu2".to_owned(), "slam".to_owned()];
+    ingest_session(session, manifest, &required, 0.1, 10.0).expect("the recording ingests")
+}
+
 /// Every stream's device times and values (as bits: absent magnetometers are NaN).
 fn streams_of(session: &Path, manifest: &Path) -> Vec<(Vec<i64>, Vec<Vec<u64>>)> {
-    let required = vec!["imu1".to_owned(), "imu2".to_owned(), "slam".to_owned()];
-    let ingested = ingest_session(session, manifest, &required, 0.1, 10.0).unwrap();
+    let ingested = ingest(session, manifest);
     let mut streams = Vec::new();
     for stream in ingested
         .imu
@@ -266,8 +278,8 @@ async fn a_replayed_session_recorded_back_ingests_to_the_same_streams_with_every
         &dir.path().join("rec"),
         manifest.clone(),
         Credentials::default(),
-    ));
-    recording.subscribed(1).await;
+    ))
+    .await;
     let started = Instant::now();
     let replayed = replay(&session, &replay_options(broker.broker()))
         .await
@@ -313,8 +325,8 @@ async fn malformed_payloads_are_recorded_and_counted_never_a_crash() {
         &dir.path().join("rec"),
         manifest,
         Credentials::default(),
-    ));
-    recording.subscribed(1).await;
+    ))
+    .await;
     let replayed = replay(&session, &replay_options(broker.broker()))
         .await
         .unwrap();
@@ -344,15 +356,7 @@ async fn malformed_payloads_are_recorded_and_counted_never_a_crash() {
     let outcome = recording.finish().await;
     poller.abort();
     assert_eq!(outcome.topics["imu2"].malformed, 4);
-    let required = vec!["imu1".to_owned(), "imu2".to_owned(), "slam".to_owned()];
-    let ingested = ingest_session(
-        &outcome.session_path,
-        &outcome.manifest_path,
-        &required,
-        0.1,
-        10.0,
-    )
-    .unwrap();
+    let ingested = ingest(&outcome.session_path, &outcome.manifest_path);
     let rejected: u64 = ingested.report.rejected_lines.values().sum();
     assert_eq!(rejected, 4, "{:?}", ingested.report.rejected_lines);
     assert_eq!(ingested.report.rejected_examples.len(), 4);
@@ -417,8 +421,8 @@ async fn a_broker_restart_mid_recording_reconnects_and_the_file_stays_whole() {
         &dir.path().join("rec"),
         manifest,
         Credentials::default(),
-    ));
-    recording.subscribed(1).await;
+    ))
+    .await;
     let a = replay(&first, &replay_options(broker.broker()))
         .await
         .unwrap();
@@ -446,15 +450,7 @@ async fn a_broker_restart_mid_recording_reconnects_and_the_file_stays_whole() {
         "the second session's numbers start again: {imu2:?}"
     );
     assert_eq!(imu2.lost, 0);
-    let required = vec!["imu1".to_owned(), "imu2".to_owned(), "slam".to_owned()];
-    let ingested = ingest_session(
-        &outcome.session_path,
-        &outcome.manifest_path,
-        &required,
-        0.1,
-        10.0,
-    )
-    .unwrap();
+    let ingested = ingest(&outcome.session_path, &outcome.manifest_path);
     assert!(
         ingested.report.rejected_lines.is_empty(),
         "{:?}",
@@ -570,8 +566,8 @@ async fn a_session_goes_over_tls_with_the_brokers_ca() {
         &dir.path().join("rec"),
         manifest,
         with_ca.clone(),
-    ));
-    recording.subscribed(1).await;
+    ))
+    .await;
     let mut options = replay_options(tls);
     options.credentials = with_ca;
     let replayed = replay(&session, &options).await.unwrap();
@@ -662,15 +658,10 @@ async fn a_recorder_killed_with_sigkill_leaves_a_file_ingestible_up_to_its_last_
         &manifest.session_id,
         true,
     ));
-    let required = vec!["imu1".to_owned(), "imu2".to_owned(), "slam".to_owned()];
-    let ingested = ingest_session(
+    let ingested = ingest(
         &file,
         &out.join(xslider_recording::manifest_file_name(&manifest.session_id)),
-        &required,
-        0.1,
-        10.0,
-    )
-    .expect("a killed recorder's file ingests");
+    );
     let imu2 = &ingested.report.topics["imu2"];
     // At least the first flush (after a second of messages at 70 Hz), and none lost before it.
     assert!(imu2.messages >= 70, "{imu2:?}");

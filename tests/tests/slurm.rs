@@ -347,12 +347,9 @@ stages:
     assert_eq!(executed.len(), 5, "each node once: {executed:?}");
 }
 
-#[test]
-fn a_dry_run_prints_the_scripts_and_submits_nothing() {
-    // No cluster needed: nothing reaches Slurm.
-    let batch = Batch::new(
-        "
-experiment: dry
+/// Three seeds of a stage and the node that gathers them.
+const GATHER: &str = "
+experiment: gather
 stages:
   c:
     kind: emit
@@ -362,8 +359,12 @@ stages:
     kind: concat
     inputs:
       parts: { from: c, gather: [seed] }
-",
-    );
+";
+
+#[test]
+fn a_dry_run_prints_the_scripts_and_submits_nothing() {
+    // No cluster needed: nothing reaches Slurm.
+    let batch = Batch::new(GATHER);
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let dry = runtime.block_on(async {
         let (engine, experiment, dag) = batch.engine().await;
@@ -401,5 +402,54 @@ stages:
     assert!(
         !Path::new(&dry.submitted[0].script_path).exists(),
         "a dry run writes nothing"
+    );
+}
+
+#[test]
+fn a_node_job_whose_upstream_is_not_done_refuses_and_records_nothing() {
+    // No cluster needed: the node job runs here.
+    let batch = Batch::new(GATHER);
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let (engine, experiment, dag) = batch.engine().await;
+        let spec_hash = experiment.spec_hash.to_string();
+        let error = engine
+            .run_node_job(
+                &experiment,
+                &dag,
+                "d",
+                &spec_hash,
+                &xslider_pipeline::RunOptions::default(),
+                CancellationToken::new(),
+            )
+            .await
+            .unwrap_err()
+            .to_string();
+        assert!(
+            error.contains("upstream of d, is not done") && error.contains("`c[seed="),
+            "{error}"
+        );
+        let other = engine
+            .run_node_job(
+                &experiment,
+                &dag,
+                "c[seed=0]",
+                "another-version",
+                &xslider_pipeline::RunOptions::default(),
+                CancellationToken::new(),
+            )
+            .await
+            .unwrap_err()
+            .to_string();
+        assert!(
+            other.contains("changed since the batch was submitted"),
+            "{other}"
+        );
+        engine.registry.close().await;
+    });
+    // Without the check the run would have executed c's seeds and then d.
+    assert!(
+        runtime.block_on(batch.states()).is_empty(),
+        "nothing ran, nothing was recorded"
     );
 }
