@@ -10,17 +10,17 @@ experiment: f1tenth
 description: Import the FrictionMaps runs and take them through sync, label translation and segmentation.
 
 data:
-  ds1: { path: data/f1tenth-frictionmaps/DS1 }
-  ds2: { path: data/f1tenth-frictionmaps/DS2 }
-  ds3: { path: data/f1tenth-frictionmaps/DS3 }
-  ds4: { path: data/f1tenth-frictionmaps/DS4 }
-  ds5: { path: data/f1tenth-frictionmaps/DS5 }
+  # One swept source: the runs are folders DS1 ... DS5, and every stage below has one node per
+  # run (`import[run=3]`). `discover: true` in place of `sweep` would take the runs found on disk.
+  runs:
+    path: data/f1tenth-frictionmaps/DS{run}
+    sweep: { run: [1, 2, 3, 4, 5] }
 
 stages:
   import:
     kind: import-table
     inputs:
-      recording: [data.ds1, data.ds2, data.ds3, data.ds4, data.ds5]
+      recording: data.runs
     params:
       imu_file: imuData.csv
       pose_file: pfPoseData.csv

@@ -443,10 +443,14 @@ async fn plan(
     let (engine, experiment, dag) = load(store, experiment, set).await?;
     let plan = engine.plan(&experiment, &dag, targets).await?;
     if json {
-        print_json(&plan)?;
+        let data: Vec<_> = experiment.data.values().map(data_source_json).collect();
+        let mut value = serde_json::to_value(&plan)?;
+        value["data"] = serde_json::Value::Array(data);
+        print_json(&value)?;
         return Ok(0);
     }
     let mut out = std::io::stdout().lock();
+    print_data_sources(&mut out, &experiment)?;
     for node in &plan.nodes {
         let state = match node.state {
             NodeState::Cached => "cached ",
@@ -471,6 +475,61 @@ async fn plan(
     Ok(0)
 }
 
+/// A data source as `dag` and `plan` show it: its pattern, and each instance's coordinates and
+/// path (what `discover` found, and what did not match).
+fn data_source_json(source: &xslider_pipeline::config::DataSource) -> serde_json::Value {
+    let instances: Vec<_> = source
+        .instances
+        .iter()
+        .map(|i| json!({"axes": i.axes, "path": i.path}))
+        .collect();
+    json!({
+        "name": source.name,
+        "path": source.pattern,
+        "axes": source.axes,
+        "instances": instances,
+        "unmatched": source.unmatched,
+    })
+}
+
+/// The swept data sources' values, one line each, and what `discover` left unmatched.
+fn print_data_sources(
+    out: &mut impl Write,
+    experiment: &xslider_pipeline::config::Experiment,
+) -> std::io::Result<()> {
+    for source in experiment.data.values().filter(|s| !s.axes.is_empty()) {
+        let mut per_axis = Vec::new();
+        for axis in &source.axes {
+            let mut values: Vec<&xslider_pipeline::ParamValue> =
+                source.instances.iter().map(|i| &i.axes[axis]).collect();
+            values.sort_by(|a, b| xslider_pipeline::config::compare_values(a, b));
+            values.dedup();
+            let mut shown: Vec<String> = values.iter().take(10).map(|v| v.to_string()).collect();
+            if values.len() > 10 {
+                shown.push(format!("... {} in all", values.len()));
+            }
+            per_axis.push(format!("{axis} = {}", shown.join(", ")));
+        }
+        writeln!(
+            out,
+            "data.{}: {} instances of {} ({})",
+            source.name,
+            source.instances.len(),
+            source.pattern,
+            per_axis.join("; ")
+        )?;
+        for path in &source.unmatched {
+            writeln!(
+                out,
+                "data.{}: not matching the pattern: {}",
+                source.name,
+                path.display()
+            )?;
+        }
+    }
+    Ok(())
+}
+
 async fn dag(
     store: &Place,
     experiment: &Path,
@@ -484,11 +543,7 @@ async fn dag(
         DagFormat::Json => {
             let nodes: Vec<_> = dag.nodes.iter().map(|n| json!({"id": n.id, "stage": n.stage, "kind": n.kind, "axes": n.axes, "seed": n.seed, "group": n.group_id, "params": n.params})).collect();
             let edges: Vec<_> = dag.edges().into_iter().map(|(a, b, slot)| json!({"from": dag.nodes[a].id, "to": dag.nodes[b].id, "slot": slot})).collect();
-            let data: Vec<_> = experiment
-                .data
-                .values()
-                .map(|d| json!({"name": d.name, "path": d.path}))
-                .collect();
+            let data: Vec<_> = experiment.data.values().map(data_source_json).collect();
             print_json(
                 &json!({"experiment": experiment.name, "overrides": experiment.overrides, "data": data, "nodes": nodes, "edges": edges}),
             )?;
@@ -1043,7 +1098,9 @@ fn simulate(
                     compressed,
                     ..xslider_sim::SessionSpec::with_duration(domain, duration_s, seed)
                 };
-                let result = xslider_sim::simulate_session(&spec, out);
+                // One folder per domain, as a swept data source reads a campaign:
+                // `path: DIR/domain{domain}`.
+                let result = xslider_sim::simulate_session(&spec, &out.join(format!("domain{domain}")));
                 results.lock().expect("results lock").push((domain, result));
             });
         }

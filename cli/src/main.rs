@@ -257,9 +257,10 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Simulate xSlider sessions in the raw recording format (docs/recording-format.md).
+    /// Simulate xSlider sessions in the raw recording format (docs/recording-format.md), one
+    /// folder per domain (`OUT/domain3/`), as a campaign that a swept data source reads.
     Simulate {
-        /// Where the session files and manifests go.
+        /// Where the per-domain folders of session files and manifests go.
         #[arg(long)]
         out: PathBuf,
         /// smoke (2 minutes a session) or paper (6.75 h a session).

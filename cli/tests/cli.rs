@@ -225,13 +225,13 @@ fn simulate_writes_sessions_that_ingest_reads() {
     let report: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
     assert_eq!(report["sessions"].as_array().unwrap().len(), 2);
     assert!(
-        out.join("xslider-d5-s0.jsonl.zst").is_file()
-            && out.join("xslider-d5-s0.manifest.json").is_file()
+        out.join("domain5/xslider-d5-s0.jsonl.zst").is_file()
+            && out.join("domain5/xslider-d5-s0.manifest.json").is_file()
     );
     let file = dir.path().join("exp.yaml");
     std::fs::write(
         &file,
-        format!("experiment: recorded\ndata:\n  d5: {{ path: {} }}\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{ recording: data.d5 }}\n", out.join("xslider-d5-s0.jsonl.zst").display()),
+        format!("experiment: recorded\ndata:\n  d5: {{ path: {} }}\nstages:\n  ingest:\n    kind: ingest\n    inputs: {{ recording: data.d5 }}\n", out.join("domain5/xslider-d5-s0.jsonl.zst").display()),
     )
     .unwrap();
     let run = xslider(&dir.path().join("store"), &["run", file.to_str().unwrap()]);
@@ -804,5 +804,67 @@ fn a_preempted_training_requeues_and_resumes_from_its_checkpoint_to_the_same_bit
     assert_eq!(
         resumed, uninterrupted,
         "resumed == uninterrupted, bit for bit"
+    );
+}
+
+#[test]
+fn plan_and_dag_show_what_a_swept_source_found_and_what_did_not_match() {
+    let dir = tempfile::tempdir().unwrap();
+    for domain in [0, 1, 10] {
+        let folder = dir.path().join(format!("sessions/domain{domain}"));
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::write(folder.join("session.jsonl"), format!("{domain}\n")).unwrap();
+    }
+    std::fs::write(dir.path().join("sessions/notes.txt"), "not a session").unwrap();
+    let file = dir.path().join("exp.yaml");
+    let write = |source: &str| {
+        std::fs::write(
+            &file,
+            format!("experiment: rig\ndata:\n  sessions:\n{source}stages:\n  ingest:\n    kind: ingest\n    inputs: {{ recording: data.sessions }}\n"),
+        )
+        .unwrap()
+    };
+    write("    path: sessions/domain{domain}\n    discover: true\n");
+    let store = dir.path().join("store");
+    let plan = xslider(&store, &["plan", file.to_str().unwrap()]);
+    assert_eq!(plan.status.code(), Some(0), "{}", stderr(&plan));
+    let text = stdout(&plan);
+    let root = std::fs::canonicalize(dir.path()).unwrap();
+    assert!(
+        text.contains(&format!(
+            "data.sessions: 3 instances of {}/sessions/domain{{domain}} (domain = 0, 1, 10)",
+            root.display()
+        )),
+        "{text}"
+    );
+    assert!(text.contains("data.sessions: not matching the pattern: notes.txt"), "{text}");
+    assert!(text.contains("run     ingest[domain=10]  (new)"), "{text}");
+
+    let json = xslider(&store, &["plan", file.to_str().unwrap(), "--json"]);
+    let json: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    let source = &json["data"][0];
+    assert_eq!(source["axes"], serde_json::json!(["domain"]));
+    assert_eq!(source["instances"].as_array().unwrap().len(), 3);
+    assert_eq!(source["instances"][2]["axes"]["domain"], 10);
+    assert_eq!(source["unmatched"], serde_json::json!(["notes.txt"]));
+
+    let dot = xslider(&store, &["dag", file.to_str().unwrap(), "--format", "dot"]);
+    let dot = stdout(&dot);
+    assert!(
+        dot.contains("\"data.sessions[domain=10]\" -> \"ingest[domain=10]\""),
+        "{dot}"
+    );
+
+    // A listed value whose folder does not exist: exit 2, naming the value and the path.
+    write("    path: sessions/domain{domain}\n    sweep: { domain: [0, 5] }\n");
+    let bad = xslider(&store, &["plan", file.to_str().unwrap()]);
+    assert_eq!(bad.status.code(), Some(2));
+    let message = stderr(&bad);
+    assert!(
+        message.contains(&format!(
+            "exp.yaml:4:11: data.sessions.path: domain=5: cannot open `{}/sessions/domain5`",
+            root.display()
+        )),
+        "{message}"
     );
 }

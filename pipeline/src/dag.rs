@@ -18,7 +18,8 @@ use crate::params::{ParamValue, Params};
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum InputRef {
     Node(usize),
-    Data(String),
+    /// A data source's instance (a fixed source has one, index 0).
+    Data { source: String, instance: usize },
 }
 
 #[derive(Clone, Debug)]
@@ -33,10 +34,14 @@ pub struct NodeSpec {
     /// The seed group: same stage and coordinates except the seed.
     pub group_id: String,
     pub inputs: BTreeMap<String, Vec<InputRef>>,
+    /// Per input slot whose bound inputs have coordinates: each one's, in binding order (what
+    /// the stage reads as their axes, and so part of the key).
+    pub coordinates: BTreeMap<String, Vec<BTreeMap<String, ParamValue>>>,
 }
 
-/// An input slot, the upstream axes it shares, and the upstream nodes by their projection.
-type SlotLookup<'a> = (&'a str, BTreeSet<String>, HashMap<String, Vec<usize>>);
+/// An input slot, the upstream axes it shares, and what it may bind (upstream nodes or data
+/// source instances) by their projection onto those axes.
+type SlotLookup<'a> = (&'a str, BTreeSet<String>, HashMap<String, Vec<InputRef>>);
 
 pub struct Dag {
     pub nodes: Vec<NodeSpec>,
@@ -52,6 +57,14 @@ pub fn node_id(stage: &str, axes: &BTreeMap<String, ParamValue>) -> String {
     }
     let coordinates: Vec<String> = axes.iter().map(|(k, v)| format!("{k}={v}")).collect();
     format!("{stage}[{}]", coordinates.join(","))
+}
+
+/// `data.NAME`, or `data.NAME[axis=value,...]` for an instance of a swept source.
+pub fn data_id(experiment: &Experiment, source: &str, instance: usize) -> String {
+    node_id(
+        &format!("data.{source}"),
+        &experiment.data[source].instances[instance].axes,
+    )
 }
 
 fn axes_key(axes: &BTreeMap<String, ParamValue>, keep: &BTreeSet<String>) -> String {
@@ -87,10 +100,27 @@ impl Dag {
             // nodes indexed by their projection onto those axes.
             let mut slot_lookup: Vec<SlotLookup<'_>> = Vec::new();
             for (slot, binding) in &decl.inputs {
-                let Source::Stage(upstream) = &binding.source else {
-                    continue;
-                };
-                let upstream_nodes = &of_stage[upstream.as_str()];
+                // What this slot may bind, each with its coordinates upstream.
+                let candidates: Vec<(InputRef, &BTreeMap<String, ParamValue>)> =
+                    match &binding.source {
+                        Source::Stage(upstream) => of_stage[upstream.as_str()]
+                            .iter()
+                            .map(|&i| (InputRef::Node(i), &nodes[i].axes))
+                            .collect(),
+                        Source::Data(name) => experiment.data[name]
+                            .instances
+                            .iter()
+                            .enumerate()
+                            .map(|(i, instance)| {
+                                let r = InputRef::Data {
+                                    source: name.clone(),
+                                    instance: i,
+                                };
+                                (r, &instance.axes)
+                            })
+                            .collect(),
+                        Source::DataSweep(_) => continue,
+                    };
                 // Upstream axes under their names here: gathered ones keep theirs (they do not
                 // reach this stage), the others go through the binding's `rename`.
                 let local = |axes: &BTreeMap<String, ParamValue>| -> BTreeMap<String, ParamValue> {
@@ -109,9 +139,9 @@ impl Dag {
                         })
                         .collect()
                 };
-                let upstream_axes: BTreeSet<String> = upstream_nodes
+                let upstream_axes: BTreeSet<String> = candidates
                     .first()
-                    .map(|&i| local(&nodes[i].axes).into_keys().collect())
+                    .map(|(_, axes)| local(axes).into_keys().collect())
                     .unwrap_or_default();
                 let shared: BTreeSet<String> = match &binding.gather {
                     Gather::Nothing => upstream_axes,
@@ -121,10 +151,10 @@ impl Dag {
                         .filter(|a| !gathered.contains(a))
                         .collect(),
                 };
-                let mut by_projection: HashMap<String, Vec<usize>> = HashMap::new();
+                let mut by_projection: HashMap<String, Vec<InputRef>> = HashMap::new();
                 let mut projections: Vec<BTreeMap<String, ParamValue>> = Vec::new();
-                for &i in upstream_nodes {
-                    let axes_here = local(&nodes[i].axes);
+                for (r, axes) in candidates {
+                    let axes_here = local(axes);
                     let key = axes_key(&axes_here, &shared);
                     let entry = by_projection.entry(key).or_default();
                     if entry.is_empty() {
@@ -136,7 +166,7 @@ impl Dag {
                                 .collect(),
                         );
                     }
-                    entry.push(i);
+                    entry.push(r);
                 }
                 assignments = natural_join(assignments, &projections);
                 slot_lookup.push((slot.as_str(), shared, by_projection));
@@ -149,19 +179,23 @@ impl Dag {
                         params.insert(axis.clone(), axes[axis].clone());
                     }
                 }
+                for (param, per) in &decl.per_axis {
+                    let value = per
+                        .at(&axes[&per.axis])
+                        .expect("validated: every value of the axis has one");
+                    params.insert(param.clone(), value.clone());
+                }
                 let mut inputs: BTreeMap<String, Vec<InputRef>> = BTreeMap::new();
                 for (slot, binding) in &decl.inputs {
-                    match &binding.source {
-                        Source::Data(name) => {
-                            inputs.insert(slot.clone(), vec![InputRef::Data(name.clone())]);
-                        }
-                        Source::DataSweep(_) => {
-                            let ParamValue::Str(name) = &axes[slot] else {
-                                unreachable!("data sweep axes hold source names")
-                            };
-                            inputs.insert(slot.clone(), vec![InputRef::Data(name.clone())]);
-                        }
-                        Source::Stage(_) => {}
+                    if let Source::DataSweep(_) = &binding.source {
+                        let ParamValue::Str(name) = &axes[slot] else {
+                            unreachable!("data sweep axes hold source names")
+                        };
+                        let r = InputRef::Data {
+                            source: name.clone(),
+                            instance: 0,
+                        };
+                        inputs.insert(slot.clone(), vec![r]);
                     }
                 }
                 for (slot, shared, by_projection) in &slot_lookup {
@@ -169,10 +203,7 @@ impl Dag {
                         .get(&axes_key(&axes, shared))
                         .cloned()
                         .unwrap_or_default();
-                    inputs.insert(
-                        slot.to_string(),
-                        bound.into_iter().map(InputRef::Node).collect(),
-                    );
+                    inputs.insert(slot.to_string(), bound);
                 }
                 let seed = match axes.get(SEED_AXIS) {
                     Some(ParamValue::Int(s)) => *s as u64,
@@ -191,6 +222,23 @@ impl Dag {
                 )
                 .short()
                 .to_owned();
+                let coordinates = inputs
+                    .iter()
+                    .map(|(slot, refs)| {
+                        let axes: Vec<BTreeMap<String, ParamValue>> = refs
+                            .iter()
+                            .map(|r| match r {
+                                InputRef::Node(i) => nodes[*i].axes.clone(),
+                                InputRef::Data { source, instance } => experiment.data[source]
+                                    .instance(*instance)
+                                    .axes
+                                    .clone(),
+                            })
+                            .collect();
+                        (slot.clone(), axes)
+                    })
+                    .filter(|(_, axes)| axes.iter().any(|a| !a.is_empty()))
+                    .collect();
                 indices.push(nodes.len());
                 nodes.push(NodeSpec {
                     id: node_id(stage_name, &axes),
@@ -201,6 +249,7 @@ impl Dag {
                     params: Params(params),
                     group_id,
                     inputs,
+                    coordinates,
                 });
             }
             of_stage.insert(stage_name, indices);
@@ -281,8 +330,11 @@ impl Dag {
         let mut out = String::from(
             "digraph xslider {\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];\n",
         );
-        for name in experiment.data.keys() {
-            let _ = writeln!(out, "  \"data.{name}\" [shape=cylinder];");
+        for (name, source) in &experiment.data {
+            for i in 0..source.instances.len() {
+                let id = data_id(experiment, name, i);
+                let _ = writeln!(out, "  \"{id}\" [shape=cylinder];");
+            }
         }
         for node in &self.nodes {
             let _ = writeln!(
@@ -296,7 +348,9 @@ impl Dag {
                 for r in refs {
                     let from = match r {
                         InputRef::Node(i) => self.nodes[*i].id.clone(),
-                        InputRef::Data(name) => format!("data.{name}"),
+                        InputRef::Data { source, instance } => {
+                            data_id(experiment, source, *instance)
+                        }
                     };
                     let _ = writeln!(out, "  \"{from}\" -> \"{}\" [label=\"{slot}\"];", node.id);
                 }
@@ -309,15 +363,15 @@ impl Dag {
     pub fn to_mermaid(&self, experiment: &Experiment) -> String {
         // Mermaid ids cannot hold brackets or `=`: number the nodes and put ids in labels.
         let mut out = String::from("flowchart LR\n");
-        for (i, name) in experiment.data.keys().enumerate() {
-            let _ = writeln!(out, "  d{i}[(\"data.{name}\")]");
+        let mut data_index: HashMap<(&str, usize), usize> = HashMap::new();
+        for (name, source) in &experiment.data {
+            for i in 0..source.instances.len() {
+                let d = data_index.len();
+                data_index.insert((name.as_str(), i), d);
+                let id = data_id(experiment, name, i);
+                let _ = writeln!(out, "  d{d}[(\"{id}\")]");
+            }
         }
-        let data_index: HashMap<&str, usize> = experiment
-            .data
-            .keys()
-            .enumerate()
-            .map(|(i, n)| (n.as_str(), i))
-            .collect();
         for (i, node) in self.nodes.iter().enumerate() {
             let _ = writeln!(out, "  n{i}[\"{}<br/>({})\"]", node.id, node.kind);
         }
@@ -326,7 +380,9 @@ impl Dag {
                 for r in refs {
                     let from = match r {
                         InputRef::Node(j) => format!("n{j}"),
-                        InputRef::Data(name) => format!("d{}", data_index[name.as_str()]),
+                        InputRef::Data { source, instance } => {
+                            format!("d{}", data_index[&(source.as_str(), *instance)])
+                        }
                     };
                     let _ = writeln!(out, "  {from} -->|{slot}| n{i}");
                 }

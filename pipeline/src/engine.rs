@@ -34,7 +34,8 @@ pub(crate) struct Snapshot {
     pub done: HashMap<String, Vec<OutputRecord>>,
     pub last_done: HashMap<String, (String, String)>,
     pub last_attempt: HashMap<String, (String, Option<String>)>,
-    pub data_hashes: BTreeMap<String, ContentHash>,
+    /// By data source and instance.
+    pub data_hashes: BTreeMap<(String, usize), ContentHash>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -146,7 +147,9 @@ impl Engine {
         };
         let mut data_hashes = BTreeMap::new();
         for (name, source) in &experiment.data {
-            data_hashes.insert(name.clone(), self.hash_data_source(&source.path)?);
+            for (i, instance) in source.instances.iter().enumerate() {
+                data_hashes.insert((name.clone(), i), self.hash_data_source(&instance.path)?);
+            }
         }
         Ok(Snapshot {
             done: self.registry.done_outputs().await?,
@@ -199,10 +202,10 @@ impl Engine {
                         Some(outputs) => bound.push(outputs.clone()),
                         None => pending.push(*i),
                     },
-                    InputRef::Data(name) => {
+                    InputRef::Data { source, instance } => {
                         bound.push(BTreeMap::from([(
                             DATA_ARTIFACT.to_owned(),
-                            snapshot.data_hashes[name].clone(),
+                            snapshot.data_hashes[&(source.clone(), *instance)].clone(),
                         )]));
                     }
                 }
@@ -215,6 +218,7 @@ impl Engine {
             params: node.params.0.clone(),
             seed: node.seed,
             inputs,
+            coordinates: node.coordinates.clone(),
         };
         (preimage, pending)
     }
@@ -388,14 +392,17 @@ impl Engine {
                             .map(|(name, hash)| (name.clone(), self.store.object_path(hash)))
                             .collect(),
                     },
-                    InputRef::Data(name) => InputArtifacts {
-                        source: format!("data.{name}"),
-                        axes: BTreeMap::new(),
-                        artifacts: BTreeMap::from([(
-                            DATA_ARTIFACT.to_owned(),
-                            experiment.data[name].path.clone(),
-                        )]),
-                    },
+                    InputRef::Data { source, instance } => {
+                        let data = experiment.data[source].instance(*instance);
+                        InputArtifacts {
+                            source: crate::dag::data_id(experiment, source, *instance),
+                            axes: data.axes.clone(),
+                            artifacts: BTreeMap::from([(
+                                DATA_ARTIFACT.to_owned(),
+                                data.path.clone(),
+                            )]),
+                        }
+                    }
                 })
                 .collect();
             bound.insert(slot.clone(), artifacts);

@@ -8,6 +8,8 @@
 //! | the seed                                     | the experiment's name                    |
 //! | per input slot, the content hashes of every  | upstream parameters (their effect is in  |
 //! |   upstream artifact, in binding order        |   the content of what they wrote)        |
+//! | the coordinates of every bound input (what a | data sources' paths (an instance is its  |
+//! |   stage reads as `InputArtifacts::axes`)     |   content and its coordinates)           |
 //!
 //! Keying on content gives early cutoff: an upstream node that re-runs and writes the same
 //! bytes leaves everything downstream cached. The pre-image is stored beside each key so that
@@ -32,6 +34,11 @@ pub struct KeyPreimage {
     pub seed: u64,
     /// Slot -> one artifact map (name -> content hash) per bound upstream node or data source.
     pub inputs: BTreeMap<String, Vec<BTreeMap<String, ContentHash>>>,
+    /// Slot -> the coordinates of each bound input, for the slots whose inputs have any. A
+    /// stage may read them (a domain index, the labelled domains), and the same bytes can sit
+    /// at other coordinates (a folder renamed from `imu3` to `imu4`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub coordinates: BTreeMap<String, Vec<BTreeMap<String, ParamValue>>>,
 }
 
 impl KeyPreimage {
@@ -68,6 +75,10 @@ pub enum DirtyReason {
         new: u64,
     },
     InputChanged {
+        slot: String,
+    },
+    /// The same artifacts bound at other coordinates (a data folder's value changed).
+    InputCoordinatesChanged {
         slot: String,
     },
     ArtifactMissing {
@@ -113,6 +124,9 @@ impl fmt::Display for DirtyReason {
             ),
             DirtyReason::SeedChanged { old, new } => write!(f, "seed changed: {old} -> {new}"),
             DirtyReason::InputChanged { slot } => write!(f, "input `{slot}` changed"),
+            DirtyReason::InputCoordinatesChanged { slot } => {
+                write!(f, "input `{slot}` is bound at other coordinates")
+            }
             DirtyReason::ArtifactMissing { name, hash } => {
                 write!(f, "artifact `{name}` ({}) missing", hash.short())
             }
@@ -190,6 +204,8 @@ pub fn diff_preimages(
         for slot in slots {
             if old.inputs.get(slot) != new.inputs.get(slot) {
                 reasons.push(DirtyReason::InputChanged { slot: slot.clone() });
+            } else if old.coordinates.get(slot) != new.coordinates.get(slot) {
+                reasons.push(DirtyReason::InputCoordinatesChanged { slot: slot.clone() });
             }
         }
     }

@@ -39,6 +39,17 @@ impl fmt::Display for ParamValue {
     }
 }
 
+impl ParamValue {
+    /// The value as a number, for integers and floats.
+    pub fn as_number(&self) -> Option<f64> {
+        match self {
+            ParamValue::Int(i) => Some(*i as f64),
+            ParamValue::Float(x) => Some(*x),
+            _ => None,
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum ParamType {
     Bool,

@@ -485,9 +485,12 @@ fn seen_and_unseen(
     for panel in panels {
         for (row, cells) in rows.iter().zip(&panel.cells) {
             let (mut seen, mut unseen) = (Vec::new(), Vec::new());
-            for (column, c) in columns.iter().zip(cells) {
+            // With k labelled, the k lowest domains were seen: by rank among the sorted
+            // columns, so that domains valued in cm or m split as slider indices do.
+            let k = row.as_f64().unwrap_or(f64::NEG_INFINITY);
+            for (rank, c) in cells.iter().enumerate().take(columns.len()) {
                 if let Some(c) = c {
-                    if compare_values(column, row).is_lt() {
+                    if (rank as f64) < k {
                         seen.push(c.statistics.mean);
                     } else {
                         unseen.push(c.statistics.mean);

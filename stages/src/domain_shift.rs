@@ -54,6 +54,7 @@ use xslider_pipeline::{
 };
 use xslider_recording::{ImuMounting, Manifest};
 
+use crate::domain::{all_whole, domain_label, input_domain};
 use crate::describe::quantile_sorted;
 use crate::label::valid_column;
 use crate::table::{numeric_column, read_table_columns, write_table};
@@ -332,9 +333,10 @@ impl Stage for DomainShift {
         // The length of the IMU1-IMU2 baseline per domain, likewise.
         let mut baselines_m: Option<Vec<f64>> = Some(Vec::new());
         for (i, input) in ctx.input("synced")?.iter().enumerate() {
+            // The domain's value, or without a `domain` axis its place in the gathered order.
             let domain = match input.axes.get("domain") {
-                Some(ParamValue::Int(d)) => *d,
-                _ => i as i64,
+                Some(_) => input_domain(input)?,
+                None => i as f64,
             };
             let mut chips = vec![imu.clone()];
             if needs_both {
@@ -412,7 +414,7 @@ impl Stage for DomainShift {
         }
         if let Some(distances) = &centre_distances_m {
             for (domain, d) in domains.iter().zip(distances) {
-                ctx.metric(&format!("centre_distance_m.{domain}"), *d);
+                ctx.metric(&format!("centre_distance_m.{}", domain_label(*domain)), *d);
             }
         }
 
@@ -421,7 +423,7 @@ impl Stage for DomainShift {
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut wq_col, mut a_col, mut b_col, mut w_col) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let domain_coordinates: Vec<f64> = domains.iter().map(|d| *d as f64).collect();
+        let domain_coordinates: Vec<f64> = domains.clone();
         for (quantity, sorted) in quantities.iter().zip(&samples) {
             let name = quantity.name();
             for (d, values) in domains.iter().zip(sorted) {
@@ -441,12 +443,13 @@ impl Stage for DomainShift {
                     a_col.push(*a);
                     b_col.push(*b);
                     w_col.push(w);
+                    let (la, lb) = (domain_label(*a), domain_label(*b));
                     if a < b {
-                        ctx.metric(&format!("w1.{name}.{a}_{b}"), w);
+                        ctx.metric(&format!("w1.{name}.{la}_{lb}"), w);
                     }
                     // The paper's quantity keeps the keys it has always had.
-                    if *quantity == ShiftQuantity::AccNorm && *b == a + 1 {
-                        ctx.metric(&format!("w_{a}_{b}"), w);
+                    if *quantity == ShiftQuantity::AccNorm && *b == a + 1.0 {
+                        ctx.metric(&format!("w_{la}_{lb}"), w);
                     }
                 }
             }
@@ -468,16 +471,28 @@ impl Stage for DomainShift {
             }
             ctx.check_cancelled()?;
         }
+        let whole = all_whole(&domains);
+        let domain_column = |v: Vec<f64>| -> (DataType, ArrayRef) {
+            if whole {
+                let ints: Vec<i64> = v.iter().map(|d| *d as i64).collect();
+                (DataType::Int64, Arc::new(Int64Array::from(ints)))
+            } else {
+                (DataType::Float64, Arc::new(Float64Array::from(v)))
+            }
+        };
+        let (d_type, d_array) = domain_column(d_col);
+        let (a_type, a_array) = domain_column(a_col);
+        let (b_type, b_array) = domain_column(b_col);
         let cdf = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("quantity", DataType::Utf8, false),
-                Field::new("domain", DataType::Int64, false),
+                Field::new("domain", d_type, false),
                 Field::new("probability", DataType::Float64, false),
                 Field::new("value_ms2", DataType::Float64, false),
             ])),
             vec![
                 Arc::new(StringArray::from(cq_col)) as ArrayRef,
-                Arc::new(Int64Array::from(d_col)),
+                d_array,
                 Arc::new(Float64Array::from(p_col)),
                 Arc::new(Float64Array::from(v_col)),
             ],
@@ -486,14 +501,14 @@ impl Stage for DomainShift {
         let matrix = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("quantity", DataType::Utf8, false),
-                Field::new("domain_a", DataType::Int64, false),
-                Field::new("domain_b", DataType::Int64, false),
+                Field::new("domain_a", a_type, false),
+                Field::new("domain_b", b_type, false),
                 Field::new("distance_ms2", DataType::Float64, false),
             ])),
             vec![
                 Arc::new(StringArray::from(wq_col)) as ArrayRef,
-                Arc::new(Int64Array::from(a_col)),
-                Arc::new(Int64Array::from(b_col)),
+                a_array,
+                b_array,
                 Arc::new(Float64Array::from(w_col)),
             ],
         )

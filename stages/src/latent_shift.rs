@@ -19,7 +19,8 @@ use arrow::record_batch::RecordBatch;
 use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
-use crate::learn::{input_domain, load_model, model_inputs, AnyModel};
+use crate::domain::{all_whole, domain_label, input_domain};
+use crate::learn::{load_model, model_inputs, AnyModel};
 use crate::table::write_table;
 use crate::StagesError;
 
@@ -112,25 +113,28 @@ impl Stage for LatentShift {
         let epsilon_relative = ctx.float("epsilon_relative")?;
         let max_iterations = ctx.int("max_iterations")? as usize;
         let device = xslider_models::Device::flex();
-        let mut segments: Vec<(i64, xslider_pipeline::InputArtifacts)> = ctx
+        let mut segments: Vec<(f64, xslider_pipeline::InputArtifacts)> = ctx
             .input("segments")?
             .iter()
             .map(|i| Ok((input_domain(i)?, i.clone())))
             .collect::<Result<_, StageError>>()?;
-        segments.sort_by_key(|(d, _)| *d);
-        let mut models: Vec<(i64, std::path::PathBuf)> = ctx
+        segments.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut models: Vec<(f64, std::path::PathBuf)> = ctx
             .input("models")?
             .iter()
             .map(|i| Ok((input_domain(i)?, i.path("model")?.to_owned())))
             .collect::<Result<_, StageError>>()?;
-        models.sort();
+        models.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // Adjacent and far by rank in the gathered order, which for the slider's consecutive
+        // indices is |i - j| = 1 and >= 4.
+        let rank = |d: f64| segments.iter().position(|(s, _)| *s == d).unwrap_or(0) as i64;
         let (mut a_col, mut b_col, mut w_col, mut e_col, mut n_col) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut adjacent, mut far) = (Vec::new(), Vec::new());
         for (i, model_path) in &models {
             let (card, model, params) =
                 load_model(model_path, &device).map_err(StagesError::into_stage_error)?;
-            let clouds: Vec<(i64, Vec<f64>, usize)> = segments
+            let clouds: Vec<(f64, Vec<f64>, usize)> = segments
                 .iter()
                 .map(|(j, segmentation)| {
                     let (_, data) = model_inputs(&card, segmentation, "test")?;
@@ -140,7 +144,8 @@ impl Stage for LatentShift {
                 .collect::<Result<_, StageError>>()?;
             let Some((_, own, dim)) = clouds.iter().find(|(j, _, _)| j == i) else {
                 return Err(StageError::bad_input(format!(
-                    "no segmentation of domain {i}, the domain of one of the models"
+                    "no segmentation of domain {}, the domain of one of the models",
+                    domain_label(*i)
                 )));
             };
             for (j, other, _) in clouds.iter().filter(|(j, _, _)| j != i) {
@@ -155,11 +160,15 @@ impl Stage for LatentShift {
                     scaling: None,
                 };
                 let d = sinkhorn_divergence::<f32>(&x, &y, &config, false);
-                ctx.metric(&format!("latent_w.{i}_{j}"), d.value);
-                if (i - j).abs() == 1 {
+                ctx.metric(
+                    &format!("latent_w.{}_{}", domain_label(*i), domain_label(*j)),
+                    d.value,
+                );
+                let apart = (rank(*i) - rank(*j)).abs();
+                if apart == 1 {
                     adjacent.push(d.value);
                 }
-                if (i - j).abs() >= 4 {
+                if apart >= 4 {
                     far.push(d.value);
                 }
                 a_col.push(*i);
@@ -176,17 +185,27 @@ impl Stage for LatentShift {
         if !far.is_empty() {
             ctx.metric("latent_w.mean_far", mean(&far));
         }
+        let domain_column = |v: Vec<f64>| -> (DataType, ArrayRef) {
+            if all_whole(&v) {
+                let ints: Vec<i64> = v.iter().map(|d| *d as i64).collect();
+                (DataType::Int64, Arc::new(Int64Array::from(ints)))
+            } else {
+                (DataType::Float64, Arc::new(Float64Array::from(v)))
+            }
+        };
+        let (a_type, a_array) = domain_column(a_col);
+        let (b_type, b_array) = domain_column(b_col);
         let table = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
-                Field::new("model_domain", DataType::Int64, false),
-                Field::new("data_domain", DataType::Int64, false),
+                Field::new("model_domain", a_type, false),
+                Field::new("data_domain", b_type, false),
                 Field::new("divergence", DataType::Float64, false),
                 Field::new("epsilon", DataType::Float64, false),
                 Field::new("points", DataType::Int64, false),
             ])),
             vec![
-                Arc::new(Int64Array::from(a_col)) as ArrayRef,
-                Arc::new(Int64Array::from(b_col)),
+                a_array,
+                b_array,
                 Arc::new(Float64Array::from(w_col)),
                 Arc::new(Float64Array::from(e_col)),
                 Arc::new(Int64Array::from(n_col)),

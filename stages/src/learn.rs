@@ -36,6 +36,7 @@ use xslider_pipeline::{
     Stage, StageContext, StageError,
 };
 
+use crate::domain::{domain_label, input_domain};
 use crate::evaluate::{predictions_table, InitialConditions};
 use crate::label::{displacements_from_polar, polar_from_displacements};
 use crate::table::{
@@ -320,21 +321,24 @@ pub struct ModelCard {
     pub domain_index: Option<DomainIndex>,
 }
 
-/// The continuous domain index a model takes: the slider index mapped linearly onto [0, 1]
-/// over the domains its training gathered (`first` to 0, `last` to 1), so that it is
-/// normalised as in CIDA's reference (`angle / 360`, `domain / 8`). Other domains extrapolate.
+/// The continuous domain index a model takes: the value of the `domain` axis (a slider index,
+/// a position in cm) mapped linearly onto [0, 1] over the domains its training gathered
+/// (`first` to 0, `last` to 1), so that it is normalised as in CIDA's reference (`angle / 360`,
+/// `domain / 8`). Other domains extrapolate. Whole values are written as integers.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DomainIndex {
-    pub first: i64,
-    pub last: i64,
+    #[serde(serialize_with = "crate::domain::serialize_number")]
+    pub first: f64,
+    #[serde(serialize_with = "crate::domain::serialize_number")]
+    pub last: f64,
 }
 
 impl DomainIndex {
-    pub fn of(&self, domain: i64) -> f32 {
+    pub fn of(&self, domain: f64) -> f32 {
         if self.last == self.first {
             return 0.0;
         }
-        ((domain - self.first) as f64 / (self.last - self.first) as f64) as f32
+        ((domain - self.first) / (self.last - self.first)) as f32
     }
 }
 
@@ -761,7 +765,7 @@ fn history_table(history: &[EpochRecord]) -> Result<RecordBatch, StagesError> {
 struct AdaptationPlan {
     method: AdaptationMethod,
     /// The labelled domains (values of the inputs' `domain` axis).
-    sources: Vec<i64>,
+    sources: Vec<f64>,
     ot: xslider_models::adapt::JointOtConfig,
     discriminator: DomainDiscriminatorConfig,
 }
@@ -787,21 +791,6 @@ impl AdaptationMethod {
     /// Whether the encoder takes the domain index.
     fn indexed(self) -> bool {
         matches!(self, AdaptationMethod::Cida | AdaptationMethod::Pcida)
-    }
-}
-
-/// The domain of a gathered segmentation input.
-pub(crate) fn input_domain(input: &InputArtifacts) -> Result<i64, StageError> {
-    match input.axes.get("domain") {
-        Some(ParamValue::Int(d)) => Ok(*d),
-        Some(other) => Err(StageError::bad_input(format!(
-            "input `{}` has domain {other:?}, not a whole number",
-            input.source
-        ))),
-        None => Err(StageError::bad_input(format!(
-            "input `{}` has no `domain` axis: gather the segmentations over `domain`",
-            input.source
-        ))),
     }
 }
 
@@ -899,15 +888,25 @@ fn run_training_with(
                 }
             }
             if labelled.is_empty() {
+                let sources: Vec<String> = plan.sources.iter().map(|d| domain_label(*d)).collect();
                 return Err(StageError::bad_input(format!(
-                    "none of the gathered domains is a source {:?}",
-                    plan.sources
+                    "none of the gathered domains is a source [{}]",
+                    sources.join(", ")
                 )));
             }
             (labelled, unlabelled)
         }
     };
-    let unlabelled_domains = unlabelled.len();
+    // Domains, not inputs: a domain gathered with several missions counts once.
+    let unlabelled_domains = {
+        let mut domains = unlabelled
+            .iter()
+            .map(|i| input_domain(i))
+            .collect::<Result<Vec<_>, _>>()?;
+        domains.sort_by(f64::total_cmp);
+        domains.dedup();
+        domains.len()
+    };
     let pooled = pooled_splits(&labelled, frame, &channels, target, window)?;
     let samples = pooled.samples;
     if samples == 0 {
@@ -926,8 +925,8 @@ fn run_training_with(
                 .map(|i| input_domain(i))
                 .collect::<Result<Vec<_>, _>>()?;
             let index = DomainIndex {
-                first: *domains.iter().min().expect("a labelled input"),
-                last: *domains.iter().max().expect("a labelled input"),
+                first: domains.iter().copied().fold(f64::INFINITY, f64::min),
+                last: domains.iter().copied().fold(f64::NEG_INFINITY, f64::max),
             };
             if let Architecture::Tracker(config) = &mut architecture {
                 config.channels += 1;
@@ -1364,7 +1363,7 @@ impl Stage for AdaptTracker {
             "pcida" => AdaptationMethod::Pcida,
             _ => AdaptationMethod::Ot,
         };
-        let mut sources: Vec<i64> = ctx.floats("sources")?.iter().map(|v| *v as i64).collect();
+        let mut sources: Vec<f64> = ctx.floats("sources")?.to_vec();
         let labelled = ctx.int("labelled")? as usize;
         match (sources.is_empty(), labelled) {
             (true, 0) => {
@@ -1383,7 +1382,7 @@ impl Stage for AdaptTracker {
                     .iter()
                     .map(input_domain)
                     .collect::<Result<Vec<_>, _>>()?;
-                domains.sort_unstable();
+                domains.sort_by(f64::total_cmp);
                 domains.dedup();
                 if k > domains.len() {
                     return Err(StageError::bad_input(format!(

@@ -7,6 +7,7 @@
 mod bootstrap;
 mod csv_import;
 mod describe;
+mod domain;
 mod domain_shift;
 mod error;
 mod evaluate;

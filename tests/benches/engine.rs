@@ -19,6 +19,53 @@ fn experiment(n_salts: usize) -> String {
     )
 }
 
+/// A swept data source that discovers 10,000 folders (`rig/imu{domain}/log.txt`): loading
+/// (discovery and validation), expansion and the plan, cold (every file hashed once) and warm
+/// (the hashes memoised by a run, as a researcher's second `plan` finds them).
+async fn discovery(results: &mut serde_json::Map<String, serde_json::Value>) {
+    const FOLDERS: usize = 10_000;
+    let harness = Harness::new();
+    for i in 0..FOLDERS {
+        let dir = harness.path(&format!("rig/imu{i}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("log.txt"), format!("log {i}")).unwrap();
+    }
+    let file = harness.write(
+        "rig.yaml",
+        "experiment: rig\ndata:\n  logs:\n    path: rig/imu{domain}/log.txt\n    discover: true\nstages:\n  read:\n    kind: read-file\n    inputs: { source: data.logs }\n  all:\n    kind: concat\n    inputs:\n      parts: { from: read, gather: [domain] }\n",
+    );
+    let plan = |label: &'static str| {
+        let harness = &harness;
+        let file = &file;
+        async move {
+            let started = Instant::now();
+            let engine = harness.engine().await;
+            let opened = started.elapsed().as_secs_f64();
+            let exp = engine.load(file).unwrap();
+            let loaded = started.elapsed().as_secs_f64();
+            let dag = xslider_pipeline::Dag::expand(&exp);
+            let expanded = started.elapsed().as_secs_f64();
+            let plan = engine.plan(&exp, &dag, &[]).await.unwrap();
+            let planned = started.elapsed().as_secs_f64();
+            assert_eq!(exp.data["logs"].instances.len(), FOLDERS);
+            assert_eq!(plan.nodes.len(), FOLDERS + 1);
+            (engine, exp, dag, [(label, planned), ("open", opened), ("load", loaded - opened), ("expand", expanded - loaded), ("plan", planned - expanded)])
+        }
+    };
+    let (engine, _, _, cold) = plan("discover_plan_cold_s").await;
+    engine.registry.close().await;
+    results.insert(cold[0].0.into(), cold[0].1.into());
+    results.insert("discover_load_s".into(), cold[2].1.into());
+    results.insert("discover_expand_s".into(), cold[3].1.into());
+    // A run memoises the files' hashes; a later plan only `stat`s them.
+    let summary = harness.run(&file).await;
+    assert_eq!(summary.ran, FOLDERS + 1);
+    let (engine, _, _, warm) = plan("discover_plan_warm_s").await;
+    engine.registry.close().await;
+    results.insert(warm[0].0.into(), warm[0].1.into());
+    results.insert("discover_plan_warm_plan_s".into(), warm[4].1.into());
+}
+
 fn main() {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -90,6 +137,8 @@ fn main() {
         results.insert("report_build_s".into(), built_s.into());
         results.insert("report_total_s".into(), report_s.into());
     });
+
+    runtime.block_on(discovery(&mut results));
 
     let path = harness.path("blob");
     let size: usize = 512 << 20;

@@ -569,6 +569,18 @@ pub async fn run_builtin(
     (engine, experiment, summary)
 }
 
+/// Runs an experiment file with the built-in stages into `store` (2 jobs); every node must
+/// succeed.
+pub async fn run_builtin_ok(file: &Path, store: &Path) {
+    let options = RunOptions {
+        jobs: 2,
+        ..RunOptions::default()
+    };
+    let (engine, _, summary) = run_builtin(file, store, &options).await;
+    assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
+    engine.registry.close().await;
+}
+
 /// Runs an experiment file with the built-in stages into `store` (2 jobs; every node must
 /// succeed) and builds its report.
 pub async fn run_and_report_builtin(file: &Path, store: &Path) -> xslider_reports::Report {

@@ -141,8 +141,8 @@ async fn sources_train_labelled_the_other_domains_adapt_and_every_domain_is_eval
         let sensors = card.normalisation.channels.len();
         if indexed {
             let index = card.domain_index.expect("an index");
-            assert_eq!((index.first, index.last), (0, 7));
-            assert!((index.of(3) - 3.0 / 7.0).abs() < 1e-7);
+            assert_eq!((index.first, index.last), (0.0, 7.0));
+            assert!((index.of(3.0) - 3.0 / 7.0).abs() < 1e-7);
             assert_eq!(config.channels, sensors + 1, "{method}");
             assert!(config.domain_index);
         } else {

@@ -367,3 +367,124 @@ fn the_files_own_errors_keep_their_lines_beside_overrides() {
         ["5:33 stages.a.params.weight: 20 is out of range: expected a number in [0, 10] (file)"]
     );
 }
+
+/// A directory of data folders for the swept-source cases: `d0`, `d1` and `x` (no number).
+fn data_dir() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["d0", "d1", "dx", "e1"] {
+        std::fs::create_dir(dir.path().join(name)).unwrap();
+    }
+    dir
+}
+
+fn with_source(dir: &Path, source: &str, stages: &str) -> String {
+    format!(
+        "experiment: bad\ndata:\n  logs:\n    path: {}/{source}\nstages:\n{stages}",
+        dir.display()
+    )
+}
+
+const READ: &str = "  read:\n    kind: read-file\n    inputs: { source: data.logs }\n";
+
+#[test]
+fn swept_data_sources_are_checked_value_by_value() {
+    let dir = data_dir();
+    let d = dir.path().display().to_string();
+    check(
+        &with_source(dir.path(), "d{domain}", READ),
+        &[&format!("4:11 data.logs.path: the placeholder `{{domain}}` has no values: list them in `sweep: {{ domain: [...] }}` or set `discover: true`")],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: [0], imu: [1] }", READ),
+        &["5:27 data.logs.sweep.imu: the path has no placeholder `{imu}`: put it in the path or remove the axis"],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: [0, 1, 5] }", READ),
+        &[&format!("4:11 data.logs.path: domain=5: cannot open `{d}/d5`: No such file or directory (os error 2)")],
+    );
+    check(
+        &with_source(dir.path(), "run{n}\n    discover: true", READ),
+        &[&format!("4:11 data.logs.path: `discover` found nothing matching the pattern under `{d}`")],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    discover: true", READ),
+        &["4:11 data.logs.path: `{domain}`: the axis mixes numbers (`0`) and strings (`x`); its values must all be numbers or all strings"],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: [0, x] }", READ),
+        &["5:22 data.logs.sweep.domain: the axis mixes numbers (`0`) and strings (`x`); its values must all be numbers or all strings"],
+    );
+    check(
+        &with_source(dir.path(), "d{seed}\n    sweep: { seed: [0] }", READ),
+        &["4:11 data.logs.path: `{seed}` is the axis of the model seed; name the placeholder otherwise"],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}{imu}\n    discover: true", READ),
+        &["4:11 data.logs.path: `d{domain}{imu}`: two placeholders side by side cannot be told apart; put text between them"],
+    );
+}
+
+#[test]
+fn swept_axes_meet_stage_sweeps_and_other_sources_consistently() {
+    let dir = data_dir();
+    let d = dir.path().display();
+    // A stage sweeping the axis its data source already gives it.
+    check(
+        &with_source(
+            dir.path(),
+            "d{sleep_ms}\n    sweep: { sleep_ms: [0, 1] }",
+            "  read:\n    kind: read-file\n    inputs: { source: data.logs }\n  joined:\n    kind: concat\n    inputs:\n      parts: { from: read, gather: [] }\n    sweep:\n      sleep_ms: [1]\n",
+        ),
+        &["15:7 stages.joined.sweep.sleep_ms: `sleep_ms` is an axis of data source `logs`, which this stage reads; it inherits it and cannot sweep it too"],
+    );
+    // Two sources joined on an axis whose values differ: the join would drop domain 0.
+    let two = |b: &str| {
+        format!(
+            "experiment: bad\ndata:\n  a:\n    path: {d}/d{{domain}}\n    sweep: {{ domain: [0, 1] }}\n  b:\n    path: {d}/{b}\nstages:\n  segments:\n    kind: segmentation\n    inputs: {{ synced: data.a, labels: data.b }}\n"
+        )
+    };
+    let kinds = xslider_stages::builtin_stages();
+    let diagnostics = |yaml: &str| -> Vec<String> {
+        match parse_experiment(Path::new("exp.yaml"), yaml, &kinds) {
+            Ok(_) => Vec::new(),
+            Err(e) => e.diagnostics.iter().map(|d| format!("{}:{} {}: {}", d.line, d.column, d.key, d.message)).collect(),
+        }
+    };
+    assert_eq!(
+        diagnostics(&two("e{domain}\n    discover: true")),
+        ["12:23 stages.segments.inputs.synced: input `synced` (data source `a`) and input `labels` are joined on the axis `domain`, but their values differ: [0, 1] against [1]; a join would drop the values one of them lacks"]
+    );
+    // The same values join; a fixed source joins anything.
+    assert_eq!(diagnostics(&two("d{domain}\n    sweep: { domain: [1, 0] }")), Vec::<String>::new());
+    assert_eq!(diagnostics(&two("d1")), Vec::<String>::new());
+    // A list of data sources takes fixed paths only.
+    check(
+        &format!("experiment: bad\ndata:\n  a:\n    path: {d}/d{{domain}}\n    sweep: {{ domain: [0] }}\n  b:\n    path: {d}/d1\nstages:\n  read:\n    kind: read-file\n    inputs: {{ source: [data.a, data.b] }}\n"),
+        &["11:23 stages.read.inputs.source: a list of data sources takes fixed paths, but `data.a` is swept along domain; read it alone as `data.a`"],
+    );
+}
+
+#[test]
+fn per_axis_parameters_need_a_value_for_every_value_of_their_axis() {
+    let dir = data_dir();
+    let stages = |values: &str| {
+        format!("  read:\n    kind: read-file\n    inputs: {{ source: data.logs }}\n  all:\n    kind: concat\n    inputs:\n      parts: {{ from: read, gather: [] }}\n    params:\n      sleep_ms: {values}\n")
+    };
+    let source = "d{domain}\n    sweep: { domain: [0, 1] }";
+    check(
+        &with_source(dir.path(), source, &stages("{ per: domain, values: { 0: 5, 1: 6 } }")),
+        &[],
+    );
+    check(
+        &with_source(dir.path(), source, &stages("{ per: domain, values: { 0: 5 } }")),
+        &["15:40 stages.all.params.sleep_ms.values: no value for domain = [1]: every value of the axis needs one"],
+    );
+    check(
+        &with_source(dir.path(), source, &stages("{ per: imu, values: { 0: 5 } }")),
+        &["15:24 stages.all.params.sleep_ms.per: this stage has no axis `imu` (its axes: domain)"],
+    );
+    check(
+        &with_source(dir.path(), source, &stages("{ per: domain, values: { 0: 5, 1: soon } }")),
+        &["15:51 stages.all.params.sleep_ms.values.1: expected an integer, found the string \"soon\""],
+    );
+}

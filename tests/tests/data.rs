@@ -464,8 +464,8 @@ async fn the_real_f1tenth_recordings_import_and_segment() {
     let (engine, summary) = run_real(&experiment, &dir.path().join("store")).await;
     assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
     assert_eq!(summary.ran, 20);
-    for ds in ["ds1", "ds2", "ds3", "ds4", "ds5"] {
-        let node = format!("import[recording={ds}]");
+    for run in 1..=5 {
+        let node = format!("import[run={run}]");
         assert_eq!(
             metric(&engine, "f1tenth", &node, "rejected_lines").await,
             0.0
@@ -474,7 +474,7 @@ async fn the_real_f1tenth_recordings_import_and_segment() {
             metric(
                 &engine,
                 "f1tenth",
-                &format!("labels[recording={ds}]"),
+                &format!("labels[run={run}]"),
                 "com_path_m"
             )
             .await
@@ -485,7 +485,7 @@ async fn the_real_f1tenth_recordings_import_and_segment() {
             metric(
                 &engine,
                 "f1tenth",
-                &format!("segments[recording={ds}]"),
+                &format!("segments[run={run}]"),
                 "train_sequences"
             )
             .await
@@ -493,7 +493,7 @@ async fn the_real_f1tenth_recordings_import_and_segment() {
         );
     }
     // DS1 is about 43 s at about 33 Hz.
-    let rows = metric(&engine, "f1tenth", "import[recording=ds1]", "imu1.kept").await;
+    let rows = metric(&engine, "f1tenth", "import[run=1]", "imu1.kept").await;
     assert!((1300.0..1500.0).contains(&rows), "{rows}");
 }
 

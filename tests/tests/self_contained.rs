@@ -36,13 +36,15 @@ fn every_shipped_experiment_reads_data_inside_the_repository() {
         let experiment = xslider_pipeline::config::load_experiment(&file, &kinds)
             .unwrap_or_else(|e| panic!("{} does not load on its own:\n{e}", file.display()));
         for source in experiment.data.values() {
-            assert!(
-                source.path.starts_with(&root),
-                "{}: data source `{}` reads {}, outside the repository",
-                file.display(),
-                source.name,
-                source.path.display()
-            );
+            for instance in &source.instances {
+                assert!(
+                    instance.path.starts_with(&root),
+                    "{}: data source `{}` reads {}, outside the repository",
+                    file.display(),
+                    source.name,
+                    instance.path.display()
+                );
+            }
         }
         checked += 1;
     }

@@ -2,6 +2,7 @@
 //! rejected there, with serde_yaml's location), then lowered and validated against the stage
 //! kinds' schemas into [`Experiment`], which is all the engine ever sees.
 
+mod data;
 mod locate;
 mod overrides;
 mod report;
@@ -15,6 +16,7 @@ use serde::Deserialize;
 use serde_yaml::Value;
 use xslider_store::{hash_bytes, ContentHash};
 
+pub use data::{compare_values, DataInstance, DataSource};
 pub use locate::{Location, LocationIndex};
 pub use overrides::Override;
 pub use report::{
@@ -89,17 +91,9 @@ struct RawExperiment {
     #[serde(default)]
     description: String,
     #[serde(default)]
-    data: BTreeMap<String, RawDataSource>,
+    data: BTreeMap<String, data::RawDataSource>,
     stages: BTreeMap<String, RawStage>,
     report: Option<report::RawReport>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawDataSource {
-    path: String,
-    #[serde(default)]
-    description: String,
 }
 
 #[derive(Deserialize)]
@@ -134,14 +128,6 @@ pub struct Experiment {
     pub report: Option<ReportSpec>,
 }
 
-#[derive(Clone, Debug)]
-pub struct DataSource {
-    pub name: String,
-    pub description: String,
-    /// Absolute; relative paths in the file are resolved against the file's directory.
-    pub path: PathBuf,
-}
-
 #[derive(Clone)]
 pub struct StageDecl {
     pub name: String,
@@ -150,11 +136,34 @@ pub struct StageDecl {
     pub stage: Arc<dyn Stage>,
     /// Fixed parameters with defaults filled in; swept parameters are absent.
     pub params: BTreeMap<String, ParamValue>,
+    /// Parameters whose value depends on the node's coordinate along an axis.
+    pub per_axis: BTreeMap<String, PerAxis>,
     /// Sweep axes in file order of their names (sorted); `seed` is one of them when swept.
     pub sweep: Vec<(String, Vec<ParamValue>)>,
     pub inputs: BTreeMap<String, InputBinding>,
     /// Sweep axes that are input slots sweeping over data sources (not parameters).
     pub input_axes: BTreeSet<String>,
+}
+
+/// A parameter's values by an axis's values (`{ per: imu, values: { front: 0.2, rear: -0.3 } }`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PerAxis {
+    pub axis: String,
+    pub table: Vec<(ParamValue, ParamValue)>,
+}
+
+impl PerAxis {
+    /// The parameter's value at a coordinate (numbers compare by value: `1` finds `1.0`).
+    pub fn at(&self, coordinate: &ParamValue) -> Option<&ParamValue> {
+        self.table
+            .iter()
+            .find(|(k, _)| compare_values(k, coordinate).is_eq() && same_kind(k, coordinate))
+            .map(|(_, v)| v)
+    }
+}
+
+fn same_kind(a: &ParamValue, b: &ParamValue) -> bool {
+    a.as_number().is_some() == b.as_number().is_some()
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -376,22 +385,8 @@ pub fn parse_experiment_with(
                 "a data source name is letters, digits, `-` and `_`",
             );
         }
-        let path = base_dir.join(&source.path);
-        match std::fs::canonicalize(&path) {
-            Ok(path) => {
-                data.insert(
-                    name.clone(),
-                    DataSource {
-                        name: name.clone(),
-                        description: source.description.clone(),
-                        path,
-                    },
-                );
-            }
-            Err(e) => lowering.value_error(
-                &["data", name, "path"],
-                format!("cannot open `{}`: {e}", path.display()),
-            ),
+        if let Some(source) = data::lower_data_source(&mut lowering, &base_dir, name, source) {
+            data.insert(name.clone(), source);
         }
     }
 
@@ -404,7 +399,7 @@ pub fn parse_experiment_with(
     check_cycles(&mut lowering, &stages);
     let mut report = None;
     if lowering.diagnostics.is_empty() {
-        let axes_of = check_axes(&mut lowering, &stages);
+        let axes_of = check_axes(&mut lowering, &stages, &data);
         let outputs_of: BTreeMap<String, Vec<String>> = stages
             .iter()
             .map(|(name, decl)| {
@@ -519,6 +514,7 @@ fn lower_stage(
     };
     let specs = stage.params();
     let mut params = BTreeMap::new();
+    let mut per_axis = BTreeMap::new();
     for (param, value) in &raw.params {
         let Some(spec) = specs.iter().find(|s| s.name == param) else {
             let known: Vec<_> = specs.iter().map(|s| s.name).collect();
@@ -536,6 +532,14 @@ fn lower_stage(
             );
             continue;
         };
+        if let Value::Mapping(map) = value {
+            if map.contains_key("per") {
+                if let Some(table) = lower_per_axis(lw, &["stages", name, "params", param], map, spec) {
+                    per_axis.insert(param.clone(), table);
+                }
+                continue;
+            }
+        }
         match spec.ty.coerce(value) {
             Ok(v) => {
                 params.insert(param.clone(), v);
@@ -614,6 +618,7 @@ fn lower_stage(
         if params.contains_key(spec.name)
             || swept.contains(spec.name)
             || raw.params.contains_key(spec.name)
+            || per_axis.contains_key(spec.name)
         {
             continue;
         }
@@ -696,10 +701,76 @@ fn lower_stage(
         description: raw.description.clone(),
         stage: stage.clone(),
         params,
+        per_axis,
         sweep,
         inputs,
         input_axes,
     })
+}
+
+/// `{ per: AXIS, values: { VALUE: X, ... } }`: a parameter whose value depends on the node's
+/// coordinate along an axis (an IMU's mounting offsets, keyed by the IMU), each value checked
+/// against the parameter's type.
+fn lower_per_axis(
+    lw: &mut Lowering<'_>,
+    path: &[&str],
+    map: &serde_yaml::Mapping,
+    spec: &crate::params::ParamSpec,
+) -> Option<PerAxis> {
+    let mut axis = None;
+    let mut table = Vec::new();
+    let mut ok = true;
+    for (key, item) in map {
+        let key = key.as_str().unwrap_or("<non-string key>");
+        let at = [path, &[key]].concat();
+        match (key, item) {
+            ("per", Value::String(a)) if valid_name(a) => axis = Some(a.clone()),
+            ("values", Value::Mapping(values)) if !values.is_empty() => {
+                for (value, x) in values {
+                    let coordinate = match value {
+                        Value::Number(n) if n.as_i64().is_some() => {
+                            ParamValue::Int(n.as_i64().expect("checked"))
+                        }
+                        Value::Number(n) => ParamValue::Float(n.as_f64().unwrap_or(f64::NAN)),
+                        Value::String(s) => ParamValue::Str(s.clone()),
+                        other => {
+                            lw.value_error(&at, format!("expected axis values as keys, found {}", describe_yaml(other)));
+                            ok = false;
+                            continue;
+                        }
+                    };
+                    let text = coordinate.to_string();
+                    match spec.ty.coerce(x) {
+                        Ok(v) => table.push((coordinate, v)),
+                        Err(message) => {
+                            lw.value_error(&[&at[..], &[text.as_str()]].concat(), message);
+                            ok = false;
+                        }
+                    }
+                }
+            }
+            ("per", _) => {
+                lw.value_error(&at, "expected the name of an axis of this stage");
+                ok = false;
+            }
+            ("values", other) => {
+                lw.value_error(&at, format!("expected a mapping of axis values to parameter values, found {}", describe_yaml(other)));
+                ok = false;
+            }
+            _ => {
+                lw.key_error(&at, "unknown key of a per-axis parameter; expected `per` and `values`");
+                ok = false;
+            }
+        }
+    }
+    if !map.contains_key("values") {
+        lw.value_error(path, "missing `values`: the parameter's value for each value of the axis");
+        ok = false;
+    }
+    match (axis, ok) {
+        (Some(axis), true) => Some(PerAxis { axis, table }),
+        _ => None,
+    }
 }
 
 fn lower_input(
@@ -888,91 +959,229 @@ fn check_cycles(lw: &mut Lowering<'_>, stages: &BTreeMap<String, StageDecl>) {
     }
 }
 
-/// Checks sweep axes across stages: gathered axes must exist upstream, and a stage must not
-/// sweep an axis that it already inherits from an input.
-/// Checks how axes flow between stages and returns every stage's axes.
+/// An axis reaching a stage: its values, and the data source it comes from, if one.
+#[derive(Clone)]
+struct AxisOrigin {
+    values: Vec<ParamValue>,
+    data: Option<String>,
+}
+
+impl AxisOrigin {
+    fn same_values(&self, other: &AxisOrigin) -> bool {
+        let sorted = |v: &[ParamValue]| {
+            let mut v = v.to_vec();
+            v.sort_by(compare_values);
+            v
+        };
+        sorted(&self.values) == sorted(&other.values)
+    }
+}
+
+fn list_values(values: &[ParamValue]) -> String {
+    const SHOWN: usize = 12;
+    let mut text: Vec<String> = values.iter().take(SHOWN).map(|v| v.to_string()).collect();
+    if values.len() > SHOWN {
+        text.push(format!("... ({} in all)", values.len()));
+    }
+    format!("[{}]", text.join(", "))
+}
+
+/// The axes of a data source with each one's distinct values.
+fn data_axes(source: &DataSource) -> BTreeMap<String, AxisOrigin> {
+    source
+        .axes
+        .iter()
+        .map(|axis| {
+            let mut values: Vec<ParamValue> = source
+                .instances
+                .iter()
+                .map(|instance| instance.axes[axis].clone())
+                .collect();
+            values.sort_by(compare_values);
+            values.dedup();
+            (
+                axis.clone(),
+                AxisOrigin {
+                    values,
+                    data: Some(source.name.clone()),
+                },
+            )
+        })
+        .collect()
+}
+
+/// Checks how axes flow between stages and data sources (gathered and renamed axes must exist
+/// upstream, a stage must not sweep an axis it inherits, two inputs joined on an axis from a
+/// data source must agree on its values) and returns every stage's axes.
 fn check_axes(
     lw: &mut Lowering<'_>,
     stages: &BTreeMap<String, StageDecl>,
+    data: &BTreeMap<String, DataSource>,
 ) -> BTreeMap<String, BTreeSet<String>> {
-    let mut axes_of: BTreeMap<&str, BTreeSet<String>> = BTreeMap::new();
+    let mut axes_of: BTreeMap<&str, BTreeMap<String, AxisOrigin>> = BTreeMap::new();
     let order = stage_order(stages);
     for name in order {
         let decl = &stages[name];
-        let mut inherited = BTreeSet::new();
+        let mut inherited: BTreeMap<String, (AxisOrigin, String)> = BTreeMap::new();
         for (slot, binding) in &decl.inputs {
-            let Source::Stage(upstream) = &binding.source else {
-                if binding.gather != Gather::Nothing {
-                    lw.value_error(
-                        &["stages", name, "inputs", slot],
-                        "a data source has no sweep axes to gather",
-                    );
+            let at = ["stages", name, "inputs", slot.as_str()];
+            let (upstream_axes, what) = match &binding.source {
+                Source::Stage(upstream) => (
+                    axes_of.get(upstream.as_str()).cloned().unwrap_or_default(),
+                    format!("stage `{upstream}`"),
+                ),
+                Source::Data(source) => match data.get(source) {
+                    Some(source) => (data_axes(source), format!("data source `{}`", source.name)),
+                    None => continue,
+                },
+                Source::DataSweep(names) => {
+                    for source in names.iter().filter_map(|n| data.get(n)) {
+                        if !source.axes.is_empty() {
+                            lw.value_error(
+                                &at,
+                                format!(
+                                    "a list of data sources takes fixed paths, but `data.{}` is swept along {}; read it alone as `data.{}`",
+                                    source.name,
+                                    source.axes.join(", "),
+                                    source.name
+                                ),
+                            );
+                        }
+                    }
+                    continue;
                 }
-                continue;
             };
-            let upstream_axes = axes_of.get(upstream.as_str()).cloned().unwrap_or_default();
             for from in binding.rename.keys() {
-                if !upstream_axes.contains(from) {
+                if !upstream_axes.contains_key(from) {
                     lw.value_error(
-                        &["stages", name, "inputs", slot, "rename", from],
-                        format!("stage `{upstream}` is not swept along `{from}`"),
+                        &[&at[..], &["rename", from]].concat(),
+                        format!("{what} is not swept along `{from}`"),
                     );
                 }
             }
-            let upstream_axes: BTreeSet<String> = match &binding.gather {
-                Gather::Axes(gathered) => upstream_axes
-                    .into_iter()
-                    .map(|a| {
-                        if gathered.contains(&a) {
-                            a
-                        } else {
-                            binding.local_axis(&a)
-                        }
-                    })
-                    .collect(),
-                _ => upstream_axes
-                    .iter()
-                    .map(|a| binding.local_axis(a))
-                    .collect(),
+            let gathered: &[String] = match &binding.gather {
+                Gather::Axes(g) => g,
+                _ => &[],
             };
-            match &binding.gather {
-                Gather::Nothing => inherited.extend(upstream_axes),
-                Gather::All => {}
+            let upstream_axes: BTreeMap<String, AxisOrigin> = upstream_axes
+                .into_iter()
+                .map(|(a, origin)| {
+                    let local = if gathered.contains(&a) {
+                        a
+                    } else {
+                        binding.local_axis(&a)
+                    };
+                    (local, origin)
+                })
+                .collect();
+            let reaching: Vec<(String, AxisOrigin)> = match &binding.gather {
+                Gather::Nothing => upstream_axes.into_iter().collect(),
+                Gather::All => {
+                    if upstream_axes.is_empty() && matches!(binding.source, Source::Data(_)) {
+                        lw.value_error(&at, "a data source with a fixed path has no axes to gather");
+                    }
+                    Vec::new()
+                }
                 Gather::Axes(gathered) => {
                     for axis in gathered {
-                        if !upstream_axes.contains(axis) {
+                        if !upstream_axes.contains_key(axis) {
+                            let known: Vec<&str> =
+                                upstream_axes.keys().map(String::as_str).collect();
                             lw.value_error(
-                                &["stages", name, "inputs", slot, "gather"],
+                                &[&at[..], &["gather"]].concat(),
                                 format!(
-                                    "stage `{upstream}` is not swept along `{axis}` (its axes: {})",
-                                    if upstream_axes.is_empty() {
+                                    "{what} is not swept along `{axis}` (its axes: {})",
+                                    if known.is_empty() {
                                         "none".into()
                                     } else {
-                                        upstream_axes.iter().cloned().collect::<Vec<_>>().join(", ")
+                                        known.join(", ")
                                     }
                                 ),
                             );
                         }
                     }
-                    inherited.extend(upstream_axes.into_iter().filter(|a| !gathered.contains(a)));
+                    upstream_axes
+                        .into_iter()
+                        .filter(|(a, _)| !gathered.contains(a))
+                        .collect()
                 }
+            };
+            for (axis, origin) in reaching {
+                if let Some((earlier, earlier_slot)) = inherited.get(&axis) {
+                    let from_data = origin.data.is_some() || earlier.data.is_some();
+                    if from_data && !origin.same_values(earlier) {
+                        lw.value_error(
+                            &at,
+                            format!(
+                                "input `{slot}` ({what}) and input `{earlier_slot}` are joined on the axis `{axis}`, but their values differ: {} against {}; a join would drop the values one of them lacks",
+                                list_values(&origin.values),
+                                list_values(&earlier.values)
+                            ),
+                        );
+                    }
+                    continue;
+                }
+                inherited.insert(axis, (origin, slot.clone()));
             }
         }
-        let mut axes = inherited.clone();
-        for (axis, _) in &decl.sweep {
-            if inherited.contains(axis) {
-                lw.key_error(
-                    &["stages", name, "sweep", axis],
-                    format!("`{axis}` is already swept upstream; this stage inherits it"),
+        let mut axes: BTreeMap<String, AxisOrigin> = inherited
+            .iter()
+            .map(|(a, (origin, _))| (a.clone(), origin.clone()))
+            .collect();
+        for (axis, values) in &decl.sweep {
+            if let Some((origin, _)) = inherited.get(axis) {
+                let message = match &origin.data {
+                    Some(source) => format!(
+                        "`{axis}` is an axis of data source `{source}`, which this stage reads; it inherits it and cannot sweep it too"
+                    ),
+                    None => format!("`{axis}` is already swept upstream; this stage inherits it"),
+                };
+                lw.key_error(&["stages", name, "sweep", axis], message);
+            }
+            axes.insert(
+                axis.clone(),
+                AxisOrigin {
+                    values: values.clone(),
+                    data: None,
+                },
+            );
+        }
+        for (param, per) in &decl.per_axis {
+            let at = ["stages", name, "params", param.as_str(), "per"];
+            let Some(origin) = axes.get(&per.axis) else {
+                let known: Vec<&str> = axes.keys().map(String::as_str).collect();
+                lw.value_error(
+                    &at,
+                    format!(
+                        "this stage has no axis `{}` (its axes: {})",
+                        per.axis,
+                        if known.is_empty() { "none".into() } else { known.join(", ") }
+                    ),
+                );
+                continue;
+            };
+            let missing: Vec<ParamValue> = origin
+                .values
+                .iter()
+                .filter(|v| per.at(v).is_none())
+                .cloned()
+                .collect();
+            if !missing.is_empty() {
+                lw.value_error(
+                    &["stages", name, "params", param.as_str(), "values"],
+                    format!(
+                        "no value for {} = {}: every value of the axis needs one",
+                        per.axis,
+                        list_values(&missing)
+                    ),
                 );
             }
-            axes.insert(axis.clone());
         }
         axes_of.insert(name, axes);
     }
     axes_of
         .into_iter()
-        .map(|(name, axes)| (name.to_owned(), axes))
+        .map(|(name, axes)| (name.to_owned(), axes.into_keys().collect()))
         .collect()
 }
 
