@@ -1100,7 +1100,8 @@ fn simulate(
                 };
                 // One folder per domain, as a swept data source reads a campaign:
                 // `path: DIR/domain{domain}`.
-                let result = xslider_sim::simulate_session(&spec, &out.join(format!("domain{domain}")));
+                let result =
+                    xslider_sim::simulate_session(&spec, &out.join(format!("domain{domain}")));
                 results.lock().expect("results lock").push((domain, result));
             });
         }

@@ -286,7 +286,8 @@ enum Command {
     Bench {
         #[arg(value_enum)]
         what: BenchTarget,
-        /// cpu (burn's flex backend) or, in a build with --features cuda, cuda / cuda:N.
+        /// cpu (burn's flex backend) or, in a build with --features tch, libtorch /
+        /// libtorch-cuda[:N] (docs/gpu.md).
         #[arg(long, default_value = "cpu")]
         device: String,
         #[arg(long, default_value_t = 32)]

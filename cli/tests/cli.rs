@@ -837,7 +837,10 @@ fn plan_and_dag_show_what_a_swept_source_found_and_what_did_not_match() {
         )),
         "{text}"
     );
-    assert!(text.contains("data.sessions: not matching the pattern: notes.txt"), "{text}");
+    assert!(
+        text.contains("data.sessions: not matching the pattern: notes.txt"),
+        "{text}"
+    );
     assert!(text.contains("run     ingest[domain=10]  (new)"), "{text}");
 
     let json = xslider(&store, &["plan", file.to_str().unwrap(), "--json"]);

@@ -19,7 +19,10 @@ use crate::params::{ParamValue, Params};
 pub enum InputRef {
     Node(usize),
     /// A data source's instance (a fixed source has one, index 0).
-    Data { source: String, instance: usize },
+    Data {
+        source: String,
+        instance: usize,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -34,8 +37,9 @@ pub struct NodeSpec {
     /// The seed group: same stage and coordinates except the seed.
     pub group_id: String,
     pub inputs: BTreeMap<String, Vec<InputRef>>,
-    /// Per input slot whose bound inputs have coordinates: each one's, in binding order (what
-    /// the stage reads as their axes, and so part of the key).
+    /// Per input slot whose bound inputs have coordinates the stage reads
+    /// ([`crate::Stage::reads_axes`]): each one's, in binding order. What the stage sees as
+    /// their axes, and so part of the key.
     pub coordinates: BTreeMap<String, Vec<BTreeMap<String, ParamValue>>>,
 }
 
@@ -222,17 +226,23 @@ impl Dag {
                 )
                 .short()
                 .to_owned();
+                let read = decl.stage.reads_axes();
                 let coordinates = inputs
                     .iter()
                     .map(|(slot, refs)| {
                         let axes: Vec<BTreeMap<String, ParamValue>> = refs
                             .iter()
-                            .map(|r| match r {
-                                InputRef::Node(i) => nodes[*i].axes.clone(),
-                                InputRef::Data { source, instance } => experiment.data[source]
-                                    .instance(*instance)
-                                    .axes
-                                    .clone(),
+                            .map(|r| {
+                                let all = match r {
+                                    InputRef::Node(i) => &nodes[*i].axes,
+                                    InputRef::Data { source, instance } => {
+                                        &experiment.data[source].instance(*instance).axes
+                                    }
+                                };
+                                all.iter()
+                                    .filter(|(axis, _)| read.contains(&axis.as_str()))
+                                    .map(|(axis, value)| (axis.clone(), value.clone()))
+                                    .collect()
                             })
                             .collect();
                         (slot.clone(), axes)

@@ -381,12 +381,20 @@ impl Engine {
     ) -> BTreeMap<String, Vec<InputArtifacts>> {
         let mut bound = BTreeMap::new();
         for (slot, refs) in &node.inputs {
+            // The coordinates the stage reads, as its key holds them.
+            let axes_of = |k: usize| {
+                node.coordinates
+                    .get(slot)
+                    .map(|c| c[k].clone())
+                    .unwrap_or_default()
+            };
             let artifacts = refs
                 .iter()
-                .map(|r| match r {
+                .enumerate()
+                .map(|(k, r)| match r {
                     InputRef::Node(i) => InputArtifacts {
                         source: dag.nodes[*i].id.clone(),
-                        axes: dag.nodes[*i].axes.clone(),
+                        axes: axes_of(k),
                         artifacts: known[i]
                             .iter()
                             .map(|(name, hash)| (name.clone(), self.store.object_path(hash)))
@@ -396,7 +404,7 @@ impl Engine {
                         let data = experiment.data[source].instance(*instance);
                         InputArtifacts {
                             source: crate::dag::data_id(experiment, source, *instance),
-                            axes: data.axes.clone(),
+                            axes: axes_of(k),
                             artifacts: BTreeMap::from([(
                                 DATA_ARTIFACT.to_owned(),
                                 data.path.clone(),

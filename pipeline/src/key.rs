@@ -8,8 +8,8 @@
 //! | the seed                                     | the experiment's name                    |
 //! | per input slot, the content hashes of every  | upstream parameters (their effect is in  |
 //! |   upstream artifact, in binding order        |   the content of what they wrote)        |
-//! | the coordinates of every bound input (what a | data sources' paths (an instance is its  |
-//! |   stage reads as `InputArtifacts::axes`)     |   content and its coordinates)           |
+//! | the bound inputs' coordinates along the axes | data sources' paths (an instance is its  |
+//! |   the stage reads (`Stage::reads_axes`)      |   content, and where read its values)    |
 //!
 //! Keying on content gives early cutoff: an upstream node that re-runs and writes the same
 //! bytes leaves everything downstream cached. The pre-image is stored beside each key so that
@@ -34,8 +34,8 @@ pub struct KeyPreimage {
     pub seed: u64,
     /// Slot -> one artifact map (name -> content hash) per bound upstream node or data source.
     pub inputs: BTreeMap<String, Vec<BTreeMap<String, ContentHash>>>,
-    /// Slot -> the coordinates of each bound input, for the slots whose inputs have any. A
-    /// stage may read them (a domain index, the labelled domains), and the same bytes can sit
+    /// Slot -> the coordinates of each bound input along the axes the stage reads (a domain
+    /// index, the labelled domains), for the slots whose inputs have any: the same bytes can sit
     /// at other coordinates (a folder renamed from `imu3` to `imu4`).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub coordinates: BTreeMap<String, Vec<BTreeMap<String, ParamValue>>>,

@@ -52,6 +52,13 @@ pub trait Stage: Send + Sync + 'static {
     fn resources(&self, _params: &Params) -> Resources {
         Resources::default()
     }
+    /// The axes of its inputs whose values this stage reads (`InputArtifacts::axes`): `domain`
+    /// for a method that orders or indexes domains. Only these reach it, and their values are
+    /// in its key, so the same bytes at another coordinate are another input here while a stage
+    /// that reads none keeps its early cutoff.
+    fn reads_axes(&self) -> &'static [&'static str] {
+        &[]
+    }
 }
 
 /// What a stage execution asks a batch scheduler for (Slurm's `--cpus-per-task`, `--mem`,
@@ -106,7 +113,8 @@ impl StageRegistry {
 pub struct InputArtifacts {
     /// The upstream node id, or `data.NAME` for a data source.
     pub source: String,
-    /// The upstream node's sweep coordinates, so that a gathering stage knows which is which.
+    /// The upstream node's (or data source instance's) coordinates along the axes the stage
+    /// reads ([`Stage::reads_axes`]), so that a gathering stage knows which is which.
     pub axes: BTreeMap<String, ParamValue>,
     pub artifacts: BTreeMap<String, PathBuf>,
 }

@@ -765,6 +765,17 @@ mod tests {
         assert_eq!((split[0].unseen, split[0].unseen_cells), (Some(3.0), 2));
         assert_eq!((split[1].seen, split[1].seen_cells), (Some(2.0), 2));
         assert_eq!((split[1].unseen, split[1].unseen_cells), (None, 0));
+        // Domains valued in cm: with k = 1 labelled, the lowest column (-0.4) is the seen one,
+        // though every column is below the row's value 1 but 6.6.
+        let cm = vec![
+            serde_json::json!(-0.4),
+            serde_json::json!(0.6),
+            serde_json::json!(6.6),
+        ];
+        let one = [serde_json::json!(1)];
+        let split = seen_and_unseen(std::slice::from_ref(&panel), &one, &cm);
+        assert_eq!((split[0].seen, split[0].seen_cells), (Some(1.0), 1));
+        assert_eq!((split[0].unseen, split[0].unseen_cells), (Some(3.0), 2));
 
         let matrix = |name: &str, cells: Vec<Vec<Option<Cell>>>| Matrix {
             spec: MatrixSpec {

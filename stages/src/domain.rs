@@ -62,9 +62,16 @@ mod tests {
     #[test]
     fn domains_are_numbers_or_a_clear_error() {
         assert_eq!(input_domain(&input(Some(ParamValue::Int(3)))).unwrap(), 3.0);
-        assert_eq!(input_domain(&input(Some(ParamValue::Float(2.5)))).unwrap(), 2.5);
+        assert_eq!(
+            input_domain(&input(Some(ParamValue::Float(2.5)))).unwrap(),
+            2.5
+        );
         let e = input_domain(&input(Some(ParamValue::Str("front".into())))).unwrap_err();
-        assert!(e.to_string().contains("domain `front`, which is not a number"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("domain `front`, which is not a number"),
+            "{e}"
+        );
         let e = input_domain(&input(None)).unwrap_err();
         assert!(e.to_string().contains("no `domain` axis"), "{e}");
     }

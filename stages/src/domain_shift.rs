@@ -54,8 +54,8 @@ use xslider_pipeline::{
 };
 use xslider_recording::{ImuMounting, Manifest};
 
-use crate::domain::{all_whole, domain_label, input_domain};
 use crate::describe::quantile_sorted;
+use crate::domain::{all_whole, domain_label, input_domain};
 use crate::label::valid_column;
 use crate::table::{numeric_column, read_table_columns, write_table};
 use crate::StagesError;
@@ -255,6 +255,10 @@ fn read_manifest(path: &std::path::Path) -> Result<Manifest, StageError> {
 }
 
 impl Stage for DomainShift {
+    fn reads_axes(&self) -> &'static [&'static str] {
+        // The domains' values label the matrices and enter the correlations.
+        &["domain"]
+    }
     fn kind(&self) -> &'static str {
         "domain-shift"
     }

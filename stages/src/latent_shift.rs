@@ -62,6 +62,10 @@ fn latents(
 }
 
 impl Stage for LatentShift {
+    fn reads_axes(&self) -> &'static [&'static str] {
+        // Which model is whose domain, and CIDA's index.
+        &["domain"]
+    }
     fn kind(&self) -> &'static str {
         "latent-shift"
     }

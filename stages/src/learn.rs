@@ -1229,6 +1229,10 @@ fn tracker_setup(
 pub struct AdaptTracker;
 
 impl Stage for AdaptTracker {
+    fn reads_axes(&self) -> &'static [&'static str] {
+        // The domains' values: which are labelled, CIDA's index.
+        &["domain"]
+    }
     fn kind(&self) -> &'static str {
         "adapt-tracker"
     }
@@ -1576,6 +1580,10 @@ pub fn predictions_to_rows(
 pub struct Predict;
 
 impl Stage for Predict {
+    fn reads_axes(&self) -> &'static [&'static str] {
+        // A CIDA or PCIDA model takes the test domain's index.
+        &["domain"]
+    }
     fn kind(&self) -> &'static str {
         "predict"
     }

@@ -49,7 +49,18 @@ async fn discovery(results: &mut serde_json::Map<String, serde_json::Value>) {
             let planned = started.elapsed().as_secs_f64();
             assert_eq!(exp.data["logs"].instances.len(), FOLDERS);
             assert_eq!(plan.nodes.len(), FOLDERS + 1);
-            (engine, exp, dag, [(label, planned), ("open", opened), ("load", loaded - opened), ("expand", expanded - loaded), ("plan", planned - expanded)])
+            (
+                engine,
+                exp,
+                dag,
+                [
+                    (label, planned),
+                    ("open", opened),
+                    ("load", loaded - opened),
+                    ("expand", expanded - loaded),
+                    ("plan", planned - expanded),
+                ],
+            )
         }
     };
     let (engine, _, _, cold) = plan("discover_plan_cold_s").await;

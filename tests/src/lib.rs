@@ -255,6 +255,55 @@ impl Stage for ReadFile {
     }
 }
 
+/// `tag`: writes the `position` and `domain` coordinates of each gathered input, one line each,
+/// so that a stage reading its inputs' coordinates is exercised.
+pub struct Tag(pub Recorder);
+
+impl Stage for Tag {
+    fn kind(&self) -> &'static str {
+        "tag"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn doc(&self) -> &'static str {
+        "test stage: writes its inputs' coordinates"
+    }
+    fn params(&self) -> Vec<ParamSpec> {
+        Vec::new()
+    }
+    fn inputs(&self) -> Vec<InputSpec> {
+        vec![InputSpec {
+            name: "parts",
+            arity: Arity::Many,
+            doc: "anything",
+        }]
+    }
+    fn outputs(&self) -> Vec<OutputSpec> {
+        vec![OutputSpec {
+            name: "out",
+            format: "text",
+            doc: "one line of coordinates per input",
+        }]
+    }
+    fn reads_axes(&self) -> &'static [&'static str] {
+        &["position", "domain"]
+    }
+    fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        self.0.record(ctx.node_id());
+        let lines: Vec<String> = ctx
+            .input("parts")?
+            .iter()
+            .map(|input| {
+                let axes: Vec<String> =
+                    input.axes.iter().map(|(k, v)| format!("{k}={v}")).collect();
+                axes.join(",")
+            })
+            .collect();
+        write_text(ctx, &lines.join("\n"))
+    }
+}
+
 /// The test stage kinds, with `emit` at the given code version (to test version bumps).
 pub struct Versioned<S>(pub S, pub u32);
 
@@ -288,6 +337,7 @@ pub fn test_stages(recorder: &Recorder, emit_version: u32) -> StageRegistry {
     registry.register(Upper(recorder.clone()));
     registry.register(Concat(recorder.clone()));
     registry.register(ReadFile(recorder.clone()));
+    registry.register(Tag(recorder.clone()));
     registry
 }
 

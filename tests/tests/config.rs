@@ -83,7 +83,7 @@ fn wrong_types_are_rejected_with_what_was_expected() {
 
 #[test]
 fn unknown_kinds_and_missing_parameters_and_inputs() {
-    check(&format!("{HEAD}  a:\n    kind: emitt\n"), &["4:11 stages.a.kind: unknown stage kind `emitt`; known kinds: concat, emit, read-file, upper"]);
+    check(&format!("{HEAD}  a:\n    kind: emitt\n"), &["4:11 stages.a.kind: unknown stage kind `emitt`; known kinds: concat, emit, read-file, tag, upper"]);
     check(
         &format!("{HEAD}  a:\n    kind: emit\n"),
         &["3:3 stages.a: missing required parameter `value` of `emit` (what to write)"],
@@ -345,7 +345,7 @@ fn bad_overrides_are_validated_like_the_file_and_named() {
         ),
         (
             &["stages.a.kind=nothing"],
-            &["0:0 stages.a.kind: unknown stage kind `nothing`; known kinds: concat, emit, read-file, upper (stages.a.kind=nothing)"],
+            &["0:0 stages.a.kind: unknown stage kind `nothing`; known kinds: concat, emit, read-file, tag, upper (stages.a.kind=nothing)"],
         ),
     ];
     for (sets, expected) in cases {
@@ -404,7 +404,9 @@ fn swept_data_sources_are_checked_value_by_value() {
     );
     check(
         &with_source(dir.path(), "run{n}\n    discover: true", READ),
-        &[&format!("4:11 data.logs.path: `discover` found nothing matching the pattern under `{d}`")],
+        &[&format!(
+            "4:11 data.logs.path: `discover` found nothing matching the pattern under `{d}`"
+        )],
     );
     check(
         &with_source(dir.path(), "d{domain}\n    discover: true", READ),
@@ -447,7 +449,11 @@ fn swept_axes_meet_stage_sweeps_and_other_sources_consistently() {
     let diagnostics = |yaml: &str| -> Vec<String> {
         match parse_experiment(Path::new("exp.yaml"), yaml, &kinds) {
             Ok(_) => Vec::new(),
-            Err(e) => e.diagnostics.iter().map(|d| format!("{}:{} {}: {}", d.line, d.column, d.key, d.message)).collect(),
+            Err(e) => e
+                .diagnostics
+                .iter()
+                .map(|d| format!("{}:{} {}: {}", d.line, d.column, d.key, d.message))
+                .collect(),
         }
     };
     assert_eq!(
@@ -455,7 +461,10 @@ fn swept_axes_meet_stage_sweeps_and_other_sources_consistently() {
         ["12:23 stages.segments.inputs.synced: input `synced` (data source `a`) and input `labels` are joined on the axis `domain`, but their values differ: [0, 1] against [1]; a join would drop the values one of them lacks"]
     );
     // The same values join; a fixed source joins anything.
-    assert_eq!(diagnostics(&two("d{domain}\n    sweep: { domain: [1, 0] }")), Vec::<String>::new());
+    assert_eq!(
+        diagnostics(&two("d{domain}\n    sweep: { domain: [1, 0] }")),
+        Vec::<String>::new()
+    );
     assert_eq!(diagnostics(&two("d1")), Vec::<String>::new());
     // A list of data sources takes fixed paths only.
     check(
@@ -472,7 +481,11 @@ fn per_axis_parameters_need_a_value_for_every_value_of_their_axis() {
     };
     let source = "d{domain}\n    sweep: { domain: [0, 1] }";
     check(
-        &with_source(dir.path(), source, &stages("{ per: domain, values: { 0: 5, 1: 6 } }")),
+        &with_source(
+            dir.path(),
+            source,
+            &stages("{ per: domain, values: { 0: 5, 1: 6 } }"),
+        ),
         &[],
     );
     check(
@@ -480,7 +493,11 @@ fn per_axis_parameters_need_a_value_for_every_value_of_their_axis() {
         &["15:40 stages.all.params.sleep_ms.values: no value for domain = [1]: every value of the axis needs one"],
     );
     check(
-        &with_source(dir.path(), source, &stages("{ per: imu, values: { 0: 5 } }")),
+        &with_source(
+            dir.path(),
+            source,
+            &stages("{ per: imu, values: { 0: 5 } }"),
+        ),
         &["15:24 stages.all.params.sleep_ms.per: this stage has no axis `imu` (its axes: domain)"],
     );
     check(

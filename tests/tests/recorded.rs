@@ -146,13 +146,24 @@ stages:
     // Adapted from the folders: the lowest position labelled, the two others adapted to; CIDA
     // indexes the positions themselves onto [0, 1].
     let engine = xslider_tests::builtin_engine(&recorded_store).await;
+    let (_, lowest) =
+        xslider_tests::done_node(&engine.registry, "recorded", "segments[domain=-0.4]").await;
+    let lowest_train = lowest
+        .iter()
+        .find(|(n, _)| n == "train_sequences")
+        .unwrap()
+        .1;
     for method in ["ot", "cida"] {
         let node = format!("adapted[method={method}]");
-        let (outputs, metrics) = xslider_tests::done_node(&engine.registry, "recorded", &node).await;
+        let (outputs, metrics) =
+            xslider_tests::done_node(&engine.registry, "recorded", &node).await;
         let metric = |name: &str| metrics.iter().find(|(n, _)| n == name).map(|m| m.1);
         assert_eq!(metric("source_domains"), Some(1.0), "{method}");
         assert_eq!(metric("target_domains"), Some(2.0), "{method}");
         assert_eq!(metric("adapted"), Some(1.0), "{method}");
+        // `labelled: 1` is the lowest position, -0.4 cm: its training split is the labelled one.
+        let labelled = metric("train_sequences").unwrap() + metric("validation_sequences").unwrap();
+        assert_eq!(labelled, lowest_train, "{method}");
         let model = outputs.iter().find(|o| o.name == "model").unwrap();
         let (card, _, _) = xslider_stages::learn::load_model(
             &engine.store.object_path(&model.hash),
@@ -172,7 +183,9 @@ stages:
             let (_, metrics) =
                 xslider_tests::done_node(&engine.registry, "recorded", &evaluate).await;
             assert!(
-                metrics.iter().any(|(n, v)| n == "final_distance_m.p90" && v.is_finite()),
+                metrics
+                    .iter()
+                    .any(|(n, v)| n == "final_distance_m.p90" && v.is_finite()),
                 "{evaluate}"
             );
         }

@@ -453,3 +453,60 @@ fn a_node_job_whose_upstream_is_not_done_refuses_and_records_nothing() {
         "nothing ran, nothing was recorded"
     );
 }
+
+#[tokio::test]
+async fn a_swept_data_source_runs_through_slurm_as_it_runs_here() {
+    if !slurm_cluster() {
+        return;
+    }
+    let experiment = "
+experiment: rig
+data:
+  logs:
+    path: rig/imu{imu}.txt
+    discover: true
+stages:
+  read:
+    kind: read-file
+    inputs: { source: data.logs }
+  tags:
+    kind: tag
+    inputs:
+      parts: { from: read, gather: [imu] }
+";
+    let batch = Batch::new(experiment);
+    let local = Harness::new();
+    for harness in [&batch.harness, &local] {
+        std::fs::create_dir_all(harness.path("rig")).unwrap();
+        for imu in 1..=3 {
+            std::fs::write(harness.path(&format!("rig/imu{imu}.txt")), format!("{imu}")).unwrap();
+        }
+    }
+    // Each node job discovers the folders again and runs its own node of them.
+    assert_eq!(batch.submit().await, 4);
+    let outcome = batch.watch().await;
+    assert_eq!(
+        (outcome.done, outcome.failed.len(), outcome.skipped),
+        (4, 0, 0),
+        "{:?}",
+        outcome.failed.first()
+    );
+    let local_file = local.write("exp.yaml", experiment);
+    assert_eq!(local.run(&local_file).await.exit_code(), 0);
+    let hashes = |store: PathBuf| async move {
+        let engine = Engine::open(&store, test_stages(&Recorder::default(), 1))
+            .await
+            .unwrap();
+        let mut hashes = Vec::new();
+        for node in ["read[imu=1]", "read[imu=2]", "read[imu=3]", "tags"] {
+            let (outputs, _) = xslider_tests::done_node(&engine.registry, "rig", node).await;
+            hashes.push(outputs[0].hash.to_string());
+        }
+        engine.registry.close().await;
+        hashes
+    };
+    assert_eq!(
+        hashes(batch.harness.store()).await,
+        hashes(local.store()).await
+    );
+}

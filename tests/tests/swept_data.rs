@@ -145,10 +145,9 @@ async fn a_new_folder_adds_nodes_and_a_changed_file_reruns_only_what_reads_it() 
 }
 
 #[tokio::test]
-async fn listed_values_are_numbers_in_order_and_coordinates_are_in_the_key() {
+async fn listed_values_are_numbers_in_order_and_coordinates_are_keyed_where_read() {
     let h = Harness::new();
-    // Slider positions in cm: the same bytes in two folders still make two nodes, because a
-    // stage may read the coordinate (a domain index) and the key holds it.
+    // Slider positions in cm; two folders hold the same bytes.
     for (position, text) in [("-0.4", "same"), ("0.6", "same"), ("10.6", "far")] {
         write(&h.path(&format!("pos{position}/log.txt")), text);
     }
@@ -167,6 +166,10 @@ stages:
     kind: concat
     inputs:
       parts: { from: read, gather: [position] }
+  tags:
+    kind: tag
+    inputs:
+      parts: { from: read, gather: [position] }
 ",
     );
     let (engine, _, dag) = h.load(&file).await;
@@ -179,34 +182,55 @@ stages:
         .collect();
     assert_eq!(
         read,
-        ["read[position=-0.4]", "read[position=0.6]", "read[position=10.6]"]
+        [
+            "read[position=-0.4]",
+            "read[position=0.6]",
+            "read[position=10.6]"
+        ]
     );
     assert_eq!(h.run(&file).await.exit_code(), 0);
+    // `read-file` reads no coordinate, so the two folders of the same bytes are one key, done
+    // once; the gatherers run once each.
     let ran = h.recorder.take();
     assert_eq!(ran.len(), 4, "{ran:?}");
     let engine = h.engine().await;
-    let (outputs, _) = xslider_tests::done_node(&engine.registry, "pos", "all").await;
-    let all = std::fs::read_to_string(engine.store.object_path(&outputs[0].hash)).unwrap();
+    let text = |node: &str| {
+        let registry = &engine.registry;
+        let store = &engine.store;
+        let node = node.to_owned();
+        async move {
+            let (outputs, _) = xslider_tests::done_node(registry, "pos", &node).await;
+            std::fs::read_to_string(store.object_path(&outputs[0].hash)).unwrap()
+        }
+    };
     // Numerically ordered: -0.4 < 0.6 < 10.6 (as text, "10.6" would sort before "0.6").
-    assert_eq!(all, "same+same+far");
+    assert_eq!(text("all").await, "same+same+far");
+    assert_eq!(
+        text("tags").await,
+        "position=-0.4\nposition=0.6\nposition=10.6"
+    );
     engine.registry.close().await;
 
-    // The same bytes at another coordinate is another input: renaming the folder 0.6 to 1.6
-    // re-runs the gatherer, naming why.
+    // The same bytes at another coordinate: renaming the folder 0.6 to 1.6 leaves what reads
+    // only bytes cached and re-runs the stage that reads the coordinate, saying why.
     std::fs::rename(h.path("pos0.6"), h.path("pos1.6")).unwrap();
     let moved = std::fs::read_to_string(&file)
         .unwrap()
         .replace("[10.6, -0.4, 0.6]", "[10.6, -0.4, 1.6]");
     std::fs::write(&file, moved).unwrap();
     let lines = h.plan_lines(&file).await;
+    for cached in ["read[position=1.6]", "read[position=-0.4]", "all"] {
+        assert!(
+            lines.iter().any(|l| l == &format!("Cached {cached}: ")),
+            "{cached}: {lines:?}"
+        );
+    }
     assert!(
-        lines.iter().any(|l| l.starts_with("Run read[position=1.6]")),
+        lines.contains(&"Run tags: input `parts` is bound at other coordinates".to_owned()),
         "{lines:?}"
     );
-    assert!(
-        lines.iter().any(|l| l.starts_with("Cached read[position=-0.4]")),
-        "{lines:?}"
-    );
+    assert_eq!(h.run(&file).await.exit_code(), 0);
+    assert_eq!(h.recorder.take(), ["tags"]);
 }
 
 #[tokio::test]

@@ -14,7 +14,11 @@ const DURATION_S: f64 = 240.0;
 
 /// (domain, x forward, y left, yaw of the axes) of each IMU, relative to the rear axle whose
 /// positions the pose log gives. The third is mounted sideways.
-const IMUS: [(u32, f64, f64, f64); 3] = [(1, 0.3, 0.0, 0.0), (2, -0.5, 0.4, 0.0), (3, 1.2, -0.3, PI / 2.0)];
+const IMUS: [(u32, f64, f64, f64); 3] = [
+    (1, 0.3, 0.0, 0.0),
+    (2, -0.5, 0.4, 0.0),
+    (3, 1.2, -0.3, PI / 2.0),
+];
 
 /// A mission's speed (m/s) and steering (rad) as functions of time.
 struct Mission {
@@ -25,8 +29,18 @@ struct Mission {
 }
 
 const MISSIONS: [Mission; 2] = [
-    Mission { name: "city", cruise: 3.0, steer: 0.3, period_s: 25.0 },
-    Mission { name: "loop", cruise: 6.0, steer: 0.12, period_s: 60.0 },
+    Mission {
+        name: "city",
+        cruise: 3.0,
+        steer: 0.3,
+        period_s: 25.0,
+    },
+    Mission {
+        name: "loop",
+        cruise: 6.0,
+        steer: 0.12,
+        period_s: 60.0,
+    },
 ];
 
 impl Mission {
@@ -88,7 +102,13 @@ fn write_log(dir: &Path, mission: &Mission, imu: (u32, f64, f64, f64), seed: u64
             imu_csv.push('\n');
         }
         if step % 100 == 0 {
-            writeln!(pose_csv, "{t:.3},{:.4},{:.4}", x + 0.01 * noise.normal(), y + 0.01 * noise.normal()).unwrap();
+            writeln!(
+                pose_csv,
+                "{t:.3},{:.4},{:.4}",
+                x + 0.01 * noise.normal(),
+                y + 0.01 * noise.normal()
+            )
+            .unwrap();
         }
         let tm = t + 0.5 * dt;
         let hm = heading + 0.5 * dt * mission.yaw_rate(t);
@@ -101,7 +121,10 @@ fn write_log(dir: &Path, mission: &Mission, imu: (u32, f64, f64, f64), seed: u64
 }
 
 fn per_domain(values: impl Fn(&(u32, f64, f64, f64)) -> f64) -> String {
-    let pairs: Vec<String> = IMUS.iter().map(|i| format!("{}: {}", i.0, values(i))).collect();
+    let pairs: Vec<String> = IMUS
+        .iter()
+        .map(|i| format!("{}: {}", i.0, values(i)))
+        .collect();
     format!("{{ per: domain, values: {{ {} }} }}", pairs.join(", "))
 }
 
@@ -201,7 +224,11 @@ async fn three_imus_on_one_car_are_domains_with_their_own_lever_arms() {
 
     // Each IMU's import carries its own mounting: the lever arm and axes its labels use.
     for (domain, x_m, y_m, yaw) in IMUS {
-        let missions: &[&str] = if domain == 3 { &["city"] } else { &["city", "loop"] };
+        let missions: &[&str] = if domain == 3 {
+            &["city"]
+        } else {
+            &["city", "loop"]
+        };
         for mission in missions {
             let node = format!("import[domain={domain},mission={mission}]");
             let (outputs, _) = xslider_tests::done_node(&engine.registry, "car", &node).await;
@@ -212,7 +239,11 @@ async fn three_imus_on_one_car_are_domains_with_their_own_lever_arms() {
             .unwrap();
             let imu1 = &manifest["imus"]["imu1"];
             assert_eq!(
-                (imu1["x_m"].as_f64(), imu1["y_m"].as_f64(), imu1["yaw_rad"].as_f64()),
+                (
+                    imu1["x_m"].as_f64(),
+                    imu1["y_m"].as_f64(),
+                    imu1["yaw_rad"].as_f64()
+                ),
                 (Some(x_m), Some(y_m), Some(yaw)),
                 "{node}"
             );
@@ -241,7 +272,8 @@ async fn three_imus_on_one_car_are_domains_with_their_own_lever_arms() {
         assert_eq!(metric("adapted"), Some(1.0), "{method}");
         for (domain, missions) in [(1, 2), (2, 2), (3, 1)] {
             for mission in ["city", "loop"].iter().take(missions) {
-                let evaluate = format!("evaluate-adapted[domain={domain},method={method},mission={mission}]");
+                let evaluate =
+                    format!("evaluate-adapted[domain={domain},method={method},mission={mission}]");
                 xslider_tests::done_node(&engine.registry, "car", &evaluate).await;
             }
         }

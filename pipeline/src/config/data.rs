@@ -111,6 +111,27 @@ impl Pattern {
         })
     }
 
+    /// A relative pattern below `dir`, whose components are literal.
+    fn under(self, dir: &Path) -> Pattern {
+        if self.absolute {
+            return self;
+        }
+        let mut components: Vec<Vec<Piece>> = dir
+            .components()
+            .filter_map(|c| match c {
+                std::path::Component::Normal(name) => {
+                    Some(vec![Piece::Text(name.to_string_lossy().into_owned())])
+                }
+                _ => None,
+            })
+            .collect();
+        components.extend(self.components);
+        Pattern {
+            components,
+            absolute: dir.is_absolute(),
+        }
+    }
+
     fn axes(&self) -> BTreeSet<String> {
         self.components
             .iter()
@@ -159,16 +180,12 @@ fn match_component(
     name: &str,
     bound: &BTreeMap<String, String>,
 ) -> Option<BTreeMap<String, String>> {
-    fn go(
-        pieces: &[Piece],
-        name: &str,
-        bound: &mut BTreeMap<String, String>,
-    ) -> bool {
+    fn go(pieces: &[Piece], name: &str, bound: &mut BTreeMap<String, String>) -> bool {
         match pieces.split_first() {
             None => name.is_empty(),
-            Some((Piece::Text(t), rest)) => {
-                name.strip_prefix(t.as_str()).is_some_and(|tail| go(rest, tail, bound))
-            }
+            Some((Piece::Text(t), rest)) => name
+                .strip_prefix(t.as_str())
+                .is_some_and(|tail| go(rest, tail, bound)),
             Some((Piece::Axis(axis), rest)) => {
                 if let Some(value) = bound.get(axis).cloned() {
                     return name
@@ -278,8 +295,9 @@ pub(super) fn lower_data_source(
     let base_dir = std::fs::canonicalize(base_dir).unwrap_or_else(|_| base_dir.to_path_buf());
     let joined = base_dir.join(&raw.path);
     let pattern_text = joined.to_string_lossy().into_owned();
-    let pattern = match Pattern::parse(&pattern_text) {
-        Ok(p) => p,
+    // Only the path as written holds placeholders; the directory of the file is taken as it is.
+    let pattern = match Pattern::parse(&raw.path) {
+        Ok(p) => p.under(&base_dir),
         Err(message) => {
             lw.value_error(&at_path, message);
             return None;
@@ -316,10 +334,7 @@ pub(super) fn lower_data_source(
                 Vec::new(),
             )),
             Err(e) => {
-                lw.value_error(
-                    &at_path,
-                    format!("cannot open `{}`: {e}", joined.display()),
-                );
+                lw.value_error(&at_path, format!("cannot open `{}`: {e}", joined.display()));
                 None
             }
         };
@@ -327,7 +342,9 @@ pub(super) fn lower_data_source(
     if axes.contains(SEED_AXIS) {
         lw.value_error(
             &at_path,
-            format!("`{{{SEED_AXIS}}}` is the axis of the model seed; name the placeholder otherwise"),
+            format!(
+                "`{{{SEED_AXIS}}}` is the axis of the model seed; name the placeholder otherwise"
+            ),
         );
         return None;
     }
@@ -397,9 +414,7 @@ fn listed(
                     ParamValue::Int(n.as_i64().expect("checked"))
                 }
                 Value::Number(n) => ParamValue::Float(n.as_f64().unwrap_or(f64::NAN)),
-                Value::String(s) if !s.is_empty() && !s.contains('/') => {
-                    ParamValue::Str(s.clone())
-                }
+                Value::String(s) if !s.is_empty() && !s.contains('/') => ParamValue::Str(s.clone()),
                 other => {
                     lw.value_error(
                         &[&at[..], &[index.as_str()]].concat(),
@@ -493,7 +508,8 @@ fn discover(
         return None;
     }
     // Partial matches: the directory reached and the placeholders bound on the way.
-    let mut frontier: Vec<(PathBuf, BTreeMap<String, String>)> = vec![(root.clone(), BTreeMap::new())];
+    let mut frontier: Vec<(PathBuf, BTreeMap<String, String>)> =
+        vec![(root.clone(), BTreeMap::new())];
     let mut unmatched = Vec::new();
     let last = pattern.components.len() - 1;
     for (i, component) in pattern.components.iter().enumerate().skip(first) {
@@ -665,6 +681,17 @@ mod tests {
     }
 
     #[test]
+    fn the_directory_of_the_file_is_taken_literally() {
+        let p = Pattern::parse("d{x}/log")
+            .unwrap()
+            .under(Path::new("/home/{me}"));
+        assert_eq!(p.axes().into_iter().collect::<Vec<_>>(), ["x"]);
+        assert_eq!(p.fixed_root(), (PathBuf::from("/home/{me}"), 2));
+        let texts = BTreeMap::from([("x".to_owned(), "3".to_owned())]);
+        assert_eq!(p.fill(&texts), PathBuf::from("/home/{me}/d3/log"));
+    }
+
+    #[test]
     fn texts_become_typed_values() {
         assert_eq!(value_of_text("3"), ParamValue::Int(3));
         assert_eq!(value_of_text("-2"), ParamValue::Int(-2));
@@ -677,13 +704,19 @@ mod tests {
         assert_eq!(mixed, [ParamValue::Float(1.0), ParamValue::Float(0.5)]);
         let mut mixed = vec![ParamValue::Int(1), ParamValue::Str("a".into())];
         let message = unify(&mut mixed).unwrap_err();
-        assert!(message.contains("numbers (`1`) and strings (`a`)"), "{message}");
+        assert!(
+            message.contains("numbers (`1`) and strings (`a`)"),
+            "{message}"
+        );
     }
 
     #[test]
     fn values_order_numerically() {
         let mut v = vec![ParamValue::Int(10), ParamValue::Int(2), ParamValue::Int(-1)];
         v.sort_by(compare_values);
-        assert_eq!(v, [ParamValue::Int(-1), ParamValue::Int(2), ParamValue::Int(10)]);
+        assert_eq!(
+            v,
+            [ParamValue::Int(-1), ParamValue::Int(2), ParamValue::Int(10)]
+        );
     }
 }

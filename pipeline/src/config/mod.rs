@@ -534,7 +534,9 @@ fn lower_stage(
         };
         if let Value::Mapping(map) = value {
             if map.contains_key("per") {
-                if let Some(table) = lower_per_axis(lw, &["stages", name, "params", param], map, spec) {
+                if let Some(table) =
+                    lower_per_axis(lw, &["stages", name, "params", param], map, spec)
+                {
                     per_axis.insert(param.clone(), table);
                 }
                 continue;
@@ -734,7 +736,13 @@ fn lower_per_axis(
                         Value::Number(n) => ParamValue::Float(n.as_f64().unwrap_or(f64::NAN)),
                         Value::String(s) => ParamValue::Str(s.clone()),
                         other => {
-                            lw.value_error(&at, format!("expected axis values as keys, found {}", describe_yaml(other)));
+                            lw.value_error(
+                                &at,
+                                format!(
+                                    "expected axis values as keys, found {}",
+                                    describe_yaml(other)
+                                ),
+                            );
                             ok = false;
                             continue;
                         }
@@ -754,17 +762,29 @@ fn lower_per_axis(
                 ok = false;
             }
             ("values", other) => {
-                lw.value_error(&at, format!("expected a mapping of axis values to parameter values, found {}", describe_yaml(other)));
+                lw.value_error(
+                    &at,
+                    format!(
+                        "expected a mapping of axis values to parameter values, found {}",
+                        describe_yaml(other)
+                    ),
+                );
                 ok = false;
             }
             _ => {
-                lw.key_error(&at, "unknown key of a per-axis parameter; expected `per` and `values`");
+                lw.key_error(
+                    &at,
+                    "unknown key of a per-axis parameter; expected `per` and `values`",
+                );
                 ok = false;
             }
         }
     }
     if !map.contains_key("values") {
-        lw.value_error(path, "missing `values`: the parameter's value for each value of the axis");
+        lw.value_error(
+            path,
+            "missing `values`: the parameter's value for each value of the axis",
+        );
         ok = false;
     }
     match (axis, ok) {
@@ -1078,7 +1098,10 @@ fn check_axes(
                 Gather::Nothing => upstream_axes.into_iter().collect(),
                 Gather::All => {
                     if upstream_axes.is_empty() && matches!(binding.source, Source::Data(_)) {
-                        lw.value_error(&at, "a data source with a fixed path has no axes to gather");
+                        lw.value_error(
+                            &at,
+                            "a data source with a fixed path has no axes to gather",
+                        );
                     }
                     Vec::new()
                 }
@@ -1155,7 +1178,11 @@ fn check_axes(
                     format!(
                         "this stage has no axis `{}` (its axes: {})",
                         per.axis,
-                        if known.is_empty() { "none".into() } else { known.join(", ") }
+                        if known.is_empty() {
+                            "none".into()
+                        } else {
+                            known.join(", ")
+                        }
                     ),
                 );
                 continue;
