@@ -89,13 +89,22 @@ pub async fn replay(
     let (connected, mut connection) = tokio::sync::watch::channel(Ok::<bool, String>(false));
     let _poller = AbortOnDrop(tokio::spawn(async move {
         let mut count = 0u64;
+        // What was unacknowledged when the connection broke. rumqttc sends it again only when
+        // the broker still has this client's session; a broker that comes back without it (a
+        // restart that lost it, a clean session) would have it dropped, so it goes again here:
+        // at least once is QoS 1's promise, and the recorder counts duplicates.
+        let mut unacknowledged = std::collections::VecDeque::new();
         loop {
             match eventloop.poll().await {
                 Ok(Event::Incoming(Packet::PubAck(_))) => {
                     count += 1;
                     let _ = acks.send(count);
                 }
-                Ok(Event::Incoming(Packet::ConnAck(_))) => {
+                Ok(Event::Incoming(Packet::ConnAck(ack))) => {
+                    if !ack.session_present {
+                        eventloop.pending.extend(unacknowledged.drain(..));
+                    }
+                    unacknowledged.clear();
                     let _ = connected.send(Ok(true));
                 }
                 Ok(_) => {}
@@ -105,6 +114,9 @@ pub async fn replay(
                     return;
                 }
                 Err(e) => {
+                    if !eventloop.pending.is_empty() {
+                        unacknowledged = eventloop.pending.clone();
+                    }
                     tracing::warn!("replay connection: {e}; reconnecting");
                     tokio::time::sleep(Duration::from_millis(200)).await;
                 }

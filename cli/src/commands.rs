@@ -144,7 +144,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             json,
         } => report(&place, &experiment, &set, out.as_deref(), json).await,
         Command::Gc { dry_run, json } => gc(&place, dry_run, json).await,
-        Command::Stages { json } => stages(json),
+        Command::Stages { json, .. } => stages(json),
         Command::Sinkhorn {
             x,
             y,
@@ -156,6 +156,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             f32_costs,
             scaling,
             json,
+            ..
         } => crate::sinkhorn::run(&crate::sinkhorn::SinkhornArgs {
             x: &x,
             y: &y,
@@ -196,12 +197,14 @@ pub async fn dispatch(cli: Cli) -> i32 {
             out,
             duration,
             json,
+            ..
         } => crate::acquire::record(&link, &manifest, &out, duration, json).await,
         Command::Replay {
             session,
             link,
             speed,
             json,
+            ..
         } => crate::acquire::replay(&session, &link, &speed, json).await,
         Command::Simulate {
             out,
@@ -211,6 +214,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             seed,
             uncompressed,
             json,
+            ..
         } => simulate(
             &out,
             &scale,

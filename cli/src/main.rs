@@ -63,6 +63,17 @@ pub struct SlurmArgs {
     pub slurm_max_array_size: usize,
 }
 
+/// The global `--store` and `--registry` declared again, hidden, in the commands that use
+/// neither, so that their `--help` does not list options that mean nothing to them (a local
+/// argument of the same name takes the global's place there).
+#[derive(clap::Args, Clone, Default)]
+pub struct NoStore {
+    #[arg(long, hide = true)]
+    store: Option<PathBuf>,
+    #[arg(long, hide = true)]
+    registry: Option<String>,
+}
+
 /// How `record` and `replay` reach the broker.
 #[derive(clap::Args, Clone)]
 pub struct BrokerArgs {
@@ -233,6 +244,8 @@ enum Command {
     /// XSLIDER_MQTT_PASSWORD and is written nowhere; `mqtts://` with --ca-file for TLS.
     Record {
         #[command(flatten)]
+        no_store: NoStore,
+        #[command(flatten)]
         link: BrokerArgs,
         /// The session's manifest (docs/recording-format.md); its `session_id` names the files.
         #[arg(long)]
@@ -248,6 +261,8 @@ enum Command {
     },
     /// Publish a recorded or simulated session into a broker as its sensors would.
     Replay {
+        #[command(flatten)]
+        no_store: NoStore,
         session: PathBuf,
         #[command(flatten)]
         link: BrokerArgs,
@@ -260,6 +275,8 @@ enum Command {
     /// Simulate xSlider sessions in the raw recording format (docs/recording-format.md), one
     /// folder per domain (`OUT/domain3/`), as a campaign that a swept data source reads.
     Simulate {
+        #[command(flatten)]
+        no_store: NoStore,
         /// Where the per-domain folders of session files and manifests go.
         #[arg(long)]
         out: PathBuf,
@@ -284,6 +301,8 @@ enum Command {
     /// `sinkhorn` the debiased Sinkhorn divergence with its gradient (n = m = 512, d = 66);
     /// `training` trains it on a device and on the CPU and compares the loss curves.
     Bench {
+        #[command(flatten)]
+        no_store: NoStore,
         #[arg(value_enum)]
         what: BenchTarget,
         /// cpu (burn's flex backend) or, in a build with --features tch, libtorch /
@@ -310,6 +329,8 @@ enum Command {
     /// with the squared Euclidean cost and uniform weights, as POT's `ot.solve` and
     /// `ot.sinkhorn2` define them. Exits 3 where a solve did not converge.
     Sinkhorn {
+        #[command(flatten)]
+        no_store: NoStore,
         x: PathBuf,
         y: PathBuf,
         /// The entropic regularisation, in the cost's units (with --relative: times the mean cost).
@@ -337,6 +358,8 @@ enum Command {
     },
     /// List the stage kinds with their parameters, inputs and outputs.
     Stages {
+        #[command(flatten)]
+        no_store: NoStore,
         #[arg(long)]
         json: bool,
     },

@@ -463,6 +463,30 @@ async fn a_broker_restart_mid_recording_reconnects_and_the_file_stays_whole() {
     );
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_broker_killed_mid_replay_and_restarted_gets_what_was_in_flight_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(mut broker) = Mosquitto::start(dir.path(), "allow_anonymous true") else {
+        return;
+    };
+    // About 100,000 messages: seconds at full speed, so that the kill lands mid-replay with
+    // messages in flight.
+    let (session, _) = simulated(&dir.path().join("sim"), 4, 600.0);
+    let options = replay_options(broker.broker());
+    let task = tokio::spawn(async move { replay(&session, &options).await });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    if task.is_finished() {
+        panic!("the replay ended before the kill: {:?}", task.await.unwrap().map(|o| o.acknowledged));
+    }
+    broker.stop(); // SIGKILL
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    broker.launch().unwrap();
+    let replayed = task.await.unwrap().unwrap_or_else(|e| panic!("{e}"));
+    let published: u64 = replayed.published.values().sum();
+    assert!(published > 90_000, "{published}");
+    assert_eq!(replayed.acknowledged, published);
+}
+
 /// A certificate authority and a broker certificate for `localhost` and 127.0.0.1, made with
 /// openssl in `dir`: (ca.crt, server.crt, server.key).
 fn certificates(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
