@@ -608,36 +608,6 @@ async fn a_session_goes_over_tls_with_the_brokers_ca() {
     assert_eq!(outcome.connections, 1);
 }
 
-/// Not a test of its own: the recorder process that the SIGKILL test starts (and kills), run as
-/// this test binary with `--ignored --exact recorder_process`.
-#[tokio::test]
-#[ignore]
-async fn recorder_process() {
-    let Ok(spec) = std::env::var("XSLIDER_TEST_RECORDER") else {
-        return;
-    };
-    let (port, manifest, out) = {
-        let mut parts = spec.splitn(3, '|');
-        (
-            parts.next().unwrap().parse::<u16>().unwrap(),
-            PathBuf::from(parts.next().unwrap()),
-            PathBuf::from(parts.next().unwrap()),
-        )
-    };
-    let manifest: Manifest = serde_json::from_slice(&std::fs::read(manifest).unwrap()).unwrap();
-    let broker = Broker::parse(&format!("mqtt://127.0.0.1:{port}")).unwrap();
-    let mut options = recorder_options(broker, &out, manifest, Credentials::default());
-    options.flush_every = Duration::from_secs(1);
-    let ready = out.join("subscribed");
-    record(&options, std::future::pending(), |live| {
-        if live.subscribed {
-            let _ = std::fs::write(&ready, b"");
-        }
-    })
-    .await
-    .unwrap();
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_recorder_killed_with_sigkill_leaves_a_file_ingestible_up_to_its_last_flush() {
     let dir = tempfile::tempdir().unwrap();
@@ -651,17 +621,11 @@ async fn a_recorder_killed_with_sigkill_leaves_a_file_ingestible_up_to_its_last_
         .join(xslider_recording::manifest_file_name(&manifest.session_id));
     let out = dir.path().join("rec");
     std::fs::create_dir_all(&out).unwrap();
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--ignored", "--exact", "recorder_process", "--nocapture"])
-        .env(
-            "XSLIDER_TEST_RECORDER",
-            format!(
-                "{}|{}|{}",
-                broker.port,
-                manifest_path.display(),
-                out.display()
-            ),
-        )
+    let mut child = Command::new(env!("CARGO_BIN_EXE_xslider-test-recorder"))
+        .arg(broker.port.to_string())
+        .arg(&manifest_path)
+        .arg(&out)
+        .arg(unique("recorder"))
         .stdout(std::process::Stdio::null())
         .spawn()
         .unwrap();
