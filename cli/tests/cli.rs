@@ -876,7 +876,9 @@ fn plan_and_dag_show_what_a_swept_source_found_and_what_did_not_match() {
 fn help_lists_the_store_and_registry_only_where_they_mean_something() {
     let dir = tempfile::tempdir().unwrap();
     let store = dir.path().join("store");
-    for command in ["simulate", "record", "replay", "sinkhorn", "bench", "stages"] {
+    for command in [
+        "simulate", "record", "replay", "sinkhorn", "bench", "stages",
+    ] {
         let help = stdout(&xslider(&store, &[command, "--help"]));
         assert!(help.contains("Usage:"), "{command}: {help}");
         for option in ["--store", "--registry"] {
@@ -885,13 +887,26 @@ fn help_lists_the_store_and_registry_only_where_they_mean_something() {
     }
     for command in ["run", "plan", "status", "report"] {
         let help = stdout(&xslider(&store, &[command, "--help"]));
-        assert!(help.contains("--store") && help.contains("--registry"), "{command}:\n{help}");
+        assert!(
+            help.contains("--store") && help.contains("--registry"),
+            "{command}:\n{help}"
+        );
     }
     // Written anywhere, they are still accepted (and mean nothing there).
     let out = dir.path().join("sim");
     let sim = xslider(
         &store,
-        &["simulate", "--store", store.to_str().unwrap(), "--out", out.to_str().unwrap(), "--domains", "1", "--duration-s", "5"],
+        &[
+            "simulate",
+            "--store",
+            store.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--domains",
+            "1",
+            "--duration-s",
+            "5",
+        ],
     );
     assert_eq!(sim.status.code(), Some(0), "{}", stderr(&sim));
 }

@@ -29,6 +29,6 @@ pub use key::{DirtyReason, KeyPreimage};
 pub use params::{ParamSpec, ParamType, ParamValue, Params};
 pub use run::{FaultHook, FaultPoint, OnFailure, RunEvent, RunOptions, RunSummary};
 pub use stage::{
-    Arity, InputArtifacts, InputSpec, OutputSpec, Resources, Stage, StageContext, StageError,
-    StageErrorKind, StageRegistry,
+    Arity, ErrorClass, InputArtifacts, InputSpec, OutputSpec, Resources, Stage, StageContext,
+    StageError, StageErrorKind, StageRegistry,
 };

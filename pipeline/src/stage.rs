@@ -356,10 +356,38 @@ impl StageError {
     }
 }
 
-impl<E: std::error::Error + Send + Sync + 'static> From<E> for StageError {
+/// How an error is filed when `?` turns it into a [`StageError`]: each error type says which
+/// of its cases are bad input, failures or cancellation.
+pub trait ErrorClass {
+    fn class(&self) -> StageErrorKind;
+}
+
+/// Writing or reading files and the store fails for reasons of the machine, not the input: a
+/// stage that knows an input file is at fault says so with its own error.
+impl ErrorClass for std::io::Error {
+    fn class(&self) -> StageErrorKind {
+        StageErrorKind::Failed
+    }
+}
+
+/// JSON the engine or a stage wrote and reads back; a stage reading a user's JSON files a bad
+/// one as bad input with its own error.
+impl ErrorClass for serde_json::Error {
+    fn class(&self) -> StageErrorKind {
+        StageErrorKind::Failed
+    }
+}
+
+impl ErrorClass for xslider_store::StoreError {
+    fn class(&self) -> StageErrorKind {
+        StageErrorKind::Failed
+    }
+}
+
+impl<E: std::error::Error + ErrorClass + Send + Sync + 'static> From<E> for StageError {
     fn from(error: E) -> StageError {
         StageError {
-            kind: StageErrorKind::Failed,
+            kind: error.class(),
             source: Box::new(error),
         }
     }

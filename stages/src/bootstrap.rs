@@ -95,8 +95,7 @@ impl Stage for BootstrapMean {
         let values = numeric_column(
             &read_table(ctx.single_input("table")?.path("table")?)?,
             &column,
-        )
-        .map_err(StagesError::into_stage_error)?;
+        )?;
         let finite: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
         if finite.is_empty() {
             return Err(StageError::bad_input(format!(
@@ -173,13 +172,11 @@ impl Stage for SeedSummary {
                 path: path.to_path_buf(),
                 source,
             })?;
-            let estimate: BootstrapEstimate = serde_json::from_slice(&text).map_err(|e| {
-                StagesError::BadFile {
+            let estimate: BootstrapEstimate =
+                serde_json::from_slice(&text).map_err(|e| StagesError::BadFile {
                     path: path.to_path_buf(),
                     message: format!("not a bootstrap estimate: {e}"),
-                }
-                .into_stage_error()
-            })?;
+                })?;
             estimates.push((input.source.clone(), estimate));
         }
         let expected = ctx.int("expected_seeds")? as usize;

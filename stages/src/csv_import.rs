@@ -277,8 +277,7 @@ impl Stage for CsvImport {
                 )))
             }
         };
-        let (batch, report) = import_csv(&path, delimiter, &ctx.strings("columns")?)
-            .map_err(StagesError::into_stage_error)?;
+        let (batch, report) = import_csv(&path, delimiter, &ctx.strings("columns")?)?;
         tracing::info!(
             rows = batch.num_rows(),
             columns = batch.num_columns(),

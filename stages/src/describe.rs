@@ -114,9 +114,7 @@ impl Stage for Describe {
         let mut summaries = Vec::new();
         for (i, name) in names.iter().enumerate() {
             ctx.check_cancelled()?;
-            let summary = summarise(
-                &numeric_column(&batch, name).map_err(crate::StagesError::into_stage_error)?,
-            );
+            let summary = summarise(&numeric_column(&batch, name)?);
             ctx.metric(
                 &format!("{name}.mean"),
                 if summary.mean.is_finite() {

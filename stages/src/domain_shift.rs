@@ -231,8 +231,7 @@ fn read_acceleration(
 ) -> Result<Acceleration, StageError> {
     let mut out: Acceleration = Default::default();
     for (axis, column) in ["acc_x", "acc_y", "acc_z"].iter().zip(out.iter_mut()) {
-        let values = numeric_column(synced, &format!("{imu}_{axis}"))
-            .map_err(StagesError::into_stage_error)?;
+        let values = numeric_column(synced, &format!("{imu}_{axis}"))?;
         *column = values
             .iter()
             .zip(valid)
@@ -250,7 +249,7 @@ fn read_manifest(path: &std::path::Path) -> Result<Manifest, StageError> {
             path: path.to_path_buf(),
             message: e.to_string(),
         }
-        .into_stage_error()
+        .into()
     })
 }
 
@@ -355,9 +354,8 @@ impl Stage for DomainShift {
                 wanted.extend(["acc_x", "acc_y", "acc_z"].map(|a| format!("{chip}_{a}")));
             }
             let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
-            let synced = read_table_columns(input.path("synced")?, &wanted)
-                .map_err(StagesError::into_stage_error)?;
-            let valid = valid_column(&synced).map_err(StagesError::into_stage_error)?;
+            let synced = read_table_columns(input.path("synced")?, &wanted)?;
+            let valid = valid_column(&synced)?;
             let manifest = match input.path("manifest") {
                 Ok(path) => Some(read_manifest(path)?),
                 Err(_) => None,

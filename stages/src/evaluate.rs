@@ -262,7 +262,7 @@ impl Stage for Evaluate {
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let predictions = read_table(ctx.single_input("predictions")?.path("predictions")?)?;
         let test = read_table(ctx.single_input("segments")?.path("test")?)?;
-        let bad = |e: StagesError| e.into_stage_error();
+        let bad = |e: StagesError| StageError::from(e);
         let (truth_ids, pred_ids) = (
             int32_column(&test, "sequence").map_err(bad)?,
             int32_column(&predictions, "sequence").map_err(bad)?,

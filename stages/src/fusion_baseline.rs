@@ -89,7 +89,7 @@ impl Stage for FusionBaseline {
         }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
-        let bad = |e: StagesError| e.into_stage_error();
+        let bad = |e: StagesError| StageError::from(e);
         let fusion = match ctx.string("imu")? {
             "imu1" => "fusion1",
             _ => "fusion2",

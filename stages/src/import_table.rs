@@ -281,15 +281,12 @@ impl Stage for ImportTable {
                 StagesError::BadColumn { column, message } => StagesError::BadFile {
                     path: path.clone(),
                     message: format!("column `{column}`: {message}"),
-                }
-                .into_stage_error(),
-                other => other.into_stage_error(),
+                },
+                other => other,
             }
         };
-        let (imu_batch, _) =
-            import_csv(&imu_path, b',', &[]).map_err(StagesError::into_stage_error)?;
-        let (pose_batch, _) =
-            import_csv(&pose_path, b',', &[]).map_err(StagesError::into_stage_error)?;
+        let (imu_batch, _) = import_csv(&imu_path, b',', &[])?;
+        let (pose_batch, _) = import_csv(&pose_path, b',', &[])?;
         let units = Units {
             acceleration: ctx.string("acc_unit")?.to_owned(),
             angular_rate: ctx.string("gyr_unit")?.to_owned(),
@@ -439,12 +436,9 @@ impl Stage for ImportTable {
                     ctx.float("course_window_s")?,
                     ctx.float("course_min_speed_m_s")?,
                 )
-                .map_err(|message| {
-                    StagesError::BadFile {
-                        path: pose_path.clone(),
-                        message,
-                    }
-                    .into_stage_error()
+                .map_err(|message| StagesError::BadFile {
+                    path: pose_path.clone(),
+                    message,
                 })?;
                 report.course_heading = Some(course);
                 heading

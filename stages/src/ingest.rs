@@ -500,8 +500,7 @@ impl Stage for Ingest {
         stream_outputs()
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
-        let (session, manifest) = locate_session(ctx.single_input("recording")?)
-            .map_err(StagesError::into_stage_error)?;
+        let (session, manifest) = locate_session(ctx.single_input("recording")?)?;
         let required = ctx.strings("required_topics")?;
         let ingested = ingest_session(
             &session,
@@ -509,8 +508,7 @@ impl Stage for Ingest {
             &required,
             ctx.float("gap_s")?,
             ctx.float("clock_jump_s")?,
-        )
-        .map_err(StagesError::into_stage_error)?;
+        )?;
         tracing::info!(
             lines = ingested.report.lines,
             "ingested {}",

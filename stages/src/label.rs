@@ -254,8 +254,7 @@ impl Stage for LabelTranslation {
         let synced = read_table_columns(
             input.path("synced")?,
             &["t_ns", "valid", "slam_x_m", "slam_y_m", "slam_heading_rad"],
-        )
-        .map_err(StagesError::into_stage_error)?;
+        )?;
         let manifest_path = input.path("manifest")?;
         let manifest: Manifest =
             serde_json::from_slice(&std::fs::read(manifest_path)?).map_err(|e| {
@@ -263,9 +262,8 @@ impl Stage for LabelTranslation {
                     path: manifest_path.to_path_buf(),
                     message: e.to_string(),
                 }
-                .into_stage_error()
             })?;
-        let labels = translate_labels(&synced, &manifest).map_err(StagesError::into_stage_error)?;
+        let labels = translate_labels(&synced, &manifest)?;
         let (dx, dy) = (
             numeric_column(&labels, "imu2_dx_m")?,
             numeric_column(&labels, "imu2_dy_m")?,

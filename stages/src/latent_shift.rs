@@ -136,8 +136,7 @@ impl Stage for LatentShift {
             (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut adjacent, mut far) = (Vec::new(), Vec::new());
         for (i, model_path) in &models {
-            let (card, model, params) =
-                load_model(model_path, &device).map_err(StagesError::into_stage_error)?;
+            let (card, model, params) = load_model(model_path, &device)?;
             let clouds: Vec<(f64, Vec<f64>, usize)> = segments
                 .iter()
                 .map(|(j, segmentation)| {

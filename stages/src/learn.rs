@@ -59,7 +59,7 @@ fn segmentation_channels(input: &InputArtifacts) -> Result<Vec<String>, StageErr
                 path: path.to_path_buf(),
                 message: "expected `channels`, a list of names".into(),
             }
-            .into_stage_error()
+            .into()
         })
 }
 
@@ -500,7 +500,7 @@ pub(crate) fn model_inputs(
         StagesError::BadColumn { column, .. } => StageError::bad_input(format!(
             "the model reads channel `{column}`, which this segmentation does not give"
         )),
-        other => other.into_stage_error(),
+        other => other.into(),
     })?;
     if split.ids.is_empty() {
         return Err(StageError::bad_input("the test split holds no sequence"));
@@ -532,7 +532,7 @@ pub(crate) fn model_inputs(
         values,
         targets(&split, card.target, card.window),
     )
-    .map_err(|e| StagesError::from(e).into_stage_error())?;
+    .map_err(StagesError::from)?;
     Ok((split, data))
 }
 
@@ -579,7 +579,7 @@ fn train_config(ctx: &StageContext<'_>) -> Result<TrainConfig, StageError> {
         batch_size: ctx.int("batch_size")? as usize,
         learning_rate: ctx.float("learning_rate")?,
         schedule: xslider_models::config::Schedule::parse(ctx.string("schedule")?)
-            .map_err(|e| StagesError::from(e).into_stage_error())?,
+            .map_err(StagesError::from)?,
         min_lr_factor: ctx.float("min_lr_factor")?,
         plateau_factor: 0.5,
         plateau_patience: ctx.int("plateau_patience")? as usize,
@@ -828,8 +828,7 @@ fn pooled_splits(
     let (mut raw, mut raw_targets, mut samples) = (Vec::new(), Vec::new(), 0);
     let mut input_of = Vec::new();
     for (position, input) in inputs.iter().enumerate() {
-        let split = SplitTable::read(input.path("train")?, &channel_refs)
-            .map_err(StagesError::into_stage_error)?;
+        let split = SplitTable::read(input.path("train")?, &channel_refs)?;
         if split.ids.is_empty() {
             continue;
         }
@@ -870,8 +869,7 @@ fn run_training_with(
 ) -> Result<(), StageError> {
     let cfg = train_config(ctx)?;
     let device_name = ctx.string("device")?.to_owned();
-    let device = xslider_models::device::pick(&device_name)
-        .map_err(|e| StagesError::from(e).into_stage_error())?;
+    let device = xslider_models::device::pick(&device_name).map_err(StagesError::from)?;
     let inputs: Vec<&InputArtifacts> = ctx.input("segments")?.iter().collect();
     // Adapted: the labelled sources train as usual; the other domains' training splits are
     // read for their inputs alone (their labels are never read into the target set).
@@ -966,7 +964,7 @@ fn run_training_with(
         values,
         pooled.targets,
     )
-    .map_err(|e| StagesError::from(e).into_stage_error())?;
+    .map_err(StagesError::from)?;
     let target_data = match &adaptation {
         Some(plan) if plan.method.uses_targets() => {
             let pooled = pooled_splits(&unlabelled, frame, &channels, target, window)?;
@@ -991,7 +989,7 @@ fn run_training_with(
                     model_values(&pooled, &unlabelled)?,
                     vec![0.0; n * states * 2],
                 )
-                .map_err(|e| StagesError::from(e).into_stage_error())?,
+                .map_err(StagesError::from)?,
             )
         }
         _ => None,
@@ -1064,7 +1062,7 @@ fn run_training_with(
             &mut hooks,
         )
         .map(|outcome| (outcome, hooks.epoch_seconds))
-        .map_err(|e| StagesError::from(e).into_stage_error())?
+        .map_err(StagesError::from)?
     };
     if let Some(epoch) = outcome.resumed_from_epoch {
         tracing::info!(epoch, "resumed from checkpoint");
@@ -1108,7 +1106,7 @@ fn run_training_with(
         },
     };
     let path = ctx.create_output("model");
-    save_model(&path, &card, &params).map_err(StagesError::into_stage_error)?;
+    save_model(&path, &card, &params)?;
     let path = ctx.create_output("history");
     write_table(&path, &history_table(&outcome.history)?)?;
     Ok(())
@@ -1197,8 +1195,7 @@ impl Stage for TrainTracker {
 fn tracker_setup(
     ctx: &StageContext<'_>,
 ) -> Result<(TrackerConfig, Vec<String>, Target), StageError> {
-    let head =
-        Head::parse(ctx.string("head")?).map_err(|e| StagesError::from(e).into_stage_error())?;
+    let head = Head::parse(ctx.string("head")?).map_err(StagesError::from)?;
     let channels = tracker_channels(ctx)?;
     let config = TrackerConfig {
         channels: channels.len(),
@@ -1214,9 +1211,7 @@ fn tracker_setup(
         feedback: ctx.boolean("feedback")?,
         domain_index: false,
     };
-    config
-        .validate()
-        .map_err(|e| StagesError::from(e).into_stage_error())?;
+    config.validate().map_err(StagesError::from)?;
     let target = match head {
         Head::Cartesian => Target::Cartesian,
         Head::Polar => Target::Polar,
@@ -1634,10 +1629,9 @@ impl Stage for Predict {
         }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
-        let device = xslider_models::device::pick(ctx.string("device")?)
-            .map_err(|e| StagesError::from(e).into_stage_error())?;
-        let (card, model, params) = load_model(ctx.single_input("model")?.path("model")?, &device)
-            .map_err(StagesError::into_stage_error)?;
+        let device =
+            xslider_models::device::pick(ctx.string("device")?).map_err(StagesError::from)?;
+        let (card, model, params) = load_model(ctx.single_input("model")?.path("model")?, &device)?;
         let (split, data) = model_inputs(&card, ctx.single_input("segments")?, "test")?;
         let predicted = train::predict(&model, &params, &data, ctx.int("batch_size")? as usize);
         let (dx, dy) = predictions_to_rows(&split, card.target, card.window, &predicted);

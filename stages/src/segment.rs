@@ -234,7 +234,7 @@ impl Stage for Segmentation {
             if imu == "imu1" { "fusion1" } else { "fusion2" }
         );
         let synced_path = synced_input.path("synced")?;
-        let available = table_columns(synced_path).map_err(StagesError::into_stage_error)?;
+        let available = table_columns(synced_path)?;
         let has = |name: &str| available.iter().any(|a| a == name);
         if !has(&format!("{imu}_acc_x")) {
             return Err(StageError::bad_input(format!(
@@ -255,8 +255,7 @@ impl Stage for Segmentation {
         }
         wanted.extend(channels.iter().map(|c| format!("{imu}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
-        let synced =
-            read_table_columns(synced_path, &wanted).map_err(StagesError::into_stage_error)?;
+        let synced = read_table_columns(synced_path, &wanted)?;
         let manifest: serde_json::Value =
             serde_json::from_slice(&std::fs::read(synced_input.path("manifest")?)?)?;
         let session_id = manifest["session_id"]
@@ -264,8 +263,8 @@ impl Stage for Segmentation {
             .unwrap_or("session")
             .to_owned();
         let labels = read_table(ctx.single_input("labels")?.path("labels")?)?;
-        let t = int_column(&synced, "t_ns").map_err(StagesError::into_stage_error)?;
-        if int_column(&labels, "t_ns").map_err(StagesError::into_stage_error)? != t {
+        let t = int_column(&synced, "t_ns")?;
+        if int_column(&labels, "t_ns")? != t {
             return Err(StageError::bad_input(
                 "the labels and the synced streams are on different time lines",
             ));
@@ -280,12 +279,11 @@ impl Stage for Segmentation {
         }
         let mut inputs = Vec::new();
         for channel in channels {
-            let values = numeric_column(&synced, &format!("{imu}_{channel}"))
-                .map_err(StagesError::into_stage_error)?;
+            let values = numeric_column(&synced, &format!("{imu}_{channel}"))?;
             inputs.push((channel, values));
         }
-        let synced_valid = valid_column(&synced).map_err(StagesError::into_stage_error)?;
-        let label_valid = valid_column(&labels).map_err(StagesError::into_stage_error)?;
+        let synced_valid = valid_column(&synced)?;
+        let label_valid = valid_column(&labels)?;
         let mut masked_by_channel = BTreeMap::new();
         for (channel, values) in &inputs {
             let (mut masked, mut otherwise_valid) = (0u64, 0u64);
@@ -316,26 +314,24 @@ impl Stage for Segmentation {
         for name in LABEL_COLUMNS {
             label_columns.push((
                 name.to_owned(),
-                numeric_column(&labels, &format!("{imu}_{name}"))
-                    .map_err(StagesError::into_stage_error)?,
+                numeric_column(&labels, &format!("{imu}_{name}"))?,
             ));
         }
         for name in ["x_m", "y_m"] {
             label_columns.push((
                 name.to_owned(),
-                numeric_column(&labels, &format!("{imu}_{name}"))
-                    .map_err(StagesError::into_stage_error)?,
+                numeric_column(&labels, &format!("{imu}_{name}"))?,
             ));
         }
         label_columns.push((
             "heading_rad".to_owned(),
-            numeric_column(&labels, "heading_rad").map_err(StagesError::into_stage_error)?,
+            numeric_column(&labels, "heading_rad")?,
         ));
         // The device's own heading estimate, which RoNIN rotates its inputs with.
         label_columns.push((
             "fusion_heading_rad".to_owned(),
             if has_fusion_heading {
-                numeric_column(&synced, &fusion_heading).map_err(StagesError::into_stage_error)?
+                numeric_column(&synced, &fusion_heading)?
             } else {
                 vec![f64::NAN; t.len()]
             },
@@ -408,8 +404,7 @@ impl Stage for Segmentation {
         ctx.metric("test_sequences", report.test_sequences as f64);
         ctx.metric("samples_masked", report.samples_masked as f64);
         for (name, (ids, s)) in [("train", &train), ("test", &test)] {
-            let batch = sequence_table(ids, s, length, &inputs, &label_columns, &t)
-                .map_err(StagesError::into_stage_error)?;
+            let batch = sequence_table(ids, s, length, &inputs, &label_columns, &t)?;
             let path = ctx.create_output(name);
             write_table(&path, &batch)?;
         }

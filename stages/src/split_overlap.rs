@@ -23,9 +23,8 @@ pub struct SplitOverlap;
 
 /// (sequence, first t_ns, last t_ns) of each sequence of a split, in time order.
 fn spans(path: &std::path::Path) -> Result<Vec<(i32, i64, i64)>, StageError> {
-    let table =
-        read_table_columns(path, &["sequence", "t_ns"]).map_err(StagesError::into_stage_error)?;
-    let bad = |e: StagesError| e.into_stage_error();
+    let table = read_table_columns(path, &["sequence", "t_ns"])?;
+    let bad = |e: StagesError| StageError::from(e);
     let (ids, t) = (
         int32_column(&table, "sequence").map_err(bad)?,
         int64_column(&table, "t_ns").map_err(bad)?,

@@ -345,7 +345,7 @@ impl Stage for Sync {
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let input = ctx.single_input("streams")?;
         let read = |name: &str, channels: &[&'static str]| {
-            Stream::read(input.path(name)?, channels).map_err(StagesError::into_stage_error)
+            Stream::read(input.path(name)?, channels).map_err(StageError::from)
         };
         let (imu1, imu2) = (read("imu1", &IMU_CHANNELS)?, read("imu2", &IMU_CHANNELS)?);
         let (fusion1, fusion2) = (
@@ -356,12 +356,9 @@ impl Stage for Sync {
         let manifest_path = input.path("manifest")?;
         let manifest = std::fs::read(manifest_path)?;
         let slam_anchor = serde_json::from_slice::<xslider_recording::Manifest>(&manifest)
-            .map_err(|e| {
-                StagesError::BadFile {
-                    path: manifest_path.to_path_buf(),
-                    message: e.to_string(),
-                }
-                .into_stage_error()
+            .map_err(|e| StagesError::BadFile {
+                path: manifest_path.to_path_buf(),
+                message: e.to_string(),
             })?
             .slam_anchor;
         let mut imus: Vec<(&str, &Stream)> = vec![("imu1", &imu1)];
@@ -382,8 +379,7 @@ impl Stage for Sync {
             ctx.float("rate_hz")?,
             ctx.float("imu_max_gap_s")?,
             ctx.float("slam_max_gap_s")?,
-        )
-        .map_err(StagesError::into_stage_error)?;
+        )?;
         ctx.metric("samples", synced.report.samples as f64);
         ctx.metric(
             "masked_fraction",

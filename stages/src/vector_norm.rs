@@ -59,8 +59,7 @@ impl Stage for VectorNorm {
         let components = names
             .iter()
             .map(|n| numeric_column(&batch, n))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(crate::StagesError::into_stage_error)?;
+            .collect::<Result<Vec<_>, _>>()?;
         let scale = ctx.float("scale")?;
         let norms: Vec<f64> = (0..batch.num_rows())
             .map(|row| {

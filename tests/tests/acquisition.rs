@@ -476,7 +476,10 @@ async fn a_broker_killed_mid_replay_and_restarted_gets_what_was_in_flight_again(
     let task = tokio::spawn(async move { replay(&session, &options).await });
     tokio::time::sleep(Duration::from_millis(300)).await;
     if task.is_finished() {
-        panic!("the replay ended before the kill: {:?}", task.await.unwrap().map(|o| o.acknowledged));
+        panic!(
+            "the replay ended before the kill: {:?}",
+            task.await.unwrap().map(|o| o.acknowledged)
+        );
     }
     broker.stop(); // SIGKILL
     tokio::time::sleep(Duration::from_millis(300)).await;
