@@ -4,35 +4,47 @@
 use std::collections::BTreeMap;
 use std::process::Command;
 
-/// crate -> crates it must never depend on.
-const BANNED: &[(&str, &[&str])] = &[
+/// Every workspace crate -> the workspace crates it may depend on: the layers of
+/// ARCHITECTURE.md, lowest first. Any other edge is banned, and a new crate must say where it
+/// sits.
+const ALLOWED: &[(&str, &[&str])] = &[
+    // The store knows nothing of stages, experiments or the DAG.
+    ("xslider-store", &[]),
+    // The recording format knows the format only.
+    ("xslider-recording", &[]),
+    // MQTT and the format; nothing of stages or the store.
+    ("xslider-acquisition", &["xslider-recording"]),
+    // The simulator writes sessions through the format; no engine, no store.
+    ("xslider-sim", &["xslider-recording"]),
+    // The engine knows no stage kind and no model.
+    ("xslider-pipeline", &["xslider-store"]),
+    // The models know no stage, no store, no table format.
+    ("xslider-models", &[]),
     (
-        "xslider-store",
+        "xslider-stages",
         &[
+            "xslider-models",
             "xslider-pipeline",
-            "xslider-stages",
-            "xslider-reports",
-            "xslider",
-        ],
-    ),
-    (
-        "xslider-pipeline",
-        &["xslider-stages", "xslider-reports", "xslider"],
-    ),
-    ("xslider-stages", &["xslider-reports", "xslider"]),
-    (
-        "xslider-models",
-        &[
+            "xslider-recording",
+            "xslider-sim",
             "xslider-store",
-            "xslider-pipeline",
-            "xslider-stages",
-            "xslider-reports",
-            "xslider",
         ],
     ),
-    // Reports read the experiment file's `report:` section, whose schema the pipeline's
-    // config owns, but never stages.
-    ("xslider-reports", &["xslider-stages", "xslider"]),
+    // Reports read the registry and the experiment's `report:` section, never stages.
+    ("xslider-reports", &["xslider-pipeline", "xslider-store"]),
+    ("xslider", EVERYTHING),
+    ("xslider-tests", EVERYTHING),
+];
+
+const EVERYTHING: &[&str] = &[
+    "xslider-acquisition",
+    "xslider-models",
+    "xslider-pipeline",
+    "xslider-recording",
+    "xslider-reports",
+    "xslider-sim",
+    "xslider-stages",
+    "xslider-store",
 ];
 
 #[test]
@@ -65,14 +77,20 @@ fn no_crate_depends_on_a_layer_above_it() {
             .collect();
         edges.insert(package["name"].as_str().unwrap().to_owned(), deps);
     }
-    for (krate, banned) in BANNED {
+    for krate in edges.keys() {
+        assert!(
+            ALLOWED.iter().any(|(k, _)| k == krate),
+            "{krate} is not placed in a layer of ARCHITECTURE.md (tests/tests/architecture.rs)"
+        );
+    }
+    for (krate, allowed) in ALLOWED {
         let deps = edges
             .get(*krate)
             .unwrap_or_else(|| panic!("{krate} is a workspace member"));
-        for b in *banned {
+        for dep in deps.iter().filter(|d| d.starts_with("xslider")) {
             assert!(
-                !deps.contains(&b.to_string()),
-                "{krate} must not depend on {b}"
+                allowed.contains(&dep.as_str()),
+                "{krate} must not depend on {dep}"
             );
         }
     }
