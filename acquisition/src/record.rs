@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 
 use rumqttc::{AsyncClient, ConnectReturnCode, ConnectionError, Event, Packet, QoS};
 use serde::Serialize;
-use xslider_recording::{manifest_file_name, session_file_name, Manifest, SessionWriter, Topic};
+use xslider_recording::{
+    manifest_file_name, session_file_name, Compression, Manifest, SessionWriter, Topic,
+};
 
 use crate::summary::{TopicSummary, TopicTracker};
 use crate::wire::{decode, mqtt_topic, session_topic};
@@ -87,10 +89,12 @@ pub async fn record(
         message: e.to_string(),
     })?;
     let id = &options.manifest.session_id;
-    let session_path = options.out_dir.join(session_file_name(id, true));
+    let session_path = options
+        .out_dir
+        .join(session_file_name(id, Compression::Zstd));
     let manifest_path = options.out_dir.join(manifest_file_name(id));
     write_manifest(&manifest_path, &options.manifest)?;
-    let mut writer = SessionWriter::create(&session_path, true)?;
+    let mut writer = SessionWriter::create(&session_path, Compression::Zstd)?;
     let mut trackers: BTreeMap<String, TopicTracker> = Topic::ALL
         .iter()
         .map(|t| (t.name().to_owned(), TopicTracker::default()))

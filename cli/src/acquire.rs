@@ -11,7 +11,7 @@ use xslider_acquisition::summary::render;
 use xslider_acquisition::{Broker, Credentials};
 
 use crate::commands::print_json;
-use crate::BrokerArgs;
+use crate::{BrokerArgs, Output};
 
 fn credentials(link: &BrokerArgs) -> Credentials {
     Credentials {
@@ -26,7 +26,7 @@ pub async fn record(
     manifest: &Path,
     out: &Path,
     duration: Option<f64>,
-    json: bool,
+    output: Output,
 ) -> anyhow::Result<i32> {
     let broker = Broker::parse(&link.broker)?;
     let text =
@@ -66,7 +66,7 @@ pub async fn record(
     if terminal {
         eprintln!("{}", render(&outcome.topics));
     }
-    if json {
+    if output == Output::Json {
         print_json(&outcome)?;
     } else {
         let messages: u64 = outcome.topics.values().map(|t| t.messages).sum();
@@ -90,7 +90,7 @@ pub async fn replay(
     session: &Path,
     link: &BrokerArgs,
     speed: &str,
-    json: bool,
+    output: Output,
 ) -> anyhow::Result<i32> {
     let options = ReplayOptions {
         broker: Broker::parse(&link.broker)?,
@@ -103,7 +103,7 @@ pub async fn replay(
         speed: Speed::parse(speed)?,
     };
     let outcome = xslider_acquisition::replay::replay(session, &options).await?;
-    if json {
+    if output == Output::Json {
         print_json(&outcome)?;
     } else {
         let published: u64 = outcome.published.values().sum();

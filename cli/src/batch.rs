@@ -9,12 +9,12 @@ use std::time::Duration;
 use anyhow::Context as _;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
-use xslider_pipeline::slurm::{NodeJobCommand, SlurmConfig};
+use xslider_pipeline::slurm::{NodeJobCommand, SlurmConfig, Submission};
 use xslider_pipeline::{PipelineError, RunOptions};
 use xslider_store::registry::RegistryLocation;
 
 use crate::commands::{cancel_on_signals, load, open_engine, print_json, Place};
-use crate::{Overrides, SlurmArgs};
+use crate::{Output, Overrides, SlurmArgs, SlurmRun};
 
 /// Exit status of a node job that another build runs.
 const EXIT_WRONG_BUILD: i32 = 2;
@@ -91,17 +91,17 @@ fn node_job_command(
     })
 }
 
-#[allow(clippy::too_many_arguments)]
 pub async fn run_on_slurm(
     place: &Place,
     experiment_file: &Path,
     set: &Overrides,
     targets: &[String],
     args: &SlurmArgs,
-    dry_run: bool,
-    detach: bool,
-    json: bool,
+    how: SlurmRun,
+    output: Output,
 ) -> anyhow::Result<i32> {
+    let SlurmRun { dry_run, detach } = how;
+    let json = output == Output::Json;
     let (engine, experiment, dag) = load(place, experiment_file, set).await?;
     let config = slurm_config(args);
     let build = this_build()?;
@@ -114,7 +114,18 @@ pub async fn run_on_slurm(
     )?;
     let started = std::time::Instant::now();
     let batch = engine
-        .submit_to_slurm(&experiment, &dag, targets, &config, &command, dry_run)
+        .submit_to_slurm(
+            &experiment,
+            &dag,
+            targets,
+            &config,
+            &command,
+            if dry_run {
+                Submission::DryRun
+            } else {
+                Submission::Submit
+            },
+        )
         .await?;
     let submit_s = started.elapsed().as_secs_f64();
     if dry_run {
@@ -199,12 +210,12 @@ pub async fn run_on_slurm(
     Ok(outcome.exit_code())
 }
 
-pub async fn cancel(place: &Place, experiment: &str, json: bool) -> anyhow::Result<i32> {
+pub async fn cancel(place: &Place, experiment: &str, output: Output) -> anyhow::Result<i32> {
     let engine = open_engine(place).await?;
     let cancelled = engine
         .cancel_slurm_jobs(experiment, &SlurmConfig::default())
         .await?;
-    if json {
+    if output == Output::Json {
         print_json(&json!({"experiment": experiment, "cancelled": cancelled}))?;
     } else {
         println!("{experiment}: cancelled {} jobs", cancelled.len());

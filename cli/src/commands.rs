@@ -60,14 +60,13 @@ pub async fn dispatch(cli: Cli) -> i32 {
                 &set,
                 &targets,
                 &slurm,
-                dry_run,
-                detach,
-                json,
+                crate::SlurmRun { dry_run, detach },
+                crate::Output::of(json),
             )
             .await
         }
         Command::Cancel { experiment, json } => {
-            crate::batch::cancel(&place, &experiment, json).await
+            crate::batch::cancel(&place, &experiment, crate::Output::of(json)).await
         }
         Command::NodeJob {
             experiment,
@@ -198,14 +197,16 @@ pub async fn dispatch(cli: Cli) -> i32 {
             duration,
             json,
             ..
-        } => crate::acquire::record(&link, &manifest, &out, duration, json).await,
+        } => {
+            crate::acquire::record(&link, &manifest, &out, duration, crate::Output::of(json)).await
+        }
         Command::Replay {
             session,
             link,
             speed,
             json,
             ..
-        } => crate::acquire::replay(&session, &link, &speed, json).await,
+        } => crate::acquire::replay(&session, &link, &speed, crate::Output::of(json)).await,
         Command::Simulate {
             out,
             scale,
@@ -814,7 +815,11 @@ async fn diff(
     let engine = open_engine(store).await?;
     let (key_a, pre_a) = resolve_preimage(&engine, a, experiment).await?;
     let (key_b, pre_b) = resolve_preimage(&engine, b, experiment).await?;
-    let reasons = xslider_pipeline::key::diff_preimages(&pre_a, &pre_b, true);
+    let reasons = xslider_pipeline::key::diff_preimages(
+        &pre_a,
+        &pre_b,
+        xslider_pipeline::key::InputHashes::Known,
+    );
     if json {
         print_json(&json!({"a": key_a, "b": key_b, "differences": reasons}))?;
     } else if reasons.is_empty() {

@@ -39,6 +39,31 @@ pub struct Overrides {
     pub args: Vec<String>,
 }
 
+/// How a command prints its result: for a person, or one JSON document (`--json`).
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    Text,
+    Json,
+}
+
+impl Output {
+    pub fn of(json: bool) -> Output {
+        if json {
+            Output::Json
+        } else {
+            Output::Text
+        }
+    }
+}
+
+/// How `run --executor slurm` submits: `--dry-run` only prints the job scripts, `--detach`
+/// exits once the jobs are submitted.
+#[derive(Clone, Copy, Default)]
+pub struct SlurmRun {
+    pub dry_run: bool,
+    pub detach: bool,
+}
+
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Executor {
     Local,

@@ -8,7 +8,7 @@ use anyhow::{bail, Context as _};
 use arrow::array::Array;
 use arrow::datatypes::DataType;
 use serde_json::json;
-use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig, Transport};
+use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig, Transport};
 
 /// Points of a file: one row a point, every column a coordinate. CSV may open with a header
 /// line; Parquet takes its numeric columns (every column must be numeric).
@@ -157,9 +157,9 @@ pub fn run(args: &SinkhornArgs<'_>) -> anyhow::Result<i32> {
     let started = std::time::Instant::now();
     let result = if args.debias {
         let d = if args.f32_costs {
-            sinkhorn_divergence::<f32>(&x, &y, &config, false)
+            sinkhorn_divergence::<f32>(&x, &y, &config, Gradient::NotWanted)
         } else {
-            sinkhorn_divergence::<f64>(&x, &y, &config, false)
+            sinkhorn_divergence::<f64>(&x, &y, &config, Gradient::NotWanted)
         };
         json!({
             "ot_value": d.cross_value,

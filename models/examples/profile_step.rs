@@ -43,7 +43,7 @@ fn main() {
     let (l1, l2) = (layer(64), layer(128));
     for _ in 0..3 {
         let t0 = Instant::now();
-        let (summaries, tape) = host_conv::forward(&convs, &x, n, w, true);
+        let (summaries, tape) = host_conv::forward(&convs, &x, n, w, host_conv::Tape::Keep);
         let t1 = Instant::now();
         let seq = xslider_models::host_lstm::swap_batch_and_time(&summaries, b, s, 64);
         let tape1 = l1.forward(seq, s, b);

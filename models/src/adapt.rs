@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::sinkhorn::{sinkhorn_divergence_debiased_on, Cloud, SinkhornConfig};
+use crate::sinkhorn::{sinkhorn_divergence_debiased_on, Cloud, Gradient, SinkhornConfig};
 
 /// Both batches of an adapted step, time major ([S, B, ...]), predictions and labels in
 /// physical units.
@@ -203,7 +203,8 @@ impl AdaptationObjective for JointOt {
         } else {
             d
         };
-        let divergence = sinkhorn_divergence_debiased_on::<f32>(&x, &y, self_dim, &sinkhorn, true);
+        let divergence =
+            sinkhorn_divergence_debiased_on::<f32>(&x, &y, self_dim, &sinkhorn, Gradient::Wanted);
         let w = self.config.weight;
         let mut d_source_latents = vec![0.0f32; batch.source_latents.len()];
         for (k, &r) in source_rows.iter().enumerate() {

@@ -222,7 +222,7 @@ pub fn sinkhorn(
     warmup: usize,
     iters: usize,
 ) -> Vec<SinkhornCase> {
-    use crate::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
+    use crate::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig};
     let mut rng = crate::rng::SplitMix64::new(7);
     let xs: Vec<f64> = (0..n * dim).map(|_| rng.uniform()).collect();
     let ys: Vec<f64> = (0..n * dim).map(|_| rng.uniform() + 0.25).collect();
@@ -271,7 +271,7 @@ pub fn sinkhorn(
             let mut last = None;
             for k in 0..warmup + iters {
                 let started = Instant::now();
-                let d = sinkhorn_divergence::<f32>(&x, &y, &config, true);
+                let d = sinkhorn_divergence::<f32>(&x, &y, &config, Gradient::Wanted);
                 let elapsed = started.elapsed().as_secs_f64();
                 if k >= warmup {
                     times.push(elapsed);
@@ -369,24 +369,25 @@ pub fn training_check(
         seed: 3,
         ..crate::TrainConfig::default()
     };
-    let run = |device: &Device, host: bool| -> Result<(Vec<f64>, f64), crate::ModelError> {
-        let (model, mut params) = Tracker::new(config.clone(), 7, device);
-        let mut model = model.with_host_lstm(host);
-        let started = Instant::now();
-        let outcome = crate::train::fit(
-            &mut model,
-            &mut params,
-            &data,
-            &cfg,
-            "training-check",
-            None,
-            &mut crate::train::NoHooks,
-        )?;
-        let losses = outcome.history.iter().map(|r| r.train_loss).collect();
-        Ok((losses, started.elapsed().as_secs_f64()))
-    };
-    let (cpu_losses, cpu_s) = run(&Device::flex(), true)?;
-    let (device_losses, device_s) = run(device, false)?;
+    let run =
+        |device: &Device, lstm: crate::LstmPath| -> Result<(Vec<f64>, f64), crate::ModelError> {
+            let (model, mut params) = Tracker::new(config.clone(), 7, device);
+            let mut model = model.with_lstm(lstm);
+            let started = Instant::now();
+            let outcome = crate::train::fit(
+                &mut model,
+                &mut params,
+                &data,
+                &cfg,
+                "training-check",
+                None,
+                &mut crate::train::NoHooks,
+            )?;
+            let losses = outcome.history.iter().map(|r| r.train_loss).collect();
+            Ok((losses, started.elapsed().as_secs_f64()))
+        };
+    let (cpu_losses, cpu_s) = run(&Device::flex(), crate::LstmPath::Host)?;
+    let (device_losses, device_s) = run(device, crate::LstmPath::Tensor)?;
     let max_relative_difference = cpu_losses
         .iter()
         .zip(&device_losses)

@@ -96,15 +96,24 @@ fn parts(n: usize) -> Vec<std::ops::Range<usize>> {
     host_parts::split(n, PARTS)
 }
 
-/// x [N, W, C] through every layer and the mean over W: ([N, out], tape). Without `keep`, the
-/// tape holds nothing (inference).
+/// Whether a forward pass keeps its activations for a backward pass (training) or not
+/// (inference, which then works through the windows a block at a time).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tape {
+    Keep,
+    Discard,
+}
+
+/// x [N, W, C] through every layer and the mean over W: ([N, out], tape). With
+/// [`Tape::Discard`] the tape holds nothing (inference).
 pub fn forward(
     layers: &[ConvWeights],
     x: &[f32],
     n: usize,
     w: usize,
-    keep: bool,
+    tape: Tape,
 ) -> (Vec<f32>, ConvTape) {
+    let keep = tape == Tape::Keep;
     let c = layers.first().map(|l| l.input).unwrap_or(0);
     assert_eq!(x.len(), n * w * c, "g_loc input is not [N, W, C]");
     let ranges = parts(n);

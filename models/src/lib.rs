@@ -36,4 +36,5 @@ pub mod train;
 pub use burn::tensor::{Device, Tensor};
 pub use config::{Head, RoninConfig, TrackerConfig, TrainConfig};
 pub use error::ModelError;
+pub use lstm::LstmPath;
 pub use params::Params;

@@ -141,3 +141,12 @@ impl Lstm {
         out
     }
 }
+
+/// Where a model's LSTM runs: on the host, by the hand-written kernels of `host_lstm` (the CPU
+/// backend's default), or as burn tensor operations (every other device, and the reference the
+/// kernels are tested against).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LstmPath {
+    Host,
+    Tensor,
+}

@@ -33,9 +33,9 @@ pub struct Ronin {
 }
 
 impl Ronin {
-    /// Whether the LSTM runs on the host (the CPU backend) or as tensor operations.
-    pub fn with_host_lstm(mut self, on: bool) -> Ronin {
-        self.host_lstm = on;
+    /// Where the LSTM runs: on the host (the CPU backend's default) or as tensor operations.
+    pub fn with_lstm(mut self, path: crate::LstmPath) -> Ronin {
+        self.host_lstm = path == crate::LstmPath::Host;
         self
     }
 

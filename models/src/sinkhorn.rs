@@ -687,14 +687,21 @@ pub struct Divergence {
     pub gradient_y: Vec<f64>,
 }
 
+/// Whether a divergence comes with its gradient with respect to both clouds' points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Gradient {
+    Wanted,
+    NotWanted,
+}
+
 /// The debiased Sinkhorn divergence between two clouds, with its gradient where asked for.
 pub fn sinkhorn_divergence<C: CostScalar>(
     x: &Cloud<'_>,
     y: &Cloud<'_>,
     config: &SinkhornConfig,
-    with_gradient: bool,
+    gradient: Gradient,
 ) -> Divergence {
-    sinkhorn_divergence_debiased_on::<C>(x, y, x.dim, config, with_gradient)
+    sinkhorn_divergence_debiased_on::<C>(x, y, x.dim, config, gradient)
 }
 
 /// The same with the self problems on the first `self_dim` coordinates of every point alone
@@ -705,7 +712,7 @@ pub fn sinkhorn_divergence_debiased_on<C: CostScalar>(
     y: &Cloud<'_>,
     self_dim: usize,
     config: &SinkhornConfig,
-    with_gradient: bool,
+    gradient: Gradient,
 ) -> Divergence {
     assert!(
         self_dim > 0 && self_dim <= x.dim,
@@ -738,7 +745,7 @@ pub fn sinkhorn_divergence_debiased_on<C: CostScalar>(
     let cross_linear = linear(&cross_plan, &cross.cost);
     let self_linear = linear(&x_plan, &xx.cost) + linear(&y_plan, &yy.cost);
     let (mut gradient_x, mut gradient_y) = (Vec::new(), Vec::new());
-    if with_gradient {
+    if gradient == Gradient::Wanted {
         gradient_x = plan_gradient(&cross_plan, x, y, false, 2.0);
         gradient_y = plan_gradient(&cross_plan, y, x, true, 2.0);
         let sx = plan_gradient(&x_plan, &xs, &xs, false, 4.0);

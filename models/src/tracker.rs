@@ -25,6 +25,7 @@ use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
 use crate::rng::SplitMix64;
 use crate::train::{combine_gradients, step_tensors};
+use crate::LstmPath;
 
 #[derive(Clone, Debug)]
 pub struct Tracker {
@@ -239,7 +240,8 @@ impl Tracker {
         let w = self.config.window;
         let s = t / w;
         let convs = self.host_convolutions(p);
-        let (summaries, conv_tape) = host_conv::forward(&convs, &tensor_to_vec(x), b * s, w, true);
+        let (summaries, conv_tape) =
+            host_conv::forward(&convs, &tensor_to_vec(x), b * s, w, host_conv::Tape::Keep);
         let weights = self.lstm.host_layers(p);
         let (top, lstm_tape) = stack_forward(&weights, &summaries, b, s);
         (
@@ -261,7 +263,13 @@ impl Tracker {
         let w = self.config.window;
         let s = t / w;
         let convs = self.host_convolutions(p);
-        let (summaries, _) = host_conv::forward(&convs, &tensor_to_vec(x), b * s, w, false);
+        let (summaries, _) = host_conv::forward(
+            &convs,
+            &tensor_to_vec(x),
+            b * s,
+            w,
+            host_conv::Tape::Discard,
+        );
         let top = stack_states(&self.lstm.host_layers(p), &summaries, b, s);
         (top, b, s)
     }
@@ -283,9 +291,9 @@ impl Tracker {
         }
     }
 
-    /// Whether the LSTM runs on the host (the CPU backend) or as tensor operations.
-    pub fn with_host_lstm(mut self, on: bool) -> Tracker {
-        self.host_lstm = on;
+    /// Where the LSTM runs: on the host (the CPU backend's default) or as tensor operations.
+    pub fn with_lstm(mut self, path: LstmPath) -> Tracker {
+        self.host_lstm = path == LstmPath::Host;
         self
     }
 

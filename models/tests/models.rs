@@ -14,6 +14,7 @@ use xslider_models::rng::SplitMix64;
 use xslider_models::ronin::Ronin;
 use xslider_models::tracker::Tracker;
 use xslider_models::train::{self, EpochRecord, NoHooks, SequenceModel, TrainHooks};
+use xslider_models::LstmPath;
 use xslider_models::{
     Device, Head, ModelError, Params, RoninConfig, Tensor, TrackerConfig, TrainConfig,
 };
@@ -470,9 +471,9 @@ fn assert_host_tracker_equals_tensor_tracker(
     what: &str,
 ) {
     let (model, params) = Tracker::new(config, 15, &cpu());
-    let mut model = model.with_host_lstm(false);
+    let mut model = model.with_lstm(LstmPath::Tensor);
     model.set_target_scale([0.05, 0.1]);
-    let host = model.clone().with_host_lstm(true);
+    let host = model.clone().with_lstm(LstmPath::Host);
     assert_same_steps(&model, &host, &params, data, batch, what);
 }
 
@@ -502,9 +503,9 @@ fn the_host_encoder_step_equals_the_tensor_step() {
         window: 4,
     };
     let (model, params) = Ronin::new(config, 17, &cpu());
-    let mut model = model.with_host_lstm(false);
+    let mut model = model.with_lstm(LstmPath::Tensor);
     model.set_target_scale([0.05, 0.05]);
-    let host = model.clone().with_host_lstm(true);
+    let host = model.clone().with_lstm(LstmPath::Host);
     assert_same_steps(&model, &host, &params, &toy_data(3, 6, 4, 18), 3, "RoNIN");
 }
 
@@ -578,7 +579,7 @@ fn indexed_tiny() -> TrackerConfig {
 fn the_adapted_step_gradient_equals_finite_differences_through_the_whole_model() {
     let data = toy_data(8, 6, 4, 31);
     let (model, params) = Tracker::new(tiny(Head::Cartesian), 15, &cpu());
-    let mut model = model.with_host_lstm(true);
+    let mut model = model.with_lstm(LstmPath::Host);
     model.set_target_scale([0.05, 0.1]);
     // The latent alignment alone (target latents and source latents), then the joint cost
     // whose label part pulls the target predictions (each term would dwarf the other's
@@ -608,7 +609,7 @@ fn the_cida_and_pcida_gradients_equal_finite_differences_through_the_whole_model
     // inside the step, so that the loss is a function of the tracker's parameters) regresses
     // the index from latents of an encoder that also reads it.
     let (data, model, params) = indexed_setup();
-    let model = model.with_host_lstm(true);
+    let model = model.with_lstm(LstmPath::Host);
     for probabilistic in [false, true] {
         let config = DomainDiscriminatorConfig {
             probabilistic,
@@ -704,7 +705,7 @@ fn check_adapted_gradient(
 
 /// The debiased Sinkhorn divergence between the latents of two sets under one model.
 fn latent_divergence(model: &Tracker, params: &Params, a: &SequenceSet, b: &SequenceSet) -> f64 {
-    use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
+    use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig};
     let latents = |data: &SequenceSet| -> Vec<f64> {
         let all: Vec<usize> = (0..data.len()).collect();
         let pass = model.host_pass(params, data.input_batch(&all, &cpu()));
@@ -714,7 +715,7 @@ fn latent_divergence(model: &Tracker, params: &Params, a: &SequenceSet, b: &Sequ
     let dim = model.config.latent;
     let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
     let epsilon = 0.05 * x.mean_squared_distance(&y);
-    sinkhorn_divergence::<f64>(&x, &y, &SinkhornConfig::new(epsilon), false).value
+    sinkhorn_divergence::<f64>(&x, &y, &SinkhornConfig::new(epsilon), Gradient::NotWanted).value
 }
 
 #[test]
@@ -733,7 +734,7 @@ fn ot_adaptation_aligns_latents_and_lowers_the_target_error_under_a_known_input_
     };
     let train = |adapt: bool| {
         let (model, mut params) = Tracker::new(tiny(Head::Cartesian), 9, &cpu());
-        let mut model = model.with_host_lstm(true);
+        let mut model = model.with_lstm(LstmPath::Host);
         // The defaults (DeepJDOT's): nothing here is chosen for this data.
         let mut objective = xslider_models::adapt::JointOt::new(Default::default());
         let adaptation = adapt.then(|| train::Adaptation {
@@ -806,7 +807,7 @@ fn assert_adapted_training_resumes<O: AdaptationObjective>(
     let path = dir.path().join("checkpoint.safetensors");
     let run = |checkpoint: Option<&std::path::Path>, hooks: &mut dyn TrainHooks<Tracker>| {
         let (model, mut params) = Tracker::new(config.clone(), 9, &cpu());
-        let mut model = model.with_host_lstm(true);
+        let mut model = model.with_lstm(LstmPath::Host);
         let mut objective = make();
         let outcome = train::fit_with(
             &mut model,
@@ -975,8 +976,8 @@ fn the_training_check_agrees_on_the_cpu_and_says_what_it_compared() {
 #[test]
 fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
     let (data, reference, params) = indexed_setup();
-    let reference = reference.with_host_lstm(false);
-    let host = reference.clone().with_host_lstm(true);
+    let reference = reference.with_lstm(LstmPath::Tensor);
+    let host = reference.clone().with_lstm(LstmPath::Host);
     type MakeObjective = Box<dyn Fn() -> Box<dyn AdaptationObjective>>;
     let objectives: Vec<(&str, MakeObjective)> = vec![
         ("ot", Box::new(joint_ot(Default::default()))),

@@ -1,7 +1,9 @@
 //! The Sinkhorn module against POT (vectors from `tests/pot/make_vectors.py`), against finite
 //! differences, at a small epsilon in f32 against f64, and on identical clouds.
 
-use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, CostMatrix, SinkhornConfig, Transport};
+use xslider_models::sinkhorn::{
+    sinkhorn_divergence, Cloud, CostMatrix, Gradient, SinkhornConfig, Transport,
+};
 
 const VECTORS: &str = include_str!("pot/vectors.json");
 
@@ -83,7 +85,7 @@ fn values_plans_and_divergences_equal_pot() {
                 "{name}: {p} vs {q}"
             );
         }
-        let divergence = sinkhorn_divergence::<f64>(&x, &y, &tight(epsilon), false);
+        let divergence = sinkhorn_divergence::<f64>(&x, &y, &tight(epsilon), Gradient::NotWanted);
         let expected = case["divergence_full"].as_f64().unwrap();
         let scale = case["solve_value_xy"].as_f64().unwrap();
         assert!(
@@ -122,10 +124,20 @@ fn the_gradient_equals_central_finite_differences() {
     let (xs, ys) = (cloud(9, dim, 1, 0.0), cloud(7, dim, 2, 1.5));
     let config = tight(0.3);
     let divergence = |xs: &[f64], ys: &[f64]| {
-        sinkhorn_divergence::<f64>(&Cloud::new(xs, dim), &Cloud::new(ys, dim), &config, false).value
+        sinkhorn_divergence::<f64>(
+            &Cloud::new(xs, dim),
+            &Cloud::new(ys, dim),
+            &config,
+            Gradient::NotWanted,
+        )
+        .value
     };
-    let at =
-        sinkhorn_divergence::<f64>(&Cloud::new(&xs, dim), &Cloud::new(&ys, dim), &config, true);
+    let at = sinkhorn_divergence::<f64>(
+        &Cloud::new(&xs, dim),
+        &Cloud::new(&ys, dim),
+        &config,
+        Gradient::Wanted,
+    );
     let h = 1e-5;
     for (points, gradient, which) in [(&xs, &at.gradient_x, 0), (&ys, &at.gradient_y, 1)] {
         for k in 0..points.len() {
@@ -154,7 +166,7 @@ fn the_gradient_equals_central_finite_differences() {
         &Cloud::new(&xs, dim),
         &Cloud::new(&shifted, dim),
         &config,
-        false,
+        Gradient::NotWanted,
     );
     assert!(
         (translated.value - 0.3125).abs() < 1e-9,
@@ -179,8 +191,8 @@ fn a_small_epsilon_in_f32_costs_stays_finite_and_close_to_f64() {
         check_every: 10,
         scaling: None,
     };
-    let single = sinkhorn_divergence::<f32>(&x, &y, &config, true);
-    let double = sinkhorn_divergence::<f64>(&x, &y, &config, true);
+    let single = sinkhorn_divergence::<f32>(&x, &y, &config, Gradient::Wanted);
+    let double = sinkhorn_divergence::<f64>(&x, &y, &config, Gradient::Wanted);
     assert!(single.value.is_finite() && single.gradient_x.iter().all(|g| g.is_finite()));
     assert!(
         relative(single.value, double.value) < 1e-4,
@@ -203,7 +215,7 @@ fn identical_clouds_have_no_divergence_and_no_gradient() {
     let dim = 4;
     let xs = cloud(30, dim, 5, 0.0);
     let x = Cloud::new(&xs, dim);
-    let divergence = sinkhorn_divergence::<f64>(&x, &x, &tight(0.2), true);
+    let divergence = sinkhorn_divergence::<f64>(&x, &x, &tight(0.2), Gradient::Wanted);
     assert!(divergence.value.abs() < 1e-10, "{}", divergence.value);
     assert!(divergence.gradient_x.iter().all(|g| g.abs() < 1e-8));
 }
@@ -225,8 +237,8 @@ fn epsilon_scaling_reaches_the_same_optimum_in_fewer_iterations() {
         scaling: Some(0.9),
         ..plain
     };
-    let a = sinkhorn_divergence::<f64>(&x, &y, &plain, true);
-    let b = sinkhorn_divergence::<f64>(&x, &y, &scaled, true);
+    let a = sinkhorn_divergence::<f64>(&x, &y, &plain, Gradient::Wanted);
+    let b = sinkhorn_divergence::<f64>(&x, &y, &scaled, Gradient::Wanted);
     assert!(
         a.cross.converged && b.cross.converged,
         "{:?} {:?}",

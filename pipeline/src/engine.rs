@@ -13,7 +13,7 @@ use xslider_store::{
 
 use crate::config::{load_experiment_with, Experiment, Override};
 use crate::dag::{Dag, InputRef, NodeSpec};
-use crate::key::{diff_preimages, DirtyReason, KeyPreimage};
+use crate::key::{diff_preimages, DirtyReason, InputHashes, KeyPreimage};
 use crate::lease::new_lease;
 use crate::stage::{InputArtifacts, StageRegistry};
 use crate::PipelineError;
@@ -268,7 +268,7 @@ impl Engine {
         }
         if let Some((_, old_json)) = snapshot.last_done.get(&node.id) {
             if let Ok(old) = serde_json::from_str::<KeyPreimage>(old_json) {
-                reasons = diff_preimages(&old, &preimage, true);
+                reasons = diff_preimages(&old, &preimage, InputHashes::Known);
             }
         }
         if reasons.is_empty() {
@@ -306,7 +306,7 @@ impl Engine {
             .get(&node.id)
             .and_then(|(_, json)| serde_json::from_str::<KeyPreimage>(json).ok())
         {
-            Some(old) => reasons.extend(diff_preimages(&old, preimage, false)),
+            Some(old) => reasons.extend(diff_preimages(&old, preimage, InputHashes::Pending)),
             None => reasons.push(DirtyReason::New),
         }
         let mut upstream: Vec<String> = pending.iter().map(|&i| dag.nodes[i].id.clone()).collect();

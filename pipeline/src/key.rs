@@ -160,12 +160,19 @@ impl fmt::Display for DirtyReason {
     }
 }
 
-/// What differs between two pre-images, input by input and parameter by parameter. With
-/// `inputs_known` false the new pre-image's inputs are placeholders and are not compared.
+/// Whether a new pre-image's input hashes are known yet, or placeholders for upstream work.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InputHashes {
+    Known,
+    Pending,
+}
+
+/// What differs between two pre-images, input by input and parameter by parameter. With the
+/// inputs pending, the new pre-image's inputs are placeholders and are not compared.
 pub fn diff_preimages(
     old: &KeyPreimage,
     new: &KeyPreimage,
-    inputs_known: bool,
+    inputs: InputHashes,
 ) -> Vec<DirtyReason> {
     let mut reasons = Vec::new();
     if old.kind != new.kind {
@@ -198,7 +205,7 @@ pub fn diff_preimages(
             new: new.seed,
         });
     }
-    if inputs_known {
+    if inputs == InputHashes::Known {
         let slots: std::collections::BTreeSet<&String> =
             old.inputs.keys().chain(new.inputs.keys()).collect();
         for slot in slots {

@@ -21,8 +21,8 @@ use tokio::sync::mpsc::UnboundedSender;
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 use xslider_store::registry::{
-    Claim, ClaimRequest, FinishedExecution, FinishedOutput, Liveness, NodeRecord, SeedGroupRecord,
-    SeriesPoint,
+    Claim, ClaimRequest, FinishedExecution, FinishedOutput, Liveness, MissingKeys, NodeRecord,
+    SeedGroupRecord, SeriesPoint,
 };
 use xslider_store::{ArtifactStore, ContentHash};
 
@@ -377,7 +377,11 @@ impl Engine {
                 &experiment.overrides,
                 &nodes,
                 &groups,
-                planned.len() < dag.nodes.len(),
+                if planned.len() < dag.nodes.len() {
+                    MissingKeys::KeepRecorded
+                } else {
+                    MissingKeys::Clear
+                },
             )
             .await?)
     }

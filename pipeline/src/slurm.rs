@@ -131,9 +131,16 @@ impl JobState {
     }
 }
 
+/// Whether [`Engine::submit_to_slurm`] submits, or only says what it would submit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Submission {
+    Submit,
+    DryRun,
+}
+
 impl Engine {
     /// Submits every node of the targets that must run and has no live job yet, in waves of the
-    /// DAG; `dry_run` writes nothing, submits nothing and returns the scripts it would submit.
+    /// DAG; a dry run writes nothing, submits nothing and returns the scripts it would submit.
     pub async fn submit_to_slurm(
         &self,
         experiment: &Experiment,
@@ -141,8 +148,9 @@ impl Engine {
         targets: &[String],
         config: &SlurmConfig,
         command: &NodeJobCommand,
-        dry_run: bool,
+        submission: Submission,
     ) -> Result<SlurmBatch, PipelineError> {
+        let dry_run = submission == Submission::DryRun;
         let selected = dag.select(targets).map_err(PipelineError::Usage)?;
         // Slurm first, the registry second: a job that is no longer live has recorded its node
         // before it ended, so the plan below sees it done rather than submitting it again.

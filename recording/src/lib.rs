@@ -32,12 +32,18 @@ pub enum RecordingError {
     BadManifest { path: PathBuf, message: String },
 }
 
+/// How a session file is written: zstd-compressed JSON Lines (`.jsonl.zst`) or plain.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Compression {
+    Zstd,
+    Plain,
+}
+
 /// The conventional file names of a session inside a directory.
-pub fn session_file_name(session_id: &str, compressed: bool) -> String {
-    if compressed {
-        format!("{session_id}.jsonl.zst")
-    } else {
-        format!("{session_id}.jsonl")
+pub fn session_file_name(session_id: &str, compression: Compression) -> String {
+    match compression {
+        Compression::Zstd => format!("{session_id}.jsonl.zst"),
+        Compression::Plain => format!("{session_id}.jsonl"),
     }
 }
 

@@ -3,7 +3,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use crate::message::{Envelope, Message, Topic};
-use crate::RecordingError;
+use crate::{Compression, RecordingError};
 
 enum Sink {
     Plain(BufWriter<File>),
@@ -19,17 +19,17 @@ pub struct SessionWriter {
 }
 
 impl SessionWriter {
-    pub fn create(path: &Path, compressed: bool) -> Result<SessionWriter, RecordingError> {
+    pub fn create(path: &Path, compression: Compression) -> Result<SessionWriter, RecordingError> {
         let io = |source| RecordingError::Io {
             path: path.to_path_buf(),
             source,
         };
         let file = BufWriter::with_capacity(1 << 20, File::create(path).map_err(io)?);
-        let sink = if compressed {
-            let encoder = zstd::stream::write::Encoder::new(file, 3).map_err(io)?;
-            Sink::Zstd(encoder)
-        } else {
-            Sink::Plain(file)
+        let sink = match compression {
+            Compression::Zstd => {
+                Sink::Zstd(zstd::stream::write::Encoder::new(file, 3).map_err(io)?)
+            }
+            Compression::Plain => Sink::Plain(file),
         };
         Ok(SessionWriter {
             path: path.to_path_buf(),
@@ -201,9 +201,9 @@ mod tests {
                 },
             ),
         ];
-        for compressed in [false, true] {
-            let path = dir.path().join(format!("s{compressed}.jsonl"));
-            let mut writer = SessionWriter::create(&path, compressed).unwrap();
+        for compression in [Compression::Plain, Compression::Zstd] {
+            let path = dir.path().join(format!("s{compression:?}.jsonl"));
+            let mut writer = SessionWriter::create(&path, compression).unwrap();
             for (topic, recv, t, m) in &messages {
                 writer.write(*topic, *recv, *t, m).unwrap();
             }
@@ -271,7 +271,7 @@ mod tests {
             gyr: [0.0, 0.0, 0.0],
             mag: None,
         };
-        let mut writer = SessionWriter::create(&path, true).unwrap();
+        let mut writer = SessionWriter::create(&path, Compression::Zstd).unwrap();
         for i in 0..100 {
             writer
                 .write_sequenced(Topic::Imu1, i, i, Some(i as u64), &message)

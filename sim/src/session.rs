@@ -8,8 +8,8 @@ use std::collections::{BTreeMap, BinaryHeap};
 use std::path::Path;
 
 use xslider_recording::{
-    manifest_file_name, session_file_name, BodyAxes, Conventions, HeadingConvention, Manifest,
-    Message, SessionWriter, Topic, Units, FORMAT_VERSION,
+    manifest_file_name, session_file_name, BodyAxes, Compression, Conventions, HeadingConvention,
+    Manifest, Message, SessionWriter, Topic, Units, FORMAT_VERSION,
 };
 
 use crate::floorplan::MagneticField;
@@ -197,7 +197,12 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
         source,
     })?;
     let id = session_id(spec);
-    let session_path = dir.join(session_file_name(&id, spec.compressed));
+    let compression = if spec.compressed {
+        Compression::Zstd
+    } else {
+        Compression::Plain
+    };
+    let session_path = dir.join(session_file_name(&id, compression));
     let manifest_path = dir.join(manifest_file_name(&id));
     let domain = spec.domain_index;
     let start_ns = start_ns_for_session(domain, spec.repetition);
@@ -291,7 +296,7 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
     let mut out = Outbox {
         heap: BinaryHeap::new(),
         seq: 0,
-        writer: SessionWriter::create(&session_path, spec.compressed)?,
+        writer: SessionWriter::create(&session_path, compression)?,
     };
     out.push(
         Topic::Slider,

@@ -12,8 +12,8 @@ use xslider_pipeline::{
     StageContext, StageError,
 };
 use xslider_recording::{
-    read_session, validate_manifest, Conventions, LineOutcome, Manifest, Message, SequenceCount,
-    SequenceQuality, Topic,
+    read_session, validate_manifest, Compression, Conventions, LineOutcome, Manifest, Message,
+    SequenceCount, SequenceQuality, Topic,
 };
 
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
@@ -142,8 +142,8 @@ pub fn locate_session(input: &InputArtifacts) -> Result<(PathBuf, PathBuf), Stag
                 .trim_end_matches(".manifest.json")
                 .to_owned();
             [
-                xslider_recording::session_file_name(&id, true),
-                xslider_recording::session_file_name(&id, false),
+                xslider_recording::session_file_name(&id, Compression::Zstd),
+                xslider_recording::session_file_name(&id, Compression::Plain),
             ]
             .into_iter()
             .map(|n| dir.join(n))

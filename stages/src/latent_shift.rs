@@ -16,7 +16,7 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, Float64Array, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
-use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, SinkhornConfig};
+use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig};
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
 use crate::domain::{all_whole, domain_label, input_domain};
@@ -162,7 +162,7 @@ impl Stage for LatentShift {
                     check_every: 10,
                     scaling: None,
                 };
-                let d = sinkhorn_divergence::<f32>(&x, &y, &config, false);
+                let d = sinkhorn_divergence::<f32>(&x, &y, &config, Gradient::NotWanted);
                 ctx.metric(
                     &format!("latent_w.{}_{}", domain_label(*i), domain_label(*j)),
                     d.value,

@@ -652,8 +652,16 @@ impl Registry {
         nodes: &[NodeRecord],
         groups: &[SeedGroupRecord],
     ) -> Result<i64, StoreError> {
-        self.record_partial_plan(name, path, spec_hash, overrides, nodes, groups, false)
-            .await
+        self.record_partial_plan(
+            name,
+            path,
+            spec_hash,
+            overrides,
+            nodes,
+            groups,
+            MissingKeys::Clear,
+        )
+        .await
     }
 
     /// [`Registry::record_plan`] of a plan of some targets only: a node without a key keeps
@@ -667,7 +675,7 @@ impl Registry {
         overrides: &[String],
         nodes: &[NodeRecord],
         groups: &[SeedGroupRecord],
-        keep_missing_keys: bool,
+        missing_keys: MissingKeys,
     ) -> Result<i64, StoreError> {
         let now = now_ms();
         let overrides_json = serde_json::to_string(overrides).expect("strings serialise");
@@ -687,7 +695,7 @@ impl Registry {
         .fetch_one(&mut *tx)
         .await
         .map_err(self.db("recording experiment"))?;
-        let kept: HashMap<String, String> = if keep_missing_keys {
+        let kept: HashMap<String, String> = if missing_keys == MissingKeys::KeepRecorded {
             sqlx::query(
                 "SELECT node_id, current_key FROM nodes WHERE experiment_id = $1 AND current_key IS NOT NULL",
             )
@@ -1907,6 +1915,15 @@ fn execution_row(r: &AnyRow) -> ExecutionRow {
         log_path: r.get(14),
         reason: r.get(15),
     }
+}
+
+/// What a recorded plan does with a node it gives no key: a plan of some targets only keeps
+/// the key recorded before (a run of one node does not forget the others'), a whole plan clears
+/// it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MissingKeys {
+    Clear,
+    KeepRecorded,
 }
 
 #[cfg(test)]

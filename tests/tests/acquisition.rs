@@ -647,7 +647,7 @@ async fn a_recorder_killed_with_sigkill_leaves_a_file_ingestible_up_to_its_last_
     replaying.abort();
     let file = out.join(xslider_recording::session_file_name(
         &manifest.session_id,
-        true,
+        xslider_recording::Compression::Zstd,
     ));
     let ingested = ingest(
         &file,

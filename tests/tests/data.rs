@@ -60,7 +60,7 @@ fn write_session(
     extra: &[&str],
 ) -> (PathBuf, PathBuf) {
     let session = dir.join("s.jsonl");
-    let mut w = SessionWriter::create(&session, false).unwrap();
+    let mut w = SessionWriter::create(&session, xslider_recording::Compression::Plain).unwrap();
     let rest = Message::Imu {
         acc: [0.0, 0.0, 9.81],
         gyr: [0.0, 0.0, 0.0],

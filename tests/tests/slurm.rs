@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use tokio_util::sync::CancellationToken;
-use xslider_pipeline::slurm::{NodeJobCommand, SlurmConfig, SlurmOutcome};
+use xslider_pipeline::slurm::{NodeJobCommand, SlurmConfig, SlurmOutcome, Submission};
 use xslider_pipeline::{Dag, Engine, Experiment};
 use xslider_store::registry::ExecutionFilter;
 use xslider_store::Registry;
@@ -64,7 +64,7 @@ impl Batch {
                 &[],
                 &SlurmConfig::default(),
                 &self.command(&experiment),
-                false,
+                Submission::Submit,
             )
             .await
             .unwrap();
@@ -334,7 +334,7 @@ stages:
             &[],
             &SlurmConfig::default(),
             &batch.command(&experiment),
-            false,
+            Submission::Submit,
         )
         .await
         .unwrap();
@@ -379,7 +379,7 @@ fn a_dry_run_prints_the_scripts_and_submits_nothing() {
                 &[],
                 &config,
                 &batch.command(&experiment),
-                true,
+                Submission::DryRun,
             )
             .await
             .unwrap()
