@@ -548,6 +548,37 @@ impl Registry {
         }
     }
 
+    /// Inserts `rows` with one multi-row statement per [`ROWS_PER_INSERT`] of them:
+    /// `statement.insert` is the text before the rows (`INSERT INTO t (a, b) VALUES`),
+    /// `statement.row` one row's placeholders (`(?, ?)`, numbered across the rows), and
+    /// `statement.then` what follows them (an `ON CONFLICT` clause); `bind` binds one row's
+    /// values in its placeholders' order.
+    async fn insert_rows<'r, T>(
+        &self,
+        connection: &mut AnyConnection,
+        statement: RowsInsert,
+        rows: &'r [T],
+        bind: impl Fn(AnyQuery<'r>, &'r T) -> AnyQuery<'r>,
+    ) -> Result<(), StoreError> {
+        for chunk in rows.chunks(ROWS_PER_INSERT) {
+            let sql = format!(
+                "{} {}{}",
+                statement.insert,
+                numbered_rows(statement.row, chunk.len()),
+                statement.then
+            );
+            let mut query = sqlx::query(AssertSqlSafe(sql));
+            for row in chunk {
+                query = bind(query, row);
+            }
+            query
+                .execute(&mut *connection)
+                .await
+                .map_err(self.db(statement.action))?;
+        }
+        Ok(())
+    }
+
     /// Starts a transaction that holds the registry's write lock from its first statement.
     async fn begin_write(
         &self,
@@ -719,46 +750,40 @@ impl Registry {
             .execute(&mut *tx)
             .await
             .map_err(self.db("replacing seed groups"))?;
-        for chunk in groups.chunks(ROWS_PER_INSERT) {
-            let placeholders = numbered_rows("(?, ?, ?, ?, ?)", chunk.len());
-            let sql = format!("INSERT INTO seed_groups (group_id, experiment_id, stage, axes_json, n_seeds) VALUES {placeholders}");
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for g in chunk {
-                query = query
-                    .bind(&g.group_id)
-                    .bind(experiment_id)
-                    .bind(&g.stage)
-                    .bind(&g.axes_json)
-                    .bind(g.n_seeds);
-            }
+        let seed_groups = RowsInsert {
+            insert: "INSERT INTO seed_groups (group_id, experiment_id, stage, axes_json, n_seeds) VALUES",
+            row: "(?, ?, ?, ?, ?)",
+            then: "",
+            action: "recording seed groups",
+        };
+        self.insert_rows(&mut tx, seed_groups, groups, |query, g| {
             query
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("recording seed groups"))?;
-        }
-        for chunk in nodes.chunks(ROWS_PER_INSERT) {
-            let placeholders = numbered_rows("(?, ?, ?, ?, ?, ?, ?, ?, ?)", chunk.len());
-            let sql = format!(
-                "INSERT INTO nodes (experiment_id, node_id, stage, kind, axes_json, seed, group_id, params_json, current_key) VALUES {placeholders}"
-            );
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for n in chunk {
-                query = query
-                    .bind(experiment_id)
-                    .bind(&n.node_id)
-                    .bind(&n.stage)
-                    .bind(&n.kind)
-                    .bind(&n.axes_json)
-                    .bind(n.seed)
-                    .bind(&n.group_id)
-                    .bind(&n.params_json)
-                    .bind(n.current_key.as_ref().or_else(|| kept.get(&n.node_id)));
-            }
+                .bind(&g.group_id)
+                .bind(experiment_id)
+                .bind(&g.stage)
+                .bind(&g.axes_json)
+                .bind(g.n_seeds)
+        })
+        .await?;
+        let node_rows = RowsInsert {
+            insert: "INSERT INTO nodes (experiment_id, node_id, stage, kind, axes_json, seed, group_id, params_json, current_key) VALUES",
+            row: "(?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            then: "",
+            action: "recording nodes",
+        };
+        self.insert_rows(&mut tx, node_rows, nodes, |query, n| {
             query
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("recording nodes"))?;
-        }
+                .bind(experiment_id)
+                .bind(&n.node_id)
+                .bind(&n.stage)
+                .bind(&n.kind)
+                .bind(&n.axes_json)
+                .bind(n.seed)
+                .bind(&n.group_id)
+                .bind(&n.params_json)
+                .bind(n.current_key.as_ref().or_else(|| kept.get(&n.node_id)))
+        })
+        .await?;
         tx.commit().await.map_err(self.db("committing plan"))?;
         Ok(experiment_id)
     }
@@ -882,24 +907,22 @@ impl Registry {
     ) -> Result<(), StoreError> {
         let now = now_ms();
         let mut tx = self.begin_write("queueing nodes").await?;
-        for chunk in node_ids.chunks(ROWS_PER_INSERT) {
-            let placeholders = numbered_rows("(?, ?, 'queued', ?, ?, ?, ?)", chunk.len());
-            let sql = format!("INSERT INTO executions (experiment_id, node_id, state, host, pid, runner_id, queued_at_ms) VALUES {placeholders}");
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for node_id in chunk {
-                query = query
-                    .bind(experiment_id)
-                    .bind(node_id)
-                    .bind(&lease.host)
-                    .bind(lease.pid as i64)
-                    .bind(&lease.runner_id)
-                    .bind(now);
-            }
+        let queued = RowsInsert {
+            insert: "INSERT INTO executions (experiment_id, node_id, state, host, pid, runner_id, queued_at_ms) VALUES",
+            row: "(?, ?, 'queued', ?, ?, ?, ?)",
+            then: "",
+            action: "queueing nodes",
+        };
+        self.insert_rows(&mut tx, queued, node_ids, |query, node_id| {
             query
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("queueing nodes"))?;
-        }
+                .bind(experiment_id)
+                .bind(node_id)
+                .bind(&lease.host)
+                .bind(lease.pid as i64)
+                .bind(&lease.runner_id)
+                .bind(now)
+        })
+        .await?;
         tx.commit().await.map_err(self.db("queueing nodes"))
     }
 
@@ -1121,25 +1144,20 @@ impl Registry {
         execution_id: i64,
         points: &[SeriesPoint],
     ) -> Result<(), StoreError> {
-        for chunk in points.chunks(ROWS_PER_INSERT) {
-            let placeholders = numbered_rows("(?, ?, ?, ?)", chunk.len());
-            let sql = format!(
-                "INSERT INTO series (execution_id, name, step, value) VALUES {placeholders} \
-                 ON CONFLICT (execution_id, name, step) DO UPDATE SET value = excluded.value"
-            );
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for point in chunk {
-                query = query
-                    .bind(execution_id)
-                    .bind(&point.name)
-                    .bind(point.step)
-                    .bind(point.value);
-            }
+        let series = RowsInsert {
+            insert: "INSERT INTO series (execution_id, name, step, value) VALUES",
+            row: "(?, ?, ?, ?)",
+            then: " ON CONFLICT (execution_id, name, step) DO UPDATE SET value = excluded.value",
+            action: "recording series",
+        };
+        self.insert_rows(connection, series, points, |query, point| {
             query
-                .execute(&mut *connection)
-                .await
-                .map_err(self.db("recording series"))?;
-        }
+                .bind(execution_id)
+                .bind(&point.name)
+                .bind(point.step)
+                .bind(point.value)
+        })
+        .await?;
         Ok(())
     }
 
@@ -1717,27 +1735,23 @@ impl Registry {
         jobs: &[BatchJob],
     ) -> Result<(), StoreError> {
         let mut tx = self.begin_write("recording batch jobs").await?;
-        for chunk in jobs.chunks(ROWS_PER_INSERT) {
-            let placeholders = numbered_rows("(?, ?, ?, ?, ?, ?, ?)", chunk.len());
-            let sql = format!(
-                "INSERT INTO batch_jobs (experiment_id, node_id, scheduler, job_id, spec_hash, build, submitted_at_ms) VALUES {placeholders}"
-            );
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for job in chunk {
-                query = query
-                    .bind(experiment_id)
-                    .bind(&job.node_id)
-                    .bind(&job.scheduler)
-                    .bind(&job.job_id)
-                    .bind(&job.spec_hash)
-                    .bind(&job.build)
-                    .bind(job.submitted_at_ms);
-            }
+        let batch_jobs = RowsInsert {
+            insert: "INSERT INTO batch_jobs (experiment_id, node_id, scheduler, job_id, spec_hash, build, submitted_at_ms) VALUES",
+            row: "(?, ?, ?, ?, ?, ?, ?)",
+            then: "",
+            action: "recording batch jobs",
+        };
+        self.insert_rows(&mut tx, batch_jobs, jobs, |query, job| {
             query
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("recording batch jobs"))?;
-        }
+                .bind(experiment_id)
+                .bind(&job.node_id)
+                .bind(&job.scheduler)
+                .bind(&job.job_id)
+                .bind(&job.spec_hash)
+                .bind(&job.build)
+                .bind(job.submitted_at_ms)
+        })
+        .await?;
         tx.commit().await.map_err(self.db("recording batch jobs"))
     }
 
@@ -1797,28 +1811,40 @@ impl Registry {
             return Ok(());
         }
         let mut tx = self.begin_write("writing file hashes").await?;
-        for chunk in entries.chunks(ROWS_PER_INSERT) {
-            let placeholders = numbered_rows("(?, ?, ?, ?, ?)", chunk.len());
-            let sql = format!("INSERT INTO file_hashes (path, size_bytes, mtime_ns, inode, hash) VALUES {placeholders} \
-                 ON CONFLICT (path) DO UPDATE SET size_bytes = excluded.size_bytes, mtime_ns = excluded.mtime_ns, \
-                 inode = excluded.inode, hash = excluded.hash");
-            let mut query = sqlx::query(AssertSqlSafe(sql));
-            for (path, stamp, hash) in chunk {
-                query = query
+        let file_hashes = RowsInsert {
+            insert: "INSERT INTO file_hashes (path, size_bytes, mtime_ns, inode, hash) VALUES",
+            row: "(?, ?, ?, ?, ?)",
+            then: " ON CONFLICT (path) DO UPDATE SET size_bytes = excluded.size_bytes, \
+                   mtime_ns = excluded.mtime_ns, inode = excluded.inode, hash = excluded.hash",
+            action: "writing file hashes",
+        };
+        self.insert_rows(
+            &mut tx,
+            file_hashes,
+            entries,
+            |query, (path, stamp, hash)| {
+                query
                     .bind(path.to_string_lossy().into_owned())
                     .bind(stamp.size_bytes as i64)
                     .bind(stamp.mtime_ns)
                     .bind(stamp.inode as i64)
-                    .bind(hash.as_str());
-            }
-            query
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("writing file hashes"))?;
-        }
+                    .bind(hash.as_str())
+            },
+        )
+        .await?;
         tx.commit().await.map_err(self.db("writing file hashes"))
     }
 }
+
+/// A multi-row INSERT for [`Registry::insert_rows`].
+struct RowsInsert {
+    insert: &'static str,
+    row: &'static str,
+    then: &'static str,
+    action: &'static str,
+}
+
+type AnyQuery<'q> = sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments>;
 
 /// `rows` copies of a row of `?` placeholders, numbered `$1, $2, ...` across the rows: the one
 /// placeholder syntax both back ends accept.
