@@ -8,6 +8,7 @@ pub mod config;
 pub mod dag;
 mod engine;
 mod error;
+mod events;
 pub mod key;
 pub mod lease;
 pub mod nodelog;
@@ -25,9 +26,10 @@ pub use config::{
 pub use dag::Dag;
 pub use engine::{Engine, GcMode, GcReport, NodeState, Plan, PlannedNode, DATA_ARTIFACT};
 pub use error::PipelineError;
+pub use events::RunEvent;
 pub use key::{DirtyReason, KeyPreimage};
 pub use params::{ParamSpec, ParamType, ParamValue, Params};
-pub use run::{FaultHook, FaultPoint, OnFailure, RunEvent, RunOptions, RunSummary};
+pub use run::{FaultHook, FaultPoint, OnFailure, RunOptions, RunSummary};
 pub use stage::{
     Arity, ErrorClass, InputArtifacts, InputSpec, OutputSpec, Resources, Stage, StageContext,
     StageError, StageErrorKind, StageRegistry,

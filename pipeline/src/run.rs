@@ -29,56 +29,12 @@ use xslider_store::{ArtifactStore, ContentHash};
 use crate::config::Experiment;
 use crate::dag::{Dag, NodeSpec};
 use crate::engine::{Assessment, Engine};
+use crate::events::RunEvent;
 use crate::key::DirtyReason;
 use crate::lease::{peak_rss_bytes, pid_alive};
 use crate::nodelog::{NodeLog, NODE_SPAN};
 use crate::stage::{InputArtifacts, Stage, StageContext, StageError, StageErrorKind};
 use crate::PipelineError;
-
-/// Progress of a run, for whoever displays it (the binary's progress bars).
-#[derive(Clone, Debug, Serialize)]
-#[serde(tag = "event", rename_all = "snake_case")]
-pub enum RunEvent {
-    Planned {
-        total: usize,
-        cached: usize,
-        to_run: usize,
-    },
-    NodeCached {
-        node_id: String,
-    },
-    NodeStarted {
-        node_id: String,
-        reasons: Vec<String>,
-    },
-    NodeProgress {
-        node_id: String,
-        done: u64,
-        total: u64,
-    },
-    NodeFinished {
-        node_id: String,
-        wall_ms: i64,
-    },
-    NodeFailed {
-        node_id: String,
-        error: String,
-    },
-    NodeSkipped {
-        node_id: String,
-        reason: String,
-    },
-    WaitingOnOtherRunner {
-        node_id: String,
-        host: String,
-        pid: u32,
-    },
-    LeaseReclaimed {
-        node_id: String,
-        host: String,
-        pid: u32,
-    },
-}
 
 /// Where a test may crash a run, to prove that resuming gives the same artifacts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -167,13 +123,15 @@ struct Executed {
     peak_rss_bytes: i64,
 }
 
-/// A finished job: node index, execution id, key, and the stage's result (Err: it panicked).
-type JobOutcome = (
-    usize,
-    i64,
-    ContentHash,
-    Result<Result<Executed, StageError>, String>,
-);
+/// A finished job.
+struct JobOutcome {
+    /// The node's index in the DAG.
+    node: usize,
+    execution_id: i64,
+    key: ContentHash,
+    /// The stage's result; `Err` where it panicked, with the panic's message.
+    result: Result<Result<Executed, StageError>, String>,
+}
 
 struct Job {
     stage: Arc<dyn Stage>,
@@ -332,10 +290,15 @@ impl LocalExecutor {
 
     fn launch(&mut self, i: usize, execution_id: i64, key: ContentHash, job: Job) {
         self.running.spawn(async move {
-            let outcome = tokio::task::spawn_blocking(move || execute(job))
+            let result = tokio::task::spawn_blocking(move || execute(job))
                 .await
                 .map_err(panic_message);
-            (i, execution_id, key, outcome)
+            JobOutcome {
+                node: i,
+                execution_id,
+                key,
+                result,
+            }
         });
     }
 
@@ -701,7 +664,12 @@ impl Engine {
                 _ = cancel.cancelled(), if !summary.cancelled => continue,
             };
             let Some(joined) = joined else { continue };
-            let (i, execution_id, key, outcome) = joined?;
+            let JobOutcome {
+                node: i,
+                execution_id,
+                key,
+                result: outcome,
+            } = joined?;
             let node = &dag.nodes[i];
             match outcome {
                 Ok(Ok(executed)) => {

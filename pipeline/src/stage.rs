@@ -10,8 +10,8 @@ use tokio_util::sync::CancellationToken;
 use xslider_store::registry::SeriesPoint;
 use xslider_store::ArtifactStore;
 
+use crate::events::RunEvent;
 use crate::params::{ParamSpec, ParamValue, Params};
-use crate::run::RunEvent;
 
 /// How many artifacts sets an input slot takes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
