@@ -17,6 +17,7 @@ pub mod rank;
 pub mod run;
 pub mod slurm;
 pub mod stage;
+mod walker;
 
 pub use config::{
     load_experiment, load_experiment_with, parse_experiment, parse_experiment_with, BarSpec,

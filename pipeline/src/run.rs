@@ -12,7 +12,7 @@
 //! 4. a key held by another live runner is polled until that runner finishes it; a dead
 //!    runner's lease is reclaimed.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -34,6 +34,7 @@ use crate::key::DirtyReason;
 use crate::lease::{peak_rss_bytes, pid_alive};
 use crate::nodelog::{NodeLog, NODE_SPAN};
 use crate::stage::{InputArtifacts, Stage, StageContext, StageError, StageErrorKind};
+use crate::walker::Walker;
 use crate::PipelineError;
 
 /// Where a test may crash a run, to prove that resuming gives the same artifacts.
@@ -309,17 +310,6 @@ impl LocalExecutor {
     }
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, Debug)]
-enum Progress {
-    Waiting,
-    Ready,
-    Running,
-    HeldElsewhere,
-    Done,
-    Failed,
-    Skipped,
-}
-
 impl Engine {
     /// Records the experiment and its nodes as planned; returns the experiment's id.
     pub(crate) async fn record_plan_of(
@@ -439,28 +429,8 @@ impl Engine {
             selected: selected.len(),
             ..Default::default()
         };
-        let mut state: HashMap<usize, Progress> =
-            selected.iter().map(|&i| (i, Progress::Waiting)).collect();
-        let mut unfinished_inputs: HashMap<usize, usize> = HashMap::new();
-        for &i in &selected {
-            let n = dag
-                .upstream(i)
-                .filter(|u| selected.contains(u))
-                .collect::<BTreeSet<_>>()
-                .len();
-            unfinished_inputs.insert(i, n);
-        }
-        let mut ready: VecDeque<usize> = dag
-            .order
-            .iter()
-            .copied()
-            .filter(|i| selected.contains(i) && unfinished_inputs[i] == 0)
-            .collect();
-        for i in &ready {
-            state.insert(*i, Progress::Ready);
-        }
+        let mut walk = Walker::new(dag, &selected);
         let mut known: HashMap<usize, BTreeMap<String, ContentHash>> = HashMap::new();
-        let mut held_elsewhere: Vec<usize> = Vec::new();
         let mut running = LocalExecutor::new(options.jobs);
         let mut stop_launching = false;
         let local_host = self.lease.host.clone();
@@ -476,7 +446,7 @@ impl Engine {
                 summary.cancelled = true;
             }
             while !stop_launching && running.has_room() {
-                let Some(i) = ready.pop_front() else { break };
+                let Some(i) = walk.next_ready() else { break };
                 let node = &dag.nodes[i];
                 let (preimage, pending) = self.preimage(node, &known, &snapshot);
                 debug_assert!(pending.is_empty(), "a ready node has all inputs");
@@ -493,21 +463,13 @@ impl Engine {
                                 .await?;
                         }
                         known.insert(i, outputs);
-                        state.insert(i, Progress::Done);
+                        walk.done(dag, i);
                         // Counts the plan's cache hits and those found once upstream work wrote
                         // identical bytes (early cutoff).
                         summary.cached += 1;
                         emit(RunEvent::NodeCached {
                             node_id: node.id.clone(),
                         });
-                        release_dependents(
-                            dag,
-                            i,
-                            &selected,
-                            &mut unfinished_inputs,
-                            &mut state,
-                            &mut ready,
-                        );
                         continue;
                     }
                     Assessment::Run {
@@ -564,23 +526,14 @@ impl Engine {
                 match self.registry.claim(&request, &liveness).await? {
                     Claim::AlreadyDone { outputs, .. } => {
                         known.insert(i, outputs.into_iter().map(|o| (o.name, o.hash)).collect());
-                        state.insert(i, Progress::Done);
+                        walk.done(dag, i);
                         summary.done_elsewhere += 1;
                         emit(RunEvent::NodeCached {
                             node_id: node.id.clone(),
                         });
-                        release_dependents(
-                            dag,
-                            i,
-                            &selected,
-                            &mut unfinished_inputs,
-                            &mut state,
-                            &mut ready,
-                        );
                     }
                     Claim::HeldBy(held) => {
-                        state.insert(i, Progress::HeldElsewhere);
-                        held_elsewhere.push(i);
+                        walk.held_elsewhere(i);
                         emit(RunEvent::WaitingOnOtherRunner {
                             node_id: node.id.clone(),
                             host: held.lease.host,
@@ -620,22 +573,16 @@ impl Engine {
                             fault_hook: options.fault_hook.clone(),
                             live_series: (execution_id, series_sender.clone()),
                         };
-                        state.insert(i, Progress::Running);
+                        walk.started(i);
                         running.launch(i, execution_id, key, job);
                     }
                 }
             }
 
-            if running.is_empty()
-                && (ready.is_empty() || stop_launching)
-                && held_elsewhere.is_empty()
-            {
+            if running.is_empty() && (!walk.has_ready() || stop_launching) && !walk.has_held() {
                 break;
             }
-            if running.is_empty()
-                && !held_elsewhere.is_empty()
-                && (ready.is_empty() || stop_launching)
-            {
+            if running.is_empty() && walk.has_held() && (!walk.has_ready() || stop_launching) {
                 tokio::select! {
                     _ = tokio::time::sleep(options.poll_interval) => {}
                     _ = cancel.cancelled() => {}
@@ -643,10 +590,7 @@ impl Engine {
                 if cancel.is_cancelled() {
                     break;
                 }
-                for i in held_elsewhere.drain(..) {
-                    state.insert(i, Progress::Ready);
-                    ready.push_back(i);
-                }
+                walk.retry_held();
                 continue;
             }
             if running.is_empty() {
@@ -654,11 +598,8 @@ impl Engine {
             }
             let joined = tokio::select! {
                 joined = running.next_finished() => joined,
-                _ = tokio::time::sleep(options.poll_interval), if !held_elsewhere.is_empty() => {
-                    for i in held_elsewhere.drain(..) {
-                        state.insert(i, Progress::Ready);
-                        ready.push_back(i);
-                    }
+                _ = tokio::time::sleep(options.poll_interval), if walk.has_held() => {
+                    walk.retry_held();
                     continue;
                 }
                 _ = cancel.cancelled(), if !summary.cancelled => continue,
@@ -706,26 +647,18 @@ impl Engine {
                             .map(|(name, _, object)| (name, object.hash))
                             .collect(),
                     );
-                    state.insert(i, Progress::Done);
+                    walk.done(dag, i);
                     summary.ran += 1;
                     emit(RunEvent::NodeFinished {
                         node_id: node.id.clone(),
                         wall_ms: finished.wall_ms,
                     });
-                    release_dependents(
-                        dag,
-                        i,
-                        &selected,
-                        &mut unfinished_inputs,
-                        &mut state,
-                        &mut ready,
-                    );
                 }
                 Ok(Err(error)) if error.kind == StageErrorKind::Cancelled => {
                     self.registry
                         .end_unsuccessfully(execution_id, "cancelled", "cancelled by the user", 0)
                         .await?;
-                    state.insert(i, Progress::Failed);
+                    walk.failed(i);
                     summary.cancelled = true;
                 }
                 failure => {
@@ -737,7 +670,7 @@ impl Engine {
                     self.registry
                         .end_unsuccessfully(execution_id, "failed", &message, 0)
                         .await?;
-                    state.insert(i, Progress::Failed);
+                    walk.failed(i);
                     emit(RunEvent::NodeFailed {
                         node_id: node.id.clone(),
                         error: message.clone(),
@@ -746,7 +679,7 @@ impl Engine {
                     match options.on_failure {
                         OnFailure::Stop => stop_launching = true,
                         OnFailure::KeepGoing => {
-                            let skipped = skip_dependents(dag, i, &selected, &mut state);
+                            let skipped = walk.skip_dependents(dag, i);
                             let ids: Vec<String> =
                                 skipped.iter().map(|&j| dag.nodes[j].id.clone()).collect();
                             let reason = format!("upstream {} failed", node.id);
@@ -771,15 +704,10 @@ impl Engine {
         // that leaked its context to a thread of its own.
         let _ = tokio::time::timeout(Duration::from_secs(10), series_writer).await;
 
-        let leftover: Vec<String> = state
-            .iter()
-            .filter(|(_, p)| {
-                matches!(
-                    p,
-                    Progress::Waiting | Progress::Ready | Progress::HeldElsewhere
-                )
-            })
-            .map(|(&i, _)| dag.nodes[i].id.clone())
+        let leftover: Vec<String> = walk
+            .not_started()
+            .into_iter()
+            .map(|i| dag.nodes[i].id.clone())
             .collect();
         if !leftover.is_empty() {
             let (end_state, reason) = if summary.cancelled {
@@ -837,43 +765,6 @@ fn panic_message(error: tokio::task::JoinError) -> String {
             .unwrap_or_else(|| "unknown panic".into()),
         Err(e) => e.to_string(),
     }
-}
-
-fn release_dependents(
-    dag: &Dag,
-    i: usize,
-    selected: &BTreeSet<usize>,
-    unfinished: &mut HashMap<usize, usize>,
-    state: &mut HashMap<usize, Progress>,
-    ready: &mut VecDeque<usize>,
-) {
-    let dependents: BTreeSet<usize> = dag.dependents(i).filter(|d| selected.contains(d)).collect();
-    for d in dependents {
-        let n = unfinished.get_mut(&d).expect("selected nodes are counted");
-        *n -= 1;
-        if *n == 0 && state[&d] == Progress::Waiting {
-            state.insert(d, Progress::Ready);
-            ready.push_back(d);
-        }
-    }
-}
-
-fn skip_dependents(
-    dag: &Dag,
-    failed: usize,
-    selected: &BTreeSet<usize>,
-    state: &mut HashMap<usize, Progress>,
-) -> Vec<usize> {
-    let mut skipped = Vec::new();
-    let mut stack: Vec<usize> = dag.dependents(failed).collect();
-    while let Some(d) = stack.pop() {
-        if selected.contains(&d) && state[&d] == Progress::Waiting {
-            state.insert(d, Progress::Skipped);
-            skipped.push(d);
-            stack.extend(dag.dependents(d));
-        }
-    }
-    skipped
 }
 
 /// Node ids hold brackets, `=` and commas; log file names keep only safe characters.
