@@ -1071,64 +1071,7 @@ fn check_axes(
                     continue;
                 }
             };
-            for from in binding.rename.keys() {
-                if !upstream_axes.contains_key(from) {
-                    lw.value_error(
-                        &[&at[..], &["rename", from]].concat(),
-                        format!("{what} is not swept along `{from}`"),
-                    );
-                }
-            }
-            let gathered: &[String] = match &binding.gather {
-                Gather::Axes(g) => g,
-                _ => &[],
-            };
-            let upstream_axes: BTreeMap<String, AxisOrigin> = upstream_axes
-                .into_iter()
-                .map(|(a, origin)| {
-                    let local = if gathered.contains(&a) {
-                        a
-                    } else {
-                        binding.local_axis(&a)
-                    };
-                    (local, origin)
-                })
-                .collect();
-            let reaching: Vec<(String, AxisOrigin)> = match &binding.gather {
-                Gather::Nothing => upstream_axes.into_iter().collect(),
-                Gather::All => {
-                    if upstream_axes.is_empty() && matches!(binding.source, Source::Data(_)) {
-                        lw.value_error(
-                            &at,
-                            "a data source with a fixed path has no axes to gather",
-                        );
-                    }
-                    Vec::new()
-                }
-                Gather::Axes(gathered) => {
-                    for axis in gathered {
-                        if !upstream_axes.contains_key(axis) {
-                            let known: Vec<&str> =
-                                upstream_axes.keys().map(String::as_str).collect();
-                            lw.value_error(
-                                &[&at[..], &["gather"]].concat(),
-                                format!(
-                                    "{what} is not swept along `{axis}` (its axes: {})",
-                                    if known.is_empty() {
-                                        "none".into()
-                                    } else {
-                                        known.join(", ")
-                                    }
-                                ),
-                            );
-                        }
-                    }
-                    upstream_axes
-                        .into_iter()
-                        .filter(|(a, _)| !gathered.contains(a))
-                        .collect()
-                }
-            };
+            let reaching = reaching_axes(lw, &at, binding, upstream_axes, &what);
             for (axis, origin) in reaching {
                 if let Some((earlier, earlier_slot)) = inherited.get(&axis) {
                     let from_data = origin.data.is_some() || earlier.data.is_some();
@@ -1169,47 +1112,124 @@ fn check_axes(
                 },
             );
         }
-        for (param, per) in &decl.per_axis {
-            let at = ["stages", name, "params", param.as_str(), "per"];
-            let Some(origin) = axes.get(&per.axis) else {
-                let known: Vec<&str> = axes.keys().map(String::as_str).collect();
-                lw.value_error(
-                    &at,
-                    format!(
-                        "this stage has no axis `{}` (its axes: {})",
-                        per.axis,
-                        if known.is_empty() {
-                            "none".into()
-                        } else {
-                            known.join(", ")
-                        }
-                    ),
-                );
-                continue;
-            };
-            let missing: Vec<ParamValue> = origin
-                .values
-                .iter()
-                .filter(|v| per.at(v).is_none())
-                .cloned()
-                .collect();
-            if !missing.is_empty() {
-                lw.value_error(
-                    &["stages", name, "params", param.as_str(), "values"],
-                    format!(
-                        "no value for {} = {}: every value of the axis needs one",
-                        per.axis,
-                        list_values(&missing)
-                    ),
-                );
-            }
-        }
+        check_per_axis(lw, name, decl, &axes);
         axes_of.insert(name, axes);
     }
     axes_of
         .into_iter()
         .map(|(name, axes)| (name.to_owned(), axes.into_keys().collect()))
         .collect()
+}
+
+/// The axes of an input that reach the stage reading it: the upstream's axes under their names
+/// here (gathered ones keep theirs and stop there), after checking that every renamed and
+/// gathered axis exists upstream.
+fn reaching_axes(
+    lw: &mut Lowering<'_>,
+    at: &[&str],
+    binding: &InputBinding,
+    upstream_axes: BTreeMap<String, AxisOrigin>,
+    what: &str,
+) -> Vec<(String, AxisOrigin)> {
+    for from in binding.rename.keys() {
+        if !upstream_axes.contains_key(from) {
+            lw.value_error(
+                &[&at[..], &["rename", from]].concat(),
+                format!("{what} is not swept along `{from}`"),
+            );
+        }
+    }
+    let gathered: &[String] = match &binding.gather {
+        Gather::Axes(g) => g,
+        _ => &[],
+    };
+    let upstream_axes: BTreeMap<String, AxisOrigin> = upstream_axes
+        .into_iter()
+        .map(|(a, origin)| {
+            let local = if gathered.contains(&a) {
+                a
+            } else {
+                binding.local_axis(&a)
+            };
+            (local, origin)
+        })
+        .collect();
+    match &binding.gather {
+        Gather::Nothing => upstream_axes.into_iter().collect(),
+        Gather::All => {
+            if upstream_axes.is_empty() && matches!(binding.source, Source::Data(_)) {
+                lw.value_error(&at, "a data source with a fixed path has no axes to gather");
+            }
+            Vec::new()
+        }
+        Gather::Axes(gathered) => {
+            for axis in gathered {
+                if !upstream_axes.contains_key(axis) {
+                    let known: Vec<&str> = upstream_axes.keys().map(String::as_str).collect();
+                    lw.value_error(
+                        &[&at[..], &["gather"]].concat(),
+                        format!(
+                            "{what} is not swept along `{axis}` (its axes: {})",
+                            if known.is_empty() {
+                                "none".into()
+                            } else {
+                                known.join(", ")
+                            }
+                        ),
+                    );
+                }
+            }
+            upstream_axes
+                .into_iter()
+                .filter(|(a, _)| !gathered.contains(a))
+                .collect()
+        }
+    }
+}
+
+/// Every parameter given per axis value names an axis of its stage and has a value for each of
+/// that axis's values.
+fn check_per_axis(
+    lw: &mut Lowering<'_>,
+    name: &str,
+    decl: &StageDecl,
+    axes: &BTreeMap<String, AxisOrigin>,
+) {
+    for (param, per) in &decl.per_axis {
+        let at = ["stages", name, "params", param.as_str(), "per"];
+        let Some(origin) = axes.get(&per.axis) else {
+            let known: Vec<&str> = axes.keys().map(String::as_str).collect();
+            lw.value_error(
+                &at,
+                format!(
+                    "this stage has no axis `{}` (its axes: {})",
+                    per.axis,
+                    if known.is_empty() {
+                        "none".into()
+                    } else {
+                        known.join(", ")
+                    }
+                ),
+            );
+            continue;
+        };
+        let missing: Vec<ParamValue> = origin
+            .values
+            .iter()
+            .filter(|v| per.at(v).is_none())
+            .cloned()
+            .collect();
+        if !missing.is_empty() {
+            lw.value_error(
+                &["stages", name, "params", param.as_str(), "values"],
+                format!(
+                    "no value for {} = {}: every value of the axis needs one",
+                    per.axis,
+                    list_values(&missing)
+                ),
+            );
+        }
+    }
 }
 
 /// Stage names in dependency order (inputs first), ties broken by name. Assumes no cycles.
