@@ -41,6 +41,12 @@ stages:
       parts: { from: read, gather: [imu, mission] }
 ";
 
+/// The text a done node of a test stage wrote.
+async fn output_text(engine: &xslider_pipeline::Engine, experiment: &str, node: &str) -> String {
+    let (outputs, _) = xslider_tests::done_node(&engine.registry, experiment, node).await;
+    std::fs::read_to_string(engine.store.object_path(&outputs[0].hash)).unwrap()
+}
+
 fn states(plan: &xslider_pipeline::Plan) -> Vec<(String, NodeState)> {
     plan.nodes
         .iter()
@@ -88,15 +94,7 @@ async fn discovered_folders_become_nodes_and_what_does_not_match_is_listed() {
     let summary = h.run(&file).await;
     assert_eq!(summary.exit_code(), 0, "{:?}", summary.failed);
     let engine = h.engine().await;
-    let text = |node: &str| {
-        let registry = &engine.registry;
-        let store = &engine.store;
-        let node = node.to_owned();
-        async move {
-            let (outputs, _) = xslider_tests::done_node(registry, "rig", &node).await;
-            std::fs::read_to_string(store.object_path(&outputs[0].hash)).unwrap()
-        }
-    };
+    let text = |node: &'static str| output_text(&engine, "rig", node);
     // Gathered in the sources' order: by imu, then mission.
     assert_eq!(text("all").await, "1-figure8+1-loop+2-loop");
     assert_eq!(text("per-imu[imu=2]").await, "2-loop");
@@ -194,15 +192,7 @@ stages:
     let ran = h.recorder.take();
     assert_eq!(ran.len(), 4, "{ran:?}");
     let engine = h.engine().await;
-    let text = |node: &str| {
-        let registry = &engine.registry;
-        let store = &engine.store;
-        let node = node.to_owned();
-        async move {
-            let (outputs, _) = xslider_tests::done_node(registry, "pos", &node).await;
-            std::fs::read_to_string(store.object_path(&outputs[0].hash)).unwrap()
-        }
-    };
+    let text = |node: &'static str| output_text(&engine, "pos", node);
     // Numerically ordered: -0.4 < 0.6 < 10.6 (as text, "10.6" would sort before "0.6").
     assert_eq!(text("all").await, "same+same+far");
     assert_eq!(
