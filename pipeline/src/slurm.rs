@@ -202,32 +202,31 @@ impl Engine {
             }
             batch.replaced = stale;
         }
-        // Waves: a node's depth is one more than its deepest upstream node that must run.
-        let mut depth: HashMap<usize, usize> = HashMap::new();
+        // Waves of the nodes that must run, as the walker orders them (a node's wave is its
+        // depth among them), split by stage and resources; nodes with a live job count for the
+        // depth but are not submitted again.
+        let to_run: BTreeSet<usize> = selected
+            .iter()
+            .copied()
+            .filter(|&i| must_run.contains(dag.nodes[i].id.as_str()))
+            .collect();
         let mut waves: BTreeMap<(usize, String, Resources), Vec<usize>> = BTreeMap::new();
-        for &i in &dag.order {
-            let node = &dag.nodes[i];
-            if !selected.contains(&i) || !must_run.contains(node.id.as_str()) {
-                continue;
+        for (depth, wave) in crate::walker::waves(dag, &to_run).into_iter().enumerate() {
+            for i in wave {
+                let node = &dag.nodes[i];
+                if job_of.contains_key(&node.id) {
+                    continue;
+                }
+                let resources = self
+                    .kinds
+                    .get(&node.kind)
+                    .expect("validated kinds exist")
+                    .resources(&node.params);
+                waves
+                    .entry((depth, node.stage.clone(), resources))
+                    .or_default()
+                    .push(i);
             }
-            let d = dag
-                .upstream(i)
-                .filter_map(|u| depth.get(&u).map(|d| d + 1))
-                .max()
-                .unwrap_or(0);
-            depth.insert(i, d);
-            if job_of.contains_key(&node.id) {
-                continue;
-            }
-            let resources = self
-                .kinds
-                .get(&node.kind)
-                .expect("validated kinds exist")
-                .resources(&node.params);
-            waves
-                .entry((d, node.stage.clone(), resources))
-                .or_default()
-                .push(i);
         }
         let script_dir = self.store.logs_dir().join(&experiment.name).join("slurm");
         let stamp = now_ms();

@@ -179,6 +179,25 @@ impl Walker {
     }
 }
 
+/// The selected nodes in waves, for an executor that submits a wave at a time (Slurm): each
+/// node one wave after the latest of its selected inputs (its depth among them), a wave's nodes
+/// in index order. The same walk as a local run's, every node of a wave done at once.
+pub(crate) fn waves(graph: &impl Graph, selected: &BTreeSet<usize>) -> Vec<Vec<usize>> {
+    let mut walk = Walker::new(graph, selected);
+    let mut waves = Vec::new();
+    loop {
+        let mut wave: Vec<usize> = std::iter::from_fn(|| walk.next_ready()).collect();
+        if wave.is_empty() {
+            return waves;
+        }
+        for &i in &wave {
+            walk.done(graph, i);
+        }
+        wave.sort_unstable();
+        waves.push(wave);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -269,6 +288,20 @@ mod tests {
         w.retry_held();
         assert!(!w.has_held());
         assert_eq!(drain(&mut w), [0]);
+    }
+
+    #[test]
+    fn waves_follow_the_longest_path_to_each_node() {
+        // 0 -> 1 -> 3 and 0 -> 3 directly: 3 waits for 1, so it is in the third wave; 2 alone.
+        let g = Edges(4, vec![(0, 1), (1, 3), (0, 3)]);
+        assert_eq!(waves(&g, &all(4)), [vec![0, 2], vec![1], vec![3]]);
+        assert_eq!(
+            waves(&diamond(), &all(5)),
+            [vec![0], vec![1, 2], vec![3], vec![4]]
+        );
+        // Without 1 selected, 3 follows 0 at once.
+        let selected: BTreeSet<usize> = [0, 3].into_iter().collect();
+        assert_eq!(waves(&g, &selected), [vec![0], vec![3]]);
     }
 
     #[test]
