@@ -13,7 +13,6 @@ pub mod key;
 pub mod lease;
 pub mod nodelog;
 pub mod params;
-pub mod rank;
 pub mod run;
 pub mod slurm;
 pub mod stage;

@@ -554,7 +554,7 @@ fn correlations(spec: &CorrelationSpec, matrices: &[Matrix]) -> Correlations {
             let cells = groups.values().map(|(xs, _)| xs.len()).sum();
             let rhos: Vec<f64> = groups
                 .values()
-                .filter_map(|(xs, ys)| xslider_pipeline::rank::spearman(xs, ys))
+                .filter_map(|(xs, ys)| xslider_stats::spearman(xs, ys))
                 .collect();
             pairs.push(RankCorrelation {
                 a: a.clone(),

@@ -9,6 +9,8 @@ use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };
 
+pub use xslider_stats::quantile_sorted;
+
 use crate::table::{is_numeric, numeric_column, read_table, write_table};
 
 pub struct Describe;
@@ -26,18 +28,6 @@ pub struct ColumnSummary {
     pub p50: f64,
     pub p90: f64,
     pub max: f64,
-}
-
-/// The q-quantile of sorted values with linear interpolation between order statistics (numpy's
-/// default, "linear").
-pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let position = q * (sorted.len() - 1) as f64;
-    let below = position.floor() as usize;
-    let above = position.ceil() as usize;
-    sorted[below] + (sorted[above] - sorted[below]) * (position - below as f64)
 }
 
 pub fn summarise(values: &[f64]) -> ColumnSummary {

@@ -206,7 +206,7 @@ pub fn wasserstein_matrix(sorted: &[Vec<f64>]) -> Vec<Vec<f64>> {
     matrix
 }
 
-pub use xslider_pipeline::rank::spearman;
+pub use xslider_stats::spearman;
 
 /// Spearman of the off-diagonal cells `matrix[i][j]`, `i < j`, with `|coordinate_i - coordinate_j|`.
 pub fn shift_growth(matrix: &[Vec<f64>], coordinates: &[f64]) -> Option<f64> {

@@ -8,6 +8,8 @@ use std::process::Command;
 /// ARCHITECTURE.md, lowest first. Any other edge is banned, and a new crate must say where it
 /// sits.
 const ALLOWED: &[(&str, &[&str])] = &[
+    // Statistics are pure functions of numbers.
+    ("xslider-stats", &[]),
     // The store knows nothing of stages, experiments or the DAG.
     ("xslider-store", &[]),
     // The recording format knows the format only.
@@ -27,11 +29,15 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "xslider-pipeline",
             "xslider-recording",
             "xslider-sim",
+            "xslider-stats",
             "xslider-store",
         ],
     ),
     // Reports read the registry and the experiment's `report:` section, never stages.
-    ("xslider-reports", &["xslider-pipeline", "xslider-store"]),
+    (
+        "xslider-reports",
+        &["xslider-pipeline", "xslider-stats", "xslider-store"],
+    ),
     ("xslider", EVERYTHING),
     ("xslider-tests", EVERYTHING),
 ];
@@ -44,6 +50,7 @@ const EVERYTHING: &[&str] = &[
     "xslider-reports",
     "xslider-sim",
     "xslider-stages",
+    "xslider-stats",
     "xslider-store",
 ];
 
