@@ -28,7 +28,7 @@ use xslider_store::{ArtifactStore, ContentHash};
 
 use crate::config::Experiment;
 use crate::dag::{Dag, NodeSpec};
-use crate::engine::{Assessment, Engine};
+use crate::engine::{Assessment, Engine, Snapshot};
 use crate::events::RunEvent;
 use crate::key::DirtyReason;
 use crate::lease::{peak_rss_bytes, pid_alive};
@@ -122,6 +122,49 @@ struct Executed {
     series: Vec<SeriesPoint>,
     wall_ms: i64,
     peak_rss_bytes: i64,
+}
+
+/// What does not change while a run goes on.
+struct RunContext<'r> {
+    experiment: &'r Experiment,
+    dag: &'r Dag,
+    options: &'r RunOptions,
+    events: Option<UnboundedSender<RunEvent>>,
+    cancel: CancellationToken,
+    snapshot: Snapshot,
+    experiment_id: i64,
+    series_sender: tokio::sync::mpsc::UnboundedSender<(i64, SeriesPoint)>,
+    /// This runner's host, against which a lease's pid can be checked.
+    host: String,
+}
+
+impl RunContext<'_> {
+    fn emit(&self, event: RunEvent) {
+        if let Some(events) = &self.events {
+            let _ = events.send(event);
+        }
+    }
+
+    /// Whether a lease's holder is gone, as this runner judges it.
+    fn liveness(&self) -> Liveness<'_> {
+        Liveness {
+            this_host: &self.host,
+            stale_after_ms: self.options.lease_timeout.as_millis() as i64,
+            pid_alive: &pid_alive,
+        }
+    }
+}
+
+/// What the coordinator of a run has learnt and decided so far.
+struct RunState<'p> {
+    walk: Walker,
+    /// The outputs of every node done, by index.
+    known: HashMap<usize, BTreeMap<String, ContentHash>>,
+    running: LocalExecutor,
+    summary: RunSummary,
+    /// Set by a failure (without `--keep-going`) or a cancellation: start nothing more.
+    stop_launching: bool,
+    planned_by_id: HashMap<&'p str, &'p crate::engine::PlannedNode>,
 }
 
 /// A finished job.
@@ -424,165 +467,47 @@ impl Engine {
             })
         };
 
-        let mut summary = RunSummary {
-            experiment: experiment.name.clone(),
-            selected: selected.len(),
-            ..Default::default()
+        let cx = RunContext {
+            experiment,
+            dag,
+            options,
+            events: events.clone(),
+            cancel: cancel.clone(),
+            snapshot,
+            experiment_id,
+            series_sender,
+            host: self.lease.host.clone(),
         };
-        let mut walk = Walker::new(dag, &selected);
-        let mut known: HashMap<usize, BTreeMap<String, ContentHash>> = HashMap::new();
-        let mut running = LocalExecutor::new(options.jobs);
-        let mut stop_launching = false;
-        let local_host = self.lease.host.clone();
-        let liveness = Liveness {
-            this_host: &local_host,
-            stale_after_ms: options.lease_timeout.as_millis() as i64,
-            pid_alive: &pid_alive,
+        let mut st = RunState {
+            walk: Walker::new(dag, &selected),
+            known: HashMap::new(),
+            running: LocalExecutor::new(options.jobs),
+            summary: RunSummary {
+                experiment: experiment.name.clone(),
+                selected: selected.len(),
+                ..Default::default()
+            },
+            stop_launching: false,
+            planned_by_id,
         };
 
         loop {
             if cancel.is_cancelled() {
-                stop_launching = true;
-                summary.cancelled = true;
+                st.stop_launching = true;
+                st.summary.cancelled = true;
             }
-            while !stop_launching && running.has_room() {
-                let Some(i) = walk.next_ready() else { break };
-                let node = &dag.nodes[i];
-                let (preimage, pending) = self.preimage(node, &known, &snapshot);
-                debug_assert!(pending.is_empty(), "a ready node has all inputs");
-                let (key, preimage, reasons) = match self.assess(node, preimage, &snapshot)? {
-                    Assessment::Cached { key, outputs } => {
-                        // record_plan already stored the keys the plan knew; only keys learnt
-                        // during this run are written, one statement each.
-                        let planned_key = planned_by_id
-                            .get(node.id.as_str())
-                            .and_then(|p| p.key.as_deref());
-                        if planned_key != Some(key.as_str()) {
-                            self.registry
-                                .set_current_key(experiment_id, &node.id, key.as_str())
-                                .await?;
-                        }
-                        known.insert(i, outputs);
-                        walk.done(dag, i);
-                        // Counts the plan's cache hits and those found once upstream work wrote
-                        // identical bytes (early cutoff).
-                        summary.cached += 1;
-                        emit(RunEvent::NodeCached {
-                            node_id: node.id.clone(),
-                        });
-                        continue;
-                    }
-                    Assessment::Run {
-                        key,
-                        preimage,
-                        reasons,
-                        corrupt,
-                    } => {
-                        // A corrupt object is deleted before it is recomputed, never trusted.
-                        if !corrupt.is_empty() {
-                            let mut memo = self.memo.lock().expect("memo lock");
-                            for hash in &corrupt {
-                                self.store.remove(hash, &mut memo)?;
-                            }
-                        }
-                        if reasons.iter().any(|r| {
-                            matches!(
-                                r,
-                                DirtyReason::ArtifactMissing { .. }
-                                    | DirtyReason::ArtifactCorrupt { .. }
-                            )
-                        }) {
-                            let text: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
-                            self.registry
-                                .invalidate_key(key.as_str(), &text.join("; "))
-                                .await?;
-                        }
-                        (key, preimage, reasons)
-                    }
-                };
-                self.registry
-                    .set_current_key(experiment_id, &node.id, key.as_str())
-                    .await?;
-                let log_path = self.store.logs_dir().join(&experiment.name).join(format!(
-                    "{}.{}.log",
-                    sanitize(&node.id),
-                    key.short()
-                ));
-                let preimage_json = preimage.canonical_json();
-                let reason_text = reasons
-                    .iter()
-                    .map(|r| r.to_string())
-                    .collect::<Vec<_>>()
-                    .join("; ");
-                let request = ClaimRequest {
-                    experiment_id,
-                    node_id: &node.id,
-                    key: key.as_str(),
-                    preimage_json: &preimage_json,
-                    lease: &self.lease,
-                    log_path: &log_path.display().to_string(),
-                    reason: &reason_text,
-                };
-                match self.registry.claim(&request, &liveness).await? {
-                    Claim::AlreadyDone { outputs, .. } => {
-                        known.insert(i, outputs.into_iter().map(|o| (o.name, o.hash)).collect());
-                        walk.done(dag, i);
-                        summary.done_elsewhere += 1;
-                        emit(RunEvent::NodeCached {
-                            node_id: node.id.clone(),
-                        });
-                    }
-                    Claim::HeldBy(held) => {
-                        walk.held_elsewhere(i);
-                        emit(RunEvent::WaitingOnOtherRunner {
-                            node_id: node.id.clone(),
-                            host: held.lease.host,
-                            pid: held.lease.pid,
-                        });
-                    }
-                    Claim::Claimed {
-                        execution_id,
-                        reclaimed,
-                    } => {
-                        if let Some(held) = reclaimed {
-                            emit(RunEvent::LeaseReclaimed {
-                                node_id: node.id.clone(),
-                                host: held.lease.host,
-                                pid: held.lease.pid,
-                            });
-                        }
-                        let reasons: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
-                        emit(RunEvent::NodeStarted {
-                            node_id: node.id.clone(),
-                            reasons: reasons.clone(),
-                        });
-                        let job = Job {
-                            stage: self
-                                .kinds
-                                .get(&node.kind)
-                                .expect("validated kinds exist")
-                                .clone(),
-                            node: node.clone(),
-                            key: key.clone(),
-                            inputs: self.bind_inputs(experiment, dag, node, &known),
-                            store: self.store.clone(),
-                            log_path,
-                            reasons,
-                            cancel: cancel.clone(),
-                            events: events.clone(),
-                            fault_hook: options.fault_hook.clone(),
-                            live_series: (execution_id, series_sender.clone()),
-                        };
-                        walk.started(i);
-                        running.launch(i, execution_id, key, job);
-                    }
-                }
-            }
+            self.launch_ready(&cx, &mut st).await?;
 
-            if running.is_empty() && (!walk.has_ready() || stop_launching) && !walk.has_held() {
+            if st.running.is_empty()
+                && (!st.walk.has_ready() || st.stop_launching)
+                && !st.walk.has_held()
+            {
                 break;
             }
-            if running.is_empty() && walk.has_held() && (!walk.has_ready() || stop_launching) {
+            if st.running.is_empty()
+                && st.walk.has_held()
+                && (!st.walk.has_ready() || st.stop_launching)
+            {
                 tokio::select! {
                     _ = tokio::time::sleep(options.poll_interval) => {}
                     _ = cancel.cancelled() => {}
@@ -590,19 +515,19 @@ impl Engine {
                 if cancel.is_cancelled() {
                     break;
                 }
-                walk.retry_held();
+                st.walk.retry_held();
                 continue;
             }
-            if running.is_empty() {
+            if st.running.is_empty() {
                 continue;
             }
             let joined = tokio::select! {
-                joined = running.next_finished() => joined,
-                _ = tokio::time::sleep(options.poll_interval), if walk.has_held() => {
-                    walk.retry_held();
+                joined = st.running.next_finished() => joined,
+                _ = tokio::time::sleep(options.poll_interval), if st.walk.has_held() => {
+                    st.walk.retry_held();
                     continue;
                 }
-                _ = cancel.cancelled(), if !summary.cancelled => continue,
+                _ = cancel.cancelled(), if !st.summary.cancelled => continue,
             };
             let Some(joined) = joined else { continue };
             let JobOutcome {
@@ -611,106 +536,24 @@ impl Engine {
                 key,
                 result: outcome,
             } = joined?;
-            let node = &dag.nodes[i];
-            match outcome {
-                Ok(Ok(executed)) => {
-                    let finished = FinishedExecution {
-                        outputs: executed
-                            .outputs
-                            .iter()
-                            .map(|(name, format, object)| FinishedOutput {
-                                name: name.clone(),
-                                hash: object.hash.clone(),
-                                size_bytes: object.stamp.size_bytes,
-                                format: format.to_string(),
-                            })
-                            .collect(),
-                        metrics: executed.metrics,
-                        series: executed.series,
-                        wall_ms: executed.wall_ms,
-                        peak_rss_bytes: executed.peak_rss_bytes,
-                    };
-                    {
-                        let mut memo = self.memo.lock().expect("memo lock");
-                        for (_, _, object) in &executed.outputs {
-                            memo.remember(object.path.clone(), object.stamp, object.hash.clone());
-                        }
-                    }
-                    self.registry.finish(execution_id, &finished).await?;
-                    fault(&options.fault_hook, FaultPoint::ExecutionRecorded, &node.id);
-                    self.store.remove_work_dir(&key)?;
-                    known.insert(
-                        i,
-                        executed
-                            .outputs
-                            .into_iter()
-                            .map(|(name, _, object)| (name, object.hash))
-                            .collect(),
-                    );
-                    walk.done(dag, i);
-                    summary.ran += 1;
-                    emit(RunEvent::NodeFinished {
-                        node_id: node.id.clone(),
-                        wall_ms: finished.wall_ms,
-                    });
-                }
-                Ok(Err(error)) if error.kind == StageErrorKind::Cancelled => {
-                    self.registry
-                        .end_unsuccessfully(execution_id, "cancelled", "cancelled by the user", 0)
-                        .await?;
-                    walk.failed(i);
-                    summary.cancelled = true;
-                }
-                failure => {
-                    let message = match failure {
-                        Ok(Err(error)) => format!("{}: {error}", kind_label(error.kind)),
-                        Err(panic) => format!("internal error: stage panicked: {panic}"),
-                        Ok(Ok(_)) => unreachable!(),
-                    };
-                    self.registry
-                        .end_unsuccessfully(execution_id, "failed", &message, 0)
-                        .await?;
-                    walk.failed(i);
-                    emit(RunEvent::NodeFailed {
-                        node_id: node.id.clone(),
-                        error: message.clone(),
-                    });
-                    summary.failed.push((node.id.clone(), message));
-                    match options.on_failure {
-                        OnFailure::Stop => stop_launching = true,
-                        OnFailure::KeepGoing => {
-                            let skipped = walk.skip_dependents(dag, i);
-                            let ids: Vec<String> =
-                                skipped.iter().map(|&j| dag.nodes[j].id.clone()).collect();
-                            let reason = format!("upstream {} failed", node.id);
-                            self.registry
-                                .end_queued(&self.lease.runner_id, &ids, "skipped", &reason)
-                                .await?;
-                            for id in ids {
-                                emit(RunEvent::NodeSkipped {
-                                    node_id: id,
-                                    reason: reason.clone(),
-                                });
-                            }
-                            summary.skipped += skipped.len();
-                        }
-                    }
-                }
-            }
+            self.record_outcome(&cx, &mut st, i, execution_id, key, outcome)
+                .await?;
         }
         heartbeat.abort();
-        drop(series_sender);
         // Every job has ended, so its sender is gone; the bound only guards against a stage
         // that leaked its context to a thread of its own.
+        let RunContext { series_sender, .. } = cx;
+        drop(series_sender);
         let _ = tokio::time::timeout(Duration::from_secs(10), series_writer).await;
 
-        let leftover: Vec<String> = walk
+        let leftover: Vec<String> = st
+            .walk
             .not_started()
             .into_iter()
             .map(|i| dag.nodes[i].id.clone())
             .collect();
         if !leftover.is_empty() {
-            let (end_state, reason) = if summary.cancelled {
+            let (end_state, reason) = if st.summary.cancelled {
                 (
                     "cancelled",
                     "batch cancelled before the node started".to_owned(),
@@ -720,7 +563,7 @@ impl Engine {
                     "skipped",
                     format!(
                         "batch stopped after {} failed (use --keep-going to run independent nodes)",
-                        summary
+                        st.summary
                             .failed
                             .first()
                             .map(|f| f.0.as_str())
@@ -731,8 +574,8 @@ impl Engine {
             self.registry
                 .end_queued(&self.lease.runner_id, &leftover, end_state, &reason)
                 .await?;
-            if !summary.cancelled {
-                summary.skipped += leftover.len();
+            if !st.summary.cancelled {
+                st.summary.skipped += leftover.len();
                 for id in leftover {
                     emit(RunEvent::NodeSkipped {
                         node_id: id,
@@ -742,8 +585,258 @@ impl Engine {
             }
         }
         self.save_memo().await?;
-        summary.wall_ms = started.elapsed().as_millis();
-        Ok(summary)
+        st.summary.wall_ms = started.elapsed().as_millis();
+        Ok(st.summary)
+    }
+
+    /// Starts what is ready while the executor has room: a node found cached or done by
+    /// another runner is done at once, one held elsewhere waits, one claimed is launched.
+    async fn launch_ready(
+        &self,
+        cx: &RunContext<'_>,
+        st: &mut RunState<'_>,
+    ) -> Result<(), PipelineError> {
+        while !st.stop_launching && st.running.has_room() {
+            let Some(i) = st.walk.next_ready() else { break };
+            let node = &cx.dag.nodes[i];
+            let (preimage, pending) = self.preimage(node, &st.known, &cx.snapshot);
+            debug_assert!(pending.is_empty(), "a ready node has all inputs");
+            let (key, preimage, reasons) = match self.assess(node, preimage, &cx.snapshot)? {
+                Assessment::Cached { key, outputs } => {
+                    // record_plan already stored the keys the plan knew; only keys learnt
+                    // during this run are written, one statement each.
+                    let planned_key = st
+                        .planned_by_id
+                        .get(node.id.as_str())
+                        .and_then(|p| p.key.as_deref());
+                    if planned_key != Some(key.as_str()) {
+                        self.registry
+                            .set_current_key(cx.experiment_id, &node.id, key.as_str())
+                            .await?;
+                    }
+                    st.known.insert(i, outputs);
+                    st.walk.done(cx.dag, i);
+                    // Counts the plan's cache hits and those found once upstream work wrote
+                    // identical bytes (early cutoff).
+                    st.summary.cached += 1;
+                    cx.emit(RunEvent::NodeCached {
+                        node_id: node.id.clone(),
+                    });
+                    continue;
+                }
+                Assessment::Run {
+                    key,
+                    preimage,
+                    reasons,
+                    corrupt,
+                } => {
+                    // A corrupt object is deleted before it is recomputed, never trusted.
+                    if !corrupt.is_empty() {
+                        let mut memo = self.memo.lock().expect("memo lock");
+                        for hash in &corrupt {
+                            self.store.remove(hash, &mut memo)?;
+                        }
+                    }
+                    if reasons.iter().any(|r| {
+                        matches!(
+                            r,
+                            DirtyReason::ArtifactMissing { .. }
+                                | DirtyReason::ArtifactCorrupt { .. }
+                        )
+                    }) {
+                        let text: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
+                        self.registry
+                            .invalidate_key(key.as_str(), &text.join("; "))
+                            .await?;
+                    }
+                    (key, preimage, reasons)
+                }
+            };
+            self.registry
+                .set_current_key(cx.experiment_id, &node.id, key.as_str())
+                .await?;
+            let log_path = self
+                .store
+                .logs_dir()
+                .join(&cx.experiment.name)
+                .join(format!("{}.{}.log", sanitize(&node.id), key.short()));
+            let preimage_json = preimage.canonical_json();
+            let reason_text = reasons
+                .iter()
+                .map(|r| r.to_string())
+                .collect::<Vec<_>>()
+                .join("; ");
+            let request = ClaimRequest {
+                experiment_id: cx.experiment_id,
+                node_id: &node.id,
+                key: key.as_str(),
+                preimage_json: &preimage_json,
+                lease: &self.lease,
+                log_path: &log_path.display().to_string(),
+                reason: &reason_text,
+            };
+            match self.registry.claim(&request, &cx.liveness()).await? {
+                Claim::AlreadyDone { outputs, .. } => {
+                    st.known
+                        .insert(i, outputs.into_iter().map(|o| (o.name, o.hash)).collect());
+                    st.walk.done(cx.dag, i);
+                    st.summary.done_elsewhere += 1;
+                    cx.emit(RunEvent::NodeCached {
+                        node_id: node.id.clone(),
+                    });
+                }
+                Claim::HeldBy(held) => {
+                    st.walk.held_elsewhere(i);
+                    cx.emit(RunEvent::WaitingOnOtherRunner {
+                        node_id: node.id.clone(),
+                        host: held.lease.host,
+                        pid: held.lease.pid,
+                    });
+                }
+                Claim::Claimed {
+                    execution_id,
+                    reclaimed,
+                } => {
+                    if let Some(held) = reclaimed {
+                        cx.emit(RunEvent::LeaseReclaimed {
+                            node_id: node.id.clone(),
+                            host: held.lease.host,
+                            pid: held.lease.pid,
+                        });
+                    }
+                    let reasons: Vec<String> = reasons.iter().map(|r| r.to_string()).collect();
+                    cx.emit(RunEvent::NodeStarted {
+                        node_id: node.id.clone(),
+                        reasons: reasons.clone(),
+                    });
+                    let job = Job {
+                        stage: self
+                            .kinds
+                            .get(&node.kind)
+                            .expect("validated kinds exist")
+                            .clone(),
+                        node: node.clone(),
+                        key: key.clone(),
+                        inputs: self.bind_inputs(cx.experiment, cx.dag, node, &st.known),
+                        store: self.store.clone(),
+                        log_path,
+                        reasons,
+                        cancel: cx.cancel.clone(),
+                        events: cx.events.clone(),
+                        fault_hook: cx.options.fault_hook.clone(),
+                        live_series: (execution_id, cx.series_sender.clone()),
+                    };
+                    st.walk.started(i);
+                    st.running.launch(i, execution_id, key, job);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Records how a job ended, and what that releases or skips.
+    async fn record_outcome(
+        &self,
+        cx: &RunContext<'_>,
+        st: &mut RunState<'_>,
+        i: usize,
+        execution_id: i64,
+        key: ContentHash,
+        outcome: Result<Result<Executed, StageError>, String>,
+    ) -> Result<(), PipelineError> {
+        let node = &cx.dag.nodes[i];
+        match outcome {
+            Ok(Ok(executed)) => {
+                let finished = FinishedExecution {
+                    outputs: executed
+                        .outputs
+                        .iter()
+                        .map(|(name, format, object)| FinishedOutput {
+                            name: name.clone(),
+                            hash: object.hash.clone(),
+                            size_bytes: object.stamp.size_bytes,
+                            format: format.to_string(),
+                        })
+                        .collect(),
+                    metrics: executed.metrics,
+                    series: executed.series,
+                    wall_ms: executed.wall_ms,
+                    peak_rss_bytes: executed.peak_rss_bytes,
+                };
+                {
+                    let mut memo = self.memo.lock().expect("memo lock");
+                    for (_, _, object) in &executed.outputs {
+                        memo.remember(object.path.clone(), object.stamp, object.hash.clone());
+                    }
+                }
+                self.registry.finish(execution_id, &finished).await?;
+                fault(
+                    &cx.options.fault_hook,
+                    FaultPoint::ExecutionRecorded,
+                    &node.id,
+                );
+                self.store.remove_work_dir(&key)?;
+                st.known.insert(
+                    i,
+                    executed
+                        .outputs
+                        .into_iter()
+                        .map(|(name, _, object)| (name, object.hash))
+                        .collect(),
+                );
+                st.walk.done(cx.dag, i);
+                st.summary.ran += 1;
+                cx.emit(RunEvent::NodeFinished {
+                    node_id: node.id.clone(),
+                    wall_ms: finished.wall_ms,
+                });
+            }
+            Ok(Err(error)) if error.kind == StageErrorKind::Cancelled => {
+                self.registry
+                    .end_unsuccessfully(execution_id, "cancelled", "cancelled by the user", 0)
+                    .await?;
+                st.walk.failed(i);
+                st.summary.cancelled = true;
+            }
+            failure => {
+                let message = match failure {
+                    Ok(Err(error)) => format!("{}: {error}", kind_label(error.kind)),
+                    Err(panic) => format!("internal error: stage panicked: {panic}"),
+                    Ok(Ok(_)) => unreachable!(),
+                };
+                self.registry
+                    .end_unsuccessfully(execution_id, "failed", &message, 0)
+                    .await?;
+                st.walk.failed(i);
+                cx.emit(RunEvent::NodeFailed {
+                    node_id: node.id.clone(),
+                    error: message.clone(),
+                });
+                st.summary.failed.push((node.id.clone(), message));
+                match cx.options.on_failure {
+                    OnFailure::Stop => st.stop_launching = true,
+                    OnFailure::KeepGoing => {
+                        let skipped = st.walk.skip_dependents(cx.dag, i);
+                        let ids: Vec<String> = skipped
+                            .iter()
+                            .map(|&j| cx.dag.nodes[j].id.clone())
+                            .collect();
+                        let reason = format!("upstream {} failed", node.id);
+                        self.registry
+                            .end_queued(&self.lease.runner_id, &ids, "skipped", &reason)
+                            .await?;
+                        for id in ids {
+                            cx.emit(RunEvent::NodeSkipped {
+                                node_id: id,
+                                reason: reason.clone(),
+                            });
+                        }
+                        st.summary.skipped += skipped.len();
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 }
 
