@@ -3,6 +3,10 @@
 //! number (CIDA's and PCIDA's index, `labelled: k`, the seen/unseen split, correlations with
 //! the distance between domains) take the value itself, ordered numerically.
 
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, Int64Array};
+use arrow::datatypes::DataType;
 use xslider_pipeline::{InputArtifacts, ParamValue, StageError};
 
 /// The domain of an input: the number its `domain` axis holds.
@@ -20,6 +24,32 @@ pub(crate) fn input_domain(input: &InputArtifacts) -> Result<f64, StageError> {
             "input `{}` has no `domain` axis: gather the segmentations over `domain`",
             input.source
         ))),
+    }
+}
+
+/// The distinct domains of some inputs, in numeric order (a domain gathered with several
+/// missions once).
+pub(crate) fn distinct_domains<'a>(
+    inputs: impl IntoIterator<Item = &'a InputArtifacts>,
+) -> Result<Vec<f64>, StageError> {
+    let mut domains = inputs
+        .into_iter()
+        .map(input_domain)
+        .collect::<Result<Vec<_>, _>>()?;
+    domains.sort_by(f64::total_cmp);
+    domains.dedup();
+    Ok(domains)
+}
+
+/// A table column of domains: integers where every domain of the table is whole (`whole`,
+/// from [`all_whole`] over them all, so that a table's domain columns share one type), numbers
+/// otherwise.
+pub(crate) fn domain_column(values: Vec<f64>, whole: bool) -> (DataType, ArrayRef) {
+    if whole {
+        let ints: Vec<i64> = values.iter().map(|d| *d as i64).collect();
+        (DataType::Int64, Arc::new(Int64Array::from(ints)))
+    } else {
+        (DataType::Float64, Arc::new(Float64Array::from(values)))
     }
 }
 

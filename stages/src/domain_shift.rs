@@ -46,7 +46,7 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int64Array, StringArray};
+use arrow::array::{ArrayRef, Float64Array, StringArray};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{
@@ -55,7 +55,7 @@ use xslider_pipeline::{
 use xslider_recording::{ImuMounting, Manifest};
 
 use crate::describe::quantile_sorted;
-use crate::domain::{all_whole, domain_label, input_domain};
+use crate::domain::{all_whole, domain_column, domain_label, input_domain};
 use crate::label::valid_column;
 use crate::table::{numeric_column, read_table_columns, write_table};
 use crate::StagesError;
@@ -474,17 +474,9 @@ impl Stage for DomainShift {
             ctx.check_cancelled()?;
         }
         let whole = all_whole(&domains);
-        let domain_column = |v: Vec<f64>| -> (DataType, ArrayRef) {
-            if whole {
-                let ints: Vec<i64> = v.iter().map(|d| *d as i64).collect();
-                (DataType::Int64, Arc::new(Int64Array::from(ints)))
-            } else {
-                (DataType::Float64, Arc::new(Float64Array::from(v)))
-            }
-        };
-        let (d_type, d_array) = domain_column(d_col);
-        let (a_type, a_array) = domain_column(a_col);
-        let (b_type, b_array) = domain_column(b_col);
+        let (d_type, d_array) = domain_column(d_col, whole);
+        let (a_type, a_array) = domain_column(a_col, whole);
+        let (b_type, b_array) = domain_column(b_col, whole);
         let cdf = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("quantity", DataType::Utf8, false),

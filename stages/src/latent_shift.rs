@@ -13,13 +13,13 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int64Array};
+use arrow::array::{Float64Array, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig};
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
-use crate::domain::{all_whole, domain_label, input_domain};
+use crate::domain::{all_whole, domain_column, domain_label, input_domain};
 use crate::learn::{load_model, model_inputs, AnyModel};
 use crate::table::write_table;
 use crate::StagesError;
@@ -188,16 +188,10 @@ impl Stage for LatentShift {
         if !far.is_empty() {
             ctx.metric("latent_w.mean_far", mean(&far));
         }
-        let domain_column = |v: Vec<f64>| -> (DataType, ArrayRef) {
-            if all_whole(&v) {
-                let ints: Vec<i64> = v.iter().map(|d| *d as i64).collect();
-                (DataType::Int64, Arc::new(Int64Array::from(ints)))
-            } else {
-                (DataType::Float64, Arc::new(Float64Array::from(v)))
-            }
-        };
-        let (a_type, a_array) = domain_column(a_col);
-        let (b_type, b_array) = domain_column(b_col);
+        // Both columns of one type: every model's domain is among the segmentations'.
+        let whole = all_whole(&segments.iter().map(|(d, _)| *d).collect::<Vec<_>>());
+        let (a_type, a_array) = domain_column(a_col, whole);
+        let (b_type, b_array) = domain_column(b_col, whole);
         let table = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("model_domain", a_type, false),

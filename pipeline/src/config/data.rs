@@ -227,6 +227,19 @@ fn value_of_text(text: &str) -> ParamValue {
     ParamValue::Str(text.to_owned())
 }
 
+/// An axis value written in the file (a listed value, a key of a per-axis table): an integer,
+/// a number or a string.
+pub(super) fn axis_value(value: &Value) -> Option<ParamValue> {
+    match value {
+        Value::Number(n) => Some(match n.as_i64() {
+            Some(i) => ParamValue::Int(i),
+            None => ParamValue::Float(n.as_f64()?),
+        }),
+        Value::String(s) => Some(ParamValue::Str(s.clone())),
+        _ => None,
+    }
+}
+
 /// The text a listed value takes in a path.
 fn text_of_value(value: &ParamValue) -> String {
     match value {
@@ -409,23 +422,20 @@ fn listed(
         let mut list = Vec::new();
         for (i, item) in items.iter().enumerate() {
             let index = i.to_string();
-            let value = match item {
-                Value::Number(n) if n.as_i64().is_some() => {
-                    ParamValue::Int(n.as_i64().expect("checked"))
-                }
-                Value::Number(n) => ParamValue::Float(n.as_f64().unwrap_or(f64::NAN)),
-                Value::String(s) if !s.is_empty() && !s.contains('/') => ParamValue::Str(s.clone()),
-                other => {
-                    lw.value_error(
-                        &[&at[..], &[index.as_str()]].concat(),
-                        format!(
-                            "expected a number or a string without `/`, found {}",
-                            describe_yaml(other)
-                        ),
-                    );
-                    ok = false;
-                    continue;
-                }
+            let value = match axis_value(item) {
+                Some(ParamValue::Str(s)) if s.is_empty() || s.contains('/') => None,
+                value => value,
+            };
+            let Some(value) = value else {
+                lw.value_error(
+                    &[&at[..], &[index.as_str()]].concat(),
+                    format!(
+                        "expected a number or a string without `/`, found {}",
+                        describe_yaml(item)
+                    ),
+                );
+                ok = false;
+                continue;
             };
             if list.contains(&value) {
                 lw.value_error(

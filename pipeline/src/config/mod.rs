@@ -729,23 +729,16 @@ fn lower_per_axis(
             ("per", Value::String(a)) if valid_name(a) => axis = Some(a.clone()),
             ("values", Value::Mapping(values)) if !values.is_empty() => {
                 for (value, x) in values {
-                    let coordinate = match value {
-                        Value::Number(n) if n.as_i64().is_some() => {
-                            ParamValue::Int(n.as_i64().expect("checked"))
-                        }
-                        Value::Number(n) => ParamValue::Float(n.as_f64().unwrap_or(f64::NAN)),
-                        Value::String(s) => ParamValue::Str(s.clone()),
-                        other => {
-                            lw.value_error(
-                                &at,
-                                format!(
-                                    "expected axis values as keys, found {}",
-                                    describe_yaml(other)
-                                ),
-                            );
-                            ok = false;
-                            continue;
-                        }
+                    let Some(coordinate) = data::axis_value(value) else {
+                        lw.value_error(
+                            &at,
+                            format!(
+                                "expected axis values as keys, found {}",
+                                describe_yaml(value)
+                            ),
+                        );
+                        ok = false;
+                        continue;
                     };
                     let text = coordinate.to_string();
                     match spec.ty.coerce(x) {
@@ -1134,7 +1127,7 @@ fn reaching_axes(
     for from in binding.rename.keys() {
         if !upstream_axes.contains_key(from) {
             lw.value_error(
-                &[&at[..], &["rename", from]].concat(),
+                &[at, &["rename", from]].concat(),
                 format!("{what} is not swept along `{from}`"),
             );
         }
@@ -1158,7 +1151,7 @@ fn reaching_axes(
         Gather::Nothing => upstream_axes.into_iter().collect(),
         Gather::All => {
             if upstream_axes.is_empty() && matches!(binding.source, Source::Data(_)) {
-                lw.value_error(&at, "a data source with a fixed path has no axes to gather");
+                lw.value_error(at, "a data source with a fixed path has no axes to gather");
             }
             Vec::new()
         }
@@ -1167,7 +1160,7 @@ fn reaching_axes(
                 if !upstream_axes.contains_key(axis) {
                     let known: Vec<&str> = upstream_axes.keys().map(String::as_str).collect();
                     lw.value_error(
-                        &[&at[..], &["gather"]].concat(),
+                        &[at, &["gather"]].concat(),
                         format!(
                             "{what} is not swept along `{axis}` (its axes: {})",
                             if known.is_empty() {

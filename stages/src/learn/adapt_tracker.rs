@@ -159,13 +159,7 @@ impl Stage for AdaptTracker {
                 ))
             }
             (true, k) => {
-                let mut domains = ctx
-                    .input("segments")?
-                    .iter()
-                    .map(input_domain)
-                    .collect::<Result<Vec<_>, _>>()?;
-                domains.sort_by(f64::total_cmp);
-                domains.dedup();
+                let domains = distinct_domains(ctx.input("segments")?)?;
                 if k > domains.len() {
                     return Err(StageError::bad_input(format!(
                         "`labelled: {k}` but only {} domains are gathered",

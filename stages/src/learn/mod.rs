@@ -49,7 +49,7 @@ use xslider_pipeline::{
     Stage, StageContext, StageError,
 };
 
-use crate::domain::{domain_label, input_domain};
+use crate::domain::{distinct_domains, domain_label, input_domain};
 use crate::evaluate::{predictions_table, InitialConditions};
 use crate::label::{displacements_from_polar, polar_from_displacements};
 use crate::table::{

@@ -183,6 +183,30 @@ pub(super) fn pooled_splits(
     })
 }
 
+/// Adapted training's inputs: the labelled sources, which train as usual, and the other
+/// domains', read for their inputs alone (their labels never reach the target set).
+fn split_by_sources<'a>(
+    inputs: Vec<&'a InputArtifacts>,
+    sources: &[f64],
+) -> Result<(Vec<&'a InputArtifacts>, Vec<&'a InputArtifacts>), StageError> {
+    let (mut labelled, mut unlabelled) = (Vec::new(), Vec::new());
+    for input in inputs {
+        if sources.contains(&input_domain(input)?) {
+            labelled.push(input);
+        } else {
+            unlabelled.push(input);
+        }
+    }
+    if labelled.is_empty() {
+        let sources: Vec<String> = sources.iter().map(|d| domain_label(*d)).collect();
+        return Err(StageError::bad_input(format!(
+            "none of the gathered domains is a source [{}]",
+            sources.join(", ")
+        )));
+    }
+    Ok((labelled, unlabelled))
+}
+
 #[allow(clippy::too_many_arguments)]
 pub(super) fn run_training_with(
     ctx: &mut StageContext<'_>,
@@ -197,40 +221,11 @@ pub(super) fn run_training_with(
     let device_name = ctx.string("device")?.to_owned();
     let device = xslider_models::device::pick(&device_name).map_err(StagesError::from)?;
     let inputs: Vec<&InputArtifacts> = ctx.input("segments")?.iter().collect();
-    // Adapted: the labelled sources train as usual; the other domains' training splits are
-    // read for their inputs alone (their labels are never read into the target set).
-    let (labelled, unlabelled): (Vec<&InputArtifacts>, Vec<&InputArtifacts>) = match &adaptation {
+    let (labelled, unlabelled) = match &adaptation {
         None => (inputs, Vec::new()),
-        Some(plan) => {
-            let mut labelled = Vec::new();
-            let mut unlabelled = Vec::new();
-            for input in inputs {
-                if plan.sources.contains(&input_domain(input)?) {
-                    labelled.push(input);
-                } else {
-                    unlabelled.push(input);
-                }
-            }
-            if labelled.is_empty() {
-                let sources: Vec<String> = plan.sources.iter().map(|d| domain_label(*d)).collect();
-                return Err(StageError::bad_input(format!(
-                    "none of the gathered domains is a source [{}]",
-                    sources.join(", ")
-                )));
-            }
-            (labelled, unlabelled)
-        }
+        Some(plan) => split_by_sources(inputs, &plan.sources)?,
     };
-    // Domains, not inputs: a domain gathered with several missions counts once.
-    let unlabelled_domains = {
-        let mut domains = unlabelled
-            .iter()
-            .map(|i| input_domain(i))
-            .collect::<Result<Vec<_>, _>>()?;
-        domains.sort_by(f64::total_cmp);
-        domains.dedup();
-        domains.len()
-    };
+    let unlabelled_domains = distinct_domains(unlabelled.iter().copied())?.len();
     let pooled = pooled_splits(&labelled, frame, &channels, target, window)?;
     let samples = pooled.samples;
     if samples == 0 {
@@ -243,14 +238,10 @@ pub(super) fn run_training_with(
     // every gathered domain, labelled or not.
     let domain_index = match &adaptation {
         Some(plan) if plan.method.indexed() => {
-            let domains = labelled
-                .iter()
-                .chain(&unlabelled)
-                .map(|i| input_domain(i))
-                .collect::<Result<Vec<_>, _>>()?;
+            let domains = distinct_domains(labelled.iter().chain(&unlabelled).copied())?;
             let index = DomainIndex {
-                first: domains.iter().copied().fold(f64::INFINITY, f64::min),
-                last: domains.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                first: domains[0],
+                last: domains[domains.len() - 1],
             };
             if let Architecture::Tracker(config) = &mut architecture {
                 config.channels += 1;
