@@ -5,7 +5,6 @@
 use std::path::Path;
 use std::process::Command;
 
-use proptest::prelude::*;
 use xslider_tests::artifacts_by_node;
 
 const RUNNER: &str = env!("CARGO_BIN_EXE_xslider-test-runner");
@@ -104,52 +103,103 @@ fn reference_artifacts() -> &'static Vec<(String, String, Vec<u8>)> {
     })
 }
 
-proptest! {
-    #![proptest_config(ProptestConfig { cases: 12, failure_persistence: None, .. ProptestConfig::default() })]
+/// The crash scenarios: `CASES` of one to three (point, node) places in a row and a job
+/// count, drawn from a fixed seed so that a failure names a case that reruns as it failed.
+fn crash_scenarios() -> Vec<(Vec<(usize, usize)>, usize)> {
+    const CASES: usize = 12;
+    let mut state = 0x6372_6173_6821_u64;
+    let mut draw = |n: usize| {
+        // SplitMix64.
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) % n as u64) as usize
+    };
+    (0..CASES)
+        .map(|_| {
+            let count = 1 + draw(3);
+            let crashes = (0..count)
+                .map(|_| (draw(POINTS.len()), draw(NODES.len())))
+                .collect();
+            (crashes, 1 + draw(2))
+        })
+        .collect()
+}
 
-    /// Crash at one to three (point, node) places in a row, then resume to completion.
-    #[test]
-    fn interrupted_and_resumed_equals_run_once(crashes in prop::collection::vec((0..POINTS.len(), 0..NODES.len()), 1..4), jobs in 1usize..3) {
-        let dir = tempfile::tempdir().unwrap();
-        let store = dir.path().join("store");
-        let file = dir.path().join("exp.yaml");
-        std::fs::write(&file, EXPERIMENT).unwrap();
-        let log = dir.path().join("exec.log");
-        let runtime = tokio::runtime::Runtime::new().unwrap();
-        for (round, (point, node)) in crashes.iter().enumerate() {
-            let spec = format!("{}:{}", POINTS[*point], NODES[*node]);
-            let output = run_runner(&store, &file, Some(&spec), &log, jobs);
-            prop_assert!(round > 0 || !output.status.success(), "the first crash always happens");
-            if output.status.success() {
-                // The crash node was already done in an earlier round, so nothing crashed.
-                continue;
-            }
-            prop_assert!(output.status.code().is_none(), "aborted by a signal, not an error: {:?}", output);
-            let done_before_crash: Vec<String> = runtime.block_on(artifacts_by_node(&store, "crashy")).into_iter().map(|r| r.0).collect();
-            let resumed_from = executions(&log).len();
-            let output = run_runner(&store, &file, None, &log, jobs);
-            prop_assert!(output.status.success(), "resume failed: {}", String::from_utf8_lossy(&output.stderr));
-            let rerun: Vec<String> = executions(&log)[resumed_from..].to_vec();
-            for node in &rerun {
-                prop_assert!(!done_before_crash.contains(node), "{node} was done before the crash but ran again");
-            }
-        }
-        let output = run_runner(&store, &file, None, &log, jobs);
-        prop_assert!(output.status.success());
-        let artifacts = runtime.block_on(artifacts_by_node(&store, "crashy"));
-        prop_assert_eq!(&artifacts, reference_artifacts());
-        let mut counts = std::collections::BTreeMap::new();
-        for node in executions(&log) {
-            *counts.entry(node).or_insert(0) += 1;
-        }
-        // A node executes again only if a crash interrupted it: each crash interrupts at most
-        // `jobs` nodes in flight (the nodes done before it never rerun, checked above).
-        let extra: usize = counts.values().map(|c| c - 1).sum();
-        prop_assert!(extra <= crashes.len() * jobs, "{counts:?} after {crashes:?}");
-        prop_assert_eq!(counts.len(), NODES.len());
-        let tmp_left = std::fs::read_dir(store.join("tmp")).unwrap().count();
-        prop_assert_eq!(tmp_left, 0, "temporaries of dead runs are swept");
+/// Crash at one to three (point, node) places in a row, then resume to completion.
+#[test]
+fn interrupted_and_resumed_equals_run_once() {
+    for (case, (crashes, jobs)) in crash_scenarios().into_iter().enumerate() {
+        let context = format!("case {case}: crashes {crashes:?}, jobs {jobs}");
+        interrupted_and_resumed(&crashes, jobs, &context);
     }
+}
+
+fn interrupted_and_resumed(crashes: &[(usize, usize)], jobs: usize, context: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let file = dir.path().join("exp.yaml");
+    std::fs::write(&file, EXPERIMENT).unwrap();
+    let log = dir.path().join("exec.log");
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    for (round, (point, node)) in crashes.iter().enumerate() {
+        let spec = format!("{}:{}", POINTS[*point], NODES[*node]);
+        let output = run_runner(&store, &file, Some(&spec), &log, jobs);
+        assert!(
+            round > 0 || !output.status.success(),
+            "the first crash always happens ({context})"
+        );
+        if output.status.success() {
+            // The crash node was already done in an earlier round, so nothing crashed.
+            continue;
+        }
+        assert!(
+            output.status.code().is_none(),
+            "aborted by a signal, not an error: {:?} ({context})",
+            output
+        );
+        let done_before_crash: Vec<String> = runtime
+            .block_on(artifacts_by_node(&store, "crashy"))
+            .into_iter()
+            .map(|r| r.0)
+            .collect();
+        let resumed_from = executions(&log).len();
+        let output = run_runner(&store, &file, None, &log, jobs);
+        assert!(
+            output.status.success(),
+            "resume failed: {} ({context})",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let rerun: Vec<String> = executions(&log)[resumed_from..].to_vec();
+        for node in &rerun {
+            assert!(
+                !done_before_crash.contains(node),
+                "{node} was done before the crash but ran again ({context})"
+            );
+        }
+    }
+    let output = run_runner(&store, &file, None, &log, jobs);
+    assert!(output.status.success(), "{context}");
+    let artifacts = runtime.block_on(artifacts_by_node(&store, "crashy"));
+    assert_eq!(&artifacts, reference_artifacts(), "{context}");
+    let mut counts = std::collections::BTreeMap::new();
+    for node in executions(&log) {
+        *counts.entry(node).or_insert(0) += 1;
+    }
+    // A node executes again only if a crash interrupted it: each crash interrupts at most
+    // `jobs` nodes in flight (the nodes done before it never rerun, checked above).
+    let extra: usize = counts.values().map(|c| c - 1).sum();
+    assert!(
+        extra <= crashes.len() * jobs,
+        "{counts:?} after {crashes:?} ({context})"
+    );
+    assert_eq!(counts.len(), NODES.len(), "{context}");
+    let tmp_left = std::fs::read_dir(store.join("tmp")).unwrap().count();
+    assert_eq!(
+        tmp_left, 0,
+        "temporaries of dead runs are swept ({context})"
+    );
 }
 
 #[test]
