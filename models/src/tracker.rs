@@ -467,8 +467,13 @@ impl Tracker {
     }
 
     /// An adapted training step on the host: the source batch's scaled MSE plus an adaptation
-    /// objective over both batches' latents and predictions, backward through both passes.
+    /// objective over both batches' latents and predictions, backward through both batches.
     /// Returns the total loss, the objective's share, and every parameter's gradient.
+    ///
+    /// Where both batches have sequences of one shape they go through the host kernels as one
+    /// batch (the source's sequences first): one forward and one backward over `B_s + B_t`
+    /// sequences keep both cores busier than two passes over half as many, and the gradient is
+    /// the same sum (the sequences of a batch are independent).
     pub fn adapted_step(
         &self,
         p: &Params,
@@ -477,14 +482,121 @@ impl Tracker {
         objective: &mut dyn crate::adapt::AdaptationObjective,
     ) -> (crate::train::Step, f64) {
         let (x, y) = source;
-        let [b, t, _] = x.dims();
+        let [b, t, c] = x.dims();
+        let [_, tt, ct] = target_inputs.dims();
         let labels = swap_batch_and_time(&tensor_to_vec(y), b, t / self.config.window, 2);
         let (source_index, target_index) =
             (self.domain_index(&x), self.domain_index(&target_inputs));
-        let source_pass = self.host_pass(p, x);
-        let target_pass = self.host_pass(p, target_inputs);
+        let (source_loss, terms, host) = if (t, c) == (tt, ct) {
+            let joint = self.host_pass(p, Tensor::cat(vec![x, target_inputs], 0));
+            self.joint_adapted_gradients(
+                &joint,
+                b,
+                &labels,
+                objective,
+                &source_index,
+                &target_index,
+            )
+        } else {
+            let source_pass = self.host_pass(p, x);
+            let target_pass = self.host_pass(p, target_inputs);
+            self.separate_adapted_gradients(
+                (&source_pass, &target_pass),
+                &labels,
+                objective,
+                &source_index,
+                &target_index,
+            )
+        };
+        let grads = combine_gradients(p, None, host);
+        (
+            crate::train::Step {
+                loss: source_loss + terms.loss,
+                grads,
+            },
+            terms.loss,
+        )
+    }
+
+    /// The adapted step's loss, objective terms and gradients from one pass over the source's
+    /// `source_batch` sequences followed by the target's.
+    fn joint_adapted_gradients(
+        &self,
+        joint: &HostPass,
+        source_batch: usize,
+        labels: &[f32],
+        objective: &mut dyn crate::adapt::AdaptationObjective,
+        source_index: &[f32],
+        target_index: &[f32],
+    ) -> (f64, crate::adapt::AdaptationTerms, Vec<(usize, Vec<f32>)>) {
+        let (steps, batch, z) = (joint.steps(), joint.batch(), self.config.latent);
+        let (source, target) = (0..source_batch, source_batch..batch);
+        let columns = |values: &[f32], range: std::ops::Range<usize>, features: usize| {
+            batch_columns(values, steps, batch, range, features)
+        };
+        let source_prediction = columns(&joint.prediction, source.clone(), 2);
+        let target_prediction = columns(&joint.prediction, target.clone(), 2);
+        let source_latents = columns(joint.latents(), source.clone(), z);
+        let target_latents = columns(joint.latents(), target.clone(), z);
+        let (source_loss, d_source) =
+            host_head::scaled_mse(&source_prediction, labels, self.target_scale);
+        let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
+            latent: z,
+            target_scale: self.target_scale,
+            source_steps: steps,
+            source_batch,
+            target_steps: steps,
+            target_batch: batch - source_batch,
+            source_latents: &source_latents,
+            source_predictions: &source_prediction,
+            source_labels: labels,
+            target_latents: &target_latents,
+            target_predictions: &target_prediction,
+            source_index,
+            target_index,
+        });
+        let mut d_prediction = vec![0.0f32; joint.prediction.len()];
+        put_columns(
+            &mut d_prediction,
+            steps,
+            batch,
+            source.clone(),
+            2,
+            &d_source,
+        );
+        if let Some(extra) = &terms.d_source_predictions {
+            add_columns(&mut d_prediction, steps, batch, source.clone(), 2, extra);
+        }
+        if let Some(d) = &terms.d_target_predictions {
+            put_columns(&mut d_prediction, steps, batch, target.clone(), 2, d);
+        }
+        let d_latent =
+            (terms.d_source_latents.is_some() || terms.d_target_latents.is_some()).then(|| {
+                let mut d_latent = vec![0.0f32; joint.latents().len()];
+                if let Some(d) = &terms.d_source_latents {
+                    put_columns(&mut d_latent, steps, batch, source.clone(), z, d);
+                }
+                if let Some(d) = &terms.d_target_latents {
+                    put_columns(&mut d_latent, steps, batch, target.clone(), z, d);
+                }
+                d_latent
+            });
+        let host = self.host_gradients(joint, &d_prediction, d_latent.as_deref());
+        (source_loss, terms, host)
+    }
+
+    /// The adapted step's loss, objective terms and gradients from a pass over each batch
+    /// (sequences of different shapes), the target's gradients added to the source's.
+    fn separate_adapted_gradients(
+        &self,
+        (source_pass, target_pass): (&HostPass, &HostPass),
+        labels: &[f32],
+        objective: &mut dyn crate::adapt::AdaptationObjective,
+        source_index: &[f32],
+        target_index: &[f32],
+    ) -> (f64, crate::adapt::AdaptationTerms, Vec<(usize, Vec<f32>)>) {
         let (source_loss, mut d_source) =
-            host_head::scaled_mse(&source_pass.prediction, &labels, self.target_scale);
+            host_head::scaled_mse(&source_pass.prediction, labels, self.target_scale);
         let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
             latent: self.config.latent,
             target_scale: self.target_scale,
@@ -494,11 +606,11 @@ impl Tracker {
             target_batch: target_pass.batch(),
             source_latents: source_pass.latents(),
             source_predictions: &source_pass.prediction,
-            source_labels: &labels,
+            source_labels: labels,
             target_latents: target_pass.latents(),
             target_predictions: &target_pass.prediction,
-            source_index: &source_index,
-            target_index: &target_index,
+            source_index,
+            target_index,
         });
         if let Some(extra) = &terms.d_source_predictions {
             d_source.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
@@ -506,24 +618,17 @@ impl Tracker {
         let zeros = vec![0.0f32; target_pass.prediction.len()];
         let d_target = terms.d_target_predictions.as_deref().unwrap_or(&zeros);
         let mut host =
-            self.host_gradients(&source_pass, &d_source, terms.d_source_latents.as_deref());
+            self.host_gradients(source_pass, &d_source, terms.d_source_latents.as_deref());
         // The target pass shares the parameters: its gradients add to the source pass's.
         for ((index, sum), (other, g)) in host.iter_mut().zip(self.host_gradients(
-            &target_pass,
+            target_pass,
             d_target,
             terms.d_target_latents.as_deref(),
         )) {
             debug_assert_eq!(*index, other);
             sum.iter_mut().zip(g).for_each(|(s, g)| *s += g);
         }
-        let grads = combine_gradients(p, None, host);
-        (
-            crate::train::Step {
-                loss: source_loss + terms.loss,
-                grads,
-            },
-            terms.loss,
-        )
+        (source_loss, terms, host)
     }
 
     /// The same step as tensor operations through burn's autodiff (the reference the host step
@@ -542,6 +647,7 @@ impl Tracker {
             (self.domain_index(&x), self.domain_index(&target_inputs));
         let states = x.dims()[1] / self.config.window;
         let (b, bt) = (x.dims()[0], target_inputs.dims()[0]);
+        let target_states = target_inputs.dims()[1] / self.config.window;
         let source_latents = self.encode(p, x);
         let target_latents = self.encode(p, target_inputs);
         let source_prediction = self.regress(p, source_latents.clone());
@@ -554,14 +660,19 @@ impl Tracker {
         };
         let (zs, zt) = (time_major(&source_latents), time_major(&target_latents));
         let ps = swap_batch_and_time(&tensor_to_vec(source_prediction.clone()), b, states, 2);
-        let pt = swap_batch_and_time(&tensor_to_vec(target_prediction.clone()), bt, states, 2);
+        let pt = swap_batch_and_time(
+            &tensor_to_vec(target_prediction.clone()),
+            bt,
+            target_states,
+            2,
+        );
         let labels = swap_batch_and_time(&tensor_to_vec(y.clone()), b, states, 2);
         let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
             latent: self.config.latent,
             target_scale: self.target_scale,
             source_steps: states,
             source_batch: b,
-            target_steps: states,
+            target_steps: target_states,
             target_batch: bt,
             source_latents: &zs,
             source_predictions: &ps,
@@ -574,7 +685,7 @@ impl Tracker {
         let mut loss = crate::train::scaled_mse(source_prediction.clone(), y, self.target_scale);
         let source_value = loss.clone().into_scalar::<f32>() as f64;
         let z = self.config.latent;
-        let linear_in_latents = |latents: &[Tensor<2>], g: &Option<Vec<f32>>, batch: usize| {
+        let linear_in_latents = |latents: &[Tensor<2>], g: &Option<Vec<f32>>, (states, batch)| {
             g.as_ref().map(|g| {
                 step_tensors(g, states, batch, z, &p.device)
                     .into_iter()
@@ -584,7 +695,7 @@ impl Tracker {
                     .expect("at least one state")
             })
         };
-        let linear_in_predictions = |prediction: &Tensor<3>, g: &Option<Vec<f32>>, batch: usize| {
+        let linear_in_predictions = |prediction: &Tensor<3>, g: &Option<Vec<f32>>, (states, batch)| {
             g.as_ref().map(|g| {
                 let g = Tensor::<3>::from_data(
                     TensorData::new(swap_batch_and_time(g, states, batch, 2), [batch, states, 2]),
@@ -594,10 +705,14 @@ impl Tracker {
             })
         };
         for term in [
-            linear_in_latents(&source_latents, &terms.d_source_latents, b),
-            linear_in_latents(&target_latents, &terms.d_target_latents, bt),
-            linear_in_predictions(&source_prediction, &terms.d_source_predictions, b),
-            linear_in_predictions(&target_prediction, &terms.d_target_predictions, bt),
+            linear_in_latents(&source_latents, &terms.d_source_latents, (states, b)),
+            linear_in_latents(&target_latents, &terms.d_target_latents, (target_states, bt)),
+            linear_in_predictions(&source_prediction, &terms.d_source_predictions, (states, b)),
+            linear_in_predictions(
+                &target_prediction,
+                &terms.d_target_predictions,
+                (target_states, bt),
+            ),
         ]
         .into_iter()
         .flatten()
@@ -616,5 +731,57 @@ impl Tracker {
             },
             terms.loss,
         )
+    }
+}
+
+/// The batch columns `range` of time-major values [S, B, F]: [S, |range|, F].
+fn batch_columns(
+    values: &[f32],
+    steps: usize,
+    batch: usize,
+    range: std::ops::Range<usize>,
+    features: usize,
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(steps * range.len() * features);
+    for s in 0..steps {
+        out.extend_from_slice(
+            &values[(s * batch + range.start) * features..(s * batch + range.end) * features],
+        );
+    }
+    out
+}
+
+/// Writes `part` [S, |range|, F] into the batch columns `range` of `values` [S, B, F].
+fn put_columns(
+    values: &mut [f32],
+    steps: usize,
+    batch: usize,
+    range: std::ops::Range<usize>,
+    features: usize,
+    part: &[f32],
+) {
+    let width = range.len() * features;
+    for s in 0..steps {
+        let at = (s * batch + range.start) * features;
+        values[at..at + width].copy_from_slice(&part[s * width..(s + 1) * width]);
+    }
+}
+
+/// Adds `part` [S, |range|, F] to the batch columns `range` of `values` [S, B, F].
+fn add_columns(
+    values: &mut [f32],
+    steps: usize,
+    batch: usize,
+    range: std::ops::Range<usize>,
+    features: usize,
+    part: &[f32],
+) {
+    let width = range.len() * features;
+    for s in 0..steps {
+        let at = (s * batch + range.start) * features;
+        values[at..at + width]
+            .iter_mut()
+            .zip(&part[s * width..(s + 1) * width])
+            .for_each(|(v, p)| *v += p);
     }
 }

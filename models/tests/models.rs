@@ -1002,11 +1002,28 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
             }),
         ),
     ];
-    let (source, target): (Vec<usize>, Vec<usize>) = ((0..4).collect(), (4..8).collect());
-    for (what, objective) in objectives {
+    let source: Vec<usize> = (0..4).collect();
+    // As many target sequences as source ones, fewer, and shorter ones (the host step's two
+    // passes where the shapes differ, its one joint pass where they do not).
+    let window = reference.config.window;
+    let targets: [(&str, Vec<usize>, Option<usize>); 3] = [
+        ("equal batches", (4..8).collect(), None),
+        ("a smaller target batch", (4..7).collect(), None),
+        ("shorter target sequences", (4..8).collect(), Some(2 * window)),
+    ];
+    for ((what, objective), (shape, target, length)) in objectives
+        .iter()
+        .flat_map(|o| targets.iter().map(move |t| (o, t)))
+    {
+        let what = format!("{what}, {shape}");
+        let what = what.as_str();
         let step = |model: &Tracker| {
             let tracked = params.tracked();
             let mut objective = objective();
+            let mut target_inputs = data.input_batch(target, &tracked.device);
+            if let Some(length) = *length {
+                target_inputs = target_inputs.narrow(1, 0, length);
+            }
             SequenceModel::adapted_step(
                 model,
                 &tracked,
@@ -1014,7 +1031,7 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
                     data.input_batch(&source, &tracked.device),
                     data.target_batch(&source, &tracked.device),
                 ),
-                data.input_batch(&target, &tracked.device),
+                target_inputs,
                 &mut *objective,
             )
             .unwrap()
