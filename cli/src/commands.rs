@@ -179,10 +179,16 @@ pub async fn dispatch(cli: Cli) -> i32 {
             device,
             train_batch,
             infer_batch,
+            target_share,
             warmup,
             iters,
             ..
-        } => bench_model(&device, train_batch, infer_batch, warmup, iters),
+        } => bench_model(
+            &device,
+            (train_batch, infer_batch, target_share),
+            warmup,
+            iters,
+        ),
         Command::Bench {
             what: crate::BenchTarget::Training,
             device,
@@ -992,8 +998,7 @@ fn bench_training(device: &str, epochs: usize, tolerance: f64) -> anyhow::Result
 
 fn bench_model(
     device: &str,
-    train_batch: usize,
-    infer_batch: usize,
+    (train_batch, infer_batch, target_batch_share): (usize, usize, f64),
     warmup: usize,
     iters: usize,
 ) -> anyhow::Result<i32> {
@@ -1001,6 +1006,7 @@ fn bench_model(
     let options = xslider_models::bench::BenchOptions {
         train_batch,
         infer_batch,
+        target_batch_share,
         warmup,
         iters,
         ..Default::default()

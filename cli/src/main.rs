@@ -377,6 +377,9 @@ enum Command {
         train_batch: usize,
         #[arg(long, default_value_t = 256)]
         infer_batch: usize,
+        /// `model`: target sequences of the adapted steps as a share of --train-batch.
+        #[arg(long, default_value_t = xslider_models::adapt::DEFAULT_TARGET_BATCH_SHARE)]
+        target_share: f64,
         #[arg(long, default_value_t = 3)]
         warmup: usize,
         #[arg(long, default_value_t = 20)]

@@ -56,6 +56,14 @@ pub struct AdaptationTerms {
     pub d_target_predictions: Option<Vec<f32>>,
 }
 
+/// Target sequences per adapted step as a share of the source batch, by default. The transport
+/// and the discriminator see at most 256 states a side (`JointOtConfig::max_points`,
+/// `DomainDiscriminatorConfig::max_points`); half of a batch of 32 sequences of 100 states still
+/// gives 1,600 target states to draw them from (every 6th), while the target's forward and
+/// backward, which cost as much per sequence as the source's, are half the work of an equal
+/// batch. DeepJDOT's reference draws equal batches: a share of 1 reproduces that.
+pub const DEFAULT_TARGET_BATCH_SHARE: f64 = 0.5;
+
 /// A loss over a source and a target batch, with whatever state it keeps between steps (its
 /// own parameters and optimiser, say), which goes into the training checkpoint.
 pub trait AdaptationObjective {

@@ -21,6 +21,8 @@ pub struct BenchOptions {
     pub infer_batch: usize,
     pub warmup: usize,
     pub iters: usize,
+    /// Target sequences of the adapted steps as a share of `train_batch`.
+    pub target_batch_share: f64,
 }
 
 impl Default for BenchOptions {
@@ -32,6 +34,7 @@ impl Default for BenchOptions {
             infer_batch: 256,
             warmup: 3,
             iters: 20,
+            target_batch_share: crate::adapt::DEFAULT_TARGET_BATCH_SHARE,
         }
     }
 }
@@ -126,8 +129,10 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
         adam.update(&mut params, grads, 1e-3, 0.0, 0.0);
         value
     });
+    let target_batch =
+        ((options.target_batch_share * options.train_batch as f64).ceil() as usize).max(1);
     let target = Tensor::<3>::random(
-        [options.train_batch, samples, channels],
+        [target_batch, samples, channels],
         Distribution::Normal(0.5, 1.2),
         &training,
     );
@@ -154,7 +159,7 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
     let (mut cida_model, mut cida_params) = Tracker::new(indexed, 0, device);
     cida_model.set_target_scale([0.05, 0.05]);
     let with_index = |inputs: &Tensor<3>, u: f32| {
-        let index = Tensor::<3>::full([options.train_batch, samples, 1], u, &training);
+        let index = Tensor::<3>::full([inputs.dims()[0], samples, 1], u, &training);
         Tensor::cat(vec![inputs.clone(), index], 2)
     };
     let (xi, ti) = (with_index(&x, 0.0), with_index(&target, 1.0));

@@ -695,7 +695,9 @@ impl Tracker {
                     .expect("at least one state")
             })
         };
-        let linear_in_predictions = |prediction: &Tensor<3>, g: &Option<Vec<f32>>, (states, batch)| {
+        let linear_in_predictions = |prediction: &Tensor<3>,
+                                     g: &Option<Vec<f32>>,
+                                     (states, batch)| {
             g.as_ref().map(|g| {
                 let g = Tensor::<3>::from_data(
                     TensorData::new(swap_batch_and_time(g, states, batch, 2), [batch, states, 2]),
@@ -706,7 +708,11 @@ impl Tracker {
         };
         for term in [
             linear_in_latents(&source_latents, &terms.d_source_latents, (states, b)),
-            linear_in_latents(&target_latents, &terms.d_target_latents, (target_states, bt)),
+            linear_in_latents(
+                &target_latents,
+                &terms.d_target_latents,
+                (target_states, bt),
+            ),
             linear_in_predictions(&source_prediction, &terms.d_source_predictions, (states, b)),
             linear_in_predictions(
                 &target_prediction,

@@ -433,6 +433,15 @@ pub fn fit<M: SequenceModel + ?Sized>(
 pub struct Adaptation<'a> {
     pub target: &'a SequenceSet,
     pub objective: &'a mut dyn crate::adapt::AdaptationObjective,
+    /// Target sequences per step as a share of the source batch (rounded up, at least one).
+    pub target_batch_share: f64,
+}
+
+impl Adaptation<'_> {
+    /// The target sequences that go with a source batch of `source_batch`.
+    pub fn target_batch_size(&self, source_batch: usize) -> usize {
+        ((self.target_batch_share * source_batch as f64).ceil() as usize).max(1)
+    }
 }
 
 /// The target sequences of batch `b` of an epoch: a shuffle of all of them drawn from the seed
@@ -525,7 +534,8 @@ pub fn fit_with<M: SequenceModel + ?Sized>(
                     model.train_step(&tracked, x, y, &mut extra)
                 }
                 Some(a) => {
-                    let chosen = target_batch(a.target.len(), chunk.len(), cfg.seed, epoch, b);
+                    let size = a.target_batch_size(chunk.len());
+                    let chosen = target_batch(a.target.len(), size, cfg.seed, epoch, b);
                     let xt = a.target.input_batch(&chosen, &tracked.device);
                     let (step, share) =
                         model.adapted_step(&tracked, (x, y), xt, &mut *a.objective)?;

@@ -740,6 +740,7 @@ fn ot_adaptation_aligns_latents_and_lowers_the_target_error_under_a_known_input_
         let adaptation = adapt.then(|| train::Adaptation {
             target: &target,
             objective: &mut objective,
+            target_batch_share: 1.0,
         });
         train::fit_with(
             &mut model,
@@ -793,6 +794,49 @@ impl xslider_models::adapt::AdaptationObjective for DecayingOt {
     }
 }
 
+/// An objective that adds nothing and records each step's source and target batch sizes.
+struct BatchSizes(Vec<(usize, usize)>);
+
+impl AdaptationObjective for BatchSizes {
+    fn evaluate(&mut self, batch: &AdaptationBatch<'_>) -> xslider_models::adapt::AdaptationTerms {
+        self.0.push((batch.source_batch, batch.target_batch));
+        Default::default()
+    }
+}
+
+#[test]
+fn an_adapted_step_takes_its_share_of_target_sequences() {
+    let (source, target) = (toy_data(12, 6, 4, 3), toy_data(10, 6, 4, 4));
+    let cfg = quick_config(1);
+    // 9 training sequences in batches of 4, 4 and 1.
+    for (share, expected) in [
+        (1.0, [(4, 4), (4, 4), (1, 1)]),
+        (0.5, [(4, 2), (4, 2), (1, 1)]),
+        (0.01, [(4, 1), (4, 1), (1, 1)]),
+        (2.0, [(4, 8), (4, 8), (1, 2)]),
+    ] {
+        let (model, mut params) = Tracker::new(tiny(Head::Cartesian), 9, &cpu());
+        let mut model = model.with_lstm(LstmPath::Host);
+        let mut sizes = BatchSizes(Vec::new());
+        train::fit_with(
+            &mut model,
+            &mut params,
+            &source,
+            Some(train::Adaptation {
+                target: &target,
+                objective: &mut sizes,
+                target_batch_share: share,
+            }),
+            &cfg,
+            "sizes",
+            None,
+            &mut NoHooks,
+        )
+        .unwrap();
+        assert_eq!(sizes.0, expected, "share {share}");
+    }
+}
+
 /// Trains with an objective three ways: uninterrupted, killed after two epochs, resumed from
 /// the checkpoint; asserts that the resumed run ends with the uninterrupted one's parameters,
 /// history and objective state, bit for bit, and returns that history and state.
@@ -816,6 +860,7 @@ fn assert_adapted_training_resumes<O: AdaptationObjective>(
             Some(train::Adaptation {
                 target,
                 objective: &mut objective,
+                target_batch_share: xslider_models::adapt::DEFAULT_TARGET_BATCH_SHARE,
             }),
             &cfg,
             "adapted",
@@ -1009,7 +1054,11 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
     let targets: [(&str, Vec<usize>, Option<usize>); 3] = [
         ("equal batches", (4..8).collect(), None),
         ("a smaller target batch", (4..7).collect(), None),
-        ("shorter target sequences", (4..8).collect(), Some(2 * window)),
+        (
+            "shorter target sequences",
+            (4..8).collect(),
+            Some(2 * window),
+        ),
     ];
     for ((what, objective), (shape, target, length)) in objectives
         .iter()

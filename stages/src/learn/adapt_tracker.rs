@@ -20,7 +20,8 @@ impl Stage for AdaptTracker {
     fn version(&self) -> u32 {
         // 2: CIDA and PCIDA; the objective's share of the loss per epoch.
         // 3: the discriminator's loss weighs every domain the same by default.
-        3
+        // 4: half as many target sequences as source ones per step by default.
+        4
     }
     fn doc(&self) -> &'static str {
         "The deep inertial tracker trained on the labelled source domains (`sources`, values of the gathered segmentations' `domain` axis) and adapted to the other domains' unlabelled training sequences: `method: ot` by the paper's Algorithm 1 (the debiased Sinkhorn divergence on DeepJDOT's joint cost), `cida` and `pcida` by a discriminator regressing the domain index the encoder also takes; `method: augment` is the multi-domain augmentation baseline on the sources alone. Normalisation and model selection use the sources' data only."
@@ -72,6 +73,12 @@ impl Stage for AdaptTracker {
             )
             .default_int(defaults.max_points as i64)
             .range(Some(2.0), None),
+            ParamSpec::float(
+                "target_batch_share",
+                "target sequences per step (OT, CIDA, PCIDA) as a share of batch_size, rounded up: the transport and the discriminator draw at most ot_points / discriminator_points states from them; 1 gives equal batches as DeepJDOT's reference",
+            )
+            .default_float(xslider_models::adapt::DEFAULT_TARGET_BATCH_SHARE)
+            .range(Some(1e-6), None),
             ParamSpec::int("ot_iterations", "Sinkhorn iterations per problem at most")
                 .default_int(defaults.max_iterations as i64)
                 .range(Some(1.0), None),
@@ -208,6 +215,7 @@ impl Stage for AdaptTracker {
                 ],
                 seed: 0,
             },
+            target_batch_share: ctx.float("target_batch_share")?,
         };
         let [lo, hi] = plan.discriminator.log_variance;
         if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {

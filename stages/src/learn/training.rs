@@ -94,6 +94,8 @@ pub(super) struct AdaptationPlan {
     pub(super) sources: Vec<f64>,
     pub(super) ot: xslider_models::adapt::JointOtConfig,
     pub(super) discriminator: DomainDiscriminatorConfig,
+    /// Target sequences per step as a share of the source batch.
+    pub(super) target_batch_share: f64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -367,7 +369,13 @@ pub(super) fn run_training_with(
         let with = target_data
             .as_ref()
             .zip(objective.as_deref_mut())
-            .map(|(target, objective)| train::Adaptation { target, objective });
+            .map(|(target, objective)| train::Adaptation {
+                target,
+                objective,
+                target_batch_share: adaptation
+                    .as_ref()
+                    .map_or(1.0, |plan| plan.target_batch_share),
+            });
         train::fit_with(
             model.as_mut(),
             &mut params,
