@@ -34,6 +34,43 @@ impl Head {
     }
 }
 
+/// What the Polar head's tanh reads. The paper gives dphi = pi * tanh(.) and nothing about the
+/// scale of its argument. Taken literally (`Raw`), dphi in the loss's units is
+/// `pi * tanh(u) / sigma_phi`: with a heading change per window of a few hundredths of a radian,
+/// a slope of ~50 at u = 0, so the heading output learns ~50 times faster than the distance
+/// output under one learning rate, and training settles early. `Scaled` reads
+/// `u * sigma_phi / pi` instead: the same function class (the last layer absorbs any constant
+/// factor) and the same bound of +-pi, with slope 1 in the loss's units, as the Cartesian head.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolarTanh {
+    Raw,
+    Scaled,
+}
+
+impl PolarTanh {
+    pub fn parse(name: &str) -> Result<PolarTanh, ModelError> {
+        match name {
+            "raw" => Ok(PolarTanh::Raw),
+            "scaled" => Ok(PolarTanh::Scaled),
+            other => Err(ModelError::Config(format!(
+                "polar_tanh `{other}`: expected raw or scaled"
+            ))),
+        }
+    }
+    /// Models written before the choice existed read their argument raw.
+    fn written_before_the_choice() -> PolarTanh {
+        PolarTanh::Raw
+    }
+    /// The factor on the argument of the tanh, given the heading change's target scale.
+    pub fn gain(self, heading_scale: f32) -> f32 {
+        match self {
+            PolarTanh::Raw => 1.0,
+            PolarTanh::Scaled => heading_scale / std::f32::consts::PI,
+        }
+    }
+}
+
 /// The deep inertial tracker: E = g_loc (CNN per window) -> g_ar (LSTM over states) -> L (FC),
 /// then the feedback regressor R.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +88,9 @@ pub struct TrackerConfig {
     pub latent: usize,
     pub regressor_hidden: usize,
     pub head: Head,
+    /// The Polar head's tanh argument (unused by the Cartesian head).
+    #[serde(default = "PolarTanh::written_before_the_choice")]
+    pub polar_tanh: PolarTanh,
     /// Feed the previous estimate back into the regressor (the paper's explicit feedback).
     pub feedback: bool,
     /// The last input channel is the sequence's continuous domain index `u`, constant over the
@@ -73,6 +113,7 @@ impl Default for TrackerConfig {
             latent: 64,
             regressor_hidden: 64,
             head: Head::Cartesian,
+            polar_tanh: PolarTanh::Scaled,
             feedback: true,
             domain_index: false,
         }

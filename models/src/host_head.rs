@@ -2,7 +2,8 @@
 //! backward on the host (the CPU step; see `host_lstm`). Tested equal to the tensor version.
 //!
 //! Per state s: z = L(h_s); a = W1 [z, y_{s-1}] + b1; u = W2 relu(a) + b2; the estimate in
-//! target-scale units is y_s = u (Cartesian) or (u0, pi tanh(u1) / scale1) (Polar); the
+//! target-scale units is y_s = u (Cartesian) or (u0, pi tanh(g u1) / scale1) (Polar, g the
+//! `PolarTanh` gain); the
 //! prediction is y_s * scale. Layouts are time major: [S, B, F].
 
 use crate::host_gemm::gemm;
@@ -12,6 +13,8 @@ pub struct HeadWeights {
     pub latent: usize,
     pub width: usize,
     pub polar: bool,
+    /// The Polar head's factor on the tanh's argument.
+    pub polar_gain: f32,
     pub feedback: bool,
     pub scale: [f32; 2],
     /// [Z, H], [Z]
@@ -130,7 +133,7 @@ impl HeadWeights {
                         .sum::<f32>();
                 }
                 let units = if self.polar {
-                    let t = u[1].tanh();
+                    let t = (self.polar_gain * u[1]).tanh();
                     tanh_u1[row] = t;
                     [u[0], std::f32::consts::PI * t / self.scale[1]]
                 } else {
@@ -188,7 +191,8 @@ impl HeadWeights {
                 ];
                 if self.polar {
                     let t = tape.tanh_u1[row];
-                    d_units[1] *= std::f32::consts::PI * (1.0 - t * t) / self.scale[1];
+                    d_units[1] *=
+                        std::f32::consts::PI * (1.0 - t * t) * self.polar_gain / self.scale[1];
                 }
                 let du = d_units;
                 b2[0] += du[0];

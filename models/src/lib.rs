@@ -34,7 +34,7 @@ pub mod tracker;
 pub mod train;
 
 pub use burn::tensor::{Device, Tensor};
-pub use config::{Head, RoninConfig, TrackerConfig, TrainConfig};
+pub use config::{Head, PolarTanh, RoninConfig, TrackerConfig, TrainConfig};
 pub use error::ModelError;
 pub use lstm::LstmPath;
 pub use params::Params;

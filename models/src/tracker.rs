@@ -280,6 +280,7 @@ impl Tracker {
             latent: self.config.latent,
             width: self.config.regressor_hidden,
             polar: self.config.head == Head::Polar,
+            polar_gain: self.config.polar_tanh.gain(self.target_scale[1]),
             feedback: self.config.feedback,
             scale: self.target_scale,
             latent_w: tensor_to_vec(p.vector(self.latent.0)),
@@ -322,7 +323,12 @@ impl Tracker {
                 Head::Cartesian => u,
                 Head::Polar => {
                     let dd = u.clone().narrow(1, 0, 1);
-                    let dphi = u.narrow(1, 1, 1).tanh().mul_scalar(std::f32::consts::PI)
+                    let gain = self.config.polar_tanh.gain(self.target_scale[1]);
+                    let dphi = u
+                        .narrow(1, 1, 1)
+                        .mul_scalar(gain)
+                        .tanh()
+                        .mul_scalar(std::f32::consts::PI)
                         / scale.clone().narrow(1, 1, 1);
                     Tensor::cat(vec![dd, dphi], 1)
                 }

@@ -6,7 +6,7 @@ use xslider_models::adapt::{AdaptationBatch, AdaptationObjective};
 // (a known transformation of the inputs); the targets are the same function of the motion.
 use xslider_models::bench::toy_sequences as shifted_toy_data;
 use xslider_models::checkpoint;
-use xslider_models::config::Schedule;
+use xslider_models::config::{PolarTanh, Schedule};
 use xslider_models::data::SequenceSet;
 use xslider_models::discriminator::{DomainDiscriminator, DomainDiscriminatorConfig};
 use xslider_models::params::tensor_to_vec;
@@ -35,6 +35,7 @@ fn tiny(head: Head) -> TrackerConfig {
         latent: 8,
         regressor_hidden: 8,
         head,
+        polar_tanh: PolarTanh::Scaled,
         feedback: true,
         domain_index: false,
     }
@@ -137,6 +138,56 @@ fn the_feedback_carries_gradient_from_later_estimates_to_earlier_latents() {
             g3 > 0.0,
             expect,
             "feedback {feedback}: |d y5 / d z3| = {g3}"
+        );
+    }
+}
+
+#[test]
+fn the_polar_tanh_reads_its_argument_raw_in_old_model_files_and_scaled_in_new_ones() {
+    let new = serde_json::to_value(tiny(Head::Polar)).unwrap();
+    assert_eq!(new["polar_tanh"], "scaled");
+    let mut old = new.clone();
+    old.as_object_mut().unwrap().remove("polar_tanh");
+    let old: TrackerConfig = serde_json::from_value(old).unwrap();
+    assert_eq!(old.polar_tanh, PolarTanh::Raw);
+    assert_eq!(PolarTanh::Raw.gain(0.05), 1.0);
+    assert!((PolarTanh::Scaled.gain(0.05) - 0.05 / std::f32::consts::PI).abs() < 1e-9);
+}
+
+/// The heading change per unit of the last layer's output at 0, in the loss's units (the
+/// target scale): pi / sigma for the raw argument, 1 for the scaled one.
+#[test]
+fn the_scaled_polar_tanh_has_slope_one_in_the_losss_units() {
+    for (polar_tanh, expected) in [
+        (PolarTanh::Raw, std::f32::consts::PI / 0.05),
+        (PolarTanh::Scaled, 1.0),
+    ] {
+        let config = TrackerConfig {
+            polar_tanh,
+            feedback: false,
+            ..tiny(Head::Polar)
+        };
+        let (mut model, mut params) = Tracker::new(config, 4, &cpu());
+        model.set_target_scale([0.1, 0.05]);
+        // The heading output's bias alone moves u1: a small step from 0.
+        let r2_bias = params
+            .entries
+            .iter()
+            .position(|p| p.name == "r2.bias")
+            .unwrap();
+        let x = Tensor::<3>::random([1, 4, 9], Distribution::Normal(0.0, 1.0), &cpu());
+        let heading = |u_shift: f32, params: &mut Params| {
+            let mut host = params.to_host();
+            host[r2_bias][1] = u_shift;
+            params.set_host(host).unwrap();
+            tensor_to_vec(model.forward(params, x.clone()))[1] / 0.05
+        };
+        let (base, moved) = (heading(0.0, &mut params), heading(1e-3, &mut params));
+        // The slope at the state's own u1 (near 0 for fresh weights): within 1 % of the claim.
+        let slope = (moved - base) / 1e-3;
+        assert!(
+            (slope - expected).abs() < 0.01 * expected,
+            "{polar_tanh:?}: slope {slope}, expected {expected}"
         );
     }
 }
@@ -479,9 +530,18 @@ fn assert_host_tracker_equals_tensor_tracker(
 
 #[test]
 fn the_host_encoder_step_equals_the_tensor_step() {
-    for head in [Head::Cartesian, Head::Polar] {
+    for (head, polar_tanh) in [
+        (Head::Cartesian, PolarTanh::Scaled),
+        (Head::Polar, PolarTanh::Scaled),
+        (Head::Polar, PolarTanh::Raw),
+    ] {
         let data = toy_data(3, 6, 4, 16);
-        assert_host_tracker_equals_tensor_tracker(tiny(head), &data, 3, &format!("{head:?}"));
+        let config = TrackerConfig {
+            polar_tanh,
+            ..tiny(head)
+        };
+        let what = format!("{head:?} {polar_tanh:?}");
+        assert_host_tracker_equals_tensor_tracker(config, &data, 3, &what);
     }
     // Large enough that the host kernels split the windows into parts of several blocks, the
     // LSTM's inference runs several chunks of steps, and channel counts are not multiples of

@@ -45,7 +45,9 @@ use xslider_models::discriminator::{
 use xslider_models::ronin::Ronin;
 use xslider_models::tracker::Tracker;
 use xslider_models::train::{self, EpochRecord, SequenceModel, TrainHooks, TrainOutcome};
-use xslider_models::{Head, ModelError, Params, RoninConfig, TrackerConfig, TrainConfig};
+use xslider_models::{
+    Head, ModelError, Params, PolarTanh, RoninConfig, TrackerConfig, TrainConfig,
+};
 use xslider_pipeline::{
     Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Resources,
     Stage, StageContext, StageError,

@@ -16,7 +16,8 @@ impl Stage for TrainTracker {
         // 3: AVX-512 products and blocked convolutions sum in another order (other bits).
         // 4: Polar targets are each window's displacement along the IMU's course.
         // 5: the input channels are the segmentation's (or the `channels` parameter's).
-        5
+        // 6: the Polar head's tanh reads its argument scaled by default (`polar_tanh`).
+        6
     }
     fn doc(&self) -> &'static str {
         "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
@@ -25,6 +26,12 @@ impl Stage for TrainTracker {
         let mut params = vec![
             ParamSpec::choice("head", &["cartesian", "polar"], "(dx, dy) or (dd, dphi)")
                 .default_str("cartesian"),
+            ParamSpec::choice(
+                "polar_tanh",
+                &["scaled", "raw"],
+                "the Polar head's dphi = pi tanh(g u): scaled, g = sigma_phi / pi (slope 1 in the loss's units, as the Cartesian head); raw, g = 1 (the paper's formula read literally, ~50 times steeper)",
+            )
+            .default_str("scaled"),
             ParamSpec::int("window", "samples per state (g_loc's window)")
                 .default_int(14)
                 .range(Some(1.0), None),
@@ -98,6 +105,7 @@ pub(super) fn tracker_setup(
         latent: ctx.int("latent")? as usize,
         regressor_hidden: ctx.int("regressor_hidden")? as usize,
         head,
+        polar_tanh: PolarTanh::parse(ctx.string("polar_tanh")?).map_err(StagesError::from)?,
         feedback: ctx.boolean("feedback")?,
         domain_index: false,
     };
