@@ -36,9 +36,10 @@ impl Head {
 
 /// What the Polar head's tanh reads. The paper gives dphi = pi * tanh(.) and nothing about the
 /// scale of its argument. Taken literally (`Raw`), dphi in the loss's units is
-/// `pi * tanh(u) / sigma_phi`: with a heading change per window of a few hundredths of a radian,
-/// a slope of ~50 at u = 0, so the heading output learns ~50 times faster than the distance
-/// output under one learning rate, and training settles early. `Scaled` reads
+/// `pi * tanh(u) / sigma_phi`, a slope of pi / sigma_phi at u = 0 (9 on the simulated sessions,
+/// whose course changes by 0.35 rad per window at one standard deviation; more on smoother
+/// tracks), so the heading output moves that many times as far as the distance output under one
+/// learning rate. `Scaled` reads
 /// `u * sigma_phi / pi` instead: the same function class (the last layer absorbs any constant
 /// factor) and the same bound of +-pi, with slope 1 in the loss's units, as the Cartesian head.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

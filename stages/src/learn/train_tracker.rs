@@ -29,7 +29,7 @@ impl Stage for TrainTracker {
             ParamSpec::choice(
                 "polar_tanh",
                 &["scaled", "raw"],
-                "the Polar head's dphi = pi tanh(g u): scaled, g = sigma_phi / pi (slope 1 in the loss's units, as the Cartesian head); raw, g = 1 (the paper's formula read literally, ~50 times steeper)",
+                "the Polar head's dphi = pi tanh(g u): scaled, g = sigma_phi / pi (slope 1 in the loss's units, as the Cartesian head); raw, g = 1 (the paper's formula read literally, pi / sigma_phi times steeper)",
             )
             .default_str("scaled"),
             ParamSpec::int("window", "samples per state (g_loc's window)")
