@@ -209,6 +209,9 @@ fn split_by_sources<'a>(
     Ok((labelled, unlabelled))
 }
 
+/// Trains `architecture` on the gathered segmentations' training splits (with an adaptation
+/// plan, the sources' labelled and the other domains' unlabelled) and writes the model file
+/// and the epoch history.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn run_training_with(
     ctx: &mut StageContext<'_>,
@@ -222,30 +225,101 @@ pub(super) fn run_training_with(
     let cfg = train_config(ctx)?;
     let device_name = ctx.string("device")?.to_owned();
     let device = xslider_models::device::pick(&device_name).map_err(StagesError::from)?;
+    let sets = training_sets(
+        ctx,
+        &mut architecture,
+        (target, frame),
+        &channels,
+        window,
+        adaptation.as_ref(),
+    )?;
+    if let Some(plan) = &adaptation {
+        ctx.metric("source_domains", plan.sources.len() as f64);
+        ctx.metric("target_domains", sets.unlabelled_domains as f64);
+        if let Some(t) = &sets.target {
+            ctx.metric("target_sequences", t.len() as f64);
+        }
+    }
+    let (mut model, mut params) = architecture.build(cfg.seed, &device);
+    let outcome = fit_recording_epochs(
+        ctx,
+        (model.as_mut(), &mut params),
+        &architecture,
+        &sets,
+        adaptation.as_ref(),
+        &cfg,
+    )?;
+    let card = ModelCard {
+        architecture,
+        target,
+        input_frame: frame,
+        normalisation: sets.normalisation,
+        target_scale: model.target_scale(),
+        window,
+        samples: sets.samples,
+        domain_index: sets.domain_index,
+        training: TrainingSummary {
+            config: cfg,
+            epochs_run: outcome.epochs_run,
+            best_epoch: outcome.best_epoch,
+            best_validation_loss: outcome.best_loss,
+            stopped_early: outcome.stopped_early,
+            train_sequences: outcome.train_sequences,
+            validation_sequences: outcome.validation_sequences,
+        },
+    };
+    let path = ctx.create_output("model");
+    save_model(&path, &card, &params)?;
+    let path = ctx.create_output("history");
+    write_table(&path, &history_table(&outcome.history)?)?;
+    Ok(())
+}
+
+/// What a training reads: the labelled set, the unlabelled target set where the plan adapts
+/// to one, and how the inputs were normalised and indexed.
+struct TrainingSets {
+    data: SequenceSet,
+    target: Option<SequenceSet>,
+    normalisation: InputNormalisation,
+    domain_index: Option<DomainIndex>,
+    samples: usize,
+    unlabelled_domains: usize,
+}
+
+/// The training sets of the gathered inputs. With CIDA's index the architecture takes one
+/// more input channel.
+fn training_sets(
+    ctx: &StageContext<'_>,
+    architecture: &mut Architecture,
+    (target, frame): (Target, InputFrame),
+    channels: &[String],
+    window: usize,
+    adaptation: Option<&AdaptationPlan>,
+) -> Result<TrainingSets, StageError> {
     let inputs: Vec<&InputArtifacts> = ctx.input("segments")?.iter().collect();
-    let (labelled, unlabelled) = match &adaptation {
+    let (labelled, unlabelled) = match adaptation {
         None => (inputs, Vec::new()),
         Some(plan) => split_by_sources(inputs, &plan.sources)?,
     };
     let unlabelled_domains = distinct_domains(unlabelled.iter().copied())?.len();
-    let pooled = pooled_splits(&labelled, frame, &channels, target, window)?;
+    let pooled = pooled_splits(&labelled, frame, channels, target, window)?;
     let samples = pooled.samples;
     if samples == 0 {
         return Err(StageError::bad_input(
             "the training splits hold no sequence",
         ));
     }
-    let normalisation = normalisation_of(&pooled.raw, &channels, frame);
+    let normalisation = normalisation_of(&pooled.raw, channels, frame);
     // CIDA's encoder takes the domain index: one more input channel, mapped onto [0, 1] over
     // every gathered domain, labelled or not.
-    let domain_index = match &adaptation {
+    let domain_index = match adaptation {
         Some(plan) if plan.method.indexed() => {
             let domains = distinct_domains(labelled.iter().chain(&unlabelled).copied())?;
             let index = DomainIndex {
                 first: domains[0],
                 last: domains[domains.len() - 1],
             };
-            if let Architecture::Tracker(config) = &mut architecture {
+            if let Architecture::Tracker(config) = architecture {
                 config.channels += 1;
                 config.domain_index = true;
             }
@@ -284,9 +358,9 @@ pub(super) fn run_training_with(
         pooled.targets,
     )
     .map_err(StagesError::from)?;
-    let target_data = match &adaptation {
+    let target_data = match adaptation {
         Some(plan) if plan.method.uses_targets() => {
-            let pooled = pooled_splits(&unlabelled, frame, &channels, target, window)?;
+            let pooled = pooled_splits(&unlabelled, frame, channels, target, window)?;
             if pooled.samples == 0 {
                 return Err(StageError::bad_input(
                     "the unlabelled domains' training splits hold no sequence to adapt to",
@@ -313,26 +387,39 @@ pub(super) fn run_training_with(
         }
         _ => None,
     };
-    if let Some(plan) = &adaptation {
-        ctx.metric("source_domains", plan.sources.len() as f64);
-        ctx.metric("target_domains", unlabelled_domains as f64);
-        if let Some(t) = &target_data {
-            ctx.metric("target_sequences", t.len() as f64);
-        }
-    }
-    let (mut model, mut params) = architecture.build(cfg.seed, &device);
+    Ok(TrainingSets {
+        data,
+        target: target_data,
+        normalisation,
+        domain_index,
+        samples,
+        unlabelled_domains,
+    })
+}
+
+/// Fits the model with the plan's objective (none for augmentation), checkpointing in the
+/// work directory, and records the training's cost and ending as metrics.
+fn fit_recording_epochs(
+    ctx: &mut StageContext<'_>,
+    (model, params): (&mut dyn SequenceModel, &mut Params),
+    architecture: &Architecture,
+    sets: &TrainingSets,
+    adaptation: Option<&AdaptationPlan>,
+    cfg: &TrainConfig,
+) -> Result<TrainOutcome, StageError> {
+    let (data, target_data, normalisation) = (&sets.data, &sets.target, &sets.normalisation);
     // The work directory is per cache key (inputs, parameters, seed, version), so this only
     // guards against a checkpoint left by other code under the same key.
-    let fingerprint = match &adaptation {
+    let fingerprint = match adaptation {
         None => xslider_store::hash_bytes(
-            &serde_json::to_vec(&(&architecture, &cfg, &normalisation, data.len()))
+            &serde_json::to_vec(&(architecture, cfg, normalisation, data.len()))
                 .expect("serialises"),
         ),
         Some(plan) => xslider_store::hash_bytes(
             &serde_json::to_vec(&(
-                &architecture,
-                &cfg,
-                &normalisation,
+                architecture,
+                cfg,
+                normalisation,
                 data.len(),
                 plan,
                 target_data.as_ref().map(|t| t.len()),
@@ -354,7 +441,7 @@ pub(super) fn run_training_with(
         };
         // Augmentation trains on the sources alone: no target set, no objective.
         let mut objective: Option<Box<dyn xslider_models::adapt::AdaptationObjective>> =
-            match &adaptation {
+            match adaptation {
                 Some(plan) if plan.method.indexed() => Some(Box::new(DomainDiscriminator::new(
                     DomainDiscriminatorConfig {
                         seed: cfg.seed,
@@ -372,16 +459,14 @@ pub(super) fn run_training_with(
             .map(|(target, objective)| train::Adaptation {
                 target,
                 objective,
-                target_batch_share: adaptation
-                    .as_ref()
-                    .map_or(1.0, |plan| plan.target_batch_share),
+                target_batch_share: adaptation.map_or(1.0, |plan| plan.target_batch_share),
             });
         train::fit_with(
-            model.as_mut(),
-            &mut params,
-            &data,
+            model,
+            params,
+            data,
             with,
-            &cfg,
+            cfg,
             &fingerprint,
             Some(&checkpoint_path),
             &mut hooks,
@@ -413,28 +498,5 @@ pub(super) fn run_training_with(
     ctx.metric("train_sequences", outcome.train_sequences as f64);
     ctx.metric("validation_sequences", outcome.validation_sequences as f64);
     ctx.metric("parameters", params.count() as f64);
-    let card = ModelCard {
-        architecture,
-        target,
-        input_frame: frame,
-        normalisation,
-        target_scale: model.target_scale(),
-        window,
-        samples,
-        domain_index,
-        training: TrainingSummary {
-            config: cfg,
-            epochs_run: outcome.epochs_run,
-            best_epoch: outcome.best_epoch,
-            best_validation_loss: outcome.best_loss,
-            stopped_early: outcome.stopped_early,
-            train_sequences: outcome.train_sequences,
-            validation_sequences: outcome.validation_sequences,
-        },
-    };
-    let path = ctx.create_output("model");
-    save_model(&path, &card, &params)?;
-    let path = ctx.create_output("history");
-    write_table(&path, &history_table(&outcome.history)?)?;
-    Ok(())
+    Ok(outcome)
 }
