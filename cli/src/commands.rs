@@ -967,11 +967,13 @@ async fn gc(store: &Place, dry_run: bool, json: bool) -> anyhow::Result<i32> {
 }
 
 fn bench_sinkhorn(warmup: usize, iters: usize) -> anyhow::Result<i32> {
-    let cases = xslider_models::bench::sinkhorn(512, 66, 0.1, 100, warmup, iters);
+    let bench = xslider_models::bench::sinkhorn(512, 66, 0.1, 100, warmup, iters);
     print_json(&json!({
         "available_parallelism": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         "rayon_threads": std::env::var("RAYON_NUM_THREADS").ok(),
-        "cases": cases,
+        "reference_divergence": bench.reference_divergence,
+        "reference_iterations": bench.reference_iterations,
+        "cases": bench.cases,
     }))?;
     Ok(0)
 }

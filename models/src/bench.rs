@@ -209,11 +209,35 @@ pub struct SinkhornCase {
     pub min_s: f64,
     pub max_s: f64,
     pub divergence: f64,
+    /// `|S - S_ref| / |S_ref|` against [`SinkhornBench::reference_divergence`].
+    pub relative_error: f64,
+    /// `|grad - grad_ref| / |grad_ref|` (Euclidean norms over both clouds' gradients).
+    pub gradient_relative_error: f64,
 }
 
-/// Times the debiased Sinkhorn divergence with its gradient on two random clouds (uniform in a
-/// unit cube, the second shifted by 0.25 along every axis) with f32 costs: `fixed` iterations
-/// per problem, and to a marginal error of 1e-6 (f32 costs' floor is about 1e-7).
+/// What `xslider bench sinkhorn` reports: the cases, and the reference they are measured
+/// against (f64 costs, every problem to a marginal error of 1e-10).
+#[derive(Clone, Debug, Serialize)]
+pub struct SinkhornBench {
+    pub reference_divergence: f64,
+    pub reference_iterations: [usize; 3],
+    pub cases: Vec<SinkhornCase>,
+}
+
+/// The clouds of `xslider bench sinkhorn`: uniform in a unit cube, the second shifted by 0.25
+/// along every axis, drawn from `SplitMix64::new(7)` (first cloud, then second, row after row),
+/// which `models/tests/pot/bench_sinkhorn_torch.py` draws again to solve the same problem.
+pub fn sinkhorn_clouds(n: usize, dim: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut rng = crate::rng::SplitMix64::new(7);
+    let xs: Vec<f64> = (0..n * dim).map(|_| rng.uniform()).collect();
+    let ys: Vec<f64> = (0..n * dim).map(|_| rng.uniform() + 0.25).collect();
+    (xs, ys)
+}
+
+/// Times the debiased Sinkhorn divergence with its gradient on [`sinkhorn_clouds`] with f32
+/// costs: `fixed` iterations per problem, to a marginal error of 1e-6 (f32 costs' floor is
+/// about 1e-7), and with geomloss's epsilon scaling; each case's error against the f64
+/// reference.
 pub fn sinkhorn(
     n: usize,
     dim: usize,
@@ -221,50 +245,48 @@ pub fn sinkhorn(
     fixed: usize,
     warmup: usize,
     iters: usize,
-) -> Vec<SinkhornCase> {
+) -> SinkhornBench {
     use crate::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig};
-    let mut rng = crate::rng::SplitMix64::new(7);
-    let xs: Vec<f64> = (0..n * dim).map(|_| rng.uniform()).collect();
-    let ys: Vec<f64> = (0..n * dim).map(|_| rng.uniform() + 0.25).collect();
+    let (xs, ys) = sinkhorn_clouds(n, dim);
     let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
     let epsilon = epsilon_relative * x.mean_squared_distance(&y);
-    // The last two anneal as geomloss does (one update per epsilon, halving from the largest
-    // cost): then one update at epsilon (geomloss's schedule, whose value is off by its
-    // annealing's error), or on to the tolerance.
+    let reference = sinkhorn_divergence::<f64>(
+        &x,
+        &y,
+        &SinkhornConfig {
+            epsilon,
+            max_iterations: 100_000,
+            tolerance: 1e-10,
+            check_every: 1,
+            scaling: None,
+        },
+        Gradient::Wanted,
+    );
+    let reference_gradient: Vec<f64> = reference
+        .gradient_x
+        .iter()
+        .chain(&reference.gradient_y)
+        .copied()
+        .collect();
+    let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|g| g * g).sum::<f64>().sqrt();
+    let reference_norm = norm(&mut reference_gradient.iter().copied());
+    // The annealed cases take geomloss's schedule (one update per epsilon, halving from the
+    // largest cost), then one update at epsilon or on to a tolerance.
     let cases = [
-        (
-            format!("divergence+gradient, {fixed} iterations"),
-            fixed,
-            0.0,
-            None,
-        ),
-        (
-            "divergence+gradient, converged to 1e-6".to_owned(),
-            100_000,
-            1e-6,
-            None,
-        ),
-        (
-            "divergence+gradient, epsilon-scaling 0.5 then 1 iteration".to_owned(),
-            1,
-            0.0,
-            Some(0.5),
-        ),
-        (
-            "divergence+gradient, epsilon-scaling 0.5 then converged to 1e-6".to_owned(),
-            100_000,
-            1e-6,
-            Some(0.5),
-        ),
+        (format!("{fixed} iterations"), fixed, 0.0, 10, None),
+        ("converged to 1e-6".to_owned(), 100_000, 1e-6, 1, None),
+        ("epsilon-scaling 0.5 then 1 iteration".to_owned(), 1, 0.0, 1, Some(0.5)),
+        ("epsilon-scaling 0.5 then converged to 1e-4".to_owned(), 100_000, 1e-4, 1, Some(0.5)),
+        ("epsilon-scaling 0.5 then converged to 1e-6".to_owned(), 100_000, 1e-6, 1, Some(0.5)),
     ];
-    cases
+    let cases = cases
         .into_iter()
-        .map(|(name, max_iterations, tolerance, scaling)| {
+        .map(|(name, max_iterations, tolerance, check_every, scaling)| {
             let config = SinkhornConfig {
                 epsilon,
                 max_iterations,
                 tolerance,
-                check_every: 10,
+                check_every,
                 scaling,
             };
             let mut times = Vec::new();
@@ -280,8 +302,16 @@ pub fn sinkhorn(
             }
             times.sort_by(f64::total_cmp);
             let d = last.expect("at least one run");
+            let difference = norm(
+                &mut d
+                    .gradient_x
+                    .iter()
+                    .chain(&d.gradient_y)
+                    .zip(&reference_gradient)
+                    .map(|(g, r)| g - r),
+            );
             SinkhornCase {
-                case: name,
+                case: format!("divergence+gradient, {name}"),
                 n,
                 dim,
                 epsilon_relative,
@@ -292,9 +322,20 @@ pub fn sinkhorn(
                 min_s: times[0],
                 max_s: times[times.len() - 1],
                 divergence: d.value,
+                relative_error: (d.value - reference.value).abs() / reference.value.abs(),
+                gradient_relative_error: difference / reference_norm,
             }
         })
-        .collect()
+        .collect();
+    SinkhornBench {
+        reference_divergence: reference.value,
+        reference_iterations: [
+            reference.cross.iterations,
+            reference.x_self.iterations,
+            reference.y_self.iterations,
+        ],
+        cases,
+    }
 }
 
 /// `xslider bench training`: the canonical tracker trained for a few epochs on one device and

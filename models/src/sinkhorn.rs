@@ -18,22 +18,72 @@
 //! move the value), so nothing is stored per iteration and memory does not grow with them.
 //!
 //! Precision: the cost matrix is kept in `C` (f32 for training, f64 where a test compares with
-//! POT to 1e-9); potentials, log-sum-exp accumulations, values and gradients are f64.
+//! POT to 1e-9); potentials, log-sum-exp accumulations, values and gradients are f64. With f32
+//! costs the whole fixed part is f32 as well: the cost matrix is one f32 matrix product of the
+//! points less their joint mean (the cost does not change under a translation, and centred
+//! points lose less to the cancellation in `|x|^2 + |y|^2 - 2 x.y`), the plans are formed in the
+//! vectorised exponential with their row and column sums, and each gradient is one f32 product
+//! (`host_gemm`). One matrix serves both half-updates of the cross problem: the column update
+//! runs over blocks of columns of the row-major matrix ([`kernels`]), so no transpose is kept.
 //!
-//! The cross problem iterates as POT does (columns, then rows; every `check_every` iterations,
-//! from iteration 0, the Euclidean norm of the column marginals' error after the row update).
-//! The self problems `OT(x, x)` have symmetric potentials and take the averaged symmetric update
-//! `f <- (f + softmin(f)) / 2`, which converges in a few iterations.
+//! The cross problem iterates as POT does (columns, then rows, from `lu = lv = 0`); the marginal
+//! error it checks (every `check_every` iterations, from iteration 0) is the Euclidean norm of
+//! the row marginals' error after the column update, which the row update's log-sum-exps give
+//! at no extra cost. The self problems `OT(x, x)` have symmetric potentials and take the
+//! averaged symmetric update `f <- (f + softmin(f)) / 2` on their one (symmetric) matrix, which
+//! converges in a few iterations. Epsilon scaling (annealing from the largest cost, geomloss's
+//! schedule) is a warm start before either. The three problems of a divergence run side by side
+//! on rayon's pool; every loop splits its work into fixed parts (rows, blocks of columns, blocks
+//! of rows of a product), so a result depends on the inputs alone, never on the thread count.
+//!
+//! [`tensor`] holds the same solve on burn tensors, for devices.
+
+mod kernels;
+pub mod tensor;
 
 use rayon::prelude::*;
 
-/// The element type of a cost matrix, and the log-sum-exp over one of its rows in that precision.
+/// Rows of a matrix product per part: the parts run on rayon's pool, the same split whatever
+/// the number of threads.
+const PRODUCT_ROWS: usize = 64;
+
+/// The element type of a cost matrix and the loops over it in that precision.
 pub trait CostScalar: Copy + Send + Sync + 'static {
     fn from_f64(value: f64) -> Self;
     fn to_f64(self) -> f64;
     /// `log sum_k exp(h_k - c_k / eps)` for `h` already less its maximum (so `h_k <= 0`),
     /// max-subtracted again inside; the sum accumulates in f64.
     fn log_sum_exp(shifted_h: &[Self], costs: &[Self], inverse_epsilon: f64) -> f64;
+    /// The same along the columns `start..start + out.len()` of the row-major `costs`
+    /// (`columns` wide, one row per entry of `h`).
+    fn log_sum_exp_columns(
+        shifted_h: &[Self],
+        costs: &[Self],
+        columns: usize,
+        start: usize,
+        inverse_epsilon: f64,
+        out: &mut [f64],
+    );
+    /// One row of a plan, `exp(log_u + log_v_j - c_j / eps)`, and its sum and `sum_j P_j c_j`.
+    fn plan_row(
+        log_u: f64,
+        log_v: &[Self],
+        costs: &[Self],
+        inverse_epsilon: f64,
+        plan: &mut [Self],
+    ) -> [f64; 2];
+    /// `out (m x n, row-major) = A B`, A[i, p] = `a[i * rsa + p * csa]`, B[p, j] likewise.
+    #[allow(clippy::too_many_arguments)]
+    fn product(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[Self],
+        a_strides: (usize, usize),
+        b: &[Self],
+        b_strides: (usize, usize),
+        out: &mut [Self],
+    );
 }
 
 impl CostScalar for f32 {
@@ -44,9 +94,38 @@ impl CostScalar for f32 {
         f64::from(self)
     }
     fn log_sum_exp(shifted_h: &[f32], costs: &[f32], inverse_epsilon: f64) -> f64 {
-        let mut out = 0.0;
-        log_sum_exp_f32(shifted_h, costs, inverse_epsilon as f32, &mut out);
-        out
+        kernels::log_sum_exp_row(shifted_h, costs, inverse_epsilon as f32)
+    }
+    fn log_sum_exp_columns(
+        shifted_h: &[f32],
+        costs: &[f32],
+        columns: usize,
+        start: usize,
+        inverse_epsilon: f64,
+        out: &mut [f64],
+    ) {
+        kernels::log_sum_exp_columns(shifted_h, costs, columns, start, inverse_epsilon as f32, out);
+    }
+    fn plan_row(
+        log_u: f64,
+        log_v: &[f32],
+        costs: &[f32],
+        inverse_epsilon: f64,
+        plan: &mut [f32],
+    ) -> [f64; 2] {
+        kernels::plan_row(log_u as f32, log_v, costs, inverse_epsilon as f32, plan)
+    }
+    fn product(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        a_strides: (usize, usize),
+        b: &[f32],
+        b_strides: (usize, usize),
+        out: &mut [f32],
+    ) {
+        crate::host_gemm::gemm(m, k, n, a, a_strides, b, b_strides, 0.0, out);
     }
 }
 
@@ -72,72 +151,96 @@ impl CostScalar for f64 {
             .sum();
         max + sum.ln()
     }
-}
-
-/// `e^x` for `x <= 0` in f32 without a branch or a library call, so that a loop of it
-/// vectorises: Cephes' `expf` (range reduction by ln 2 in two parts, a degree-6 polynomial),
-/// relative error below 2e-7; arguments below -87 give about 1e-38, not 0.
-#[inline(always)]
-fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    // Adding and taking away 1.5 * 2^23 rounds to the nearest integer (|t| < 2^22).
-    const ROUND: f32 = 12_582_912.0;
-    let x = if x < -87.0 { -87.0 } else { x };
-    let rounded = x * LOG2E + ROUND;
-    let k = rounded - ROUND;
-    // The integer sits in the low mantissa bits of `rounded`: 2^k without a conversion.
-    // Wrapping: the values cannot overflow, and a checked operation would keep the loop scalar.
-    let k_bits = rounded.to_bits().wrapping_sub(ROUND.to_bits());
-    let r = x - k * 0.693_359_4 - k * -2.121_944_4e-4;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 5.000_000_1e-1;
-    let p = p * r * r + r + 1.0;
-    f32::from_bits(k_bits.wrapping_add(127) << 23) * p
-}
-
-/// Lanes of the loops below: one AVX-512 vector of f32.
-const LANES: usize = 16;
-
-crate::host_gemm::multiversioned! {
-    /// The f32 log-sum-exp: the maximum and the exponentials in 16 lanes of f32, the sum of
-    /// each lane in f64.
-    fn log_sum_exp_f32(h: &[f32], c: &[f32], inverse_epsilon: f32, out: &mut f64) {
-        let n = h.len().min(c.len());
-        let (h, c) = (&h[..n], &c[..n]);
-        let split = n - n % LANES;
-        let mut lanes = [f32::NEG_INFINITY; LANES];
-        for (hc, cc) in h[..split].chunks_exact(LANES).zip(c[..split].chunks_exact(LANES)) {
-            let (hc, cc): (&[f32; LANES], &[f32; LANES]) =
-                (hc.try_into().expect("a chunk"), cc.try_into().expect("a chunk"));
-            for l in 0..LANES {
-                let z = hc[l] - cc[l] * inverse_epsilon;
-                lanes[l] = if z > lanes[l] { z } else { lanes[l] };
-            }
+    fn log_sum_exp_columns(
+        shifted_h: &[f64],
+        costs: &[f64],
+        columns: usize,
+        start: usize,
+        inverse_epsilon: f64,
+        out: &mut [f64],
+    ) {
+        for (k, o) in out.iter_mut().enumerate() {
+            let column: Vec<f64> = (0..shifted_h.len())
+                .map(|i| costs[i * columns + start + k])
+                .collect();
+            *o = f64::log_sum_exp(shifted_h, &column, inverse_epsilon);
         }
-        let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        for k in split..n {
-            max = max.max(h[k] - c[k] * inverse_epsilon);
+    }
+    fn plan_row(
+        log_u: f64,
+        log_v: &[f64],
+        costs: &[f64],
+        inverse_epsilon: f64,
+        plan: &mut [f64],
+    ) -> [f64; 2] {
+        let mut sums = [0.0; 2];
+        for ((p, v), c) in plan.iter_mut().zip(log_v).zip(costs) {
+            *p = (log_u + v - c * inverse_epsilon).exp();
+            sums[0] += *p;
+            sums[1] += *p * c;
         }
-        if !max.is_finite() {
-            *out = f64::from(max);
+        sums
+    }
+    fn product(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f64],
+        (rsa, csa): (usize, usize),
+        b: &[f64],
+        (rsb, csb): (usize, usize),
+        out: &mut [f64],
+    ) {
+        assert!(out.len() >= m * n, "product output too small");
+        if m == 0 || n == 0 {
             return;
         }
-        let mut sums = [0.0f64; LANES];
-        for (hc, cc) in h[..split].chunks_exact(LANES).zip(c[..split].chunks_exact(LANES)) {
-            let (hc, cc): (&[f32; LANES], &[f32; LANES]) =
-                (hc.try_into().expect("a chunk"), cc.try_into().expect("a chunk"));
-            for l in 0..LANES {
-                sums[l] += f64::from(exp_nonpositive(hc[l] - cc[l] * inverse_epsilon - max));
-            }
+        assert!(
+            (m - 1) * rsa + (k.max(1) - 1) * csa < a.len().max(1)
+                && (k.max(1) - 1) * rsb + (n - 1) * csb < b.len().max(1),
+            "product operand too small"
+        );
+        // SAFETY: the asserts keep every index the strides reach inside the slices.
+        unsafe {
+            matrixmultiply::dgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa as isize,
+                csa as isize,
+                b.as_ptr(),
+                rsb as isize,
+                csb as isize,
+                0.0,
+                out.as_mut_ptr(),
+                n as isize,
+                1,
+            );
         }
-        let mut sum: f64 = sums.iter().sum();
-        for k in split..n {
-            sum += f64::from(exp_nonpositive(h[k] - c[k] * inverse_epsilon - max));
-        }
-        *out = f64::from(max) + sum.ln();
     }
+}
+
+/// `out = A B` with A `m x k` and out `m x n`, in fixed parts of [`PRODUCT_ROWS`] rows of A.
+fn parallel_product<C: CostScalar>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[C],
+    (rsa, csa): (usize, usize),
+    b: &[C],
+    b_strides: (usize, usize),
+) -> Vec<C> {
+    let mut out = vec![C::from_f64(0.0); m * n];
+    out.par_chunks_mut(PRODUCT_ROWS * n.max(1))
+        .enumerate()
+        .for_each(|(part, block)| {
+            let first = part * PRODUCT_ROWS;
+            let rows = block.len() / n.max(1);
+            C::product(rows, k, n, &a[first * rsa..], (rsa, csa), b, b_strides, block);
+        });
+    out
 }
 
 /// `h` less its maximum, in the cost's precision, and that maximum: what
@@ -197,6 +300,28 @@ impl<'a> Cloud<'a> {
     }
 }
 
+/// The mean of the points of both clouds together: the origin their costs are computed from.
+fn joint_mean(x: &Cloud<'_>, y: &Cloud<'_>) -> Vec<f64> {
+    let mut mean = vec![0.0; x.dim];
+    for cloud in [x, y] {
+        for point in cloud.points.chunks_exact(cloud.dim) {
+            mean.iter_mut().zip(point).for_each(|(m, v)| *m += v);
+        }
+    }
+    let count = (x.len() + y.len()).max(1) as f64;
+    mean.iter_mut().for_each(|m| *m /= count);
+    mean
+}
+
+/// A cloud's points less `origin`, in the cost's precision.
+fn centred<C: CostScalar>(cloud: &Cloud<'_>, origin: &[f64]) -> Vec<C> {
+    cloud
+        .points
+        .chunks_exact(cloud.dim)
+        .flat_map(|p| p.iter().zip(origin).map(|(v, o)| C::from_f64(v - o)))
+        .collect()
+}
+
 /// How a Sinkhorn solve runs and when it stops.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SinkhornConfig {
@@ -227,7 +352,7 @@ impl SinkhornConfig {
     }
 
     /// The epsilons of the annealing stages before `epsilon`: from `start` down, by `factor`.
-    fn stages(&self, start: f64) -> Vec<f64> {
+    pub fn stages(&self, start: f64) -> Vec<f64> {
         let mut stages = Vec::new();
         if let Some(factor) = self.scaling.filter(|f| *f > 0.0 && *f < 1.0) {
             let mut eps = start;
@@ -238,90 +363,67 @@ impl SinkhornConfig {
         }
         stages
     }
+
+    fn checks(&self, iteration: usize) -> bool {
+        iteration % self.check_every.max(1) == 0
+    }
 }
 
-/// The squared Euclidean cost matrix between two clouds, `rows x columns`, row-major, and its
-/// transpose (the column updates read it row by row).
+/// The squared Euclidean cost matrix between two clouds, `rows x columns`, row-major.
 pub struct CostMatrix<C: CostScalar> {
     pub rows: usize,
     pub columns: usize,
     values: Vec<C>,
-    transposed: Vec<C>,
 }
 
 impl<C: CostScalar> CostMatrix<C> {
-    /// `|x_i|^2 + |y_j|^2 - 2 x_i . y_j` by one matrix product in f64, clamped at 0 (round-off),
-    /// as POT's `ot.dist` computes it; a cloud against itself has an exact zero diagonal.
+    /// `|x_i|^2 + |y_j|^2 - 2 x_i . y_j` by one matrix product in `C` of the points less their
+    /// joint mean, clamped at 0 (round-off); a cloud against itself has an exact zero diagonal.
     pub fn squared_euclidean(x: &Cloud<'_>, y: &Cloud<'_>) -> CostMatrix<C> {
         assert_eq!(x.dim, y.dim, "both clouds have the same dimension");
-        let (rows, columns, d) = (x.len(), y.len(), x.dim);
-        let mut products = vec![0.0f64; rows * columns];
-        let times = |a: &[f64], b: &[f64], out: &mut [f64], alpha: f64| {
-            // SAFETY: a is rows x d, b is columns x d (read transposed), out rows x columns,
-            // all row-major and of those lengths.
-            unsafe {
-                matrixmultiply::dgemm(
-                    rows,
-                    d,
-                    columns,
-                    alpha,
-                    a.as_ptr(),
-                    d as isize,
-                    1,
-                    b.as_ptr(),
-                    1,
-                    d as isize,
-                    0.0,
-                    out.as_mut_ptr(),
-                    columns as isize,
-                    1,
-                );
-            }
-        };
-        times(x.points, y.points, &mut products, -2.0);
-        let norms = |c: &Cloud<'_>| -> Vec<f64> {
-            (0..c.len())
-                .map(|i| c.point(i).iter().map(|v| v * v).sum())
+        let origin = joint_mean(x, y);
+        let (xc, yc) = (centred::<C>(x, &origin), centred::<C>(y, &origin));
+        let same = std::ptr::eq(x.points, y.points) && x.points.len() == y.points.len();
+        Self::of_centred(&xc, &yc, x.dim, same)
+    }
+
+    /// The cost matrix of points already centred, in `C`, `dim` a row.
+    fn of_centred(xc: &[C], yc: &[C], dim: usize, same: bool) -> CostMatrix<C> {
+        let (rows, columns) = (xc.len() / dim, yc.len() / dim);
+        let norms = |points: &[C]| -> Vec<f64> {
+            points
+                .chunks_exact(dim)
+                .map(|p| p.iter().map(|v| v.to_f64() * v.to_f64()).sum())
                 .collect()
         };
-        let (nx, ny) = (norms(x), norms(y));
-        let same = std::ptr::eq(x.points, y.points);
-        let mut values = vec![C::from_f64(0.0); rows * columns];
+        let (nx, ny) = (norms(xc), norms(yc));
+        // x y^T with y read transposed through its strides.
+        let mut values = parallel_product(rows, dim, columns, xc, (dim, 1), yc, (1, dim));
         values
             .par_chunks_mut(columns.max(1))
-            .zip(products.par_chunks(columns.max(1)))
             .enumerate()
-            .for_each(|(i, (row, product))| {
-                for (j, (c, p)) in row.iter_mut().zip(product).enumerate() {
+            .for_each(|(i, row)| {
+                for (j, c) in row.iter_mut().enumerate() {
                     let d = if same && i == j {
                         0.0
                     } else {
-                        (nx[i] + ny[j] + p).max(0.0)
+                        (nx[i] + ny[j] - 2.0 * c.to_f64()).max(0.0)
                     };
                     *c = C::from_f64(d);
                 }
             });
-        let mut transposed = vec![C::from_f64(0.0); rows * columns];
-        for i in 0..rows {
-            for j in 0..columns {
-                transposed[j * rows + i] = values[i * columns + j];
-            }
-        }
         CostMatrix {
             rows,
             columns,
             values,
-            transposed,
         }
     }
+
     pub fn get(&self, i: usize, j: usize) -> f64 {
         self.values[i * self.columns + j].to_f64()
     }
     fn row(&self, i: usize) -> &[C] {
         &self.values[i * self.columns..(i + 1) * self.columns]
-    }
-    fn column(&self, j: usize) -> &[C] {
-        &self.transposed[j * self.rows..(j + 1) * self.rows]
     }
     /// The largest entry: where epsilon scaling starts.
     pub fn max(&self) -> f64 {
@@ -350,43 +452,132 @@ fn half_update<C: CostScalar>(
     along: Along,
 ) -> Vec<f64> {
     let (h_max, h_shifted) = shifted::<C>(h);
-    let count = match along {
-        Along::Columns => cost.columns,
-        Along::Rows => cost.rows,
+    let mut out = match along {
+        Along::Columns => {
+            let mut lse = vec![0.0; cost.columns];
+            lse.par_chunks_mut(kernels::COLUMN_BLOCK)
+                .enumerate()
+                .for_each(|(block, out)| {
+                    C::log_sum_exp_columns(
+                        &h_shifted,
+                        &cost.values,
+                        cost.columns,
+                        block * kernels::COLUMN_BLOCK,
+                        inverse_epsilon,
+                        out,
+                    )
+                });
+            lse
+        }
+        Along::Rows => (0..cost.rows)
+            .into_par_iter()
+            .map(|k| C::log_sum_exp(&h_shifted, cost.row(k), inverse_epsilon))
+            .collect(),
     };
-    (0..count)
-        .into_par_iter()
-        .map(|k| {
-            let line = match along {
-                Along::Columns => cost.column(k),
-                Along::Rows => cost.row(k),
-            };
-            log_marginal - h_max - C::log_sum_exp(&h_shifted, line, inverse_epsilon)
-        })
-        .collect()
+    out.iter_mut()
+        .for_each(|lse| *lse = log_marginal - h_max - *lse);
+    out
 }
 
 /// The softmin of a self problem at `eps`: `-eps LSE_k(log a + (f_k - C_ik) / eps)` per row.
 fn softmin<C: CostScalar>(cost: &CostMatrix<C>, f: &[f64], eps: f64) -> Vec<f64> {
     let log_a = -(cost.rows as f64).ln();
     let h: Vec<f64> = f.iter().map(|fk| log_a + fk / eps).collect();
-    half_update(cost, &h, 0.0, 1.0 / eps, Along::Rows)
-        .into_iter()
-        .map(|minus_lse| eps * minus_lse)
-        .collect()
+    let mut s = half_update(cost, &h, 0.0, 1.0 / eps, Along::Rows);
+    s.iter_mut().for_each(|minus_lse| *minus_lse *= eps);
+    s
 }
 
-/// A plan from its entries, `rows x columns` row-major.
-fn plan_of(rows: usize, columns: usize, entry: impl Fn(usize, usize) -> f64 + Sync) -> Vec<f64> {
-    let mut plan = vec![0.0; rows * columns];
-    plan.par_chunks_mut(columns.max(1))
-        .enumerate()
-        .for_each(|(i, row)| {
-            for (j, p) in row.iter_mut().enumerate() {
-                *p = entry(i, j);
-            }
-        });
-    plan
+/// A plan `P_ij = exp(lu_i + lv_j - C_ij / eps)` in the cost's precision, with what the value
+/// and the gradient need of it.
+pub struct Plan<C: CostScalar> {
+    pub rows: usize,
+    pub columns: usize,
+    values: Vec<C>,
+    pub row_sums: Vec<f64>,
+    pub column_sums: Vec<f64>,
+    /// `<P, C>`.
+    pub linear: f64,
+}
+
+impl<C: CostScalar> Plan<C> {
+    /// Formed in fixed parts of rows; the column sums add the parts' sums in order.
+    fn of(cost: &CostMatrix<C>, log_u: &[f64], log_v: &[f64], inverse_epsilon: f64) -> Plan<C> {
+        let (rows, columns) = (cost.rows, cost.columns);
+        let log_v: Vec<C> = log_v.iter().map(|v| C::from_f64(*v)).collect();
+        let mut values = vec![C::from_f64(0.0); rows * columns];
+        let mut row_sums = vec![0.0; rows];
+        let part = PRODUCT_ROWS * columns.max(1);
+        let parts: Vec<(Vec<f64>, f64)> = values
+            .par_chunks_mut(part)
+            .zip(row_sums.par_chunks_mut(PRODUCT_ROWS))
+            .enumerate()
+            .map(|(p, (block, sums))| {
+                let mut column_sums = vec![0.0; columns];
+                let mut linear = 0.0;
+                for (k, (row, sum)) in block.chunks_mut(columns.max(1)).zip(sums).enumerate() {
+                    let i = p * PRODUCT_ROWS + k;
+                    let [mass, part_linear] =
+                        C::plan_row(log_u[i], &log_v, cost.row(i), inverse_epsilon, row);
+                    *sum = mass;
+                    linear += part_linear;
+                    column_sums
+                        .iter_mut()
+                        .zip(row.iter())
+                        .for_each(|(s, v)| *s += v.to_f64());
+                }
+                (column_sums, linear)
+            })
+            .collect();
+        let mut column_sums = vec![0.0; columns];
+        let mut linear = 0.0;
+        for (sums, part_linear) in parts {
+            column_sums.iter_mut().zip(sums).for_each(|(s, v)| *s += v);
+            linear += part_linear;
+        }
+        Plan {
+            rows,
+            columns,
+            values,
+            row_sums,
+            column_sums,
+            linear,
+        }
+    }
+
+    pub fn to_f64(&self) -> Vec<f64> {
+        self.values.iter().map(|v| v.to_f64()).collect()
+    }
+
+    /// `scale (r_i a_i - (P b)_i)` for every point `a_i` of the plan's rows (or, for
+    /// [`Side::Columns`], of its columns, with P^T and the column sums), by one matrix product
+    /// of the centred points: the envelope gradient of a squared Euclidean cost (a common
+    /// translation of both clouds cancels, as the plan's sums are its marginals).
+    fn gradient(&self, a: &[C], b: &[C], dim: usize, side: Side, scale: f64) -> Vec<f64> {
+        let (count, other, strides, mass) = match side {
+            Side::Rows => (self.rows, self.columns, (self.columns, 1), &self.row_sums),
+            Side::Columns => (self.columns, self.rows, (1, self.columns), &self.column_sums),
+        };
+        let transported = parallel_product(count, other, dim, &self.values, strides, b, (dim, 1));
+        let mut out = vec![0.0; count * dim];
+        out.par_chunks_mut(dim)
+            .zip(transported.par_chunks(dim))
+            .zip(a.par_chunks(dim))
+            .zip(mass.par_iter())
+            .for_each(|(((g, t), point), m)| {
+                for ((g, t), v) in g.iter_mut().zip(t).zip(point) {
+                    *g = scale * (m * v.to_f64() - t.to_f64());
+                }
+            });
+        out
+    }
+}
+
+/// Whose points a plan's gradient is for: its rows' or its columns'.
+#[derive(Clone, Copy)]
+enum Side {
+    Rows,
+    Columns,
 }
 
 /// How a solve ended.
@@ -399,6 +590,17 @@ pub struct Convergence {
     /// The last marginal error checked (Euclidean norm).
     pub marginal_error: f64,
     pub converged: bool,
+}
+
+impl Convergence {
+    fn start(annealing_stages: usize) -> Convergence {
+        Convergence {
+            iterations: 0,
+            annealing_stages,
+            marginal_error: f64::INFINITY,
+            converged: false,
+        }
+    }
 }
 
 /// The solution of the cross problem between two clouds.
@@ -437,31 +639,25 @@ impl<C: CostScalar> Transport<C> {
             log_u = f.iter().map(|fi| fi * inverse_epsilon + log_a).collect();
             log_v = g.iter().map(|gj| gj * inverse_epsilon + log_b).collect();
         }
-        let mut convergence = Convergence {
-            iterations: 0,
-            annealing_stages: 0,
-            marginal_error: f64::INFINITY,
-            converged: false,
-        };
-        convergence.annealing_stages = stages.len();
+        let mut convergence = Convergence::start(stages.len());
         for iteration in 0..config.max_iterations {
             log_v = half_update(&cost, &log_u, log_b, inverse_epsilon, Along::Columns);
-            log_u = half_update(&cost, &log_v, log_a, inverse_epsilon, Along::Rows);
-            convergence.iterations = iteration + 1;
-            if iteration % config.check_every.max(1) == 0 {
-                // After the row update the rows are exact: the error is in the columns, whose
-                // sums are exp(lv_j + LSE_i(lu_i - C_ij / eps)).
-                let minus_lse = half_update(&cost, &log_u, 0.0, inverse_epsilon, Along::Columns);
-                let squared: f64 = log_v
+            // After the column update the columns are exact; the rows of that plan sum to
+            // exp(lu_i + LSE_j(lv_j - C_ij / eps)), the very LSEs the row update takes.
+            let minus_lse = half_update(&cost, &log_v, 0.0, inverse_epsilon, Along::Rows);
+            if config.checks(iteration) {
+                let squared: f64 = log_u
                     .iter()
                     .zip(&minus_lse)
-                    .map(|(v, l)| ((v - l).exp() - 1.0 / m as f64).powi(2))
+                    .map(|(u, l)| ((u - l).exp() - 1.0 / n as f64).powi(2))
                     .sum();
                 convergence.marginal_error = squared.sqrt();
-                if convergence.marginal_error < config.tolerance {
-                    convergence.converged = true;
-                    break;
-                }
+                convergence.converged = convergence.marginal_error < config.tolerance;
+            }
+            log_u = minus_lse.into_iter().map(|l| l + log_a).collect();
+            convergence.iterations = iteration + 1;
+            if convergence.converged {
+                break;
             }
         }
         Transport {
@@ -479,9 +675,12 @@ impl<C: CostScalar> Transport<C> {
 
     /// The plan, `n x m` row-major.
     pub fn plan(&self) -> Vec<f64> {
-        plan_of(self.cost.rows, self.cost.columns, |i, j| {
-            self.plan_entry(i, j)
-        })
+        self.formed_plan().to_f64()
+    }
+
+    /// The plan in the cost's precision, with its sums.
+    pub fn formed_plan(&self) -> Plan<C> {
+        Plan::of(&self.cost, &self.log_u, &self.log_v, 1.0 / self.epsilon)
     }
 
     /// The dual potentials, geomloss's convention: `P_ij = a_i b_j exp((f_i + g_j - C_ij) / eps)`.
@@ -507,75 +706,28 @@ impl<C: CostScalar> Transport<C> {
 
     /// `<P, C>`, the transport cost without the entropy.
     pub fn linear_value(&self) -> f64 {
-        linear(&self.plan(), &self.cost)
+        self.formed_plan().linear
     }
 
     /// The gradient of the value through the fixed plan: `d/dx_i = 2 (r_i x_i - (P y)_i)` and
     /// `d/dy_j = 2 (c_j y_j - (P^T x)_j)`, with `r` and `c` the plan's row and column sums.
     pub fn gradients(&self, x: &Cloud<'_>, y: &Cloud<'_>) -> (Vec<f64>, Vec<f64>) {
-        let plan = self.plan();
-        (
-            plan_gradient(&plan, x, y, false, 2.0),
-            plan_gradient(&plan, y, x, true, 2.0),
-        )
+        cross_gradients(&self.formed_plan(), x, y)
     }
 }
 
-/// `<P, C>` of a plan.
-fn linear<C: CostScalar>(plan: &[f64], cost: &CostMatrix<C>) -> f64 {
-    plan.par_chunks(cost.columns.max(1))
-        .zip(cost.values.par_chunks(cost.columns.max(1)))
-        .map(|(p, c)| p.iter().zip(c).map(|(p, c)| p * c.to_f64()).sum::<f64>())
-        .sum()
-}
-
-/// `scale (r_i a_i - (P b)_i)` for every point `a_i` of the plan's rows (or, `transposed`,
-/// of its columns), by one matrix product: the envelope gradient of a squared Euclidean cost.
-fn plan_gradient(
-    plan: &[f64],
-    a: &Cloud<'_>,
-    b: &Cloud<'_>,
-    transposed: bool,
-    scale: f64,
-) -> Vec<f64> {
-    let (na, nb, d) = (a.len(), b.len(), a.dim);
-    // The plan as na x nb, read through its strides.
-    let (row_stride, column_stride) = if transposed {
-        (1, na as isize)
-    } else {
-        (nb as isize, 1)
-    };
-    let mut out = vec![0.0f64; na * d];
-    // SAFETY: the plan holds na x nb entries at those strides, b is nb x d, out na x d.
-    unsafe {
-        matrixmultiply::dgemm(
-            na,
-            nb,
-            d,
-            -scale,
-            plan.as_ptr(),
-            row_stride,
-            column_stride,
-            b.points.as_ptr(),
-            d as isize,
-            1,
-            0.0,
-            out.as_mut_ptr(),
-            d as isize,
-            1,
-        );
-    }
-    out.par_chunks_mut(d).enumerate().for_each(|(i, g)| {
-        let mass: f64 = if transposed {
-            (0..nb).map(|j| plan[j * na + i]).sum()
-        } else {
-            plan[i * nb..(i + 1) * nb].iter().sum()
-        };
-        for (g, v) in g.iter_mut().zip(a.point(i)) {
-            *g += scale * mass * v;
-        }
-    });
-    out
+/// The cross problem's gradients through its plan, on points centred at their joint mean.
+fn cross_gradients<C: CostScalar>(
+    plan: &Plan<C>,
+    x: &Cloud<'_>,
+    y: &Cloud<'_>,
+) -> (Vec<f64>, Vec<f64>) {
+    let origin = joint_mean(x, y);
+    let (xc, yc) = (centred::<C>(x, &origin), centred::<C>(y, &origin));
+    rayon::join(
+        || plan.gradient(&xc, &yc, x.dim, Side::Rows, 2.0),
+        || plan.gradient(&yc, &xc, x.dim, Side::Columns, 2.0),
+    )
 }
 
 /// The solution of a self problem `OT(x, x)`: one symmetric potential.
@@ -594,25 +746,17 @@ impl<C: CostScalar> SelfTransport<C> {
         let eps = config.epsilon;
         let log_a = -(n as f64).ln();
         let mut f = vec![0.0; n];
-        let mut convergence = Convergence {
-            iterations: 0,
-            annealing_stages: 0,
-            marginal_error: f64::INFINITY,
-            converged: false,
-        };
         // Annealing: one averaged update per stage, at epsilons falling to `eps`.
         let stages = config.stages(cost.max());
         for &stage in &stages {
             let s = softmin(&cost, &f, stage);
-            for (fi, si) in f.iter_mut().zip(&s) {
-                *fi = 0.5 * (*fi + si);
-            }
+            f.iter_mut().zip(&s).for_each(|(fi, si)| *fi = 0.5 * (*fi + si));
         }
-        convergence.annealing_stages = stages.len();
+        let mut convergence = Convergence::start(stages.len());
         for iteration in 0..config.max_iterations {
             let s = softmin(&cost, &f, eps);
             convergence.iterations = iteration + 1;
-            if iteration % config.check_every.max(1) == 0 {
+            if config.checks(iteration) {
                 // Row i of the plan sums to a_i exp((f_i - softmin_i) / eps).
                 let squared: f64 = f
                     .iter()
@@ -625,9 +769,7 @@ impl<C: CostScalar> SelfTransport<C> {
                     break;
                 }
             }
-            for (fi, si) in f.iter_mut().zip(&s) {
-                *fi = 0.5 * (*fi + si);
-            }
+            f.iter_mut().zip(&s).for_each(|(fi, si)| *fi = 0.5 * (*fi + si));
         }
         SelfTransport {
             cost,
@@ -648,20 +790,37 @@ impl<C: CostScalar> SelfTransport<C> {
         2.0 * self.potential.iter().sum::<f64>() / self.potential.len() as f64
     }
 
+    /// The plan in the cost's precision, with its sums: `lu = lv = f / eps + log a`.
+    pub fn formed_plan(&self) -> Plan<C> {
+        let log_a = -(self.cost.rows as f64).ln();
+        let log_u: Vec<f64> = self
+            .potential
+            .iter()
+            .map(|f| f / self.epsilon + log_a)
+            .collect();
+        Plan::of(&self.cost, &log_u, &log_u, 1.0 / self.epsilon)
+    }
+
     /// The plan, `n x n` row-major.
     pub fn plan(&self) -> Vec<f64> {
-        plan_of(self.cost.rows, self.cost.rows, |i, k| self.plan_entry(i, k))
+        self.formed_plan().to_f64()
     }
 
     pub fn linear_value(&self) -> f64 {
-        linear(&self.plan(), &self.cost)
+        self.formed_plan().linear
     }
 
     /// The gradient of the value through the fixed plan; every point is in both arguments, so
     /// `d/dx_i = 4 (r_i x_i - (P x)_i)` for the symmetric plan.
     pub fn gradient(&self, x: &Cloud<'_>) -> Vec<f64> {
-        plan_gradient(&self.plan(), x, x, false, 4.0)
+        self_gradient(&self.formed_plan(), x)
     }
+}
+
+fn self_gradient<C: CostScalar>(plan: &Plan<C>, x: &Cloud<'_>) -> Vec<f64> {
+    let origin = joint_mean(x, x);
+    let xc = centred::<C>(x, &origin);
+    plan.gradient(&xc, &xc, x.dim, Side::Rows, 4.0)
 }
 
 /// The debiased Sinkhorn divergence of two clouds and what it is made of.
@@ -704,9 +863,60 @@ pub fn sinkhorn_divergence<C: CostScalar>(
     sinkhorn_divergence_debiased_on::<C>(x, y, x.dim, config, gradient)
 }
 
+/// One solved problem's value, linear part, convergence and gradients (empty unless wanted).
+struct Solved {
+    value: f64,
+    linear: f64,
+    convergence: Convergence,
+    gradients: (Vec<f64>, Vec<f64>),
+}
+
+fn solve_cross<C: CostScalar>(
+    x: &Cloud<'_>,
+    y: &Cloud<'_>,
+    config: &SinkhornConfig,
+    gradient: Gradient,
+) -> Solved {
+    let transport = Transport::<C>::solve(x, y, config);
+    let plan = transport.formed_plan();
+    Solved {
+        value: transport.value(),
+        linear: plan.linear,
+        convergence: transport.convergence,
+        gradients: match gradient {
+            Gradient::Wanted => cross_gradients(&plan, x, y),
+            Gradient::NotWanted => (Vec::new(), Vec::new()),
+        },
+    }
+}
+
+fn solve_self<C: CostScalar>(x: &Cloud<'_>, config: &SinkhornConfig, gradient: Gradient) -> Solved {
+    let transport = SelfTransport::<C>::solve(x, config);
+    let plan = transport.formed_plan();
+    Solved {
+        value: transport.value(),
+        linear: plan.linear,
+        convergence: transport.convergence,
+        gradients: match gradient {
+            Gradient::Wanted => (self_gradient(&plan, x), Vec::new()),
+            Gradient::NotWanted => (Vec::new(), Vec::new()),
+        },
+    }
+}
+
+/// The first `self_dim` coordinates of every point of a cloud.
+fn leading(cloud: &Cloud<'_>, self_dim: usize) -> Vec<f64> {
+    cloud
+        .points
+        .chunks_exact(cloud.dim)
+        .flat_map(|p| p[..self_dim].iter().copied())
+        .collect()
+}
+
 /// The same with the self problems on the first `self_dim` coordinates of every point alone
 /// (the latents of DeepJDOT's joint points, say): `OT(x, y) - OT(x', x') / 2 - OT(y', y') / 2`;
 /// the self terms' gradients fall on those coordinates. `self_dim = dim` is the divergence.
+/// The three problems are solved side by side.
 pub fn sinkhorn_divergence_debiased_on<C: CostScalar>(
     x: &Cloud<'_>,
     y: &Cloud<'_>,
@@ -718,56 +928,47 @@ pub fn sinkhorn_divergence_debiased_on<C: CostScalar>(
         self_dim > 0 && self_dim <= x.dim,
         "the self problems take 1 to dim coordinates"
     );
-    let leading = |cloud: &Cloud<'_>| -> Vec<f64> {
-        cloud
-            .points
-            .chunks_exact(cloud.dim)
-            .flat_map(|p| p[..self_dim].iter().copied())
-            .collect()
-    };
     let (x_leading, y_leading);
     let (xs, ys) = if self_dim == x.dim {
         (*x, *y)
     } else {
-        x_leading = leading(x);
-        y_leading = leading(y);
+        x_leading = leading(x, self_dim);
+        y_leading = leading(y, self_dim);
         (
             Cloud::new(&x_leading, self_dim),
             Cloud::new(&y_leading, self_dim),
         )
     };
-    let cross = Transport::<C>::solve(x, y, config);
-    let xx = SelfTransport::<C>::solve(&xs, config);
-    let yy = SelfTransport::<C>::solve(&ys, config);
-    let (cross_value, x_value, y_value) = (cross.value(), xx.value(), yy.value());
-    // Each plan is formed once, for its linear part and its share of the gradient.
-    let (cross_plan, x_plan, y_plan) = (cross.plan(), xx.plan(), yy.plan());
-    let cross_linear = linear(&cross_plan, &cross.cost);
-    let self_linear = linear(&x_plan, &xx.cost) + linear(&y_plan, &yy.cost);
-    let (mut gradient_x, mut gradient_y) = (Vec::new(), Vec::new());
+    let (cross, (xx, yy)) = rayon::join(
+        || solve_cross::<C>(x, y, config, gradient),
+        || {
+            rayon::join(
+                || solve_self::<C>(&xs, config, gradient),
+                || solve_self::<C>(&ys, config, gradient),
+            )
+        },
+    );
+    let (mut gradient_x, mut gradient_y) = cross.gradients;
     if gradient == Gradient::Wanted {
-        gradient_x = plan_gradient(&cross_plan, x, y, false, 2.0);
-        gradient_y = plan_gradient(&cross_plan, y, x, true, 2.0);
-        let sx = plan_gradient(&x_plan, &xs, &xs, false, 4.0);
-        let sy = plan_gradient(&y_plan, &ys, &ys, false, 4.0);
-        for (gradient, own, dim) in [(&mut gradient_x, &sx, x.dim), (&mut gradient_y, &sy, y.dim)] {
+        for (gradient, own, dim) in [
+            (&mut gradient_x, &xx.gradients.0, x.dim),
+            (&mut gradient_y, &yy.gradients.0, y.dim),
+        ] {
             for (point, own) in gradient
                 .chunks_exact_mut(dim)
                 .zip(own.chunks_exact(self_dim))
             {
-                for (g, o) in point.iter_mut().zip(own) {
-                    *g -= 0.5 * o;
-                }
+                point.iter_mut().zip(own).for_each(|(g, o)| *g -= 0.5 * o);
             }
         }
     }
     Divergence {
-        value: cross_value - 0.5 * (x_value + y_value),
-        cross_value,
-        x_value,
-        y_value,
-        cross_linear,
-        linear_combination: cross_linear - 0.5 * self_linear,
+        value: cross.value - 0.5 * (xx.value + yy.value),
+        cross_value: cross.value,
+        x_value: xx.value,
+        y_value: yy.value,
+        cross_linear: cross.linear,
+        linear_combination: cross.linear - 0.5 * (xx.linear + yy.linear),
         epsilon: config.epsilon,
         cross: cross.convergence,
         x_self: xx.convergence,
