@@ -12,6 +12,13 @@
 //! network fixed and the gradient goes through them (the envelope theorem), which is the
 //! alternating procedure's "solve for gamma, then update E and R" in one step.
 
+//!
+//! On the tensor path of devices ([`crate::tracker::Tracker::tensor_adapted_step`]) an objective
+//! may instead give its loss as a burn term on the batch's tensors
+//! ([`AdaptationObjective::evaluate_tensors`]); [`JointOt`] does, with the tensor Sinkhorn solve
+//! ([`crate::sinkhorn::tensor`]), so that the latents stay on the device.
+
+use burn::tensor::{Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::sinkhorn::{sinkhorn_divergence_debiased_on, Cloud, Gradient, SinkhornConfig};
@@ -46,6 +53,24 @@ impl AdaptationBatch<'_> {
     }
 }
 
+/// Both batches of an adapted step as the device's tensors: latents one `[B, Z]` tensor per
+/// state, predictions and labels `[B, S, 2]` in physical units.
+pub struct TensorAdaptationBatch<'a> {
+    pub latent: usize,
+    pub target_scale: [f32; 2],
+    pub source_latents: &'a [Tensor<2>],
+    pub source_predictions: &'a Tensor<3>,
+    pub source_labels: &'a Tensor<3>,
+    pub target_latents: &'a [Tensor<2>],
+    pub target_predictions: &'a Tensor<3>,
+}
+
+/// An objective's loss as a term of the device's autodiff graph, and its value on the host.
+pub struct TensorTerm {
+    pub loss: Tensor<1>,
+    pub value: f64,
+}
+
 /// An objective's loss and its gradients (None: zero) in the batch's layouts.
 #[derive(Default)]
 pub struct AdaptationTerms {
@@ -60,6 +85,11 @@ pub struct AdaptationTerms {
 /// own parameters and optimiser, say), which goes into the training checkpoint.
 pub trait AdaptationObjective {
     fn evaluate(&mut self, batch: &AdaptationBatch<'_>) -> AdaptationTerms;
+    /// The same loss as burn operations on the batch's tensors, where the objective has them;
+    /// None: the tensor path hands the host values to [`AdaptationObjective::evaluate`].
+    fn evaluate_tensors(&mut self, _batch: &TensorAdaptationBatch<'_>) -> Option<TensorTerm> {
+        None
+    }
     /// The state a resumed training needs to continue to the same bits.
     fn state(&self) -> serde_json::Value {
         serde_json::Value::Null
@@ -165,6 +195,61 @@ impl JointOt {
         }
         (points, za, ya)
     }
+
+    /// The Sinkhorn settings of one step: epsilon from the batch's mean cross cost unless
+    /// given, at most `max_iterations` per problem, to a marginal error of 1e-6.
+    fn sinkhorn_config(&self, mean_squared_distance: impl FnOnce() -> f64) -> SinkhornConfig {
+        let epsilon = self.config.epsilon.unwrap_or_else(|| {
+            self.config.epsilon_relative * mean_squared_distance().max(1e-12)
+        });
+        SinkhornConfig {
+            epsilon,
+            max_iterations: self.config.max_iterations,
+            tolerance: 1e-6,
+            check_every: 10,
+            scaling: None,
+        }
+    }
+
+    /// One side's joint points as a `[rows, Z + 2]` tensor: the chosen time-major states'
+    /// latents (one `[B, Z]` tensor per state) and outputs (`[B, S, 2]`), scaled as
+    /// [`JointOt::joint_points`] scales them.
+    fn joint_tensor(
+        &self,
+        latents: &[Tensor<2>],
+        outputs: &Tensor<3>,
+        max: usize,
+        scale: [f32; 2],
+    ) -> Tensor<2> {
+        let [batch, steps, _] = outputs.dims();
+        let device = outputs.device();
+        let rows = chosen_rows(steps * batch, max);
+        let indices = Tensor::<1, Int>::from_data(
+            TensorData::new(
+                rows.iter().map(|&r| r as i64).collect::<Vec<_>>(),
+                [rows.len()],
+            ),
+            &device,
+        );
+        let z = Tensor::cat(latents.to_vec(), 0).select(0, indices.clone());
+        let y = outputs
+            .clone()
+            .swap_dims(0, 1)
+            .reshape([steps * batch, 2])
+            .select(0, indices);
+        let label_scale = (self.config.lambda_t / 2.0).sqrt();
+        let ya = Tensor::<2>::from_data(
+            TensorData::new(
+                vec![
+                    (label_scale / f64::from(scale[0])) as f32,
+                    (label_scale / f64::from(scale[1])) as f32,
+                ],
+                [1, 2],
+            ),
+            &device,
+        );
+        Tensor::cat(vec![z.mul_scalar(self.config.alpha.sqrt()), y * ya], 1)
+    }
 }
 
 impl AdaptationObjective for JointOt {
@@ -187,16 +272,8 @@ impl AdaptationObjective for JointOt {
             batch.target_scale,
         );
         let (x, y) = (Cloud::new(&xs, d), Cloud::new(&ys, d));
-        let epsilon = self.config.epsilon.unwrap_or_else(|| {
-            self.config.epsilon_relative * x.mean_squared_distance(&y).max(1e-12)
-        });
-        let sinkhorn = SinkhornConfig {
-            epsilon,
-            max_iterations: self.config.max_iterations,
-            tolerance: 1e-6,
-            check_every: 10,
-            scaling: None,
-        };
+        let sinkhorn = self.sinkhorn_config(|| x.mean_squared_distance(&y));
+        let epsilon = sinkhorn.epsilon;
         // Debiased on the joint points, or on their latent coordinates alone.
         let self_dim = if self.config.debias_latents_only {
             z
@@ -237,5 +314,43 @@ impl AdaptationObjective for JointOt {
             d_target_latents: Some(d_target_latents),
             d_target_predictions: Some(d_target_predictions),
         }
+    }
+
+    fn evaluate_tensors(&mut self, batch: &TensorAdaptationBatch<'_>) -> Option<TensorTerm> {
+        let max = self.config.max_points;
+        let x = self.joint_tensor(
+            batch.source_latents,
+            batch.source_labels,
+            max,
+            batch.target_scale,
+        );
+        let y = self.joint_tensor(
+            batch.target_latents,
+            batch.target_predictions,
+            max,
+            batch.target_scale,
+        );
+        let sinkhorn =
+            self.sinkhorn_config(|| crate::sinkhorn::tensor::mean_squared_distance(&x, &y));
+        let self_dim = if self.config.debias_latents_only {
+            batch.latent
+        } else {
+            batch.latent + 2
+        };
+        let (source_points, target_points) = (x.dims()[0], y.dims()[0]);
+        let divergence =
+            crate::sinkhorn::tensor::sinkhorn_divergence_debiased_on(x, y, self_dim, &sinkhorn);
+        let value = f64::from(divergence.value.clone().into_scalar::<f32>());
+        self.last = Some(JointOtStep {
+            divergence: value,
+            epsilon: sinkhorn.epsilon,
+            source_points,
+            target_points,
+            cross_iterations: divergence.iterations[0],
+        });
+        Some(TensorTerm {
+            loss: divergence.value.mul_scalar(self.config.weight),
+            value: self.config.weight * value,
+        })
     }
 }

@@ -527,9 +527,11 @@ impl Tracker {
     }
 
     /// The same step as tensor operations through burn's autodiff (the reference the host step
-    /// is tested against, and the path of devices without the host kernels): the objective sees
-    /// the same host values, and its gradients enter the backward pass as the constant
-    /// coefficients of a linear term, `sum(z * dL/dz)`, whose gradient they are.
+    /// is tested against, and the path of devices without the host kernels). An objective with
+    /// a tensor form ([`crate::adapt::AdaptationObjective::evaluate_tensors`]: the OT alignment)
+    /// adds its term on the device; any other sees the same host values as on the host path,
+    /// and its gradients enter the backward pass as the constant coefficients of a linear
+    /// term, `sum(z * dL/dz)`, whose gradient they are.
     pub fn tensor_adapted_step(
         &self,
         p: &Params,
@@ -540,22 +542,84 @@ impl Tracker {
         let (x, y) = source;
         let (source_index, target_index) =
             (self.domain_index(&x), self.domain_index(&target_inputs));
-        let states = x.dims()[1] / self.config.window;
-        let (b, bt) = (x.dims()[0], target_inputs.dims()[0]);
         let source_latents = self.encode(p, x);
         let target_latents = self.encode(p, target_inputs);
         let source_prediction = self.regress(p, source_latents.clone());
         let target_prediction = self.regress(p, target_latents.clone());
+        let passes = TensorPasses {
+            source_latents: &source_latents,
+            target_latents: &target_latents,
+            source_prediction: &source_prediction,
+            target_prediction: &target_prediction,
+            labels: &y,
+        };
+        let tensor_term = objective.evaluate_tensors(&crate::adapt::TensorAdaptationBatch {
+            latent: self.config.latent,
+            target_scale: self.target_scale,
+            source_latents: &source_latents,
+            source_predictions: &source_prediction,
+            source_labels: &y,
+            target_latents: &target_latents,
+            target_predictions: &target_prediction,
+        });
+        let (term, share) = match tensor_term {
+            Some(term) => (Some(term.loss), term.value),
+            None => self.host_objective_term(
+                p,
+                &passes,
+                (&source_index, &target_index),
+                objective,
+            ),
+        };
+        let mut loss =
+            crate::train::scaled_mse(source_prediction.clone(), y.clone(), self.target_scale);
+        let source_value = loss.clone().into_scalar::<f32>() as f64;
+        if let Some(term) = term {
+            loss = loss + term;
+        }
+        let grads = loss.backward();
+        (
+            crate::train::Step {
+                loss: source_value + share,
+                grads: p
+                    .entries
+                    .iter()
+                    .map(|param| param.value.grad(&grads).map(|g| g.without_autodiff()))
+                    .collect(),
+            },
+            share,
+        )
+    }
+
+    /// An objective without a tensor form on the tensor path: the host values out, its
+    /// gradients back as one linear term of the graph; and its loss.
+    fn host_objective_term(
+        &self,
+        p: &Params,
+        passes: &TensorPasses<'_>,
+        (source_index, target_index): (&[f32], &[f32]),
+        objective: &mut dyn crate::adapt::AdaptationObjective,
+    ) -> (Option<Tensor<1>>, f64) {
+        let [b, states, _] = passes.source_prediction.dims();
+        let bt = passes.target_prediction.dims()[0];
         let time_major = |latents: &[Tensor<2>]| -> Vec<f32> {
             latents
                 .iter()
                 .flat_map(|z| tensor_to_vec(z.clone()))
                 .collect()
         };
-        let (zs, zt) = (time_major(&source_latents), time_major(&target_latents));
-        let ps = swap_batch_and_time(&tensor_to_vec(source_prediction.clone()), b, states, 2);
-        let pt = swap_batch_and_time(&tensor_to_vec(target_prediction.clone()), bt, states, 2);
-        let labels = swap_batch_and_time(&tensor_to_vec(y.clone()), b, states, 2);
+        let (zs, zt) = (
+            time_major(passes.source_latents),
+            time_major(passes.target_latents),
+        );
+        let host_outputs = |t: &Tensor<3>, batch: usize| {
+            swap_batch_and_time(&tensor_to_vec(t.clone()), batch, states, 2)
+        };
+        let (ps, pt) = (
+            host_outputs(passes.source_prediction, b),
+            host_outputs(passes.target_prediction, bt),
+        );
+        let labels = host_outputs(passes.labels, b);
         let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
             latent: self.config.latent,
             target_scale: self.target_scale,
@@ -568,11 +632,9 @@ impl Tracker {
             source_labels: &labels,
             target_latents: &zt,
             target_predictions: &pt,
-            source_index: &source_index,
-            target_index: &target_index,
+            source_index,
+            target_index,
         });
-        let mut loss = crate::train::scaled_mse(source_prediction.clone(), y, self.target_scale);
-        let source_value = loss.clone().into_scalar::<f32>() as f64;
         let z = self.config.latent;
         let linear_in_latents = |latents: &[Tensor<2>], g: &Option<Vec<f32>>, batch: usize| {
             g.as_ref().map(|g| {
@@ -593,28 +655,25 @@ impl Tracker {
                 (prediction.clone() * g).sum()
             })
         };
-        for term in [
-            linear_in_latents(&source_latents, &terms.d_source_latents, b),
-            linear_in_latents(&target_latents, &terms.d_target_latents, bt),
-            linear_in_predictions(&source_prediction, &terms.d_source_predictions, b),
-            linear_in_predictions(&target_prediction, &terms.d_target_predictions, bt),
+        let term = [
+            linear_in_latents(passes.source_latents, &terms.d_source_latents, b),
+            linear_in_latents(passes.target_latents, &terms.d_target_latents, bt),
+            linear_in_predictions(passes.source_prediction, &terms.d_source_predictions, b),
+            linear_in_predictions(passes.target_prediction, &terms.d_target_predictions, bt),
         ]
         .into_iter()
         .flatten()
-        {
-            loss = loss + term;
-        }
-        let grads = loss.backward();
-        (
-            crate::train::Step {
-                loss: source_value + terms.loss,
-                grads: p
-                    .entries
-                    .iter()
-                    .map(|param| param.value.grad(&grads).map(|g| g.without_autodiff()))
-                    .collect(),
-            },
-            terms.loss,
-        )
+        .reduce(|a, b| a + b);
+        (term, terms.loss)
     }
+}
+
+/// The tensors of both passes of a tensor-path adapted step.
+struct TensorPasses<'a> {
+    source_latents: &'a [Tensor<2>],
+    target_latents: &'a [Tensor<2>],
+    /// `[B, S, 2]`, physical units.
+    source_prediction: &'a Tensor<3>,
+    target_prediction: &'a Tensor<3>,
+    labels: &'a Tensor<3>,
 }

@@ -275,3 +275,74 @@ fn the_mean_squared_distance_is_the_cost_matrix_mean() {
     let full = CostMatrix::<f64>::squared_euclidean(&x, &y).mean();
     assert!(relative(x.mean_squared_distance(&y), full) < 1e-12);
 }
+
+/// A cloud as a gradient-tracked tensor on the CPU backend.
+fn tracked(points: &[f64], dim: usize) -> burn::tensor::Tensor<2> {
+    let device = burn::tensor::Device::flex().autodiff();
+    let values: Vec<f32> = points.iter().map(|&v| v as f32).collect();
+    burn::tensor::Tensor::<2>::from_data(
+        burn::tensor::TensorData::new(values, [points.len() / dim, dim]),
+        &device,
+    )
+    .require_grad()
+}
+
+fn floats_of(tensor: burn::tensor::Tensor<2>) -> Vec<f64> {
+    tensor
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
+#[test]
+fn the_tensor_divergence_and_its_gradient_equal_the_host_solve() {
+    use xslider_models::sinkhorn::tensor;
+    let dim = 6;
+    let (xs, ys) = (cloud(64, dim, 10, 0.0), cloud(48, dim, 11, 1.0));
+    let (x, y) = (Cloud::new(&xs, dim), Cloud::new(&ys, dim));
+    let epsilon = 0.1 * x.mean_squared_distance(&y);
+    for (self_dim, scaling) in [(dim, None), (dim, Some(0.5)), (4, None)] {
+        let config = SinkhornConfig {
+            epsilon,
+            max_iterations: 1000,
+            tolerance: 1e-6,
+            check_every: 1,
+            scaling,
+        };
+        let host = xslider_models::sinkhorn::sinkhorn_divergence_debiased_on::<f64>(
+            &x,
+            &y,
+            self_dim,
+            &tight(epsilon),
+            Gradient::Wanted,
+        );
+        let (xt, yt) = (tracked(&xs, dim), tracked(&ys, dim));
+        let divergence = tensor::sinkhorn_divergence_debiased_on(xt.clone(), yt.clone(), self_dim, &config);
+        assert!(divergence.marginal_errors.iter().all(|e| *e < 1e-6), "{:?}", divergence.marginal_errors);
+        let value = f64::from(divergence.value.clone().into_scalar::<f32>());
+        // f32 throughout on the device: a few units of f32's rounding of the problems' values.
+        assert!(
+            (value - host.value).abs() < 1e-5 * host.cross_value.abs(),
+            "self_dim {self_dim}, scaling {scaling:?}: tensor {value} vs host {}",
+            host.value
+        );
+        let grads = divergence.value.backward();
+        for (points, expected, which) in [(xt, &host.gradient_x, "x"), (yt, &host.gradient_y, "y")] {
+            let got = floats_of(points.grad(&grads).expect("a gradient"));
+            let largest = expected.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            for (k, (g, e)) in got.iter().zip(expected).enumerate() {
+                assert!(
+                    (g - e).abs() < 1e-3 * largest,
+                    "self_dim {self_dim}, scaling {scaling:?}, d/d{which}[{k}]: tensor {g} vs host {e} (largest {largest})"
+                );
+            }
+        }
+        // The mean cross cost on the device is the host's.
+        let mean = tensor::mean_squared_distance(&tracked(&xs, dim), &tracked(&ys, dim));
+        assert!(relative(mean, x.mean_squared_distance(&y)) < 1e-5, "{mean}");
+    }
+}
