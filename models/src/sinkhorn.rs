@@ -352,7 +352,7 @@ impl SinkhornConfig {
     }
 
     /// The epsilons of the annealing stages before `epsilon`: from `start` down, by `factor`.
-    pub fn stages(&self, start: f64) -> Vec<f64> {
+    fn stages(&self, start: f64) -> Vec<f64> {
         let mut stages = Vec::new();
         if let Some(factor) = self.scaling.filter(|f| *f > 0.0 && *f < 1.0) {
             let mut eps = start;
@@ -397,8 +397,16 @@ impl<C: CostScalar> CostMatrix<C> {
                 .collect()
         };
         let (nx, ny) = (norms(xc), norms(yc));
-        // x y^T with y read transposed through its strides.
-        let mut values = parallel_product(rows, dim, columns, xc, (dim, 1), yc, (1, dim));
+        // x y^T, with y^T formed (d x m, small) so that the product reads B by rows, as
+        // `host_gemm`'s AVX-512 kernel takes it.
+        let mut transposed = vec![C::from_f64(0.0); yc.len()];
+        for (j, point) in yc.chunks_exact(dim).enumerate() {
+            for (p, v) in point.iter().enumerate() {
+                transposed[p * columns + j] = *v;
+            }
+        }
+        let mut values =
+            parallel_product(rows, dim, columns, xc, (dim, 1), &transposed, (columns, 1));
         values
             .par_chunks_mut(columns.max(1))
             .enumerate()
