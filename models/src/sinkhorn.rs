@@ -18,8 +18,9 @@
 //! move the value), so nothing is stored per iteration and memory does not grow with them.
 //!
 //! Precision: the cost matrix is kept in `C` (f32 for training, f64 where a test compares with
-//! POT to 1e-9); potentials, log-sum-exp accumulations, values and gradients are f64. With f32
-//! costs the whole fixed part is f32 as well: the cost matrix is one f32 matrix product of the
+//! POT to 1e-9); potentials and values are f64, and so are the log-sum-exps' sums (with f32
+//! costs, eight terms a lane add in f32 first). With f32 costs the fixed part is f32 as well
+//! (the plans and the gradients' products; the gradients are combined in f64): the cost matrix is one f32 matrix product of the
 //! points less their joint mean (the cost does not change under a translation, and centred
 //! points lose less to the cancellation in `|x|^2 + |y|^2 - 2 x.y`), the plans are formed in the
 //! vectorised exponential with their row and column sums, and each gradient is one f32 product
@@ -52,7 +53,8 @@ pub trait CostScalar: Copy + Send + Sync + 'static {
     fn from_f64(value: f64) -> Self;
     fn to_f64(self) -> f64;
     /// `log sum_k exp(h_k - c_k / eps)` for `h` already less its maximum (so `h_k <= 0`),
-    /// max-subtracted again inside; the sum accumulates in f64.
+    /// max-subtracted again inside; the sum accumulates in f64 (for f32, after eight terms a
+    /// lane in f32).
     fn log_sum_exp(shifted_h: &[Self], costs: &[Self], inverse_epsilon: f64) -> f64;
     /// The same along the columns `start..start + out.len()` of the row-major `costs`
     /// (`columns` wide, one row per entry of `h`).

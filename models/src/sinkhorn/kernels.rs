@@ -97,6 +97,7 @@ crate::host_gemm::multiversioned! {
         inverse_epsilon: f32,
         out: &mut [f64],
     ) {
+        debug_assert!(out.len() <= COLUMN_BLOCK, "a block holds at most COLUMN_BLOCK columns");
         let width = out.len().min(COLUMN_BLOCK);
         let mut maxima = [f32::NEG_INFINITY; COLUMN_BLOCK];
         for (i, &hi) in h.iter().enumerate() {
