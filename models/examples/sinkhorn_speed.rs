@@ -1,5 +1,6 @@
 //! `xslider bench sinkhorn` without the binary: the same cases, printed as JSON, for profiling
-//! the Sinkhorn module alone (`cargo run --release --locked --example sinkhorn_speed`).
+//! the Sinkhorn module alone (`cargo build --workspace --locked --example sinkhorn_speed`, then
+//! `target/debug/examples/sinkhorn_speed WARMUP ITERS`).
 fn main() {
     let args: Vec<usize> = std::env::args()
         .skip(1)
