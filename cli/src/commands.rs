@@ -1015,6 +1015,7 @@ fn bench_model(
             "device": device,
             "available_parallelism": threads,
             "rayon_threads": std::env::var("RAYON_NUM_THREADS").ok(),
+            "cpu_kernels": xslider_models::host_gemm::kernel_level().name(),
             "report": report,
         }))?
     );

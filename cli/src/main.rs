@@ -472,6 +472,13 @@ fn main() -> ExitCode {
     keep_freed_memory();
     let cli = Cli::parse();
     install_logging();
+    // A kernel level the CPU cannot run is bad input: refused before any model code runs.
+    let kernels = xslider_models::host_gemm::kernel_level_from_env()
+        .and_then(|level| level.map_or(Ok(()), xslider_models::host_gemm::set_kernel_level));
+    if let Err(e) = kernels {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -1,24 +1,196 @@
-//! The matrix product every host kernel uses: C (m x n) = A (m x k) * B (k x n) [+ C].
+//! The matrix product every host kernel uses: C (m x n) = A (m x k) * B (k x n) [+ C], and the
+//! choice of CPU kernels for all of them.
 //!
 //! Why our own: the shapes here are tall and thin (g_loc: 12,800 x 192 by 192 x 64 per part;
 //! the LSTM's recurrence: 16 x 128 by 128 x 512 per step), where matrixmultiply's packing of
-//! both operands on every call costs a share of small products. On a CPU with AVX-512 the product
-//! runs on a register-blocked 6 x 64 kernel that reads A and B in place (A through any strides,
-//! B by rows), blocked over k so the B rows it streams stay in cache. One thread, side by side
-//! (`cargo run --release -p xslider-models --example gemm_speed`), it beats matrixmultiply by
-//! 1.1-1.8x on four of the five shapes of a training step (most on the recurrence) and loses
-//! 0.8-0.9x on the LSTM's input projection. Elsewhere, and for layouts the kernel does not take,
-//! matrixmultiply does the product.
+//! both operands on every call costs a share of small products. The product runs on a
+//! register-blocked kernel that reads A and B in place (A through any strides, B by rows),
+//! blocked over k so the B rows it streams stay in cache: 6 x 64 blocks of C on a CPU with
+//! AVX-512 (`avx512.rs`), 6 x 16 on one with AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD EPYC
+//! up to Zen 3). For layouts the kernels do not take (B by columns, fewer than 8 columns), and
+//! at [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with
+//! matrixmultiply at each level: `cargo run --release -p xslider-models --example gemm_speed`
+//! and docs/benchmarks.md.
 //!
-//! Either way the result depends only on the inputs and the machine's instruction set, never on
-//! timing or threads: callers split work into fixed parts.
+//! The level is chosen once per process ([`kernel_level`]): the best this CPU runs, or the one
+//! `XSLIDER_CPU_KERNELS` (`avx512`, `avx2`, `portable`) or [`set_kernel_level`] asks for, so
+//! that one machine can test and time every level. The result depends only on the inputs and the
+//! level, never on timing or threads (callers split work into fixed parts); the AVX-512 and AVX2
+//! kernels sum every element's terms in the same order, so those two levels give the same bits.
+
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use matrixmultiply::sgemm;
 
+use crate::ModelError;
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
+/// Steps of k per block at every level: the same blocks keep the same sum order. 256 rows of a
+/// B block (64 columns at AVX-512, 16 at AVX2) stay in cache while every row tile of A passes.
+const KC: usize = 256;
+
+/// Which CPU kernels the host path runs, lowest first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum KernelLevel {
+    /// matrixmultiply for the products, plain code (SSE2 on x86-64) for the loops.
+    Portable = 1,
+    /// The 6 x 16 AVX2 + FMA product; the loops compiled for AVX2.
+    Avx2 = 2,
+    /// The 6 x 64 AVX-512 product; the loops compiled for AVX-512.
+    Avx512 = 3,
+}
+
+/// The environment variable that forces a level.
+pub const KERNELS_ENV: &str = "XSLIDER_CPU_KERNELS";
+
+impl KernelLevel {
+    pub const ALL: [KernelLevel; 3] = [
+        KernelLevel::Avx512,
+        KernelLevel::Avx2,
+        KernelLevel::Portable,
+    ];
+
+    /// The name `XSLIDER_CPU_KERNELS` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelLevel::Portable => "portable",
+            KernelLevel::Avx2 => "avx2",
+            KernelLevel::Avx512 => "avx512",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<KernelLevel> {
+        KernelLevel::ALL.into_iter().find(|l| l.name() == name)
+    }
+
+    /// Whether this CPU has the instructions the level needs.
+    pub fn is_supported(self) -> bool {
+        match self {
+            KernelLevel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            KernelLevel::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            KernelLevel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    fn from_code(code: u8) -> Option<KernelLevel> {
+        KernelLevel::ALL.into_iter().find(|l| *l as u8 == code)
+    }
+}
+
+/// The levels this CPU runs, best first.
+pub fn supported_kernel_levels() -> Vec<KernelLevel> {
+    KernelLevel::ALL
+        .into_iter()
+        .filter(|l| l.is_supported())
+        .collect()
+}
+
+/// The level `XSLIDER_CPU_KERNELS` asks for: `None` when it is unset or empty, an error when it
+/// names no level or one this CPU lacks (the binary checks this at start, before any kernel
+/// runs).
+pub fn kernel_level_from_env() -> Result<Option<KernelLevel>, ModelError> {
+    let Some(value) = std::env::var_os(KERNELS_ENV) else {
+        return Ok(None);
+    };
+    let value = value.to_string_lossy();
+    if value.is_empty() {
+        return Ok(None);
+    }
+    let supported: Vec<&str> = supported_kernel_levels()
+        .into_iter()
+        .map(KernelLevel::name)
+        .collect();
+    let level = KernelLevel::from_name(&value).ok_or_else(|| {
+        ModelError::Config(format!(
+            "{KERNELS_ENV}={value}: not a kernel level (avx512, avx2, portable)"
+        ))
+    })?;
+    if !level.is_supported() {
+        return Err(ModelError::Config(format!(
+            "{KERNELS_ENV}={value}: this CPU lacks its instructions (it runs: {})",
+            supported.join(", ")
+        )));
+    }
+    Ok(Some(level))
+}
+
+/// 0 until the level is first read or set.
+static LEVEL: AtomicU8 = AtomicU8::new(0);
+
+/// The level in force: the one [`set_kernel_level`] set, else `XSLIDER_CPU_KERNELS`'s (read on
+/// the first call; a value the binary would refuse is passed over), else the best this CPU runs.
+pub fn kernel_level() -> KernelLevel {
+    if let Some(level) = KernelLevel::from_code(LEVEL.load(Ordering::Relaxed)) {
+        return level;
+    }
+    let level = kernel_level_from_env()
+        .ok()
+        .flatten()
+        .unwrap_or_else(|| supported_kernel_levels()[0]);
+    // Two first calls at once store the same value; a level set meanwhile wins.
+    match LEVEL.compare_exchange(0, level as u8, Ordering::Relaxed, Ordering::Relaxed) {
+        Ok(_) => level,
+        Err(code) => KernelLevel::from_code(code).unwrap_or(level),
+    }
+}
+
+/// Forces `level` for the rest of the process (benchmarks and tests; set it before work starts,
+/// since a step that sees two levels mixes their rounding).
+pub fn set_kernel_level(level: KernelLevel) -> Result<(), ModelError> {
+    if !level.is_supported() {
+        return Err(ModelError::Config(format!(
+            "kernel level {} needs instructions this CPU lacks",
+            level.name()
+        )));
+    }
+    LEVEL.store(level as u8, Ordering::Relaxed);
+    Ok(())
+}
+
 /// C (m x n, row major, contiguous) = A * B + beta * C for beta 0 or 1, where A[i, p] is
 /// `a[i * rsa + p * csa]` and B[p, j] is `b[p * rsb + j * csb]`. With beta 0, C is not read.
+/// At the level in force ([`kernel_level`]).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_strides: (usize, usize),
+    b: &[f32],
+    b_strides: (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+) {
+    gemm_at_level(
+        kernel_level(),
+        m,
+        k,
+        n,
+        a,
+        a_strides,
+        b,
+        b_strides,
+        beta,
+        c,
+    );
+}
+
+/// [`gemm`] at a given level (which the CPU must support), for tests and benchmarks.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_at_level(
+    level: KernelLevel,
     m: usize,
     k: usize,
     n: usize,
@@ -47,22 +219,16 @@ pub fn gemm(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if csb == 1 && n >= 8 && avx512::available() {
-        // SAFETY: the feature was detected at run time; the asserts above keep every index
-        // the strides reach inside the slices, and `c` cannot alias `a` or `b`.
+    if csb == 1 && n >= 8 && level != KernelLevel::Portable {
+        assert!(level.is_supported(), "this CPU cannot run {level:?}");
+        let (a, b, c, add) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), beta != 0.0);
+        // SAFETY: the level's features were checked just above; the asserts above keep every
+        // index the strides reach inside the slices, and `c` cannot alias `a` or `b`.
         unsafe {
-            avx512::gemm(
-                m,
-                k,
-                n,
-                a.as_ptr(),
-                rsa,
-                csa,
-                b.as_ptr(),
-                rsb,
-                c.as_mut_ptr(),
-                beta != 0.0,
-            )
+            match level {
+                KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, rsb, c, add),
+                _ => avx2::gemm(m, k, n, a, rsa, csa, b, rsb, c, add),
+            }
         };
         return;
     }
@@ -87,9 +253,10 @@ pub fn gemm(
     }
 }
 
-/// `fn $name(args) { body }` whose body is compiled twice: for AVX-512, run where the CPU has it
-/// (16 lanes instead of SSE2's 4 for loops the compiler vectorises), and as plain code
-/// elsewhere. The bits are the same either way: Rust fuses no separate multiply and add.
+/// `fn $name(args) { body }` whose body is compiled three times: for AVX-512 (16 lanes for the
+/// loops the compiler vectorises), for AVX2 (8 lanes) and as plain code (SSE2's 4 on x86-64),
+/// run by the level in force. The bits are the same at every level: Rust fuses no separate
+/// multiply and add, and reorders no sum.
 macro_rules! multiversioned {
     ($(#[$attr:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$attr])*
@@ -99,15 +266,23 @@ macro_rules! multiversioned {
             #[allow(clippy::too_many_arguments)]
             fn body($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
-            if crate::host_gemm::avx512_available() {
+            {
                 #[target_feature(enable = "avx512f")]
                 #[allow(clippy::too_many_arguments)]
-                unsafe fn wide($($arg: $ty),*) {
+                unsafe fn avx512($($arg: $ty),*) {
                     body($($arg),*)
                 }
-                // SAFETY: the feature was detected at run time.
-                unsafe { wide($($arg),*) };
-                return;
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn avx2($($arg: $ty),*) {
+                    body($($arg),*)
+                }
+                match $crate::host_gemm::kernel_level() {
+                    // SAFETY: a level is in force only where the CPU has its features.
+                    $crate::host_gemm::KernelLevel::Avx512 => return unsafe { avx512($($arg),*) },
+                    $crate::host_gemm::KernelLevel::Avx2 => return unsafe { avx2($($arg),*) },
+                    $crate::host_gemm::KernelLevel::Portable => {}
+                }
             }
             body($($arg),*)
         }
@@ -115,170 +290,13 @@ macro_rules! multiversioned {
 }
 pub(crate) use multiversioned;
 
-/// Whether this CPU runs the AVX-512 kernels (checked once, then a cached flag).
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn avx512_available() -> bool {
-    avx512::available()
-}
-
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use std::arch::x86_64::*;
-
-    /// Rows of C per kernel call; with 4 vectors of 16 columns that is 24 accumulators, which
-    /// leaves registers for the 4 rows of B (A is broadcast straight from memory).
-    const MR: usize = 6;
-    /// Columns of C per kernel call (4 vectors).
-    const NR: usize = 64;
-    /// Steps of k per block: 256 rows of a 64-column B block are 64 KiB, which stay in L2
-    /// while every row tile of A passes over them.
-    const KC: usize = 256;
-
-    pub fn available() -> bool {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-
-    /// # Safety
-    /// AVX-512F must be available; A, B and C must cover what the strides reach (see
-    /// [`super::gemm`]); C is m x n contiguous.
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    pub unsafe fn gemm(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: *const f32,
-        rsa: usize,
-        csa: usize,
-        b: *const f32,
-        rsb: usize,
-        c: *mut f32,
-        accumulate: bool,
-    ) {
-        let mut k0 = 0;
-        while k0 < k {
-            let kc = KC.min(k - k0);
-            let add = accumulate || k0 > 0;
-            let mut n0 = 0;
-            while n0 < n {
-                let cols = NR.min(n - n0);
-                let vectors = cols.div_ceil(16);
-                let rest = cols % 16;
-                let mask: __mmask16 = if rest == 0 {
-                    0xFFFF
-                } else {
-                    (1u16 << rest) - 1
-                };
-                let mut m0 = 0;
-                while m0 < m {
-                    let rows = MR.min(m - m0);
-                    let tile = Tile {
-                        k: kc,
-                        a: a.add(m0 * rsa + k0 * csa),
-                        rsa,
-                        csa,
-                        b: b.add(k0 * rsb + n0),
-                        rsb,
-                        c: c.add(m0 * n + n0),
-                        ldc: n,
-                        add,
-                        mask,
-                    };
-                    dispatch(&tile, rows, vectors);
-                    m0 += MR;
-                }
-                n0 += NR;
-            }
-            k0 += KC;
-        }
-    }
-
-    struct Tile {
-        k: usize,
-        a: *const f32,
-        rsa: usize,
-        csa: usize,
-        b: *const f32,
-        rsb: usize,
-        c: *mut f32,
-        ldc: usize,
-        add: bool,
-        /// Which lanes of the last vector of columns are inside C.
-        mask: __mmask16,
-    }
-
-    #[target_feature(enable = "avx512f")]
-    unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize) {
-        macro_rules! by_vectors {
-            ($r:literal) => {
-                match vectors {
-                    1 => kernel::<$r, 1>(t),
-                    2 => kernel::<$r, 2>(t),
-                    3 => kernel::<$r, 3>(t),
-                    _ => kernel::<$r, 4>(t),
-                }
-            };
-        }
-        match rows {
-            1 => by_vectors!(1),
-            2 => by_vectors!(2),
-            3 => by_vectors!(3),
-            4 => by_vectors!(4),
-            5 => by_vectors!(5),
-            _ => by_vectors!(6),
-        }
-    }
-
-    /// R rows by V vectors of C, accumulated over t.k in registers, then stored once.
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    unsafe fn kernel<const R: usize, const V: usize>(t: &Tile) {
-        let mut acc = [[_mm512_setzero_ps(); V]; R];
-        let mut a = t.a;
-        let mut b = t.b;
-        for _ in 0..t.k {
-            let mut row = [_mm512_setzero_ps(); V];
-            for (v, slot) in row.iter_mut().enumerate() {
-                *slot = if v + 1 == V {
-                    _mm512_maskz_loadu_ps(t.mask, b.add(16 * v))
-                } else {
-                    _mm512_loadu_ps(b.add(16 * v))
-                };
-            }
-            for (i, acc_row) in acc.iter_mut().enumerate() {
-                let x = _mm512_set1_ps(*a.add(i * t.rsa));
-                for (v, slot) in acc_row.iter_mut().enumerate() {
-                    *slot = _mm512_fmadd_ps(x, row[v], *slot);
-                }
-            }
-            a = a.add(t.csa);
-            b = b.add(t.rsb);
-        }
-        for (i, acc_row) in acc.iter().enumerate() {
-            let out = t.c.add(i * t.ldc);
-            for (v, value) in acc_row.iter().enumerate() {
-                let mask = if v + 1 == V { t.mask } else { 0xFFFF };
-                let at = out.add(16 * v);
-                let value = if t.add {
-                    _mm512_add_ps(*value, _mm512_maskz_loadu_ps(mask, at))
-                } else {
-                    *value
-                };
-                _mm512_mask_storeu_ps(at, mask, value);
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
-    use super::gemm;
+    use super::{gemm_at_level, supported_kernel_levels, KernelLevel};
     use crate::rng::SplitMix64;
 
     fn naive(
-        m: usize,
-        k: usize,
-        n: usize,
+        (m, k, n): (usize, usize, usize),
         a: &[f32],
         (rsa, csa): (usize, usize),
         b: &[f32],
@@ -295,40 +313,98 @@ mod tests {
         c
     }
 
+    /// The operand layouts the host kernels pass (A's strides, B's strides) for an m x k by
+    /// k x n product: A by rows, transposed (weight gradients), as overlapping rows (the
+    /// convolutions) and by rows of a wider matrix; B by rows, by rows of a wider matrix (the
+    /// regressor's latent columns of W1) and by columns (matrixmultiply's at every level).
+    fn layouts(m: usize, k: usize, n: usize) -> Vec<((usize, usize), (usize, usize))> {
+        let overlapping = (k / 3).max(1);
+        vec![
+            ((k, 1), (n, 1)),
+            ((1, m), (n, 1)),
+            ((overlapping, 1), (n, 1)),
+            ((k + 3, 1), (n + 2, 1)),
+            ((1, m + 1), (n + 5, 1)),
+            ((k, 1), (1, k)),
+            ((1, m), (1, k)),
+        ]
+    }
+
+    /// Elements of the operands, in [-0.5, 0.5).
+    fn random(rng: &mut SplitMix64, len: usize) -> Vec<f32> {
+        (0..len).map(|_| rng.uniform() as f32 - 0.5).collect()
+    }
+
+    /// Shapes around the kernels' edges (6 rows; 8, 16 and 64 columns; 256 steps of k) and the
+    /// tracker's own (a batch part of the recurrence, g_loc's second convolution over a block,
+    /// the LSTM's weight gradient over a few steps).
+    const SHAPES: [(usize, usize, usize); 14] = [
+        (1, 1, 8),
+        (5, 2, 9),
+        (7, 3, 17),
+        (6, 8, 16),
+        (11, 7, 24),
+        (13, 300, 64),
+        (6, 257, 130),
+        (20, 5, 3),
+        (12, 513, 72),
+        (33, 64, 512),
+        (19, 31, 100),
+        (16, 128, 512),
+        (64, 192, 64),
+        (512, 96, 128),
+    ];
+
+    /// Every level this CPU runs, on every shape and layout, with beta 0 and 1, within the
+    /// rounding of a k-term f32 sum of products of elements below 0.5 in size.
     #[test]
-    fn products_match_a_naive_loop_for_every_layout_and_edge() {
+    fn products_match_a_naive_loop_at_every_level_layout_and_edge() {
+        let levels = supported_kernel_levels();
+        assert!(levels.contains(&KernelLevel::Portable));
         let mut rng = SplitMix64::new(7);
-        let mut random =
-            |len: usize| -> Vec<f32> { (0..len).map(|_| rng.uniform() as f32 - 0.5).collect() };
-        // Sizes around the kernel's tile edges (6 rows, 16/64 columns, 256 steps of k).
-        for &(m, k, n) in &[
-            (1, 1, 8),
-            (7, 3, 17),
-            (13, 300, 64),
-            (6, 257, 130),
-            (20, 5, 3),
-            (33, 64, 512),
-        ] {
-            let a = random(m * k);
-            let b = random(k * n);
-            for (sa, sb) in [
-                ((k, 1), (n, 1)),
-                ((1, m), (n, 1)),
-                ((k, 1), (1, k)),
-                ((1, m), (1, k)),
-            ] {
-                let expected = naive(m, k, n, &a, sa, &b, sb);
-                let start = random(m * n);
+        for (m, k, n) in SHAPES {
+            for (sa, sb) in layouts(m, k, n) {
+                let a = random(&mut rng, (m - 1) * sa.0 + (k - 1) * sa.1 + 1);
+                let b = random(&mut rng, (k - 1) * sb.0 + (n - 1) * sb.1 + 1);
+                let expected = naive((m, k, n), &a, sa, &b, sb);
+                let start = random(&mut rng, m * n);
                 for beta in [0.0f32, 1.0] {
-                    let mut c = start.clone();
-                    gemm(m, k, n, &a, sa, &b, sb, beta, &mut c);
-                    for (idx, (&got, &want)) in c.iter().zip(&expected).enumerate() {
-                        let want = want + beta as f64 * start[idx] as f64;
-                        assert!(
-                            (got as f64 - want).abs() <= 1e-5 * (1.0 + k as f64).sqrt(),
-                            "m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta} at {idx}: {got} vs {want}"
-                        );
+                    for &level in &levels {
+                        let mut c = start.clone();
+                        gemm_at_level(level, m, k, n, &a, sa, &b, sb, beta, &mut c);
+                        for (idx, (&got, &want)) in c.iter().zip(&expected).enumerate() {
+                            let want = want + beta as f64 * start[idx] as f64;
+                            assert!(
+                                (got as f64 - want).abs() <= 1e-5 * (1.0 + k as f64).sqrt(),
+                                "{level:?} m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta} \
+                                 at {idx}: {got} vs {want}"
+                            );
+                        }
                     }
+                }
+            }
+        }
+    }
+
+    /// The AVX2 and AVX-512 kernels sum each element's terms in the same order: the same bits.
+    #[test]
+    fn the_avx2_and_avx512_products_give_the_same_bits() {
+        if !(KernelLevel::Avx512.is_supported() && KernelLevel::Avx2.is_supported()) {
+            return;
+        }
+        let mut rng = SplitMix64::new(11);
+        for (m, k, n) in SHAPES {
+            for (sa, sb) in layouts(m, k, n) {
+                let a = random(&mut rng, (m - 1) * sa.0 + (k - 1) * sa.1 + 1);
+                let b = random(&mut rng, (k - 1) * sb.0 + (n - 1) * sb.1 + 1);
+                let start = random(&mut rng, m * n);
+                for beta in [0.0f32, 1.0] {
+                    let mut wide = start.clone();
+                    gemm_at_level(KernelLevel::Avx512, m, k, n, &a, sa, &b, sb, beta, &mut wide);
+                    let mut narrow = start.clone();
+                    gemm_at_level(KernelLevel::Avx2, m, k, n, &a, sa, &b, sb, beta, &mut narrow);
+                    let same = wide.iter().zip(&narrow).all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(same, "m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta}");
                 }
             }
         }
@@ -339,10 +415,25 @@ mod tests {
         // Row i of A starts at a[i]: the layout the convolutions use instead of copies.
         let a: Vec<f32> = (0..10).map(|v| v as f32).collect();
         let b = vec![1.0f32; 3 * 16];
-        let mut c = vec![0.0f32; 8 * 16];
-        gemm(8, 3, 16, &a, (1, 1), &b, (16, 1), 0.0, &mut c);
-        for i in 0..8 {
-            assert_eq!(c[i * 16], (3 * i + 3) as f32);
+        for level in supported_kernel_levels() {
+            let mut c = vec![0.0f32; 8 * 16];
+            gemm_at_level(level, 8, 3, 16, &a, (1, 1), &b, (16, 1), 0.0, &mut c);
+            for i in 0..8 {
+                assert_eq!(c[i * 16], (3 * i + 3) as f32, "{level:?}");
+            }
         }
+    }
+
+    #[test]
+    fn levels_parse_by_name_and_the_cpu_runs_the_portable_one() {
+        for level in KernelLevel::ALL {
+            assert_eq!(KernelLevel::from_name(level.name()), Some(level));
+        }
+        assert_eq!(KernelLevel::from_name("sse"), None);
+        assert!(KernelLevel::Portable.is_supported());
+        // Every level below a supported one is supported: AVX-512 CPUs have AVX2 and FMA.
+        let levels = supported_kernel_levels();
+        assert_eq!(levels.last(), Some(&KernelLevel::Portable));
+        assert!(levels.windows(2).all(|w| w[0] as u8 == w[1] as u8 + 1));
     }
 }

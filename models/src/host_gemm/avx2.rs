@@ -1,0 +1,153 @@
+//! The AVX2 + FMA kernel: 6 x 16 blocks of C in 12 ymm accumulators, for x86 CPUs without
+//! AVX-512 (AMD EPYC up to Zen 3, most desktop CPUs). The same loops as the AVX-512 kernel with
+//! vectors of 8 lanes, so each element of C sums its k terms in the same order and the two give
+//! the same bits.
+use std::arch::x86_64::*;
+
+use super::KC;
+
+/// Rows of C per kernel call: 6 rows of 2 vectors are 12 accumulators, which leaves 2 of the 16
+/// ymm registers for a row of B and one for the broadcast element of A.
+const MR: usize = 6;
+/// Columns of C per kernel call (2 vectors of 8). A 256-step block of 16 columns of B is
+/// 16 KiB, which fits in L1 while every row tile of A passes over it.
+const NR: usize = 16;
+
+/// # Safety
+/// AVX2 and FMA must be available; A, B and C must cover what the strides reach (see
+/// [`super::gemm`]); C is m x n contiguous.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: *const f32,
+    rsa: usize,
+    csa: usize,
+    b: *const f32,
+    rsb: usize,
+    c: *mut f32,
+    accumulate: bool,
+) {
+    let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let mut k0 = 0;
+    while k0 < k {
+        let kc = KC.min(k - k0);
+        let add = accumulate || k0 > 0;
+        let mut n0 = 0;
+        while n0 < n {
+            let cols = NR.min(n - n0);
+            let vectors = cols.div_ceil(8);
+            let rest = cols % 8;
+            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rest as i32), lane_index);
+            let mut m0 = 0;
+            while m0 < m {
+                let rows = MR.min(m - m0);
+                let tile = Tile {
+                    k: kc,
+                    a: a.add(m0 * rsa + k0 * csa),
+                    rsa,
+                    csa,
+                    b: b.add(k0 * rsb + n0),
+                    rsb,
+                    c: c.add(m0 * n + n0),
+                    ldc: n,
+                    add,
+                    mask,
+                };
+                dispatch(&tile, rows, vectors, rest != 0);
+                m0 += MR;
+            }
+            n0 += NR;
+        }
+        k0 += KC;
+    }
+}
+
+struct Tile {
+    k: usize,
+    a: *const f32,
+    rsa: usize,
+    csa: usize,
+    b: *const f32,
+    rsb: usize,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+    /// Which lanes of the last vector of columns are inside C, where it is cut short.
+    mask: __m256i,
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize, cut_short: bool) {
+    // AVX2 masked loads cost more than plain ones, so only the last column tile of a product
+    // whose width is not a multiple of 8 takes them.
+    macro_rules! by_columns {
+        ($r:literal) => {
+            match (vectors, cut_short) {
+                (1, false) => kernel::<$r, 1, false>(t),
+                (1, true) => kernel::<$r, 1, true>(t),
+                (_, false) => kernel::<$r, 2, false>(t),
+                (_, true) => kernel::<$r, 2, true>(t),
+            }
+        };
+    }
+    match rows {
+        1 => by_columns!(1),
+        2 => by_columns!(2),
+        3 => by_columns!(3),
+        4 => by_columns!(4),
+        5 => by_columns!(5),
+        _ => by_columns!(6),
+    }
+}
+
+/// The `v`th vector of 8 columns at `at`: masked when it is the last and cut short.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn load<const V: usize, const CUT: bool>(t: &Tile, at: *const f32, v: usize) -> __m256 {
+    if CUT && v + 1 == V {
+        _mm256_maskload_ps(at.add(8 * v), t.mask)
+    } else {
+        _mm256_loadu_ps(at.add(8 * v))
+    }
+}
+
+/// R rows by V vectors of C, accumulated over t.k in registers, then stored once.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn kernel<const R: usize, const V: usize, const CUT: bool>(t: &Tile) {
+    let mut acc = [[_mm256_setzero_ps(); V]; R];
+    let mut a = t.a;
+    let mut b = t.b;
+    for _ in 0..t.k {
+        let mut row = [_mm256_setzero_ps(); V];
+        for (v, slot) in row.iter_mut().enumerate() {
+            *slot = load::<V, CUT>(t, b, v);
+        }
+        for (i, acc_row) in acc.iter_mut().enumerate() {
+            let x = _mm256_broadcast_ss(&*a.add(i * t.rsa));
+            for (v, slot) in acc_row.iter_mut().enumerate() {
+                *slot = _mm256_fmadd_ps(x, row[v], *slot);
+            }
+        }
+        a = a.add(t.csa);
+        b = b.add(t.rsb);
+    }
+    for (i, acc_row) in acc.iter().enumerate() {
+        let out = t.c.add(i * t.ldc);
+        for (v, value) in acc_row.iter().enumerate() {
+            let value = if t.add {
+                _mm256_add_ps(*value, load::<V, CUT>(t, out, v))
+            } else {
+                *value
+            };
+            if CUT && v + 1 == V {
+                _mm256_maskstore_ps(out.add(8 * v), t.mask, value);
+            } else {
+                _mm256_storeu_ps(out.add(8 * v), value);
+            }
+        }
+    }
+}
