@@ -12,7 +12,10 @@ const ROUNDS: usize = 5;
 fn main() {
     let levels = supported_kernel_levels();
     let names: Vec<&str> = levels.iter().map(|l| l.name()).collect();
-    println!("levels: {} (GFLOP/s, median of {ROUNDS} alternating rounds)", names.join(", "));
+    println!(
+        "levels: {} (GFLOP/s, median of {ROUNDS} alternating rounds)",
+        names.join(", ")
+    );
     for level in &levels {
         if let Some(peak) = fma_peak(*level) {
             println!("FMA peak, one core, {}: {peak:.0} GFLOP/s", level.name());

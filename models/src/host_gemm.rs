@@ -33,6 +33,20 @@ mod avx512;
 /// B block (64 columns at AVX-512, 16 at AVX2) stay in cache while every row tile of A passes.
 const KC: usize = 256;
 
+/// A vector read from `at`, aligned or not: a plain load. `_mm256_loadu_ps` and its kin copy
+/// through memory with a checked `copy_nonoverlapping`, which the dev profile (tests, the
+/// quickstart) keeps as a check and a round trip through the stack on every load.
+///
+/// # Safety
+/// `at` must be valid for reading a `T`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn load_unaligned<T: Copy>(at: *const f32) -> T {
+    #[repr(C, packed)]
+    struct Unaligned<T>(T);
+    (*at.cast::<Unaligned<T>>()).0
+}
+
 /// Which CPU kernels the host path runs, lowest first.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum KernelLevel {
@@ -173,18 +187,7 @@ pub fn gemm(
     beta: f32,
     c: &mut [f32],
 ) {
-    gemm_at_level(
-        kernel_level(),
-        m,
-        k,
-        n,
-        a,
-        a_strides,
-        b,
-        b_strides,
-        beta,
-        c,
-    );
+    gemm_at_level(kernel_level(), m, k, n, a, a_strides, b, b_strides, beta, c);
 }
 
 /// [`gemm`] at a given level (which the CPU must support), for tests and benchmarks.
@@ -400,10 +403,35 @@ mod tests {
                 let start = random(&mut rng, m * n);
                 for beta in [0.0f32, 1.0] {
                     let mut wide = start.clone();
-                    gemm_at_level(KernelLevel::Avx512, m, k, n, &a, sa, &b, sb, beta, &mut wide);
+                    gemm_at_level(
+                        KernelLevel::Avx512,
+                        m,
+                        k,
+                        n,
+                        &a,
+                        sa,
+                        &b,
+                        sb,
+                        beta,
+                        &mut wide,
+                    );
                     let mut narrow = start.clone();
-                    gemm_at_level(KernelLevel::Avx2, m, k, n, &a, sa, &b, sb, beta, &mut narrow);
-                    let same = wide.iter().zip(&narrow).all(|(x, y)| x.to_bits() == y.to_bits());
+                    gemm_at_level(
+                        KernelLevel::Avx2,
+                        m,
+                        k,
+                        n,
+                        &a,
+                        sa,
+                        &b,
+                        sb,
+                        beta,
+                        &mut narrow,
+                    );
+                    let same = wide
+                        .iter()
+                        .zip(&narrow)
+                        .all(|(x, y)| x.to_bits() == y.to_bits());
                     assert!(same, "m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta}");
                 }
             }

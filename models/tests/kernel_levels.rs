@@ -89,7 +89,10 @@ fn a_training_step_an_adapted_step_and_inference_agree_at_every_kernel_level() {
         // Two runs at one level give the same bits (no dependence on timing or threads).
         set_kernel_level(*level).expect("a supported level");
         let again = run_at_current_level(&model, &params);
-        assert!(same_bits(&again.prediction, &outputs.prediction), "{level:?}: rerun");
+        assert!(
+            same_bits(&again.prediction, &outputs.prediction),
+            "{level:?}: rerun"
+        );
         assert_eq!(again.losses, outputs.losses, "{level:?}: rerun");
         // Against the portable level: every product element is a sum of at most ~500 terms
         // (g_loc's weight gradient over a block's rows) in another order, which moves it by a
@@ -102,13 +105,27 @@ fn a_training_step_an_adapted_step_and_inference_agree_at_every_kernel_level() {
         // happen to agree to the bit; nothing here relies on that.)
         let what = format!("{level:?} against {reference_level:?}");
         let predicted = relative_difference(&reference.prediction, &outputs.prediction);
-        assert!(predicted < 1e-5, "{what}: predictions differ by {predicted}");
+        assert!(
+            predicted < 1e-5,
+            "{what}: predictions differ by {predicted}"
+        );
         for (k, (r, o)) in reference.losses.iter().zip(&outputs.losses).enumerate() {
-            assert!((r - o).abs() < 1e-5 * r.abs().max(1.0), "{what}: loss {k}: {r} vs {o}");
+            assert!(
+                (r - o).abs() < 1e-5 * r.abs().max(1.0),
+                "{what}: loss {k}: {r} vs {o}"
+            );
         }
-        for (i, (r, o)) in reference.gradients.iter().zip(&outputs.gradients).enumerate() {
+        for (i, (r, o)) in reference
+            .gradients
+            .iter()
+            .zip(&outputs.gradients)
+            .enumerate()
+        {
             let d = relative_difference(r, o);
-            assert!(d < 1e-4, "{what}: gradient {i} differs by {d} of its largest");
+            assert!(
+                d < 1e-4,
+                "{what}: gradient {i} differs by {d} of its largest"
+            );
         }
     }
     // The vector levels share their sum order: the same bits, not just close.
@@ -118,7 +135,10 @@ fn a_training_step_an_adapted_step_and_inference_agree_at_every_kernel_level() {
         .collect();
     for pair in vector.windows(2) {
         let ((a, x), (b, y)) = (pair[0], pair[1]);
-        assert!(same_bits(&x.prediction, &y.prediction), "{a:?} vs {b:?}: predictions");
+        assert!(
+            same_bits(&x.prediction, &y.prediction),
+            "{a:?} vs {b:?}: predictions"
+        );
         assert_eq!(x.losses, y.losses, "{a:?} vs {b:?}: losses");
         for (i, (g, h)) in x.gradients.iter().zip(&y.gradients).enumerate() {
             assert!(same_bits(g, h), "{a:?} vs {b:?}: gradient {i}");

@@ -46,12 +46,12 @@ pub unsafe fn gemm(
                 let rows = MR.min(m - m0);
                 let tile = Tile {
                     k: kc,
-                    a: a.add(m0 * rsa + k0 * csa),
+                    a: a.wrapping_add(m0 * rsa + k0 * csa),
                     rsa,
                     csa,
-                    b: b.add(k0 * rsb + n0),
+                    b: b.wrapping_add(k0 * rsb + n0),
                     rsb,
-                    c: c.add(m0 * n + n0),
+                    c: c.wrapping_add(m0 * n + n0),
                     ldc: n,
                     add,
                     mask,
@@ -108,13 +108,15 @@ unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize, cut_short: bool) {
 #[inline]
 unsafe fn load<const V: usize, const CUT: bool>(t: &Tile, at: *const f32, v: usize) -> __m256 {
     if CUT && v + 1 == V {
-        _mm256_maskload_ps(at.add(8 * v), t.mask)
+        _mm256_maskload_ps(at.wrapping_add(8 * v), t.mask)
     } else {
-        _mm256_loadu_ps(at.add(8 * v))
+        super::load_unaligned(at.wrapping_add(8 * v))
     }
 }
 
-/// R rows by V vectors of C, accumulated over t.k in registers, then stored once.
+/// R rows by V vectors of C, accumulated over t.k in registers, then stored once. Pointers move
+/// by `wrapping_add` and A is read through `_mm_load_ss`, not `add` and `*`: in the dev profile
+/// (tests, the quickstart) those carry precondition and alignment checks into the inner loop.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn kernel<const R: usize, const V: usize, const CUT: bool>(t: &Tile) {
@@ -127,16 +129,16 @@ unsafe fn kernel<const R: usize, const V: usize, const CUT: bool>(t: &Tile) {
             *slot = load::<V, CUT>(t, b, v);
         }
         for (i, acc_row) in acc.iter_mut().enumerate() {
-            let x = _mm256_broadcast_ss(&*a.add(i * t.rsa));
+            let x = _mm256_broadcastss_ps(_mm_load_ss(a.wrapping_add(i.wrapping_mul(t.rsa))));
             for (v, slot) in acc_row.iter_mut().enumerate() {
                 *slot = _mm256_fmadd_ps(x, row[v], *slot);
             }
         }
-        a = a.add(t.csa);
-        b = b.add(t.rsb);
+        a = a.wrapping_add(t.csa);
+        b = b.wrapping_add(t.rsb);
     }
     for (i, acc_row) in acc.iter().enumerate() {
-        let out = t.c.add(i * t.ldc);
+        let out = t.c.wrapping_add(i * t.ldc);
         for (v, value) in acc_row.iter().enumerate() {
             let value = if t.add {
                 _mm256_add_ps(*value, load::<V, CUT>(t, out, v))
@@ -144,9 +146,9 @@ unsafe fn kernel<const R: usize, const V: usize, const CUT: bool>(t: &Tile) {
                 *value
             };
             if CUT && v + 1 == V {
-                _mm256_maskstore_ps(out.add(8 * v), t.mask, value);
+                _mm256_maskstore_ps(out.wrapping_add(8 * v), t.mask, value);
             } else {
-                _mm256_storeu_ps(out.add(8 * v), value);
+                _mm256_storeu_ps(out.wrapping_add(8 * v), value);
             }
         }
     }

@@ -44,12 +44,12 @@ pub unsafe fn gemm(
                 let rows = MR.min(m - m0);
                 let tile = Tile {
                     k: kc,
-                    a: a.add(m0 * rsa + k0 * csa),
+                    a: a.wrapping_add(m0 * rsa + k0 * csa),
                     rsa,
                     csa,
-                    b: b.add(k0 * rsb + n0),
+                    b: b.wrapping_add(k0 * rsb + n0),
                     rsb,
-                    c: c.add(m0 * n + n0),
+                    c: c.wrapping_add(m0 * n + n0),
                     ldc: n,
                     add,
                     mask,
@@ -99,7 +99,9 @@ unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize) {
     }
 }
 
-/// R rows by V vectors of C, accumulated over t.k in registers, then stored once.
+/// R rows by V vectors of C, accumulated over t.k in registers, then stored once. Pointers move
+/// by `wrapping_add` and A is read through `_mm_load_ss`, not `add` and `*`: in the dev profile
+/// (tests, the quickstart) those carry precondition and alignment checks into the inner loop.
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn kernel<const R: usize, const V: usize>(t: &Tile) {
@@ -110,25 +112,25 @@ unsafe fn kernel<const R: usize, const V: usize>(t: &Tile) {
         let mut row = [_mm512_setzero_ps(); V];
         for (v, slot) in row.iter_mut().enumerate() {
             *slot = if v + 1 == V {
-                _mm512_maskz_loadu_ps(t.mask, b.add(16 * v))
+                _mm512_maskz_loadu_ps(t.mask, b.wrapping_add(16 * v))
             } else {
-                _mm512_loadu_ps(b.add(16 * v))
+                super::load_unaligned(b.wrapping_add(16 * v))
             };
         }
         for (i, acc_row) in acc.iter_mut().enumerate() {
-            let x = _mm512_set1_ps(*a.add(i * t.rsa));
+            let x = _mm512_broadcastss_ps(_mm_load_ss(a.wrapping_add(i.wrapping_mul(t.rsa))));
             for (v, slot) in acc_row.iter_mut().enumerate() {
                 *slot = _mm512_fmadd_ps(x, row[v], *slot);
             }
         }
-        a = a.add(t.csa);
-        b = b.add(t.rsb);
+        a = a.wrapping_add(t.csa);
+        b = b.wrapping_add(t.rsb);
     }
     for (i, acc_row) in acc.iter().enumerate() {
-        let out = t.c.add(i * t.ldc);
+        let out = t.c.wrapping_add(i * t.ldc);
         for (v, value) in acc_row.iter().enumerate() {
             let mask = if v + 1 == V { t.mask } else { 0xFFFF };
-            let at = out.add(16 * v);
+            let at = out.wrapping_add(16 * v);
             let value = if t.add {
                 _mm512_add_ps(*value, _mm512_maskz_loadu_ps(mask, at))
             } else {
