@@ -5,9 +5,11 @@
 //! the LSTM's recurrence: 16 x 128 by 128 x 512 per step), where matrixmultiply's packing of
 //! both operands on every call costs a share of small products. The product runs on a
 //! register-blocked kernel that reads A and B in place (A through any strides, B by rows),
-//! blocked over k so the B rows it streams stay in cache: 6 x 64 blocks of C on a CPU with
-//! AVX-512 (`avx512.rs`), 6 x 16 on one with AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD EPYC
-//! up to Zen 3). For layouts the kernels do not take (B by columns, fewer than 8 columns), and
+//! blocked over k so that the B rows it streams can stay in cache: 6 x 64 blocks of C on a CPU
+//! with AVX-512 (`avx512.rs`), 6 x 16 on one with AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD
+//! EPYC up to Zen 3). Where B's rows lie 512 B or more apart over many rows (the LSTM's input
+//! projection and weight gradient) they fall out of L1, and there matrixmultiply's packed
+//! panels are faster than the AVX2 kernel (0.55-0.8x). For layouts the kernels do not take (B by columns, fewer than 8 columns), and
 //! at [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with
 //! matrixmultiply at each level: `cargo run --release -p xslider-models --example gemm_speed`
 //! and docs/benchmarks.md.
