@@ -4,6 +4,7 @@
 //!
 //! Architecture invariant: this crate knows the format only: no physics, no stages, no store.
 
+mod fast_line;
 mod manifest;
 mod message;
 mod reader;

@@ -2,6 +2,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 
+use crate::fast_line::parse_line;
 use crate::message::{Envelope, Message, Topic};
 use crate::RecordingError;
 
@@ -99,50 +100,64 @@ fn read_lines(
             );
             continue;
         }
-        let outcome = match serde_json::from_slice::<Envelope>(text) {
-            Ok(envelope) => match Message::from_envelope(&envelope) {
-                Ok(message) => match non_finite(&message) {
-                    None => LineOutcome::Message {
-                        topic: envelope.topic,
-                        recv_ns: envelope.recv_ns,
-                        t_ns: envelope.t_ns,
-                        seq: envelope.seq,
-                        message,
-                    },
-                    Some(field) => LineOutcome::Rejected(LineError {
-                        line: line_no,
-                        kind: "non-finite",
-                        message: format!("non-finite value in `{field}`"),
-                    }),
-                },
-                Err(message) => LineOutcome::Rejected(LineError {
-                    line: line_no,
-                    kind: "invalid",
-                    message,
-                }),
+        let outcome = match parse_line(text) {
+            Some((envelope, message)) => LineOutcome::Message {
+                topic: envelope.topic,
+                recv_ns: envelope.recv_ns,
+                t_ns: envelope.t_ns,
+                seq: envelope.seq,
+                message,
             },
-            Err(e) if !complete && e.is_eof() => LineOutcome::Rejected(LineError {
-                line: line_no,
-                kind: "truncated",
-                message: "the last line ends mid-message (truncated file)".into(),
-            }),
-            Err(e) => {
-                let text = String::from_utf8_lossy(text);
-                // JSON has no NaN or Infinity; a logger that prints them breaks the line.
-                let kind =
-                    if text.contains("NaN") || text.contains("Infinity") || text.contains("inf") {
-                        "non-finite"
-                    } else {
-                        "malformed"
-                    };
-                LineOutcome::Rejected(LineError {
-                    line: line_no,
-                    kind,
-                    message: format!("column {}: {e}", e.column()),
-                })
-            }
+            None => parse_general(text, complete, line_no),
         };
         on_line(line_no, outcome);
+    }
+}
+
+/// Any line, through serde: what the shortcut does not take, and every error's wording.
+fn parse_general(text: &[u8], complete: bool, line_no: u64) -> LineOutcome {
+    match serde_json::from_slice::<Envelope>(text) {
+        Ok(envelope) => match Message::from_envelope(&envelope) {
+            Ok(message) => match non_finite(&message) {
+                None => LineOutcome::Message {
+                    topic: envelope.topic,
+                    recv_ns: envelope.recv_ns,
+                    t_ns: envelope.t_ns,
+                    seq: envelope.seq,
+                    message,
+                },
+                Some(field) => LineOutcome::Rejected(LineError {
+                    line: line_no,
+                    kind: "non-finite",
+                    message: format!("non-finite value in `{field}`"),
+                }),
+            },
+            Err(message) => LineOutcome::Rejected(LineError {
+                line: line_no,
+                kind: "invalid",
+                message,
+            }),
+        },
+        Err(e) if !complete && e.is_eof() => LineOutcome::Rejected(LineError {
+            line: line_no,
+            kind: "truncated",
+            message: "the last line ends mid-message (truncated file)".into(),
+        }),
+        Err(e) => {
+            let text = String::from_utf8_lossy(text);
+            // JSON has no NaN or Infinity; a logger that prints them breaks the line.
+            let kind = if text.contains("NaN") || text.contains("Infinity") || text.contains("inf")
+            {
+                "non-finite"
+            } else {
+                "malformed"
+            };
+            LineOutcome::Rejected(LineError {
+                line: line_no,
+                kind,
+                message: format!("column {}: {e}", e.column()),
+            })
+        }
     }
 }
 
