@@ -26,6 +26,8 @@ pub struct SequenceQuality {
 #[derive(Clone, Debug, Default)]
 pub struct SequenceCount {
     runs: Vec<Vec<u64>>,
+    /// The highest number of the last run so far, so that a message costs no scan of its run.
+    last_run_highest: u64,
     unsequenced: u64,
 }
 
@@ -35,17 +37,13 @@ impl SequenceCount {
             self.unsequenced += 1;
             return;
         };
-        let restarted = match self.runs.last() {
-            None => true,
-            Some(run) => {
-                let highest = run.iter().copied().max().unwrap_or(0);
-                seq + REORDER_WINDOW < highest
-            }
-        };
+        let restarted = self.runs.is_empty() || seq + REORDER_WINDOW < self.last_run_highest;
         if restarted {
             self.runs.push(Vec::new());
+            self.last_run_highest = 0;
         }
         self.runs.last_mut().expect("a run exists").push(seq);
+        self.last_run_highest = self.last_run_highest.max(seq);
     }
 
     /// None where no message had a sequence number (a source that sends none).
