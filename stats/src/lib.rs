@@ -8,6 +8,6 @@ mod quantile;
 mod rank;
 mod seeds;
 
-pub use quantile::{interpolate_quantile, quantile_sorted};
+pub use quantile::{interpolate_quantile, quantile_sorted, quantile_unsorted};
 pub use rank::{average_ranks, spearman};
 pub use seeds::{student_t_975, SeedStatistics};
