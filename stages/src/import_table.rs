@@ -555,7 +555,7 @@ impl Stage for ImportTable {
             slam,
             report,
         };
-        write_ingested(ctx, &session)
+        write_ingested(ctx, session)
     }
 }
 

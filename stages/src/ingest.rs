@@ -18,6 +18,7 @@ use xslider_recording::{
 
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
 use crate::sync::wrap_angle;
+use crate::table::write_table;
 use crate::StagesError;
 
 pub struct Ingest;
@@ -158,10 +159,6 @@ pub fn locate_session(input: &InputArtifacts) -> Result<(PathBuf, PathBuf), Stag
     Ok((session, manifest))
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    crate::describe::quantile_sorted(sorted, q)
-}
-
 /// Sorts a stream by device time, drops duplicate time stamps (keeping the first arrival), and
 /// fills in the topic's quality figures.
 pub(crate) fn clean_stream(
@@ -201,9 +198,8 @@ pub(crate) fn clean_stream(
         .zip(&stream.recv_ns)
         .map(|(t, r)| (r - t) as f64 / 1e6)
         .collect();
-    latencies.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    quality.latency_p50_ms = percentile(&latencies, 0.5);
-    quality.latency_p99_ms = percentile(&latencies, 0.99);
+    quality.latency_p50_ms = xslider_stats::quantile_unsorted(&mut latencies, 0.5);
+    quality.latency_p99_ms = xslider_stats::quantile_unsorted(&mut latencies, 0.99);
     for w in stream.t_ns.windows(2) {
         let dt = (w[1] - w[0]) as f64 / 1e9;
         if dt > jump_s {
@@ -265,8 +261,9 @@ pub fn ingest_session(
         source_file: crate::table::file_name(session),
         ..Default::default()
     };
-    let mut counts: BTreeMap<Topic, u64> = BTreeMap::new();
-    let mut sequences: BTreeMap<Topic, SequenceCount> = BTreeMap::new();
+    // Per topic, indexed by its place in `Topic::ALL`: a map lookup per line showed in profiles.
+    let mut counts = [0u64; Topic::ALL.len()];
+    let mut sequences: [SequenceCount; Topic::ALL.len()] = Default::default();
     let mut slider_index = None;
     let lines = read_session(session, |_, outcome| match outcome {
         LineOutcome::Rejected(e) => {
@@ -285,8 +282,8 @@ pub fn ingest_session(
             seq,
             message,
         } => {
-            *counts.entry(topic).or_default() += 1;
-            sequences.entry(topic).or_default().observe(seq);
+            counts[topic as usize] += 1;
+            sequences[topic as usize].observe(seq);
             match (topic, message) {
                 (Topic::Imu1 | Topic::Imu2, Message::Imu { acc, gyr, mag }) => {
                     let m = mag.map(|m| axes(m, mag_si)).unwrap_or([f64::NAN; 3]);
@@ -321,7 +318,7 @@ pub fn ingest_session(
         message: e.to_string(),
     })?;
     report.lines = lines;
-    if counts.is_empty() {
+    if counts.iter().all(|c| *c == 0) {
         return Err(StagesError::BadFile {
             path: session.to_path_buf(),
             message: format!(
@@ -331,7 +328,7 @@ pub fn ingest_session(
         });
     }
     for topic in Topic::ALL {
-        if counts.get(&topic).copied().unwrap_or(0) == 0 {
+        if counts[topic as usize] == 0 {
             if required.iter().any(|r| r == topic.name()) {
                 return Err(StagesError::BadFile {
                     path: session.to_path_buf(),
@@ -372,15 +369,13 @@ pub fn ingest_session(
     report.topics.insert(
         "slider".into(),
         TopicQuality {
-            messages: counts.get(&Topic::Slider).copied().unwrap_or(0),
+            messages: counts[Topic::Slider as usize],
             ..Default::default()
         },
     );
     for topic in Topic::ALL {
-        if let (Some(quality), Some(count)) =
-            (report.topics.get_mut(topic.name()), sequences.get(&topic))
-        {
-            quality.sequence = count.quality();
+        if let Some(quality) = report.topics.get_mut(topic.name()) {
+            quality.sequence = sequences[topic as usize].quality();
         }
     }
     report.source_conventions = conventions;
@@ -395,34 +390,43 @@ pub fn ingest_session(
 }
 
 /// Writes the stream tables and the report as the outputs every importer shares.
+/// The streams are handed over, so that each becomes its table without a copy and is freed
+/// once written.
 pub fn write_ingested(
     ctx: &mut StageContext<'_>,
-    session: &IngestedSession,
+    session: IngestedSession,
 ) -> Result<(), StageError> {
+    let IngestedSession {
+        manifest,
+        imu: [imu1, imu2],
+        fusion: [fusion1, fusion2],
+        slam,
+        report,
+    } = session;
     for (name, stream) in [
-        ("imu1", &session.imu[0]),
-        ("imu2", &session.imu[1]),
-        ("fusion1", &session.fusion[0]),
-        ("fusion2", &session.fusion[1]),
-        ("slam", &session.slam),
+        ("imu1", imu1),
+        ("imu2", imu2),
+        ("fusion1", fusion1),
+        ("fusion2", fusion2),
+        ("slam", slam),
     ] {
         let path = ctx.create_output(name);
-        stream.write(&path)?;
+        write_table(&path, &stream.into_batch()?)?;
     }
     let path = ctx.create_output("manifest");
     std::fs::write(
         &path,
-        serde_json::to_vec_pretty(&session.manifest).expect("manifests serialise"),
+        serde_json::to_vec_pretty(&manifest).expect("manifests serialise"),
     )?;
     let path = ctx.create_output("report");
     std::fs::write(
         &path,
-        serde_json::to_vec_pretty(&session.report).expect("reports serialise"),
+        serde_json::to_vec_pretty(&report).expect("reports serialise"),
     )?;
-    let rejected: u64 = session.report.rejected_lines.values().sum();
-    ctx.metric("lines", session.report.lines as f64);
+    let rejected: u64 = report.rejected_lines.values().sum();
+    ctx.metric("lines", report.lines as f64);
     ctx.metric("rejected_lines", rejected as f64);
-    for (topic, q) in &session.report.topics {
+    for (topic, q) in &report.topics {
         ctx.metric(&format!("{topic}.kept"), q.kept as f64);
         ctx.metric(&format!("{topic}.gaps"), q.gaps as f64);
         ctx.metric(
@@ -514,6 +518,6 @@ impl Stage for Ingest {
             "ingested {}",
             session.display()
         );
-        write_ingested(ctx, &ingested)
+        write_ingested(ctx, ingested)
     }
 }

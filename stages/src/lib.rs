@@ -35,7 +35,7 @@ pub use label::{
     translate_labels, POLAR_MIN_STEP_M,
 };
 pub use streams::Stream;
-pub use sync::synchronise;
+pub use sync::{synchronise, synchronise_to_file};
 
 pub use error::StagesError;
 pub use rng::SplitMix64;

@@ -20,7 +20,7 @@ use xslider_pipeline::{
 use xslider_store::hash_bytes;
 
 use crate::label::{int_column, valid_column};
-use crate::table::{numeric_column, read_table, read_table_columns, table_columns, write_table};
+use crate::table::{numeric_column, read_table_columns, table_columns, write_table};
 use crate::StagesError;
 
 pub struct Segmentation;
@@ -262,7 +262,20 @@ impl Stage for Segmentation {
             .as_str()
             .unwrap_or("session")
             .to_owned();
-        let labels = read_table(ctx.single_input("labels")?.path("labels")?)?;
+        // Only the chosen IMU's labels: the other's would be decoded for nothing.
+        let mut label_names = vec![
+            "t_ns".to_owned(),
+            "valid".to_owned(),
+            "heading_rad".to_owned(),
+        ];
+        label_names.extend(
+            LABEL_COLUMNS
+                .iter()
+                .chain(&["x_m", "y_m"])
+                .map(|name| format!("{imu}_{name}")),
+        );
+        let label_names: Vec<&str> = label_names.iter().map(String::as_str).collect();
+        let labels = read_table_columns(ctx.single_input("labels")?.path("labels")?, &label_names)?;
         let t = int_column(&synced, "t_ns")?;
         if int_column(&labels, "t_ns")? != t {
             return Err(StageError::bad_input(

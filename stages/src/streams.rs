@@ -10,11 +10,11 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int64Array};
+use arrow::array::{ArrayRef, Int64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 
-use crate::table::{int64_column, numeric_column, read_table, write_table};
+use crate::table::{int64_column, nan_as_null, numeric_column, read_table, write_table};
 use crate::StagesError;
 
 /// A stream in memory: time columns and named float channels (NaN = null).
@@ -69,62 +69,54 @@ impl Stream {
             .position(|n| *n == name)
             .map(|i| self.channels[i].as_slice())
     }
-    /// Reorders samples by device time (stable: equal stamps keep their arrival order).
+    /// Reorders samples by device time (stable: equal stamps keep their arrival order). Sessions
+    /// arrive nearly sorted, so the columns are only gathered when some sample is out of place.
     pub fn sort_by_time(&mut self) {
+        if self.t_ns.windows(2).all(|w| w[0] <= w[1]) {
+            return;
+        }
         let mut order: Vec<usize> = (0..self.len()).collect();
         order.sort_by_key(|&i| self.t_ns[i]);
-        self.t_ns = order.iter().map(|&i| self.t_ns[i]).collect();
-        self.recv_ns = order.iter().map(|&i| self.recv_ns[i]).collect();
+        let gather_i64 = |v: &[i64]| order.iter().map(|&i| v[i]).collect::<Vec<_>>();
+        self.t_ns = gather_i64(&self.t_ns);
+        self.recv_ns = gather_i64(&self.recv_ns);
         for channel in &mut self.channels {
             *channel = order.iter().map(|&i| channel[i]).collect();
         }
     }
     /// Keeps the samples where `keep` is true.
     pub fn retain(&mut self, keep: &[bool]) {
-        let filter = |v: &mut Vec<f64>| {
-            *v = v
-                .iter()
-                .zip(keep)
-                .filter(|(_, k)| **k)
-                .map(|(x, _)| *x)
-                .collect()
-        };
-        self.t_ns = self
-            .t_ns
-            .iter()
-            .zip(keep)
-            .filter(|(_, k)| **k)
-            .map(|(x, _)| *x)
-            .collect();
-        self.recv_ns = self
-            .recv_ns
-            .iter()
-            .zip(keep)
-            .filter(|(_, k)| **k)
-            .map(|(x, _)| *x)
-            .collect();
+        if keep.iter().all(|k| *k) {
+            return;
+        }
+        fn filter<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut flags = keep.iter();
+            v.retain(|_| *flags.next().expect("one flag per sample"));
+        }
+        filter(&mut self.t_ns, keep);
+        filter(&mut self.recv_ns, keep);
         for channel in &mut self.channels {
-            filter(channel);
+            filter(channel, keep);
         }
     }
 
     pub fn to_batch(&self) -> Result<RecordBatch, StagesError> {
+        self.clone().into_batch()
+    }
+
+    /// The table, taking the columns over instead of copying them.
+    pub fn into_batch(self) -> Result<RecordBatch, StagesError> {
         let mut fields = vec![
             Field::new("t_ns", DataType::Int64, false),
             Field::new("recv_ns", DataType::Int64, false),
         ];
         let mut columns: Vec<ArrayRef> = vec![
-            Arc::new(Int64Array::from(self.t_ns.clone())),
-            Arc::new(Int64Array::from(self.recv_ns.clone())),
+            Arc::new(Int64Array::from(self.t_ns)),
+            Arc::new(Int64Array::from(self.recv_ns)),
         ];
-        for (name, values) in self.names.iter().zip(&self.channels) {
+        for (name, values) in self.names.iter().zip(self.channels) {
             fields.push(Field::new(*name, DataType::Float64, true));
-            columns.push(Arc::new(
-                values
-                    .iter()
-                    .map(|v| (!v.is_nan()).then_some(*v))
-                    .collect::<Float64Array>(),
-            ));
+            columns.push(nan_as_null(values));
         }
         Ok(RecordBatch::try_new(
             Arc::new(Schema::new(fields)),

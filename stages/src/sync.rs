@@ -17,7 +17,7 @@ use xslider_recording::Offset2;
 
 use crate::label::anchor_to_com;
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
-use crate::table::{nullable_f64, write_table};
+use crate::table::nullable_f64;
 use crate::StagesError;
 
 pub struct Sync;
@@ -50,45 +50,82 @@ pub fn unwrap_angles(angles: &[f64]) -> Vec<f64> {
 /// Linear interpolation of `values` (at sorted `times`) onto `grid`. A grid point outside the
 /// source's span, or between two samples further apart than `max_gap_ns`, or next to a NaN, is
 /// NaN and `false` in the mask.
-pub fn interpolate(
+#[cfg(test)]
+fn interpolate(
     times: &[i64],
     values: &[f64],
     grid: &[i64],
     max_gap_ns: i64,
 ) -> (Vec<f64>, Vec<bool>) {
-    let mut out = Vec::with_capacity(grid.len());
-    let mut valid = Vec::with_capacity(grid.len());
-    let mut j = 0;
-    for &t in grid {
-        while j + 1 < times.len() && times[j + 1] < t {
-            j += 1;
-        }
-        let ok = j + 1 < times.len()
-            && times[j] <= t
-            && t <= times[j + 1]
-            && times[j + 1] - times[j] <= max_gap_ns;
-        if !ok {
-            // An exact hit on the last sample is still inside the span.
-            if times.last() == Some(&t) {
-                out.push(values[times.len() - 1]);
-                valid.push(values[times.len() - 1].is_finite());
-            } else {
-                out.push(f64::NAN);
-                valid.push(false);
+    Brackets::from(times, grid, max_gap_ns, &mut 0).apply(values)
+}
+
+/// Where each grid point falls among a stream's samples, found once for all its channels.
+struct Brackets {
+    points: Vec<Bracket>,
+}
+
+#[derive(Clone, Copy)]
+enum Bracket {
+    /// Between samples `j` and `j + 1`, at fraction `w` of the way.
+    Between {
+        j: usize,
+        w: f64,
+    },
+    /// Exactly on the stream's last sample, which is still inside its span.
+    Last,
+    Outside,
+}
+
+impl Brackets {
+    /// The brackets of a piece of the grid, the search going on from `cursor` (where the
+    /// previous piece left it).
+    fn from(times: &[i64], grid: &[i64], max_gap_ns: i64, cursor: &mut usize) -> Brackets {
+        let mut points = Vec::with_capacity(grid.len());
+        let mut j = *cursor;
+        for &t in grid {
+            while j + 1 < times.len() && times[j + 1] < t {
+                j += 1;
             }
-            continue;
+            let ok = j + 1 < times.len()
+                && times[j] <= t
+                && t <= times[j + 1]
+                && times[j + 1] - times[j] <= max_gap_ns;
+            if !ok {
+                points.push(if times.last() == Some(&t) {
+                    Bracket::Last
+                } else {
+                    Bracket::Outside
+                });
+                continue;
+            }
+            let span = (times[j + 1] - times[j]) as f64;
+            let w = if span > 0.0 {
+                (t - times[j]) as f64 / span
+            } else {
+                0.0
+            };
+            points.push(Bracket::Between { j, w });
         }
-        let span = (times[j + 1] - times[j]) as f64;
-        let w = if span > 0.0 {
-            (t - times[j]) as f64 / span
-        } else {
-            0.0
-        };
-        let v = values[j] + (values[j + 1] - values[j]) * w;
-        out.push(v);
-        valid.push(v.is_finite());
+        *cursor = j;
+        Brackets { points }
     }
-    (out, valid)
+
+    /// One channel on the grid, and where it holds a value.
+    fn apply(&self, values: &[f64]) -> (Vec<f64>, Vec<bool>) {
+        let mut out = Vec::with_capacity(self.points.len());
+        let mut valid = Vec::with_capacity(self.points.len());
+        for point in &self.points {
+            let v = match *point {
+                Bracket::Between { j, w } => values[j] + (values[j + 1] - values[j]) * w,
+                Bracket::Last => values[values.len() - 1],
+                Bracket::Outside => f64::NAN,
+            };
+            out.push(v);
+            valid.push(v.is_finite());
+        }
+        (out, valid)
+    }
 }
 
 /// Clears `valid` where `ok` is false and returns how many samples this newly masked, so that
@@ -140,8 +177,7 @@ fn rms_p95(mut r: Vec<f64>) -> (f64, f64) {
         return (0.0, 0.0);
     }
     let rms = (r.iter().map(|e| e * e).sum::<f64>() / r.len() as f64).sqrt();
-    r.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    (rms, crate::describe::quantile_sorted(&r, 0.95))
+    (rms, xslider_stats::quantile_unsorted(&mut r, 0.95))
 }
 
 pub struct Synced {
@@ -149,6 +185,11 @@ pub struct Synced {
     pub report: SyncReport,
 }
 
+/// Rows per piece of the synced table: a multiple of 1,024, so that writing it piece by piece
+/// gives the bytes of writing it whole (`xslider_store::table::ParquetSink`).
+const PIECE_ROWS: usize = 64 * 1024;
+
+/// The synced table in memory (the data bench and tests; the stage writes it in pieces).
 pub fn synchronise(
     imus: &[(&str, &Stream)],
     fusions: &[(&str, &Stream)],
@@ -158,6 +199,100 @@ pub fn synchronise(
     imu_gap_s: f64,
     slam_gap_s: f64,
 ) -> Result<Synced, StagesError> {
+    let gaps = Gaps::new(imu_gap_s, slam_gap_s);
+    let plan = SyncPlan::new(imus, fusions, slam, slam_anchor, rate_hz, gaps, PIECE_ROWS)?;
+    let pieces = (0..plan.pieces())
+        .map(|p| plan.piece(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let batch = arrow::compute::concat_batches(&plan.schema, &pieces)?;
+    Ok(Synced {
+        batch,
+        report: plan.report,
+    })
+}
+
+/// The synced table written to `path` piece by piece: only the streams, one piece and the
+/// Parquet writer's current row group are in memory at once.
+#[allow(clippy::too_many_arguments)]
+pub fn synchronise_to_file(
+    path: &std::path::Path,
+    imus: &[(&str, &Stream)],
+    fusions: &[(&str, &Stream)],
+    slam: &Stream,
+    slam_anchor: Offset2,
+    rate_hz: f64,
+    imu_gap_s: f64,
+    slam_gap_s: f64,
+) -> Result<SyncReport, StagesError> {
+    let gaps = Gaps::new(imu_gap_s, slam_gap_s);
+    let plan = SyncPlan::new(imus, fusions, slam, slam_anchor, rate_hz, gaps, PIECE_ROWS)?;
+    write_pieces(path, plan)
+}
+
+fn write_pieces(path: &std::path::Path, plan: SyncPlan<'_>) -> Result<SyncReport, StagesError> {
+    let mut sink = xslider_store::table::ParquetSink::create(path, plan.schema.clone())?;
+    for p in 0..plan.pieces() {
+        sink.write(&plan.piece(p)?)?;
+    }
+    sink.finish()?;
+    Ok(plan.report)
+}
+
+#[derive(Clone, Copy)]
+struct Gaps {
+    imu_ns: i64,
+    slam_ns: i64,
+}
+
+impl Gaps {
+    fn new(imu_gap_s: f64, slam_gap_s: f64) -> Gaps {
+        Gaps {
+            imu_ns: (imu_gap_s * 1e9) as i64,
+            slam_ns: (slam_gap_s * 1e9) as i64,
+        }
+    }
+}
+
+/// What a source stream contributes to the table: its time stamps, the gap it is not
+/// interpolated across, its channels (values on its own time line) and how each becomes a column.
+struct Source<'a> {
+    times: &'a [i64],
+    max_gap_ns: i64,
+    channels: Vec<SourceChannel<'a>>,
+    /// The SLAM pose: its three channels (turning point and heading) become the anchor's pose.
+    is_pose: bool,
+}
+
+struct SourceChannel<'a> {
+    values: std::borrow::Cow<'a, [f64]>,
+    /// Whether a grid point without a value here is masked for the whole row.
+    masks: bool,
+    /// Whether the column is the interpolated (unwrapped) angle wrapped back.
+    wrapped: bool,
+}
+
+/// Everything the table's pieces need: the grid, the mask over all of it, and the sources with
+/// where each piece starts among their samples.
+struct SyncPlan<'a> {
+    grid: Vec<i64>,
+    valid: Vec<bool>,
+    sources: Vec<Source<'a>>,
+    /// Per source, the bracket search's position at the start of each piece.
+    piece_starts: Vec<Vec<usize>>,
+    piece_rows: usize,
+    slam_anchor: Offset2,
+    schema: Arc<Schema>,
+    report: SyncReport,
+}
+
+/// The time line, from the latest first sample to the earliest last sample of the streams, and
+/// that last sample.
+fn time_line(
+    imus: &[(&str, &Stream)],
+    fusions: &[(&str, &Stream)],
+    slam: &Stream,
+    rate_hz: f64,
+) -> Result<(Vec<i64>, i64), StagesError> {
     let present: Vec<&(&str, &Stream)> = imus.iter().filter(|(_, s)| !s.is_empty()).collect();
     if present.is_empty() || slam.is_empty() {
         return Err(StagesError::BadColumn {
@@ -187,70 +322,74 @@ pub fn synchronise(
     }
     let step_ns = 1e9 / rate_hz;
     let n = ((end - start) as f64 / step_ns).floor() as usize + 1;
-    let grid: Vec<i64> = (0..n)
+    let grid = (0..n)
         .map(|k| start + (k as f64 * step_ns).round() as i64)
         .collect();
-    let mut report = SyncReport {
-        rate_hz,
-        samples: n as u64,
-        start_ns: start,
-        end_ns: end,
-        ..Default::default()
-    };
-    let mut valid = vec![true; n];
-    let mut fields = vec![Field::new("t_ns", DataType::Int64, false)];
-    let mut columns: Vec<ArrayRef> = vec![Arc::new(Int64Array::from(grid.clone()))];
-    let imu_gap = (imu_gap_s * 1e9) as i64;
-    let add =
-        |name: String, values: Vec<f64>, fields: &mut Vec<Field>, columns: &mut Vec<ArrayRef>| {
-            fields.push(Field::new(name, DataType::Float64, true));
-            columns.push(nullable_f64(values));
-        };
+    Ok((grid, end))
+}
+
+/// The sources in column order, with the column names, and the residuals they are judged by.
+fn sources<'a>(
+    imus: &[(&'a str, &'a Stream)],
+    fusions: &[(&'a str, &'a Stream)],
+    slam: &'a Stream,
+    slam_anchor: Offset2,
+    gaps: Gaps,
+    report: &mut SyncReport,
+) -> (Vec<Source<'a>>, Vec<String>) {
+    use std::borrow::Cow;
+    let (mut sources, mut names) = (Vec::new(), Vec::new());
     for (name, stream) in imus {
-        let mut masked = 0u64;
+        let mut channels = Vec::new();
         for (channel, values) in IMU_CHANNELS.iter().zip(&stream.channels) {
-            let (resampled, ok) = interpolate(&stream.t_ns, values, &grid, imu_gap);
             // The magnetometer may be absent (all NaN): it never masks a sample.
-            if !channel.starts_with("mag") && !stream.is_empty() {
-                masked += mask_into(&mut valid, &ok);
-                if *channel == "acc_x" || *channel == "gyr_z" {
-                    report.residuals.insert(
-                        format!("{name}.{channel}"),
-                        rms_p95(residuals(&stream.t_ns, values, imu_gap)),
-                    );
-                }
+            let masks = !channel.starts_with("mag") && !stream.is_empty();
+            if masks && (*channel == "acc_x" || *channel == "gyr_z") {
+                report.residuals.insert(
+                    format!("{name}.{channel}"),
+                    rms_p95(residuals(&stream.t_ns, values, gaps.imu_ns)),
+                );
             }
-            add(
-                format!("{name}_{channel}"),
-                resampled,
-                &mut fields,
-                &mut columns,
-            );
+            names.push(format!("{name}_{channel}"));
+            channels.push(SourceChannel {
+                values: Cow::Borrowed(values),
+                masks,
+                wrapped: false,
+            });
         }
-        report.masked_by_stream.insert(name.to_string(), masked);
+        sources.push(Source {
+            times: &stream.t_ns,
+            max_gap_ns: gaps.imu_ns,
+            channels,
+            is_pose: false,
+        });
     }
     for (name, stream) in fusions {
-        let mut masked = 0u64;
+        let mut channels = Vec::new();
         for (channel, values) in FUSION_CHANNELS.iter().zip(&stream.channels) {
-            let resampled = if *channel == "heading_rad" {
-                let (v, ok) = interpolate(&stream.t_ns, &unwrap_angles(values), &grid, imu_gap * 5);
-                // The heading is the one channel every fusion source has: it alone masks.
-                masked += mask_into(&mut valid, &ok);
-                v.into_iter().map(wrap_angle).collect()
+            names.push(format!("{name}_{channel}"));
+            // The heading is the one channel every fusion source has: it alone masks.
+            channels.push(if *channel == "heading_rad" {
+                SourceChannel {
+                    values: Cow::Owned(unwrap_angles(values)),
+                    masks: true,
+                    wrapped: true,
+                }
             } else {
-                interpolate(&stream.t_ns, values, &grid, imu_gap * 5).0
-            };
-            add(
-                format!("{name}_{channel}"),
-                resampled,
-                &mut fields,
-                &mut columns,
-            );
+                SourceChannel {
+                    values: Cow::Borrowed(values),
+                    masks: false,
+                    wrapped: false,
+                }
+            });
         }
-        report.masked_by_stream.insert(name.to_string(), masked);
+        sources.push(Source {
+            times: &stream.t_ns,
+            max_gap_ns: gaps.imu_ns * 5,
+            channels,
+            is_pose: false,
+        });
     }
-    let slam_gap = (slam_gap_s * 1e9) as i64;
-    let mut masked = 0u64;
     // The position is interpolated at the point the robot turns about: in a turn in place it
     // stands still while the anchor ahead of it moves on an arc whose chord linear interpolation
     // would cut (2.4 mm at 2 rad/s for a 12 cm anchor).
@@ -265,37 +404,150 @@ pub fn synchronise(
             )
         })
         .unzip();
-    let mut interpolated = Vec::new();
-    for (channel, source) in SLAM_CHANNELS.iter().zip([&centre_x, &centre_y, &heading]) {
-        let (resampled, ok) = interpolate(&slam.t_ns, source, &grid, slam_gap);
+    let mut channels = Vec::new();
+    for (channel, values) in SLAM_CHANNELS.iter().zip([centre_x, centre_y, heading]) {
         report.residuals.insert(
             format!("slam.{channel}"),
-            rms_p95(residuals(&slam.t_ns, source, slam_gap)),
+            rms_p95(residuals(&slam.t_ns, &values, gaps.slam_ns)),
         );
-        masked += mask_into(&mut valid, &ok);
-        interpolated.push(resampled);
+        names.push(format!("slam_{channel}"));
+        channels.push(SourceChannel {
+            values: Cow::Owned(values),
+            masks: true,
+            wrapped: false,
+        });
     }
-    let (mut anchor_x, mut anchor_y) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    for ((x, y), h) in interpolated[0]
-        .iter()
-        .zip(&interpolated[1])
-        .zip(&interpolated[2])
-    {
-        let (s, c) = h.sin_cos();
-        anchor_x.push(x + c * slam_anchor.x_m - s * slam_anchor.y_m);
-        anchor_y.push(y + s * slam_anchor.x_m + c * slam_anchor.y_m);
+    sources.push(Source {
+        times: &slam.t_ns,
+        max_gap_ns: gaps.slam_ns,
+        channels,
+        is_pose: true,
+    });
+    (sources, names)
+}
+
+impl<'a> SyncPlan<'a> {
+    fn new(
+        imus: &[(&'a str, &'a Stream)],
+        fusions: &[(&'a str, &'a Stream)],
+        slam: &'a Stream,
+        slam_anchor: Offset2,
+        rate_hz: f64,
+        gaps: Gaps,
+        piece_rows: usize,
+    ) -> Result<SyncPlan<'a>, StagesError> {
+        let (grid, end_ns) = time_line(imus, fusions, slam, rate_hz)?;
+        let n = grid.len();
+        let mut report = SyncReport {
+            rate_hz,
+            samples: n as u64,
+            start_ns: grid[0],
+            end_ns,
+            ..Default::default()
+        };
+        let (sources, names) = sources(imus, fusions, slam, slam_anchor, gaps, &mut report);
+        let stream_names = imus.iter().chain(fusions).map(|(name, _)| name.to_string());
+        let stream_names: Vec<String> = stream_names.chain(["slam".to_owned()]).collect();
+        // Each stream is charged only for what it alone masks first, in column order; a grid
+        // point's charge does not depend on the others', so going piece by piece is the same.
+        let mut valid = vec![true; n];
+        let mut masked = vec![0u64; sources.len()];
+        let mut piece_starts = vec![Vec::new(); sources.len()];
+        for (s, source) in sources.iter().enumerate() {
+            let mut cursor = 0;
+            for start in (0..n).step_by(piece_rows) {
+                piece_starts[s].push(cursor);
+                let end = (start + piece_rows).min(n);
+                let brackets = Brackets::from(
+                    source.times,
+                    &grid[start..end],
+                    source.max_gap_ns,
+                    &mut cursor,
+                );
+                for channel in source.channels.iter().filter(|c| c.masks) {
+                    let (_, ok) = brackets.apply(&channel.values);
+                    masked[s] += mask_into(&mut valid[start..end], &ok);
+                }
+            }
+        }
+        for (name, count) in stream_names.iter().zip(&masked) {
+            report.masked_by_stream.insert(name.clone(), *count);
+        }
+        report.valid_samples = valid.iter().filter(|v| **v).count() as u64;
+        report.masked_samples = report.samples - report.valid_samples;
+        let mut fields = vec![
+            Field::new("t_ns", DataType::Int64, false),
+            Field::new("valid", DataType::Boolean, false),
+        ];
+        fields.extend(
+            names
+                .into_iter()
+                .map(|name| Field::new(name, DataType::Float64, true)),
+        );
+        Ok(SyncPlan {
+            grid,
+            valid,
+            sources,
+            piece_starts,
+            piece_rows,
+            slam_anchor,
+            schema: Arc::new(Schema::new(fields)),
+            report,
+        })
     }
-    let wrapped = interpolated[2].iter().map(|&h| wrap_angle(h)).collect();
-    for (channel, values) in SLAM_CHANNELS.iter().zip([anchor_x, anchor_y, wrapped]) {
-        add(format!("slam_{channel}"), values, &mut fields, &mut columns);
+
+    fn pieces(&self) -> usize {
+        self.grid.len().div_ceil(self.piece_rows)
     }
-    report.masked_by_stream.insert("slam".into(), masked);
-    report.valid_samples = valid.iter().filter(|v| **v).count() as u64;
-    report.masked_samples = report.samples - report.valid_samples;
-    fields.insert(1, Field::new("valid", DataType::Boolean, false));
-    columns.insert(1, Arc::new(BooleanArray::from(valid)));
-    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)?;
-    Ok(Synced { batch, report })
+
+    /// Rows `p * piece_rows ..` of the table.
+    fn piece(&self, p: usize) -> Result<RecordBatch, StagesError> {
+        let start = p * self.piece_rows;
+        let end = (start + self.piece_rows).min(self.grid.len());
+        let mut columns: Vec<ArrayRef> = vec![
+            Arc::new(Int64Array::from(self.grid[start..end].to_vec())),
+            Arc::new(BooleanArray::from(self.valid[start..end].to_vec())),
+        ];
+        for (s, source) in self.sources.iter().enumerate() {
+            let mut cursor = self.piece_starts[s][p];
+            let brackets = Brackets::from(
+                source.times,
+                &self.grid[start..end],
+                source.max_gap_ns,
+                &mut cursor,
+            );
+            let mut resampled: Vec<Vec<f64>> = source
+                .channels
+                .iter()
+                .map(|c| brackets.apply(&c.values).0)
+                .collect();
+            for (values, channel) in resampled.iter_mut().zip(&source.channels) {
+                if channel.wrapped {
+                    values.iter_mut().for_each(|v| *v = wrap_angle(*v));
+                }
+            }
+            if source.is_pose {
+                resampled = self.anchor_pose(resampled);
+            }
+            columns.extend(resampled.into_iter().map(nullable_f64));
+        }
+        Ok(RecordBatch::try_new(self.schema.clone(), columns)?)
+    }
+
+    /// The anchor's pose from the interpolated turning point and (unwrapped) heading.
+    fn anchor_pose(&self, pose: Vec<Vec<f64>>) -> Vec<Vec<f64>> {
+        let [x, y, h]: [Vec<f64>; 3] = pose.try_into().expect("x, y, heading");
+        let anchor = self.slam_anchor;
+        let (mut anchor_x, mut anchor_y) =
+            (Vec::with_capacity(x.len()), Vec::with_capacity(x.len()));
+        for ((x, y), h) in x.iter().zip(&y).zip(&h) {
+            let (s, c) = h.sin_cos();
+            anchor_x.push(x + c * anchor.x_m - s * anchor.y_m);
+            anchor_y.push(y + s * anchor.x_m + c * anchor.y_m);
+        }
+        let wrapped = h.iter().map(|&h| wrap_angle(h)).collect();
+        vec![anchor_x, anchor_y, wrapped]
+    }
 }
 
 impl Stage for Sync {
@@ -371,7 +623,9 @@ impl Stage for Sync {
                 fusions.push((name, f));
             }
         }
-        let synced = synchronise(
+        let path = ctx.create_output("synced");
+        let report = synchronise_to_file(
+            &path,
             &imus,
             &fusions,
             &slam,
@@ -380,22 +634,20 @@ impl Stage for Sync {
             ctx.float("imu_max_gap_s")?,
             ctx.float("slam_max_gap_s")?,
         )?;
-        ctx.metric("samples", synced.report.samples as f64);
+        ctx.metric("samples", report.samples as f64);
         ctx.metric(
             "masked_fraction",
-            synced.report.masked_samples as f64 / synced.report.samples.max(1) as f64,
+            report.masked_samples as f64 / report.samples.max(1) as f64,
         );
-        if let Some((rms, _)) = synced.report.residuals.get("slam.x_m") {
+        if let Some((rms, _)) = report.residuals.get("slam.x_m") {
             ctx.metric("slam_x_residual_rms_m", *rms);
         }
-        let path = ctx.create_output("synced");
-        write_table(&path, &synced.batch)?;
         let path = ctx.create_output("manifest");
         std::fs::write(&path, manifest)?;
         let path = ctx.create_output("report");
         std::fs::write(
             &path,
-            serde_json::to_vec_pretty(&synced.report).expect("reports serialise"),
+            serde_json::to_vec_pretty(&report).expect("reports serialise"),
         )?;
         Ok(())
     }
@@ -415,6 +667,81 @@ mod tests {
         assert_eq!(&v[1..4], &[0.0, 0.5, 1.5]);
         assert_eq!(v[5], 10.5);
         assert_eq!(v[6], 11.0);
+    }
+
+    /// Streams with gaps, a NaN, an absent magnetometer and a heading that wraps.
+    fn streams() -> (Stream, Stream, Stream) {
+        let mut imu = Stream::new(&IMU_CHANNELS);
+        let mut fusion = Stream::new(&FUSION_CHANNELS);
+        let mut slam = Stream::new(&SLAM_CHANNELS);
+        for i in 0..20_000i64 {
+            // 100 Hz with jitter and a gap of 0.3 s.
+            let t = i * 10_000_000
+                + (i * 7919 % 13) * 100_000
+                + if i > 9_000 { 300_000_000 } else { 0 };
+            let x = (i as f64 * 0.01).sin();
+            let mut values = [
+                x,
+                -x,
+                9.8,
+                0.1 * x,
+                0.0,
+                x * x,
+                f64::NAN,
+                f64::NAN,
+                f64::NAN,
+            ];
+            if i == 4_321 {
+                values[1] = f64::NAN;
+            }
+            imu.push(t, t + 5, &values);
+            fusion.push(
+                t,
+                t + 5,
+                &[(i as f64 * 0.003) % 6.0 - 3.0, x, x, x, 0.0, 0.0, 9.8],
+            );
+            if i % 20 == 0 {
+                slam.push(
+                    t,
+                    t,
+                    &[x * 3.0, i as f64 * 1e-3, (i as f64 * 0.002) % 6.2 - 3.1],
+                );
+            }
+        }
+        (imu, fusion, slam)
+    }
+
+    #[test]
+    fn the_table_written_in_pieces_is_the_table_written_whole() {
+        let (imu, fusion, slam) = streams();
+        let anchor = Offset2 {
+            x_m: 0.12,
+            y_m: 0.01,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let (imus, fusions) = ([("imu1", &imu)], [("fusion1", &fusion)]);
+        let gaps = Gaps::new(0.1, 0.5);
+        let mut files = Vec::new();
+        for piece_rows in [1024, 3 * 1024, 1 << 20] {
+            let plan =
+                SyncPlan::new(&imus, &fusions, &slam, anchor, 70.0, gaps, piece_rows).unwrap();
+            assert!(plan.grid.len() > 10_000);
+            let path = dir.path().join(format!("{piece_rows}.parquet"));
+            let report = write_pieces(&path, plan).unwrap();
+            assert!(report.masked_samples > 0 && report.valid_samples > 0);
+            files.push(std::fs::read(&path).unwrap());
+        }
+        assert!(files.iter().all(|f| *f == files[0]), "the same bytes");
+        // And the columns are the interpolation of each channel on the grid.
+        let synced = synchronise(&imus, &fusions, &slam, anchor, 70.0, 0.1, 0.5).unwrap();
+        let grid = crate::table::int64_column(&synced.batch, "t_ns").unwrap();
+        let column = crate::table::numeric_column(&synced.batch, "imu1_acc_y").unwrap();
+        let (expected, _) = interpolate(&imu.t_ns, &imu.channels[1], &grid, 100_000_000);
+        assert!(column
+            .iter()
+            .zip(&expected)
+            .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())));
+        assert!(column.iter().any(|v| v.is_nan()) && column.iter().any(|v| v.is_finite()));
     }
 
     #[test]

@@ -4,6 +4,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, Float64Array};
+use arrow::buffer::{NullBuffer, ScalarBuffer};
 use arrow::compute::concat_batches;
 use arrow::datatypes::{DataType, Schema};
 use arrow::record_batch::RecordBatch;
@@ -12,13 +13,25 @@ use crate::StagesError;
 
 pub fn read_table(path: &Path) -> Result<RecordBatch, StagesError> {
     let (schema, batches) = xslider_store::table::read_parquet(path)?;
+    one_batch(schema, batches)
+}
+
+/// The batches as one, without copying where there is only one (what the store's reader gives
+/// for a file of one row group).
+fn one_batch(
+    schema: Arc<Schema>,
+    mut batches: Vec<RecordBatch>,
+) -> Result<RecordBatch, StagesError> {
+    if batches.len() == 1 {
+        return Ok(batches.pop().expect("one batch").with_schema(schema)?);
+    }
     Ok(concat_batches(&schema, &batches)?)
 }
 
 /// Only the named columns of a table (see `xslider_store::table::read_parquet_columns`).
 pub fn read_table_columns(path: &Path, columns: &[&str]) -> Result<RecordBatch, StagesError> {
     let (schema, batches) = xslider_store::table::read_parquet_columns(path, columns)?;
-    Ok(concat_batches(&schema, &batches)?)
+    one_batch(schema, batches)
 }
 
 /// The names of a table's columns, from its footer.
@@ -49,6 +62,12 @@ pub fn numeric_column(batch: &RecordBatch, name: &str) -> Result<Vec<f64>, Stage
                     .join(", ")
             ),
         })?;
+    // Float64 without nulls, what the stages write, is copied as it is.
+    if let Some(values) = column.as_any().downcast_ref::<Float64Array>() {
+        if values.null_count() == 0 {
+            return Ok(values.values().to_vec());
+        }
+    }
     let as_f64 =
         arrow::compute::cast(column, &DataType::Float64).map_err(|e| StagesError::BadColumn {
             column: name.to_owned(),
@@ -146,12 +165,26 @@ pub fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesE
 /// A float64 column with non-finite values stored as nulls, which is how every stage writes
 /// "no value here".
 pub fn nullable_f64(values: Vec<f64>) -> ArrayRef {
-    Arc::new(
-        values
-            .into_iter()
-            .map(|v| v.is_finite().then_some(v))
-            .collect::<Float64Array>(),
-    )
+    float64_nulls_where(values, |v| !v.is_finite())
+}
+
+/// A float64 column with NaN stored as null (the streams' "no value").
+pub fn nan_as_null(values: Vec<f64>) -> ArrayRef {
+    float64_nulls_where(values, f64::is_nan)
+}
+
+/// The values become the column's buffer as they are (the slots of nulls are not read), and a
+/// column without nulls gets no validity buffer: the same Parquet bytes as building it value by
+/// value, without the copy.
+fn float64_nulls_where(values: Vec<f64>, is_null: impl Fn(f64) -> bool) -> ArrayRef {
+    if !values.iter().any(|v| is_null(*v)) {
+        return Arc::new(Float64Array::from(values));
+    }
+    let validity = NullBuffer::from_iter(values.iter().map(|v| !is_null(*v)));
+    Arc::new(Float64Array::new(
+        ScalarBuffer::from(values),
+        Some(validity),
+    ))
 }
 
 /// A file's name without its directory: what artifacts record of their sources, since the same

@@ -28,27 +28,62 @@ pub fn write_parquet(
     schema: Arc<Schema>,
     batches: &[RecordBatch],
 ) -> Result<u64, StoreError> {
-    let err = parquet_error(path);
-    let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
-    let properties = WriterProperties::builder()
-        // zstd level 1 without dictionaries: sensor floats are high-cardinality, so dictionary
-        // pages only cost time, and level 1 compresses them nearly as well as level 3.
-        .set_compression(Compression::ZSTD(
-            ZstdLevel::try_new(1).map_err(|e| err(e.to_string()))?,
-        ))
-        .set_dictionary_enabled(false)
-        .set_created_by("xslider".to_owned())
-        .build();
-    let mut writer =
-        ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| err(e.to_string()))?;
-    let mut rows = 0u64;
+    let mut sink = ParquetSink::create(path, schema)?;
     for batch in batches {
-        writer.write(batch).map_err(|e| err(e.to_string()))?;
-        rows += batch.num_rows() as u64;
+        sink.write(batch)?;
     }
-    let file = writer.into_inner().map_err(|e| err(e.to_string()))?;
-    file.sync_all().map_err(StoreError::io("syncing", path))?;
-    Ok(rows)
+    sink.finish()
+}
+
+/// A Parquet file written piece by piece with [`write_parquet`]'s settings, so that a long table
+/// need not be held whole. Pieces of a multiple of 1,024 rows give the same bytes as one batch
+/// (the writer encodes in runs of 1,024 rows and checks page sizes between them).
+pub struct ParquetSink {
+    path: std::path::PathBuf,
+    writer: ArrowWriter<fs::File>,
+    rows: u64,
+}
+
+impl ParquetSink {
+    pub fn create(path: &Path, schema: Arc<Schema>) -> Result<ParquetSink, StoreError> {
+        let err = parquet_error(path);
+        let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
+        let properties = WriterProperties::builder()
+            // zstd level 1 without dictionaries: sensor floats are high-cardinality, so
+            // dictionary pages only cost time, and level 1 compresses them nearly as well as 3.
+            .set_compression(Compression::ZSTD(
+                ZstdLevel::try_new(1).map_err(|e| err(e.to_string()))?,
+            ))
+            .set_dictionary_enabled(false)
+            .set_created_by("xslider".to_owned())
+            .build();
+        let writer =
+            ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| err(e.to_string()))?;
+        Ok(ParquetSink {
+            path: path.to_path_buf(),
+            writer,
+            rows: 0,
+        })
+    }
+
+    pub fn write(&mut self, batch: &RecordBatch) -> Result<(), StoreError> {
+        self.writer
+            .write(batch)
+            .map_err(|e| parquet_error(&self.path)(e.to_string()))?;
+        self.rows += batch.num_rows() as u64;
+        Ok(())
+    }
+
+    /// Closes the file (footer, fsync) and returns its number of rows.
+    pub fn finish(self) -> Result<u64, StoreError> {
+        let path = self.path;
+        let file = self
+            .writer
+            .into_inner()
+            .map_err(|e| parquet_error(&path)(e.to_string()))?;
+        file.sync_all().map_err(StoreError::io("syncing", &path))?;
+        Ok(self.rows)
+    }
 }
 
 /// Reads a whole Parquet file.
@@ -98,8 +133,11 @@ fn read(
     // The file's schema metadata (what a writer says about the whole table) survives a
     // projection; the reader's own schema would drop it.
     let metadata = builder.schema().metadata().clone();
+    // One batch for the whole file: the stages want whole columns, and concatenating batches
+    // would copy them once more.
+    let rows = builder.metadata().file_metadata().num_rows().max(1) as usize;
     let reader = builder
-        .with_batch_size(64 * 1024)
+        .with_batch_size(rows)
         .build()
         .map_err(|e| err(e.to_string()))?;
     let schema = Arc::new(reader.schema().as_ref().clone().with_metadata(metadata));

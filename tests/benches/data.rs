@@ -1,14 +1,15 @@
-//! The data path's benchmark (run by hand: `cargo bench -p xslider-tests --bench data`), as
+//! The data path's benchmark (run by hand: `cargo bench --workspace --locked --bench data`), as
 //! JSON: simulating one paper-scale session (6.75 h), then ingest (raw JSON lines to typed
-//! Parquet streams) and sync (resampling onto 70 Hz) of that session, and the same ingest and
-//! sync done by Python polars + numpy (`benches/python/ingest_sync.py`) on the same file and
-//! machine, as a ratio. `XSLIDER_BENCH_SECONDS` shortens the session.
+//! Parquet streams), sync (resampling onto 70 Hz) and label translation of that session, and the
+//! same work done by Python polars + numpy (`benches/python/ingest_sync.py`, which goes on to
+//! the segmentation) on the same file and machine, as ratios. `XSLIDER_BENCH_SECONDS` shortens
+//! the session.
 
 use std::process::Command;
 use std::time::Instant;
 
 use xslider_sim::{simulate_session, Scale, SessionSpec};
-use xslider_stages::{ingest_session, synchronise};
+use xslider_stages::{ingest_session, synchronise_to_file, translate_labels};
 
 fn main() {
     let duration_s = std::env::var("XSLIDER_BENCH_SECONDS")
@@ -67,7 +68,10 @@ fn main() {
         ("fusion1", &ingested.fusion[0]),
         ("fusion2", &ingested.fusion[1]),
     ];
-    let synced = synchronise(
+    // What the stage does: the table written in pieces as it is resampled.
+    let synced_path = out.join("synced.parquet");
+    let sync_report = synchronise_to_file(
+        &synced_path,
         &imus,
         &fusions,
         &ingested.slam,
@@ -77,17 +81,29 @@ fn main() {
         0.5,
     )
     .unwrap();
-    xslider_store::table::write_parquet(
-        &out.join("synced.parquet"),
-        synced.batch.schema(),
-        std::slice::from_ref(&synced.batch),
+    let sync_s = started.elapsed().as_secs_f64();
+
+    // Label translation as its stage does it: the pose columns read back, the labels written.
+    let started = Instant::now();
+    let (schema, batches) = xslider_store::table::read_parquet_columns(
+        &synced_path,
+        &["t_ns", "valid", "slam_x_m", "slam_y_m", "slam_heading_rad"],
     )
     .unwrap();
-    let sync_s = started.elapsed().as_secs_f64();
+    let pose = arrow::compute::concat_batches(&schema, &batches).unwrap();
+    let labels = translate_labels(&pose, &ingested.manifest).unwrap();
+    xslider_store::table::write_parquet(
+        &out.join("labels.parquet"),
+        labels.schema(),
+        std::slice::from_ref(&labels),
+    )
+    .unwrap();
+    let label_s = started.elapsed().as_secs_f64();
     results.insert("messages".into(), ingested.report.lines.into());
     results.insert("ingest_s".into(), ingest_s.into());
     results.insert("sync_s".into(), sync_s.into());
-    results.insert("grid_samples".into(), synced.report.samples.into());
+    results.insert("label_s".into(), label_s.into());
+    results.insert("grid_samples".into(), sync_report.samples.into());
 
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/python/ingest_sync.py");
     let py_out = dir.path().join("python");
@@ -104,10 +120,17 @@ fn main() {
                 python["ingest_s"].as_f64().unwrap(),
                 python["sync_s"].as_f64().unwrap(),
             );
+            let (pl, pseg) = (
+                python["label_s"].as_f64().unwrap(),
+                python["segment_s"].as_f64().unwrap(),
+            );
             results.insert("polars_ingest_s".into(), pi.into());
             results.insert("polars_sync_s".into(), ps.into());
+            results.insert("numpy_label_s".into(), pl.into());
+            results.insert("polars_segment_s".into(), pseg.into());
             results.insert("speedup_ingest".into(), (pi / ingest_s).into());
             results.insert("speedup_sync".into(), (ps / sync_s).into());
+            results.insert("speedup_label".into(), (pl / label_s).into());
         }
         Ok(output) => {
             results.insert(

@@ -1,5 +1,5 @@
-"""The same work as xslider's `ingest` + `sync` stages, with Python polars (and numpy for the
-interpolation), for the comparison in `cargo bench -p xslider-tests --bench data`
+"""The same work as xslider's `ingest`, `sync`, `label-translation` and `segmentation` stages,
+with Python polars (and numpy for the interpolation and labels), for the comparison in `cargo bench -p xslider-tests --bench data`
 (docs/benchmarks.md), which runs it on the same session file.
 
 usage: python ingest_sync.py SESSION.jsonl[.zst] OUT_DIR
@@ -7,10 +7,14 @@ usage: python ingest_sync.py SESSION.jsonl[.zst] OUT_DIR
 Reads the session's JSON lines, splits the topics, sorts each stream by device time and drops
 repeated time stamps, converts to SI, writes one Parquet file per stream, then resamples every
 IMU channel and the SLAM pose (heading unwrapped) onto a 70 Hz grid, masking gaps, and writes
-the synced table. Prints the seconds each half took as JSON.
+the synced table; then the labels (centre of mass, IMU positions, Cartesian and Polar steps) and
+the segmentation (20 s sequences, a hashed split by blocks of 10, training statistics, the long
+train and test tables). Prints the seconds each stage took as JSON.
 """
+import hashlib
 import io
 import json
+import math
 import sys
 import time
 
@@ -97,4 +101,89 @@ for c in ["x_m", "y_m", "heading_rad"]:
 columns["valid"] = valid
 pl.DataFrame(columns).write_parquet(f"{out}/synced.parquet", compression="zstd", compression_level=3)
 t2 = time.perf_counter()
-print(json.dumps({"ingest_s": t1 - t0, "sync_s": t2 - t1, "messages": frame.height, "grid": len(grid)}))
+
+# Label translation: the anchor to the centre of mass, each IMU placed by its offset, per-step
+# Cartesian and Polar labels (the Polar course is a recursion, so a loop over each valid stretch).
+manifest_path = session.removesuffix(".zst").removesuffix(".jsonl") + ".manifest.json"
+with open(manifest_path) as f:
+    manifest = json.load(f)
+anchor = manifest["slam_anchor"]
+phi = columns["slam_heading_rad"]
+sin, cos = np.sin(phi), np.cos(phi)
+com_x = columns["slam_x_m"] - (cos * anchor["x_m"] - sin * anchor["y_m"])
+com_y = columns["slam_y_m"] - (sin * anchor["x_m"] + cos * anchor["y_m"])
+step_valid = np.zeros(len(grid), dtype=bool)
+step_valid[:-1] = valid[:-1] & valid[1:]
+labels = {"t_ns": grid, "valid": step_valid, "com_x_m": com_x, "com_y_m": com_y, "heading_rad": phi}
+
+
+def wrap(a):
+    w = a - math.tau * math.floor((a + math.pi) / math.tau)
+    return w + math.tau if w <= -math.pi else w
+
+
+def polar(dx, dy, course):
+    dd, dphi = np.empty(len(dx)), np.empty(len(dx))
+    carry_x = carry_y = 0.0
+    for k in range(len(dx)):
+        ex, ey = dx[k] + carry_x, dy[k] + carry_y
+        turn = 0.0
+        if math.hypot(ex, ey) >= 1e-4:
+            turn = wrap(math.atan2(ey, ex) - course)
+            if turn > math.pi / 2:
+                turn -= math.pi
+            elif turn <= -math.pi / 2:
+                turn += math.pi
+        course = wrap(course + turn)
+        c, s = math.cos(course), math.sin(course)
+        along = ex * c + ey * s
+        carry_x, carry_y = ex - along * c, ey - along * s
+        dd[k], dphi[k] = along, turn
+    return dd, dphi
+
+
+edges = np.flatnonzero(np.diff(np.concatenate([[0], step_valid.astype(np.int8), [0]])))
+for name in ["imu1", "imu2"]:
+    m = manifest["imus"][name]
+    r, bearing = np.hypot(m["x_m"], m["y_m"]), np.arctan2(m["y_m"], m["x_m"])
+    px, py = com_x + r * np.cos(phi + bearing), com_y + r * np.sin(phi + bearing)
+    dx = np.where(step_valid, np.append(np.diff(px), np.nan), np.nan)
+    dy = np.where(step_valid, np.append(np.diff(py), np.nan), np.nan)
+    dd, dphi = np.full(len(grid), np.nan), np.full(len(grid), np.nan)
+    for a, b in zip(edges[::2], edges[1::2]):
+        dd[a:b], dphi[a:b] = polar(dx[a:b].tolist(), dy[a:b].tolist(), float(phi[a]))
+    labels.update({f"{name}_x_m": px, f"{name}_y_m": py, f"{name}_dx_m": dx, f"{name}_dy_m": dy, f"{name}_dd_m": dd, f"{name}_dphi_rad": dphi})
+pl.DataFrame(labels).write_parquet(f"{out}/labels.parquet", compression="zstd", compression_level=3)
+t3 = time.perf_counter()
+
+# Segmentation: 20 s sequences in fully valid stretches, blocks of 10 split by a hash, training
+# statistics, and the long train and test tables (float32 inputs).
+channels = ["acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z", "mag_x", "mag_y", "mag_z"]
+inputs = np.stack([columns[f"imu2_{c}"] for c in channels])
+ok = valid & step_valid & np.isfinite(inputs).all(axis=0)
+length = 20 * 70
+edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+starts = np.concatenate([np.arange(a, b - length + 1, length) for a, b in zip(edges[::2], edges[1::2])] or [np.zeros(0, np.int64)]).astype(np.int64)
+block = np.arange(len(starts)) // 10
+n_blocks = int(block[-1]) + 1 if len(starts) else 0
+ranked = sorted(range(n_blocks), key=lambda b: hashlib.blake2b(f"{manifest['session_id']}\0{0}\0{b}".encode()).hexdigest())
+test_block = np.zeros(n_blocks, dtype=bool)
+test_block[ranked[: max(1, round(0.2 * n_blocks))]] = True
+is_test = test_block[block]
+train_rows = (starts[~is_test, None] + np.arange(length)).ravel()
+mean, std = inputs[:, train_rows].mean(axis=1), np.maximum(inputs[:, train_rows].std(axis=1), 1e-9)
+label_columns = {c: labels[f"imu2_{c}"] for c in ["dx_m", "dy_m", "dd_m", "dphi_rad", "x_m", "y_m"]}
+label_columns["heading_rad"] = phi
+label_columns["fusion_heading_rad"] = columns["fusion2_heading_rad"]
+for split, chosen in [("train", ~is_test), ("test", is_test)]:
+    ids = np.flatnonzero(chosen).astype(np.int32)
+    rows = (starts[chosen, None] + np.arange(length)).ravel()
+    table = {"sequence": np.repeat(ids, length), "k": np.tile(np.arange(length, dtype=np.int32), len(ids)), "t_ns": grid[rows]}
+    table.update({c: inputs[i, rows].astype(np.float32) for i, c in enumerate(channels)})
+    table.update({c: v[rows] for c, v in label_columns.items()})
+    pl.DataFrame(table).write_parquet(f"{out}/{split}.parquet", compression="zstd", compression_level=3)
+pl.DataFrame({"sequence": np.arange(len(starts), dtype=np.int32), "split": np.where(is_test, "test", "train"), "block": block.astype(np.int32), "start_ns": grid[starts]}).write_parquet(f"{out}/sequences.parquet", compression="zstd", compression_level=3)
+with open(f"{out}/normalisation.json", "w") as f:
+    json.dump({"channels": channels, "mean": mean.tolist(), "std": std.tolist(), "n_samples": len(train_rows)}, f)
+t4 = time.perf_counter()
+print(json.dumps({"ingest_s": t1 - t0, "sync_s": t2 - t1, "label_s": t3 - t2, "segment_s": t4 - t3, "messages": frame.height, "grid": len(grid)}))
