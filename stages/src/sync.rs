@@ -185,8 +185,9 @@ pub struct Synced {
     pub report: SyncReport,
 }
 
-/// Rows per piece of the synced table: a multiple of 1,024, so that writing it piece by piece
-/// gives the bytes of writing it whole (`xslider_store::table::ParquetSink`).
+/// Rows per piece of the synced table, a multiple of 1,024. At paper scale the pages come out
+/// a little differently from writing the table whole (the same values: every artifact
+/// downstream is byte-identical), hence version 4.
 const PIECE_ROWS: usize = 64 * 1024;
 
 /// The synced table in memory (the data bench and tests; the stage writes it in pieces).
@@ -556,7 +557,8 @@ impl Stage for Sync {
     }
     fn version(&self) -> u32 {
         // 3: the SLAM position is interpolated at the turning point, not at the anchor.
-        3
+        // 4: the table is written in pieces of 64 Ki rows: the same values, other page bytes.
+        4
     }
     fn doc(&self) -> &'static str {
         "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (heading on the circle, position linearly at the point the robot turns about), masking gaps."
@@ -731,6 +733,7 @@ mod tests {
             assert!(report.masked_samples > 0 && report.valid_samples > 0);
             files.push(std::fs::read(&path).unwrap());
         }
+        // At this size every piece size gives the same bytes (one page per column).
         assert!(files.iter().all(|f| *f == files[0]), "the same bytes");
         // And the columns are the interpolation of each channel on the grid.
         let synced = synchronise(&imus, &fusions, &slam, anchor, 70.0, 0.1, 0.5).unwrap();

@@ -36,8 +36,8 @@ pub fn write_parquet(
 }
 
 /// A Parquet file written piece by piece with [`write_parquet`]'s settings, so that a long table
-/// need not be held whole. Pieces of a multiple of 1,024 rows give the same bytes as one batch
-/// (the writer encodes in runs of 1,024 rows and checks page sizes between them).
+/// need not be held whole. The values are those of one batch; page boundaries may differ from
+/// writing it whole, so a stage that switches to pieces bumps its version.
 pub struct ParquetSink {
     path: std::path::PathBuf,
     writer: ArrowWriter<fs::File>,
