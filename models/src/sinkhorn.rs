@@ -279,7 +279,7 @@ pub struct Cloud<'a> {
 impl<'a> Cloud<'a> {
     pub fn new(points: &'a [f64], dim: usize) -> Cloud<'a> {
         assert!(
-            dim > 0 && points.len() % dim == 0,
+            dim > 0 && points.len().is_multiple_of(dim),
             "points come in rows of `dim`"
         );
         Cloud { points, dim }
@@ -383,7 +383,7 @@ impl SinkhornConfig {
     }
 
     fn checks(&self, iteration: usize) -> bool {
-        iteration % self.check_every.max(1) == 0
+        iteration.is_multiple_of(self.check_every.max(1))
     }
 }
 
