@@ -289,7 +289,13 @@ mod tests {
                 offset_cm: 2.6,
             },
         ];
-        let topics = [Topic::Imu2, Topic::Imu1, Topic::Fusion1, Topic::Slam, Topic::Slider];
+        let topics = [
+            Topic::Imu2,
+            Topic::Imu1,
+            Topic::Fusion1,
+            Topic::Slam,
+            Topic::Slider,
+        ];
         for (topic, message) in topics.into_iter().zip(&messages) {
             for seq in [None, Some(u64::MAX)] {
                 let envelope = Envelope {
