@@ -544,7 +544,7 @@ impl Tracker {
         let target_prediction = columns(&joint.prediction, target.clone(), 2);
         let source_latents = columns(joint.latents(), source.clone(), z);
         let target_latents = columns(joint.latents(), target.clone(), z);
-        let (source_loss, d_source) =
+        let (source_loss, mut d_source) =
             host_head::scaled_mse(&source_prediction, labels, self.target_scale);
         let terms = objective.evaluate(&crate::adapt::AdaptationBatch {
             latent: z,
@@ -561,6 +561,9 @@ impl Tracker {
             source_index,
             target_index,
         });
+        if let Some(extra) = &terms.d_source_predictions {
+            d_source.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
+        }
         let mut d_prediction = vec![0.0f32; joint.prediction.len()];
         put_columns(
             &mut d_prediction,
@@ -570,9 +573,6 @@ impl Tracker {
             2,
             &d_source,
         );
-        if let Some(extra) = &terms.d_source_predictions {
-            add_columns(&mut d_prediction, steps, batch, source.clone(), 2, extra);
-        }
         if let Some(d) = &terms.d_target_predictions {
             put_columns(&mut d_prediction, steps, batch, target.clone(), 2, d);
         }
@@ -819,25 +819,6 @@ fn put_columns(
     for s in 0..steps {
         let at = (s * batch + range.start) * features;
         values[at..at + width].copy_from_slice(&part[s * width..(s + 1) * width]);
-    }
-}
-
-/// Adds `part` [S, |range|, F] to the batch columns `range` of `values` [S, B, F].
-fn add_columns(
-    values: &mut [f32],
-    steps: usize,
-    batch: usize,
-    range: std::ops::Range<usize>,
-    features: usize,
-    part: &[f32],
-) {
-    let width = range.len() * features;
-    for s in 0..steps {
-        let at = (s * batch + range.start) * features;
-        values[at..at + width]
-            .iter_mut()
-            .zip(&part[s * width..(s + 1) * width])
-            .for_each(|(v, p)| *v += p);
     }
 }
 
