@@ -23,6 +23,23 @@ use crate::label::{int_column, valid_column};
 use crate::table::{numeric_column, read_table_columns, table_columns, write_table};
 use crate::StagesError;
 
+/// The label columns segmentation reads for one IMU: only the chosen IMU's, since the
+/// other's would be decoded for nothing.
+fn label_columns_of(imu: &str) -> Vec<String> {
+    let mut names = vec![
+        "t_ns".to_owned(),
+        "valid".to_owned(),
+        "heading_rad".to_owned(),
+    ];
+    names.extend(
+        LABEL_COLUMNS
+            .iter()
+            .chain(&["x_m", "y_m"])
+            .map(|name| format!("{imu}_{name}")),
+    );
+    names
+}
+
 pub struct Segmentation;
 
 pub const LABEL_COLUMNS: [&str; 4] = ["dx_m", "dy_m", "dd_m", "dphi_rad"];
@@ -262,18 +279,7 @@ impl Stage for Segmentation {
             .as_str()
             .unwrap_or("session")
             .to_owned();
-        // Only the chosen IMU's labels: the other's would be decoded for nothing.
-        let mut label_names = vec![
-            "t_ns".to_owned(),
-            "valid".to_owned(),
-            "heading_rad".to_owned(),
-        ];
-        label_names.extend(
-            LABEL_COLUMNS
-                .iter()
-                .chain(&["x_m", "y_m"])
-                .map(|name| format!("{imu}_{name}")),
-        );
+        let label_names = label_columns_of(&imu);
         let label_names: Vec<&str> = label_names.iter().map(String::as_str).collect();
         let labels = read_table_columns(ctx.single_input("labels")?.path("labels")?, &label_names)?;
         let t = int_column(&synced, "t_ns")?;
