@@ -5,11 +5,22 @@
 //!
 //! It is only a shortcut: it accepts a line only where serde would read the same values, and
 //! gives up (`None`) on anything else, which the reader then hands to serde, so every error,
-//! rejection kind and column stays serde's. Numbers are checked against JSON's grammar before
-//! Rust's correctly rounded float parsing reads them, which is what serde_json with
-//! `float_roundtrip` does too; a value that would not be finite gives up, as serde refuses it.
+//! rejection kind and column stays serde's. Numbers are checked against JSON's grammar and read
+//! correctly rounded, which is what serde_json with `float_roundtrip` does too: a decimal of up
+//! to 2^53 in its digits and at most 22 after the point is one exact division (Clinger's fast
+//! path), anything else goes to Rust's parser; a value that would not be finite gives up, as
+//! serde refuses it.
 
 use crate::message::{Envelope, Message, Payload, Topic};
+
+/// The largest integer below which every integer is exact in f64.
+const EXACT_INTEGER: u64 = 1 << 53;
+
+/// 10^0 ..= 10^22, every one exact in f64.
+const POWERS_OF_TEN: [f64; 23] = [
+    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16,
+    1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
+];
 
 /// A line of the writers' shape as its envelope and checked message, or `None` where the line
 /// must go through the general parser.
@@ -120,20 +131,27 @@ impl Cursor<'_> {
         }
     }
 
-    /// A JSON number as f64: the grammar checked here, the value by Rust's correctly rounded
-    /// parser.
+    /// A JSON number as f64: the grammar checked here, the value correctly rounded, by the
+    /// exact fast path where it applies and by Rust's parser elsewhere.
     fn float(&mut self) -> Option<f64> {
         let text = self.text;
         let start = self.at;
         let mut at = start;
-        let digits = |at: &mut usize| {
+        // The digits as one integer while it stays exact in f64 (`None` once it does not).
+        let mut mantissa = Some(0u64);
+        let mut digits = |at: &mut usize| {
             let from = *at;
-            while text.get(*at).is_some_and(u8::is_ascii_digit) {
+            while let Some(&d) = text.get(*at).filter(|d| d.is_ascii_digit()) {
+                mantissa = mantissa
+                    .and_then(|m| m.checked_mul(10))
+                    .map(|m| m + u64::from(d - b'0'))
+                    .filter(|&m| m <= EXACT_INTEGER);
                 *at += 1;
             }
             *at - from
         };
-        if text.get(at) == Some(&b'-') {
+        let negative = text.get(at) == Some(&b'-');
+        if negative {
             at += 1;
         }
         let integer_start = at;
@@ -141,24 +159,46 @@ impl Cursor<'_> {
         if n == 0 || (n > 1 && text[integer_start] == b'0') {
             return None;
         }
+        let mut fraction_digits = 0;
         if text.get(at) == Some(&b'.') {
             at += 1;
-            if digits(&mut at) == 0 {
+            fraction_digits = digits(&mut at);
+            if fraction_digits == 0 {
                 return None;
             }
         }
+        let mut has_exponent = false;
         if matches!(text.get(at), Some(b'e' | b'E')) {
+            has_exponent = true;
             at += 1;
             if matches!(text.get(at), Some(b'+' | b'-')) {
                 at += 1;
             }
-            if digits(&mut at) == 0 {
+            let from = at;
+            while text.get(at).is_some_and(u8::is_ascii_digit) {
+                at += 1;
+            }
+            if at == from {
                 return None;
             }
         }
-        // Only ASCII digits, signs, '.' and 'e' were taken, so the slice is valid UTF-8.
-        let number = std::str::from_utf8(&text[start..at]).ok()?;
-        let value: f64 = number.parse().ok()?;
+        let value = match mantissa {
+            // m / 10^f with m and 10^f exact in f64 is one correctly rounded division: the
+            // same bits as the general parser.
+            Some(m) if !has_exponent && fraction_digits < POWERS_OF_TEN.len() => {
+                let magnitude = m as f64 / POWERS_OF_TEN[fraction_digits];
+                if negative {
+                    -magnitude
+                } else {
+                    magnitude
+                }
+            }
+            _ => {
+                // Only ASCII digits, signs, '.' and 'e' were taken, so the slice is UTF-8.
+                let number = std::str::from_utf8(&text[start..at]).ok()?;
+                number.parse().ok()?
+            }
+        };
         if !value.is_finite() {
             return None;
         }
@@ -258,6 +298,68 @@ mod tests {
             r#"{"topic":"slam","recv_ns":1,"t_ns":1,"payload":{"heading":123456789012345678901234567890,"x":4.9e-324,"y":1e-400}}"#,
         ] {
             check(line, true);
+        }
+    }
+
+    /// The fast path and its fallback give the bits of Rust's correctly rounded parser for
+    /// every decimal, with the edges of the fast path's conditions among them.
+    #[test]
+    fn numbers_are_rounded_as_rusts_parser_rounds_them() {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = |bound: u64| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state % bound
+        };
+        let mut numbers: Vec<String> = [
+            "0",
+            "-0",
+            "-0.0",
+            "0.1",
+            "0.30000000000000004",
+            "9007199254740992",
+            "9007199254740993",
+            "-9007199254740993.5",
+            "0.0000000000000000000001",
+            "1.0000000000000000000001",
+            "123456789.0123456789",
+            "1e22",
+            "1.5e-7",
+            "2.5E+3",
+            "17976931348623157e292",
+            "4.9e-324",
+        ]
+        .map(String::from)
+        .to_vec();
+        for _ in 0..20_000 {
+            let integer_digits = 1 + next(18) as usize;
+            let fraction_digits = next(26) as usize;
+            let mut text = String::new();
+            if next(2) == 0 {
+                text.push('-');
+            }
+            text.push(char::from(b'1' + next(9) as u8));
+            for _ in 1..integer_digits {
+                text.push(char::from(b'0' + next(10) as u8));
+            }
+            if fraction_digits > 0 {
+                text.push('.');
+                for _ in 0..fraction_digits {
+                    text.push(char::from(b'0' + next(10) as u8));
+                }
+            }
+            numbers.push(text);
+        }
+        for number in numbers {
+            let mut cursor = Cursor {
+                text: number.as_bytes(),
+                at: 0,
+            };
+            let fast = cursor.float().expect("a JSON number");
+            let exact: f64 = number.parse().unwrap();
+            assert_eq!(fast.to_bits(), exact.to_bits(), "{number}");
+            assert_eq!(cursor.at, number.len(), "{number}");
         }
     }
 

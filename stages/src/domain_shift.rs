@@ -49,6 +49,7 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, Float64Array, StringArray};
 use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
+use rayon::prelude::*;
 use xslider_pipeline::{
     Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,
     StageContext, StageError,
@@ -243,16 +244,21 @@ pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
 }
 
 /// The n x n matrix of W1 between sorted samples. The distance is symmetric bit for bit (the same
-/// sums in the same order), so each pair is computed once.
-pub fn wasserstein_matrix(sorted: &[Vec<f64>]) -> Vec<Vec<f64>> {
+/// sums in the same order), so each pair is computed once; the pairs are independent, so they
+/// run side by side with the same result at any thread count.
+pub fn wasserstein_matrix<S: AsRef<[f64]> + Sync>(sorted: &[S]) -> Vec<Vec<f64>> {
     let n = sorted.len();
+    let pairs: Vec<(usize, usize)> = (0..n)
+        .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+        .collect();
+    let distances: Vec<f64> = pairs
+        .par_iter()
+        .map(|&(i, j)| wasserstein_1d(sorted[i].as_ref(), sorted[j].as_ref()))
+        .collect();
     let mut matrix = vec![vec![0.0; n]; n];
-    for i in 0..n {
-        for j in i + 1..n {
-            let w = wasserstein_1d(&sorted[i], &sorted[j]);
-            matrix[i][j] = w;
-            matrix[j][i] = w;
-        }
+    for (&(i, j), w) in pairs.iter().zip(distances) {
+        matrix[i][j] = w;
+        matrix[j][i] = w;
     }
     matrix
 }
@@ -340,7 +346,7 @@ fn record_day_controls(
     domains: &[f64],
     repetitions: &[Option<f64>],
     references: &[usize],
-    samples: &[Vec<Vec<f64>>],
+    samples: &[Vec<&[f64]>],
 ) {
     for (quantity, per_input) in quantities.iter().zip(samples) {
         let name = quantity.name();
@@ -357,7 +363,7 @@ fn record_day_controls(
                 .copied()
                 .find(|&j| domains[j] == domains[i])
                 .expect("every domain has a reference");
-            let w = wasserstein_1d(&per_input[reference], &per_input[i]);
+            let w = wasserstein_1d(per_input[reference], per_input[i]);
             let (d, r) = (domain_label(domains[i]), domain_label(*repetition));
             ctx.metric(&format!("w1.{name}.day.{d}_{r}"), w);
             largest = Some(largest.map_or(w, |l: f64| l.max(w)));
@@ -482,8 +488,8 @@ impl Stage for DomainShift {
         let domains: Vec<f64> = inputs.iter().map(|d| d.domain).collect();
         let repetitions: Vec<Option<f64>> = inputs.iter().map(|d| d.repetition).collect();
         // Per quantity, per input: sorted samples.
-        let samples: Vec<Vec<Vec<f64>>> = (0..quantities.len())
-            .map(|q| inputs.iter().map(|d| d.samples[q].clone()).collect())
+        let samples: Vec<Vec<&[f64]>> = (0..quantities.len())
+            .map(|q| inputs.iter().map(|d| d.samples[q].as_slice()).collect())
             .collect();
         let turning: Vec<(Option<TurningForce>, Option<f64>)> =
             inputs.iter().map(|d| (d.turning, d.offset_x_m)).collect();
@@ -507,7 +513,7 @@ impl Stage for DomainShift {
             quantities: &quantities,
             domains: reference.iter().map(|d| d.domain).collect(),
             samples: (0..quantities.len())
-                .map(|q| reference.iter().map(|d| d.samples[q].clone()).collect())
+                .map(|q| reference.iter().map(|d| d.samples[q].as_slice()).collect())
                 .collect(),
             centre_distances_m: every(|d| d.centre_distance_m),
             baselines_m: every(|d| d.baseline_m),
@@ -640,14 +646,16 @@ fn read_input(
         imu1: (a1, m1),
         imu2: (a2, m2),
     });
+    // Values equal under `total_cmp` are the same bits, so an unstable sort gives the stable
+    // one's result; the quantities are independent, so they are sorted side by side.
     let samples = quantities
-        .iter()
+        .par_iter()
         .map(|quantity| {
             let mut values: Vec<f64> = quantity_samples(*quantity, &selected, pair.as_ref())
                 .into_iter()
                 .filter(|v| v.is_finite())
                 .collect();
-            values.sort_by(f64::total_cmp);
+            values.sort_unstable_by(f64::total_cmp);
             values
         })
         .collect();
@@ -669,7 +677,7 @@ struct Shift<'a> {
     quantities: &'a [ShiftQuantity],
     domains: Vec<f64>,
     /// Per quantity, per domain: sorted samples.
-    samples: Vec<Vec<Vec<f64>>>,
+    samples: Vec<Vec<&'a [f64]>>,
     centre_distances_m: Option<Vec<f64>>,
     baselines_m: Option<Vec<f64>>,
 }

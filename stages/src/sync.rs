@@ -17,7 +17,7 @@ use xslider_recording::Offset2;
 
 use crate::label::anchor_to_com;
 use crate::streams::{Stream, FUSION_CHANNELS, IMU_CHANNELS, SLAM_CHANNELS};
-use crate::table::nullable_f64;
+use crate::table::{nullable_f32, nullable_f64};
 use crate::StagesError;
 
 pub struct Sync;
@@ -270,7 +270,17 @@ struct SourceChannel<'a> {
     masks: bool,
     /// Whether the column is the interpolated (unwrapped) angle wrapped back.
     wrapped: bool,
+    /// Whether the column is stored as float32 (see [`SENSOR_PRECISION`]).
+    single: bool,
 }
+
+/// The IMUs' vector channels (acceleration, rate, field, the fusion's linear acceleration and
+/// gravity) are stored as float32: their sensors resolve 0.01 m/s^2, 1/16 deg/s and 1/16 uT, four
+/// orders of magnitude coarser than float32's 6e-8 relative step, and the segmented tables the
+/// models read hold them as float32 already (the same values: widening them back is exact). The
+/// pose (metres of position, where a step is millimetres) and the headings stay float64. Half
+/// the bytes of the widest table of the data path to compress, write and read.
+pub const SENSOR_PRECISION: DataType = DataType::Float32;
 
 /// Everything the table's pieces need: the grid, the mask over all of it, and the sources with
 /// where each piece starts among their samples.
@@ -356,6 +366,7 @@ fn sources<'a>(
                 values: Cow::Borrowed(values),
                 masks,
                 wrapped: false,
+                single: true,
             });
         }
         sources.push(Source {
@@ -375,12 +386,14 @@ fn sources<'a>(
                     values: Cow::Owned(unwrap_angles(values)),
                     masks: true,
                     wrapped: true,
+                    single: false,
                 }
             } else {
                 SourceChannel {
                     values: Cow::Borrowed(values),
                     masks: false,
                     wrapped: false,
+                    single: true,
                 }
             });
         }
@@ -416,6 +429,7 @@ fn sources<'a>(
             values: Cow::Owned(values),
             masks: true,
             wrapped: false,
+            single: false,
         });
     }
     sources.push(Source {
@@ -480,10 +494,18 @@ impl<'a> SyncPlan<'a> {
             Field::new("t_ns", DataType::Int64, false),
             Field::new("valid", DataType::Boolean, false),
         ];
+        let types = sources
+            .iter()
+            .flat_map(|s| &s.channels)
+            .map(|c| match c.single {
+                true => SENSOR_PRECISION,
+                false => DataType::Float64,
+            });
         fields.extend(
             names
                 .into_iter()
-                .map(|name| Field::new(name, DataType::Float64, true)),
+                .zip(types)
+                .map(|(name, data_type)| Field::new(name, data_type, true)),
         );
         Ok(SyncPlan {
             grid,
@@ -530,7 +552,15 @@ impl<'a> SyncPlan<'a> {
             if source.is_pose {
                 resampled = self.anchor_pose(resampled);
             }
-            columns.extend(resampled.into_iter().map(nullable_f64));
+            columns.extend(
+                resampled
+                    .into_iter()
+                    .zip(&source.channels)
+                    .map(|(values, channel)| match channel.single {
+                        true => nullable_f32(&values),
+                        false => nullable_f64(values),
+                    }),
+            );
         }
         Ok(RecordBatch::try_new(self.schema.clone(), columns)?)
     }
@@ -558,7 +588,8 @@ impl Stage for Sync {
     fn version(&self) -> u32 {
         // 3: the SLAM position is interpolated at the turning point, not at the anchor.
         // 4: the table is written in pieces of 64 Ki rows: the same values, other page bytes.
-        4
+        // 5: the IMUs' vector channels are stored as float32 (`SENSOR_PRECISION`).
+        5
     }
     fn doc(&self) -> &'static str {
         "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (heading on the circle, position linearly at the point the robot turns about), masking gaps."
@@ -735,15 +766,35 @@ mod tests {
         }
         // At this size every piece size gives the same bytes (one page per column).
         assert!(files.iter().all(|f| *f == files[0]), "the same bytes");
-        // And the columns are the interpolation of each channel on the grid.
+        // And the columns are the interpolation of each channel on the grid, the IMUs' vector
+        // channels rounded to float32, the pose and headings in float64.
         let synced = synchronise(&imus, &fusions, &slam, anchor, 70.0, 0.1, 0.5).unwrap();
+        let schema = synced.batch.schema();
+        let type_of = |name: &str| schema.field_with_name(name).unwrap().data_type().clone();
+        for name in [
+            "imu1_acc_y",
+            "imu1_mag_z",
+            "fusion1_lin_acc_x",
+            "fusion1_gravity_z",
+        ] {
+            assert_eq!(type_of(name), DataType::Float32, "{name}");
+        }
+        for name in [
+            "fusion1_heading_rad",
+            "slam_x_m",
+            "slam_y_m",
+            "slam_heading_rad",
+        ] {
+            assert_eq!(type_of(name), DataType::Float64, "{name}");
+        }
         let grid = crate::table::int64_column(&synced.batch, "t_ns").unwrap();
         let column = crate::table::numeric_column(&synced.batch, "imu1_acc_y").unwrap();
         let (expected, _) = interpolate(&imu.t_ns, &imu.channels[1], &grid, 100_000_000);
         assert!(column
             .iter()
             .zip(&expected)
-            .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())));
+            .all(|(a, b)| a.to_bits() == f64::from(*b as f32).to_bits()
+                || (a.is_nan() && b.is_nan())));
         assert!(column.iter().any(|v| v.is_nan()) && column.iter().any(|v| v.is_finite()));
     }
 

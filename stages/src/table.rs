@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Array};
+use arrow::array::{Array, ArrayRef, Float32Array, Float64Array};
 use arrow::buffer::{NullBuffer, ScalarBuffer};
 use arrow::compute::concat_batches;
 use arrow::datatypes::{DataType, Schema};
@@ -62,10 +62,16 @@ pub fn numeric_column(batch: &RecordBatch, name: &str) -> Result<Vec<f64>, Stage
                     .join(", ")
             ),
         })?;
-    // Float64 without nulls, what the stages write, is copied as it is.
+    // Float64 and float32 without nulls, what the stages write, are copied (widened) as
+    // they are.
     if let Some(values) = column.as_any().downcast_ref::<Float64Array>() {
         if values.null_count() == 0 {
             return Ok(values.values().to_vec());
+        }
+    }
+    if let Some(values) = column.as_any().downcast_ref::<Float32Array>() {
+        if values.null_count() == 0 {
+            return Ok(values.values().iter().map(|&v| v as f64).collect());
         }
     }
     let as_f64 =
@@ -166,6 +172,16 @@ pub fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesE
 /// "no value here".
 pub fn nullable_f64(values: Vec<f64>) -> ArrayRef {
     float64_nulls_where(values, |v| !v.is_finite())
+}
+
+/// A float32 column of the values rounded to nearest, non-finite values stored as nulls.
+pub fn nullable_f32(values: &[f64]) -> ArrayRef {
+    let single: Vec<f32> = values.iter().map(|&v| v as f32).collect();
+    let validity = values
+        .iter()
+        .any(|v| !v.is_finite())
+        .then(|| NullBuffer::from_iter(values.iter().map(|v| v.is_finite())));
+    Arc::new(Float32Array::new(ScalarBuffer::from(single), validity))
 }
 
 /// A float64 column with NaN stored as null (the streams' "no value").

@@ -4,13 +4,14 @@ use std::fs;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::datatypes::Schema;
+use arrow::datatypes::{DataType, Schema};
 use arrow::record_batch::RecordBatch;
 use arrow::record_batch::RecordBatchReader;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::{ArrowWriter, ProjectionMask};
-use parquet::basic::{Compression, ZstdLevel};
+use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
 
 use crate::StoreError;
 
@@ -48,15 +49,25 @@ impl ParquetSink {
     pub fn create(path: &Path, schema: Arc<Schema>) -> Result<ParquetSink, StoreError> {
         let err = parquet_error(path);
         let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
-        let properties = WriterProperties::builder()
+        let mut properties = WriterProperties::builder()
             // zstd level 1 without dictionaries: sensor floats are high-cardinality, so
             // dictionary pages only cost time, and level 1 compresses them nearly as well as 3.
             .set_compression(Compression::ZSTD(
                 ZstdLevel::try_new(1).map_err(|e| err(e.to_string()))?,
             ))
             .set_dictionary_enabled(false)
-            .set_created_by("xslider".to_owned())
-            .build();
+            .set_created_by("xslider".to_owned());
+        // Integers (time stamps on a grid or a clock, indices, counters) as deltas: a third of
+        // a raw stream's bytes are its two clocks, which deltas shrink to little.
+        for field in schema.fields() {
+            if matches!(field.data_type(), DataType::Int32 | DataType::Int64) {
+                properties = properties.set_column_encoding(
+                    ColumnPath::from(field.name().as_str()),
+                    Encoding::DELTA_BINARY_PACKED,
+                );
+            }
+        }
+        let properties = properties.build();
         let writer =
             ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| err(e.to_string()))?;
         Ok(ParquetSink {
