@@ -8,8 +8,10 @@
 //! blocked over k so that the B rows it streams can stay in cache: 6 x 64 blocks of C on a CPU
 //! with AVX-512 (`avx512.rs`), 6 x 16 on one with AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD
 //! EPYC up to Zen 3). Where B's rows lie 512 B or more apart over many rows (the LSTM's input
-//! projection and weight gradient) they fall out of L1, and there matrixmultiply's packed
-//! panels are faster than the AVX2 kernel (0.55-0.8x). For layouts the kernels do not take (B by columns, fewer than 8 columns), and
+//! projection and weight gradient) the 256 rows of a block map to a few of L1's sets and evict
+//! each other; there the AVX2 kernel first copies each block to a contiguous panel, which lifts
+//! it from 0.8x and 0.6x of matrixmultiply to 0.9x and 0.7x (matrixmultiply packs A as well).
+//! For layouts the kernels do not take (B by columns, fewer than 8 columns), and
 //! at [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with
 //! matrixmultiply at each level: `cargo run --release -p xslider-models --example gemm_speed`
 //! and docs/benchmarks.md.

@@ -740,7 +740,7 @@ fn write_shift(ctx: &mut StageContext<'_>, shift: &Shift<'_>) -> Result<(), Stag
         }
         ctx.check_cancelled()?;
     }
-    let whole = all_whole(&domains);
+    let whole = all_whole(domains);
     let (d_type, d_array) = domain_column(d_col, whole);
     let (a_type, a_array) = domain_column(a_col, whole);
     let (b_type, b_array) = domain_column(b_col, whole);

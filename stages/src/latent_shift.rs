@@ -52,7 +52,7 @@ fn latents(
         for q in 0..b {
             for s in 0..states {
                 let global = (c * 64 + q) * states + s;
-                if global % stride == 0 {
+                if global.is_multiple_of(stride) {
                     let row = s * b + q;
                     out.extend(latent[row * z..(row + 1) * z].iter().map(|&v| f64::from(v)));
                 }

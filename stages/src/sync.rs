@@ -592,7 +592,7 @@ impl Stage for Sync {
         5
     }
     fn doc(&self) -> &'static str {
-        "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (heading on the circle, position linearly at the point the robot turns about), masking gaps."
+        "Resamples a session's IMU and fusion streams onto one uniform time line and interpolates the SLAM pose to it (heading on the circle, position linearly at the point the robot turns about), masking gaps. The IMUs' vector channels are stored as float32 (their sensors resolve far less), the pose and headings as float64."
     }
     fn params(&self) -> Vec<ParamSpec> {
         vec![

@@ -13,6 +13,13 @@ const MR: usize = 6;
 /// 16 KiB, which fits in L1 while every row tile of A passes over it.
 const NR: usize = 16;
 
+/// B's rows 128 floats (512 B) or more apart: the 256 rows of a block map to a few of L1's sets
+/// and evict each other, so the block is first copied to a contiguous 16 KiB panel (the same
+/// values in the same order: the bits do not change).
+const PACK_MIN_ROW_STRIDE: usize = 128;
+/// Below this many rows of A, too few tiles pass over a block to pay for copying it.
+const PACK_MIN_ROWS: usize = 4 * MR;
+
 /// # Safety
 /// AVX2 and FMA must be available; A, B and C must cover what the strides reach (see
 /// [`super::gemm`]); C is m x n contiguous.
@@ -31,6 +38,8 @@ pub unsafe fn gemm(
     accumulate: bool,
 ) {
     let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let pack = rsb >= PACK_MIN_ROW_STRIDE && m >= PACK_MIN_ROWS;
+    let mut panel = [0.0f32; KC * NR];
     let mut k0 = 0;
     while k0 < k {
         let kc = KC.min(k - k0);
@@ -41,6 +50,19 @@ pub unsafe fn gemm(
             let vectors = cols.div_ceil(8);
             let rest = cols % 8;
             let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rest as i32), lane_index);
+            let block = b.wrapping_add(k0 * rsb + n0);
+            let (block, block_rsb) = if pack {
+                for p in 0..kc {
+                    std::ptr::copy_nonoverlapping(
+                        block.wrapping_add(p * rsb),
+                        panel.as_mut_ptr().wrapping_add(p * NR),
+                        cols,
+                    );
+                }
+                (panel.as_ptr(), NR)
+            } else {
+                (block, rsb)
+            };
             let mut m0 = 0;
             while m0 < m {
                 let rows = MR.min(m - m0);
@@ -49,8 +71,8 @@ pub unsafe fn gemm(
                     a: a.wrapping_add(m0 * rsa + k0 * csa),
                     rsa,
                     csa,
-                    b: b.wrapping_add(k0 * rsb + n0),
-                    rsb,
+                    b: block,
+                    rsb: block_rsb,
                     c: c.wrapping_add(m0 * n + n0),
                     ldc: n,
                     add,
