@@ -454,16 +454,19 @@ use tracing_subscriber::Layer as _;
 /// Training allocates and frees the same few-megabyte buffers every step. glibc hands blocks
 /// above its mmap threshold back to the kernel on free, so each step faulted them in again
 /// (about a sixth of a training step's time, `perf stat -e page-faults`); with the threshold
-/// at its maximum (32 MiB) they are reused. Free heap above 64 MiB is still given back: the
-/// data path's nodes free hundreds of megabytes each, which a higher trim threshold kept (the
-/// paper-scale path peaked at up to 2.3 GiB with 512 MiB, 1.8-1.9 GiB with 64; a training
-/// bench faults in the same 43 k pages with either).
+/// at its maximum (32 MiB) they are reused. The data path's nodes free hundreds of megabytes
+/// each, on whichever thread ran them: free heap above 64 MiB is given back, and two arenas
+/// serve all threads, so what one node freed serves the next instead of sitting in another
+/// thread's arena (the paper-scale path peaked at up to 2.6 GiB with a trim threshold of
+/// 512 MiB or 64 MiB and an arena per thread, 1.5-1.7 GiB so; training runs as fast, with
+/// fewer page faults: docs/benchmarks.md).
 fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes the allocator's tuning; called before any thread exists.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 64 << 20);
+        libc::mallopt(libc::M_ARENA_MAX, 2);
     }
 }
 

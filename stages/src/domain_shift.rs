@@ -222,6 +222,9 @@ pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
     }
     let (mut i, mut j) = (0usize, 0usize);
     let (nu, nv) = (u.len() as f64, v.len() as f64);
+    // The two CDFs, i / nu and j / nv, divided only when their count moves (most steps move
+    // one of the two): the same quotients, half the divisions.
+    let (mut cdf_u, mut cdf_v) = (0.0f64, 0.0f64);
     let mut x = u[0].min(v[0]);
     let mut total = 0.0;
     while i < u.len() || j < v.len() {
@@ -231,13 +234,20 @@ pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
             (None, Some(b)) => *b,
             (None, None) => unreachable!(),
         };
-        total += (i as f64 / nu - j as f64 / nv).abs() * (next - x);
+        total += (cdf_u - cdf_v).abs() * (next - x);
         x = next;
+        let (i0, j0) = (i, j);
         while i < u.len() && u[i] == x {
             i += 1;
         }
         while j < v.len() && v[j] == x {
             j += 1;
+        }
+        if i != i0 {
+            cdf_u = i as f64 / nu;
+        }
+        if j != j0 {
+            cdf_v = j as f64 / nv;
         }
     }
     total
@@ -852,6 +862,53 @@ mod tests {
             shift_growth(&matrix, &index).unwrap(),
             shift_growth(&matrix, &centre).unwrap(),
         )
+    }
+
+    /// W1 as the integral's definition reads, both CDFs divided at every step.
+    fn wasserstein_1d_by_definition(u: &[f64], v: &[f64]) -> f64 {
+        let (mut i, mut j) = (0usize, 0usize);
+        let (nu, nv) = (u.len() as f64, v.len() as f64);
+        let mut x = u[0].min(v[0]);
+        let mut total = 0.0;
+        while i < u.len() || j < v.len() {
+            let next = match (u.get(i), v.get(j)) {
+                (Some(a), Some(b)) => a.min(*b),
+                (Some(a), None) => *a,
+                (None, Some(b)) => *b,
+                (None, None) => unreachable!(),
+            };
+            total += (i as f64 / nu - j as f64 / nv).abs() * (next - x);
+            x = next;
+            while i < u.len() && u[i] == x {
+                i += 1;
+            }
+            while j < v.len() && v[j] == x {
+                j += 1;
+            }
+        }
+        total
+    }
+
+    #[test]
+    fn the_distance_has_the_definitions_bits() {
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for (nu, nv) in [(1, 1), (7, 3), (1000, 999), (4096, 1500)] {
+            // Values on a coarse grid, so both samples hold ties and shared values.
+            let mut sample = |n: usize| {
+                let mut s: Vec<f64> = (0..n).map(|_| (next() % 200) as f64 * 0.05).collect();
+                s.sort_by(f64::total_cmp);
+                s
+            };
+            let (u, v) = (sample(nu), sample(nv));
+            let (fast, exact) = (wasserstein_1d(&u, &v), wasserstein_1d_by_definition(&u, &v));
+            assert_eq!(fast.to_bits(), exact.to_bits(), "{nu} x {nv}");
+        }
     }
 
     #[test]
