@@ -44,10 +44,28 @@ pub fn anchor_to_com(x: f64, y: f64, phi: f64, anchor: Offset2) -> (f64, f64) {
 
 /// The paper's equation: an IMU's world position from the centre of mass and its offset.
 pub fn imu_position(x_com: f64, y_com: f64, phi: f64, mounting: &ImuMounting) -> (f64, f64) {
-    let r = mounting.x_m.hypot(mounting.y_m);
-    let bearing = mounting.y_m.atan2(mounting.x_m);
-    let (s, c) = (phi + bearing).sin_cos();
-    (x_com + r * c, y_com + r * s)
+    LeverArm::of(mounting).place(x_com, y_com, phi)
+}
+
+/// An IMU's offset in polar form, r and phi_imu of the paper's equation, found once per IMU
+/// rather than once per sample.
+struct LeverArm {
+    r: f64,
+    bearing: f64,
+}
+
+impl LeverArm {
+    fn of(mounting: &ImuMounting) -> LeverArm {
+        LeverArm {
+            r: mounting.x_m.hypot(mounting.y_m),
+            bearing: mounting.y_m.atan2(mounting.x_m),
+        }
+    }
+
+    fn place(&self, x_com: f64, y_com: f64, phi: f64) -> (f64, f64) {
+        let (s, c) = (phi + self.bearing).sin_cos();
+        (x_com + self.r * c, y_com + self.r * s)
+    }
 }
 
 /// Steps shorter than this keep the course; the error they carry is at most this long.
@@ -132,21 +150,8 @@ pub fn translate_labels(
     let step_valid: Vec<bool> = (0..n)
         .map(|i| i + 1 < n && valid[i] && valid[i + 1])
         .collect();
-    let mut fields = vec![
-        Field::new("t_ns", DataType::Int64, false),
-        Field::new("valid", DataType::Boolean, false),
-    ];
-    let mut columns: Vec<ArrayRef> = vec![
-        Arc::new(Int64Array::from(t.clone())),
-        Arc::new(BooleanArray::from(step_valid.clone())),
-    ];
-    let mut add = |name: String, values: Vec<f64>| {
-        fields.push(Field::new(name, DataType::Float64, true));
-        columns.push(nullable_f64(values));
-    };
-    add("com_x_m".into(), com_x.clone());
-    add("com_y_m".into(), com_y.clone());
-    add("heading_rad".into(), heading.clone());
+    // Each IMU's columns first, then the table in its column order, every vector moved in.
+    let mut imu_columns = Vec::new();
     for name in ["imu1", "imu2"] {
         let mounting = manifest
             .imus
@@ -155,9 +160,10 @@ pub fn translate_labels(
                 column: name.into(),
                 message: "the manifest has no mounting for it".into(),
             })?;
+        let arm = LeverArm::of(mounting);
         let (mut px, mut py) = (Vec::with_capacity(n), Vec::with_capacity(n));
         for i in 0..n {
-            let (x, y) = imu_position(com_x[i], com_y[i], heading[i], mounting);
+            let (x, y) = arm.place(com_x[i], com_y[i], heading[i]);
             px.push(x);
             py.push(y);
         }
@@ -180,12 +186,33 @@ pub fn translate_labels(
             })
             .collect();
         let (dd, dphi) = polar_over_stretches(&dx, &dy, &heading, &step_valid);
-        add(format!("{name}_x_m"), px);
-        add(format!("{name}_y_m"), py);
-        add(format!("{name}_dx_m"), dx);
-        add(format!("{name}_dy_m"), dy);
-        add(format!("{name}_dd_m"), dd);
-        add(format!("{name}_dphi_rad"), dphi);
+        for (column, values) in [
+            ("x_m", px),
+            ("y_m", py),
+            ("dx_m", dx),
+            ("dy_m", dy),
+            ("dd_m", dd),
+            ("dphi_rad", dphi),
+        ] {
+            imu_columns.push((format!("{name}_{column}"), values));
+        }
+    }
+    let mut fields = vec![
+        Field::new("t_ns", DataType::Int64, false),
+        Field::new("valid", DataType::Boolean, false),
+    ];
+    let mut columns: Vec<ArrayRef> = vec![
+        Arc::new(Int64Array::from(t)),
+        Arc::new(BooleanArray::from(step_valid)),
+    ];
+    let pose = [
+        ("com_x_m".to_owned(), com_x),
+        ("com_y_m".to_owned(), com_y),
+        ("heading_rad".to_owned(), heading),
+    ];
+    for (name, values) in pose.into_iter().chain(imu_columns) {
+        fields.push(Field::new(name, DataType::Float64, true));
+        columns.push(nullable_f64(values));
     }
     Ok(RecordBatch::try_new(
         Arc::new(Schema::new(fields)),
