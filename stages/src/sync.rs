@@ -270,17 +270,25 @@ struct SourceChannel<'a> {
     masks: bool,
     /// Whether the column is the interpolated (unwrapped) angle wrapped back.
     wrapped: bool,
-    /// Whether the column is stored as float32 (see [`SENSOR_PRECISION`]).
+    /// Whether the column is stored as float32. The IMUs' vector channels (acceleration, rate,
+    /// field, the fusion's linear acceleration and gravity) are: their sensors resolve
+    /// 0.01 m/s^2, 1/16 deg/s and 1/16 uT, four orders of magnitude coarser than float32's 6e-8
+    /// relative step, and the segmented tables the models read hold them as float32 already
+    /// (the same values: widening them back is exact). The pose (metres of position, where a
+    /// step is millimetres) and the headings stay float64. Half the bytes of the widest table of
+    /// the data path to compress, write and read.
     single: bool,
 }
 
-/// The IMUs' vector channels (acceleration, rate, field, the fusion's linear acceleration and
-/// gravity) are stored as float32: their sensors resolve 0.01 m/s^2, 1/16 deg/s and 1/16 uT, four
-/// orders of magnitude coarser than float32's 6e-8 relative step, and the segmented tables the
-/// models read hold them as float32 already (the same values: widening them back is exact). The
-/// pose (metres of position, where a step is millimetres) and the headings stay float64. Half
-/// the bytes of the widest table of the data path to compress, write and read.
-pub const SENSOR_PRECISION: DataType = DataType::Float32;
+impl SourceChannel<'_> {
+    fn data_type(&self) -> DataType {
+        if self.single {
+            DataType::Float32
+        } else {
+            DataType::Float64
+        }
+    }
+}
 
 /// Everything the table's pieces need: the grid, the mask over all of it, and the sources with
 /// where each piece starts among their samples.
@@ -497,10 +505,7 @@ impl<'a> SyncPlan<'a> {
         let types = sources
             .iter()
             .flat_map(|s| &s.channels)
-            .map(|c| match c.single {
-                true => SENSOR_PRECISION,
-                false => DataType::Float64,
-            });
+            .map(SourceChannel::data_type);
         fields.extend(
             names
                 .into_iter()
@@ -556,9 +561,12 @@ impl<'a> SyncPlan<'a> {
                 resampled
                     .into_iter()
                     .zip(&source.channels)
-                    .map(|(values, channel)| match channel.single {
-                        true => nullable_f32(&values),
-                        false => nullable_f64(values),
+                    .map(|(values, channel)| {
+                        if channel.single {
+                            nullable_f32(&values)
+                        } else {
+                            nullable_f64(values)
+                        }
                     }),
             );
         }
@@ -588,7 +596,7 @@ impl Stage for Sync {
     fn version(&self) -> u32 {
         // 3: the SLAM position is interpolated at the turning point, not at the anchor.
         // 4: the table is written in pieces of 64 Ki rows: the same values, other page bytes.
-        // 5: the IMUs' vector channels are stored as float32 (`SENSOR_PRECISION`).
+        // 5: the IMUs' vector channels are stored as float32 (`SourceChannel::single`).
         5
     }
     fn doc(&self) -> &'static str {

@@ -39,7 +39,12 @@ pub unsafe fn gemm(
 ) {
     let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let pack = rsb >= PACK_MIN_ROW_STRIDE && m >= PACK_MIN_ROWS;
-    let mut panel = [0.0f32; KC * NR];
+    // Only a product that packs pays for the panel (16 KiB, zeroed).
+    let mut panel = if pack {
+        vec![0.0f32; KC * NR]
+    } else {
+        Vec::new()
+    };
     let mut k0 = 0;
     while k0 < k {
         let kc = KC.min(k - k0);
