@@ -4,7 +4,9 @@
 //! or null, and the report says so.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
+use arrow::record_batch::RecordBatch;
 use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };
@@ -35,11 +37,7 @@ fn strings(values: &[&str]) -> ParamValue {
 const TIME_UNITS: &[&str] = &["s", "ms", "us", "ns", "s+ns"];
 
 /// Device time in ns from one column (in `unit`) or from whole seconds plus nanoseconds.
-fn time_ns(
-    batch: &arrow::record_batch::RecordBatch,
-    columns: &[String],
-    unit: &str,
-) -> Result<Vec<f64>, StagesError> {
+fn time_ns(batch: &RecordBatch, columns: &[String], unit: &str) -> Result<Vec<f64>, StagesError> {
     let bad = |message: String| StagesError::BadColumn {
         column: columns.join("+"),
         message,
@@ -69,7 +67,7 @@ fn time_ns(
 }
 
 fn columns3(
-    batch: &arrow::record_batch::RecordBatch,
+    batch: &RecordBatch,
     names: &[String],
     what: &str,
     scale: f64,
@@ -254,6 +252,55 @@ impl Stage for ImportTable {
         stream_outputs()
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let files = RecordingFiles::locate(ctx)?;
+        let (imu_batch, _) = import_csv(&files.imu, b',', &[])?;
+        let (pose_batch, _) = import_csv(&files.pose, b',', &[])?;
+        let units = source_units(ctx)?;
+        let conventions = source_conventions(ctx)?;
+        let imu_columns = ImuColumns::read(ctx, &imu_batch, &units, &files.imu)?;
+        let mut report = IngestReport {
+            session_id: files.session_id.clone(),
+            source_file: file_name(&files.imu),
+            ..Default::default()
+        };
+        let (mut imu, mut fusion) = imu_columns.streams(&conventions, &files.imu, &mut report);
+        let pose = PoseColumns::read(ctx, &pose_batch, &units, &files.pose, &mut report)?;
+        let mut slam = pose.stream(&conventions, &files.pose, &mut report);
+        if imu.is_empty() || slam.is_empty() {
+            return Err(StageError::bad_input(format!(
+                "{} has no usable IMU sample or {} no usable pose",
+                files.imu.display(),
+                files.pose.display()
+            )));
+        }
+        report.lines = (imu_batch.num_rows() + pose_batch.num_rows()) as u64;
+        clean_imported_streams(&mut report, &mut imu, &mut fusion, &mut slam);
+        report.missing_optional_topics = vec!["imu2".into(), "imu2/fusion".into(), "slider".into()];
+        if imu_columns.mag.is_none() {
+            report.missing_optional_topics.push("magnetometer".into());
+        }
+        report.source_conventions = conventions;
+        let manifest = imported_manifest(ctx, &files, &report.session_id, units, imu.t_ns[0])?;
+        let session = IngestedSession {
+            manifest,
+            imu: [imu, Stream::new(&IMU_CHANNELS)],
+            fusion: [fusion, Stream::new(&FUSION_CHANNELS)],
+            slam,
+            report,
+        };
+        write_ingested(ctx, session)
+    }
+}
+
+/// The recording's two files and the name its reports go by.
+struct RecordingFiles {
+    imu: PathBuf,
+    pose: PathBuf,
+    session_id: String,
+}
+
+impl RecordingFiles {
+    fn locate(ctx: &StageContext<'_>) -> Result<RecordingFiles, StageError> {
         let dir = ctx
             .single_input("recording")?
             .path(xslider_pipeline::DATA_ARTIFACT)?
@@ -266,8 +313,8 @@ impl Stage for ImportTable {
                 ctx.string("pose_file")?
             )));
         }
-        let imu_path = dir.join(ctx.string("imu_file")?);
-        let pose_path = dir.join(ctx.string("pose_file")?);
+        let imu = dir.join(ctx.string("imu_file")?);
+        let pose = dir.join(ctx.string("pose_file")?);
         let session_id = match ctx.string("session_id")? {
             "" => dir
                 .file_name()
@@ -275,64 +322,96 @@ impl Stage for ImportTable {
                 .unwrap_or_else(|| "recording".into()),
             id => id.to_owned(),
         };
-        let in_file = |path: &std::path::Path| {
-            let path = path.to_path_buf();
-            move |e: StagesError| match e {
-                StagesError::BadColumn { column, message } => StagesError::BadFile {
-                    path: path.clone(),
-                    message: format!("column `{column}`: {message}"),
-                },
-                other => other,
-            }
-        };
-        let (imu_batch, _) = import_csv(&imu_path, b',', &[])?;
-        let (pose_batch, _) = import_csv(&pose_path, b',', &[])?;
-        let units = Units {
-            acceleration: ctx.string("acc_unit")?.to_owned(),
-            angular_rate: ctx.string("gyr_unit")?.to_owned(),
-            magnetic_field: ctx.string("mag_unit")?.to_owned(),
-            heading: ctx.string("pose_heading_unit")?.to_owned(),
-            position: ctx.string("pose_unit")?.to_owned(),
-        };
-        let conventions = Conventions {
-            pose_heading: HeadingConvention::parse(ctx.string("pose_heading_convention")?)
-                .expect("choice"),
-            fusion_heading: HeadingConvention::parse(ctx.string("fusion_heading_convention")?)
-                .expect("choice"),
-            body_axes: BodyAxes::parse(ctx.string("body_axes")?).expect("choice"),
-        };
-        let t = time_ns(
-            &imu_batch,
+        Ok(RecordingFiles {
+            imu,
+            pose,
+            session_id,
+        })
+    }
+}
+
+/// A bad column's error names the file it is in, since both files may share column names.
+fn in_file(path: &Path) -> impl Fn(StagesError) -> StagesError {
+    let path = path.to_path_buf();
+    move |e: StagesError| match e {
+        StagesError::BadColumn { column, message } => StagesError::BadFile {
+            path: path.clone(),
+            message: format!("column `{column}`: {message}"),
+        },
+        other => other,
+    }
+}
+
+fn source_units(ctx: &StageContext<'_>) -> Result<Units, StageError> {
+    Ok(Units {
+        acceleration: ctx.string("acc_unit")?.to_owned(),
+        angular_rate: ctx.string("gyr_unit")?.to_owned(),
+        magnetic_field: ctx.string("mag_unit")?.to_owned(),
+        heading: ctx.string("pose_heading_unit")?.to_owned(),
+        position: ctx.string("pose_unit")?.to_owned(),
+    })
+}
+
+fn source_conventions(ctx: &StageContext<'_>) -> Result<Conventions, StageError> {
+    Ok(Conventions {
+        pose_heading: HeadingConvention::parse(ctx.string("pose_heading_convention")?)
+            .expect("choice"),
+        fusion_heading: HeadingConvention::parse(ctx.string("fusion_heading_convention")?)
+            .expect("choice"),
+        body_axes: BodyAxes::parse(ctx.string("body_axes")?).expect("choice"),
+    })
+}
+
+/// The IMU file's columns in SI units, still on the source's body axes; the fused heading
+/// still in its own unit and convention.
+struct ImuColumns {
+    t_ns: Vec<f64>,
+    acc: Vec<Vec<f64>>,
+    gyr: Vec<Vec<f64>>,
+    mag: Option<Vec<Vec<f64>>>,
+    fusion_heading: Option<Vec<f64>>,
+    fusion_scale: f64,
+}
+
+impl ImuColumns {
+    fn read(
+        ctx: &StageContext<'_>,
+        batch: &RecordBatch,
+        units: &Units,
+        path: &Path,
+    ) -> Result<ImuColumns, StageError> {
+        let t_ns = time_ns(
+            batch,
             &ctx.strings("imu_time_columns")?,
             ctx.string("imu_time_unit")?,
         )
-        .map_err(in_file(&imu_path))?;
+        .map_err(in_file(path))?;
         let acc = columns3(
-            &imu_batch,
+            batch,
             &ctx.strings("acc_columns")?,
             "acc_columns",
             units.acceleration_to_si().expect("choice"),
         )
-        .map_err(in_file(&imu_path))?;
+        .map_err(in_file(path))?;
         let gyr = columns3(
-            &imu_batch,
+            batch,
             &ctx.strings("gyr_columns")?,
             "gyr_columns",
             units.angular_rate_to_si().expect("choice"),
         )
-        .map_err(in_file(&imu_path))?;
+        .map_err(in_file(path))?;
         let mag_names = ctx.strings("mag_columns")?;
         let mag = if mag_names.is_empty() {
             None
         } else {
             Some(
                 columns3(
-                    &imu_batch,
+                    batch,
                     &mag_names,
                     "mag_columns",
                     units.magnetic_field_to_si().expect("choice"),
                 )
-                .map_err(in_file(&imu_path))?,
+                .map_err(in_file(path))?,
             )
         };
         let fusion_column = ctx.string("fusion_heading_column")?.to_owned();
@@ -344,80 +423,112 @@ impl Stage for ImportTable {
         let fusion_heading = if fusion_column.is_empty() {
             None
         } else {
-            Some(numeric_column(&imu_batch, &fusion_column).map_err(in_file(&imu_path))?)
+            Some(numeric_column(batch, &fusion_column).map_err(in_file(path))?)
         };
+        Ok(ImuColumns {
+            t_ns,
+            acc,
+            gyr,
+            mag,
+            fusion_heading,
+            fusion_scale,
+        })
+    }
 
-        let mut report = IngestReport {
-            session_id,
-            source_file: file_name(&imu_path),
-            ..Default::default()
-        };
-        let mut rejected = BTreeMap::new();
+    /// The IMU and fused-heading streams in xslider's conventions; a row with a missing value
+    /// is rejected as a whole, and its fused heading with it.
+    fn streams(
+        &self,
+        conventions: &Conventions,
+        path: &Path,
+        report: &mut IngestReport,
+    ) -> (Stream, Stream) {
+        let t = &self.t_ns;
         let mut imu = Stream::new(&IMU_CHANNELS);
         let mut fusion = Stream::new(&FUSION_CHANNELS);
-        for row in 0..imu_batch.num_rows() {
+        for row in 0..t.len() {
             let axes = |v: &[Vec<f64>]| {
                 conventions
                     .body_axes
                     .to_flu([v[0][row], v[1][row], v[2][row]])
             };
-            let (a, g) = (axes(&acc), axes(&gyr));
-            let m = mag.as_deref().map(axes).unwrap_or([f64::NAN; 3]);
+            let (a, g) = (axes(&self.acc), axes(&self.gyr));
+            let m = self.mag.as_deref().map(axes).unwrap_or([f64::NAN; 3]);
             let values = [a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2]];
             let finite = t[row].is_finite()
                 && values[..6].iter().all(|v| v.is_finite())
-                && (mag.is_none() || values[6..].iter().all(|v| v.is_finite()));
+                && (self.mag.is_none() || values[6..].iter().all(|v| v.is_finite()));
             if !finite {
-                *rejected
-                    .entry("imu: missing or non-finite value".to_owned())
-                    .or_insert(0u64) += 1;
-                // Line numbers count the header as line 1.
-                report.rejected_examples.push((
-                    row as u64 + 2,
-                    "non-finite".into(),
-                    format!("{}: a value is missing or not finite", file_name(&imu_path)),
-                ));
+                reject_non_finite(report, "imu", row, path);
                 continue;
             }
             imu.push(t[row] as i64, t[row] as i64, &values);
-            if let Some(heading) = &fusion_heading {
+            if let Some(heading) = &self.fusion_heading {
                 if heading[row].is_finite() {
-                    fusion.push(
-                        t[row] as i64,
-                        t[row] as i64,
-                        &[
-                            wrap_angle(
-                                conventions
-                                    .fusion_heading
-                                    .to_ccw_from_x(heading[row] * fusion_scale),
-                            ),
-                            f64::NAN,
-                            f64::NAN,
-                            f64::NAN,
-                            f64::NAN,
-                            f64::NAN,
-                            f64::NAN,
-                        ],
-                    );
+                    let h = conventions
+                        .fusion_heading
+                        .to_ccw_from_x(heading[row] * self.fusion_scale);
+                    let nan = f64::NAN;
+                    let values = [wrap_angle(h), nan, nan, nan, nan, nan, nan];
+                    fusion.push(t[row] as i64, t[row] as i64, &values);
                 }
             }
         }
-        let pose_t = time_ns(
-            &pose_batch,
+        (imu, fusion)
+    }
+}
+
+/// Counts a row left out for a missing or non-finite value, with its line (the header is
+/// line 1) as an example.
+fn reject_non_finite(report: &mut IngestReport, stream: &str, row: usize, path: &Path) {
+    *report
+        .rejected_lines
+        .entry(format!("{stream}: missing or non-finite value"))
+        .or_insert(0u64) += 1;
+    report.rejected_examples.push((
+        row as u64 + 2,
+        "non-finite".into(),
+        format!("{}: a value is missing or not finite", file_name(path)),
+    ));
+}
+
+/// The pose file's columns, positions in metres; the heading in the source's convention
+/// unless it is a course over ground.
+struct PoseColumns {
+    t_ns: Vec<f64>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    heading: Vec<f64>,
+    from_course: bool,
+}
+
+impl PoseColumns {
+    fn read(
+        ctx: &StageContext<'_>,
+        batch: &RecordBatch,
+        units: &Units,
+        path: &Path,
+        report: &mut IngestReport,
+    ) -> Result<PoseColumns, StageError> {
+        let t_ns = time_ns(
+            batch,
             &ctx.strings("pose_time_columns")?,
             ctx.string("pose_time_unit")?,
         )
-        .map_err(in_file(&pose_path))?;
-        let pose_names = ctx.strings("pose_columns")?;
-        if pose_names.len() != 2 {
+        .map_err(in_file(path))?;
+        let names = ctx.strings("pose_columns")?;
+        if names.len() != 2 {
             return Err(StageError::bad_input(format!(
                 "parameter `pose_columns` needs x and y, found {} names",
-                pose_names.len()
+                names.len()
             )));
         }
-        let position_scale = units.position_to_si().expect("choice");
-        let px = numeric_column(&pose_batch, &pose_names[0]).map_err(in_file(&pose_path))?;
-        let py = numeric_column(&pose_batch, &pose_names[1]).map_err(in_file(&pose_path))?;
+        let scale = units.position_to_si().expect("choice");
+        let metres = |name: &str| -> Result<Vec<f64>, StagesError> {
+            let values = numeric_column(batch, name).map_err(in_file(path))?;
+            Ok(values.iter().map(|v| v * scale).collect())
+        };
+        let (x, y) = (metres(&names[0])?, metres(&names[1])?);
         let quaternion = ctx.strings("pose_quaternion_columns")?;
         let from_course = ctx.string("pose_heading_from")? == "course";
         if from_course && !quaternion.is_empty() {
@@ -425,46 +536,10 @@ impl Stage for ImportTable {
                 "`pose_heading_from: course` takes the heading from the positions: leave `pose_quaternion_columns` empty",
             ));
         }
-        let heading: Vec<f64> = match quaternion.as_slice() {
-            [] if from_course => {
-                let x: Vec<f64> = px.iter().map(|v| v * position_scale).collect();
-                let y: Vec<f64> = py.iter().map(|v| v * position_scale).collect();
-                let (heading, course) = course_heading(
-                    &pose_t,
-                    &x,
-                    &y,
-                    ctx.float("course_window_s")?,
-                    ctx.float("course_min_speed_m_s")?,
-                )
-                .map_err(|message| StagesError::BadFile {
-                    path: pose_path.clone(),
-                    message,
-                })?;
-                report.course_heading = Some(course);
-                heading
-            }
-            [qx, qy, qz, qw] => {
-                let q: Vec<Vec<f64>> = [qx, qy, qz, qw]
-                    .iter()
-                    .map(|n| numeric_column(&pose_batch, n))
-                    .collect::<Result<_, _>>()
-                    .map_err(in_file(&pose_path))?;
-                (0..pose_batch.num_rows())
-                    .map(|i| quaternion_yaw(q[0][i], q[1][i], q[2][i], q[3][i]))
-                    .collect()
-            }
-            [] => {
-                let column = ctx.string("pose_heading_column")?;
-                if column.is_empty() {
-                    return Err(StageError::bad_input("the pose needs a heading: set `pose_quaternion_columns` or `pose_heading_column`, or take it from the course over ground with `pose_heading_from: course` (position-only ground truth such as RTK or GNSS)"));
-                }
-                let scale = units.heading_to_si().expect("choice");
-                numeric_column(&pose_batch, column)
-                    .map_err(in_file(&pose_path))?
-                    .into_iter()
-                    .map(|h| h * scale)
-                    .collect()
-            }
+        let heading = match quaternion.as_slice() {
+            [] if from_course => course_over_ground(ctx, &t_ns, &x, &y, path, report)?,
+            [qx, qy, qz, qw] => quaternion_headings(batch, [qx, qy, qz, qw], path)?,
+            [] => heading_column(ctx, batch, units, path)?,
             other => {
                 return Err(StageError::bad_input(format!(
                     "parameter `pose_quaternion_columns` needs 4 names (x, y, z, w), found {}",
@@ -472,91 +547,143 @@ impl Stage for ImportTable {
                 )))
             }
         };
+        Ok(PoseColumns {
+            t_ns,
+            x,
+            y,
+            heading,
+            from_course,
+        })
+    }
+
+    /// The pose stream in xslider's conventions; a row with a missing value is rejected.
+    fn stream(&self, conventions: &Conventions, path: &Path, report: &mut IngestReport) -> Stream {
         let mut slam = Stream::new(&SLAM_CHANNELS);
-        for i in 0..pose_batch.num_rows() {
+        for i in 0..self.t_ns.len() {
             // A course over ground is already counter-clockwise from x.
-            let h = if from_course {
-                heading[i]
+            let h = if self.from_course {
+                self.heading[i]
             } else {
-                wrap_angle(conventions.pose_heading.to_ccw_from_x(heading[i]))
+                wrap_angle(conventions.pose_heading.to_ccw_from_x(self.heading[i]))
             };
-            let values = [px[i] * position_scale, py[i] * position_scale, h];
-            if !pose_t[i].is_finite() || values.iter().any(|v| !v.is_finite()) {
-                *rejected
-                    .entry("pose: missing or non-finite value".to_owned())
-                    .or_insert(0u64) += 1;
-                report.rejected_examples.push((
-                    i as u64 + 2,
-                    "non-finite".into(),
-                    format!(
-                        "{}: a value is missing or not finite",
-                        file_name(&pose_path)
-                    ),
-                ));
+            let values = [self.x[i], self.y[i], h];
+            if !self.t_ns[i].is_finite() || values.iter().any(|v| !v.is_finite()) {
+                reject_non_finite(report, "pose", i, path);
                 continue;
             }
-            slam.push(pose_t[i] as i64, pose_t[i] as i64, &values);
+            slam.push(self.t_ns[i] as i64, self.t_ns[i] as i64, &values);
         }
-        if imu.is_empty() || slam.is_empty() {
-            return Err(StageError::bad_input(format!(
-                "{} has no usable IMU sample or {} no usable pose",
-                imu_path.display(),
-                pose_path.display()
-            )));
-        }
-        report.lines = (imu_batch.num_rows() + pose_batch.num_rows()) as u64;
-        report.rejected_lines = rejected;
-        for (name, stream, gap) in [
-            ("imu1", &mut imu, 0.5),
-            ("imu1/fusion", &mut fusion, 0.5),
-            ("slam", &mut slam, 0.5),
-        ] {
-            let mut quality = TopicQuality {
-                messages: stream.len() as u64,
-                ..Default::default()
-            };
-            crate::ingest::clean_stream(stream, &mut quality, gap, 10.0);
-            report.topics.insert(name.to_owned(), quality);
-        }
-        report.missing_optional_topics = vec!["imu2".into(), "imu2/fusion".into(), "slider".into()];
-        if mag.is_none() {
-            report.missing_optional_topics.push("magnetometer".into());
-        }
-        report.source_conventions = conventions;
-        let mounting = ImuMounting {
-            x_m: ctx.float("imu_x_m")?,
-            y_m: ctx.float("imu_y_m")?,
-            yaw_rad: ctx.float("imu_yaw_rad")?,
-        };
-        let manifest = Manifest {
-            format_version: FORMAT_VERSION,
-            session_id: report.session_id.clone(),
-            source: "recorded".into(),
-            domain_index: 0,
-            slider_offset_cm: 0.0,
-            imus: BTreeMap::from([("imu1".to_owned(), mounting), ("imu2".to_owned(), mounting)]),
-            slam_anchor: Offset2 { x_m: 0.0, y_m: 0.0 },
-            units,
-            // The streams are in xslider's own conventions now; the report keeps the source's.
-            conventions: Conventions::default(),
-            nominal_rate_hz: ctx.float("nominal_rate_hz")?,
-            start_ns: imu.t_ns[0],
-            notes: format!(
-                "imported from {} and {}",
-                file_name(&imu_path),
-                file_name(&pose_path)
-            ),
-            generator: None,
-        };
-        let session = IngestedSession {
-            manifest,
-            imu: [imu, Stream::new(&IMU_CHANNELS)],
-            fusion: [fusion, Stream::new(&FUSION_CHANNELS)],
-            slam,
-            report,
-        };
-        write_ingested(ctx, session)
+        slam
     }
+}
+
+/// The pose heading from the course over ground; the report says how much of it was held.
+fn course_over_ground(
+    ctx: &StageContext<'_>,
+    t_ns: &[f64],
+    x: &[f64],
+    y: &[f64],
+    path: &Path,
+    report: &mut IngestReport,
+) -> Result<Vec<f64>, StageError> {
+    let window_s = ctx.float("course_window_s")?;
+    let min_speed = ctx.float("course_min_speed_m_s")?;
+    let (heading, course) = course_heading(t_ns, x, y, window_s, min_speed).map_err(|message| {
+        StagesError::BadFile {
+            path: path.to_path_buf(),
+            message,
+        }
+    })?;
+    report.course_heading = Some(course);
+    Ok(heading)
+}
+
+fn quaternion_headings(
+    batch: &RecordBatch,
+    columns: [&String; 4],
+    path: &Path,
+) -> Result<Vec<f64>, StagesError> {
+    let q: Vec<Vec<f64>> = columns
+        .iter()
+        .map(|n| numeric_column(batch, n))
+        .collect::<Result<_, _>>()
+        .map_err(in_file(path))?;
+    Ok((0..batch.num_rows())
+        .map(|i| quaternion_yaw(q[0][i], q[1][i], q[2][i], q[3][i]))
+        .collect())
+}
+
+fn heading_column(
+    ctx: &StageContext<'_>,
+    batch: &RecordBatch,
+    units: &Units,
+    path: &Path,
+) -> Result<Vec<f64>, StageError> {
+    let column = ctx.string("pose_heading_column")?;
+    if column.is_empty() {
+        return Err(StageError::bad_input("the pose needs a heading: set `pose_quaternion_columns` or `pose_heading_column`, or take it from the course over ground with `pose_heading_from: course` (position-only ground truth such as RTK or GNSS)"));
+    }
+    let scale = units.heading_to_si().expect("choice");
+    Ok(numeric_column(batch, column)
+        .map_err(in_file(path))?
+        .into_iter()
+        .map(|h| h * scale)
+        .collect())
+}
+
+/// Repairs and measures each imported stream as `ingest` does its topics.
+fn clean_imported_streams(
+    report: &mut IngestReport,
+    imu: &mut Stream,
+    fusion: &mut Stream,
+    slam: &mut Stream,
+) {
+    for (name, stream, gap) in [
+        ("imu1", imu, 0.5),
+        ("imu1/fusion", fusion, 0.5),
+        ("slam", slam, 0.5),
+    ] {
+        let mut quality = TopicQuality {
+            messages: stream.len() as u64,
+            ..Default::default()
+        };
+        crate::ingest::clean_stream(stream, &mut quality, gap, 10.0);
+        report.topics.insert(name.to_owned(), quality);
+    }
+}
+
+fn imported_manifest(
+    ctx: &StageContext<'_>,
+    files: &RecordingFiles,
+    session_id: &str,
+    units: Units,
+    start_ns: i64,
+) -> Result<Manifest, StageError> {
+    let mounting = ImuMounting {
+        x_m: ctx.float("imu_x_m")?,
+        y_m: ctx.float("imu_y_m")?,
+        yaw_rad: ctx.float("imu_yaw_rad")?,
+    };
+    Ok(Manifest {
+        format_version: FORMAT_VERSION,
+        session_id: session_id.to_owned(),
+        source: "recorded".into(),
+        domain_index: 0,
+        slider_offset_cm: 0.0,
+        imus: BTreeMap::from([("imu1".to_owned(), mounting), ("imu2".to_owned(), mounting)]),
+        slam_anchor: Offset2 { x_m: 0.0, y_m: 0.0 },
+        units,
+        // The streams are in xslider's own conventions now; the report keeps the source's.
+        conventions: Conventions::default(),
+        nominal_rate_hz: ctx.float("nominal_rate_hz")?,
+        start_ns,
+        notes: format!(
+            "imported from {} and {}",
+            file_name(&files.imu),
+            file_name(&files.pose)
+        ),
+        generator: None,
+    })
 }
 
 /// Headings from the course over ground: the direction of the central difference of positions

@@ -15,7 +15,8 @@ use arrow::datatypes::{DataType, Field, Schema};
 use arrow::record_batch::RecordBatch;
 use serde::Serialize;
 use xslider_pipeline::{
-    Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
+    Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,
+    StageContext, StageError,
 };
 use xslider_store::hash_bytes;
 
@@ -246,11 +247,80 @@ impl Stage for Segmentation {
         let synced_input = ctx.single_input("synced")?;
         let imu = ctx.string("imu")?.to_owned();
         let channels = ctx.strings("channels")?;
+        let synced = SyncedInput::read(synced_input, &imu, &channels)?;
+        let labels = read_labels(ctx, &imu)?;
+        let t = int_column(&synced.columns, "t_ns")?;
+        if int_column(&labels, "t_ns")? != t {
+            return Err(StageError::bad_input(
+                "the labels and the synced streams are on different time lines",
+            ));
+        }
+        let length = sequence_length(ctx, &t)?;
+        let inputs = input_channels(&synced.columns, &imu, channels)?;
+        let (valid, masked_by_channel) =
+            valid_samples(&synced.columns, &labels, &inputs, &imu, t.len())?;
+        let label_columns = per_sample_labels(&synced, &labels, &imu, t.len())?;
+        let starts = cut_sequences(&valid, length);
+        let split = Split::new(ctx, starts.len(), &synced.session_id)?;
+        let mut report = SegmentReport {
+            masked_by_channel,
+            fusion_heading: synced.fusion_heading.is_some(),
+            ..sample_and_block_counts(&valid, &starts, length, &split)
+        };
+        let (train, test) = split.assign(&starts);
+        report.train_sequences = train.ids.len() as u64;
+        report.test_sequences = test.ids.len() as u64;
+        if train.ids.is_empty() {
+            return Err(StageError::bad_input(format!(
+                "no training sequence: {} sequences of {length} samples in {} valid samples",
+                starts.len(),
+                t.len() as u64 - report.samples_masked
+            )));
+        }
+        let normalisation = training_normalisation(&inputs, &train.starts, length);
+        ctx.metric("train_sequences", report.train_sequences as f64);
+        ctx.metric("test_sequences", report.test_sequences as f64);
+        ctx.metric("samples_masked", report.samples_masked as f64);
+        for (name, sequences) in [("train", &train), ("test", &test)] {
+            let batch = sequence_table(
+                &sequences.ids,
+                &sequences.starts,
+                length,
+                &inputs,
+                &label_columns,
+                &t,
+            )?;
+            let path = ctx.create_output(name);
+            write_table(&path, &batch)?;
+        }
+        let index = split.sequence_index(&starts, &t)?;
+        let path = ctx.create_output("sequences");
+        write_table(&path, &index)?;
+        write_json(ctx, "normalisation", &normalisation)?;
+        write_json(ctx, "report", &report)
+    }
+}
+
+/// The synced streams' time line, validity and the chosen IMU's channels, once they are known
+/// to be there.
+struct SyncedInput {
+    columns: RecordBatch,
+    session_id: String,
+    /// The fused heading's column, where the source has fusion outputs.
+    fusion_heading: Option<String>,
+}
+
+impl SyncedInput {
+    fn read(
+        input: &InputArtifacts,
+        imu: &str,
+        channels: &[String],
+    ) -> Result<SyncedInput, StageError> {
         let fusion_heading = format!(
             "{}_heading_rad",
             if imu == "imu1" { "fusion1" } else { "fusion2" }
         );
-        let synced_path = synced_input.path("synced")?;
+        let synced_path = input.path("synced")?;
         let available = table_columns(synced_path)?;
         let has = |name: &str| available.iter().any(|a| a == name);
         if !has(&format!("{imu}_acc_x")) {
@@ -265,178 +335,188 @@ impl Stage for Segmentation {
             )));
         }
         // Fusion outputs are optional: without them the tables carry a null fused heading.
-        let has_fusion_heading = has(&fusion_heading);
+        let fusion_heading = Some(fusion_heading).filter(|name| has(name));
         let mut wanted = vec!["t_ns".to_owned(), "valid".to_owned()];
-        if has_fusion_heading {
-            wanted.push(fusion_heading.clone());
-        }
+        wanted.extend(fusion_heading.clone());
         wanted.extend(channels.iter().map(|c| format!("{imu}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
-        let synced = read_table_columns(synced_path, &wanted)?;
+        let columns = read_table_columns(synced_path, &wanted)?;
         let manifest: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(synced_input.path("manifest")?)?)?;
+            serde_json::from_slice(&std::fs::read(input.path("manifest")?)?)?;
         let session_id = manifest["session_id"]
             .as_str()
             .unwrap_or("session")
             .to_owned();
-        let label_names = label_columns_of(&imu);
-        let label_names: Vec<&str> = label_names.iter().map(String::as_str).collect();
-        let labels = read_table_columns(ctx.single_input("labels")?.path("labels")?, &label_names)?;
-        let t = int_column(&synced, "t_ns")?;
-        if int_column(&labels, "t_ns")? != t {
-            return Err(StageError::bad_input(
-                "the labels and the synced streams are on different time lines",
-            ));
+        Ok(SyncedInput {
+            columns,
+            session_id,
+            fusion_heading,
+        })
+    }
+}
+
+fn read_labels(ctx: &StageContext<'_>, imu: &str) -> Result<RecordBatch, StageError> {
+    let label_names = label_columns_of(imu);
+    let label_names: Vec<&str> = label_names.iter().map(String::as_str).collect();
+    Ok(read_table_columns(
+        ctx.single_input("labels")?.path("labels")?,
+        &label_names,
+    )?)
+}
+
+/// Samples per sequence at the time line's rate, a whole number of model windows.
+fn sequence_length(ctx: &StageContext<'_>, t: &[i64]) -> Result<usize, StageError> {
+    let rate = manifest_rate(t);
+    let length = (ctx.float("sequence_s")? * rate).round() as usize;
+    let window = ctx.int("window_samples")? as usize;
+    if length == 0 || !length.is_multiple_of(window) {
+        return Err(StageError::bad_input(format!(
+            "a sequence of {length} samples is not a whole number of {window}-sample windows"
+        )));
+    }
+    Ok(length)
+}
+
+/// The chosen IMU's input channels, named without the IMU's prefix.
+fn input_channels(
+    synced: &RecordBatch,
+    imu: &str,
+    channels: Vec<String>,
+) -> Result<Vec<(String, Vec<f64>)>, StageError> {
+    let mut inputs = Vec::new();
+    for channel in channels {
+        let values = numeric_column(synced, &format!("{imu}_{channel}"))?;
+        inputs.push((channel, values));
+    }
+    Ok(inputs)
+}
+
+/// Which samples the streams, the labels and every input channel leave valid, and how many
+/// each channel masks on its own; a channel that masks every valid sample is refused, since
+/// it would leave no sequence to cut.
+fn valid_samples(
+    synced: &RecordBatch,
+    labels: &RecordBatch,
+    inputs: &[(String, Vec<f64>)],
+    imu: &str,
+    samples: usize,
+) -> Result<(Vec<bool>, BTreeMap<String, u64>), StageError> {
+    let synced_valid = valid_column(synced)?;
+    let label_valid = valid_column(labels)?;
+    let mut masked_by_channel = BTreeMap::new();
+    for (channel, values) in inputs {
+        let (mut masked, mut otherwise_valid) = (0u64, 0u64);
+        for i in 0..samples {
+            if synced_valid[i] && label_valid[i] {
+                otherwise_valid += 1;
+                masked += !values[i].is_finite() as u64;
+            }
         }
-        let rate = manifest_rate(&t);
-        let length = (ctx.float("sequence_s")? * rate).round() as usize;
-        let window = ctx.int("window_samples")? as usize;
-        if length == 0 || !length.is_multiple_of(window) {
+        if otherwise_valid > 0 && masked == otherwise_valid {
+            let hint = if channel.starts_with("mag") {
+                " (the source has no magnetometer?)"
+            } else {
+                ""
+            };
             return Err(StageError::bad_input(format!(
-                "a sequence of {length} samples is not a whole number of {window}-sample windows"
+                "channel `{channel}` of `{imu}` holds no value in any valid sample{hint}: leave it out of `channels`"
             )));
         }
-        let mut inputs = Vec::new();
-        for channel in channels {
-            let values = numeric_column(&synced, &format!("{imu}_{channel}"))?;
-            inputs.push((channel, values));
-        }
-        let synced_valid = valid_column(&synced)?;
-        let label_valid = valid_column(&labels)?;
-        let mut masked_by_channel = BTreeMap::new();
-        for (channel, values) in &inputs {
-            let (mut masked, mut otherwise_valid) = (0u64, 0u64);
-            for i in 0..t.len() {
-                if synced_valid[i] && label_valid[i] {
-                    otherwise_valid += 1;
-                    masked += !values[i].is_finite() as u64;
-                }
-            }
-            if otherwise_valid > 0 && masked == otherwise_valid {
-                let hint = if channel.starts_with("mag") {
-                    " (the source has no magnetometer?)"
-                } else {
-                    ""
-                };
-                return Err(StageError::bad_input(format!(
-                    "channel `{channel}` of `{imu}` holds no value in any valid sample{hint}: leave it out of `channels`"
-                )));
-            }
-            masked_by_channel.insert(channel.clone(), masked);
-        }
-        let valid: Vec<bool> = (0..t.len())
-            .map(|i| {
-                synced_valid[i] && label_valid[i] && inputs.iter().all(|(_, v)| v[i].is_finite())
-            })
-            .collect();
-        let mut label_columns = Vec::new();
-        for name in LABEL_COLUMNS {
-            label_columns.push((
-                name.to_owned(),
-                numeric_column(&labels, &format!("{imu}_{name}"))?,
-            ));
-        }
-        for name in ["x_m", "y_m"] {
-            label_columns.push((
-                name.to_owned(),
-                numeric_column(&labels, &format!("{imu}_{name}"))?,
-            ));
-        }
-        label_columns.push((
-            "heading_rad".to_owned(),
-            numeric_column(&labels, "heading_rad")?,
-        ));
-        // The device's own heading estimate, which RoNIN rotates its inputs with.
-        label_columns.push((
-            "fusion_heading_rad".to_owned(),
-            if has_fusion_heading {
-                numeric_column(&synced, &fusion_heading)?
-            } else {
-                vec![f64::NAN; t.len()]
-            },
-        ));
+        masked_by_channel.insert(channel.clone(), masked);
+    }
+    let valid = (0..samples)
+        .map(|i| synced_valid[i] && label_valid[i] && inputs.iter().all(|(_, v)| v[i].is_finite()))
+        .collect();
+    Ok((valid, masked_by_channel))
+}
 
-        let starts = cut_sequences(&valid, length);
+/// The per-sample label columns of the sequence tables, in their order.
+fn per_sample_labels(
+    synced: &SyncedInput,
+    labels: &RecordBatch,
+    imu: &str,
+    samples: usize,
+) -> Result<Vec<(String, Vec<f64>)>, StageError> {
+    let mut label_columns = Vec::new();
+    for name in LABEL_COLUMNS.iter().chain(&["x_m", "y_m"]) {
+        label_columns.push((
+            name.to_string(),
+            numeric_column(labels, &format!("{imu}_{name}"))?,
+        ));
+    }
+    label_columns.push((
+        "heading_rad".to_owned(),
+        numeric_column(labels, "heading_rad")?,
+    ));
+    // The device's own heading estimate, which RoNIN rotates its inputs with.
+    label_columns.push((
+        "fusion_heading_rad".to_owned(),
+        match &synced.fusion_heading {
+            Some(column) => numeric_column(&synced.columns, column)?,
+            None => vec![f64::NAN; samples],
+        },
+    ));
+    Ok(label_columns)
+}
+
+/// The train/test split by blocks of consecutive sequences.
+struct Split {
+    block_size: usize,
+    is_test_block: Vec<bool>,
+}
+
+/// The sequences of one split: their ids and start samples.
+#[derive(Default)]
+struct SplitSequences {
+    ids: Vec<i32>,
+    starts: Vec<usize>,
+}
+
+impl Split {
+    fn new(
+        ctx: &StageContext<'_>,
+        sequences: usize,
+        session_id: &str,
+    ) -> Result<Split, StageError> {
         let block_size = ctx.int("block_sequences")? as usize;
-        let n_blocks = starts.len().div_ceil(block_size);
+        let n_blocks = sequences.div_ceil(block_size);
         let is_test_block = test_blocks(
             n_blocks,
             ctx.float("test_fraction")?,
-            &session_id,
+            session_id,
             ctx.int("split_seed")?,
         );
-        let mut report = SegmentReport {
-            samples: t.len() as u64,
-            samples_masked: valid.iter().filter(|v| !**v).count() as u64,
-            sequences: starts.len() as u64,
-            blocks: n_blocks as u64,
-            test_blocks: is_test_block.iter().filter(|b| **b).count() as u64,
-            masked_by_channel,
-            fusion_heading: has_fusion_heading,
-            ..Default::default()
-        };
-        report.samples_in_sequences = (starts.len() * length) as u64;
-        report.samples_in_short_stretches =
-            report.samples - report.samples_masked - report.samples_in_sequences;
-        let (mut train, mut test) = ((Vec::new(), Vec::new()), (Vec::new(), Vec::new()));
+        Ok(Split {
+            block_size,
+            is_test_block,
+        })
+    }
+
+    fn is_test(&self, sequence: usize) -> bool {
+        self.is_test_block[sequence / self.block_size]
+    }
+
+    /// The training and the test sequences, each in sequence order.
+    fn assign(&self, starts: &[usize]) -> (SplitSequences, SplitSequences) {
+        let (mut train, mut test) = (SplitSequences::default(), SplitSequences::default());
         for (i, &s) in starts.iter().enumerate() {
-            let target = if is_test_block[i / block_size] {
+            let target = if self.is_test(i) {
                 &mut test
             } else {
                 &mut train
             };
-            target.0.push(i as i32);
-            target.1.push(s);
+            target.ids.push(i as i32);
+            target.starts.push(s);
         }
-        report.train_sequences = train.0.len() as u64;
-        report.test_sequences = test.0.len() as u64;
-        if train.0.is_empty() {
-            return Err(StageError::bad_input(format!(
-                "no training sequence: {} sequences of {length} samples in {} valid samples",
-                starts.len(),
-                t.len() as u64 - report.samples_masked
-            )));
-        }
-        // Normalisation from training samples only.
-        let mut normalisation = Normalisation {
-            channels: inputs.iter().map(|(c, _)| c.clone()).collect(),
-            mean: Vec::new(),
-            std: Vec::new(),
-            n_samples: (train.0.len() * length) as u64,
-        };
-        for (_, values) in &inputs {
-            let (mut sum, mut sum2) = (0.0, 0.0);
-            for &s in &train.1 {
-                for v in &values[s..s + length] {
-                    sum += v;
-                    sum2 += v * v;
-                }
-            }
-            let n = normalisation.n_samples as f64;
-            let mean = sum / n;
-            normalisation.mean.push(mean);
-            normalisation
-                .std
-                .push(((sum2 / n - mean * mean).max(0.0)).sqrt().max(1e-9));
-        }
-        ctx.metric("train_sequences", report.train_sequences as f64);
-        ctx.metric("test_sequences", report.test_sequences as f64);
-        ctx.metric("samples_masked", report.samples_masked as f64);
-        for (name, (ids, s)) in [("train", &train), ("test", &test)] {
-            let batch = sequence_table(ids, s, length, &inputs, &label_columns, &t)?;
-            let path = ctx.create_output(name);
-            write_table(&path, &batch)?;
-        }
+        (train, test)
+    }
+
+    /// The `sequences` table: each sequence's split, block and start time.
+    fn sequence_index(&self, starts: &[usize], t: &[i64]) -> Result<RecordBatch, StagesError> {
         let split: Vec<&str> = (0..starts.len())
-            .map(|i| {
-                if is_test_block[i / block_size] {
-                    "test"
-                } else {
-                    "train"
-                }
-            })
+            .map(|i| if self.is_test(i) { "test" } else { "train" })
             .collect();
-        let index = RecordBatch::try_new(
+        Ok(RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("sequence", DataType::Int32, false),
                 Field::new("split", DataType::Utf8, false),
@@ -450,29 +530,78 @@ impl Stage for Segmentation {
                 Arc::new(StringArray::from(split)),
                 Arc::new(Int32Array::from(
                     (0..starts.len())
-                        .map(|i| (i / block_size) as i32)
+                        .map(|i| (i / self.block_size) as i32)
                         .collect::<Vec<_>>(),
                 )),
                 Arc::new(Int64Array::from(
                     starts.iter().map(|&s| t[s]).collect::<Vec<_>>(),
                 )),
             ],
-        )
-        .map_err(StagesError::from)?;
-        let path = ctx.create_output("sequences");
-        write_table(&path, &index)?;
-        let path = ctx.create_output("normalisation");
-        std::fs::write(
-            &path,
-            serde_json::to_vec_pretty(&normalisation).expect("serialises"),
-        )?;
-        let path = ctx.create_output("report");
-        std::fs::write(
-            &path,
-            serde_json::to_vec_pretty(&report).expect("serialises"),
-        )?;
-        Ok(())
+        )?)
     }
+}
+
+/// The report's counts of samples, sequences and blocks; the split's sequences are counted once
+/// they are assigned.
+fn sample_and_block_counts(
+    valid: &[bool],
+    starts: &[usize],
+    length: usize,
+    split: &Split,
+) -> SegmentReport {
+    let mut report = SegmentReport {
+        samples: valid.len() as u64,
+        samples_masked: valid.iter().filter(|v| !**v).count() as u64,
+        sequences: starts.len() as u64,
+        blocks: split.is_test_block.len() as u64,
+        test_blocks: split.is_test_block.iter().filter(|b| **b).count() as u64,
+        ..Default::default()
+    };
+    report.samples_in_sequences = (starts.len() * length) as u64;
+    report.samples_in_short_stretches =
+        report.samples - report.samples_masked - report.samples_in_sequences;
+    report
+}
+
+/// Per-channel mean and std over the training samples only, so that no test sample informs
+/// the model's inputs.
+fn training_normalisation(
+    inputs: &[(String, Vec<f64>)],
+    train_starts: &[usize],
+    length: usize,
+) -> Normalisation {
+    let mut normalisation = Normalisation {
+        channels: inputs.iter().map(|(c, _)| c.clone()).collect(),
+        mean: Vec::new(),
+        std: Vec::new(),
+        n_samples: (train_starts.len() * length) as u64,
+    };
+    for (_, values) in inputs {
+        let (mut sum, mut sum2) = (0.0, 0.0);
+        for &s in train_starts {
+            for v in &values[s..s + length] {
+                sum += v;
+                sum2 += v * v;
+            }
+        }
+        let n = normalisation.n_samples as f64;
+        let mean = sum / n;
+        normalisation.mean.push(mean);
+        normalisation
+            .std
+            .push(((sum2 / n - mean * mean).max(0.0)).sqrt().max(1e-9));
+    }
+    normalisation
+}
+
+fn write_json(
+    ctx: &mut StageContext<'_>,
+    name: &str,
+    value: &impl Serialize,
+) -> Result<(), StageError> {
+    let path = ctx.create_output(name);
+    std::fs::write(&path, serde_json::to_vec_pretty(value).expect("serialises"))?;
+    Ok(())
 }
 
 /// The time line's rate, from its median step.
