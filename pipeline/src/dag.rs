@@ -12,7 +12,7 @@ use petgraph::visit::EdgeRef;
 use petgraph::Direction;
 use xslider_store::hash_bytes;
 
-use crate::config::{stage_order, Experiment, Gather, Source, SEED_AXIS};
+use crate::config::{stage_order, Experiment, Gather, InputBinding, Source, StageDecl, SEED_AXIS};
 use crate::params::{ParamValue, Params};
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -95,188 +95,16 @@ fn cartesian(sweep: &[(String, Vec<ParamValue>)]) -> Vec<BTreeMap<String, ParamV
 
 impl Dag {
     pub fn expand(experiment: &Experiment) -> Dag {
-        let mut nodes: Vec<NodeSpec> = Vec::new();
-        let mut of_stage: HashMap<&str, Vec<usize>> = HashMap::new();
+        let mut expansion = Expansion {
+            experiment,
+            nodes: Vec::new(),
+            of_stage: HashMap::new(),
+        };
         for stage_name in stage_order(&experiment.stages) {
-            let decl = &experiment.stages[stage_name];
-            let mut assignments = cartesian(&decl.sweep);
-            // For each input slot: the upstream axes it shares with this stage, and the upstream
-            // nodes indexed by their projection onto those axes.
-            let mut slot_lookup: Vec<SlotLookup<'_>> = Vec::new();
-            for (slot, binding) in &decl.inputs {
-                // What this slot may bind, each with its coordinates upstream.
-                let candidates: Vec<(InputRef, &BTreeMap<String, ParamValue>)> =
-                    match &binding.source {
-                        Source::Stage(upstream) => of_stage[upstream.as_str()]
-                            .iter()
-                            .map(|&i| (InputRef::Node(i), &nodes[i].axes))
-                            .collect(),
-                        Source::Data(name) => experiment.data[name]
-                            .instances
-                            .iter()
-                            .enumerate()
-                            .map(|(i, instance)| {
-                                let r = InputRef::Data {
-                                    source: name.clone(),
-                                    instance: i,
-                                };
-                                (r, &instance.axes)
-                            })
-                            .collect(),
-                        Source::DataSweep(_) => continue,
-                    };
-                // Upstream axes under their names here: gathered ones keep theirs (they do not
-                // reach this stage), the others go through the binding's `rename`.
-                let local = |axes: &BTreeMap<String, ParamValue>| -> BTreeMap<String, ParamValue> {
-                    axes.iter()
-                        .map(|(k, v)| {
-                            let gathered =
-                                matches!(&binding.gather, Gather::Axes(g) if g.contains(k));
-                            (
-                                if gathered {
-                                    k.clone()
-                                } else {
-                                    binding.local_axis(k)
-                                },
-                                v.clone(),
-                            )
-                        })
-                        .collect()
-                };
-                let upstream_axes: BTreeSet<String> = candidates
-                    .first()
-                    .map(|(_, axes)| local(axes).into_keys().collect())
-                    .unwrap_or_default();
-                let shared: BTreeSet<String> = match &binding.gather {
-                    Gather::Nothing => upstream_axes,
-                    Gather::All => BTreeSet::new(),
-                    Gather::Axes(gathered) => upstream_axes
-                        .into_iter()
-                        .filter(|a| !gathered.contains(a))
-                        .collect(),
-                };
-                let mut by_projection: HashMap<String, Vec<InputRef>> = HashMap::new();
-                let mut projections: Vec<BTreeMap<String, ParamValue>> = Vec::new();
-                for (r, axes) in candidates {
-                    let axes_here = local(axes);
-                    let key = axes_key(&axes_here, &shared);
-                    let entry = by_projection.entry(key).or_default();
-                    if entry.is_empty() {
-                        projections.push(
-                            axes_here
-                                .iter()
-                                .filter(|(k, _)| shared.contains(*k))
-                                .map(|(k, v)| (k.clone(), v.clone()))
-                                .collect(),
-                        );
-                    }
-                    entry.push(r);
-                }
-                assignments = natural_join(assignments, &projections);
-                slot_lookup.push((slot.as_str(), shared, by_projection));
-            }
-            let mut indices = Vec::with_capacity(assignments.len());
-            for axes in assignments {
-                let mut params = decl.params.clone();
-                for (axis, _) in &decl.sweep {
-                    if axis != SEED_AXIS && !decl.input_axes.contains(axis) {
-                        params.insert(axis.clone(), axes[axis].clone());
-                    }
-                }
-                for (param, per) in &decl.per_axis {
-                    let value = per
-                        .at(&axes[&per.axis])
-                        .expect("validated: every value of the axis has one");
-                    params.insert(param.clone(), value.clone());
-                }
-                let mut inputs: BTreeMap<String, Vec<InputRef>> = BTreeMap::new();
-                for (slot, binding) in &decl.inputs {
-                    if let Source::DataSweep(_) = &binding.source {
-                        let ParamValue::Str(name) = &axes[slot] else {
-                            unreachable!("data sweep axes hold source names")
-                        };
-                        let r = InputRef::Data {
-                            source: name.clone(),
-                            instance: 0,
-                        };
-                        inputs.insert(slot.clone(), vec![r]);
-                    }
-                }
-                for (slot, shared, by_projection) in &slot_lookup {
-                    let bound = by_projection
-                        .get(&axes_key(&axes, shared))
-                        .cloned()
-                        .unwrap_or_default();
-                    inputs.insert(slot.to_string(), bound);
-                }
-                let seed = match axes.get(SEED_AXIS) {
-                    Some(ParamValue::Int(s)) => *s as u64,
-                    _ => 0,
-                };
-                let mut group_axes = axes.clone();
-                group_axes.remove(SEED_AXIS);
-                let group_id = hash_bytes(
-                    format!(
-                        "{}\0{}\0{}",
-                        experiment.name,
-                        stage_name,
-                        serde_json::to_string(&group_axes).expect("axes serialise")
-                    )
-                    .as_bytes(),
-                )
-                .short()
-                .to_owned();
-                let read = decl.stage.reads_axes();
-                let coordinates = inputs
-                    .iter()
-                    .map(|(slot, refs)| {
-                        let axes: Vec<BTreeMap<String, ParamValue>> = refs
-                            .iter()
-                            .map(|r| {
-                                let all = match r {
-                                    InputRef::Node(i) => &nodes[*i].axes,
-                                    InputRef::Data { source, instance } => {
-                                        &experiment.data[source].instance(*instance).axes
-                                    }
-                                };
-                                all.iter()
-                                    .filter(|(axis, _)| read.contains(&axis.as_str()))
-                                    .map(|(axis, value)| (axis.clone(), value.clone()))
-                                    .collect()
-                            })
-                            .collect();
-                        (slot.clone(), axes)
-                    })
-                    .filter(|(_, axes)| axes.iter().any(|a| !a.is_empty()))
-                    .collect();
-                indices.push(nodes.len());
-                nodes.push(NodeSpec {
-                    id: node_id(stage_name, &axes),
-                    stage: stage_name.to_owned(),
-                    kind: decl.kind.clone(),
-                    axes,
-                    seed,
-                    params: Params(params),
-                    group_id,
-                    inputs,
-                    coordinates,
-                });
-            }
-            of_stage.insert(stage_name, indices);
+            expansion.expand_stage(stage_name);
         }
-        let mut graph = DiGraph::with_capacity(nodes.len(), nodes.len());
-        for i in 0..nodes.len() {
-            graph.add_node(i);
-        }
-        for (i, node) in nodes.iter().enumerate() {
-            for (slot, refs) in &node.inputs {
-                for r in refs {
-                    if let InputRef::Node(upstream) = r {
-                        graph.add_edge(NodeIndex::new(*upstream), NodeIndex::new(i), slot.clone());
-                    }
-                }
-            }
-        }
+        let nodes = expansion.nodes;
+        let graph = input_graph(&nodes);
         let by_id = nodes
             .iter()
             .enumerate()
@@ -424,4 +252,266 @@ fn natural_join(
         }
     }
     joined
+}
+
+/// The nodes of the stages expanded so far: what a later stage's inputs bind.
+struct Expansion<'e> {
+    experiment: &'e Experiment,
+    nodes: Vec<NodeSpec>,
+    of_stage: HashMap<&'e str, Vec<usize>>,
+}
+
+impl<'e> Expansion<'e> {
+    fn expand_stage(&mut self, stage_name: &'e str) {
+        let experiment = self.experiment;
+        let decl = &experiment.stages[stage_name];
+        let mut assignments = cartesian(&decl.sweep);
+        let mut slot_lookup: Vec<SlotLookup<'_>> = Vec::new();
+        for (slot, binding) in &decl.inputs {
+            let Some(candidates) = self.candidates(binding) else {
+                continue;
+            };
+            let (lookup, projections) = index_by_projection(slot, binding, candidates);
+            assignments = natural_join(assignments, &projections);
+            slot_lookup.push(lookup);
+        }
+        let mut indices = Vec::with_capacity(assignments.len());
+        for axes in assignments {
+            let node = self.node(stage_name, decl, &slot_lookup, axes);
+            indices.push(self.nodes.len());
+            self.nodes.push(node);
+        }
+        self.of_stage.insert(stage_name, indices);
+    }
+
+    /// What an input slot may bind, each with its coordinates upstream. A slot that sweeps
+    /// data sources has none: its axis is the stage's own.
+    fn candidates(
+        &self,
+        binding: &InputBinding,
+    ) -> Option<Vec<(InputRef, &BTreeMap<String, ParamValue>)>> {
+        let candidates = match &binding.source {
+            Source::Stage(upstream) => self.of_stage[upstream.as_str()]
+                .iter()
+                .map(|&i| (InputRef::Node(i), &self.nodes[i].axes))
+                .collect(),
+            Source::Data(name) => self.experiment.data[name]
+                .instances
+                .iter()
+                .enumerate()
+                .map(|(i, instance)| {
+                    let r = InputRef::Data {
+                        source: name.clone(),
+                        instance: i,
+                    };
+                    (r, &instance.axes)
+                })
+                .collect(),
+            Source::DataSweep(_) => return None,
+        };
+        Some(candidates)
+    }
+
+    fn node(
+        &self,
+        stage_name: &str,
+        decl: &StageDecl,
+        slot_lookup: &[SlotLookup<'_>],
+        axes: BTreeMap<String, ParamValue>,
+    ) -> NodeSpec {
+        let params = node_params(decl, &axes);
+        let inputs = bind_inputs(decl, slot_lookup, &axes);
+        let seed = match axes.get(SEED_AXIS) {
+            Some(ParamValue::Int(s)) => *s as u64,
+            _ => 0,
+        };
+        let group_id = group_id(&self.experiment.name, stage_name, &axes);
+        let coordinates = self.coordinates(decl.stage.reads_axes(), &inputs);
+        NodeSpec {
+            id: node_id(stage_name, &axes),
+            stage: stage_name.to_owned(),
+            kind: decl.kind.clone(),
+            axes,
+            seed,
+            params: Params(params),
+            group_id,
+            inputs,
+            coordinates,
+        }
+    }
+
+    /// Only the axes the stage reads: the others must not reach it, nor its key.
+    fn coordinates(
+        &self,
+        read: &[&str],
+        inputs: &BTreeMap<String, Vec<InputRef>>,
+    ) -> BTreeMap<String, Vec<BTreeMap<String, ParamValue>>> {
+        inputs
+            .iter()
+            .map(|(slot, refs)| {
+                let axes: Vec<BTreeMap<String, ParamValue>> = refs
+                    .iter()
+                    .map(|r| {
+                        self.axes_of(r)
+                            .iter()
+                            .filter(|(axis, _)| read.contains(&axis.as_str()))
+                            .map(|(axis, value)| (axis.clone(), value.clone()))
+                            .collect()
+                    })
+                    .collect();
+                (slot.clone(), axes)
+            })
+            .filter(|(_, axes)| axes.iter().any(|a| !a.is_empty()))
+            .collect()
+    }
+
+    fn axes_of(&self, r: &InputRef) -> &BTreeMap<String, ParamValue> {
+        match r {
+            InputRef::Node(i) => &self.nodes[*i].axes,
+            InputRef::Data { source, instance } => {
+                &self.experiment.data[source].instance(*instance).axes
+            }
+        }
+    }
+}
+
+/// A slot's lookup, and the distinct projections of its candidates onto the shared axes in
+/// the order first seen: what the stage's assignments are joined with.
+fn index_by_projection<'a>(
+    slot: &'a str,
+    binding: &InputBinding,
+    candidates: Vec<(InputRef, &BTreeMap<String, ParamValue>)>,
+) -> (SlotLookup<'a>, Vec<BTreeMap<String, ParamValue>>) {
+    let upstream_axes: BTreeSet<String> = candidates
+        .first()
+        .map(|(_, axes)| local_axes(binding, axes).into_keys().collect())
+        .unwrap_or_default();
+    let shared: BTreeSet<String> = match &binding.gather {
+        Gather::Nothing => upstream_axes,
+        Gather::All => BTreeSet::new(),
+        Gather::Axes(gathered) => upstream_axes
+            .into_iter()
+            .filter(|a| !gathered.contains(a))
+            .collect(),
+    };
+    let mut by_projection: HashMap<String, Vec<InputRef>> = HashMap::new();
+    let mut projections: Vec<BTreeMap<String, ParamValue>> = Vec::new();
+    for (r, axes) in candidates {
+        let axes_here = local_axes(binding, axes);
+        let key = axes_key(&axes_here, &shared);
+        let entry = by_projection.entry(key).or_default();
+        if entry.is_empty() {
+            projections.push(
+                axes_here
+                    .iter()
+                    .filter(|(k, _)| shared.contains(*k))
+                    .map(|(k, v)| (k.clone(), v.clone()))
+                    .collect(),
+            );
+        }
+        entry.push(r);
+    }
+    ((slot, shared, by_projection), projections)
+}
+
+/// Upstream axes under their names here: gathered ones keep theirs (they do not reach this
+/// stage), the others go through the binding's `rename`.
+fn local_axes(
+    binding: &InputBinding,
+    axes: &BTreeMap<String, ParamValue>,
+) -> BTreeMap<String, ParamValue> {
+    axes.iter()
+        .map(|(k, v)| {
+            let gathered = matches!(&binding.gather, Gather::Axes(g) if g.contains(k));
+            (
+                if gathered {
+                    k.clone()
+                } else {
+                    binding.local_axis(k)
+                },
+                v.clone(),
+            )
+        })
+        .collect()
+}
+
+fn node_params(
+    decl: &StageDecl,
+    axes: &BTreeMap<String, ParamValue>,
+) -> BTreeMap<String, ParamValue> {
+    let mut params = decl.params.clone();
+    for (axis, _) in &decl.sweep {
+        if axis != SEED_AXIS && !decl.input_axes.contains(axis) {
+            params.insert(axis.clone(), axes[axis].clone());
+        }
+    }
+    for (param, per) in &decl.per_axis {
+        let value = per
+            .at(&axes[&per.axis])
+            .expect("validated: every value of the axis has one");
+        params.insert(param.clone(), value.clone());
+    }
+    params
+}
+
+fn bind_inputs(
+    decl: &StageDecl,
+    slot_lookup: &[SlotLookup<'_>],
+    axes: &BTreeMap<String, ParamValue>,
+) -> BTreeMap<String, Vec<InputRef>> {
+    let mut inputs: BTreeMap<String, Vec<InputRef>> = BTreeMap::new();
+    for (slot, binding) in &decl.inputs {
+        if let Source::DataSweep(_) = &binding.source {
+            let ParamValue::Str(name) = &axes[slot] else {
+                unreachable!("data sweep axes hold source names")
+            };
+            let r = InputRef::Data {
+                source: name.clone(),
+                instance: 0,
+            };
+            inputs.insert(slot.clone(), vec![r]);
+        }
+    }
+    for (slot, shared, by_projection) in slot_lookup {
+        let bound = by_projection
+            .get(&axes_key(axes, shared))
+            .cloned()
+            .unwrap_or_default();
+        inputs.insert(slot.to_string(), bound);
+    }
+    inputs
+}
+
+/// The seed group's id: the node's coordinates without the seed.
+fn group_id(experiment: &str, stage_name: &str, axes: &BTreeMap<String, ParamValue>) -> String {
+    let mut group_axes = axes.clone();
+    group_axes.remove(SEED_AXIS);
+    hash_bytes(
+        format!(
+            "{}\0{}\0{}",
+            experiment,
+            stage_name,
+            serde_json::to_string(&group_axes).expect("axes serialise")
+        )
+        .as_bytes(),
+    )
+    .short()
+    .to_owned()
+}
+
+fn input_graph(nodes: &[NodeSpec]) -> DiGraph<usize, String> {
+    let mut graph = DiGraph::with_capacity(nodes.len(), nodes.len());
+    for i in 0..nodes.len() {
+        graph.add_node(i);
+    }
+    for (i, node) in nodes.iter().enumerate() {
+        for (slot, refs) in &node.inputs {
+            for r in refs {
+                if let InputRef::Node(upstream) = r {
+                    graph.add_edge(NodeIndex::new(*upstream), NodeIndex::new(i), slot.clone());
+                }
+            }
+        }
+    }
+    graph
 }

@@ -527,201 +527,19 @@ fn lower_stage<R>(
             "a stage name is letters, digits, `-` and `_`",
         );
     }
-    let Some(stage) = kinds.get(&raw.kind) else {
-        lw.value_error(
-            &["stages", name, "kind"],
-            format!(
-                "unknown stage kind `{}`; known kinds: {}",
-                raw.kind,
-                kinds.names().join(", ")
-            ),
-        );
-        return None;
+    let stage = stage_kind(lw, name, raw, kinds)?;
+    let schema = StageSchema {
+        name,
+        raw,
+        specs: stage.params(),
     };
-    let specs = stage.params();
-    let mut params = BTreeMap::new();
-    let mut per_axis = BTreeMap::new();
-    for (param, value) in &raw.params {
-        let Some(spec) = specs.iter().find(|s| s.name == param) else {
-            let known: Vec<_> = specs.iter().map(|s| s.name).collect();
-            lw.key_error(
-                &["stages", name, "params", param],
-                format!(
-                    "unknown parameter of `{}`; it takes: {}",
-                    raw.kind,
-                    if known.is_empty() {
-                        "none".into()
-                    } else {
-                        known.join(", ")
-                    }
-                ),
-            );
-            continue;
-        };
-        if let Value::Mapping(map) = value {
-            if map.contains_key("per") {
-                if let Some(table) =
-                    lower_per_axis(lw, &["stages", name, "params", param], map, spec)
-                {
-                    per_axis.insert(param.clone(), table);
-                }
-                continue;
-            }
-        }
-        match spec.ty.coerce(value) {
-            Ok(v) => {
-                params.insert(param.clone(), v);
-            }
-            Err(message) => lw.value_error(&["stages", name, "params", param], message),
-        }
-    }
-
-    let mut sweep = Vec::new();
-    if let Some(n) = raw.seeds {
-        if raw.sweep.contains_key(SEED_AXIS) {
-            lw.key_error(
-                &["stages", name, "seeds"],
-                "`seeds` and `sweep.seed` both set the seeds; keep one",
-            );
-        } else if n == 0 {
-            lw.value_error(&["stages", name, "seeds"], "expected at least one seed");
-        } else {
-            sweep.push((
-                SEED_AXIS.to_owned(),
-                (0..n as i64).map(ParamValue::Int).collect(),
-            ));
-        }
-    }
-    for (axis, values) in &raw.sweep {
-        let path = ["stages", name, "sweep", axis.as_str()];
-        let ty = if axis == SEED_AXIS {
-            ParamType::Int {
-                min: Some(0),
-                max: None,
-            }
-        } else if let Some(spec) = specs.iter().find(|s| s.name == axis) {
-            if raw.params.contains_key(axis) {
-                lw.key_error(
-                    &path,
-                    format!("`{axis}` is both set in `params` and swept; keep one"),
-                );
-                continue;
-            }
-            spec.ty.clone()
-        } else {
-            lw.key_error(&path, format!("cannot sweep `{axis}`: `{}` has no such parameter (sweep `seed` or one of its parameters)", raw.kind));
-            continue;
-        };
-        let Value::Sequence(items) = values else {
-            lw.value_error(
-                &path,
-                format!(
-                    "expected a list of values to sweep, found {}",
-                    describe_yaml(values)
-                ),
-            );
-            continue;
-        };
-        if items.is_empty() {
-            lw.value_error(&path, "expected at least one value to sweep");
-            continue;
-        }
-        let mut coerced = Vec::new();
-        for (i, item) in items.iter().enumerate() {
-            let index = i.to_string();
-            match ty.coerce(item) {
-                Ok(v) if coerced.contains(&v) => lw.value_error(
-                    &[&path[..], &[index.as_str()]].concat(),
-                    format!("`{v}` is swept twice"),
-                ),
-                Ok(v) => coerced.push(v),
-                Err(message) => lw.value_error(&[&path[..], &[index.as_str()]].concat(), message),
-            }
-        }
-        sweep.push((axis.clone(), coerced));
-    }
-    sweep.sort_by(|a, b| a.0.cmp(&b.0));
-    let swept: BTreeSet<&str> = sweep.iter().map(|(a, _)| a.as_str()).collect();
-    for spec in &specs {
-        if params.contains_key(spec.name)
-            || swept.contains(spec.name)
-            || raw.params.contains_key(spec.name)
-            || per_axis.contains_key(spec.name)
-        {
-            continue;
-        }
-        match &spec.default {
-            Some(default) => {
-                params.insert(spec.name.to_owned(), default.clone());
-            }
-            None => lw.key_error(
-                &["stages", name],
-                format!(
-                    "missing required parameter `{}` of `{}` ({})",
-                    spec.name, raw.kind, spec.doc
-                ),
-            ),
-        }
-    }
-
+    let (mut params, per_axis) = schema.lower_params(lw);
+    let mut sweep = schema.lower_sweep(lw);
+    schema.fill_defaults(lw, &mut params, &per_axis, &sweep);
     let input_specs = stage.inputs();
-    let mut inputs = BTreeMap::new();
-    for (slot, value) in &raw.inputs {
-        let path = ["stages", name, "inputs", slot.as_str()];
-        let Some(spec) = input_specs.iter().find(|s| s.name == slot) else {
-            let known: Vec<_> = input_specs.iter().map(|s| s.name).collect();
-            lw.key_error(
-                &path,
-                format!(
-                    "unknown input of `{}`; it takes: {}",
-                    raw.kind,
-                    if known.is_empty() {
-                        "none".into()
-                    } else {
-                        known.join(", ")
-                    }
-                ),
-            );
-            continue;
-        };
-        if let Some(binding) = lower_input(lw, &path, value, experiment) {
-            if spec.arity == Arity::One && binding.gather != Gather::Nothing {
-                lw.value_error(
-                    &path,
-                    format!(
-                        "input `{slot}` of `{}` takes one upstream node; it cannot gather",
-                        raw.kind
-                    ),
-                );
-                continue;
-            }
-            inputs.insert(slot.clone(), binding);
-        }
-    }
-    for spec in &input_specs {
-        if !raw.inputs.contains_key(spec.name) {
-            lw.key_error(
-                &["stages", name],
-                format!(
-                    "missing input `{}` of `{}` ({})",
-                    spec.name, raw.kind, spec.doc
-                ),
-            );
-        }
-    }
-    let mut input_axes = BTreeSet::new();
-    for (slot, binding) in &inputs {
-        if let Source::DataSweep(names) = &binding.source {
-            if specs.iter().any(|s| s.name == slot) || raw.sweep.contains_key(slot) {
-                lw.key_error(&["stages", name, "inputs", slot], format!("input `{slot}` sweeps data sources, but `{slot}` is also a parameter or sweep axis"));
-            }
-            input_axes.insert(slot.clone());
-            sweep.push((
-                slot.clone(),
-                names.iter().map(|n| ParamValue::Str(n.clone())).collect(),
-            ));
-        }
-    }
+    let inputs = schema.lower_inputs(lw, &input_specs, experiment);
+    schema.check_missing_inputs(lw, &input_specs);
+    let input_axes = schema.sweep_data_inputs(lw, &inputs, &mut sweep);
     sweep.sort_by(|a, b| a.0.cmp(&b.0));
     Some(StageDecl {
         name: name.to_owned(),
@@ -734,6 +552,285 @@ fn lower_stage<R>(
         inputs,
         input_axes,
     })
+}
+
+fn stage_kind<'k>(
+    lw: &mut Lowering<'_>,
+    name: &str,
+    raw: &RawStage,
+    kinds: &'k StageRegistry,
+) -> Option<&'k Arc<dyn Stage>> {
+    let stage = kinds.get(&raw.kind);
+    if stage.is_none() {
+        lw.value_error(
+            &["stages", name, "kind"],
+            format!(
+                "unknown stage kind `{}`; known kinds: {}",
+                raw.kind,
+                kinds.names().join(", ")
+            ),
+        );
+    }
+    stage
+}
+
+/// An error that lists what a schema takes says `none` rather than nothing.
+fn known_or_none(known: &[&str]) -> String {
+    if known.is_empty() {
+        "none".into()
+    } else {
+        known.join(", ")
+    }
+}
+
+/// What each step of lowering one stage checks against and names in its errors.
+struct StageSchema<'a> {
+    name: &'a str,
+    raw: &'a RawStage,
+    specs: Vec<crate::params::ParamSpec>,
+}
+
+impl StageSchema<'_> {
+    fn spec(&self, param: &str) -> Option<&crate::params::ParamSpec> {
+        self.specs.iter().find(|s| s.name == param)
+    }
+
+    /// A mapping with `per` is a per-axis parameter (`{ per: AXIS, values: ... }`), not a value.
+    fn lower_params(
+        &self,
+        lw: &mut Lowering<'_>,
+    ) -> (BTreeMap<String, ParamValue>, BTreeMap<String, PerAxis>) {
+        let mut params = BTreeMap::new();
+        let mut per_axis = BTreeMap::new();
+        for (param, value) in &self.raw.params {
+            let path = ["stages", self.name, "params", param.as_str()];
+            let Some(spec) = self.spec(param) else {
+                let known: Vec<_> = self.specs.iter().map(|s| s.name).collect();
+                lw.key_error(
+                    &path,
+                    format!(
+                        "unknown parameter of `{}`; it takes: {}",
+                        self.raw.kind,
+                        known_or_none(&known)
+                    ),
+                );
+                continue;
+            };
+            match value {
+                Value::Mapping(map) if map.contains_key("per") => {
+                    if let Some(table) = lower_per_axis(lw, &path, map, spec) {
+                        per_axis.insert(param.clone(), table);
+                    }
+                }
+                _ => match spec.ty.coerce(value) {
+                    Ok(v) => {
+                        params.insert(param.clone(), v);
+                    }
+                    Err(message) => lw.value_error(&path, message),
+                },
+            }
+        }
+        (params, per_axis)
+    }
+
+    fn lower_sweep(&self, lw: &mut Lowering<'_>) -> Vec<(String, Vec<ParamValue>)> {
+        let mut sweep: Vec<_> = self.lower_seeds(lw).into_iter().collect();
+        for (axis, values) in &self.raw.sweep {
+            let path = ["stages", self.name, "sweep", axis.as_str()];
+            let Some(ty) = self.sweep_type(lw, &path, axis) else {
+                continue;
+            };
+            if let Some(coerced) = lower_sweep_values(lw, &path, &ty, values) {
+                sweep.push((axis.clone(), coerced));
+            }
+        }
+        sweep.sort_by(|a, b| a.0.cmp(&b.0));
+        sweep
+    }
+
+    /// `seeds: N` is shorthand for sweeping the seed over `0..N`.
+    fn lower_seeds(&self, lw: &mut Lowering<'_>) -> Option<(String, Vec<ParamValue>)> {
+        let n = self.raw.seeds?;
+        let path = ["stages", self.name, "seeds"];
+        if self.raw.sweep.contains_key(SEED_AXIS) {
+            lw.key_error(
+                &path,
+                "`seeds` and `sweep.seed` both set the seeds; keep one",
+            );
+            None
+        } else if n == 0 {
+            lw.value_error(&path, "expected at least one seed");
+            None
+        } else {
+            Some((
+                SEED_AXIS.to_owned(),
+                (0..n as i64).map(ParamValue::Int).collect(),
+            ))
+        }
+    }
+
+    fn sweep_type(&self, lw: &mut Lowering<'_>, path: &[&str], axis: &str) -> Option<ParamType> {
+        if axis == SEED_AXIS {
+            return Some(ParamType::Int {
+                min: Some(0),
+                max: None,
+            });
+        }
+        let Some(spec) = self.spec(axis) else {
+            lw.key_error(path, format!("cannot sweep `{axis}`: `{}` has no such parameter (sweep `seed` or one of its parameters)", self.raw.kind));
+            return None;
+        };
+        if self.raw.params.contains_key(axis) {
+            lw.key_error(
+                path,
+                format!("`{axis}` is both set in `params` and swept; keep one"),
+            );
+            return None;
+        }
+        Some(spec.ty.clone())
+    }
+
+    /// A parameter that is swept or set per axis takes its value per node: it needs no default.
+    fn fill_defaults(
+        &self,
+        lw: &mut Lowering<'_>,
+        params: &mut BTreeMap<String, ParamValue>,
+        per_axis: &BTreeMap<String, PerAxis>,
+        sweep: &[(String, Vec<ParamValue>)],
+    ) {
+        let swept: BTreeSet<&str> = sweep.iter().map(|(a, _)| a.as_str()).collect();
+        for spec in &self.specs {
+            if params.contains_key(spec.name)
+                || swept.contains(spec.name)
+                || self.raw.params.contains_key(spec.name)
+                || per_axis.contains_key(spec.name)
+            {
+                continue;
+            }
+            match &spec.default {
+                Some(default) => {
+                    params.insert(spec.name.to_owned(), default.clone());
+                }
+                None => lw.key_error(
+                    &["stages", self.name],
+                    format!(
+                        "missing required parameter `{}` of `{}` ({})",
+                        spec.name, self.raw.kind, spec.doc
+                    ),
+                ),
+            }
+        }
+    }
+
+    fn lower_inputs<R>(
+        &self,
+        lw: &mut Lowering<'_>,
+        input_specs: &[crate::stage::InputSpec],
+        experiment: &RawExperiment<R>,
+    ) -> BTreeMap<String, InputBinding> {
+        let mut inputs = BTreeMap::new();
+        for (slot, value) in &self.raw.inputs {
+            let path = ["stages", self.name, "inputs", slot.as_str()];
+            let Some(spec) = input_specs.iter().find(|s| s.name == slot) else {
+                let known: Vec<_> = input_specs.iter().map(|s| s.name).collect();
+                lw.key_error(
+                    &path,
+                    format!(
+                        "unknown input of `{}`; it takes: {}",
+                        self.raw.kind,
+                        known_or_none(&known)
+                    ),
+                );
+                continue;
+            };
+            let Some(binding) = lower_input(lw, &path, value, experiment) else {
+                continue;
+            };
+            if spec.arity == Arity::One && binding.gather != Gather::Nothing {
+                lw.value_error(
+                    &path,
+                    format!(
+                        "input `{slot}` of `{}` takes one upstream node; it cannot gather",
+                        self.raw.kind
+                    ),
+                );
+                continue;
+            }
+            inputs.insert(slot.clone(), binding);
+        }
+        inputs
+    }
+
+    fn check_missing_inputs(&self, lw: &mut Lowering<'_>, input_specs: &[crate::stage::InputSpec]) {
+        for spec in input_specs {
+            if !self.raw.inputs.contains_key(spec.name) {
+                lw.key_error(
+                    &["stages", self.name],
+                    format!(
+                        "missing input `{}` of `{}` ({})",
+                        spec.name, self.raw.kind, spec.doc
+                    ),
+                );
+            }
+        }
+    }
+
+    /// Left unsorted: the caller sorts once every axis is in.
+    fn sweep_data_inputs(
+        &self,
+        lw: &mut Lowering<'_>,
+        inputs: &BTreeMap<String, InputBinding>,
+        sweep: &mut Vec<(String, Vec<ParamValue>)>,
+    ) -> BTreeSet<String> {
+        let mut input_axes = BTreeSet::new();
+        for (slot, binding) in inputs {
+            let Source::DataSweep(names) = &binding.source else {
+                continue;
+            };
+            if self.spec(slot).is_some() || self.raw.sweep.contains_key(slot) {
+                lw.key_error(&["stages", self.name, "inputs", slot], format!("input `{slot}` sweeps data sources, but `{slot}` is also a parameter or sweep axis"));
+            }
+            input_axes.insert(slot.clone());
+            sweep.push((
+                slot.clone(),
+                names.iter().map(|n| ParamValue::Str(n.clone())).collect(),
+            ));
+        }
+        input_axes
+    }
+}
+
+fn lower_sweep_values(
+    lw: &mut Lowering<'_>,
+    path: &[&str],
+    ty: &ParamType,
+    values: &Value,
+) -> Option<Vec<ParamValue>> {
+    let Value::Sequence(items) = values else {
+        lw.value_error(
+            path,
+            format!(
+                "expected a list of values to sweep, found {}",
+                describe_yaml(values)
+            ),
+        );
+        return None;
+    };
+    if items.is_empty() {
+        lw.value_error(path, "expected at least one value to sweep");
+        return None;
+    }
+    let mut coerced = Vec::new();
+    for (i, item) in items.iter().enumerate() {
+        let index = i.to_string();
+        let at = [path, &[index.as_str()]].concat();
+        match ty.coerce(item) {
+            Ok(v) if coerced.contains(&v) => lw.value_error(&at, format!("`{v}` is swept twice")),
+            Ok(v) => coerced.push(v),
+            Err(message) => lw.value_error(&at, message),
+        }
+    }
+    Some(coerced)
 }
 
 /// `{ per: AXIS, values: { VALUE: X, ... } }`: a parameter whose value depends on the node's
