@@ -42,7 +42,57 @@ pub async fn dispatch(cli: Cli) -> i32 {
         store: cli.store,
         registry,
     };
-    let result = match cli.command {
+    let result = execute(&place, cli.command).await;
+    exit_code(result)
+}
+
+/// Hands a command to its group's function, which matches only the commands routed to it.
+async fn execute(place: &Place, command: Command) -> anyhow::Result<i32> {
+    match command {
+        Command::Run {
+            executor: Executor::Slurm,
+            ..
+        }
+        | Command::Cancel { .. }
+        | Command::NodeJob { .. } => slurm_command(place, command).await,
+        Command::Run { .. }
+        | Command::Plan { .. }
+        | Command::Dag { .. }
+        | Command::Report { .. } => experiment_command(place, command).await,
+        Command::Status { .. }
+        | Command::Runs { .. }
+        | Command::Show { .. }
+        | Command::Diff { .. }
+        | Command::Gc { .. } => store_command(place, command).await,
+        Command::Stages { .. } | Command::Sinkhorn { .. } => tool_command(command),
+        Command::Bench { .. } => bench(command),
+        Command::Record { .. } | Command::Replay { .. } | Command::Simulate { .. } => {
+            session_command(command).await
+        }
+    }
+}
+
+/// Usage errors print as they are; others with each cause once and the advice for them.
+fn exit_code(result: anyhow::Result<i32>) -> i32 {
+    match result {
+        Ok(code) => code,
+        Err(error) => {
+            let code = error
+                .downcast_ref::<PipelineError>()
+                .map(PipelineError::exit_code)
+                .unwrap_or(1);
+            if code == EXIT_BAD_INPUT {
+                eprintln!("{error}");
+            } else {
+                eprintln!("error: {}", describe_error(&error));
+            }
+            code
+        }
+    }
+}
+
+async fn slurm_command(place: &Place, command: Command) -> anyhow::Result<i32> {
+    match command {
         Command::Run {
             experiment,
             targets,
@@ -55,7 +105,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             ..
         } => {
             crate::batch::run_on_slurm(
-                &place,
+                place,
                 &experiment,
                 &set,
                 &targets,
@@ -66,7 +116,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             .await
         }
         Command::Cancel { experiment, json } => {
-            crate::batch::cancel(&place, &experiment, crate::Output::of(json)).await
+            crate::batch::cancel(place, &experiment, crate::Output::of(json)).await
         }
         Command::NodeJob {
             experiment,
@@ -74,7 +124,14 @@ pub async fn dispatch(cli: Cli) -> i32 {
             build,
             spec_hash,
             set,
-        } => crate::batch::node_job(&place, &experiment, &node, &build, &spec_hash, &set).await,
+        } => crate::batch::node_job(place, &experiment, &node, &build, &spec_hash, &set).await,
+        _ => unreachable!("execute routes only the Slurm executor's commands here"),
+    }
+}
+
+/// The commands that load an experiment: run it here, plan it, export its graph or report it.
+async fn experiment_command(place: &Place, command: Command) -> anyhow::Result<i32> {
+    match command {
         Command::Run {
             experiment,
             targets,
@@ -93,20 +150,33 @@ pub async fn dispatch(cli: Cli) -> i32 {
                 },
                 ..RunOptions::default()
             };
-            run(&place, &experiment, &set, options, jobs, json).await
+            run(place, &experiment, &set, options, jobs, json).await
         }
         Command::Plan {
             experiment,
             targets,
             set,
             json,
-        } => plan(&place, &experiment, &set, &targets, json).await,
+        } => plan(place, &experiment, &set, &targets, json).await,
         Command::Dag {
             experiment,
             set,
             format,
-        } => dag(&place, &experiment, &set, format).await,
-        Command::Status { json } => status(&place, json).await,
+        } => dag(place, &experiment, &set, format).await,
+        Command::Report {
+            experiment,
+            set,
+            out,
+            json,
+        } => report(place, &experiment, &set, out.as_deref(), json).await,
+        _ => unreachable!("execute routes only the commands on an experiment here"),
+    }
+}
+
+/// The commands on what the registry and the store already hold.
+async fn store_command(place: &Place, command: Command) -> anyhow::Result<i32> {
+    match command {
+        Command::Status { json } => status(place, json).await,
         Command::Runs {
             experiment,
             state,
@@ -123,26 +193,26 @@ pub async fn dispatch(cli: Cli) -> i32 {
                 since_ms: None,
                 limit: Some(limit),
             };
-            runs(&place, &filter, json).await
+            runs(place, &filter, json).await
         }
         Command::Show {
             node,
             experiment,
             json,
-        } => show(&place, &node, experiment.as_deref(), json).await,
+        } => show(place, &node, experiment.as_deref(), json).await,
         Command::Diff {
             a,
             b,
             experiment,
             json,
-        } => diff(&place, &a, &b, experiment.as_deref(), json).await,
-        Command::Report {
-            experiment,
-            set,
-            out,
-            json,
-        } => report(&place, &experiment, &set, out.as_deref(), json).await,
-        Command::Gc { dry_run, json } => gc(&place, dry_run, json).await,
+        } => diff(place, &a, &b, experiment.as_deref(), json).await,
+        Command::Gc { dry_run, json } => gc(place, dry_run, json).await,
+        _ => unreachable!("execute routes only the commands on the store here"),
+    }
+}
+
+fn tool_command(command: Command) -> anyhow::Result<i32> {
+    match command {
         Command::Stages { json, .. } => stages(json),
         Command::Sinkhorn {
             x,
@@ -168,6 +238,12 @@ pub async fn dispatch(cli: Cli) -> i32 {
             scaling,
             json,
         }),
+        _ => unreachable!("execute routes only `stages` and `sinkhorn` here"),
+    }
+}
+
+fn bench(command: Command) -> anyhow::Result<i32> {
+    match command {
         Command::Bench {
             what: crate::BenchTarget::Sinkhorn,
             warmup,
@@ -196,6 +272,13 @@ pub async fn dispatch(cli: Cli) -> i32 {
             tolerance,
             ..
         } => bench_training(&device, epochs, tolerance),
+        _ => unreachable!("execute routes only `bench` here"),
+    }
+}
+
+/// The commands on recorded or simulated sessions, which need no store.
+async fn session_command(command: Command) -> anyhow::Result<i32> {
+    match command {
         Command::Record {
             link,
             manifest,
@@ -232,21 +315,7 @@ pub async fn dispatch(cli: Cli) -> i32 {
             };
             simulate(&out, &scale, &domains, duration_s, &spec_for, json)
         }
-    };
-    match result {
-        Ok(code) => code,
-        Err(error) => {
-            let code = error
-                .downcast_ref::<PipelineError>()
-                .map(PipelineError::exit_code)
-                .unwrap_or(1);
-            if code == EXIT_BAD_INPUT {
-                eprintln!("{error}");
-            } else {
-                eprintln!("error: {}", describe_error(&error));
-            }
-            code
-        }
+        _ => unreachable!("execute routes only the commands on sessions here"),
     }
 }
 

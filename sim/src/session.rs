@@ -9,7 +9,7 @@ use std::path::Path;
 
 use xslider_recording::{
     manifest_file_name, session_file_name, BodyAxes, Compression, Conventions, HeadingConvention,
-    Manifest, Message, SessionWriter, Topic, Units, FORMAT_VERSION,
+    ImuMounting, Manifest, Message, Offset2, SessionWriter, Topic, Units, FORMAT_VERSION,
 };
 
 use crate::floorplan::MagneticField;
@@ -110,6 +110,13 @@ impl Outbox {
         }
         Ok(())
     }
+
+    /// Writes the messages still in flight and closes the file.
+    fn finish(mut self) -> Result<(), SimError> {
+        self.flush(i64::MAX)?;
+        self.writer.finish()?;
+        Ok(())
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -191,68 +198,105 @@ fn validate(spec: &SessionSpec) -> Result<(), SimError> {
     Ok(())
 }
 
-/// Simulates one session and writes `<dir>/<session_id>.jsonl[.zst]` and
-/// `<dir>/<session_id>.manifest.json`.
-pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary, SimError> {
-    validate(spec)?;
-    std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
-    let id = session_id(spec);
-    let compression = if spec.compressed {
-        Compression::Zstd
-    } else {
-        Compression::Plain
-    };
-    let session_path = dir.join(session_file_name(&id, compression));
-    let manifest_path = dir.join(manifest_file_name(&id));
-    let domain = spec.domain_index;
-    let start_ns = start_ns_for_session(domain, spec.repetition);
-    let key = session_key(domain, spec.repetition);
-    let stream = |tag| Rng::stream(spec.seed, key, tag);
-    let (m1, _, anchor) = mounting_for_domain(domain, spec.centre_slider_cm);
-    let m2 = imu2_kinematic_mounting(spec);
-    let platform = Platform::of_session(spec);
+/// The IMUs and the SLAM filter with their clocks, sample instants and links to the broker, and
+/// the slider's clock: built once, in the order that fixes each stream's draws.
+struct Devices {
+    imus: [Bno055; 2],
+    clocks: [DeviceClock; 2],
+    raw_samplers: [Sampler; 2],
+    fusion_samplers: [Sampler; 2],
+    mag_samplers: [Sampler; 2],
+    links: [Link; 2],
+    slam_clock: DeviceClock,
+    slam_sampler: Sampler,
+    slam_link: Link,
+    slam_noise: SlamNoise,
+    slider_clock: DeviceClock,
+}
 
-    let mut robot = Robot::new(&platform, plan_rng(spec));
-    let field = MagneticField::flat();
-    let mut imus = [
-        // IMU1 is fixed to the robot, away from the slider's rail and motor.
-        Bno055::new(
-            m1,
-            &platform.imu1_chip,
-            MountEffects::none(),
-            stream(Stream::TurnOn1),
-            stream(Stream::ImuNoise1),
-            stream(Stream::ImuSlow1),
-            stream(Stream::Fusion1),
-        ),
-        Bno055::new(
-            m2,
-            &platform.imu2_chip,
-            imu2_mount_effects(spec, &platform),
-            stream(Stream::TurnOn2),
-            stream(Stream::ImuNoise2),
-            stream(Stream::ImuSlow2),
-            stream(Stream::Fusion2),
-        ),
-    ];
-    let mut timing = [stream(Stream::Timing1), stream(Stream::Timing2)];
-    let mut slam_timing = stream(Stream::TimingSlam);
-    let clocks = [
-        DeviceClock::new(&mut timing[0]),
-        DeviceClock::new(&mut timing[1]),
-    ];
-    let slam_clock = DeviceClock::new(&mut slam_timing);
-    let slider_clock = DeviceClock::new(&mut slam_timing);
-    let mut raw_samplers = [0, 1].map(|i| {
+impl Devices {
+    fn new(spec: &SessionSpec, platform: &Platform, m1: ImuMounting, m2: ImuMounting) -> Devices {
+        let key = session_key(spec.domain_index, spec.repetition);
+        let stream = |tag| Rng::stream(spec.seed, key, tag);
+        let imus = [
+            // IMU1 is fixed to the robot, away from the slider's rail and motor.
+            Bno055::new(
+                m1,
+                &platform.imu1_chip,
+                MountEffects::none(),
+                stream(Stream::TurnOn1),
+                stream(Stream::ImuNoise1),
+                stream(Stream::ImuSlow1),
+                stream(Stream::Fusion1),
+            ),
+            Bno055::new(
+                m2,
+                &platform.imu2_chip,
+                imu2_mount_effects(spec, platform),
+                stream(Stream::TurnOn2),
+                stream(Stream::ImuNoise2),
+                stream(Stream::ImuSlow2),
+                stream(Stream::Fusion2),
+            ),
+        ];
+        let mut timing = [stream(Stream::Timing1), stream(Stream::Timing2)];
+        let mut slam_timing = stream(Stream::TimingSlam);
+        let clocks = [
+            DeviceClock::new(&mut timing[0]),
+            DeviceClock::new(&mut timing[1]),
+        ];
+        let slam_clock = DeviceClock::new(&mut slam_timing);
+        let slider_clock = DeviceClock::new(&mut slam_timing);
+        let (raw_samplers, fusion_samplers, mag_samplers) = imu_samplers(&mut timing);
+        Devices {
+            imus,
+            clocks,
+            raw_samplers,
+            fusion_samplers,
+            mag_samplers,
+            slam_clock,
+            slam_sampler: slam_sampler(&mut slam_timing),
+            links: [
+                Link::new(LinkKind::Wifi, stream(Stream::Link1)),
+                Link::new(LinkKind::Wifi, stream(Stream::Link2)),
+            ],
+            slam_link: Link::new(LinkKind::Slam, stream(Stream::LinkSlam)),
+            slam_noise: SlamNoise::new(stream(Stream::SlamNoise)),
+            slider_clock,
+        }
+    }
+
+    /// The samples due before `limit`, in time order (ties in `Event` order).
+    fn due_events(&mut self, limit: f64, events: &mut Vec<(f64, Event)>) {
+        events.clear();
+        for i in 0..2 {
+            while self.mag_samplers[i].peek() < limit {
+                events.push((self.mag_samplers[i].advance(), Event::Mag(i)));
+            }
+            while self.raw_samplers[i].peek() < limit {
+                events.push((self.raw_samplers[i].advance(), Event::Raw(i)));
+            }
+            while self.fusion_samplers[i].peek() < limit {
+                events.push((self.fusion_samplers[i].advance(), Event::Fusion(i)));
+            }
+        }
+        while self.slam_sampler.peek() < limit {
+            events.push((self.slam_sampler.advance(), Event::Slam));
+        }
+        events.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    }
+}
+
+/// Each IMU's raw, fusion and magnetometer samplers, drawn from its timing stream in that
+/// order for both IMUs before the next kind (the order fixes the streams' draws).
+fn imu_samplers(timing: &mut [Rng; 2]) -> ([Sampler; 2], [Sampler; 2], [Sampler; 2]) {
+    let raw = [0, 1].map(|i| {
         let t = &mut timing[i];
         let first = t.range(0.06, 0.2);
         let interval = t.range(0.995, 1.005) / IMU_RATE_HZ;
         Sampler::new(first, interval, 1.5e-3, 4.5e-3, Rng::new(t.next_u64()))
     });
-    let mut fusion_samplers = [0, 1].map(|i| {
+    let fusion = [0, 1].map(|i| {
         let t = &mut timing[i];
         let first = t.range(0.1, 0.2);
         Sampler::new(
@@ -263,7 +307,7 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
             Rng::new(t.next_u64()),
         )
     });
-    let mut mag_samplers = [0, 1].map(|i| {
+    let mag = [0, 1].map(|i| {
         let t = &mut timing[i];
         let first = t.range(0.0, 1.0 / spec::MAG_RATE_HZ);
         Sampler::new(
@@ -274,164 +318,215 @@ pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary
             Rng::new(t.next_u64()),
         )
     });
-    let mut slam_sampler = {
-        let first = slam_timing.range(0.1, 0.3);
-        Sampler::new(
-            first,
-            1.0 / SLAM_RATE_HZ,
-            1e-3,
-            3e-3,
-            Rng::new(slam_timing.next_u64()),
-        )
-    };
-    let mut links = [
-        Link::new(LinkKind::Wifi, stream(Stream::Link1)),
-        Link::new(LinkKind::Wifi, stream(Stream::Link2)),
-    ];
-    let mut slam_link = Link::new(LinkKind::Slam, stream(Stream::LinkSlam));
-    let mut slam_noise = SlamNoise::new(stream(Stream::SlamNoise));
+    (raw, fusion, mag)
+}
 
-    let mut out = Outbox {
-        heap: BinaryHeap::new(),
-        seq: 0,
-        writer: SessionWriter::create(&session_path, compression)?,
+fn slam_sampler(slam_timing: &mut Rng) -> Sampler {
+    let first = slam_timing.range(0.1, 0.3);
+    Sampler::new(
+        first,
+        1.0 / SLAM_RATE_HZ,
+        1e-3,
+        3e-3,
+        Rng::new(slam_timing.next_u64()),
+    )
+}
+
+#[derive(Default)]
+struct Counts {
+    imu: [u64; 2],
+    slam: u64,
+    lost: u64,
+}
+
+/// The robot and its devices, stepped together, with the messages on their way to the log.
+struct SessionLoop {
+    robot: Robot,
+    field: MagneticField,
+    devices: Devices,
+    anchor: Offset2,
+    start_ns: i64,
+    out: Outbox,
+    counts: Counts,
+}
+
+impl SessionLoop {
+    /// The slider's one message: it reports its own coordinate, not the offset from the centre.
+    fn announce_slider(&mut self, domain: u32) {
+        self.out.push(
+            Topic::Slider,
+            to_ns(self.start_ns, 0.004),
+            self.devices.slider_clock.stamp(self.start_ns, 0.0),
+            Message::Slider {
+                index: domain,
+                offset_cm: slider_coordinate_cm(domain),
+            },
+        );
+    }
+
+    /// Each step's samples are taken at their own instants inside it; what is received before
+    /// the step's end is final then, so the log is written as the session goes.
+    fn run(&mut self, duration_s: f64) -> Result<(), SimError> {
+        let initial = self.robot.state();
+        for imu in &mut self.devices.imus {
+            imu.update_mag(&initial, &self.field);
+        }
+        let fusion_dt = 1.0 / spec::FUSION_RATE_HZ;
+        let fusion_every = (fusion_dt / SIM_DT).round() as u64;
+        let n_steps = (duration_s / SIM_DT).ceil() as u64;
+        let mut events: Vec<(f64, Event)> = Vec::with_capacity(16);
+        for k in 0..n_steps {
+            let t0 = k as f64 * SIM_DT;
+            let t1 = (k + 1) as f64 * SIM_DT;
+            let limit = t1.min(duration_s);
+            if k % fusion_every == 0 {
+                let state = self.robot.state();
+                for imu in &mut self.devices.imus {
+                    imu.update_fusion(&state, &self.field, fusion_dt);
+                }
+            }
+            self.devices.due_events(limit, &mut events);
+            for &(t, event) in &events {
+                let tau = (t - t0).clamp(0.0, SIM_DT);
+                match event {
+                    Event::Mag(i) => {
+                        self.devices.imus[i].update_mag(&self.robot.state_at(tau), &self.field);
+                    }
+                    Event::Raw(i) => self.send_raw(i, t, tau),
+                    Event::Fusion(i) => self.send_fusion(i, t),
+                    Event::Slam => self.send_slam(t, tau),
+                }
+            }
+            self.robot.step();
+            self.out.flush(to_ns(self.start_ns, t1))?;
+        }
+        Ok(())
+    }
+
+    fn send_raw(&mut self, i: usize, t: f64, tau: f64) {
+        let (acc, gyr, mag) = self.devices.imus[i].raw(&self.robot.state_at(tau));
+        match self.devices.links[i].deliver(t) {
+            Some(recv) => {
+                self.counts.imu[i] += 1;
+                self.out.push(
+                    [Topic::Imu1, Topic::Imu2][i],
+                    to_ns(self.start_ns, recv),
+                    self.devices.clocks[i].stamp(self.start_ns, t),
+                    Message::Imu {
+                        acc,
+                        gyr,
+                        mag: Some(mag),
+                    },
+                );
+            }
+            None => self.counts.lost += 1,
+        }
+    }
+
+    fn send_fusion(&mut self, i: usize, t: f64) {
+        let f = self.devices.imus[i].fusion_output(t);
+        match self.devices.links[i].deliver(t) {
+            Some(recv) => self.out.push(
+                [Topic::Fusion1, Topic::Fusion2][i],
+                to_ns(self.start_ns, recv),
+                self.devices.clocks[i].stamp(self.start_ns, t),
+                Message::Fusion {
+                    heading: f.heading_deg,
+                    lin_acc: f.lin_acc,
+                    gravity: f.gravity,
+                },
+            ),
+            None => self.counts.lost += 1,
+        }
+    }
+
+    /// The front anchor's pose with the filter's error, heading wrapped to (-180, 180].
+    fn send_slam(&mut self, t: f64, tau: f64) {
+        let s = self.robot.state_at(tau);
+        let anchor = &self.anchor;
+        let (sy, cy) = s.yaw.sin_cos();
+        let (dx, dy, dh) = self.devices.slam_noise.next();
+        let x = s.position[0] + cy * anchor.x_m - sy * anchor.y_m + dx;
+        let y = s.position[1] + sy * anchor.x_m + cy * anchor.y_m + dy;
+        let mut heading = round_to(wrap_pi(s.yaw + dh).to_degrees(), 2);
+        if heading <= -180.0 {
+            heading += 360.0;
+        }
+        match self.devices.slam_link.deliver(t) {
+            Some(recv) => {
+                self.counts.slam += 1;
+                self.out.push(
+                    Topic::Slam,
+                    to_ns(self.start_ns, recv),
+                    self.devices.slam_clock.stamp(self.start_ns, t),
+                    Message::Slam {
+                        x: round_to(x, 4),
+                        y: round_to(y, 4),
+                        heading,
+                    },
+                );
+            }
+            None => self.counts.lost += 1,
+        }
+    }
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SimError + '_ {
+    move |source| SimError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Simulates one session and writes `<dir>/<session_id>.jsonl[.zst]` and
+/// `<dir>/<session_id>.manifest.json`.
+pub fn simulate_session(spec: &SessionSpec, dir: &Path) -> Result<SessionSummary, SimError> {
+    validate(spec)?;
+    std::fs::create_dir_all(dir).map_err(io_error(dir))?;
+    let id = session_id(spec);
+    let compression = if spec.compressed {
+        Compression::Zstd
+    } else {
+        Compression::Plain
     };
-    out.push(
-        Topic::Slider,
-        to_ns(start_ns, 0.004),
-        slider_clock.stamp(start_ns, 0.0),
-        // The slider reports its own coordinate, not the offset from the centre.
-        Message::Slider {
-            index: domain,
-            offset_cm: slider_coordinate_cm(domain),
+    let session_path = dir.join(session_file_name(&id, compression));
+    let manifest_path = dir.join(manifest_file_name(&id));
+    let domain = spec.domain_index;
+    let start_ns = start_ns_for_session(domain, spec.repetition);
+    let (m1, _, anchor) = mounting_for_domain(domain, spec.centre_slider_cm);
+    let m2 = imu2_kinematic_mounting(spec);
+    let platform = Platform::of_session(spec);
+    let robot = Robot::new(&platform, plan_rng(spec));
+    let field = MagneticField::flat();
+    let devices = Devices::new(spec, &platform, m1, m2);
+    let mut session = SessionLoop {
+        robot,
+        field,
+        devices,
+        anchor,
+        start_ns,
+        out: Outbox {
+            heap: BinaryHeap::new(),
+            seq: 0,
+            writer: SessionWriter::create(&session_path, compression)?,
         },
-    );
-    let initial = robot.state();
-    for imu in &mut imus {
-        imu.update_mag(&initial, &field);
-    }
-
-    let mut n_imu = [0u64; 2];
-    let mut n_slam = 0u64;
-    let mut n_lost = 0u64;
-    let fusion_dt = 1.0 / spec::FUSION_RATE_HZ;
-    let fusion_every = (fusion_dt / SIM_DT).round() as u64;
-    let n_steps = (spec.duration_s / SIM_DT).ceil() as u64;
-    let mut events: Vec<(f64, Event)> = Vec::with_capacity(16);
-    for k in 0..n_steps {
-        let t0 = k as f64 * SIM_DT;
-        let t1 = (k + 1) as f64 * SIM_DT;
-        let limit = t1.min(spec.duration_s);
-        if k % fusion_every == 0 {
-            let state = robot.state();
-            for imu in &mut imus {
-                imu.update_fusion(&state, &field, fusion_dt);
-            }
-        }
-        events.clear();
-        for i in 0..2 {
-            while mag_samplers[i].peek() < limit {
-                events.push((mag_samplers[i].advance(), Event::Mag(i)));
-            }
-            while raw_samplers[i].peek() < limit {
-                events.push((raw_samplers[i].advance(), Event::Raw(i)));
-            }
-            while fusion_samplers[i].peek() < limit {
-                events.push((fusion_samplers[i].advance(), Event::Fusion(i)));
-            }
-        }
-        while slam_sampler.peek() < limit {
-            events.push((slam_sampler.advance(), Event::Slam));
-        }
-        events.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        for &(t, event) in &events {
-            let tau = (t - t0).clamp(0.0, SIM_DT);
-            match event {
-                Event::Mag(i) => imus[i].update_mag(&robot.state_at(tau), &field),
-                Event::Raw(i) => {
-                    let (acc, gyr, mag) = imus[i].raw(&robot.state_at(tau));
-                    match links[i].deliver(t) {
-                        Some(recv) => {
-                            n_imu[i] += 1;
-                            out.push(
-                                [Topic::Imu1, Topic::Imu2][i],
-                                to_ns(start_ns, recv),
-                                clocks[i].stamp(start_ns, t),
-                                Message::Imu {
-                                    acc,
-                                    gyr,
-                                    mag: Some(mag),
-                                },
-                            );
-                        }
-                        None => n_lost += 1,
-                    }
-                }
-                Event::Fusion(i) => {
-                    let f = imus[i].fusion_output(t);
-                    match links[i].deliver(t) {
-                        Some(recv) => out.push(
-                            [Topic::Fusion1, Topic::Fusion2][i],
-                            to_ns(start_ns, recv),
-                            clocks[i].stamp(start_ns, t),
-                            Message::Fusion {
-                                heading: f.heading_deg,
-                                lin_acc: f.lin_acc,
-                                gravity: f.gravity,
-                            },
-                        ),
-                        None => n_lost += 1,
-                    }
-                }
-                Event::Slam => {
-                    let s = robot.state_at(tau);
-                    let (sy, cy) = s.yaw.sin_cos();
-                    let (dx, dy, dh) = slam_noise.next();
-                    let x = s.position[0] + cy * anchor.x_m - sy * anchor.y_m + dx;
-                    let y = s.position[1] + sy * anchor.x_m + cy * anchor.y_m + dy;
-                    let mut heading = round_to(wrap_pi(s.yaw + dh).to_degrees(), 2);
-                    if heading <= -180.0 {
-                        heading += 360.0;
-                    }
-                    match slam_link.deliver(t) {
-                        Some(recv) => {
-                            n_slam += 1;
-                            out.push(
-                                Topic::Slam,
-                                to_ns(start_ns, recv),
-                                slam_clock.stamp(start_ns, t),
-                                Message::Slam {
-                                    x: round_to(x, 4),
-                                    y: round_to(y, 4),
-                                    heading,
-                                },
-                            );
-                        }
-                        None => n_lost += 1,
-                    }
-                }
-            }
-        }
-        robot.step();
-        out.flush(to_ns(start_ns, t1))?;
-    }
-    out.flush(i64::MAX)?;
-    out.writer.finish()?;
+        counts: Counts::default(),
+    };
+    session.announce_slider(domain);
+    session.run(spec.duration_s)?;
+    session.out.finish()?;
 
     let manifest = manifest(spec, &id, start_ns);
     let text = serde_json::to_vec_pretty(&manifest).expect("manifests serialise");
-    std::fs::write(&manifest_path, text).map_err(|source| SimError::Io {
-        path: manifest_path.clone(),
-        source,
-    })?;
+    std::fs::write(&manifest_path, text).map_err(io_error(&manifest_path))?;
     Ok(SessionSummary {
         session_id: id,
         session_path,
         manifest_path,
-        n_imu_samples: n_imu,
-        n_slam,
-        distance_m: robot.distance(),
-        n_lost_packets: n_lost,
+        n_imu_samples: session.counts.imu,
+        n_slam: session.counts.slam,
+        distance_m: session.robot.distance(),
+        n_lost_packets: session.counts.lost,
     })
 }
 
