@@ -5,8 +5,6 @@
 use std::path::Path;
 
 use anyhow::{bail, Context as _};
-use arrow::array::Array;
-use arrow::datatypes::DataType;
 use serde_json::json;
 use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig, Transport};
 
@@ -84,26 +82,29 @@ fn read_parquet_points(path: &Path) -> anyhow::Result<(Vec<f64>, usize)> {
     let mut points = Vec::new();
     let mut row = 0;
     for batch in &batches {
-        let columns: Vec<arrow::array::ArrayRef> = batch
-            .columns()
-            .iter()
-            .map(|c| arrow::compute::cast(c, &DataType::Float64))
-            .collect::<Result<_, _>>()?;
-        let columns: Vec<&arrow::array::Float64Array> = columns
-            .iter()
-            .map(|c| c.as_any().downcast_ref().expect("cast to f64"))
-            .collect();
+        let mut columns = Vec::with_capacity(dim);
+        for (c, column) in batch.columns().iter().enumerate() {
+            match xslider_store::table::column_f64(column) {
+                Some(values) => columns.push(values),
+                None => bail!(
+                    "{}: column `{}` holds {}, which is not read as numbers",
+                    path.display(),
+                    schema.field(c).name(),
+                    column.data_type()
+                ),
+            }
+        }
         for k in 0..batch.num_rows() {
             for (c, column) in columns.iter().enumerate() {
-                if column.is_null(k) || !column.value(k).is_finite() {
+                let Some(value) = column[k].filter(|v| v.is_finite()) else {
                     bail!(
                         "{}: row {}, column `{}`: not a finite number",
                         path.display(),
                         row + k + 1,
                         schema.field(c).name()
                     );
-                }
-                points.push(column.value(k));
+                };
+                points.push(value);
             }
         }
         row += batch.num_rows();

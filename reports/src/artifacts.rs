@@ -5,9 +5,9 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use arrow::array::{Array, Float32Array, Float64Array, Int32Array, Int64Array, StringArray};
-use arrow::datatypes::DataType;
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{Array, Float32Array, Float64Array, Int32Array, Int64Array, StringArray};
+use arrow_schema::DataType;
 use xslider_store::registry::NodeOutput;
 use xslider_store::ArtifactStore;
 
@@ -29,7 +29,7 @@ impl ArtifactTable {
     ) -> Result<ArtifactTable, ReportError> {
         let path = store.object_path(&output.hash);
         let (schema, batches) = xslider_store::table::read_parquet(&path)?;
-        let batch = arrow::compute::concat_batches(&schema, &batches).map_err(|e| {
+        let batch = arrow_select::concat::concat_batches(&schema, &batches).map_err(|e| {
             ReportError::Artifact {
                 node: output.node_id.clone(),
                 output: output.output.clone(),

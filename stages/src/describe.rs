@@ -2,9 +2,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, StringArray, UInt64Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, Float64Array, StringArray, UInt64Array};
+use arrow_schema::{DataType, Field, Schema};
 use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };

@@ -5,8 +5,8 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int64Array};
-use arrow::datatypes::DataType;
+use arrow_array::{ArrayRef, Float64Array, Int64Array};
+use arrow_schema::DataType;
 use xslider_pipeline::{InputArtifacts, ParamValue, StageError};
 
 /// The domain of an input: the number its `domain` axis holds.

@@ -46,9 +46,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, StringArray};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, Float64Array, StringArray};
+use arrow_schema::{DataType, Field, Schema};
 use rayon::prelude::*;
 use xslider_pipeline::{
     Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,

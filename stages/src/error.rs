@@ -17,7 +17,7 @@ pub enum StagesError {
     #[error(transparent)]
     Store(#[from] xslider_store::StoreError),
     #[error("arrow: {0}")]
-    Arrow(#[from] arrow::error::ArrowError),
+    Arrow(#[from] arrow_schema::ArrowError),
     #[error(transparent)]
     Model(#[from] xslider_models::ModelError),
     #[error("{path}: {source}")]

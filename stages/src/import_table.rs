@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
 use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage, StageContext, StageError,
 };

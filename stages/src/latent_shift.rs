@@ -13,9 +13,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{Float64Array, Int64Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{Float64Array, Int64Array};
+use arrow_schema::{DataType, Field, Schema};
 use xslider_models::sinkhorn::{sinkhorn_divergence, Cloud, Gradient, SinkhornConfig};
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 

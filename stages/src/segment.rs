@@ -10,9 +10,9 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float32Array, Float64Array, Int32Array, Int64Array, StringArray};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, Float32Array, Float64Array, Int32Array, Int64Array, StringArray};
+use arrow_schema::{DataType, Field, Schema};
 use serde::Serialize;
 use xslider_pipeline::{
     Arity, InputArtifacts, InputSpec, OutputSpec, ParamSpec, ParamType, ParamValue, Stage,

@@ -9,9 +9,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Int32Array, Int64Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, Int32Array, Int64Array};
+use arrow_schema::{DataType, Field, Schema};
 use xslider_pipeline::{
     Arity, InputSpec, OutputSpec, ParamSpec, ParamValue, Stage, StageContext, StageError,
 };

@@ -7,9 +7,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, BooleanArray, Int64Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, BooleanArray, Int64Array};
+use arrow_schema::{DataType, Field, Schema};
 use serde::Serialize;
 use xslider_pipeline::{Arity, InputSpec, OutputSpec, ParamSpec, Stage, StageContext, StageError};
 
@@ -205,7 +205,7 @@ pub fn synchronise(
     let pieces = (0..plan.pieces())
         .map(|p| plan.piece(p))
         .collect::<Result<Vec<_>, _>>()?;
-    let batch = arrow::compute::concat_batches(&plan.schema, &pieces)?;
+    let batch = arrow_select::concat::concat_batches(&plan.schema, &pieces)?;
     Ok(Synced {
         batch,
         report: plan.report,

@@ -3,11 +3,11 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float32Array, Float64Array};
-use arrow::buffer::{NullBuffer, ScalarBuffer};
-use arrow::compute::concat_batches;
-use arrow::datatypes::{DataType, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{Array, ArrayRef, Float32Array, Float64Array};
+use arrow_buffer::{NullBuffer, ScalarBuffer};
+use arrow_schema::{DataType, Schema};
+use arrow_select::concat::concat_batches;
 
 use crate::StagesError;
 
@@ -74,24 +74,12 @@ pub fn numeric_column(batch: &RecordBatch, name: &str) -> Result<Vec<f64>, Stage
             return Ok(values.values().iter().map(|&v| v as f64).collect());
         }
     }
-    let as_f64 =
-        arrow::compute::cast(column, &DataType::Float64).map_err(|e| StagesError::BadColumn {
+    let values =
+        xslider_store::table::column_f64(column).ok_or_else(|| StagesError::BadColumn {
             column: name.to_owned(),
-            message: e.to_string(),
+            message: format!("holds {}, not numbers", column.data_type()),
         })?;
-    let values = as_f64
-        .as_any()
-        .downcast_ref::<Float64Array>()
-        .expect("cast to Float64 gives Float64Array");
-    Ok((0..values.len())
-        .map(|i| {
-            if values.is_null(i) {
-                f64::NAN
-            } else {
-                values.value(i)
-            }
-        })
-        .collect())
+    Ok(values.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
 }
 
 pub fn is_numeric(data_type: &DataType) -> bool {
@@ -117,7 +105,7 @@ pub fn with_column(
         .iter()
         .map(|f| f.as_ref().clone())
         .collect();
-    fields.push(arrow::datatypes::Field::new(name, DataType::Float64, true));
+    fields.push(arrow_schema::Field::new(name, DataType::Float64, true));
     let mut columns: Vec<ArrayRef> = batch.columns().to_vec();
     columns.push(Arc::new(Float64Array::from(values)));
     Ok(RecordBatch::try_new(
@@ -149,7 +137,7 @@ fn typed_column<'a, A: Array + 'static>(
 
 pub fn int64_column(batch: &RecordBatch, name: &str) -> Result<Vec<i64>, StagesError> {
     Ok(
-        typed_column::<arrow::array::Int64Array>(batch, name, "int64")?
+        typed_column::<arrow_array::Int64Array>(batch, name, "int64")?
             .values()
             .to_vec(),
     )
@@ -157,14 +145,14 @@ pub fn int64_column(batch: &RecordBatch, name: &str) -> Result<Vec<i64>, StagesE
 
 pub fn int32_column(batch: &RecordBatch, name: &str) -> Result<Vec<i32>, StagesError> {
     Ok(
-        typed_column::<arrow::array::Int32Array>(batch, name, "int32")?
+        typed_column::<arrow_array::Int32Array>(batch, name, "int32")?
             .values()
             .to_vec(),
     )
 }
 
 pub fn bool_column(batch: &RecordBatch, name: &str) -> Result<Vec<bool>, StagesError> {
-    let values = typed_column::<arrow::array::BooleanArray>(batch, name, "boolean")?;
+    let values = typed_column::<arrow_array::BooleanArray>(batch, name, "boolean")?;
     Ok((0..values.len()).map(|i| values.value(i)).collect())
 }
 

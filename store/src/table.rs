@@ -4,9 +4,13 @@ use std::fs;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::datatypes::{DataType, Schema};
-use arrow::record_batch::RecordBatch;
-use arrow::record_batch::RecordBatchReader;
+use arrow_array::cast::AsArray;
+use arrow_array::types::{
+    Decimal128Type, Float16Type, Float32Type, Float64Type, Int16Type, Int32Type, Int64Type,
+    Int8Type, UInt16Type, UInt32Type, UInt64Type, UInt8Type,
+};
+use arrow_array::{Array, RecordBatch, RecordBatchReader};
+use arrow_schema::{DataType, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::{ArrowWriter, ProjectionMask};
 use parquet::basic::{Compression, Encoding, ZstdLevel};
@@ -156,4 +160,108 @@ fn read(
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| err(e.to_string()))?;
     Ok((schema, batches))
+}
+
+/// A column's values as f64, or `None` where its type holds no numbers. Integers, float16/32
+/// and decimals are widened, booleans are 1 and 0, and text is read as Rust reads a decimal
+/// (the CSV import's own test of a number, so a text column is one where some cell is not);
+/// nulls, and text that is no number, are `None`.
+pub fn column_f64(column: &dyn Array) -> Option<Vec<Option<f64>>> {
+    macro_rules! widened {
+        ($type:ty) => {
+            column
+                .as_primitive::<$type>()
+                .iter()
+                .map(|v| v.map(|x| x as f64))
+                .collect()
+        };
+    }
+    let text = |cells: &mut dyn Iterator<Item = Option<&str>>| {
+        cells
+            .map(|cell| cell.and_then(|c| c.trim().parse::<f64>().ok()))
+            .collect()
+    };
+    Some(match column.data_type() {
+        DataType::Float64 => column.as_primitive::<Float64Type>().iter().collect(),
+        DataType::Float32 => widened!(Float32Type),
+        DataType::Float16 => column
+            .as_primitive::<Float16Type>()
+            .iter()
+            .map(|v| v.map(|x| x.to_f64()))
+            .collect(),
+        DataType::Int8 => widened!(Int8Type),
+        DataType::Int16 => widened!(Int16Type),
+        DataType::Int32 => widened!(Int32Type),
+        DataType::Int64 => widened!(Int64Type),
+        DataType::UInt8 => widened!(UInt8Type),
+        DataType::UInt16 => widened!(UInt16Type),
+        DataType::UInt32 => widened!(UInt32Type),
+        DataType::UInt64 => widened!(UInt64Type),
+        DataType::Decimal128(_, scale) => {
+            let unit = 10f64.powi(i32::from(*scale));
+            column
+                .as_primitive::<Decimal128Type>()
+                .iter()
+                .map(|v| v.map(|x| x as f64 / unit))
+                .collect()
+        }
+        DataType::Boolean => column
+            .as_boolean()
+            .iter()
+            .map(|v| v.map(|b| if b { 1.0 } else { 0.0 }))
+            .collect(),
+        DataType::Utf8 => text(&mut column.as_string::<i32>().iter()),
+        DataType::LargeUtf8 => text(&mut column.as_string::<i64>().iter()),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow_array::{
+        BooleanArray, Date32Array, Decimal128Array, Float32Array, Int64Array, StringArray,
+        UInt8Array,
+    };
+
+    #[test]
+    fn a_column_reads_as_numbers_with_its_nulls() {
+        let ints = Int64Array::from(vec![Some(-3), None, Some(1 << 40)]);
+        assert_eq!(
+            column_f64(&ints),
+            Some(vec![Some(-3.0), None, Some((1u64 << 40) as f64)])
+        );
+        let floats = Float32Array::from(vec![Some(0.1f32), None]);
+        assert_eq!(column_f64(&floats), Some(vec![Some(0.1f32 as f64), None]));
+        assert_eq!(
+            column_f64(&UInt8Array::from(vec![255u8])),
+            Some(vec![Some(255.0)])
+        );
+        let decimals = Decimal128Array::from(vec![Some(12345i128), None])
+            .with_precision_and_scale(10, 2)
+            .unwrap();
+        assert_eq!(column_f64(&decimals), Some(vec![Some(123.45), None]));
+        let flags = BooleanArray::from(vec![Some(true), Some(false), None]);
+        assert_eq!(column_f64(&flags), Some(vec![Some(1.0), Some(0.0), None]));
+    }
+
+    #[test]
+    fn text_is_a_number_only_where_rust_reads_one() {
+        let cells = StringArray::from(vec![
+            Some(" 2.5 "),
+            Some("1e-3"),
+            Some("n/a"),
+            None,
+            Some(""),
+        ]);
+        assert_eq!(
+            column_f64(&cells),
+            Some(vec![Some(2.5), Some(1e-3), None, None, None])
+        );
+    }
+
+    #[test]
+    fn a_column_of_no_numbers_is_none() {
+        assert_eq!(column_f64(&Date32Array::from(vec![1, 2])), None);
+    }
 }

@@ -90,7 +90,7 @@ fn main() {
         &["t_ns", "valid", "slam_x_m", "slam_y_m", "slam_heading_rad"],
     )
     .unwrap();
-    let pose = arrow::compute::concat_batches(&schema, &batches).unwrap();
+    let pose = arrow_select::concat::concat_batches(&schema, &batches).unwrap();
     let labels = translate_labels(&pose, &ingested.manifest).unwrap();
     xslider_store::table::write_parquet(
         &out.join("labels.parquet"),

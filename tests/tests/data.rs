@@ -440,7 +440,7 @@ async fn a_session_goes_through_sync_labels_and_segmentation() {
         let array = batches[0].column_by_name(name).unwrap();
         let floats = array
             .as_any()
-            .downcast_ref::<arrow::array::Float64Array>()
+            .downcast_ref::<arrow_array::Float64Array>()
             .unwrap();
         floats.iter().collect()
     };
@@ -658,13 +658,13 @@ async fn shift_matrices(
             .column_by_name("quantity")
             .unwrap()
             .as_any()
-            .downcast_ref::<arrow::array::StringArray>()
+            .downcast_ref::<arrow_array::StringArray>()
             .unwrap();
         let distance = batch
             .column_by_name("distance_ms2")
             .unwrap()
             .as_any()
-            .downcast_ref::<arrow::array::Float64Array>()
+            .downcast_ref::<arrow_array::Float64Array>()
             .unwrap();
         for row in 0..batch.num_rows() {
             out.entry(quantity.value(row).to_owned())

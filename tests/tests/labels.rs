@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
 use xslider_recording::{ImuMounting, Manifest, Offset2, Units, FORMAT_VERSION};
 use xslider_stages::learn::{predictions_to_rows, targets, SplitTable, Target};
 use xslider_stages::{sequence_errors, translate_labels, SplitMix64, Stream};
@@ -149,16 +149,8 @@ fn xslider_stages_wrap(a: f64) -> f64 {
 }
 
 fn column(batch: &RecordBatch, name: &str) -> Vec<f64> {
-    let array = arrow::compute::cast(
-        batch.column_by_name(name).unwrap(),
-        &arrow::datatypes::DataType::Float64,
-    )
-    .unwrap();
-    let floats = array
-        .as_any()
-        .downcast_ref::<arrow::array::Float64Array>()
-        .unwrap();
-    floats.iter().map(|v| v.unwrap_or(f64::NAN)).collect()
+    let values = xslider_store::table::column_f64(batch.column_by_name(name).unwrap()).unwrap();
+    values.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect()
 }
 
 /// Consecutive fully valid sequences of a label table's IMU2, as a segmentation would cut them.
@@ -311,12 +303,12 @@ const LABEL_TRACK_BOUND_M: f64 = 2.5e-3;
 const LABEL_TRACK_IMPACT_BOUND_M: f64 = 0.01;
 
 /// The synced table's sample instants, ns.
-fn time_line(synced: &arrow::record_batch::RecordBatch) -> Vec<i64> {
+fn time_line(synced: &arrow_array::RecordBatch) -> Vec<i64> {
     synced
         .column_by_name("t_ns")
         .unwrap()
         .as_any()
-        .downcast_ref::<arrow::array::Int64Array>()
+        .downcast_ref::<arrow_array::Int64Array>()
         .unwrap()
         .values()
         .to_vec()

@@ -230,12 +230,8 @@ fn artifact_column(dir: &Path, bytes: &[u8], column: &str) -> Vec<f64> {
     let mut values = Vec::new();
     for batch in batches {
         let array = batch.column_by_name(column).unwrap();
-        let floats = arrow::compute::cast(array, &arrow::datatypes::DataType::Float64).unwrap();
-        let floats = floats
-            .as_any()
-            .downcast_ref::<arrow::array::Float64Array>()
-            .unwrap();
-        values.extend(floats.iter().flatten());
+        let floats = xslider_store::table::column_f64(array).unwrap();
+        values.extend(floats.into_iter().flatten());
     }
     values
 }

@@ -205,19 +205,9 @@ IMPORT
     inputs: { predictions: gyro, segments: segments }
 "#;
 
-fn column(batch: &arrow::record_batch::RecordBatch, name: &str) -> Vec<f64> {
-    let array = arrow::compute::cast(
-        batch.column_by_name(name).unwrap(),
-        &arrow::datatypes::DataType::Float64,
-    )
-    .unwrap();
-    array
-        .as_any()
-        .downcast_ref::<arrow::array::Float64Array>()
-        .unwrap()
-        .iter()
-        .map(|v| v.unwrap_or(f64::NAN))
-        .collect()
+fn column(batch: &arrow_array::RecordBatch, name: &str) -> Vec<f64> {
+    let values = xslider_store::table::column_f64(batch.column_by_name(name).unwrap()).unwrap();
+    values.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect()
 }
 
 async fn output(engine: &xslider_pipeline::Engine, node: &str, name: &str) -> std::path::PathBuf {

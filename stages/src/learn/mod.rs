@@ -33,9 +33,9 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Float64Array, Int32Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, Float64Array, Int32Array};
+use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 use xslider_models::checkpoint::{self, HostTensor};
 use xslider_models::data::SequenceSet;
