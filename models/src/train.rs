@@ -462,13 +462,53 @@ pub fn fit_with<M: SequenceModel + ?Sized>(
     model: &mut M,
     params: &mut Params,
     data: &SequenceSet,
-    mut adaptation: Option<Adaptation<'_>>,
+    adaptation: Option<Adaptation<'_>>,
     cfg: &TrainConfig,
     fingerprint: &str,
     checkpoint: Option<&Path>,
     hooks: &mut dyn TrainHooks<M>,
 ) -> Result<TrainOutcome, ModelError> {
-    if let Some(a) = &adaptation {
+    check_training_inputs(data, adaptation.as_ref(), cfg)?;
+    let (train_idx, val_idx) = validation_split(data.len(), cfg.validation_fraction, cfg.seed);
+    model.set_target_scale(data.target_scale(&train_idx));
+    let adam = Adam::new(params);
+    let best = params.to_host();
+    let state = initial_state(cfg, fingerprint);
+    let mut fit = Fit {
+        model,
+        params,
+        data,
+        adaptation,
+        cfg,
+        hooks,
+        batches: train_idx.len().div_ceil(cfg.batch_size),
+        train_idx,
+        val_idx,
+        adam,
+        best,
+        state,
+    };
+    let resumed_from_epoch = match checkpoint.filter(|p| p.exists()) {
+        Some(path) => fit.resume(path, fingerprint)?,
+        None => None,
+    };
+    while fit.state.epoch < cfg.epochs && !fit.state.stopped_early {
+        let record = fit.epoch()?;
+        if let Some(path) = checkpoint {
+            fit.save(path)?;
+        }
+        fit.hooks.epoch(&record)?;
+    }
+    fit.finish(resumed_from_epoch)
+}
+
+/// Refuses a training with nothing to train on, or nothing to adapt to, before any work.
+fn check_training_inputs(
+    data: &SequenceSet,
+    adaptation: Option<&Adaptation<'_>>,
+    cfg: &TrainConfig,
+) -> Result<(), ModelError> {
+    if let Some(a) = adaptation {
         if a.target.is_empty() {
             return Err(ModelError::Data("no target sequence to adapt to".into()));
         }
@@ -477,12 +517,12 @@ pub fn fit_with<M: SequenceModel + ?Sized>(
     if data.is_empty() {
         return Err(ModelError::Data("no training sequence".into()));
     }
-    let (train_idx, val_idx) = validation_split(data.len(), cfg.validation_fraction, cfg.seed);
-    model.set_target_scale(data.target_scale(&train_idx));
+    Ok(())
+}
 
-    let mut adam = Adam::new(params);
-    let mut best = params.to_host();
-    let mut state = LoopState {
+/// The state of a run that has not trained yet.
+fn initial_state(cfg: &TrainConfig, fingerprint: &str) -> LoopState {
+    LoopState {
         epoch: 0,
         rng_state: SplitMix64::new(cfg.seed ^ 0x6261_7463_6865_7321).state(),
         learning_rate: cfg.learning_rate,
@@ -493,75 +533,106 @@ pub fn fit_with<M: SequenceModel + ?Sized>(
         stopped_early: false,
         history: Vec::new(),
         fingerprint: fingerprint.to_owned(),
-    };
-    let mut resumed_from_epoch = None;
-    if let Some(path) = checkpoint.filter(|p| p.exists()) {
-        let saved = load_checkpoint(path, params)?;
-        if saved.state.fingerprint == fingerprint {
-            if let (Some(a), Some(objective)) = (adaptation.as_mut(), &saved.objective) {
-                a.objective.restore(objective)?;
-            }
-            params.set_host(saved.params)?;
-            best = saved.best;
-            adam.m = to_device(saved.adam_m, params)?;
-            adam.v = to_device(saved.adam_v, params)?;
-            adam.step = saved.adam_step;
-            resumed_from_epoch = Some(saved.state.epoch);
-            state = saved.state;
+    }
+}
+
+/// A training under way: what it reads, and the optimiser, best parameters and loop state a
+/// checkpoint keeps.
+struct Fit<'r, 'a, M: ?Sized> {
+    model: &'r M,
+    params: &'r mut Params,
+    data: &'r SequenceSet,
+    adaptation: Option<Adaptation<'a>>,
+    cfg: &'r TrainConfig,
+    hooks: &'r mut dyn TrainHooks<M>,
+    train_idx: Vec<usize>,
+    val_idx: Vec<usize>,
+    /// Training batches per epoch.
+    batches: usize,
+    adam: Adam,
+    best: Vec<Vec<f32>>,
+    state: LoopState,
+}
+
+/// Sums over an epoch's batches.
+#[derive(Default)]
+struct BatchTotals {
+    loss: f64,
+    norm: f64,
+    clipped: usize,
+    adaptation: f64,
+}
+
+impl<M: SequenceModel + ?Sized> Fit<'_, '_, M> {
+    /// Continues from the checkpoint at `path` if it is of this run (by `fingerprint`): the
+    /// epoch it had reached, or None where it belongs to another run and is ignored.
+    fn resume(&mut self, path: &Path, fingerprint: &str) -> Result<Option<usize>, ModelError> {
+        let saved = load_checkpoint(path, self.params)?;
+        if saved.state.fingerprint != fingerprint {
+            return Ok(None);
         }
+        if let (Some(a), Some(objective)) = (self.adaptation.as_mut(), &saved.objective) {
+            a.objective.restore(objective)?;
+        }
+        self.params.set_host(saved.params)?;
+        self.best = saved.best;
+        self.adam.m = to_device(saved.adam_m, self.params)?;
+        self.adam.v = to_device(saved.adam_v, self.params)?;
+        self.adam.step = saved.adam_step;
+        let epoch = saved.state.epoch;
+        self.state = saved.state;
+        Ok(Some(epoch))
     }
 
-    let batches = train_idx.len().div_ceil(cfg.batch_size);
-    while state.epoch < cfg.epochs && !state.stopped_early {
-        let epoch = state.epoch;
-        let lr = learning_rate(cfg, epoch, state.learning_rate);
-        let mut rng = SplitMix64::new(state.rng_state);
-        let mut order = train_idx.clone();
+    /// One epoch: the batches in a fresh shuffle, then validation, model selection and the
+    /// schedule, leaving the state at the next epoch.
+    fn epoch(&mut self) -> Result<EpochRecord, ModelError> {
+        let epoch = self.state.epoch;
+        let lr = learning_rate(self.cfg, epoch, self.state.learning_rate);
+        let mut rng = SplitMix64::new(self.state.rng_state);
+        let totals = self.train_batches(epoch, lr, &mut rng)?;
+        let train_loss = totals.loss / self.train_idx.len() as f64;
+        let validation_loss = self.validation_loss(epoch, train_loss)?;
+        self.select(epoch, validation_loss);
+        let record = EpochRecord {
+            epoch,
+            train_loss,
+            validation_loss,
+            learning_rate: lr,
+            grad_norm_mean: totals.norm / self.batches as f64,
+            clipped_batches: totals.clipped,
+            adaptation_loss: totals.adaptation / self.train_idx.len() as f64,
+        };
+        self.state.history.push(record.clone());
+        self.state.rng_state = rng.state();
+        self.state.epoch += 1;
+        Ok(record)
+    }
+
+    /// Steps through the training sequences in an order shuffled by `rng`, which augmentation
+    /// then draws from, batch after batch.
+    fn train_batches(
+        &mut self,
+        epoch: usize,
+        lr: f64,
+        rng: &mut SplitMix64,
+    ) -> Result<BatchTotals, ModelError> {
+        let mut order = self.train_idx.clone();
         rng.shuffle(&mut order);
-        let (mut loss_sum, mut norm_sum, mut clipped) = (0.0, 0.0, 0);
-        let mut adaptation_sum = 0.0;
-        for (b, chunk) in order.chunks(cfg.batch_size).enumerate() {
-            hooks.batch(epoch, b, batches)?;
-            let tracked = params.tracked();
-            let (mut inputs, mut targets) = (data.input_values(chunk), data.target_values(chunk));
-            model.augment(&mut inputs, &mut targets, chunk.len(), &mut rng);
-            let x = data.to_input_tensor(inputs, chunk.len(), &tracked.device);
-            let y = data.to_target_tensor(targets, chunk.len(), &tracked.device);
-            let step = match adaptation.as_mut() {
-                None => {
-                    let model_ref: &M = model;
-                    let mut extra = |p: &Params| hooks.extra_loss(model_ref, p, epoch);
-                    model.train_step(&tracked, x, y, &mut extra)
-                }
-                Some(a) => {
-                    let size = a.target_batch_size(chunk.len());
-                    let chosen = target_batch(a.target.len(), size, cfg.seed, epoch, b);
-                    let xt = a.target.input_batch(&chosen, &tracked.device);
-                    let (step, share) =
-                        model.adapted_step(&tracked, (x, y), xt, &mut *a.objective)?;
-                    adaptation_sum += share * chunk.len() as f64;
-                    step
-                }
-            };
+        let mut totals = BatchTotals::default();
+        for (b, chunk) in order.chunks(self.cfg.batch_size).enumerate() {
+            self.hooks.batch(epoch, b, self.batches)?;
+            let tracked = self.params.tracked();
+            let (step, share) = self.batch_step(&tracked, (epoch, b), chunk, rng)?;
+            if let Some(share) = share {
+                totals.adaptation += share * chunk.len() as f64;
+            }
             let value = step.loss;
-            if !value.is_finite() {
-                return Err(ModelError::Diverged {
-                    epoch,
-                    batch: b,
-                    loss: value,
-                    why: "the loss is not finite",
-                });
-            }
-            if value > cfg.max_loss {
-                return Err(ModelError::Diverged {
-                    epoch,
-                    batch: b,
-                    loss: value,
-                    why: "the loss exploded past max_loss",
-                });
-            }
-            let grads = step.grads;
-            let norm = adam.update(params, grads, lr, cfg.clip_grad_norm, cfg.weight_decay);
+            check_batch_loss(value, self.cfg.max_loss, epoch, b)?;
+            let (cfg, grads) = (self.cfg, step.grads);
+            let norm =
+                self.adam
+                    .update(self.params, grads, lr, cfg.clip_grad_norm, cfg.weight_decay);
             if !norm.is_finite() {
                 return Err(ModelError::Diverged {
                     epoch,
@@ -571,31 +642,72 @@ pub fn fit_with<M: SequenceModel + ?Sized>(
                 });
             }
             if cfg.clip_grad_norm > 0.0 && norm > cfg.clip_grad_norm {
-                clipped += 1;
+                totals.clipped += 1;
             }
-            loss_sum += value * chunk.len() as f64;
-            norm_sum += norm;
+            totals.loss += value * chunk.len() as f64;
+            totals.norm += norm;
         }
-        let train_loss = loss_sum / train_idx.len() as f64;
-        let validation_loss = if val_idx.is_empty() {
+        Ok(totals)
+    }
+
+    /// The loss and gradients of batch `b` of `epoch` at the `tracked` parameters, with the
+    /// adaptation objective's share of the loss where there is one.
+    fn batch_step(
+        &mut self,
+        tracked: &Params,
+        (epoch, b): (usize, usize),
+        chunk: &[usize],
+        rng: &mut SplitMix64,
+    ) -> Result<(Step, Option<f64>), ModelError> {
+        let (model, data) = (self.model, self.data);
+        let (mut inputs, mut targets) = (data.input_values(chunk), data.target_values(chunk));
+        model.augment(&mut inputs, &mut targets, chunk.len(), rng);
+        let x = data.to_input_tensor(inputs, chunk.len(), &tracked.device);
+        let y = data.to_target_tensor(targets, chunk.len(), &tracked.device);
+        match self.adaptation.as_mut() {
+            None => {
+                let hooks = &mut *self.hooks;
+                let mut extra = |p: &Params| hooks.extra_loss(model, p, epoch);
+                Ok((model.train_step(tracked, x, y, &mut extra), None))
+            }
+            Some(a) => {
+                let size = a.target_batch_size(chunk.len());
+                let chosen = target_batch(a.target.len(), size, self.cfg.seed, epoch, b);
+                let xt = a.target.input_batch(&chosen, &tracked.device);
+                let (step, share) = model.adapted_step(tracked, (x, y), xt, &mut *a.objective)?;
+                Ok((step, Some(share)))
+            }
+        }
+    }
+
+    /// The epoch's loss on the validation split (the training loss where there is none).
+    fn validation_loss(&self, epoch: usize, train_loss: f64) -> Result<f64, ModelError> {
+        let validation_loss = if self.val_idx.is_empty() {
             train_loss
         } else {
-            evaluate_loss(model, params, data, &val_idx, 256)
+            evaluate_loss(self.model, self.params, self.data, &self.val_idx, 256)
         };
         if !validation_loss.is_finite() {
             return Err(ModelError::Diverged {
                 epoch,
-                batch: batches,
+                batch: self.batches,
                 loss: validation_loss,
                 why: "the validation loss is not finite",
             });
         }
+        Ok(validation_loss)
+    }
+
+    /// Keeps the parameters of a new best validation loss, decays the learning rate on a
+    /// plateau, and stops after `early_stopping_patience` epochs without improvement.
+    fn select(&mut self, epoch: usize, validation_loss: f64) {
+        let (cfg, state) = (self.cfg, &mut self.state);
         if validation_loss < state.best_loss {
             state.best_loss = validation_loss;
             state.best_epoch = epoch;
             state.epochs_without_improvement = 0;
             state.epochs_since_decay = 0;
-            best = params.to_host();
+            self.best = self.params.to_host();
         } else {
             state.epochs_without_improvement += 1;
             state.epochs_since_decay += 1;
@@ -609,33 +721,54 @@ pub fn fit_with<M: SequenceModel + ?Sized>(
         {
             state.stopped_early = true;
         }
-        let record = EpochRecord {
-            epoch,
-            train_loss,
-            validation_loss,
-            learning_rate: lr,
-            grad_norm_mean: norm_sum / batches as f64,
-            clipped_batches: clipped,
-            adaptation_loss: adaptation_sum / train_idx.len() as f64,
-        };
-        state.history.push(record.clone());
-        state.rng_state = rng.state();
-        state.epoch += 1;
-        if let Some(path) = checkpoint {
-            let objective = adaptation.as_ref().map(|a| a.objective.state());
-            save_checkpoint(path, params, &best, &adam, &state, objective.as_ref())?;
-        }
-        hooks.epoch(&record)?;
     }
-    params.set_host(best)?;
-    Ok(TrainOutcome {
-        epochs_run: state.epoch,
-        best_epoch: state.best_epoch,
-        best_loss: state.best_loss,
-        stopped_early: state.stopped_early,
-        resumed_from_epoch,
-        train_sequences: train_idx.len(),
-        validation_sequences: val_idx.len(),
-        history: state.history,
+
+    fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let objective = self.adaptation.as_ref().map(|a| a.objective.state());
+        save_checkpoint(
+            path,
+            self.params,
+            &self.best,
+            &self.adam,
+            &self.state,
+            objective.as_ref(),
+        )
+    }
+
+    /// Leaves the best parameters in place and sums the run up.
+    fn finish(self, resumed_from_epoch: Option<usize>) -> Result<TrainOutcome, ModelError> {
+        self.params.set_host(self.best)?;
+        Ok(TrainOutcome {
+            epochs_run: self.state.epoch,
+            best_epoch: self.state.best_epoch,
+            best_loss: self.state.best_loss,
+            stopped_early: self.state.stopped_early,
+            resumed_from_epoch,
+            train_sequences: self.train_idx.len(),
+            validation_sequences: self.val_idx.len(),
+            history: self.state.history,
+        })
+    }
+}
+
+/// Refuses a batch loss that is not finite or is past `max_loss`.
+fn check_batch_loss(
+    loss: f64,
+    max_loss: f64,
+    epoch: usize,
+    batch: usize,
+) -> Result<(), ModelError> {
+    let why = if !loss.is_finite() {
+        "the loss is not finite"
+    } else if loss > max_loss {
+        "the loss exploded past max_loss"
+    } else {
+        return Ok(());
+    };
+    Err(ModelError::Diverged {
+        epoch,
+        batch,
+        loss,
+        why,
     })
 }

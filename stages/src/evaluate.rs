@@ -266,50 +266,106 @@ impl Stage for Evaluate {
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let predictions = read_table(ctx.single_input("predictions")?.path("predictions")?)?;
         let test = read_table(ctx.single_input("segments")?.path("test")?)?;
+        let compared = ComparedColumns::read(&test, &predictions)?;
+        let course_distance_m = ctx.float("course_distance_m")?;
+        let stride = ctx.int("track_stride")? as usize;
+        let (errors, tracks) = compared.per_sequence(course_distance_m, stride);
+        if errors.is_empty() {
+            return Err(StageError::bad_input("the test split has no sequence"));
+        }
+        let points = ctx.int("cdf_points")? as usize;
+        let cdf = error_distributions(ctx, &errors, points);
+        ctx.metric("sequences", errors.len() as f64);
+        record_initial_conditions(ctx, &predictions);
+        let table = errors_table(&errors)?;
+        let cdf = cdf.into_batch()?;
+        let path = ctx.create_output("errors");
+        write_table(&path, &table)?;
+        let path = ctx.create_output("cdf");
+        write_table(&path, &cdf)?;
+        let path = ctx.create_output("tracks");
+        write_table(&path, &tracks.into_batch()?)?;
+        Ok(())
+    }
+}
+
+/// The test split's and the predictions' columns that are compared, once the predictions are
+/// known to follow the test samples row by row and to hold finite displacements.
+struct ComparedColumns {
+    sequence: Vec<i32>,
+    true_dx: Vec<f64>,
+    true_dy: Vec<f64>,
+    true_heading: Vec<f64>,
+    dx: Vec<f64>,
+    dy: Vec<f64>,
+    dphi: Option<Vec<f64>>,
+}
+
+impl ComparedColumns {
+    fn read(test: &RecordBatch, predictions: &RecordBatch) -> Result<ComparedColumns, StageError> {
         let bad = |e: StagesError| StageError::from(e);
         let (truth_ids, pred_ids) = (
-            int32_column(&test, "sequence").map_err(bad)?,
-            int32_column(&predictions, "sequence").map_err(bad)?,
+            int32_column(test, "sequence").map_err(bad)?,
+            int32_column(predictions, "sequence").map_err(bad)?,
         );
         // Every method on the same samples: a method that skipped or moved some would be
         // judged on other data.
         if truth_ids != pred_ids
-            || int64_column(&test, "t_ns").map_err(bad)?
-                != int64_column(&predictions, "t_ns").map_err(bad)?
+            || int64_column(test, "t_ns").map_err(bad)?
+                != int64_column(predictions, "t_ns").map_err(bad)?
         {
             return Err(StageError::bad_input(format!("the predictions have {} rows and do not follow the test split's {} samples (sequence and t_ns) row by row", pred_ids.len(), truth_ids.len())));
         }
-        let (tdx, tdy, theading) = (
-            numeric_column(&test, "dx_m").map_err(bad)?,
-            numeric_column(&test, "dy_m").map_err(bad)?,
-            numeric_column(&test, "heading_rad").map_err(bad)?,
+        let (true_dx, true_dy, true_heading) = (
+            numeric_column(test, "dx_m").map_err(bad)?,
+            numeric_column(test, "dy_m").map_err(bad)?,
+            numeric_column(test, "heading_rad").map_err(bad)?,
         );
-        let (pdx, pdy) = (
-            numeric_column(&predictions, "dx_m").map_err(bad)?,
-            numeric_column(&predictions, "dy_m").map_err(bad)?,
+        let (dx, dy) = (
+            numeric_column(predictions, "dx_m").map_err(bad)?,
+            numeric_column(predictions, "dy_m").map_err(bad)?,
         );
-        let pdphi = predictions
+        let dphi = predictions
             .column_by_name("dphi_rad")
-            .map(|_| numeric_column(&predictions, "dphi_rad"))
+            .map(|_| numeric_column(predictions, "dphi_rad"))
             .transpose()
             .map_err(bad)?;
-        if pdx.iter().chain(&pdy).any(|v| !v.is_finite()) {
+        if dx.iter().chain(&dy).any(|v| !v.is_finite()) {
             return Err(StageError::bad_input(
                 "the predictions hold non-finite displacements",
             ));
         }
-        let course_distance_m = ctx.float("course_distance_m")?;
-        let stride = ctx.int("track_stride")? as usize;
+        Ok(ComparedColumns {
+            sequence: truth_ids,
+            true_dx,
+            true_dy,
+            true_heading,
+            dx,
+            dy,
+            dphi,
+        })
+    }
+
+    /// Each test sequence's errors and its two tracks, in sequence order.
+    fn per_sequence(
+        &self,
+        course_distance_m: f64,
+        stride: usize,
+    ) -> (Vec<SequenceErrors>, TrackColumns) {
         let mut errors = Vec::new();
         let mut tracks = TrackColumns::default();
-        for (sequence, rows) in by_sequence(&truth_ids) {
+        for (sequence, rows) in by_sequence(&self.sequence) {
             let pick = |v: &[f64]| rows.iter().map(|&r| v[r]).collect::<Vec<f64>>();
-            let phi = pdphi.as_ref().map(|p| pick(p));
-            let (true_dx, true_dy, pred_dx, pred_dy) =
-                (pick(&tdx), pick(&tdy), pick(&pdx), pick(&pdy));
+            let phi = self.dphi.as_ref().map(|p| pick(p));
+            let (true_dx, true_dy, pred_dx, pred_dy) = (
+                pick(&self.true_dx),
+                pick(&self.true_dy),
+                pick(&self.dx),
+                pick(&self.dy),
+            );
             errors.push(sequence_errors(
                 sequence,
-                (&true_dx, &true_dy, &pick(&theading)),
+                (&true_dx, &true_dy, &pick(&self.true_heading)),
                 (&pred_dx, &pred_dy, phi.as_deref()),
                 course_distance_m,
             ));
@@ -320,120 +376,150 @@ impl Stage for Evaluate {
                 stride,
             );
         }
-        if errors.is_empty() {
-            return Err(StageError::bad_input("the test split has no sequence"));
+        (errors, tracks)
+    }
+}
+
+/// The error series the metrics and CDFs are of, angles in degrees; an angle a sequence has
+/// none of (NaN) is left out.
+fn error_series(errors: &[SequenceErrors]) -> [(&'static str, Vec<f64>); 4] {
+    let degrees = |values: Vec<f64>| -> Vec<f64> {
+        values
+            .into_iter()
+            .map(f64::to_degrees)
+            .filter(|v| v.is_finite())
+            .collect()
+    };
+    [
+        (
+            "final_distance_m",
+            errors.iter().map(|e| e.final_distance_m).collect(),
+        ),
+        ("ate_m", errors.iter().map(|e| e.ate_m).collect()),
+        (
+            "course_error_deg",
+            degrees(errors.iter().map(|e| e.course_error_rad).collect()),
+        ),
+        (
+            "heading_error_deg",
+            degrees(errors.iter().map(|e| e.heading_error_rad).collect()),
+        ),
+    ]
+}
+
+/// The median and 90th percentile of each error series as metrics, and its CDF at `points`
+/// probability levels; a series with no value (no heading estimate) has neither.
+fn error_distributions(
+    ctx: &mut StageContext<'_>,
+    errors: &[SequenceErrors],
+    points: usize,
+) -> CdfColumns {
+    let series = error_series(errors);
+    ctx.metric("course_sequences", series[2].1.len() as f64);
+    let mut cdf = CdfColumns::default();
+    for (name, mut values) in series {
+        if values.is_empty() {
+            continue;
         }
-        let points = ctx.int("cdf_points")? as usize;
-        let (mut metric_col, mut p_col, mut v_col) = (Vec::new(), Vec::new(), Vec::new());
-        let degrees = |values: Vec<f64>| -> Vec<f64> {
-            values
-                .into_iter()
-                .map(f64::to_degrees)
-                .filter(|v| v.is_finite())
-                .collect()
-        };
-        let series: [(&str, Vec<f64>); 4] = [
-            (
-                "final_distance_m",
-                errors.iter().map(|e| e.final_distance_m).collect(),
-            ),
-            ("ate_m", errors.iter().map(|e| e.ate_m).collect()),
-            (
-                "course_error_deg",
-                degrees(errors.iter().map(|e| e.course_error_rad).collect()),
-            ),
-            (
-                "heading_error_deg",
-                degrees(errors.iter().map(|e| e.heading_error_rad).collect()),
-            ),
-        ];
-        ctx.metric("course_sequences", series[2].1.len() as f64);
-        for (name, mut values) in series {
-            if values.is_empty() {
-                continue;
-            }
-            values.sort_by(|a, b| a.partial_cmp(b).expect("finite errors"));
-            ctx.metric(&format!("{name}.p50"), quantile_sorted(&values, 0.5));
-            ctx.metric(&format!("{name}.p90"), quantile_sorted(&values, 0.9));
-            for k in 0..points {
-                let p = k as f64 / (points - 1) as f64;
-                metric_col.push(name);
-                p_col.push(p);
-                v_col.push(quantile_sorted(&values, p));
-            }
+        values.sort_by(|a, b| a.partial_cmp(b).expect("finite errors"));
+        ctx.metric(&format!("{name}.p50"), quantile_sorted(&values, 0.5));
+        ctx.metric(&format!("{name}.p90"), quantile_sorted(&values, 0.9));
+        cdf.push(name, &values, points);
+    }
+    cdf
+}
+
+/// The initial conditions the predictions record, as metrics: 1 where the method was given
+/// the truth.
+fn record_initial_conditions(ctx: &mut StageContext<'_>, predictions: &RecordBatch) {
+    if let Some(initial) = initial_conditions(predictions) {
+        for (name, given) in [
+            ("position", initial.position),
+            ("heading", initial.heading),
+            ("velocity", initial.velocity),
+        ] {
+            let truth = if given == Given::GroundTruth {
+                1.0
+            } else {
+                0.0
+            };
+            ctx.metric(&format!("given.initial_{name}"), truth);
         }
-        ctx.metric("sequences", errors.len() as f64);
-        if let Some(initial) = initial_conditions(&predictions) {
-            for (name, given) in [
-                ("position", initial.position),
-                ("heading", initial.heading),
-                ("velocity", initial.velocity),
-            ] {
-                let truth = if given == Given::GroundTruth {
-                    1.0
-                } else {
-                    0.0
-                };
-                ctx.metric(&format!("given.initial_{name}"), truth);
-            }
+    }
+}
+
+/// The `errors` output: one row per sequence, angles in degrees, null where there is none.
+fn errors_table(errors: &[SequenceErrors]) -> Result<RecordBatch, StagesError> {
+    let degrees_or_null = |rad: f64| rad.is_finite().then(|| rad.to_degrees());
+    Ok(RecordBatch::try_new(
+        Arc::new(Schema::new(vec![
+            Field::new("sequence", DataType::Int32, false),
+            Field::new("final_distance_m", DataType::Float64, false),
+            Field::new("ate_m", DataType::Float64, false),
+            Field::new("course_error_deg", DataType::Float64, true),
+            Field::new("heading_error_deg", DataType::Float64, true),
+        ])),
+        vec![
+            Arc::new(Int32Array::from(
+                errors.iter().map(|e| e.sequence).collect::<Vec<_>>(),
+            )) as ArrayRef,
+            Arc::new(Float64Array::from(
+                errors
+                    .iter()
+                    .map(|e| e.final_distance_m)
+                    .collect::<Vec<_>>(),
+            )),
+            Arc::new(Float64Array::from(
+                errors.iter().map(|e| e.ate_m).collect::<Vec<_>>(),
+            )),
+            Arc::new(
+                errors
+                    .iter()
+                    .map(|e| degrees_or_null(e.course_error_rad))
+                    .collect::<Float64Array>(),
+            ),
+            Arc::new(
+                errors
+                    .iter()
+                    .map(|e| degrees_or_null(e.heading_error_rad))
+                    .collect::<Float64Array>(),
+            ),
+        ],
+    )?)
+}
+
+/// The `cdf` output's columns, metric after metric.
+#[derive(Default)]
+struct CdfColumns {
+    metric: Vec<&'static str>,
+    probability: Vec<f64>,
+    value: Vec<f64>,
+}
+
+impl CdfColumns {
+    /// The CDF of `sorted` at `points` probability levels from 0 to 1.
+    fn push(&mut self, name: &'static str, sorted: &[f64], points: usize) {
+        for k in 0..points {
+            let p = k as f64 / (points - 1) as f64;
+            self.metric.push(name);
+            self.probability.push(p);
+            self.value.push(quantile_sorted(sorted, p));
         }
-        let degrees_or_null = |rad: f64| rad.is_finite().then(|| rad.to_degrees());
-        let table = RecordBatch::try_new(
-            Arc::new(Schema::new(vec![
-                Field::new("sequence", DataType::Int32, false),
-                Field::new("final_distance_m", DataType::Float64, false),
-                Field::new("ate_m", DataType::Float64, false),
-                Field::new("course_error_deg", DataType::Float64, true),
-                Field::new("heading_error_deg", DataType::Float64, true),
-            ])),
-            vec![
-                Arc::new(Int32Array::from(
-                    errors.iter().map(|e| e.sequence).collect::<Vec<_>>(),
-                )) as ArrayRef,
-                Arc::new(Float64Array::from(
-                    errors
-                        .iter()
-                        .map(|e| e.final_distance_m)
-                        .collect::<Vec<_>>(),
-                )),
-                Arc::new(Float64Array::from(
-                    errors.iter().map(|e| e.ate_m).collect::<Vec<_>>(),
-                )),
-                Arc::new(
-                    errors
-                        .iter()
-                        .map(|e| degrees_or_null(e.course_error_rad))
-                        .collect::<Float64Array>(),
-                ),
-                Arc::new(
-                    errors
-                        .iter()
-                        .map(|e| degrees_or_null(e.heading_error_rad))
-                        .collect::<Float64Array>(),
-                ),
-            ],
-        )
-        .map_err(StagesError::from)?;
-        let cdf = RecordBatch::try_new(
+    }
+
+    fn into_batch(self) -> Result<RecordBatch, StagesError> {
+        Ok(RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("metric", DataType::Utf8, false),
                 Field::new("probability", DataType::Float64, false),
                 Field::new("value", DataType::Float64, false),
             ])),
             vec![
-                Arc::new(StringArray::from(metric_col)) as ArrayRef,
-                Arc::new(Float64Array::from(p_col)),
-                Arc::new(Float64Array::from(v_col)),
+                Arc::new(StringArray::from(self.metric)) as ArrayRef,
+                Arc::new(Float64Array::from(self.probability)),
+                Arc::new(Float64Array::from(self.value)),
             ],
-        )
-        .map_err(StagesError::from)?;
-        let path = ctx.create_output("errors");
-        write_table(&path, &table)?;
-        let path = ctx.create_output("cdf");
-        write_table(&path, &cdf)?;
-        let path = ctx.create_output("tracks");
-        write_table(&path, &tracks.into_batch()?)?;
-        Ok(())
+        )?)
     }
 }
 

@@ -240,146 +240,34 @@ pub fn ingest_session(
         path: manifest_path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let units = &manifest.units;
-    let (acc_si, gyr_si, mag_si, heading_si, position_si) = (
-        units.acceleration_to_si().expect("validated"),
-        units.angular_rate_to_si().expect("validated"),
-        units.magnetic_field_to_si().expect("validated"),
-        units.heading_to_si().expect("validated"),
-        units.position_to_si().expect("validated"),
-    );
-    let conventions = manifest.conventions;
-    let axes = |v: [f64; 3], si: f64| conventions.body_axes.to_flu(v.map(|x| x * si));
-    let fusion_heading =
-        |h: f64| wrap_angle(conventions.fusion_heading.to_ccw_from_x(h * heading_si));
-    let pose_heading = |h: f64| wrap_angle(conventions.pose_heading.to_ccw_from_x(h * heading_si));
-    let mut imu = [Stream::new(&IMU_CHANNELS), Stream::new(&IMU_CHANNELS)];
-    let mut fusion = [Stream::new(&FUSION_CHANNELS), Stream::new(&FUSION_CHANNELS)];
-    let mut slam = Stream::new(&SLAM_CHANNELS);
-    let mut report = IngestReport {
+    let conversion = Conversion::of(&manifest);
+    let mut collected = Collected::new(IngestReport {
         session_id: manifest.session_id.clone(),
         source_file: crate::table::file_name(session),
         ..Default::default()
-    };
-    // Per topic, indexed by its place in `Topic::ALL`: a map lookup per line showed in profiles.
-    let mut counts = [0u64; Topic::ALL.len()];
-    let mut sequences: [SequenceCount; Topic::ALL.len()] = Default::default();
-    let mut slider_index = None;
-    let lines = read_session(session, |_, outcome| match outcome {
-        LineOutcome::Rejected(e) => {
-            let count = report.rejected_lines.entry(e.kind.to_owned()).or_default();
-            *count += 1;
-            if *count as usize <= EXAMPLES_PER_KIND {
-                report
-                    .rejected_examples
-                    .push((e.line, e.kind.to_owned(), e.message));
-            }
-        }
-        LineOutcome::Message {
-            topic,
-            recv_ns,
-            t_ns,
-            seq,
-            message,
-        } => {
-            counts[topic as usize] += 1;
-            sequences[topic as usize].observe(seq);
-            match (topic, message) {
-                (Topic::Imu1 | Topic::Imu2, Message::Imu { acc, gyr, mag }) => {
-                    let m = mag.map(|m| axes(m, mag_si)).unwrap_or([f64::NAN; 3]);
-                    let (a, g) = (axes(acc, acc_si), axes(gyr, gyr_si));
-                    let values = [a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2]];
-                    imu[(topic == Topic::Imu2) as usize].push(t_ns, recv_ns, &values);
-                }
-                (
-                    Topic::Fusion1 | Topic::Fusion2,
-                    Message::Fusion {
-                        heading,
-                        lin_acc,
-                        gravity,
-                    },
-                ) => {
-                    let (l, g) = (axes(lin_acc, acc_si), axes(gravity, acc_si));
-                    let values = [fusion_heading(heading), l[0], l[1], l[2], g[0], g[1], g[2]];
-                    fusion[(topic == Topic::Fusion2) as usize].push(t_ns, recv_ns, &values);
-                }
-                (Topic::Slam, Message::Slam { x, y, heading }) => slam.push(
-                    t_ns,
-                    recv_ns,
-                    &[x * position_si, y * position_si, pose_heading(heading)],
-                ),
-                (Topic::Slider, Message::Slider { index, .. }) => slider_index = Some(index),
-                _ => unreachable!("messages are checked against their topic"),
-            }
-        }
-    })
-    .map_err(|e| StagesError::BadFile {
-        path: session.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    report.lines = lines;
-    if counts.iter().all(|c| *c == 0) {
-        return Err(StagesError::BadFile {
+    });
+    let lines = read_session(session, |_, outcome| collected.record(outcome, &conversion))
+        .map_err(|e| StagesError::BadFile {
             path: session.to_path_buf(),
-            message: format!(
-                "the session has no valid message ({lines} lines, rejected: {:?})",
-                report.rejected_lines
-            ),
-        });
-    }
-    for topic in Topic::ALL {
-        if counts[topic as usize] == 0 {
-            if required.iter().any(|r| r == topic.name()) {
-                return Err(StagesError::BadFile {
-                    path: session.to_path_buf(),
-                    message: format!("no message on required topic `{}`", topic.name()),
-                });
-            }
-            report.missing_optional_topics.push(topic.name().to_owned());
-        }
-    }
-    if let Some(index) = slider_index {
-        if index != manifest.domain_index {
-            return Err(StagesError::BadFile {
-                path: session.to_path_buf(),
-                message: format!(
-                    "the slider reports index {index} but the manifest says domain {}",
-                    manifest.domain_index
-                ),
-            });
-        }
-    }
-    let [imu1, imu2] = &mut imu;
-    let [fusion1, fusion2] = &mut fusion;
-    let streams: [(&str, &mut Stream, f64); 5] = [
-        ("imu1", imu1, gap_s),
-        ("imu2", imu2, gap_s),
-        ("imu1/fusion", fusion1, gap_s * 5.0),
-        ("imu2/fusion", fusion2, gap_s * 5.0),
-        ("slam", &mut slam, gap_s * 5.0),
-    ];
-    for (name, stream, gap) in streams {
-        let mut quality = TopicQuality {
-            messages: stream.len() as u64,
-            ..Default::default()
-        };
-        clean_stream(stream, &mut quality, gap, jump_s);
-        report.topics.insert(name.to_owned(), quality);
-    }
-    report.topics.insert(
-        "slider".into(),
-        TopicQuality {
-            messages: counts[Topic::Slider as usize],
-            ..Default::default()
-        },
-    );
-    for topic in Topic::ALL {
-        if let Some(quality) = report.topics.get_mut(topic.name()) {
-            quality.sequence = sequences[topic as usize].quality();
-        }
-    }
-    report.source_conventions = conventions;
+            message: e.to_string(),
+        })?;
+    collected.report.lines = lines;
+    collected
+        .check_topics(required, manifest.domain_index)
+        .map_err(|message| StagesError::BadFile {
+            path: session.to_path_buf(),
+            message,
+        })?;
+    collected.clean_streams(gap_s, jump_s);
+    collected.report.source_conventions = conversion.conventions;
     manifest.conventions = Conventions::default();
+    let Collected {
+        imu,
+        fusion,
+        slam,
+        report,
+        ..
+    } = collected;
     Ok(IngestedSession {
         manifest,
         imu,
@@ -387,6 +275,220 @@ pub fn ingest_session(
         slam,
         report,
     })
+}
+
+/// The manifest's units and conventions as conversions to SI units, FLU body axes and
+/// headings counter-clockwise from x.
+struct Conversion {
+    conventions: Conventions,
+    acc_si: f64,
+    gyr_si: f64,
+    mag_si: f64,
+    heading_si: f64,
+    position_si: f64,
+}
+
+impl Conversion {
+    fn of(manifest: &Manifest) -> Conversion {
+        let units = &manifest.units;
+        Conversion {
+            acc_si: units.acceleration_to_si().expect("validated"),
+            gyr_si: units.angular_rate_to_si().expect("validated"),
+            mag_si: units.magnetic_field_to_si().expect("validated"),
+            heading_si: units.heading_to_si().expect("validated"),
+            position_si: units.position_to_si().expect("validated"),
+            conventions: manifest.conventions,
+        }
+    }
+
+    fn axes(&self, v: [f64; 3], si: f64) -> [f64; 3] {
+        self.conventions.body_axes.to_flu(v.map(|x| x * si))
+    }
+
+    fn fusion_heading(&self, h: f64) -> f64 {
+        wrap_angle(
+            self.conventions
+                .fusion_heading
+                .to_ccw_from_x(h * self.heading_si),
+        )
+    }
+
+    fn pose_heading(&self, h: f64) -> f64 {
+        wrap_angle(
+            self.conventions
+                .pose_heading
+                .to_ccw_from_x(h * self.heading_si),
+        )
+    }
+}
+
+/// What the session's lines leave: the streams in arrival order, the rejections, and per
+/// topic the messages and sequence numbers seen.
+struct Collected {
+    imu: [Stream; 2],
+    fusion: [Stream; 2],
+    slam: Stream,
+    report: IngestReport,
+    /// Per topic, indexed by its place in `Topic::ALL`: a map lookup per line showed in
+    /// profiles.
+    counts: [u64; Topic::ALL.len()],
+    sequences: [SequenceCount; Topic::ALL.len()],
+    slider_index: Option<u32>,
+}
+
+impl Collected {
+    fn new(report: IngestReport) -> Collected {
+        Collected {
+            imu: [Stream::new(&IMU_CHANNELS), Stream::new(&IMU_CHANNELS)],
+            fusion: [Stream::new(&FUSION_CHANNELS), Stream::new(&FUSION_CHANNELS)],
+            slam: Stream::new(&SLAM_CHANNELS),
+            report,
+            counts: [0u64; Topic::ALL.len()],
+            sequences: Default::default(),
+            slider_index: None,
+        }
+    }
+
+    fn record(&mut self, outcome: LineOutcome, conversion: &Conversion) {
+        match outcome {
+            LineOutcome::Rejected(e) => {
+                let count = self
+                    .report
+                    .rejected_lines
+                    .entry(e.kind.to_owned())
+                    .or_default();
+                *count += 1;
+                if *count as usize <= EXAMPLES_PER_KIND {
+                    self.report
+                        .rejected_examples
+                        .push((e.line, e.kind.to_owned(), e.message));
+                }
+            }
+            LineOutcome::Message {
+                topic,
+                recv_ns,
+                t_ns,
+                seq,
+                message,
+            } => {
+                self.counts[topic as usize] += 1;
+                self.sequences[topic as usize].observe(seq);
+                self.push_message(topic, (t_ns, recv_ns), message, conversion);
+            }
+        }
+    }
+
+    /// A message's values, converted, onto its topic's stream.
+    fn push_message(
+        &mut self,
+        topic: Topic,
+        (t_ns, recv_ns): (i64, i64),
+        message: Message,
+        c: &Conversion,
+    ) {
+        match (topic, message) {
+            (Topic::Imu1 | Topic::Imu2, Message::Imu { acc, gyr, mag }) => {
+                let m = mag.map(|m| c.axes(m, c.mag_si)).unwrap_or([f64::NAN; 3]);
+                let (a, g) = (c.axes(acc, c.acc_si), c.axes(gyr, c.gyr_si));
+                let values = [a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2]];
+                self.imu[(topic == Topic::Imu2) as usize].push(t_ns, recv_ns, &values);
+            }
+            (
+                Topic::Fusion1 | Topic::Fusion2,
+                Message::Fusion {
+                    heading,
+                    lin_acc,
+                    gravity,
+                },
+            ) => {
+                let (l, g) = (c.axes(lin_acc, c.acc_si), c.axes(gravity, c.acc_si));
+                let values = [
+                    c.fusion_heading(heading),
+                    l[0],
+                    l[1],
+                    l[2],
+                    g[0],
+                    g[1],
+                    g[2],
+                ];
+                self.fusion[(topic == Topic::Fusion2) as usize].push(t_ns, recv_ns, &values);
+            }
+            (Topic::Slam, Message::Slam { x, y, heading }) => self.slam.push(
+                t_ns,
+                recv_ns,
+                &[
+                    x * c.position_si,
+                    y * c.position_si,
+                    c.pose_heading(heading),
+                ],
+            ),
+            (Topic::Slider, Message::Slider { index, .. }) => self.slider_index = Some(index),
+            _ => unreachable!("messages are checked against their topic"),
+        }
+    }
+
+    /// Refuses a session without a valid message, without one on a required topic, or whose
+    /// slider contradicts the manifest's domain; lists the missing optional topics.
+    fn check_topics(&mut self, required: &[String], domain_index: u32) -> Result<(), String> {
+        if self.counts.iter().all(|c| *c == 0) {
+            return Err(format!(
+                "the session has no valid message ({} lines, rejected: {:?})",
+                self.report.lines, self.report.rejected_lines
+            ));
+        }
+        for topic in Topic::ALL {
+            if self.counts[topic as usize] == 0 {
+                if required.iter().any(|r| r == topic.name()) {
+                    return Err(format!("no message on required topic `{}`", topic.name()));
+                }
+                self.report
+                    .missing_optional_topics
+                    .push(topic.name().to_owned());
+            }
+        }
+        if let Some(index) = self.slider_index {
+            if index != domain_index {
+                return Err(format!(
+                    "the slider reports index {index} but the manifest says domain {domain_index}"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Sorts and deduplicates every stream and fills in each topic's quality, with the
+    /// sequence-number accounting of the topics that carry one.
+    fn clean_streams(&mut self, gap_s: f64, jump_s: f64) {
+        let [imu1, imu2] = &mut self.imu;
+        let [fusion1, fusion2] = &mut self.fusion;
+        let streams: [(&str, &mut Stream, f64); 5] = [
+            ("imu1", imu1, gap_s),
+            ("imu2", imu2, gap_s),
+            ("imu1/fusion", fusion1, gap_s * 5.0),
+            ("imu2/fusion", fusion2, gap_s * 5.0),
+            ("slam", &mut self.slam, gap_s * 5.0),
+        ];
+        for (name, stream, gap) in streams {
+            let mut quality = TopicQuality {
+                messages: stream.len() as u64,
+                ..Default::default()
+            };
+            clean_stream(stream, &mut quality, gap, jump_s);
+            self.report.topics.insert(name.to_owned(), quality);
+        }
+        self.report.topics.insert(
+            "slider".into(),
+            TopicQuality {
+                messages: self.counts[Topic::Slider as usize],
+                ..Default::default()
+            },
+        );
+        for topic in Topic::ALL {
+            if let Some(quality) = self.report.topics.get_mut(topic.name()) {
+                quality.sequence = self.sequences[topic as usize].quality();
+            }
+        }
+    }
 }
 
 /// Writes the stream tables and the report as the outputs every importer shares.
