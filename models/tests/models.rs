@@ -701,7 +701,7 @@ fn check_adapted_gradient(
     assert!(ot_loss != 0.0 && ot_loss.is_finite(), "{ot_loss}");
     // The plain step's loss is the source MSE alone; the adapted one adds the objective.
     let plain = model.train_step(
-        &params,
+        params,
         data.input_batch(&[0, 1, 2, 3], &cpu()),
         data.target_batch(&[0, 1, 2, 3], &cpu()),
         &mut |_| None,
@@ -797,7 +797,7 @@ fn ot_adaptation_aligns_latents_and_lowers_the_target_error_under_a_known_input_
         let mut model = model.with_lstm(LstmPath::Host);
         // The defaults (DeepJDOT's): nothing here is chosen for this data.
         let mut objective = xslider_models::adapt::JointOt::new(Default::default());
-        let adaptation = adapt.then(|| train::Adaptation {
+        let adaptation = adapt.then_some(train::Adaptation {
             target: &target,
             objective: &mut objective,
             target_batch_share: 1.0,

@@ -164,7 +164,7 @@ async fn the_report_page_renders_every_mark_in_headless_chromium() {
 }
 
 /// The polylines of a class in a section, each with its `data-points` and its drawn points.
-fn polylines<'a>(section: &'a str, class: &str) -> Vec<(usize, usize)> {
+fn polylines(section: &str, class: &str) -> Vec<(usize, usize)> {
     let marker = format!("<polyline class=\"{class}\"");
     section
         .match_indices(&marker)

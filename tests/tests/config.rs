@@ -392,7 +392,7 @@ fn swept_data_sources_are_checked_value_by_value() {
     let d = dir.path().display().to_string();
     check(
         &with_source(dir.path(), "d{domain}", READ),
-        &[&format!("4:11 data.logs.path: the placeholder `{{domain}}` has no values: list them in `sweep: {{ domain: [...] }}` or set `discover: true`")],
+        &["4:11 data.logs.path: the placeholder `{domain}` has no values: list them in `sweep: { domain: [...] }` or set `discover: true`"],
     );
     check(
         &with_source(dir.path(), "d{domain}\n    sweep: { domain: [0], imu: [1] }", READ),

@@ -325,8 +325,8 @@ async fn artifact_items_pool_sequences_read_quantile_tables_and_draw_tracks() {
         .mean;
     assert_eq!(cells[0][1].as_ref().unwrap().statistics.mean, recorded);
     assert_eq!(cells[1][0].as_ref().unwrap().statistics.mean, recorded);
-    for i in 0..3 {
-        assert!(cells[i][i].is_none());
+    for (i, row) in cells.iter().enumerate().take(3) {
+        assert!(row[i].is_none());
     }
     assert_eq!(cells.iter().flatten().filter(|c| c.is_some()).count(), 6);
 
