@@ -303,33 +303,30 @@ struct ComparedColumns {
 
 impl ComparedColumns {
     fn read(test: &RecordBatch, predictions: &RecordBatch) -> Result<ComparedColumns, StageError> {
-        let bad = |e: StagesError| StageError::from(e);
         let (truth_ids, pred_ids) = (
-            int32_column(test, "sequence").map_err(bad)?,
-            int32_column(predictions, "sequence").map_err(bad)?,
+            int32_column(test, "sequence")?,
+            int32_column(predictions, "sequence")?,
         );
         // Every method on the same samples: a method that skipped or moved some would be
         // judged on other data.
         if truth_ids != pred_ids
-            || int64_column(test, "t_ns").map_err(bad)?
-                != int64_column(predictions, "t_ns").map_err(bad)?
+            || int64_column(test, "t_ns")? != int64_column(predictions, "t_ns")?
         {
             return Err(StageError::bad_input(format!("the predictions have {} rows and do not follow the test split's {} samples (sequence and t_ns) row by row", pred_ids.len(), truth_ids.len())));
         }
         let (true_dx, true_dy, true_heading) = (
-            numeric_column(test, "dx_m").map_err(bad)?,
-            numeric_column(test, "dy_m").map_err(bad)?,
-            numeric_column(test, "heading_rad").map_err(bad)?,
+            numeric_column(test, "dx_m")?,
+            numeric_column(test, "dy_m")?,
+            numeric_column(test, "heading_rad")?,
         );
         let (dx, dy) = (
-            numeric_column(predictions, "dx_m").map_err(bad)?,
-            numeric_column(predictions, "dy_m").map_err(bad)?,
+            numeric_column(predictions, "dx_m")?,
+            numeric_column(predictions, "dy_m")?,
         );
         let dphi = predictions
             .column_by_name("dphi_rad")
             .map(|_| numeric_column(predictions, "dphi_rad"))
-            .transpose()
-            .map_err(bad)?;
+            .transpose()?;
         if dx.iter().chain(&dy).any(|v| !v.is_finite()) {
             return Err(StageError::bad_input(
                 "the predictions hold non-finite displacements",

@@ -176,11 +176,11 @@ pub fn column_f64(column: &dyn Array) -> Option<Vec<Option<f64>>> {
                 .collect()
         };
     }
-    let text = |cells: &mut dyn Iterator<Item = Option<&str>>| {
+    fn text<'a>(cells: impl Iterator<Item = Option<&'a str>>) -> Vec<Option<f64>> {
         cells
             .map(|cell| cell.and_then(|c| c.trim().parse::<f64>().ok()))
             .collect()
-    };
+    }
     Some(match column.data_type() {
         DataType::Float64 => column.as_primitive::<Float64Type>().iter().collect(),
         DataType::Float32 => widened!(Float32Type),
@@ -210,8 +210,8 @@ pub fn column_f64(column: &dyn Array) -> Option<Vec<Option<f64>>> {
             .iter()
             .map(|v| v.map(|b| if b { 1.0 } else { 0.0 }))
             .collect(),
-        DataType::Utf8 => text(&mut column.as_string::<i32>().iter()),
-        DataType::LargeUtf8 => text(&mut column.as_string::<i64>().iter()),
+        DataType::Utf8 => text(column.as_string::<i32>().iter()),
+        DataType::LargeUtf8 => text(column.as_string::<i64>().iter()),
         _ => return None,
     })
 }

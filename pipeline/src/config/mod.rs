@@ -633,6 +633,7 @@ impl StageSchema<'_> {
         (params, per_axis)
     }
 
+    /// Unsorted, like `sweep_data_inputs`: the caller sorts once every axis is in.
     fn lower_sweep(&self, lw: &mut Lowering<'_>) -> Vec<(String, Vec<ParamValue>)> {
         let mut sweep: Vec<_> = self.lower_seeds(lw).into_iter().collect();
         for (axis, values) in &self.raw.sweep {
@@ -644,7 +645,6 @@ impl StageSchema<'_> {
                 sweep.push((axis.clone(), coerced));
             }
         }
-        sweep.sort_by(|a, b| a.0.cmp(&b.0));
         sweep
     }
 
