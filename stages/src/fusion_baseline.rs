@@ -19,7 +19,6 @@ use crate::sync::{unwrap_angles, wrap_angle};
 use crate::table::{
     int32_column, numeric_column, read_table, read_table_columns, table_columns, write_table,
 };
-use crate::StagesError;
 
 pub struct FusionBaseline;
 
@@ -89,7 +88,6 @@ impl Stage for FusionBaseline {
         }]
     }
     fn run(&self, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
-        let bad = |e: StagesError| StageError::from(e);
         let fusion = match ctx.string("imu")? {
             "imu1" => "fusion1",
             _ => "fusion2",
@@ -98,18 +96,14 @@ impl Stage for FusionBaseline {
         wanted.extend(FUSION_CHANNELS.iter().map(|c| format!("{fusion}_{c}")));
         let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
         let synced_path = ctx.single_input("synced")?.path("synced")?;
-        if !table_columns(synced_path)
-            .map_err(bad)?
-            .iter()
-            .any(|c| *c == wanted[1])
-        {
+        if !table_columns(synced_path)?.iter().any(|c| *c == wanted[1]) {
             return Err(StageError::bad_input(format!(
                 "the fusion baseline integrates the BNO055's own fusion outputs (`{fusion}`: heading, linear acceleration, gravity), and this recording has none: it cannot run on this source"
             )));
         }
-        let synced = read_table_columns(synced_path, &wanted).map_err(bad)?;
+        let synced = read_table_columns(synced_path, &wanted)?;
         let test = read_table(ctx.single_input("segments")?.path("test")?)?;
-        let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}")).map_err(bad);
+        let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}"));
         let heading = column("heading_rad")?;
         if column("lin_acc_x")?.iter().all(|a| !a.is_finite()) {
             return Err(StageError::bad_input(format!(
@@ -126,19 +120,18 @@ impl Stage for FusionBaseline {
             column("gravity_y")?,
             column("gravity_z")?,
         ];
-        let row_of: HashMap<i64, usize> = int_column(&synced, "t_ns")
-            .map_err(bad)?
+        let row_of: HashMap<i64, usize> = int_column(&synced, "t_ns")?
             .into_iter()
             .enumerate()
             .map(|(i, t)| (t, i))
             .collect();
-        let t = int_column(&test, "t_ns").map_err(bad)?;
-        let sequence = int32_column(&test, "sequence").map_err(bad)?;
-        let k_column = int32_column(&test, "k").map_err(bad)?;
+        let t = int_column(&test, "t_ns")?;
+        let sequence = int32_column(&test, "sequence")?;
+        let k_column = int32_column(&test, "k")?;
         let (true_dx, true_dy, true_heading) = (
-            numeric_column(&test, "dx_m").map_err(bad)?,
-            numeric_column(&test, "dy_m").map_err(bad)?,
-            numeric_column(&test, "heading_rad").map_err(bad)?,
+            numeric_column(&test, "dx_m")?,
+            numeric_column(&test, "dy_m")?,
+            numeric_column(&test, "heading_rad")?,
         );
         let from_rest = ctx.string("initial_velocity")? == "zero";
         let n = t.len();

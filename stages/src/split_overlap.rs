@@ -24,10 +24,9 @@ pub struct SplitOverlap;
 /// (sequence, first t_ns, last t_ns) of each sequence of a split, in time order.
 fn spans(path: &std::path::Path) -> Result<Vec<(i32, i64, i64)>, StageError> {
     let table = read_table_columns(path, &["sequence", "t_ns"])?;
-    let bad = |e: StagesError| StageError::from(e);
     let (ids, t) = (
-        int32_column(&table, "sequence").map_err(bad)?,
-        int64_column(&table, "t_ns").map_err(bad)?,
+        int32_column(&table, "sequence")?,
+        int64_column(&table, "t_ns")?,
     );
     let mut spans: Vec<(i32, i64, i64)> = Vec::new();
     for (id, t) in ids.into_iter().zip(t) {
