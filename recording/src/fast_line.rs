@@ -57,6 +57,24 @@ pub(crate) fn parse_line(text: &[u8]) -> Option<(Envelope, Message)> {
     Some((envelope, message))
 }
 
+/// Whether all eight bytes of a little-endian word are ASCII digits: adding 0x46 carries a
+/// byte above '9' into its top bit, subtracting 0x30 borrows one below '0' into it.
+fn are_eight_digits(word: u64) -> bool {
+    let above = word.wrapping_add(0x4646_4646_4646_4646);
+    let below = word.wrapping_sub(0x3030_3030_3030_3030);
+    (above | below) & 0x8080_8080_8080_8080 == 0
+}
+
+/// The value of eight ASCII digits (the first in the lowest byte), by combining neighbours:
+/// pairs of digits into bytes of 0..=99, then pairs of those into 0..=9999, then the two halves.
+fn eight_digits(word: u64) -> u64 {
+    let digits = word - 0x3030_3030_3030_3030;
+    let pairs = digits * 10 + (digits >> 8);
+    let low = (pairs & 0x0000_00FF_0000_00FF).wrapping_mul(100 + (1_000_000 << 32));
+    let high = ((pairs >> 16) & 0x0000_00FF_0000_00FF).wrapping_mul(1 + (10_000 << 32));
+    low.wrapping_add(high) >> 32
+}
+
 struct Cursor<'a> {
     text: &'a [u8],
     at: usize,
@@ -98,6 +116,18 @@ impl Cursor<'_> {
     fn digits(&mut self) -> Option<u64> {
         let start = self.at;
         let mut value: u64 = 0;
+        // Eight digits a step while they last: a time stamp's nineteen take two steps and three
+        // digits, not nineteen dependent multiplications.
+        while let Some(eight) = self.text.get(self.at..self.at + 8) {
+            let word = u64::from_le_bytes(eight.try_into().expect("eight bytes"));
+            if !are_eight_digits(word) {
+                break;
+            }
+            value = value
+                .checked_mul(100_000_000)?
+                .checked_add(eight_digits(word))?;
+            self.at += 8;
+        }
         while let Some(&b) = self.text.get(self.at) {
             if !b.is_ascii_digit() {
                 break;
@@ -137,17 +167,22 @@ impl Cursor<'_> {
         let text = self.text;
         let start = self.at;
         let mut at = start;
-        // The digits as one integer while it stays exact in f64 (`None` once it does not).
-        let mut mantissa = Some(0u64);
+        // The digits as one integer, which nineteen digits cannot overflow; it is exact in f64
+        // where there are at most that many and it is at most 2^53 (appending a digit never
+        // makes it smaller, so it was never larger on the way).
+        let mut mantissa = 0u64;
+        let mut taken = 0;
         let mut digits = |at: &mut usize| {
             let from = *at;
-            while let Some(&d) = text.get(*at).filter(|d| d.is_ascii_digit()) {
-                mantissa = mantissa
-                    .and_then(|m| m.checked_mul(10))
-                    .map(|m| m + u64::from(d - b'0'))
-                    .filter(|&m| m <= EXACT_INTEGER);
+            while let Some(&d) = text.get(*at) {
+                let digit = d.wrapping_sub(b'0');
+                if digit > 9 {
+                    break;
+                }
+                mantissa = mantissa.wrapping_mul(10).wrapping_add(u64::from(digit));
                 *at += 1;
             }
+            taken += *at - from;
             *at - from
         };
         let negative = text.get(at) == Some(&b'-');
@@ -182,10 +217,11 @@ impl Cursor<'_> {
                 return None;
             }
         }
+        let exact = taken <= 19 && mantissa <= EXACT_INTEGER;
         let value = match mantissa {
             // m / 10^f with m and 10^f exact in f64 is one correctly rounded division: the
             // same bits as the general parser.
-            Some(m) if !has_exponent && fraction_digits < POWERS_OF_TEN.len() => {
+            m if exact && !has_exponent && fraction_digits < POWERS_OF_TEN.len() => {
                 let magnitude = m as f64 / POWERS_OF_TEN[fraction_digits];
                 if negative {
                     -magnitude
@@ -445,6 +481,62 @@ mod tests {
             r#"{"topic":"imu1","recv_ns":1,"t_ns":1,"payload":{"acc":[0,0,0],"gyr":[0,0,0,0]}}"#,
         ] {
             check(line, false);
+        }
+    }
+
+    #[test]
+    fn eight_digits_at_a_time_read_as_one_at_a_time() {
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        for _ in 0..10_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let text = format!("{:08}", state % 100_000_000);
+            let word = u64::from_le_bytes(text.as_bytes().try_into().unwrap());
+            assert!(are_eight_digits(word), "{text}");
+            assert_eq!(eight_digits(word), text.parse::<u64>().unwrap(), "{text}");
+            // Any one byte that is not a digit, the neighbours of the digits' range among them.
+            for (at, byte) in [
+                (0, b'/'),
+                (3, b':'),
+                (7, 0x80),
+                (5, 0xB9),
+                (2, b'.'),
+                (6, 0),
+            ] {
+                let mut bytes = text.clone().into_bytes();
+                bytes[at] = byte;
+                assert!(!are_eight_digits(u64::from_le_bytes(
+                    bytes.try_into().unwrap()
+                )));
+            }
+        }
+    }
+
+    #[test]
+    fn integers_of_every_length_read_as_serde_reads_them() {
+        let line = |recv: &str, seq: &str| {
+            format!(
+                r#"{{"topic":"slam","recv_ns":{recv},"t_ns":7,"seq":{seq},"payload":{{"heading":0.0,"x":0.5,"y":-0.25}}}}"#
+            )
+        };
+        let mut digits = String::new();
+        for d in (1..=9).cycle().take(19) {
+            digits.push(char::from(b'0' + d));
+            check(&line(&digits, &digits), true);
+            check(&line(&format!("-{digits}"), "0"), true);
+        }
+        for (recv, seq, taken) in [
+            ("9223372036854775807", "18446744073709551615", true),
+            ("-9223372036854775808", "1", true),
+            ("9223372036854775808", "1", false),
+            ("1", "18446744073709551616", false),
+            ("1", "99999999999999999999", false),
+            ("12345678.0", "1", false),
+            ("1234567812345678e0", "1", false),
+            ("0123456789", "1", false),
+        ] {
+            check(&line(recv, seq), taken);
         }
     }
 

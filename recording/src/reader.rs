@@ -54,17 +54,18 @@ pub fn read_session(
     read_lines(reader, n == 4 && magic == ZSTD_MAGIC, &mut on_line).map_err(io)
 }
 
+/// Each line is parsed where it lies in the reader's buffer; only a line that the buffer's end
+/// cuts in two is copied, to join its pieces.
 fn read_lines(
     mut reader: Box<dyn BufRead>,
     compressed: bool,
     on_line: &mut impl FnMut(u64, LineOutcome),
 ) -> std::io::Result<u64> {
-    let mut buffer = Vec::with_capacity(256);
+    let mut cut = Vec::with_capacity(256);
     let mut line_no = 0u64;
     loop {
-        buffer.clear();
-        let n = match reader.read_until(b'\n', &mut buffer) {
-            Ok(n) => n,
+        let chunk = match reader.fill_buf() {
+            Ok(chunk) => chunk,
             // A recording cut short (a crash, a full disk) ends mid zstd frame: what was
             // flushed before is read, the rest is counted as one truncated line.
             Err(e) if compressed => {
@@ -83,34 +84,52 @@ fn read_lines(
             }
             Err(e) => return Err(e),
         };
-        if n == 0 {
+        if chunk.is_empty() {
+            if !cut.is_empty() {
+                line_no += 1;
+                on_line(line_no, line_outcome(&cut, line_no));
+            }
             return Ok(line_no);
         }
-        line_no += 1;
-        let complete = buffer.last() == Some(&b'\n');
-        let text = trim_line(&buffer);
-        if text.is_empty() {
-            on_line(
-                line_no,
-                LineOutcome::Rejected(LineError {
-                    line: line_no,
-                    kind: "blank",
-                    message: "blank line".into(),
-                }),
-            );
-            continue;
+        let mut start = 0;
+        while let Some(length) = memchr::memchr(b'\n', &chunk[start..]) {
+            let line = &chunk[start..start + length + 1];
+            line_no += 1;
+            if cut.is_empty() {
+                on_line(line_no, line_outcome(line, line_no));
+            } else {
+                cut.extend_from_slice(line);
+                on_line(line_no, line_outcome(&cut, line_no));
+                cut.clear();
+            }
+            start += length + 1;
         }
-        let outcome = match parse_line(text) {
-            Some((envelope, message)) => LineOutcome::Message {
-                topic: envelope.topic,
-                recv_ns: envelope.recv_ns,
-                t_ns: envelope.t_ns,
-                seq: envelope.seq,
-                message,
-            },
-            None => parse_general(text, complete, line_no),
-        };
-        on_line(line_no, outcome);
+        cut.extend_from_slice(&chunk[start..]);
+        let read = chunk.len();
+        reader.consume(read);
+    }
+}
+
+/// What one line (with its newline, unless it is the file's unterminated last) holds.
+fn line_outcome(line: &[u8], line_no: u64) -> LineOutcome {
+    let complete = line.last() == Some(&b'\n');
+    let text = trim_line(line);
+    if text.is_empty() {
+        return LineOutcome::Rejected(LineError {
+            line: line_no,
+            kind: "blank",
+            message: "blank line".into(),
+        });
+    }
+    match parse_line(text) {
+        Some((envelope, message)) => LineOutcome::Message {
+            topic: envelope.topic,
+            recv_ns: envelope.recv_ns,
+            t_ns: envelope.t_ns,
+            seq: envelope.seq,
+            message,
+        },
+        None => parse_general(text, complete, line_no),
     }
 }
 
@@ -202,5 +221,83 @@ fn non_finite(message: &Message) -> Option<&'static str> {
         }
         Message::Slam { x, y, heading } => (!all(&[*x, *y, *heading])).then_some("slam pose"),
         Message::Slider { offset_cm, .. } => (!offset_cm.is_finite()).then_some("offset_cm"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A line's outcome as text, to compare two readings of the same lines.
+    fn summary(line: u64, outcome: &LineOutcome) -> String {
+        match outcome {
+            LineOutcome::Message {
+                topic,
+                recv_ns,
+                t_ns,
+                seq,
+                message,
+            } => format!("{line} {topic:?} {recv_ns} {t_ns} {seq:?} {message:?}"),
+            LineOutcome::Rejected(e) => format!("{line} rejected {} {}", e.line, e.kind),
+        }
+    }
+
+    /// Lines of every length, blank and broken ones among them, one longer than the reader's
+    /// buffer, and a last line without its newline.
+    fn session_text() -> String {
+        let mut text = String::new();
+        for i in 0..40_000u64 {
+            match i % 997 {
+                0 => text.push('\n'),
+                1 => text.push_str("{\"topic\":\"imu1\",\"recv_ns\":1,\"t_ns\":\n"),
+                _ => text.push_str(&format!(
+                    "{{\"topic\":\"imu1\",\"recv_ns\":{},\"t_ns\":{i},\"payload\":{{\"acc\":[0.{},-1,9.8],\"gyr\":[{},0,0]}}}}\n",
+                    i + 5,
+                    i % 89,
+                    "1".repeat((i % 41) as usize + 1)
+                )),
+            }
+            if i == 20_000 {
+                text.push_str(&"x".repeat(3 << 20));
+                text.push('\n');
+            }
+        }
+        text.push_str(
+            r#"{"topic":"slam","recv_ns":9,"t_ns":8,"payload":{"x":1.5,"y":-2,"heading":0.25}}"#,
+        );
+        text
+    }
+
+    #[test]
+    fn lines_cut_by_the_buffers_end_read_as_the_whole_lines() {
+        let text = session_text();
+        let mut expected = Vec::new();
+        let pieces: Vec<&str> = text.split_inclusive('\n').collect();
+        for (i, piece) in pieces.iter().enumerate() {
+            let line = i as u64 + 1;
+            expected.push(summary(line, &line_outcome(piece.as_bytes(), line)));
+        }
+        // The line longer than the buffer is one rejected line, and numbering goes on after it.
+        assert!(expected[20_001].starts_with("20002 rejected 20002"));
+        assert!(expected[20_002].starts_with("20003 Imu1"));
+        let dir = tempfile::tempdir().unwrap();
+        let plain = dir.path().join("s.jsonl");
+        let packed = dir.path().join("s.jsonl.zst");
+        std::fs::write(&plain, &text).unwrap();
+        std::fs::write(&packed, zstd::encode_all(text.as_bytes(), 1).unwrap()).unwrap();
+        for path in [plain, packed] {
+            let mut read = Vec::new();
+            let lines =
+                read_session(&path, |line, outcome| read.push(summary(line, &outcome))).unwrap();
+            assert_eq!(lines as usize, expected.len());
+            assert_eq!(read, expected, "{}", path.display());
+        }
+        let kinds = |kind: &str| expected.iter().filter(|e| e.ends_with(kind)).count();
+        assert_eq!(kinds(" blank"), 41);
+        assert_eq!(
+            expected.iter().filter(|e| e.contains(" rejected ")).count(),
+            41 + 41 + 1
+        );
+        assert!(expected.last().unwrap().contains("Slam"));
     }
 }
