@@ -11,7 +11,7 @@
 //! path), anything else goes to Rust's parser; a value that would not be finite gives up, as
 //! serde refuses it.
 
-use crate::message::{Envelope, Message, Payload, Topic};
+use crate::message::{Message, Payload, Topic};
 
 /// The largest integer below which every integer is exact in f64.
 const EXACT_INTEGER: u64 = 1 << 53;
@@ -22,9 +22,18 @@ const POWERS_OF_TEN: [f64; 23] = [
     1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
 ];
 
-/// A line of the writers' shape as its envelope and checked message, or `None` where the line
-/// must go through the general parser.
-pub(crate) fn parse_line(text: &[u8]) -> Option<(Envelope, Message)> {
+/// The envelope's fields but the payload, which the message holds checked.
+#[derive(Debug, PartialEq)]
+pub(crate) struct Header {
+    pub topic: Topic,
+    pub recv_ns: i64,
+    pub t_ns: i64,
+    pub seq: Option<u64>,
+}
+
+/// A line of the writers' shape as its envelope's header and checked message, or `None` where
+/// the line must go through the general parser.
+pub(crate) fn parse_line(text: &[u8]) -> Option<(Header, Message)> {
     let mut cursor = Cursor { text, at: 0 };
     cursor.literal(b"{\"topic\":\"")?;
     let topic = cursor.topic()?;
@@ -45,16 +54,15 @@ pub(crate) fn parse_line(text: &[u8]) -> Option<(Envelope, Message)> {
     if cursor.at != text.len() {
         return None;
     }
-    let envelope = Envelope {
+    // A payload that does not fit its topic is an error, and errors are serde's path's to word.
+    let message = Message::from_payload(topic, &payload).ok()?;
+    let header = Header {
         topic,
         recv_ns,
         t_ns,
         seq,
-        payload,
     };
-    // A payload that does not fit its topic is an error, and errors are serde's path's to word.
-    let message = Message::from_envelope(&envelope).ok()?;
-    Some((envelope, message))
+    Some((header, message))
 }
 
 /// Whether all eight bytes of a little-endian word are ASCII digits: adding 0x46 carries a
@@ -302,12 +310,20 @@ fn set<T>(field: &mut Option<T>, value: T) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::message::Envelope;
 
-    /// What serde makes of a line: its envelope and message, or nothing where it refuses it.
-    fn general(text: &str) -> Option<(Envelope, Message)> {
+    /// What serde makes of a line: its envelope's header and its message, or nothing where it
+    /// refuses it.
+    fn general(text: &str) -> Option<(Header, Message)> {
         let envelope: Envelope = serde_json::from_str(text).ok()?;
         let message = Message::from_envelope(&envelope).ok()?;
-        Some((envelope, message))
+        let header = Header {
+            topic: envelope.topic,
+            recv_ns: envelope.recv_ns,
+            t_ns: envelope.t_ns,
+            seq: envelope.seq,
+        };
+        Some((header, message))
     }
 
     /// The shortcut either gives exactly serde's values, or hands the line on.

@@ -110,14 +110,18 @@ pub enum Message {
 
 impl Message {
     pub fn from_envelope(envelope: &Envelope) -> Result<Message, String> {
-        let p = &envelope.payload;
+        Message::from_payload(envelope.topic, &envelope.payload)
+    }
+
+    /// The message a topic's payload holds, or why the payload does not fit the topic.
+    pub fn from_payload(topic: Topic, p: &Payload) -> Result<Message, String> {
         let need = |name: &str, present: bool| {
             if present {
                 Ok(())
             } else {
                 Err(format!(
                     "topic `{}` needs payload field `{name}`",
-                    envelope.topic.name()
+                    topic.name()
                 ))
             }
         };
@@ -140,12 +144,12 @@ impl Message {
             {
                 Some((name, _)) => Err(format!(
                     "topic `{}` has no payload field `{name}`",
-                    envelope.topic.name()
+                    topic.name()
                 )),
                 None => Ok(()),
             }
         };
-        let message = match envelope.topic {
+        let message = match topic {
             Topic::Imu1 | Topic::Imu2 => {
                 only(&["acc", "gyr", "mag"])?;
                 need("acc", p.acc.is_some())?;

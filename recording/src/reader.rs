@@ -122,11 +122,11 @@ fn line_outcome(line: &[u8], line_no: u64) -> LineOutcome {
         });
     }
     match parse_line(text) {
-        Some((envelope, message)) => LineOutcome::Message {
-            topic: envelope.topic,
-            recv_ns: envelope.recv_ns,
-            t_ns: envelope.t_ns,
-            seq: envelope.seq,
+        Some((header, message)) => LineOutcome::Message {
+            topic: header.topic,
+            recv_ns: header.recv_ns,
+            t_ns: header.t_ns,
+            seq: header.seq,
             message,
         },
         None => parse_general(text, complete, line_no),
