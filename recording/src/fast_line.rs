@@ -326,6 +326,14 @@ mod tests {
         Some((header, message))
     }
 
+    /// The next of Marsaglia's xorshift64 sequence: every bit pattern, reproducibly.
+    fn xorshift(state: &mut u64) -> u64 {
+        *state ^= *state << 13;
+        *state ^= *state >> 7;
+        *state ^= *state << 17;
+        *state
+    }
+
     /// The shortcut either gives exactly serde's values, or hands the line on.
     fn check(text: &str, taken: bool) {
         let fast = parse_line(text.as_bytes());
@@ -504,10 +512,7 @@ mod tests {
     fn eight_digits_at_a_time_read_as_one_at_a_time() {
         let mut state = 0x2545_F491_4F6C_DD1Du64;
         for _ in 0..10_000 {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            let text = format!("{:08}", state % 100_000_000);
+            let text = format!("{:08}", xorshift(&mut state) % 100_000_000);
             let word = u64::from_le_bytes(text.as_bytes().try_into().unwrap());
             assert!(are_eight_digits(word), "{text}");
             assert_eq!(eight_digits(word), text.parse::<u64>().unwrap(), "{text}");
@@ -562,10 +567,7 @@ mod tests {
         // exponent forms, must come back with serde's exact bits.
         let mut state = 0x9E37_79B9_7F4A_7C15u64;
         for _ in 0..20_000 {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            let value = f64::from_bits(state);
+            let value = f64::from_bits(xorshift(&mut state));
             if !value.is_finite() {
                 continue;
             }

@@ -62,17 +62,22 @@ pub fn numeric_column(batch: &RecordBatch, name: &str) -> Result<Vec<f64>, Stage
                     .join(", ")
             ),
         })?;
-    // Float64 and float32 without nulls, what the stages write, are copied (widened) as
-    // they are.
+    // Float64 and float32, what the stages write, are copied (widened) in one pass, nulls as
+    // NaN: the streams and the synced table hold nulls, and these are the data path's reads.
     if let Some(values) = column.as_any().downcast_ref::<Float64Array>() {
-        if values.null_count() == 0 {
-            return Ok(values.values().to_vec());
-        }
+        return Ok(match values.null_count() {
+            0 => values.values().to_vec(),
+            _ => values.iter().map(|v| v.unwrap_or(f64::NAN)).collect(),
+        });
     }
     if let Some(values) = column.as_any().downcast_ref::<Float32Array>() {
-        if values.null_count() == 0 {
-            return Ok(values.values().iter().map(|&v| v as f64).collect());
-        }
+        return Ok(match values.null_count() {
+            0 => values.values().iter().map(|&v| v as f64).collect(),
+            _ => values
+                .iter()
+                .map(|v| v.map_or(f64::NAN, f64::from))
+                .collect(),
+        });
     }
     let values =
         xslider_store::table::column_f64(column).ok_or_else(|| StagesError::BadColumn {
@@ -197,4 +202,40 @@ pub fn file_name(path: &Path) -> String {
     path.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow_array::Int32Array;
+    use arrow_schema::Field;
+
+    #[test]
+    fn numeric_columns_read_nulls_as_nan_whatever_their_type() {
+        let schema = Schema::new(vec![
+            Field::new("f64", DataType::Float64, true),
+            Field::new("f32", DataType::Float32, true),
+            Field::new("i32", DataType::Int32, true),
+        ]);
+        let batch = RecordBatch::try_new(
+            Arc::new(schema),
+            vec![
+                Arc::new(Float64Array::from(vec![Some(0.1), None, Some(-2.5)])),
+                Arc::new(Float32Array::from(vec![None, Some(0.1f32), Some(3.0)])),
+                Arc::new(Int32Array::from(vec![Some(7), Some(-1), None])),
+            ],
+        )
+        .unwrap();
+        let bits = |name: &str| -> Vec<u64> {
+            numeric_column(&batch, name)
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        let expected = |values: [f64; 3]| values.map(f64::to_bits).to_vec();
+        assert_eq!(bits("f64"), expected([0.1, f64::NAN, -2.5]));
+        assert_eq!(bits("f32"), expected([f64::NAN, f64::from(0.1f32), 3.0]));
+        assert_eq!(bits("i32"), expected([7.0, -1.0, f64::NAN]));
+    }
 }
