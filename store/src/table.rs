@@ -13,8 +13,8 @@ use arrow_array::{Array, RecordBatch, RecordBatchReader};
 use arrow_schema::{DataType, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::{ArrowWriter, ProjectionMask};
-use parquet::basic::{Compression, Encoding, ZstdLevel};
-use parquet::file::properties::WriterProperties;
+use parquet::basic::{Compression, Encoding};
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use crate::StoreError;
@@ -53,22 +53,25 @@ impl ParquetSink {
     pub fn create(path: &Path, schema: Arc<Schema>) -> Result<ParquetSink, StoreError> {
         let err = parquet_error(path);
         let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
+        // Snappy without dictionaries or float statistics. Every table is an artifact that the
+        // next stage reads back at once, so the codec is chosen for speed: Snappy writes and
+        // reads these tables in half zstd 1's CPU time for 12-47% more bytes (docs/benchmarks.md).
+        // Sensor floats are high-cardinality, so dictionary pages only cost time, and their
+        // minima and maxima (a sixth of a write) serve no reader; integers keep statistics per
+        // column chunk, so that a reader can skip row groups by time.
         let mut properties = WriterProperties::builder()
-            // zstd level 1 without dictionaries: sensor floats are high-cardinality, so
-            // dictionary pages only cost time, and level 1 compresses them nearly as well as 3.
-            .set_compression(Compression::ZSTD(
-                ZstdLevel::try_new(1).map_err(|e| err(e.to_string()))?,
-            ))
+            .set_compression(Compression::SNAPPY)
             .set_dictionary_enabled(false)
+            .set_statistics_enabled(EnabledStatistics::None)
             .set_created_by("xslider".to_owned());
         // Integers (time stamps on a grid or a clock, indices, counters) as deltas: a third of
         // a raw stream's bytes are its two clocks, which deltas shrink to little.
         for field in schema.fields() {
             if matches!(field.data_type(), DataType::Int32 | DataType::Int64) {
-                properties = properties.set_column_encoding(
-                    ColumnPath::from(field.name().as_str()),
-                    Encoding::DELTA_BINARY_PACKED,
-                );
+                let column = ColumnPath::from(field.name().as_str());
+                properties = properties
+                    .set_column_encoding(column.clone(), Encoding::DELTA_BINARY_PACKED)
+                    .set_column_statistics_enabled(column, EnabledStatistics::Chunk);
             }
         }
         let properties = properties.build();
@@ -257,6 +260,71 @@ mod tests {
         assert_eq!(
             column_f64(&cells),
             Some(vec![Some(2.5), Some(1e-3), None, None, None])
+        );
+    }
+
+    #[test]
+    fn a_table_reads_back_as_written_with_time_statistics_and_no_float_ones() {
+        use parquet::file::reader::{FileReader, SerializedFileReader};
+        use parquet::file::statistics::Statistics;
+
+        let schema = Arc::new(Schema::new(vec![
+            arrow_schema::Field::new("t_ns", DataType::Int64, false),
+            arrow_schema::Field::new("acc_x", DataType::Float64, true),
+        ]));
+        let times: Vec<i64> = (0..10_000)
+            .map(|i| 1_622_880_000_000_000_000 + i * 14_285_714)
+            .collect();
+        let values: Vec<Option<f64>> = (0..10_000)
+            .map(|i| (i % 7 != 3).then(|| (i as f64 * 0.37).sin()))
+            .collect();
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(Int64Array::from(times.clone())),
+                Arc::new(arrow_array::Float64Array::from(values.clone())),
+            ],
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("table.parquet");
+        let halves = [batch.slice(0, 4_000), batch.slice(4_000, 6_000)];
+        assert_eq!(
+            write_parquet(&path, schema.clone(), &halves).unwrap(),
+            10_000
+        );
+
+        let (read_schema, batches) = read_parquet(&path).unwrap();
+        assert_eq!(read_schema, schema);
+        let read_times: Vec<i64> = batches
+            .iter()
+            .flat_map(|b| b.column(0).as_primitive::<Int64Type>().values().to_vec())
+            .collect();
+        let read_values: Vec<Option<f64>> = batches
+            .iter()
+            .flat_map(|b| column_f64(b.column(1)).unwrap())
+            .collect();
+        assert_eq!(read_times, times);
+        assert_eq!(read_values, values);
+
+        let file = SerializedFileReader::new(fs::File::open(&path).unwrap()).unwrap();
+        let group = file.metadata().row_group(0);
+        let (time, acc) = (group.column(0), group.column(1));
+        assert_eq!(time.compression(), Compression::SNAPPY);
+        match time.statistics() {
+            Some(Statistics::Int64(range)) => {
+                assert_eq!(range.min_opt(), times.first());
+                assert_eq!(range.max_opt(), times.last());
+            }
+            other => panic!("t_ns has no range: {other:?}"),
+        }
+        assert!(acc.statistics().is_none_or(|s| s.min_bytes_opt().is_none()));
+        let second = write_parquet(&dir.path().join("again.parquet"), schema, &halves).unwrap();
+        assert_eq!(second, 10_000);
+        assert_eq!(
+            fs::read(&path).unwrap(),
+            fs::read(dir.path().join("again.parquet")).unwrap(),
+            "the same table gives the same bytes"
         );
     }
 
