@@ -215,40 +215,46 @@ pub fn quantity_samples(
     }
 }
 
-/// W1 between two empirical distributions: integral of |U(x) - V(x)| over x, with sorted inputs.
+/// W1 between two empirical distributions: integral of |U(x) - V(x)| over x, with sorted, finite
+/// inputs.
+///
+/// One sample is taken per step, the smaller head (`u`'s on a tie), and both CDFs are computed
+/// anew (`i / nu`, `j / nv`), so that no branch depends on which: the two samples interleave at
+/// random, and a branch would be mispredicted every other step (this walk takes half the time of
+/// one over distinct values on interpolated samples). A tie adds `|U - V| * 0`, so the nonzero
+/// terms are those of the walk over distinct values, in its order, with the same CDFs: the same
+/// bits as the definition.
 pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
     if u.is_empty() || v.is_empty() {
         return f64::NAN;
     }
-    let (mut i, mut j) = (0usize, 0usize);
     let (nu, nv) = (u.len() as f64, v.len() as f64);
-    // The two CDFs, i / nu and j / nv, divided only when their count moves (most steps move
-    // one of the two): the same quotients, half the divisions.
+    let (mut i, mut j) = (0usize, 0usize);
     let (mut cdf_u, mut cdf_v) = (0.0f64, 0.0f64);
     let mut x = u[0].min(v[0]);
     let mut total = 0.0;
-    while i < u.len() || j < v.len() {
-        let next = match (u.get(i), v.get(j)) {
-            (Some(a), Some(b)) => a.min(*b),
-            (Some(a), None) => *a,
-            (None, Some(b)) => *b,
-            (None, None) => unreachable!(),
-        };
+    while i < u.len() && j < v.len() {
+        let (a, b) = (u[i], v[j]);
+        let take_u = a <= b;
+        // Samples are finite, so `min` is the head taken.
+        let next = a.min(b);
         total += (cdf_u - cdf_v).abs() * (next - x);
         x = next;
-        let (i0, j0) = (i, j);
-        while i < u.len() && u[i] == x {
-            i += 1;
-        }
-        while j < v.len() && v[j] == x {
-            j += 1;
-        }
-        if i != i0 {
-            cdf_u = i as f64 / nu;
-        }
-        if j != j0 {
-            cdf_v = j as f64 / nv;
-        }
+        i += take_u as usize;
+        j += !take_u as usize;
+        cdf_u = i as f64 / nu;
+        cdf_v = j as f64 / nv;
+    }
+    // One sample is used up, its CDF at 1; the other's tail goes alone.
+    for (&next, count) in u[i..].iter().zip(i + 1..) {
+        total += (cdf_u - cdf_v).abs() * (next - x);
+        x = next;
+        cdf_u = count as f64 / nu;
+    }
+    for (&next, count) in v[j..].iter().zip(j + 1..) {
+        total += (cdf_u - cdf_v).abs() * (next - x);
+        x = next;
+        cdf_v = count as f64 / nv;
     }
     total
 }
@@ -898,17 +904,40 @@ mod tests {
             state ^= state << 17;
             state
         };
-        for (nu, nv) in [(1, 1), (7, 3), (1000, 999), (4096, 1500)] {
-            // Values on a coarse grid, so both samples hold ties and shared values.
-            let mut sample = |n: usize| {
-                let mut s: Vec<f64> = (0..n).map(|_| (next() % 200) as f64 * 0.05).collect();
+        let sizes = [
+            (1, 1),
+            (7, 3),
+            (1000, 999),
+            (4096, 1500),
+            (1, 5000),
+            (3000, 2),
+        ];
+        // Values on a coarse grid (both samples hold ties and shared values), then continuous
+        // values, the second sample shifted so that its tail lies beyond the first's.
+        for (grid, (nu, nv)) in [true, false]
+            .into_iter()
+            .flat_map(|g| sizes.map(|n| (g, n)))
+        {
+            let mut sample = |n: usize, shift: f64| {
+                let mut s: Vec<f64> = (0..n)
+                    .map(|_| match grid {
+                        true => (next() % 200) as f64 * 0.05,
+                        false => (next() >> 11) as f64 / (1u64 << 53) as f64 * 10.0 + shift,
+                    })
+                    .collect();
                 s.sort_by(f64::total_cmp);
                 s
             };
-            let (u, v) = (sample(nu), sample(nv));
-            let (fast, exact) = (wasserstein_1d(&u, &v), wasserstein_1d_by_definition(&u, &v));
-            assert_eq!(fast.to_bits(), exact.to_bits(), "{nu} x {nv}");
+            let (u, v) = (sample(nu, 0.0), sample(nv, 3.0));
+            for (a, b) in [(&u, &v), (&v, &u)] {
+                let (fast, exact) = (wasserstein_1d(a, b), wasserstein_1d_by_definition(a, b));
+                assert_eq!(fast.to_bits(), exact.to_bits(), "{nu} x {nv}, grid {grid}");
+            }
         }
+        let above = [5.0, 6.0];
+        assert_eq!(wasserstein_1d(&[0.0, 1.0, 2.0], &above).to_bits(), {
+            wasserstein_1d_by_definition(&[0.0, 1.0, 2.0], &above).to_bits()
+        });
     }
 
     #[test]
