@@ -57,7 +57,9 @@ fn interpolate(
     grid: &[i64],
     max_gap_ns: i64,
 ) -> (Vec<f64>, Vec<bool>) {
-    Brackets::from(times, grid, max_gap_ns, &mut 0).apply(values)
+    let out = Brackets::from(times, grid, max_gap_ns, &mut 0).apply(values);
+    let valid = out.iter().map(|v| v.is_finite()).collect();
+    (out, valid)
 }
 
 /// Where each grid point falls among a stream's samples, found once for all its channels.
@@ -111,29 +113,26 @@ impl Brackets {
         Brackets { points }
     }
 
-    /// One channel on the grid, and where it holds a value.
-    fn apply(&self, values: &[f64]) -> (Vec<f64>, Vec<bool>) {
-        let mut out = Vec::with_capacity(self.points.len());
-        let mut valid = Vec::with_capacity(self.points.len());
-        for point in &self.points {
-            let v = match *point {
+    /// One channel on the grid, NaN where it holds no value. Collected from an exact-size
+    /// iterator, so that no step checks the vector's capacity.
+    fn apply(&self, values: &[f64]) -> Vec<f64> {
+        self.points
+            .iter()
+            .map(|point| match *point {
                 Bracket::Between { j, w } => values[j] + (values[j + 1] - values[j]) * w,
                 Bracket::Last => values[values.len() - 1],
                 Bracket::Outside => f64::NAN,
-            };
-            out.push(v);
-            valid.push(v.is_finite());
-        }
-        (out, valid)
+            })
+            .collect()
     }
 }
 
-/// Clears `valid` where `ok` is false and returns how many samples this newly masked, so that
-/// each stream is charged only for what it alone masks first.
-fn mask_into(valid: &mut [bool], ok: &[bool]) -> u64 {
+/// Clears `valid` where a resampled value is NaN and returns how many samples this newly
+/// masked, so that each stream is charged only for what it alone masks first.
+fn mask_into(valid: &mut [bool], resampled: &[f64]) -> u64 {
     let mut masked = 0;
-    for (v, o) in valid.iter_mut().zip(ok) {
-        if !o && *v {
+    for (v, r) in valid.iter_mut().zip(resampled) {
+        if !r.is_finite() && *v {
             *v = false;
             masked += 1;
         }
@@ -488,8 +487,8 @@ impl<'a> SyncPlan<'a> {
                     &mut cursor,
                 );
                 for channel in source.channels.iter().filter(|c| c.masks) {
-                    let (_, ok) = brackets.apply(&channel.values);
-                    masked[s] += mask_into(&mut valid[start..end], &ok);
+                    let resampled = brackets.apply(&channel.values);
+                    masked[s] += mask_into(&mut valid[start..end], &resampled);
                 }
             }
         }
@@ -547,7 +546,7 @@ impl<'a> SyncPlan<'a> {
             let mut resampled: Vec<Vec<f64>> = source
                 .channels
                 .iter()
-                .map(|c| brackets.apply(&c.values).0)
+                .map(|c| brackets.apply(&c.values))
                 .collect();
             for (values, channel) in resampled.iter_mut().zip(&source.channels) {
                 if channel.wrapped {
