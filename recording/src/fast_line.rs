@@ -226,22 +226,19 @@ impl Cursor<'_> {
             }
         }
         let exact = taken <= 19 && mantissa <= EXACT_INTEGER;
-        let value = match mantissa {
+        let value = if exact && !has_exponent && fraction_digits < POWERS_OF_TEN.len() {
             // m / 10^f with m and 10^f exact in f64 is one correctly rounded division: the
             // same bits as the general parser.
-            m if exact && !has_exponent && fraction_digits < POWERS_OF_TEN.len() => {
-                let magnitude = m as f64 / POWERS_OF_TEN[fraction_digits];
-                if negative {
-                    -magnitude
-                } else {
-                    magnitude
-                }
+            let magnitude = mantissa as f64 / POWERS_OF_TEN[fraction_digits];
+            if negative {
+                -magnitude
+            } else {
+                magnitude
             }
-            _ => {
-                // Only ASCII digits, signs, '.' and 'e' were taken, so the slice is UTF-8.
-                let number = std::str::from_utf8(&text[start..at]).ok()?;
-                number.parse().ok()?
-            }
+        } else {
+            // Only ASCII digits, signs, '.' and 'e' were taken, so the slice is UTF-8.
+            let number = std::str::from_utf8(&text[start..at]).ok()?;
+            number.parse().ok()?
         };
         if !value.is_finite() {
             return None;

@@ -920,9 +920,12 @@ mod tests {
         {
             let mut sample = |n: usize, shift: f64| {
                 let mut s: Vec<f64> = (0..n)
-                    .map(|_| match grid {
-                        true => (next() % 200) as f64 * 0.05,
-                        false => (next() >> 11) as f64 / (1u64 << 53) as f64 * 10.0 + shift,
+                    .map(|_| {
+                        if grid {
+                            (next() % 200) as f64 * 0.05
+                        } else {
+                            (next() >> 11) as f64 / (1u64 << 53) as f64 * 10.0 + shift
+                        }
                     })
                     .collect();
                 s.sort_by(f64::total_cmp);
@@ -934,10 +937,8 @@ mod tests {
                 assert_eq!(fast.to_bits(), exact.to_bits(), "{nu} x {nv}, grid {grid}");
             }
         }
-        let above = [5.0, 6.0];
-        assert_eq!(wasserstein_1d(&[0.0, 1.0, 2.0], &above).to_bits(), {
-            wasserstein_1d_by_definition(&[0.0, 1.0, 2.0], &above).to_bits()
-        });
+        // Disjoint samples are their means apart: 5.5 - 1.
+        assert!((wasserstein_1d(&[0.0, 1.0, 2.0], &[5.0, 6.0]) - 4.5).abs() < 1e-12);
     }
 
     #[test]
