@@ -1,4 +1,7 @@
-//! Behaviour of the learners: shapes, gradient flow, fitting, determinism, checkpoints.
+//! Behaviour of the learners: shapes, gradient flow, fitting, determinism, checkpoints; the
+//! Sinkhorn module's in `sinkhorn`.
+
+mod sinkhorn;
 
 use burn::tensor::{Distribution, TensorData};
 use xslider_models::adapt::{AdaptationBatch, AdaptationObjective};
