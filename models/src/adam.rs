@@ -246,7 +246,9 @@ mod tests {
                 let host_norm = host_adam.update_host(&mut host, grads(), 1e-2, clip, decay);
                 let tensor_norm =
                     tensor_adam.update_tensors(&mut tensors, grads(), 1e-2, clip, decay);
-                assert!(host_norm > clip, "the case clips where it should");
+                if clip > 0.0 {
+                    assert!(host_norm > clip, "the clipping case clips");
+                }
                 assert!((host_norm - tensor_norm).abs() <= 1e-6 * tensor_norm);
                 let (h, t) = (host.to_host(), tensors.to_host());
                 if clip == 0.0 {
