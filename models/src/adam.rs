@@ -71,35 +71,24 @@ impl Adam {
             .map(|g| g.clone().powi_scalar(2).sum().into_scalar::<f32>() as f64)
             .sum();
         let norm = squares.sqrt();
-        let factor = if clip_norm > 0.0 && norm > clip_norm {
-            clip_norm / (norm + 1e-6)
-        } else {
-            1.0
-        };
-        self.step += 1;
-        let t = self.step as i32;
-        let correction1 = 1.0 - BETA1.powi(t);
-        let correction2 = 1.0 - BETA2.powi(t);
+        let coefficients = self.next_step(norm, lr, clip_norm, weight_decay);
         for (i, grad) in grads.into_iter().enumerate() {
             let Some(mut g) = grad else { continue };
-            if factor != 1.0 {
-                g = g.mul_scalar(factor as f32);
+            if let Some(factor) = coefficients.factor {
+                g = g.mul_scalar(factor);
             }
             let p = &mut params.entries[i];
-            if weight_decay > 0.0 {
-                g = g + p.value.clone().mul_scalar(weight_decay as f32);
+            if let Some(decay) = coefficients.weight_decay {
+                g = g + p.value.clone().mul_scalar(decay);
             }
-            let m = self.m[i].clone().mul_scalar(BETA1 as f32)
-                + g.clone().mul_scalar((1.0 - BETA1) as f32);
-            let v = self.v[i].clone().mul_scalar(BETA2 as f32)
-                + g.powi_scalar(2).mul_scalar((1.0 - BETA2) as f32);
-            let denominator = (v.clone().div_scalar(correction2 as f32))
+            let m = self.m[i].clone().mul_scalar(coefficients.beta1)
+                + g.clone().mul_scalar(coefficients.one_minus_beta1);
+            let v = self.v[i].clone().mul_scalar(coefficients.beta2)
+                + g.powi_scalar(2).mul_scalar(coefficients.one_minus_beta2);
+            let denominator = (v.clone().div_scalar(coefficients.correction2))
                 .sqrt()
-                .add_scalar(EPSILON as f32);
-            let delta = m
-                .clone()
-                .div(denominator)
-                .mul_scalar((lr / correction1) as f32);
+                .add_scalar(coefficients.epsilon);
+            let delta = m.clone().div(denominator).mul_scalar(coefficients.step);
             p.value = p.value.clone() - delta;
             self.m[i] = m;
             self.v[i] = v;
@@ -125,24 +114,7 @@ impl Adam {
             .map(|g| g.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>())
             .sum();
         let norm = squares.sqrt();
-        let factor = if clip_norm > 0.0 && norm > clip_norm {
-            clip_norm / (norm + 1e-6)
-        } else {
-            1.0
-        };
-        self.step += 1;
-        let t = self.step as i32;
-        let coefficients = Coefficients {
-            factor: (factor != 1.0).then_some(factor as f32),
-            weight_decay: (weight_decay > 0.0).then_some(weight_decay as f32),
-            beta1: BETA1 as f32,
-            one_minus_beta1: (1.0 - BETA1) as f32,
-            beta2: BETA2 as f32,
-            one_minus_beta2: (1.0 - BETA2) as f32,
-            correction2: (1.0 - BETA2.powi(t)) as f32,
-            epsilon: EPSILON as f32,
-            step: (lr / (1.0 - BETA1.powi(t))) as f32,
-        };
+        let coefficients = self.next_step(norm, lr, clip_norm, weight_decay);
         let device = params.device.clone();
         let entries = std::mem::take(&mut params.entries);
         let (moments1, moments2) = (std::mem::take(&mut self.m), std::mem::take(&mut self.v));
@@ -172,9 +144,32 @@ impl Adam {
         }
         norm
     }
+
+    /// Counts a step and gives its scalars, from the gradient's global norm: what both paths
+    /// apply, in f32.
+    fn next_step(&mut self, norm: f64, lr: f64, clip_norm: f64, weight_decay: f64) -> Coefficients {
+        let factor = if clip_norm > 0.0 && norm > clip_norm {
+            clip_norm / (norm + 1e-6)
+        } else {
+            1.0
+        };
+        self.step += 1;
+        let t = self.step as i32;
+        Coefficients {
+            factor: (factor != 1.0).then_some(factor as f32),
+            weight_decay: (weight_decay > 0.0).then_some(weight_decay as f32),
+            beta1: BETA1 as f32,
+            one_minus_beta1: (1.0 - BETA1) as f32,
+            beta2: BETA2 as f32,
+            one_minus_beta2: (1.0 - BETA2) as f32,
+            correction2: (1.0 - BETA2.powi(t)) as f32,
+            epsilon: EPSILON as f32,
+            step: (lr / (1.0 - BETA1.powi(t))) as f32,
+        }
+    }
 }
 
-/// One step's scalars, as the tensor path casts them to f32.
+/// One step's scalars in f32, as both paths apply them.
 struct Coefficients {
     factor: Option<f32>,
     weight_decay: Option<f32>,
