@@ -1,10 +1,13 @@
 //! GFLOP/s of the host product at every kernel level this CPU runs (`portable` is
 //! matrixmultiply) on g_loc's and the LSTM's shapes (the sizes of one batch part), one thread,
 //! in alternating rounds, beside the FMA peak of one core at each vector width: the evidence for
-//! `host_gemm`'s own kernels.
+//! `host_gemm`'s own kernels. The LSTM's products, whose B is a weight matrix, are timed with B
+//! packed as the LSTM packs it (`PackedB`) as well as read in place.
 use std::time::Instant;
 
-use xslider_models::host_gemm::{gemm_at_level, supported_kernel_levels, KernelLevel};
+use xslider_models::host_gemm::{
+    gemm_at_level, gemm_packed, supported_kernel_levels, KernelLevel, PackedB,
+};
 
 /// Rounds per shape; each round times every level once, in turn.
 const ROUNDS: usize = 5;
@@ -21,13 +24,14 @@ fn main() {
             println!("FMA peak, one core, {}: {peak:.0} GFLOP/s", level.name());
         }
     }
-    // (m, k, n, A's strides, what); B is row major.
-    for &(m, k, n, strides, label) in &[
+    // (m, k, n, A's strides, B packed as the tracker's, what); B is row major.
+    for &(m, k, n, strides, weights, label) in &[
         (
             12800usize,
             192usize,
             64usize,
             (64, 1),
+            false,
             "conv2 forward, overlapping rows",
         ),
         (
@@ -35,18 +39,36 @@ fn main() {
             12800,
             64,
             (1, 192),
+            false,
             "conv2 weight gradient, A transposed",
         ),
-        (16, 128, 512, (128, 1), "LSTM recurrence, one step"),
-        (1600, 128, 512, (128, 1), "LSTM input projection"),
+        (16, 128, 512, (128, 1), true, "LSTM recurrence, one step"),
+        (
+            128,
+            128,
+            512,
+            (128, 1),
+            true,
+            "LSTM recurrence, inference step",
+        ),
+        (1600, 128, 512, (128, 1), true, "LSTM input projection"),
         (
             512,
             1600,
             128,
             (1, 512),
+            false,
             "LSTM weight gradient, A transposed",
         ),
-        (16, 512, 128, (512, 1), "LSTM backward, dh of one step"),
+        (
+            16,
+            512,
+            128,
+            (512, 1),
+            true,
+            "LSTM backward, dh of one step",
+        ),
+        (1600, 512, 128, (512, 1), true, "LSTM input gradient"),
     ] {
         let a_len = (m - 1) * strides.0 + (k - 1) * strides.1 + 1;
         let a: Vec<f32> = (0..a_len).map(|i| (i % 7) as f32 * 0.1).collect();
@@ -54,27 +76,42 @@ fn main() {
         let mut c = vec![0.0f32; m * n];
         let reps = (1e9 / (2.0 * (m * k * n) as f64)).max(1.0) as usize;
         let flop = 2.0 * (m * k * n * reps) as f64;
-        let mut rates = vec![Vec::new(); levels.len()];
+        // Each level in place, then (for weights) each own kernel's level with B packed.
+        let mut cases: Vec<(KernelLevel, Option<PackedB>)> =
+            levels.iter().map(|&level| (level, None)).collect();
+        if weights {
+            for &level in levels.iter().filter(|&&l| l != KernelLevel::Portable) {
+                cases.push((level, Some(PackedB::at_level(level, k, n, &b, (n, 1)))));
+            }
+        }
+        let mut rates = vec![Vec::new(); cases.len()];
         for _ in 0..ROUNDS {
-            for (l, &level) in levels.iter().enumerate() {
+            for (rate, (level, packed)) in rates.iter_mut().zip(&cases) {
                 let t = Instant::now();
                 for _ in 0..reps {
-                    gemm_at_level(level, m, k, n, &a, strides, &b, (n, 1), 0.0, &mut c);
+                    match packed {
+                        Some(packed) => gemm_packed(m, &a, strides, packed, 0.0, &mut c),
+                        None => {
+                            gemm_at_level(*level, m, k, n, &a, strides, &b, (n, 1), 0.0, &mut c)
+                        }
+                    }
                 }
-                rates[l].push(flop / t.elapsed().as_secs_f64() / 1e9);
+                rate.push(flop / t.elapsed().as_secs_f64() / 1e9);
             }
         }
         let medians: Vec<f64> = rates.iter_mut().map(|r| median(r)).collect();
         let portable = medians[levels.len() - 1];
-        let cells: Vec<String> = levels
+        let cells: Vec<String> = cases
             .iter()
             .zip(&medians)
-            .map(|(level, rate)| {
-                if *level == KernelLevel::Portable {
-                    format!("portable {rate:.0}")
-                } else {
-                    format!("{} {rate:.0} ({:.2}x)", level.name(), rate / portable)
-                }
+            .map(|((level, packed), rate)| match (level, packed) {
+                (KernelLevel::Portable, _) => format!("portable {rate:.0}"),
+                (_, None) => format!("{} {rate:.0} ({:.2}x)", level.name(), rate / portable),
+                (_, Some(_)) => format!(
+                    "{} packed {rate:.0} ({:.2}x)",
+                    level.name(),
+                    rate / portable
+                ),
             })
             .collect();
         println!("{label} ({m} x {k} by {k} x {n}): {}", cells.join(", "));

@@ -11,15 +11,19 @@
 //! projection and weight gradient) the 256 rows of a block map to a few of L1's sets and evict
 //! each other; there the AVX2 kernel first copies each block to a contiguous panel, which lifts
 //! it from 0.8x and 0.6x of matrixmultiply to 0.9x and 0.7x (matrixmultiply packs A as well).
-//! For layouts the kernels do not take (B by columns, fewer than 8 columns), and
-//! at [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with
+//! A B that many products read (the LSTM's weights: the recurrence reads W_hh^T at every step)
+//! is copied once into the kernel's panels ([`PackedB`], from any strides), so that none of its
+//! products streams B's far-apart rows. For layouts the kernels do not take in place (B by
+//! columns, fewer than 8 columns), and at [`KernelLevel::Portable`], matrixmultiply does the
+//! product. Figures, side by side with
 //! matrixmultiply at each level: `cargo run --release -p xslider-models --example gemm_speed`
 //! and docs/benchmarks.md.
 //!
 //! The level is chosen once per process ([`kernel_level`]): the best this CPU runs, or the one
 //! `XSLIDER_CPU_KERNELS` (`avx512`, `avx2`, `portable`) or [`set_kernel_level`] asks for, so
 //! that one machine can test and time every level. The result depends only on the inputs and the
-//! level, never on timing or threads (callers split work into fixed parts); the AVX-512 and AVX2
+//! level, never on timing or threads (callers split work into fixed parts, or share out C's rows,
+//! which sum alike whoever computes them); the AVX-512 and AVX2
 //! kernels sum every element's terms in the same order, so those two levels give the same bits.
 
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -227,16 +231,10 @@ pub fn gemm_at_level(
     }
     #[cfg(target_arch = "x86_64")]
     if csb == 1 && n >= 8 && level != KernelLevel::Portable {
-        assert!(level.is_supported(), "this CPU cannot run {level:?}");
-        let (a, b, c, add) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr(), beta != 0.0);
-        // SAFETY: the level's features were checked just above; the asserts above keep every
-        // index the strides reach inside the slices, and `c` cannot alias `a` or `b`.
-        unsafe {
-            match level {
-                KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, rsb, c, add),
-                _ => avx2::gemm(m, k, n, a, rsa, csa, b, rsb, c, add),
-            }
-        };
+        let b = Operand::Rows { b: b.as_ptr(), rsb };
+        // SAFETY: the asserts above keep every index the strides reach inside the slices, and
+        // `c` cannot alias `a` or `b`.
+        unsafe { own_kernel(level, m, k, n, a, (rsa, csa), b, beta, c) };
         return;
     }
     // SAFETY: as above.
@@ -258,6 +256,232 @@ pub fn gemm_at_level(
             1,
         );
     }
+}
+
+/// How the own kernels find B's blocks.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum Operand {
+    /// B read in place, by rows `rsb` apart.
+    Rows { b: *const f32, rsb: usize },
+    /// B already in the kernel's panels ([`PackedB`]).
+    Panels(*const f32),
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Operand {
+    /// The block of B at rows k0.., columns n0.. (of `kc` rows, blocks `nr` wide, B `n` wide),
+    /// and the distance between its rows.
+    #[inline(always)]
+    fn block(self, k0: usize, kc: usize, n0: usize, n: usize, nr: usize) -> (*const f32, usize) {
+        match self {
+            Operand::Rows { b, rsb } => (b.wrapping_add(k0 * rsb + n0), rsb),
+            Operand::Panels(panels) => (
+                panels.wrapping_add(k0 * n.div_ceil(nr) * nr + n0 / nr * kc * nr),
+                nr,
+            ),
+        }
+    }
+}
+
+/// The own kernel of `level` (AVX2 or AVX-512, which this CPU must have).
+///
+/// # Safety
+/// A, B and C must cover what the strides reach; `c` must not alias `a` or B.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn own_kernel(
+    level: KernelLevel,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: Operand,
+    beta: f32,
+    c: &mut [f32],
+) {
+    assert!(level.is_supported(), "this CPU cannot run {level:?}");
+    let (a, c, add) = (a.as_ptr(), c.as_mut_ptr(), beta != 0.0);
+    match level {
+        KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, c, add),
+        _ => avx2::gemm(m, k, n, a, rsa, csa, b, c, add),
+    }
+}
+
+/// B (k x n) copied once into the blocks the own kernel of a level streams: panels of 256 rows
+/// (a block of k) by the kernel's width (64 columns at AVX-512, 16 at AVX2), each contiguous.
+/// For a B that many products read, the LSTM's weights above all (every step's recurrence
+/// reads W_hh): read in place, B's rows 512 B or more apart fall in a few of L1's sets and
+/// evict each other, so every product streamed them from L2; a panel's rows do not. The
+/// product is the same sum in the same order as with B in place: the same bits.
+#[derive(Clone, Debug)]
+pub struct PackedB {
+    level: KernelLevel,
+    k: usize,
+    n: usize,
+    /// The panels' width; 0 where B is kept row major instead (for matrixmultiply at the
+    /// portable level, and for fewer than 8 columns, which no own kernel takes).
+    nr: usize,
+    values: Vec<f32>,
+}
+
+impl PackedB {
+    /// B[p, j] = `b[p * rsb + j * csb]`, laid out for the level in force.
+    pub fn new(k: usize, n: usize, b: &[f32], strides: (usize, usize)) -> PackedB {
+        PackedB::at_level(kernel_level(), k, n, b, strides)
+    }
+
+    /// [`PackedB::new`] for a given level (which the CPU must support).
+    pub fn at_level(
+        level: KernelLevel,
+        k: usize,
+        n: usize,
+        b: &[f32],
+        (rsb, csb): (usize, usize),
+    ) -> PackedB {
+        assert!(
+            k == 0 || n == 0 || (k - 1) * rsb + (n - 1) * csb < b.len(),
+            "packed operand too small"
+        );
+        let nr = match level {
+            _ if n < 8 || !cfg!(target_arch = "x86_64") => 0,
+            KernelLevel::Avx512 => 64,
+            KernelLevel::Avx2 => 16,
+            KernelLevel::Portable => 0,
+        };
+        let at = |p: usize, j: usize| b[p * rsb + j * csb];
+        let values = if nr == 0 {
+            (0..k * n).map(|i| at(i / n, i % n)).collect()
+        } else {
+            let width = n.div_ceil(nr) * nr;
+            let mut values = vec![0.0f32; k * width];
+            let mut k0 = 0;
+            while k0 < k {
+                let kc = KC.min(k - k0);
+                for (q, j0) in (0..n).step_by(nr).enumerate() {
+                    let cols = nr.min(n - j0);
+                    let panel = &mut values[k0 * width + q * kc * nr..][..kc * nr];
+                    for (p, row) in panel.chunks_exact_mut(nr).enumerate() {
+                        for (j, slot) in row[..cols].iter_mut().enumerate() {
+                            *slot = at(k0 + p, j0 + j);
+                        }
+                    }
+                }
+                k0 += kc;
+            }
+            values
+        };
+        PackedB {
+            level,
+            k,
+            n,
+            nr,
+            values,
+        }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.k
+    }
+
+    pub fn columns(&self) -> usize {
+        self.n
+    }
+}
+
+/// C (m x n) = A * B + beta * C as [`gemm`], for a B packed by [`PackedB`], at the level it was
+/// packed for.
+pub fn gemm_packed(
+    m: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &PackedB,
+    beta: f32,
+    c: &mut [f32],
+) {
+    let (k, n) = (b.k, b.n);
+    if b.nr == 0 || m == 0 || k == 0 {
+        return gemm_at_level(b.level, m, k, n, a, (rsa, csa), &b.values, (n, 1), beta, c);
+    }
+    assert!(beta == 0.0 || beta == 1.0, "gemm takes beta 0 or 1");
+    assert!(
+        (m - 1) * rsa + (k - 1) * csa < a.len(),
+        "gemm operand too small"
+    );
+    assert!(c.len() >= m * n, "gemm output too small");
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the asserts above keep A's and C's indices inside their slices, the panels hold
+    // every block the kernel reads (nr is the kernel's width: `at_level`), and `c` cannot
+    // alias `a` or the panels.
+    unsafe {
+        own_kernel(
+            b.level,
+            m,
+            k,
+            n,
+            a,
+            (rsa, csa),
+            Operand::Panels(b.values.as_ptr()),
+            beta,
+            c,
+        )
+    };
+}
+
+/// C's rows `m` cut into as many ranges as rayon's pool has threads, each range's product run
+/// by `product(rows, A from the range's first row, C's rows)` side by side.
+fn in_row_parts(
+    m: usize,
+    n: usize,
+    a: &[f32],
+    rsa: usize,
+    c: &mut [f32],
+    product: impl Fn(usize, &[f32], &mut [f32]) + Sync,
+) {
+    use rayon::prelude::*;
+    if m == 0 || n == 0 {
+        return;
+    }
+    let size = m.div_ceil(rayon::current_num_threads().max(1));
+    c[..m * n]
+        .par_chunks_mut(size * n)
+        .enumerate()
+        .for_each(|(i, rows)| product(rows.len() / n, &a[i * size * rsa..], rows));
+}
+
+/// [`gemm`] with C's rows shared out over rayon's pool, for the products outside the batch
+/// parts (the regressor's, over every state at once). The same bits as one call, whatever the
+/// number of threads: each element of C sums its terms alike whichever rows share its call.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_in_parts(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    b_strides: (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+) {
+    in_row_parts(m, n, a, rsa, c, |rows, a, c| {
+        gemm(rows, k, n, a, (rsa, csa), b, b_strides, beta, c)
+    });
+}
+
+/// [`gemm_packed`] with C's rows shared out over rayon's pool, as [`gemm_in_parts`].
+pub fn gemm_packed_in_parts(
+    m: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &PackedB,
+    beta: f32,
+    c: &mut [f32],
+) {
+    in_row_parts(m, b.n, a, rsa, c, |rows, a, c| {
+        gemm_packed(rows, a, (rsa, csa), b, beta, c)
+    });
 }
 
 /// `fn $name(args) { body }` whose body is compiled three times: for AVX-512 (16 lanes for the
@@ -299,7 +523,10 @@ pub(crate) use multiversioned;
 
 #[cfg(test)]
 mod tests {
-    use super::{gemm_at_level, supported_kernel_levels, KernelLevel};
+    use super::{
+        gemm, gemm_at_level, gemm_in_parts, gemm_packed, gemm_packed_in_parts,
+        supported_kernel_levels, KernelLevel, PackedB,
+    };
     use crate::rng::SplitMix64;
 
     fn naive(
@@ -437,6 +664,81 @@ mod tests {
                         .zip(&narrow)
                         .all(|(x, y)| x.to_bits() == y.to_bits());
                     assert!(same, "m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta}");
+                }
+            }
+        }
+    }
+
+    /// A packed B gives the bits of the same B laid out by rows and read in place, at every
+    /// level, shape, layout of A and of the B packed (by rows, by rows of a wider matrix, by
+    /// columns) and beta; k spans several of the panels' 256-row blocks and n ends inside a
+    /// panel.
+    #[test]
+    fn a_packed_operand_gives_the_bits_of_the_operand_in_place() {
+        let mut rng = SplitMix64::new(13);
+        let shapes = SHAPES
+            .iter()
+            .copied()
+            .chain([(40, 600, 200), (3, 1100, 70)]);
+        for (m, k, n) in shapes {
+            for (sa, sb) in layouts(m, k, n) {
+                let a = random(&mut rng, (m - 1) * sa.0 + (k - 1) * sa.1 + 1);
+                let b = random(&mut rng, (k - 1) * sb.0 + (n - 1) * sb.1 + 1);
+                let rows: Vec<f32> = (0..k * n).map(|i| b[i / n * sb.0 + i % n * sb.1]).collect();
+                let start = random(&mut rng, m * n);
+                for &level in &supported_kernel_levels() {
+                    let packed = PackedB::at_level(level, k, n, &b, sb);
+                    assert_eq!((packed.rows(), packed.columns()), (k, n));
+                    for beta in [0.0f32, 1.0] {
+                        let mut in_place = start.clone();
+                        gemm_at_level(level, m, k, n, &a, sa, &rows, (n, 1), beta, &mut in_place);
+                        let mut from_panels = start.clone();
+                        gemm_packed(m, &a, sa, &packed, beta, &mut from_panels);
+                        let same = in_place
+                            .iter()
+                            .zip(&from_panels)
+                            .all(|(x, y)| x.to_bits() == y.to_bits());
+                        assert!(
+                            same,
+                            "{level:?} m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Rows shared out over 1 to 5 threads give the bits of one call, B in place and packed, at
+    /// the level in force.
+    #[test]
+    fn products_in_row_parts_give_the_bits_of_one_call_at_any_thread_count() {
+        let mut rng = SplitMix64::new(17);
+        for (m, k, n) in [(1, 5, 9), (13, 300, 64), (97, 64, 70), (3200, 64, 64)] {
+            for (sa, sb) in layouts(m, k, n) {
+                let a = random(&mut rng, (m - 1) * sa.0 + (k - 1) * sa.1 + 1);
+                let b = random(&mut rng, (k - 1) * sb.0 + (n - 1) * sb.1 + 1);
+                let packed = PackedB::new(k, n, &b, sb);
+                let start = random(&mut rng, m * n);
+                for beta in [0.0f32, 1.0] {
+                    let mut one = start.clone();
+                    gemm(m, k, n, &a, sa, &b, sb, beta, &mut one);
+                    let mut one_packed = start.clone();
+                    gemm_packed(m, &a, sa, &packed, beta, &mut one_packed);
+                    for threads in 1..=5 {
+                        let pool = rayon::ThreadPoolBuilder::new()
+                            .num_threads(threads)
+                            .build()
+                            .unwrap();
+                        let (mut parts, mut packed_parts) = (start.clone(), start.clone());
+                        pool.install(|| {
+                            gemm_in_parts(m, k, n, &a, sa, &b, sb, beta, &mut parts);
+                            gemm_packed_in_parts(m, &a, sa, &packed, beta, &mut packed_parts);
+                        });
+                        let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                        let what = format!("m {m} k {k} n {n} {sa:?} {sb:?} beta {beta} {threads}");
+                        assert_eq!(bits(&parts), bits(&one), "{what}");
+                        assert_eq!(bits(&packed_parts), bits(&one_packed), "{what} packed");
+                    }
                 }
             }
         }

@@ -6,7 +6,7 @@
 //! `PolarTanh` gain); the
 //! prediction is y_s * scale. Layouts are time major: [S, B, F].
 
-use crate::host_gemm::gemm;
+use crate::host_gemm::{gemm_in_parts, gemm_packed_in_parts, PackedB};
 
 pub struct HeadWeights {
     pub hidden: usize,
@@ -73,38 +73,29 @@ fn column_sums(values: &[f32], width: usize) -> Vec<f32> {
 }
 
 impl HeadWeights {
+    /// W1's two feedback columns (the weights of y_{s-1}), each contiguous.
+    fn feedback_columns(&self) -> (Vec<f32>, Vec<f32>) {
+        let zd = self.latent;
+        (0..self.width)
+            .map(|j| (self.w1[j * (zd + 2) + zd], self.w1[j * (zd + 2) + zd + 1]))
+            .unzip()
+    }
+
     /// Runs L and R over the LSTM's top states `h` [S, B, H]: predictions [S, B, 2] in
     /// physical units, and the tape.
     pub fn forward(&self, h: Vec<f32>, steps: usize, batch: usize) -> (Vec<f32>, HeadTape) {
         let (hd, zd, rd) = (self.hidden, self.latent, self.width);
         let rows = steps * batch;
         let mut z = vec![0.0f32; rows * zd];
-        gemm(
-            rows,
-            hd,
-            zd,
-            &h,
-            (hd, 1),
-            &self.latent_w,
-            (1, hd),
-            0.0,
-            &mut z,
-        );
+        let latent_t = PackedB::new(hd, zd, &self.latent_w, (1, hd));
+        gemm_packed_in_parts(rows, &h, (hd, 1), &latent_t, 0.0, &mut z);
         add_rows(&mut z, &self.latent_b);
         // The latent part of R's first layer for every state at once.
         let mut a = vec![0.0f32; rows * rd];
-        gemm(
-            rows,
-            zd,
-            rd,
-            &z,
-            (zd, 1),
-            &self.w1,
-            (1, zd + 2),
-            0.0,
-            &mut a,
-        );
+        let w1_latent_t = PackedB::new(zd, rd, &self.w1, (1, zd + 2));
+        gemm_packed_in_parts(rows, &z, (zd, 1), &w1_latent_t, 0.0, &mut a);
         add_rows(&mut a, &self.b1);
+        let (wy0, wy1) = self.feedback_columns();
         let mut r = vec![0.0f32; rows * rd];
         let mut y = vec![0.0f32; rows * 2];
         let mut tanh_u1 = vec![0.0f32; if self.polar { rows } else { 0 }];
@@ -116,8 +107,8 @@ impl HeadWeights {
                 if self.feedback && s > 0 {
                     let prev = (row - batch) * 2;
                     let (y0, y1) = (y[prev], y[prev + 1]);
-                    for (j, v) in pre.iter_mut().enumerate() {
-                        *v += y0 * self.w1[j * (zd + 2) + zd] + y1 * self.w1[j * (zd + 2) + zd + 1];
+                    for ((v, w0), w1) in pre.iter_mut().zip(&wy0).zip(&wy1) {
+                        *v += y0 * w0 + y1 * w1;
                     }
                 }
                 let act = &mut r[row * rd..(row + 1) * rd];
@@ -178,6 +169,9 @@ impl HeadWeights {
         let rows = steps * batch;
         let mut d_a = vec![0.0f32; rows * rd];
         let mut w1 = vec![0.0f32; rd * (zd + 2)];
+        let (wy0, wy1) = self.feedback_columns();
+        // The gradients of W1's feedback columns, summed contiguously and placed at the end.
+        let (mut d_wy0, mut d_wy1) = (vec![0.0f32; rd], vec![0.0f32; rd]);
         let mut w2 = vec![0.0f32; 2 * rd];
         let mut b2 = vec![0.0f32; 2];
         // dL/d(units) reaching step s from step s + 1 through the feedback.
@@ -211,10 +205,10 @@ impl HeadWeights {
                     let prev = (row - batch) * 2;
                     let (y0, y1) = (tape.y[prev], tape.y[prev + 1]);
                     for j in 0..rd {
-                        w1[j * (zd + 2) + zd] += da[j] * y0;
-                        w1[j * (zd + 2) + zd + 1] += da[j] * y1;
-                        next[0] += da[j] * self.w1[j * (zd + 2) + zd];
-                        next[1] += da[j] * self.w1[j * (zd + 2) + zd + 1];
+                        d_wy0[j] += da[j] * y0;
+                        d_wy1[j] += da[j] * y1;
+                        next[0] += da[j] * wy0[j];
+                        next[1] += da[j] * wy1[j];
                     }
                 }
                 carried[q * 2] = next[0];
@@ -223,7 +217,7 @@ impl HeadWeights {
         }
         // The latent columns of W1 and everything before R, over all states at once.
         let mut d_wz = vec![0.0f32; rd * zd];
-        gemm(
+        gemm_in_parts(
             rd,
             rows,
             zd,
@@ -235,26 +229,20 @@ impl HeadWeights {
             &mut d_wz,
         );
         for j in 0..rd {
-            w1[j * (zd + 2)..j * (zd + 2) + zd].copy_from_slice(&d_wz[j * zd..(j + 1) * zd]);
+            let row = &mut w1[j * (zd + 2)..(j + 1) * (zd + 2)];
+            row[..zd].copy_from_slice(&d_wz[j * zd..(j + 1) * zd]);
+            row[zd] = d_wy0[j];
+            row[zd + 1] = d_wy1[j];
         }
         let b1 = column_sums(&d_a, rd);
         let mut d_z = vec![0.0f32; rows * zd];
-        gemm(
-            rows,
-            rd,
-            zd,
-            &d_a,
-            (rd, 1),
-            &self.w1,
-            (zd + 2, 1),
-            0.0,
-            &mut d_z,
-        );
+        let w1_latent = PackedB::new(rd, zd, &self.w1, (zd + 2, 1));
+        gemm_packed_in_parts(rows, &d_a, (rd, 1), &w1_latent, 0.0, &mut d_z);
         if let Some(extra) = d_latent {
             d_z.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
         }
         let mut latent_w = vec![0.0f32; zd * hd];
-        gemm(
+        gemm_in_parts(
             zd,
             rows,
             hd,
@@ -267,17 +255,8 @@ impl HeadWeights {
         );
         let latent_b = column_sums(&d_z, zd);
         let mut d_h = vec![0.0f32; rows * hd];
-        gemm(
-            rows,
-            zd,
-            hd,
-            &d_z,
-            (zd, 1),
-            &self.latent_w,
-            (hd, 1),
-            0.0,
-            &mut d_h,
-        );
+        let latent = PackedB::new(zd, hd, &self.latent_w, (hd, 1));
+        gemm_packed_in_parts(rows, &d_z, (zd, 1), &latent, 0.0, &mut d_h);
         (
             d_h,
             HeadGrads {

@@ -12,7 +12,7 @@
 //! Layouts are row major and time major: sequences [S, B, F], weights as PyTorch stores them
 //! ([4H, F], gates i, f, g, o).
 
-use crate::host_gemm::{gemm, multiversioned};
+use crate::host_gemm::{gemm, gemm_packed, multiversioned, PackedB};
 use crate::host_parts;
 
 /// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
@@ -150,16 +150,15 @@ multiversioned! {
 pub struct LayerWeights {
     pub input: usize,
     pub hidden: usize,
-    /// [4H, input]
-    w_ih: Vec<f32>,
-    /// [4H, H]
-    w_hh: Vec<f32>,
     /// b_ih + b_hh, [4H]
     bias: Vec<f32>,
-    /// W_ih^T [input, 4H] and W_hh^T [H, 4H]: the forward products read B by rows. Laid out
-    /// once here, not per batch part and call.
-    w_ih_t: Vec<f32>,
-    w_hh_t: Vec<f32>,
+    /// The weights as every product of a step reads them, packed once here rather than per batch
+    /// part and call (the recurrence reads W_hh^T at every step): W_ih^T [input, 4H] and
+    /// W_hh^T [H, 4H] forward, W_ih [4H, input] and W_hh [4H, H] backward.
+    w_ih_t: PackedB,
+    w_hh_t: PackedB,
+    w_ih: PackedB,
+    w_hh: PackedB,
 }
 
 /// What the backward pass needs of one layer's forward pass.
@@ -196,10 +195,10 @@ impl LayerWeights {
         LayerWeights {
             input,
             hidden,
-            w_ih_t: transpose(&w_ih, g_dim, input),
-            w_hh_t: transpose(&w_hh, g_dim, hidden),
-            w_ih,
-            w_hh,
+            w_ih_t: PackedB::new(input, g_dim, &w_ih, (1, input)),
+            w_hh_t: PackedB::new(hidden, g_dim, &w_hh, (1, hidden)),
+            w_ih: PackedB::new(g_dim, input, &w_ih, (input, 1)),
+            w_hh: PackedB::new(g_dim, hidden, &w_hh, (hidden, 1)),
             bias,
         }
     }
@@ -209,22 +208,10 @@ impl LayerWeights {
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         let rows = steps * batch;
         assert_eq!(x.len(), rows * self.input);
-        let mut gates = vec![0.0f32; rows * g_dim];
-        for row in gates.chunks_exact_mut(g_dim) {
-            row.copy_from_slice(&self.bias);
-        }
+        // Each row starts at the bias (copied, not zeroed first).
+        let mut gates = self.bias.repeat(rows);
         // All steps' input projections at once: X [S*B, in] * W_ih^T.
-        gemm(
-            rows,
-            self.input,
-            g_dim,
-            &x,
-            (self.input, 1),
-            &self.w_ih_t,
-            (g_dim, 1),
-            1.0,
-            &mut gates,
-        );
+        gemm_packed(rows, &x, (self.input, 1), &self.w_ih_t, 1.0, &mut gates);
         let mut c = vec![0.0f32; rows * h_dim];
         let mut tanh_cell = vec![0.0f32; rows * h_dim];
         let mut h = vec![0.0f32; rows * h_dim];
@@ -233,14 +220,11 @@ impl LayerWeights {
             let (g_at, s_at) = (t * batch * g_dim, t * span);
             let step_gates = &mut gates[g_at..g_at + batch * g_dim];
             if t > 0 {
-                gemm(
+                gemm_packed(
                     batch,
-                    h_dim,
-                    g_dim,
                     &h[s_at - span..s_at],
                     (h_dim, 1),
                     &self.w_hh_t,
-                    (g_dim, 1),
                     1.0,
                     step_gates,
                 );
@@ -285,14 +269,11 @@ impl LayerWeights {
             for row in block.chunks_exact_mut(g_dim) {
                 row.copy_from_slice(&self.bias);
             }
-            gemm(
+            gemm_packed(
                 count * batch,
-                self.input,
-                g_dim,
                 &x[t0 * batch * self.input..(t0 + count) * batch * self.input],
                 (self.input, 1),
                 &self.w_ih_t,
-                (g_dim, 1),
                 1.0,
                 block,
             );
@@ -300,14 +281,11 @@ impl LayerWeights {
                 let t = t0 + q;
                 let (done, now) = h.split_at_mut(t * span);
                 if t > 0 {
-                    gemm(
+                    gemm_packed(
                         batch,
-                        h_dim,
-                        g_dim,
                         &done[(t - 1) * span..],
                         (h_dim, 1),
                         &self.w_hh_t,
-                        (g_dim, 1),
                         1.0,
                         step_gates,
                     );
@@ -351,14 +329,11 @@ impl LayerWeights {
             );
             if t > 0 {
                 // dh_{t-1} = dGates_t * W_hh.
-                gemm(
+                gemm_packed(
                     batch,
-                    g_dim,
-                    h_dim,
                     &d_gates[g_at..g_at + batch * g_dim],
                     (g_dim, 1),
                     &self.w_hh,
-                    (h_dim, 1),
                     0.0,
                     &mut dh_next,
                 );
@@ -400,30 +375,9 @@ impl LayerWeights {
             }
         }
         let mut dx = vec![0.0f32; rows * self.input];
-        gemm(
-            rows,
-            g_dim,
-            self.input,
-            &d_gates,
-            (g_dim, 1),
-            &self.w_ih,
-            (self.input, 1),
-            0.0,
-            &mut dx,
-        );
+        gemm_packed(rows, &d_gates, (g_dim, 1), &self.w_ih, 0.0, &mut dx);
         (dx, LayerGrads { w_ih, w_hh, bias })
     }
-}
-
-/// A row-major [rows, cols] matrix as [cols, rows].
-fn transpose(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; values.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[c * rows + r] = values[r * cols + c];
-        }
-    }
-    out
 }
 
 /// [B, S, F] <-> [S, B, F].

@@ -4,7 +4,7 @@
 //! the same bits.
 use std::arch::x86_64::*;
 
-use super::KC;
+use super::{Operand, KC};
 
 /// Rows of C per kernel call: 6 rows of 2 vectors are 12 accumulators, which leaves 2 of the 16
 /// ymm registers for a row of B and one for the broadcast element of A.
@@ -32,13 +32,14 @@ pub unsafe fn gemm(
     a: *const f32,
     rsa: usize,
     csa: usize,
-    b: *const f32,
-    rsb: usize,
+    b: Operand,
     c: *mut f32,
     accumulate: bool,
 ) {
     let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let pack = rsb >= PACK_MIN_ROW_STRIDE && m >= PACK_MIN_ROWS;
+    // B in place with rows far apart, over enough rows of A to pay for copying its blocks.
+    let pack =
+        matches!(b, Operand::Rows { rsb, .. } if rsb >= PACK_MIN_ROW_STRIDE) && m >= PACK_MIN_ROWS;
     // Only a product that packs pays for the panel (16 KiB, zeroed).
     let mut panel = if pack {
         vec![0.0f32; KC * NR]
@@ -55,7 +56,7 @@ pub unsafe fn gemm(
             let vectors = cols.div_ceil(8);
             let rest = cols % 8;
             let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rest as i32), lane_index);
-            let block = b.wrapping_add(k0 * rsb + n0);
+            let (block, rsb) = b.block(k0, kc, n0, n, NR);
             let (block, block_rsb) = if pack {
                 for p in 0..kc {
                     std::ptr::copy_nonoverlapping(

@@ -1,7 +1,7 @@
 //! The AVX-512 kernel: 6 x 64 blocks of C in 24 zmm accumulators.
 use std::arch::x86_64::*;
 
-use super::KC;
+use super::{Operand, KC};
 
 /// Rows of C per kernel call; with 4 vectors of 16 columns that is 24 accumulators, which
 /// leaves registers for the 4 rows of B (A is broadcast straight from memory).
@@ -20,8 +20,7 @@ pub unsafe fn gemm(
     a: *const f32,
     rsa: usize,
     csa: usize,
-    b: *const f32,
-    rsb: usize,
+    b: Operand,
     c: *mut f32,
     accumulate: bool,
 ) {
@@ -39,6 +38,7 @@ pub unsafe fn gemm(
             } else {
                 (1u16 << rest) - 1
             };
+            let (block, rsb) = b.block(k0, kc, n0, n, NR);
             let mut m0 = 0;
             while m0 < m {
                 let rows = MR.min(m - m0);
@@ -47,7 +47,7 @@ pub unsafe fn gemm(
                     a: a.wrapping_add(m0 * rsa + k0 * csa),
                     rsa,
                     csa,
-                    b: b.wrapping_add(k0 * rsb + n0),
+                    b: block,
                     rsb,
                     c: c.wrapping_add(m0 * n + n0),
                     ldc: n,

@@ -75,7 +75,8 @@ impl Stage for Predict {
         // 3: host g_loc instead of burn's conv1d, AVX-512 products (other bits).
         // 4: the Polar head is integrated along the IMU's course; initial conditions recorded.
         // 5: RoNIN's heading estimate (the fused heading) as `dphi_rad`.
-        5
+        // 6: the tracker's regressor on the own kernels instead of matrixmultiply (other bits).
+        6
     }
     fn doc(&self) -> &'static str {
         "Runs a trained model (train-tracker or train-ronin) on a segmentation's test split and writes per-sample world-frame displacements for `evaluate`."
