@@ -447,7 +447,11 @@ fn in_row_parts(
     c[..m * n]
         .par_chunks_mut(size * n)
         .enumerate()
-        .for_each(|(i, rows)| product(rows.len() / n, &a[i * size * rsa..], rows));
+        // With k = 0, A may be empty: every range then reads nothing of it.
+        .for_each(|(i, rows)| {
+            let a = a.get(i * size * rsa..).unwrap_or(&[]);
+            product(rows.len() / n, a, rows)
+        });
 }
 
 /// [`gemm`] with C's rows shared out over rayon's pool, for the products outside the batch
@@ -742,6 +746,18 @@ mod tests {
                 }
             }
         }
+        // No terms to sum (k = 0, A empty): C is cleared with beta 0, kept with beta 1.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut c = vec![1.0f32; 7 * 9];
+            gemm_in_parts(7, 0, 9, &[], (1, 7), &[], (9, 1), 1.0, &mut c);
+            assert!(c.iter().all(|&v| v == 1.0));
+            gemm_in_parts(7, 0, 9, &[], (1, 7), &[], (9, 1), 0.0, &mut c);
+            assert!(c.iter().all(|&v| v == 0.0));
+        });
     }
 
     #[test]
