@@ -1,8 +1,10 @@
 //! The model benchmark behind `xslider bench model`: training steps (forward, backward, Adam) at
 //! one batch size and inference at another, on random data of the canonical shape, timed like
 //! `tests/benches/python/bench_model.py` (warm-ups, then the median of timed calls) so that
-//! the two can be compared as a ratio on one machine (docs/benchmarks.md).
+//! the two can be compared as a ratio on one machine (docs/benchmarks.md). Each case also says
+//! how long a call spent in each phase of the CPU's host path ([`crate::phases`]).
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use burn::tensor::{Device, Distribution, Tensor};
@@ -10,6 +12,7 @@ use serde::Serialize;
 
 use crate::adam::Adam;
 use crate::config::TrackerConfig;
+use crate::phases;
 use crate::tracker::Tracker;
 use crate::train::SequenceModel;
 
@@ -49,6 +52,9 @@ pub struct CaseResult {
     pub seq_per_s: f64,
     pub first_value: f64,
     pub last_value: f64,
+    /// Milliseconds a timed call spent in each phase of the host path that ran
+    /// ([`crate::phases`]), by phase name; empty on other devices.
+    pub phases_ms: BTreeMap<&'static str, f64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -57,9 +63,10 @@ pub struct BenchReport {
     pub samples_per_sequence: usize,
     pub train: CaseResult,
     /// An adapted step (the paper's OT alignment with its defaults): a source batch as `train`'s
-    /// and a target batch of the same size, on the host path.
+    /// and a target batch of `target_batch_share` times its sequences, on the host path.
     pub adapt: CaseResult,
-    /// `adapt.median_s / train.median_s`: an adapted step runs two batches, so 2 is the floor.
+    /// `adapt.median_s / train.median_s`: the target batch adds its share of the encoder's work
+    /// before any transport.
     pub adapt_over_train: f64,
     /// An adapted step with CIDA's discriminator (its defaults), on the tracker that also takes
     /// the domain index (one more input channel).
@@ -84,11 +91,18 @@ fn case(
     }
     let mut times = Vec::with_capacity(options.iters);
     let mut last = first;
+    // What the warm-up calls (and anything before them) spent is not this case's.
+    phases::take();
     for _ in 0..options.iters.max(1) {
         let start = Instant::now();
         last = step();
         times.push(start.elapsed().as_secs_f64());
     }
+    let phases_ms = phases::take()
+        .into_iter()
+        .filter(|&(_, _, calls)| calls > 0)
+        .map(|(phase, seconds, _)| (phase.name(), seconds * 1e3 / times.len() as f64))
+        .collect();
     let mut sorted = times.clone();
     sorted.sort_by(|a, b| a.total_cmp(b));
     let median = sorted[sorted.len() / 2];
@@ -101,6 +115,7 @@ fn case(
         seq_per_s: batch as f64 / median,
         first_value: first,
         last_value: last,
+        phases_ms,
     }
 }
 

@@ -27,6 +27,7 @@ pub mod host_lstm;
 mod host_parts;
 pub mod lstm;
 pub mod params;
+pub mod phases;
 pub mod rng;
 pub mod ronin;
 pub mod sinkhorn;

@@ -23,6 +23,7 @@ use crate::host_lstm::{stack_backward, stack_forward, stack_states, LayerWeights
 use crate::lstm::Lstm;
 use crate::params::tensor_to_vec;
 use crate::params::{Init, Params};
+use crate::phases::{self, Phase};
 use crate::rng::SplitMix64;
 use crate::train::{combine_gradients, step_tensors};
 use crate::LstmPath;
@@ -240,10 +241,14 @@ impl Tracker {
         let w = self.config.window;
         let s = t / w;
         let convs = self.host_convolutions(p);
-        let (summaries, conv_tape) =
-            host_conv::forward(&convs, &tensor_to_vec(x), b * s, w, host_conv::Tape::Keep);
+        let x = tensor_to_vec(x);
+        let (summaries, conv_tape) = phases::time(Phase::ConvForward, || {
+            host_conv::forward(&convs, &x, b * s, w, host_conv::Tape::Keep)
+        });
         let weights = self.lstm.host_layers(p);
-        let (top, lstm_tape) = stack_forward(&weights, &summaries, b, s);
+        let (top, lstm_tape) = phases::time(Phase::LstmForward, || {
+            stack_forward(&weights, &summaries, b, s)
+        });
         (
             top,
             HostTapes {
@@ -263,14 +268,14 @@ impl Tracker {
         let w = self.config.window;
         let s = t / w;
         let convs = self.host_convolutions(p);
-        let (summaries, _) = host_conv::forward(
-            &convs,
-            &tensor_to_vec(x),
-            b * s,
-            w,
-            host_conv::Tape::Discard,
-        );
-        let top = stack_states(&self.lstm.host_layers(p), &summaries, b, s);
+        let x = tensor_to_vec(x);
+        let (summaries, _) = phases::time(Phase::ConvForward, || {
+            host_conv::forward(&convs, &x, b * s, w, host_conv::Tape::Discard)
+        });
+        let layers = self.lstm.host_layers(p);
+        let top = phases::time(Phase::LstmForward, || {
+            stack_states(&layers, &summaries, b, s)
+        });
         (top, b, s)
     }
 
@@ -342,7 +347,8 @@ impl Tracker {
     pub fn forward(&self, p: &Params, x: Tensor<3>) -> Tensor<3> {
         if self.host_lstm && !p.device.is_autodiff() {
             let (top, b, s) = self.host_states(p, x);
-            let (out, _) = self.host_head(p).forward(top, s, b);
+            let head = self.host_head(p);
+            let (out, _) = phases::time(Phase::HeadForward, || head.forward(top, s, b));
             return Tensor::from_data(
                 TensorData::new(swap_batch_and_time(&out, s, b, 2), [b, s, 2]),
                 &p.device,
@@ -433,7 +439,9 @@ impl Tracker {
     pub fn host_pass(&self, p: &Params, x: Tensor<3>) -> HostPass {
         let (top, tapes) = self.host_encoder(p, x);
         let head = self.host_head(p);
-        let (prediction, head_tape) = head.forward(top, tapes.steps, tapes.batch);
+        let (prediction, head_tape) = phases::time(Phase::HeadForward, || {
+            head.forward(top, tapes.steps, tapes.batch)
+        });
         HostPass {
             tapes,
             head,
@@ -451,12 +459,17 @@ impl Tracker {
         d_latent: Option<&[f32]>,
     ) -> Vec<(usize, Vec<f32>)> {
         let tapes = &pass.tapes;
-        let (upstream, head_grads) =
+        let (upstream, head_grads) = phases::time(Phase::HeadBackward, || {
             pass.head
-                .backward_with_latent(&pass.head_tape, d_prediction, d_latent);
-        let (d_summaries, lstm_grads) = stack_backward(&tapes.weights, &tapes.lstm_tape, &upstream);
+                .backward_with_latent(&pass.head_tape, d_prediction, d_latent)
+        });
+        let (d_summaries, lstm_grads) = phases::time(Phase::LstmBackward, || {
+            stack_backward(&tapes.weights, &tapes.lstm_tape, &upstream)
+        });
         let mut host = self.lstm.host_grads(lstm_grads);
-        let conv_grads = host_conv::backward(&tapes.convs, &tapes.conv_tape, &d_summaries);
+        let conv_grads = phases::time(Phase::ConvBackward, || {
+            host_conv::backward(&tapes.convs, &tapes.conv_tape, &d_summaries)
+        });
         for (&(weight, bias), (d_weight, d_bias)) in self.conv.iter().zip(conv_grads) {
             host.push((weight, d_weight));
             host.push((bias, d_bias));

@@ -1163,3 +1163,36 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
         assert_same_gradients(expected.grads, got.grads, &params, 1e-4, what);
     }
 }
+
+/// The model bench says, per case, how long a call spent in each phase of the host path: every
+/// phase for a training step, the forward ones for inference.
+#[test]
+fn the_model_bench_reports_each_cases_phases() {
+    use xslider_models::bench::{run, BenchOptions};
+    let options = BenchOptions {
+        config: tiny(Head::Cartesian),
+        states: 6,
+        train_batch: 4,
+        infer_batch: 3,
+        warmup: 1,
+        iters: 2,
+        ..Default::default()
+    };
+    let report = run(&options, &cpu());
+    let forward = ["conv_forward", "lstm_forward", "head_forward"];
+    let backward = ["head_backward", "lstm_backward", "conv_backward"];
+    for case in [&report.train, &report.adapt, &report.cida] {
+        for phase in forward.iter().chain(&backward) {
+            let ms = case.phases_ms.get(phase).copied();
+            assert!(
+                ms.is_some_and(|ms| ms > 0.0),
+                "{} {phase}: {ms:?}",
+                case.case
+            );
+        }
+    }
+    for phase in forward {
+        let ms = report.infer.phases_ms.get(phase).copied();
+        assert!(ms.is_some_and(|ms| ms > 0.0), "infer {phase}: {ms:?}");
+    }
+}
