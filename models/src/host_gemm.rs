@@ -439,19 +439,8 @@ fn in_row_parts(
     c: &mut [f32],
     product: impl Fn(usize, &[f32], &mut [f32]) + Sync,
 ) {
-    use rayon::prelude::*;
-    if m == 0 || n == 0 {
-        return;
-    }
-    let size = m.div_ceil(rayon::current_num_threads().max(1));
-    c[..m * n]
-        .par_chunks_mut(size * n)
-        .enumerate()
-        // With k = 0, A may be empty: every range then reads nothing of it.
-        .for_each(|(i, rows)| {
-            let a = a.get(i * size * rsa..).unwrap_or(&[]);
-            product(rows.len() / n, a, rows)
-        });
+    let rows = m.div_ceil(rayon::current_num_threads().max(1));
+    crate::host_parts::product_by_row_blocks((m, n), rows, (a, rsa), c, product);
 }
 
 /// [`gemm`] with C's rows shared out over rayon's pool, for the products outside the batch

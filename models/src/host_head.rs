@@ -236,8 +236,17 @@ impl HeadWeights {
         }
         let b1 = column_sums(&d_a, rd);
         let mut d_z = vec![0.0f32; rows * zd];
-        let w1_latent = PackedB::new(rd, zd, &self.w1, (zd + 2, 1));
-        gemm_packed_in_parts(rows, &d_a, (rd, 1), &w1_latent, 0.0, &mut d_z);
+        gemm_in_parts(
+            rows,
+            rd,
+            zd,
+            &d_a,
+            (rd, 1),
+            &self.w1,
+            (zd + 2, 1),
+            0.0,
+            &mut d_z,
+        );
         if let Some(extra) = d_latent {
             d_z.iter_mut().zip(extra).for_each(|(d, e)| *d += e);
         }
@@ -255,8 +264,17 @@ impl HeadWeights {
         );
         let latent_b = column_sums(&d_z, zd);
         let mut d_h = vec![0.0f32; rows * hd];
-        let latent = PackedB::new(zd, hd, &self.latent_w, (hd, 1));
-        gemm_packed_in_parts(rows, &d_z, (zd, 1), &latent, 0.0, &mut d_h);
+        gemm_in_parts(
+            rows,
+            zd,
+            hd,
+            &d_z,
+            (zd, 1),
+            &self.latent_w,
+            (hd, 1),
+            0.0,
+            &mut d_h,
+        );
         (
             d_h,
             HeadGrads {

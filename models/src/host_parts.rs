@@ -20,3 +20,27 @@ pub fn split(n: usize, count: usize) -> Vec<Range<usize>> {
 pub fn run<T: Send>(parts: usize, work: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
     (0..parts).into_par_iter().map(work).collect()
 }
+
+/// A product C (`m` rows of `n`) = A B computed in blocks of `block_rows` rows of C side by side:
+/// `product(rows, A from the block's first row, the block's rows of C)`, A's rows `rsa` apart.
+/// The rows of C are independent, so the blocks give the bits of one call whatever their size.
+pub fn product_by_row_blocks<T: Send + Sync>(
+    (m, n): (usize, usize),
+    block_rows: usize,
+    (a, rsa): (&[T], usize),
+    c: &mut [T],
+    product: impl Fn(usize, &[T], &mut [T]) + Sync,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let block_rows = block_rows.max(1);
+    c[..m * n]
+        .par_chunks_mut(block_rows * n)
+        .enumerate()
+        // With k = 0, A may be empty: every block then reads nothing of it.
+        .for_each(|(i, rows)| {
+            let a = a.get(i * block_rows * rsa..).unwrap_or(&[]);
+            product(rows.len() / n, a, rows)
+        });
+}

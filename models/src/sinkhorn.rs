@@ -242,22 +242,13 @@ fn parallel_product<C: CostScalar>(
     b_strides: (usize, usize),
 ) -> Vec<C> {
     let mut out = vec![C::from_f64(0.0); m * n];
-    out.par_chunks_mut(PRODUCT_ROWS * n.max(1))
-        .enumerate()
-        .for_each(|(part, block)| {
-            let first = part * PRODUCT_ROWS;
-            let rows = block.len() / n.max(1);
-            C::product(
-                rows,
-                k,
-                n,
-                &a[first * rsa..],
-                (rsa, csa),
-                b,
-                b_strides,
-                block,
-            );
-        });
+    crate::host_parts::product_by_row_blocks(
+        (m, n),
+        PRODUCT_ROWS,
+        (a, rsa),
+        &mut out,
+        |rows, a, block| C::product(rows, k, n, a, (rsa, csa), b, b_strides, block),
+    );
     out
 }
 
