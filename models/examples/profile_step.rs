@@ -46,12 +46,12 @@ fn main() {
         let (summaries, tape) = host_conv::forward(&convs, &x, n, w, host_conv::Tape::Keep);
         let t1 = Instant::now();
         let seq = xslider_models::host_lstm::swap_batch_and_time(&summaries, b, s, 64);
-        let tape1 = l1.forward(seq, s, b);
-        let tape2 = l2.forward(tape1.h.clone(), s, b);
+        let tape1 = l1.forward(&seq, s, b);
+        let tape2 = l2.forward(&tape1.h, s, b);
         let t2 = Instant::now();
         let dh = vec![0.01f32; s * b * 128];
-        let (dx2, _) = l2.backward(&tape2, &dh);
-        let (dx1, _) = l1.backward(&tape1, &dx2);
+        let (dx2, _) = l2.backward(&tape2, &tape1.h, &dh);
+        let (dx1, _) = l1.backward(&tape1, &seq, &dx2);
         let t3 = Instant::now();
         let _ = host_conv::backward(&convs, &tape, &dx1);
         let t4 = Instant::now();

@@ -223,11 +223,16 @@ fn forward_part(
     let widths: Vec<usize> = std::iter::once(c)
         .chain(layers.iter().map(|l| l.output))
         .collect();
-    // With `keep`, every layer's activations for all windows (the tape); without, one block's.
-    let windows = if keep { n } else { BLOCK.min(n) };
+    // With `keep`, every layer's activations for all windows (the tape), each block's zeroed
+    // as it is reached: cleared all at once, the tape (6.6 MB a layer for 16 sequences) went
+    // through memory twice, the clearing's lines gone from cache before the products wrote
+    // them. Without `keep`, one block's, reused.
     let mut activations: Vec<Vec<f32>> = widths
         .iter()
-        .map(|&ch| vec![0.0f32; windows * span * ch])
+        .map(|&ch| match keep {
+            true => Vec::with_capacity(n * span * ch),
+            false => vec![0.0f32; BLOCK.min(n) * span * ch],
+        })
         .collect();
     let last = *widths.last().expect("at least the input");
     let mut mean = vec![0.0f32; n * last];
@@ -236,6 +241,11 @@ fn forward_part(
         let count = BLOCK.min(n - start);
         let at = if keep { start } else { 0 };
         let block = |ch: usize| at * span * ch..(at + count) * span * ch;
+        if keep {
+            for (values, &ch) in activations.iter_mut().zip(&widths) {
+                values.resize(block(ch).end, 0.0);
+            }
+        }
         // The input's valid rows; its padding rows are zero and never written.
         let input = &mut activations[0][block(c)];
         for q in 0..count {

@@ -145,6 +145,10 @@ multiversioned! {
     }
 }
 
+/// Steps whose input projection runs ahead of the recurrence, as one product: their gates (256
+/// KiB for 16 rows of 512) stay in cache until the steps read them.
+const PROJECTION_STEPS: usize = 8;
+
 /// One layer's weights on the host.
 #[derive(Clone, Debug)]
 pub struct LayerWeights {
@@ -161,12 +165,11 @@ pub struct LayerWeights {
     w_hh: PackedB,
 }
 
-/// What the backward pass needs of one layer's forward pass.
+/// What the backward pass needs of one layer's forward pass, besides its input (the layer
+/// below's states, which that layer's tape holds: not copied).
 pub struct LayerTape {
     steps: usize,
     batch: usize,
-    /// [S, B, input]
-    x: Vec<f32>,
     /// Gate activations i, f, g, o: [S, B, 4H]
     gates: Vec<f32>,
     /// Cell states and their tanh: [S, B, H]
@@ -203,47 +206,66 @@ impl LayerWeights {
         }
     }
 
-    /// Runs the layer over `x` [S, B, input] from zero states.
-    pub fn forward(&self, x: Vec<f32>, steps: usize, batch: usize) -> LayerTape {
+    /// Runs the layer over `x` [S, B, input] from zero states. The input projection runs a few
+    /// steps ahead of the recurrence, so that the gates a step reads and writes are still in
+    /// cache (all steps' projection at once left the start of its 3.2 MB behind in memory),
+    /// and the states grow a step at a time (the same values: every row of a product sums its
+    /// terms alike however many rows share the call).
+    pub fn forward(&self, x: &[f32], steps: usize, batch: usize) -> LayerTape {
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         let rows = steps * batch;
         assert_eq!(x.len(), rows * self.input);
-        // Each row starts at the bias (copied, not zeroed first).
-        let mut gates = self.bias.repeat(rows);
-        // All steps' input projections at once: X [S*B, in] * W_ih^T.
-        gemm_packed(rows, &x, (self.input, 1), &self.w_ih_t, 1.0, &mut gates);
-        let mut c = vec![0.0f32; rows * h_dim];
-        let mut tanh_cell = vec![0.0f32; rows * h_dim];
-        let mut h = vec![0.0f32; rows * h_dim];
-        let span = batch * h_dim;
-        for t in 0..steps {
-            let (g_at, s_at) = (t * batch * g_dim, t * span);
-            let step_gates = &mut gates[g_at..g_at + batch * g_dim];
-            if t > 0 {
-                gemm_packed(
-                    batch,
-                    &h[s_at - span..s_at],
-                    (h_dim, 1),
-                    &self.w_hh_t,
-                    1.0,
+        let mut gates = Vec::with_capacity(rows * g_dim);
+        let mut c = Vec::with_capacity(rows * h_dim);
+        let mut tanh_cell = Vec::with_capacity(rows * h_dim);
+        let mut h = Vec::with_capacity(rows * h_dim);
+        let (span, gate_span) = (batch * h_dim, batch * g_dim);
+        for t0 in (0..steps).step_by(PROJECTION_STEPS) {
+            let count = PROJECTION_STEPS.min(steps - t0);
+            let from = gates.len();
+            // Each row starts at the bias (copied, not zeroed first), then X * W_ih^T.
+            for _ in 0..count * batch {
+                gates.extend_from_slice(&self.bias);
+            }
+            gemm_packed(
+                count * batch,
+                &x[t0 * batch * self.input..(t0 + count) * batch * self.input],
+                (self.input, 1),
+                &self.w_ih_t,
+                1.0,
+                &mut gates[from..],
+            );
+            for t in t0..t0 + count {
+                let (g_at, s_at) = (t * gate_span, t * span);
+                let step_gates = &mut gates[g_at..g_at + gate_span];
+                if t > 0 {
+                    gemm_packed(
+                        batch,
+                        &h[s_at - span..s_at],
+                        (h_dim, 1),
+                        &self.w_hh_t,
+                        1.0,
+                        step_gates,
+                    );
+                }
+                for states in [&mut c, &mut tanh_cell, &mut h] {
+                    states.resize(s_at + span, 0.0);
+                }
+                let (before, now) = c.split_at_mut(s_at);
+                let previous = (t > 0).then(|| &before[s_at - span..]);
+                cell_step(
                     step_gates,
+                    previous,
+                    now,
+                    &mut tanh_cell[s_at..],
+                    &mut h[s_at..],
+                    h_dim,
                 );
             }
-            let (before, now) = c.split_at_mut(s_at);
-            let previous = (t > 0).then(|| &before[s_at - span..]);
-            cell_step(
-                step_gates,
-                previous,
-                &mut now[..span],
-                &mut tanh_cell[s_at..s_at + span],
-                &mut h[s_at..s_at + span],
-                h_dim,
-            );
         }
         LayerTape {
             steps,
             batch,
-            x,
             gates,
             c,
             tanh_cell,
@@ -253,18 +275,18 @@ impl LayerWeights {
 
     /// The hidden states [S, B, H] for `x` [S, B, input], keeping nothing for a backward pass
     /// (inference): the input projection runs a few steps at a time into buffers that stay in
-    /// cache, and the cell state rolls over two rows of buffers.
+    /// cache, the cell state rolls over two rows of buffers, and the states grow a step at a
+    /// time.
     pub fn states(&self, x: &[f32], steps: usize, batch: usize) -> Vec<f32> {
-        const STEPS: usize = 8;
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         assert_eq!(x.len(), steps * batch * self.input);
         let span = batch * h_dim;
-        let mut h = vec![0.0f32; steps * span];
-        let mut gates = vec![0.0f32; STEPS.min(steps) * batch * g_dim];
+        let mut h = Vec::with_capacity(steps * span);
+        let mut gates = vec![0.0f32; PROJECTION_STEPS.min(steps) * batch * g_dim];
         let (mut c, mut c_next) = (vec![0.0f32; span], vec![0.0f32; span]);
         let mut tanh_cell = vec![0.0f32; span];
-        for t0 in (0..steps).step_by(STEPS) {
-            let count = STEPS.min(steps - t0);
+        for t0 in (0..steps).step_by(PROJECTION_STEPS) {
+            let count = PROJECTION_STEPS.min(steps - t0);
             let block = &mut gates[..count * batch * g_dim];
             for row in block.chunks_exact_mut(g_dim) {
                 row.copy_from_slice(&self.bias);
@@ -279,6 +301,7 @@ impl LayerWeights {
             );
             for (q, step_gates) in block.chunks_exact_mut(batch * g_dim).enumerate() {
                 let t = t0 + q;
+                h.resize((t + 1) * span, 0.0);
                 let (done, now) = h.split_at_mut(t * span);
                 if t > 0 {
                     gemm_packed(
@@ -304,13 +327,14 @@ impl LayerWeights {
         h
     }
 
-    /// Given dL/dh for every step ([S, B, H]), returns dL/dx ([S, B, input]) and the parameter
-    /// gradients.
-    pub fn backward(&self, tape: &LayerTape, dh: &[f32]) -> (Vec<f32>, LayerGrads) {
+    /// Given the forward pass's input `x` and dL/dh for every step ([S, B, H]), returns dL/dx
+    /// ([S, B, input]) and the parameter gradients.
+    pub fn backward(&self, tape: &LayerTape, x: &[f32], dh: &[f32]) -> (Vec<f32>, LayerGrads) {
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         let (steps, batch) = (tape.steps, tape.batch);
         let rows = steps * batch;
         assert_eq!(dh.len(), rows * h_dim);
+        assert_eq!(x.len(), rows * self.input);
         let mut d_gates = vec![0.0f32; rows * g_dim];
         let mut dh_next = vec![0.0f32; batch * h_dim];
         let mut dc_next = vec![0.0f32; batch * h_dim];
@@ -347,7 +371,7 @@ impl LayerWeights {
             self.input,
             &d_gates,
             (1, g_dim),
-            &tape.x,
+            x,
             (self.input, 1),
             0.0,
             &mut w_ih,
@@ -406,8 +430,8 @@ pub struct StackTape {
     hidden: usize,
     input: usize,
     ranges: Vec<std::ops::Range<usize>>,
-    /// Per batch part, per layer.
-    parts: Vec<Vec<LayerTape>>,
+    /// Per batch part: its input [S, part, F] and each layer's tape.
+    parts: Vec<(Vec<f32>, Vec<LayerTape>)>,
 }
 
 pub const BATCH_PARTS: usize = 2;
@@ -426,20 +450,20 @@ pub fn stack_forward(
     let f = layers[0].input;
     let h = layers.last().expect("at least one layer").hidden;
     let ranges = batch_parts(batch);
-    let parts: Vec<Vec<LayerTape>> = host_parts::run(ranges.len(), |i| {
+    let parts: Vec<(Vec<f32>, Vec<LayerTape>)> = host_parts::run(ranges.len(), |i| {
         let r = &ranges[i];
         let rows = &input[r.start * steps * f..r.end * steps * f];
-        let mut x = swap_batch_and_time(rows, r.len(), steps, f);
-        let mut tapes = Vec::new();
+        let x = swap_batch_and_time(rows, r.len(), steps, f);
+        let mut tapes: Vec<LayerTape> = Vec::new();
         for layer in layers {
-            let tape = layer.forward(x, steps, r.len());
-            x = tape.h.clone();
+            let below = tapes.last().map_or(&x[..], |t| &t.h[..]);
+            let tape = layer.forward(below, steps, r.len());
             tapes.push(tape);
         }
-        tapes
+        (x, tapes)
     });
     let mut top = vec![0.0f32; steps * batch * h];
-    for (r, tapes) in ranges.iter().zip(&parts) {
+    for (r, (_, tapes)) in ranges.iter().zip(&parts) {
         let part = &tapes.last().expect("at least one layer").h;
         for k in 0..steps {
             let from = k * r.len() * h;
@@ -498,7 +522,7 @@ pub fn stack_backward(
 ) -> (Vec<f32>, Vec<LayerGrads>) {
     let (b, s, h, f) = (tape.batch, tape.steps, tape.hidden, tape.input);
     let results: Vec<(Vec<f32>, Vec<LayerGrads>)> = host_parts::run(tape.ranges.len(), |i| {
-        let (r, part) = (&tape.ranges[i], &tape.parts[i]);
+        let (r, (x, part)) = (&tape.ranges[i], &tape.parts[i]);
         let mut d = vec![0.0f32; s * r.len() * h];
         for k in 0..s {
             let from = (k * b + r.start) * h;
@@ -506,8 +530,9 @@ pub fn stack_backward(
                 .copy_from_slice(&upstream[from..from + r.len() * h]);
         }
         let mut grads = Vec::new();
-        for (layer, layer_tape) in layers.iter().zip(part).rev() {
-            let (dx, g) = layer.backward(layer_tape, &d);
+        for (l, (layer, layer_tape)) in layers.iter().zip(part).enumerate().rev() {
+            let below = if l == 0 { &x[..] } else { &part[l - 1].h[..] };
+            let (dx, g) = layer.backward(layer_tape, below, &d);
             grads.push(g);
             d = dx;
         }
@@ -535,4 +560,42 @@ pub fn stack_backward(
         }
     }
     (dx, total)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn random(n: usize, rng: &mut SplitMix64) -> Vec<f32> {
+        (0..n).map(|_| (rng.uniform() * 2.0 - 1.0) as f32).collect()
+    }
+
+    /// Training and inference run the input projection over different numbers of steps at a
+    /// time (and inference never keeps the cell states), yet each row of a product sums its
+    /// terms alike: the states must be the same bits, at steps that are not a multiple of the
+    /// projection's block and widths that are not multiples of a vector.
+    #[test]
+    fn a_layers_training_pass_gives_the_states_of_its_inference_pass_bit_for_bit() {
+        let mut rng = SplitMix64::new(3);
+        for (steps, batch, input, hidden) in [(1, 1, 3, 5), (19, 5, 20, 24), (8, 16, 64, 128)] {
+            let g_dim = 4 * hidden;
+            let layer = LayerWeights::new(
+                hidden,
+                random(g_dim * input, &mut rng),
+                random(g_dim * hidden, &mut rng),
+                random(g_dim, &mut rng),
+            );
+            let x = random(steps * batch * input, &mut rng);
+            let tape = layer.forward(&x, steps, batch);
+            let states = layer.states(&x, steps, batch);
+            assert_eq!(tape.h.len(), steps * batch * hidden);
+            assert!(
+                tape.h.iter().zip(&states).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{steps} steps of {batch} rows: the states differ"
+            );
+            assert_eq!(tape.gates.len(), steps * batch * g_dim);
+            assert_eq!(tape.c.len(), tape.h.len());
+        }
+    }
 }
