@@ -145,9 +145,15 @@ multiversioned! {
     }
 }
 
-/// Steps whose input projection runs ahead of the recurrence, as one product: their gates (256
-/// KiB for 16 rows of 512) stay in cache until the steps read them.
-const PROJECTION_STEPS: usize = 8;
+/// The gates whose input projection runs ahead of the recurrence, as one product, so that they
+/// stay in cache until their steps read them: 8 steps of a training part (16 rows of 512
+/// gates), 1 step of an inference part (128 rows).
+const PROJECTION_BYTES: usize = 256 << 10;
+
+/// How many steps of `batch` rows of `g_dim` gates [`PROJECTION_BYTES`] holds (at least one).
+fn projection_steps(batch: usize, g_dim: usize) -> usize {
+    (PROJECTION_BYTES / (batch * g_dim * 4).max(1)).max(1)
+}
 
 /// One layer's weights on the host.
 #[derive(Clone, Debug)]
@@ -220,8 +226,9 @@ impl LayerWeights {
         let mut tanh_cell = Vec::with_capacity(rows * h_dim);
         let mut h = Vec::with_capacity(rows * h_dim);
         let (span, gate_span) = (batch * h_dim, batch * g_dim);
-        for t0 in (0..steps).step_by(PROJECTION_STEPS) {
-            let count = PROJECTION_STEPS.min(steps - t0);
+        let ahead = projection_steps(batch, g_dim);
+        for t0 in (0..steps).step_by(ahead) {
+            let count = ahead.min(steps - t0);
             let from = gates.len();
             // Each row starts at the bias (copied, not zeroed first), then X * W_ih^T.
             for _ in 0..count * batch {
@@ -282,11 +289,12 @@ impl LayerWeights {
         assert_eq!(x.len(), steps * batch * self.input);
         let span = batch * h_dim;
         let mut h = Vec::with_capacity(steps * span);
-        let mut gates = vec![0.0f32; PROJECTION_STEPS.min(steps) * batch * g_dim];
+        let ahead = projection_steps(batch, g_dim);
+        let mut gates = vec![0.0f32; ahead.min(steps) * batch * g_dim];
         let (mut c, mut c_next) = (vec![0.0f32; span], vec![0.0f32; span]);
         let mut tanh_cell = vec![0.0f32; span];
-        for t0 in (0..steps).step_by(PROJECTION_STEPS) {
-            let count = PROJECTION_STEPS.min(steps - t0);
+        for t0 in (0..steps).step_by(ahead) {
+            let count = ahead.min(steps - t0);
             let block = &mut gates[..count * batch * g_dim];
             for row in block.chunks_exact_mut(g_dim) {
                 row.copy_from_slice(&self.bias);
@@ -571,31 +579,62 @@ mod tests {
         (0..n).map(|_| (rng.uniform() * 2.0 - 1.0) as f32).collect()
     }
 
-    /// Training and inference run the input projection over different numbers of steps at a
-    /// time (and inference never keeps the cell states), yet each row of a product sums its
-    /// terms alike: the states must be the same bits, at steps that are not a multiple of the
-    /// projection's block and widths that are not multiples of a vector.
+    /// The input projection runs ahead of the recurrence by as many steps as fit its buffer,
+    /// fewer for more rows, yet each row of a product sums its terms alike: a row's states must
+    /// be the same bits whether its batch projects 1, 8 or all steps at once, and in the
+    /// training pass (which keeps its tape) and the inference pass (which does not).
     #[test]
-    fn a_layers_training_pass_gives_the_states_of_its_inference_pass_bit_for_bit() {
+    fn a_rows_states_are_the_same_bits_however_many_steps_are_projected_at_once() {
         let mut rng = SplitMix64::new(3);
-        for (steps, batch, input, hidden) in [(1, 1, 3, 5), (19, 5, 20, 24), (8, 16, 64, 128)] {
-            let g_dim = 4 * hidden;
-            let layer = LayerWeights::new(
-                hidden,
-                random(g_dim * input, &mut rng),
-                random(g_dim * hidden, &mut rng),
-                random(g_dim, &mut rng),
-            );
-            let x = random(steps * batch * input, &mut rng);
-            let tape = layer.forward(&x, steps, batch);
-            let states = layer.states(&x, steps, batch);
-            assert_eq!(tape.h.len(), steps * batch * hidden);
+        let (steps, input, hidden) = (19, 20, 128);
+        let g_dim = 4 * hidden;
+        let layer = LayerWeights::new(
+            hidden,
+            random(g_dim * input, &mut rng),
+            random(g_dim * hidden, &mut rng),
+            random(g_dim, &mut rng),
+        );
+        let batch = 130;
+        let x = random(steps * batch * input, &mut rng);
+        // Rows `rows` of every step of x [S, B, F], and of states [S, B, H].
+        let pick = |values: &[f32], width: usize, rows: std::ops::Range<usize>| -> Vec<f32> {
+            (0..steps)
+                .flat_map(|t| {
+                    values[(t * batch + rows.start) * width..(t * batch + rows.end) * width]
+                        .to_vec()
+                })
+                .collect()
+        };
+        let all = layer.forward(&x, steps, batch);
+        assert_eq!(projection_steps(batch, g_dim), 1);
+        let inference = layer.states(&x, steps, batch);
+        assert_eq!(all.h.len(), steps * batch * hidden);
+        assert_eq!(
+            (all.gates.len(), all.c.len()),
+            (all.h.len() * 4, all.h.len())
+        );
+        let same = |a: &[f32], b: &[f32]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
+        };
+        assert!(
+            same(&all.h, &inference),
+            "training and inference states differ"
+        );
+        for rows in [0..16, 57..58, 129..130] {
+            assert!(projection_steps(rows.len(), g_dim) >= 8);
+            let part = layer.forward(&pick(&x, input, rows.clone()), steps, rows.len());
             assert!(
-                tape.h.iter().zip(&states).all(|(a, b)| a.to_bits() == b.to_bits()),
-                "{steps} steps of {batch} rows: the states differ"
+                same(&part.h, &pick(&all.h, hidden, rows.clone())),
+                "rows {rows:?}: states"
             );
-            assert_eq!(tape.gates.len(), steps * batch * g_dim);
-            assert_eq!(tape.c.len(), tape.h.len());
+            assert!(
+                same(&part.c, &pick(&all.c, hidden, rows.clone())),
+                "rows {rows:?}: cells"
+            );
+            assert!(
+                same(&part.gates, &pick(&all.gates, g_dim, rows.clone())),
+                "rows {rows:?}: gates"
+            );
         }
     }
 }
