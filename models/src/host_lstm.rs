@@ -2,8 +2,8 @@
 //!
 //! Why: on burn's CPU backend the LSTM built from tensor operations spends its time in per-op
 //! allocation and autodiff bookkeeping (about 15 small operations per step and layer), not in
-//! arithmetic. Here a layer is one matrix product for the input projection of all steps, one
-//! small product per step for the recurrence, the gate arithmetic in one loop, and in the
+//! arithmetic. Here a layer is one matrix product for the input projection of a few steps at a
+//! time, one small product per step for the recurrence, the gate arithmetic in one loop, and in the
 //! backward pass one product per step plus three products over all steps for the weight and
 //! input gradients. The training loop uses it through [`crate::tracker::Tracker`]'s two-phase
 //! step; the tensor version (`lstm.rs`) stays the reference (they are tested equal) and the
