@@ -26,8 +26,9 @@ fn parquet_error(path: &Path) -> impl Fn(String) -> StoreError + '_ {
     }
 }
 
-/// Writes batches to one Parquet file. The writer settings are fixed so that the same table
-/// always gives the same bytes, which is what lets an unchanged output leave downstream cached.
+/// Writes batches to one Parquet file. The writer settings follow from the schema and the first
+/// batch alone, so that the same batches always give the same bytes, which is what lets an
+/// unchanged output leave downstream cached.
 pub fn write_parquet(
     path: &Path,
     schema: Arc<Schema>,
@@ -45,14 +46,28 @@ pub fn write_parquet(
 /// writing it whole, so a stage that switches to pieces bumps its version.
 pub struct ParquetSink {
     path: std::path::PathBuf,
-    writer: ArrowWriter<fs::File>,
+    schema: Arc<Schema>,
+    /// Open from the first batch on, whose values choose each float column's codec.
+    writer: Option<ArrowWriter<fs::File>>,
     rows: u64,
 }
 
+/// Values of a float column's first batch that judge its codec.
+const CODEC_SAMPLE: usize = 1 << 16;
+
 impl ParquetSink {
     pub fn create(path: &Path, schema: Arc<Schema>) -> Result<ParquetSink, StoreError> {
-        let err = parquet_error(path);
-        let file = fs::File::create(path).map_err(StoreError::io("creating", path))?;
+        Ok(ParquetSink {
+            path: path.to_path_buf(),
+            schema,
+            writer: None,
+            rows: 0,
+        })
+    }
+
+    /// The file and its writer, with the settings `first` (the first batch, if any) chooses.
+    fn open(&self, first: Option<&RecordBatch>) -> Result<ArrowWriter<fs::File>, StoreError> {
+        let file = fs::File::create(&self.path).map_err(StoreError::io("creating", &self.path))?;
         // Snappy without dictionaries or float statistics. Every table is an artifact that the
         // next stage reads back at once, so the codec is chosen for speed: Snappy writes and
         // reads these tables in half zstd 1's CPU time for 12-47% more bytes (docs/benchmarks.md).
@@ -64,28 +79,40 @@ impl ParquetSink {
             .set_dictionary_enabled(false)
             .set_statistics_enabled(EnabledStatistics::None)
             .set_created_by("xslider".to_owned());
-        // Integers (time stamps on a grid or a clock, indices, counters) as deltas: a third of
-        // a raw stream's bytes are its two clocks, which deltas shrink to little.
-        for field in schema.fields() {
-            if matches!(field.data_type(), DataType::Int32 | DataType::Int64) {
-                let column = ColumnPath::from(field.name().as_str());
-                properties = properties
-                    .set_column_encoding(column.clone(), Encoding::DELTA_BINARY_PACKED)
-                    .set_column_statistics_enabled(column, EnabledStatistics::Chunk);
+        for (i, field) in self.schema.fields().iter().enumerate() {
+            let column = ColumnPath::from(field.name().as_str());
+            match field.data_type() {
+                // Integers (time stamps on a grid or a clock, indices, counters) as deltas: a
+                // third of a raw stream's bytes are its two clocks, which deltas shrink to little.
+                DataType::Int32 | DataType::Int64 => {
+                    properties = properties
+                        .set_column_encoding(column.clone(), Encoding::DELTA_BINARY_PACKED)
+                        .set_column_statistics_enabled(column, EnabledStatistics::Chunk);
+                }
+                // Interpolated and derived floats (positions, labels, resampled channels) fill
+                // their bits and Snappy spends a pass on them for a few percent; quantised
+                // readings (a raw stream's) shrink several times. The first batch tells which.
+                DataType::Float32 | DataType::Float64 => {
+                    if let Some(values) = first.and_then(|b| float_bytes(b.column(i).as_ref())) {
+                        if !snappy_saves_an_eighth(values) {
+                            properties = properties
+                                .set_column_compression(column, Compression::UNCOMPRESSED);
+                        }
+                    }
+                }
+                _ => {}
             }
         }
-        let properties = properties.build();
-        let writer =
-            ArrowWriter::try_new(file, schema, Some(properties)).map_err(|e| err(e.to_string()))?;
-        Ok(ParquetSink {
-            path: path.to_path_buf(),
-            writer,
-            rows: 0,
-        })
+        ArrowWriter::try_new(file, self.schema.clone(), Some(properties.build()))
+            .map_err(|e| parquet_error(&self.path)(e.to_string()))
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<(), StoreError> {
-        self.writer
+        if self.writer.is_none() {
+            self.writer = Some(self.open(Some(batch))?);
+        }
+        let writer = self.writer.as_mut().expect("opened above");
+        writer
             .write(batch)
             .map_err(|e| parquet_error(&self.path)(e.to_string()))?;
         self.rows += batch.num_rows() as u64;
@@ -93,14 +120,37 @@ impl ParquetSink {
     }
 
     /// Closes the file (footer, fsync) and returns its number of rows.
-    pub fn finish(self) -> Result<u64, StoreError> {
+    pub fn finish(mut self) -> Result<u64, StoreError> {
+        let writer = match self.writer.take() {
+            Some(writer) => writer,
+            None => self.open(None)?,
+        };
         let path = self.path;
-        let file = self
-            .writer
+        let file = writer
             .into_inner()
             .map_err(|e| parquet_error(&path)(e.to_string()))?;
         file.sync_all().map_err(StoreError::io("syncing", &path))?;
         Ok(self.rows)
+    }
+}
+
+/// The bytes of the first [`CODEC_SAMPLE`] values of a float column (nulls' slots included:
+/// their values are not stored, but a column of them is rare and cheap either way).
+fn float_bytes(column: &dyn Array) -> Option<&[u8]> {
+    let (bytes, width) = match column.data_type() {
+        DataType::Float32 => (column.as_primitive::<Float32Type>().values().inner(), 4),
+        DataType::Float64 => (column.as_primitive::<Float64Type>().values().inner(), 8),
+        _ => return None,
+    };
+    let bytes = bytes.as_slice();
+    Some(&bytes[..bytes.len().min(CODEC_SAMPLE * width)])
+}
+
+/// Whether Snappy stores `values` in at most seven eighths of their bytes.
+fn snappy_saves_an_eighth(values: &[u8]) -> bool {
+    match snap::raw::Encoder::new().compress_vec(values) {
+        Ok(packed) => packed.len() * 8 <= values.len() * 7,
+        Err(_) => true,
     }
 }
 
@@ -261,6 +311,89 @@ mod tests {
             column_f64(&cells),
             Some(vec![Some(2.5), Some(1e-3), None, None, None])
         );
+    }
+
+    /// Each float column's codec is judged on its first batch: Snappy where it saves an
+    /// eighth of the bytes (quantised readings), none where it does not (a smooth signal's
+    /// full-precision values); integers are always delta-encoded and Snappy-compressed.
+    #[test]
+    fn a_float_column_is_compressed_only_where_snappy_saves_an_eighth() {
+        use parquet::file::reader::{FileReader, SerializedFileReader};
+
+        let schema = Arc::new(Schema::new(vec![
+            arrow_schema::Field::new("t_ns", DataType::Int64, false),
+            arrow_schema::Field::new("smooth", DataType::Float64, false),
+            arrow_schema::Field::new("quantised", DataType::Float32, false),
+            arrow_schema::Field::new("empty", DataType::Float32, true),
+        ]));
+        let n = 20_000;
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(Int64Array::from_iter_values((0..n).map(|i| i * 5_000_000))),
+                Arc::new(arrow_array::Float64Array::from_iter_values(
+                    (0..n).map(|i| (i as f64 * 0.013).sin() * 3.7),
+                )),
+                Arc::new(arrow_array::Float32Array::from_iter_values(
+                    (0..n).map(|i| ((i % 9) as f32 - 4.0) * 0.01),
+                )),
+                Arc::new(arrow_array::Float32Array::from(vec![
+                    None::<f32>;
+                    n as usize
+                ])),
+            ],
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("table.parquet");
+        write_parquet(
+            &path,
+            schema.clone(),
+            &[batch.slice(0, 15_000), batch.slice(15_000, 5_000)],
+        )
+        .unwrap();
+        let file = SerializedFileReader::new(fs::File::open(&path).unwrap()).unwrap();
+        let codecs: Vec<Compression> = (0..file.metadata().num_row_groups())
+            .flat_map(|g| {
+                let group = file.metadata().row_group(g);
+                (0..4)
+                    .map(|c| group.column(c).compression())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        assert_eq!(
+            codecs,
+            [
+                Compression::SNAPPY,
+                Compression::UNCOMPRESSED,
+                Compression::SNAPPY,
+                Compression::SNAPPY
+            ]
+        );
+        let (_, batches) = read_parquet(&path).unwrap();
+        let times: Vec<i64> = batches
+            .iter()
+            .flat_map(|b| b.column(0).as_primitive::<Int64Type>().values().to_vec())
+            .collect();
+        assert_eq!(
+            times,
+            batch
+                .column(0)
+                .as_primitive::<Int64Type>()
+                .values()
+                .to_vec()
+        );
+        for c in 1..4 {
+            let read: Vec<Option<f64>> = batches
+                .iter()
+                .flat_map(|b| column_f64(b.column(c)).unwrap())
+                .collect();
+            assert_eq!(read, column_f64(batch.column(c)).unwrap(), "column {c}");
+        }
+        // No batch at all: the file is still written, with the default codec.
+        let empty = dir.path().join("empty.parquet");
+        assert_eq!(write_parquet(&empty, schema.clone(), &[]).unwrap(), 0);
+        assert_eq!(read_parquet_schema(&empty).unwrap(), schema);
     }
 
     #[test]
