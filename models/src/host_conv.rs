@@ -229,9 +229,12 @@ fn forward_part(
     // them. Without `keep`, one block's, reused.
     let mut activations: Vec<Vec<f32>> = widths
         .iter()
-        .map(|&ch| match keep {
-            true => Vec::with_capacity(n * span * ch),
-            false => vec![0.0f32; BLOCK.min(n) * span * ch],
+        .map(|&ch| {
+            if keep {
+                Vec::with_capacity(n * span * ch)
+            } else {
+                vec![0.0f32; BLOCK.min(n) * span * ch]
+            }
         })
         .collect();
     let last = *widths.last().expect("at least the input");

@@ -212,6 +212,23 @@ impl LayerWeights {
         }
     }
 
+    /// Appends the gates' input part for the first `rows` rows of `x` (rows of `input`): each row
+    /// the bias (copied, not zeroed first), then X * W_ih^T.
+    fn project(&self, x: &[f32], rows: usize, gates: &mut Vec<f32>) {
+        let from = gates.len();
+        for _ in 0..rows {
+            gates.extend_from_slice(&self.bias);
+        }
+        gemm_packed(
+            rows,
+            &x[..rows * self.input],
+            (self.input, 1),
+            &self.w_ih_t,
+            1.0,
+            &mut gates[from..],
+        );
+    }
+
     /// Runs the layer over `x` [S, B, input] from zero states. The input projection runs a few
     /// steps ahead of the recurrence, so that the gates a step reads and writes are still in
     /// cache (all steps' projection at once left the start of its 3.2 MB behind in memory),
@@ -229,19 +246,7 @@ impl LayerWeights {
         let ahead = projection_steps(batch, g_dim);
         for t0 in (0..steps).step_by(ahead) {
             let count = ahead.min(steps - t0);
-            let from = gates.len();
-            // Each row starts at the bias (copied, not zeroed first), then X * W_ih^T.
-            for _ in 0..count * batch {
-                gates.extend_from_slice(&self.bias);
-            }
-            gemm_packed(
-                count * batch,
-                &x[t0 * batch * self.input..(t0 + count) * batch * self.input],
-                (self.input, 1),
-                &self.w_ih_t,
-                1.0,
-                &mut gates[from..],
-            );
+            self.project(&x[t0 * batch * self.input..], count * batch, &mut gates);
             for t in t0..t0 + count {
                 let (g_at, s_at) = (t * gate_span, t * span);
                 let step_gates = &mut gates[g_at..g_at + gate_span];
@@ -290,24 +295,14 @@ impl LayerWeights {
         let span = batch * h_dim;
         let mut h = Vec::with_capacity(steps * span);
         let ahead = projection_steps(batch, g_dim);
-        let mut gates = vec![0.0f32; ahead.min(steps) * batch * g_dim];
+        let mut gates = Vec::with_capacity(ahead.min(steps) * batch * g_dim);
         let (mut c, mut c_next) = (vec![0.0f32; span], vec![0.0f32; span]);
         let mut tanh_cell = vec![0.0f32; span];
         for t0 in (0..steps).step_by(ahead) {
             let count = ahead.min(steps - t0);
-            let block = &mut gates[..count * batch * g_dim];
-            for row in block.chunks_exact_mut(g_dim) {
-                row.copy_from_slice(&self.bias);
-            }
-            gemm_packed(
-                count * batch,
-                &x[t0 * batch * self.input..(t0 + count) * batch * self.input],
-                (self.input, 1),
-                &self.w_ih_t,
-                1.0,
-                block,
-            );
-            for (q, step_gates) in block.chunks_exact_mut(batch * g_dim).enumerate() {
+            gates.clear();
+            self.project(&x[t0 * batch * self.input..], count * batch, &mut gates);
+            for (q, step_gates) in gates.chunks_exact_mut(batch * g_dim).enumerate() {
                 let t = t0 + q;
                 h.resize((t + 1) * span, 0.0);
                 let (done, now) = h.split_at_mut(t * span);
