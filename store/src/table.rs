@@ -109,6 +109,10 @@ impl ParquetSink {
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<(), StoreError> {
         if self.writer.is_none() {
+            // An empty batch writes nothing and would judge every float column on no values.
+            if batch.num_rows() == 0 {
+                return Ok(());
+            }
             self.writer = Some(self.open(Some(batch))?);
         }
         let writer = self.writer.as_mut().expect("opened above");
@@ -346,10 +350,15 @@ mod tests {
         .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("table.parquet");
+        // An empty first piece does not choose the codecs: the first rows do.
         write_parquet(
             &path,
             schema.clone(),
-            &[batch.slice(0, 15_000), batch.slice(15_000, 5_000)],
+            &[
+                batch.slice(0, 0),
+                batch.slice(0, 15_000),
+                batch.slice(15_000, 5_000),
+            ],
         )
         .unwrap();
         let file = SerializedFileReader::new(fs::File::open(&path).unwrap()).unwrap();
