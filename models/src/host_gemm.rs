@@ -4,20 +4,19 @@
 //! Why our own: the shapes here are tall and thin (g_loc: 12,800 x 192 by 192 x 64 per part;
 //! the LSTM's recurrence: 16 x 128 by 128 x 512 per step), where matrixmultiply's packing of
 //! both operands on every call costs a share of small products. The product runs on a
-//! register-blocked kernel that reads A and B in place (A through any strides, B by rows),
-//! blocked over k so that the B rows it streams can stay in cache: 6 x 64 blocks of C on a CPU
-//! with AVX-512 (`avx512.rs`), 6 x 16 on one with AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD
-//! EPYC up to Zen 3). Where B's rows lie 512 B or more apart over many rows (the LSTM's input
-//! projection and weight gradient) the 256 rows of a block map to a few of L1's sets and evict
-//! each other; there the AVX2 kernel first copies each block to a contiguous panel, which lifts
-//! it from 0.8x and 0.6x of matrixmultiply to 0.9x and 0.7x (matrixmultiply packs A as well).
+//! register-blocked kernel that reads A in place (through any strides, each layout addressed
+//! its own way: [`for_each_step`]) and B by rows, blocked over k so that the B rows it streams
+//! can stay in cache: 6 x 64 blocks of C on a CPU with AVX-512 (`avx512.rs`), 6 x 16 on one with
+//! AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD EPYC up to Zen 3). Wherever four row tiles or
+//! more read a block of B in place, the block is first copied to a panel on a 64-byte
+//! boundary ([`AlignedFloats`]): its rows then neither cross cache lines at every vector load
+//! nor, where they lie 512 B or more apart, fall in a few of L1's sets and evict each other.
 //! A B that many products read (the LSTM's weights: the recurrence reads W_hh^T at every step)
-//! is copied once into the kernel's panels ([`PackedB`], from any strides), so that none of its
-//! products streams B's far-apart rows. For layouts the kernels do not take in place (B by
-//! columns, fewer than 8 columns), and at [`KernelLevel::Portable`], matrixmultiply does the
-//! product. Figures, side by side with
-//! matrixmultiply at each level: `cargo run --release -p xslider-models --example gemm_speed`
-//! and docs/benchmarks.md.
+//! is copied once into the kernel's panels ([`PackedB`], from any strides, aligned alike), so
+//! that none of its products copies or streams B's far-apart rows. For layouts the kernels do
+//! not take in place (B by columns, fewer than 8 columns), and at [`KernelLevel::Portable`],
+//! matrixmultiply does the product. Figures, side by side with matrixmultiply at each level:
+//! `cargo run --release -p xslider-models --example gemm_speed` and docs/benchmarks.md.
 //!
 //! The level is chosen once per process ([`kernel_level`]): the best this CPU runs, or the one
 //! `XSLIDER_CPU_KERNELS` (`avx512`, `avx2`, `portable`) or [`set_kernel_level`] asks for, so
@@ -53,6 +52,66 @@ unsafe fn load_unaligned<T: Copy>(at: *const f32) -> T {
     #[repr(C, packed)]
     struct Unaligned<T>(T);
     (*at.cast::<Unaligned<T>>()).0
+}
+
+/// 16 floats on a 64-byte boundary: the unit of [`AlignedFloats`].
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+struct Line([f32; 16]);
+
+/// Floats whose first lies on a 64-byte boundary (a cache line). A vector load that crosses
+/// two lines costs two: B's vectors read from a `Vec<f32>` (which the allocator aligns to 16
+/// bytes) crossed a line at every AVX-512 load and every other AVX2 one, which cost the kernels
+/// up to a third of their rate on panels that stay in cache.
+#[derive(Clone, Debug, Default)]
+struct AlignedFloats {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl AlignedFloats {
+    fn zeros(len: usize) -> AlignedFloats {
+        AlignedFloats {
+            lines: vec![Line([0.0; 16]); len.div_ceil(16)],
+            len,
+        }
+    }
+
+    /// At least `len` floats, their values whatever was there before (zero where new).
+    fn grow_to(&mut self, len: usize) {
+        if self.lines.len() * 16 < len {
+            self.lines.resize(len.div_ceil(16), Line([0.0; 16]));
+        }
+        self.len = self.len.max(len);
+    }
+
+    fn as_slice(&self) -> &[f32] {
+        // SAFETY: a `Line` is 16 f32s with no padding (`repr(C)`, size 64), so the lines are
+        // `lines.len() * 16` contiguous, initialised f32s, of which `len` are asked for.
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f32>(), self.len) }
+    }
+
+    fn as_mut_slice(&mut self) -> &mut [f32] {
+        // SAFETY: as in `as_slice`, borrowed mutably once.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f32>(), self.len) }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// Each thread's panel for the block of B that a product copies (see [`Operand::block`]'s
+    /// callers): reused from call to call, so no product allocates or zeroes one.
+    static B_PANEL: std::cell::RefCell<AlignedFloats> = std::cell::RefCell::default();
+}
+
+/// Runs `work` with this thread's B panel, at least `len` floats on a 64-byte boundary.
+#[cfg(target_arch = "x86_64")]
+fn with_b_panel<T>(len: usize, work: impl FnOnce(*mut f32) -> T) -> T {
+    B_PANEL.with(|panel| {
+        let mut panel = panel.borrow_mut();
+        panel.grow_to(len);
+        work(panel.as_mut_slice().as_mut_ptr())
+    })
 }
 
 /// Which CPU kernels the host path runs, lowest first.
@@ -258,6 +317,80 @@ pub fn gemm_at_level(
     }
 }
 
+/// How a tile's A is laid out, which decides how the kernels address its elements: a step's
+/// elements side by side (A transposed, `rsa` 1: the weight gradients), a row's steps side by
+/// side (`csa` 1), or neither. Walking R rows through a run-time stride took an add per row and
+/// step, which with a step's loads and FMAs came to more micro-ops than the core issues in the
+/// FMAs' time.
+#[cfg(target_arch = "x86_64")]
+const A_STRIDED: u8 = 0;
+#[cfg(target_arch = "x86_64")]
+const A_COLUMNS: u8 = 1;
+#[cfg(target_arch = "x86_64")]
+const A_ROWS: u8 = 2;
+
+/// The layout constant for A's strides.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn a_layout(rsa: usize, csa: usize) -> u8 {
+    match (rsa, csa) {
+        (1, _) => A_COLUMNS,
+        (_, 1) => A_ROWS,
+        _ => A_STRIDED,
+    }
+}
+
+/// Steps per pass over A's rows where each row is contiguous: one pointer per row moves once
+/// a pass, each step's element at a constant offset from it.
+#[cfg(target_arch = "x86_64")]
+const A_ROWS_UNROLL: usize = 4;
+
+/// Calls `step(B's row, the R elements of A)` for each of a tile's `k` steps in order: A's R
+/// rows from `a` (strides `rsa`, `csa`, laid out as `LAYOUT` says), B's rows from `b`, `rsb`
+/// apart. Every layout visits the same steps in the same order, so the sums are the same bits.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn for_each_step<const R: usize, const LAYOUT: u8>(
+    k: usize,
+    a: *const f32,
+    (rsa, csa): (usize, usize),
+    mut b: *const f32,
+    rsb: usize,
+    mut step: impl FnMut(*const f32, [*const f32; R]),
+) {
+    match LAYOUT {
+        A_ROWS => {
+            let mut rows: [*const f32; R] =
+                std::array::from_fn(|i| a.wrapping_add(i.wrapping_mul(rsa)));
+            for _ in 0..k / A_ROWS_UNROLL {
+                for u in 0..A_ROWS_UNROLL {
+                    step(b, rows.map(|row| row.wrapping_add(u)));
+                    b = b.wrapping_add(rsb);
+                }
+                rows = rows.map(|row| row.wrapping_add(A_ROWS_UNROLL));
+            }
+            for u in 0..k % A_ROWS_UNROLL {
+                step(b, rows.map(|row| row.wrapping_add(u)));
+                b = b.wrapping_add(rsb);
+            }
+        }
+        _ => {
+            // Rows 1 apart where A is transposed: the constant lets each element's address be
+            // an offset from one pointer.
+            let rsa = if LAYOUT == A_COLUMNS { 1 } else { rsa };
+            let mut a = a;
+            for _ in 0..k {
+                step(
+                    b,
+                    std::array::from_fn(|i| a.wrapping_add(i.wrapping_mul(rsa))),
+                );
+                a = a.wrapping_add(csa);
+                b = b.wrapping_add(rsb);
+            }
+        }
+    }
+}
+
 /// How the own kernels find B's blocks.
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
@@ -282,6 +415,33 @@ impl Operand {
             ),
         }
     }
+
+    /// [`Operand::block`], first copied to `panel` (rows `nr` apart) where there is one.
+    ///
+    /// # Safety
+    /// The block must be inside B, and `panel` hold `kc * nr` floats.
+    #[inline(always)]
+    unsafe fn block_in(
+        self,
+        panel: Option<*mut f32>,
+        (k0, kc): (usize, usize),
+        (n0, cols): (usize, usize),
+        n: usize,
+        nr: usize,
+    ) -> (*const f32, usize) {
+        let (block, rsb) = self.block(k0, kc, n0, n, nr);
+        let Some(panel) = panel else {
+            return (block, rsb);
+        };
+        for p in 0..kc {
+            std::ptr::copy_nonoverlapping(
+                block.wrapping_add(p * rsb),
+                panel.wrapping_add(p * nr),
+                cols,
+            );
+        }
+        (panel, nr)
+    }
 }
 
 /// The own kernel of `level` (AVX2 or AVX-512, which this CPU must have).
@@ -303,10 +463,21 @@ unsafe fn own_kernel(
 ) {
     assert!(level.is_supported(), "this CPU cannot run {level:?}");
     let (a, c, add) = (a.as_ptr(), c.as_mut_ptr(), beta != 0.0);
-    match level {
-        KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, c, add),
-        _ => avx2::gemm(m, k, n, a, rsa, csa, b, c, add),
-    }
+    let (mr, nr) = match level {
+        KernelLevel::Avx512 => (avx512::MR, avx512::NR),
+        _ => (avx2::MR, avx2::NR),
+    };
+    // B in place is copied a block at a time to an aligned panel wherever four row tiles or
+    // more read the block (its rows start wherever the caller's buffer and strides put them);
+    // for fewer, the copy costs more than the aligned loads save.
+    let copy = matches!(b, Operand::Rows { .. }) && m >= 4 * mr;
+    with_b_panel(if copy { KC * nr } else { 0 }, |panel| {
+        let panel = copy.then_some(panel);
+        match level {
+            KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
+            _ => avx2::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
+        }
+    })
 }
 
 /// B (k x n) copied once into the blocks the own kernel of a level streams: panels of 256 rows
@@ -323,7 +494,7 @@ pub struct PackedB {
     /// The panels' width; 0 where B is kept row major instead (for matrixmultiply at the
     /// portable level, and for fewer than 8 columns, which no own kernel takes).
     nr: usize,
-    values: Vec<f32>,
+    values: AlignedFloats,
 }
 
 impl PackedB {
@@ -352,16 +523,21 @@ impl PackedB {
         };
         let at = |p: usize, j: usize| b[p * rsb + j * csb];
         let values = if nr == 0 {
-            (0..k * n).map(|i| at(i / n, i % n)).collect()
+            let mut values = AlignedFloats::zeros(k * n);
+            for (i, slot) in values.as_mut_slice().iter_mut().enumerate() {
+                *slot = at(i / n, i % n);
+            }
+            values
         } else {
             let width = n.div_ceil(nr) * nr;
-            let mut values = vec![0.0f32; k * width];
+            let mut values = AlignedFloats::zeros(k * width);
+            let slots = values.as_mut_slice();
             let mut k0 = 0;
             while k0 < k {
                 let kc = KC.min(k - k0);
                 for (q, j0) in (0..n).step_by(nr).enumerate() {
                     let cols = nr.min(n - j0);
-                    let panel = &mut values[k0 * width + q * kc * nr..][..kc * nr];
+                    let panel = &mut slots[k0 * width + q * kc * nr..][..kc * nr];
                     for (p, row) in panel.chunks_exact_mut(nr).enumerate() {
                         for (j, slot) in row[..cols].iter_mut().enumerate() {
                             *slot = at(k0 + p, j0 + j);
@@ -402,7 +578,8 @@ pub fn gemm_packed(
 ) {
     let (k, n) = (b.k, b.n);
     if b.nr == 0 || m == 0 || k == 0 {
-        return gemm_at_level(b.level, m, k, n, a, (rsa, csa), &b.values, (n, 1), beta, c);
+        let values = b.values.as_slice();
+        return gemm_at_level(b.level, m, k, n, a, (rsa, csa), values, (n, 1), beta, c);
     }
     assert!(beta == 0.0 || beta == 1.0, "gemm takes beta 0 or 1");
     assert!(
@@ -422,7 +599,7 @@ pub fn gemm_packed(
             n,
             a,
             (rsa, csa),
-            Operand::Panels(b.values.as_ptr()),
+            Operand::Panels(b.values.as_slice().as_ptr()),
             beta,
             c,
         )
@@ -542,7 +719,7 @@ mod tests {
 
     /// The operand layouts the host kernels pass (A's strides, B's strides) for an m x k by
     /// k x n product: A by rows, transposed (weight gradients), as overlapping rows (the
-    /// convolutions) and by rows of a wider matrix; B by rows, by rows of a wider matrix (the
+    /// convolutions), by rows of a wider matrix and with neither stride 1; B by rows, by rows of a wider matrix (the
     /// regressor's latent columns of W1) and by columns (matrixmultiply's at every level).
     fn layouts(m: usize, k: usize, n: usize) -> Vec<((usize, usize), (usize, usize))> {
         let overlapping = (k / 3).max(1);
@@ -552,6 +729,7 @@ mod tests {
             ((overlapping, 1), (n, 1)),
             ((k + 3, 1), (n + 2, 1)),
             ((1, m + 1), (n + 5, 1)),
+            ((2 * k + 1, 2), (n, 1)),
             ((k, 1), (1, k)),
             ((1, m), (1, k)),
         ]
@@ -607,6 +785,37 @@ mod tests {
                                  at {idx}: {got} vs {want}"
                             );
                         }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Where the operands lie (which the allocator decides: a B block is copied to an aligned
+    /// panel for some products and read in place for others) never changes a product's bits.
+    #[test]
+    fn a_products_bits_do_not_depend_on_where_its_operands_lie() {
+        let mut rng = SplitMix64::new(13);
+        for (m, k, n) in [(3, 300, 72), (16, 300, 72), (40, 100, 130)] {
+            let a = random(&mut rng, m * k);
+            let b = random(&mut rng, k * n);
+            for level in supported_kernel_levels() {
+                let mut first: Option<Vec<u32>> = None;
+                for shift in 0..5 {
+                    let mut at_a = vec![0.0f32; shift + a.len()];
+                    at_a[shift..].copy_from_slice(&a);
+                    let mut at_b = vec![0.0f32; shift + b.len()];
+                    at_b[shift..].copy_from_slice(&b);
+                    let mut c = vec![0.0f32; m * n];
+                    let (a, b) = (&at_a[shift..], &at_b[shift..]);
+                    gemm_at_level(level, m, k, n, a, (k, 1), b, (n, 1), 0.0, &mut c);
+                    let bits: Vec<u32> = c.iter().map(|v| v.to_bits()).collect();
+                    match &first {
+                        None => first = Some(bits),
+                        Some(first) => assert!(
+                            *first == bits,
+                            "{level:?} m {m}: operands shifted by {shift} floats changed the bits"
+                        ),
                     }
                 }
             }

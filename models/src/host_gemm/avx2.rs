@@ -4,25 +4,19 @@
 //! the same bits.
 use std::arch::x86_64::*;
 
-use super::{Operand, KC};
+use super::{a_layout, for_each_step, Operand, A_COLUMNS, A_ROWS, A_STRIDED, KC};
 
 /// Rows of C per kernel call: 6 rows of 2 vectors are 12 accumulators, which leaves 2 of the 16
 /// ymm registers for a row of B and one for the broadcast element of A.
-const MR: usize = 6;
+pub(super) const MR: usize = 6;
 /// Columns of C per kernel call (2 vectors of 8). A 256-step block of 16 columns of B is
 /// 16 KiB, which fits in L1 while every row tile of A passes over it.
-const NR: usize = 16;
-
-/// B's rows 128 floats (512 B) or more apart: the 256 rows of a block map to a few of L1's sets
-/// and evict each other, so the block is first copied to a contiguous 16 KiB panel (the same
-/// values in the same order: the bits do not change).
-const PACK_MIN_ROW_STRIDE: usize = 128;
-/// Below this many rows of A, too few tiles pass over a block to pay for copying it.
-const PACK_MIN_ROWS: usize = 4 * MR;
+pub(super) const NR: usize = 16;
 
 /// # Safety
 /// AVX2 and FMA must be available; A, B and C must cover what the strides reach (see
-/// [`super::gemm`]); C is m x n contiguous.
+/// [`super::gemm`]); C is m x n contiguous; `panel`, where given, holds `KC * NR` floats, and
+/// each block of B is copied there first.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm(
@@ -33,19 +27,11 @@ pub unsafe fn gemm(
     rsa: usize,
     csa: usize,
     b: Operand,
+    panel: Option<*mut f32>,
     c: *mut f32,
     accumulate: bool,
 ) {
     let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    // B in place with rows far apart, over enough rows of A to pay for copying its blocks.
-    let pack =
-        matches!(b, Operand::Rows { rsb, .. } if rsb >= PACK_MIN_ROW_STRIDE) && m >= PACK_MIN_ROWS;
-    // Only a product that packs pays for the panel (16 KiB, zeroed).
-    let mut panel = if pack {
-        vec![0.0f32; KC * NR]
-    } else {
-        Vec::new()
-    };
     let mut k0 = 0;
     while k0 < k {
         let kc = KC.min(k - k0);
@@ -56,19 +42,7 @@ pub unsafe fn gemm(
             let vectors = cols.div_ceil(8);
             let rest = cols % 8;
             let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rest as i32), lane_index);
-            let (block, rsb) = b.block(k0, kc, n0, n, NR);
-            let (block, block_rsb) = if pack {
-                for p in 0..kc {
-                    std::ptr::copy_nonoverlapping(
-                        block.wrapping_add(p * rsb),
-                        panel.as_mut_ptr().wrapping_add(p * NR),
-                        cols,
-                    );
-                }
-                (panel.as_ptr(), NR)
-            } else {
-                (block, rsb)
-            };
+            let (block, block_rsb) = b.block_in(panel, (k0, kc), (n0, cols), n, NR);
             let mut m0 = 0;
             while m0 < m {
                 let rows = MR.min(m - m0);
@@ -111,13 +85,22 @@ struct Tile {
 unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize, cut_short: bool) {
     // AVX2 masked loads cost more than plain ones, so only the last column tile of a product
     // whose width is not a multiple of 8 takes them.
+    macro_rules! by_layout {
+        ($r:literal, $v:literal, $cut:literal) => {
+            match a_layout(t.rsa, t.csa) {
+                A_COLUMNS => kernel::<$r, $v, $cut, A_COLUMNS>(t),
+                A_ROWS => kernel::<$r, $v, $cut, A_ROWS>(t),
+                _ => kernel::<$r, $v, $cut, A_STRIDED>(t),
+            }
+        };
+    }
     macro_rules! by_columns {
         ($r:literal) => {
             match (vectors, cut_short) {
-                (1, false) => kernel::<$r, 1, false>(t),
-                (1, true) => kernel::<$r, 1, true>(t),
-                (_, false) => kernel::<$r, 2, false>(t),
-                (_, true) => kernel::<$r, 2, true>(t),
+                (1, false) => by_layout!($r, 1, false),
+                (1, true) => by_layout!($r, 1, true),
+                (_, false) => by_layout!($r, 2, false),
+                (_, true) => by_layout!($r, 2, true),
             }
         };
     }
@@ -147,24 +130,20 @@ unsafe fn load<const V: usize, const CUT: bool>(t: &Tile, at: *const f32, v: usi
 /// (tests, the quickstart) those carry precondition and alignment checks into the inner loop.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn kernel<const R: usize, const V: usize, const CUT: bool>(t: &Tile) {
+unsafe fn kernel<const R: usize, const V: usize, const CUT: bool, const LAYOUT: u8>(t: &Tile) {
     let mut acc = [[_mm256_setzero_ps(); V]; R];
-    let mut a = t.a;
-    let mut b = t.b;
-    for _ in 0..t.k {
+    for_each_step::<R, LAYOUT>(t.k, t.a, (t.rsa, t.csa), t.b, t.rsb, |b, a| {
         let mut row = [_mm256_setzero_ps(); V];
         for (v, slot) in row.iter_mut().enumerate() {
             *slot = load::<V, CUT>(t, b, v);
         }
-        for (i, acc_row) in acc.iter_mut().enumerate() {
-            let x = _mm256_broadcastss_ps(_mm_load_ss(a.wrapping_add(i.wrapping_mul(t.rsa))));
+        for (acc_row, at) in acc.iter_mut().zip(a) {
+            let x = _mm256_broadcastss_ps(_mm_load_ss(at));
             for (v, slot) in acc_row.iter_mut().enumerate() {
                 *slot = _mm256_fmadd_ps(x, row[v], *slot);
             }
         }
-        a = a.wrapping_add(t.csa);
-        b = b.wrapping_add(t.rsb);
-    }
+    });
     for (i, acc_row) in acc.iter().enumerate() {
         let out = t.c.wrapping_add(i * t.ldc);
         for (v, value) in acc_row.iter().enumerate() {

@@ -1,16 +1,18 @@
 //! The AVX-512 kernel: 6 x 64 blocks of C in 24 zmm accumulators.
 use std::arch::x86_64::*;
 
-use super::{Operand, KC};
+use super::{a_layout, for_each_step, Operand, A_COLUMNS, A_ROWS, A_STRIDED, KC};
 
 /// Rows of C per kernel call; with 4 vectors of 16 columns that is 24 accumulators, which
 /// leaves registers for the 4 rows of B (A is broadcast straight from memory).
-const MR: usize = 6;
+pub(super) const MR: usize = 6;
 /// Columns of C per kernel call (4 vectors).
-const NR: usize = 64;
+pub(super) const NR: usize = 64;
+
 /// # Safety
 /// AVX-512F must be available; A, B and C must cover what the strides reach (see
-/// [`super::gemm`]); C is m x n contiguous.
+/// [`super::gemm`]); C is m x n contiguous; `panel`, where given, holds `KC * NR` floats, and
+/// each block of B is copied there first.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm(
@@ -21,6 +23,7 @@ pub unsafe fn gemm(
     rsa: usize,
     csa: usize,
     b: Operand,
+    panel: Option<*mut f32>,
     c: *mut f32,
     accumulate: bool,
 ) {
@@ -38,7 +41,7 @@ pub unsafe fn gemm(
             } else {
                 (1u16 << rest) - 1
             };
-            let (block, rsb) = b.block(k0, kc, n0, n, NR);
+            let (block, rsb) = b.block_in(panel, (k0, kc), (n0, cols), n, NR);
             let mut m0 = 0;
             while m0 < m {
                 let rows = MR.min(m - m0);
@@ -79,13 +82,22 @@ struct Tile {
 
 #[target_feature(enable = "avx512f")]
 unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize) {
+    macro_rules! by_layout {
+        ($r:literal, $v:literal) => {
+            match a_layout(t.rsa, t.csa) {
+                A_COLUMNS => kernel::<$r, $v, A_COLUMNS>(t),
+                A_ROWS => kernel::<$r, $v, A_ROWS>(t),
+                _ => kernel::<$r, $v, A_STRIDED>(t),
+            }
+        };
+    }
     macro_rules! by_vectors {
         ($r:literal) => {
             match vectors {
-                1 => kernel::<$r, 1>(t),
-                2 => kernel::<$r, 2>(t),
-                3 => kernel::<$r, 3>(t),
-                _ => kernel::<$r, 4>(t),
+                1 => by_layout!($r, 1),
+                2 => by_layout!($r, 2),
+                3 => by_layout!($r, 3),
+                _ => by_layout!($r, 4),
             }
         };
     }
@@ -104,11 +116,9 @@ unsafe fn dispatch(t: &Tile, rows: usize, vectors: usize) {
 /// (tests, the quickstart) those carry precondition and alignment checks into the inner loop.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn kernel<const R: usize, const V: usize>(t: &Tile) {
+unsafe fn kernel<const R: usize, const V: usize, const LAYOUT: u8>(t: &Tile) {
     let mut acc = [[_mm512_setzero_ps(); V]; R];
-    let mut a = t.a;
-    let mut b = t.b;
-    for _ in 0..t.k {
+    for_each_step::<R, LAYOUT>(t.k, t.a, (t.rsa, t.csa), t.b, t.rsb, |b, a| {
         let mut row = [_mm512_setzero_ps(); V];
         for (v, slot) in row.iter_mut().enumerate() {
             *slot = if v + 1 == V {
@@ -117,15 +127,13 @@ unsafe fn kernel<const R: usize, const V: usize>(t: &Tile) {
                 super::load_unaligned(b.wrapping_add(16 * v))
             };
         }
-        for (i, acc_row) in acc.iter_mut().enumerate() {
-            let x = _mm512_broadcastss_ps(_mm_load_ss(a.wrapping_add(i.wrapping_mul(t.rsa))));
+        for (acc_row, at) in acc.iter_mut().zip(a) {
+            let x = _mm512_broadcastss_ps(_mm_load_ss(at));
             for (v, slot) in acc_row.iter_mut().enumerate() {
                 *slot = _mm512_fmadd_ps(x, row[v], *slot);
             }
         }
-        a = a.wrapping_add(t.csa);
-        b = b.wrapping_add(t.rsb);
-    }
+    });
     for (i, acc_row) in acc.iter().enumerate() {
         let out = t.c.wrapping_add(i * t.ldc);
         for (v, value) in acc_row.iter().enumerate() {
