@@ -340,11 +340,16 @@ fn backward_part(
             )
         })
         .collect();
+    // dL/d(a layer's padded output) and dL/d(its padded input) for one block, reused from block
+    // to block: every valid row is written before it is read, and the padding rows zeroed.
+    let widest = layers.iter().map(|l| l.input.max(l.output)).max().unwrap_or(0);
+    let mut d_a = Vec::with_capacity(BLOCK.min(n) * span * widest);
+    let mut d_input = Vec::with_capacity(BLOCK.min(n) * span * widest);
     for start in (0..n).step_by(BLOCK) {
         let count = BLOCK.min(n - start);
         let rows = count * span;
-        // dL/d(a layer's padded output) for this block; zero on padding rows.
-        let mut d_a = vec![0.0f32; rows * last];
+        d_a.resize(rows * last, 0.0);
+        clear_padding(&mut d_a, w, pad, last);
         for q in 0..count {
             let d = &d_mean[(start + q) * last..(start + q + 1) * last];
             let at = (q * span + pad) * last;
@@ -376,9 +381,9 @@ fn backward_part(
                 d_bias.iter_mut().zip(row).for_each(|(b, d)| *b += d);
             }
             if l > 0 {
-                let mut d_input = vec![0.0f32; rows * c];
+                d_input.resize(rows * c, 0.0);
                 convolve(&d_a, rows, o, &layer.flipped, c, k, w, &mut d_input);
-                d_a = d_input;
+                std::mem::swap(&mut d_a, &mut d_input);
             }
         }
     }
