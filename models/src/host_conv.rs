@@ -342,7 +342,11 @@ fn backward_part(
         .collect();
     // dL/d(a layer's padded output) and dL/d(its padded input) for one block, reused from block
     // to block: every valid row is written before it is read, and the padding rows zeroed.
-    let widest = layers.iter().map(|l| l.input.max(l.output)).max().unwrap_or(0);
+    let widest = layers
+        .iter()
+        .map(|l| l.input.max(l.output))
+        .max()
+        .unwrap_or(0);
     let mut d_a = Vec::with_capacity(BLOCK.min(n) * span * widest);
     let mut d_input = Vec::with_capacity(BLOCK.min(n) * span * widest);
     for start in (0..n).step_by(BLOCK) {

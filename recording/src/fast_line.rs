@@ -409,14 +409,33 @@ mod tests {
             numbers.push(text);
         }
         for number in numbers {
-            let mut cursor = Cursor {
-                text: number.as_bytes(),
-                at: 0,
-            };
-            let fast = cursor.float().expect("a JSON number");
             let exact: f64 = number.parse().unwrap();
-            assert_eq!(fast.to_bits(), exact.to_bits(), "{number}");
-            assert_eq!(cursor.at, number.len(), "{number}");
+            // Alone, where the text ends with the number, and as in a line, where it goes on.
+            for text in [number.clone(), format!("{number},\"y\":0.25}}}}")] {
+                let mut cursor = Cursor {
+                    text: text.as_bytes(),
+                    at: 0,
+                };
+                let fast = cursor.float().expect("a JSON number");
+                assert_eq!(fast.to_bits(), exact.to_bits(), "{text}");
+                assert_eq!(cursor.at, number.len(), "{text}");
+            }
+        }
+    }
+
+    /// What JSON's grammar refuses is refused whether or not the line goes on after it.
+    #[test]
+    fn malformed_numbers_are_refused_alone_and_within_a_line() {
+        for number in [
+            "01", "-01.5", "00", "1.", "-", ".5", "1e", "1e+", "-.5", "1.e5", "+1",
+        ] {
+            for text in [number.to_owned(), format!("{number},\"y\":0.25}}}}")] {
+                let mut cursor = Cursor {
+                    text: text.as_bytes(),
+                    at: 0,
+                };
+                assert_eq!(cursor.float(), None, "{text}");
+            }
         }
     }
 
