@@ -62,7 +62,7 @@ struct Line([f32; 16]);
 /// Floats whose first lies on a 64-byte boundary (a cache line). A vector load that crosses
 /// two lines costs two: B's vectors read from a `Vec<f32>` (which the allocator aligns to 16
 /// bytes) crossed a line at every AVX-512 load and every other AVX2 one, which cost the kernels
-/// up to a third of their rate on panels that stay in cache.
+/// a fifth to two fifths of their rate on panels that stay in cache.
 #[derive(Clone, Debug, Default)]
 struct AlignedFloats {
     lines: Vec<Line>,
@@ -99,8 +99,8 @@ impl AlignedFloats {
 
 #[cfg(target_arch = "x86_64")]
 thread_local! {
-    /// Each thread's panel for the block of B that a product copies (see [`Operand::block`]'s
-    /// callers): reused from call to call, so no product allocates or zeroes one.
+    /// Each thread's panel for the block of B that a product copies ([`Operand::block_in`]):
+    /// reused from call to call, so no product allocates or zeroes one.
     static B_PANEL: std::cell::RefCell<AlignedFloats> = std::cell::RefCell::default();
 }
 
