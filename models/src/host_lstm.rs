@@ -145,6 +145,13 @@ multiversioned! {
     }
 }
 
+thread_local! {
+    /// Each thread's buffer for a layer's gate gradients (3.3 MB for a training part's 100
+    /// steps of 16 rows), kept from step to step: allocated and zeroed anew, it went through
+    /// memory once more before the backward pass wrote it, in reverse time order.
+    static D_GATES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// The gates whose input projection runs ahead of the recurrence, as one product, so that they
 /// stay in cache until their steps read them: 8 steps of a training part (16 rows of 512
 /// gates), 1 step of an inference part (128 rows).
@@ -338,7 +345,26 @@ impl LayerWeights {
         let rows = steps * batch;
         assert_eq!(dh.len(), rows * h_dim);
         assert_eq!(x.len(), rows * self.input);
-        let mut d_gates = vec![0.0f32; rows * g_dim];
+        D_GATES.with(|reused| match reused.try_borrow_mut() {
+            Ok(mut d_gates) => self.backward_into(tape, x, dh, &mut d_gates),
+            // Only a backward pass that ran inside another on this thread finds it taken.
+            Err(_) => self.backward_into(tape, x, dh, &mut Vec::new()),
+        })
+    }
+
+    /// [`LayerWeights::backward`] with `d_gates` for the gates' gradients, resized to the tape
+    /// and every element written before it is read.
+    fn backward_into(
+        &self,
+        tape: &LayerTape,
+        x: &[f32],
+        dh: &[f32],
+        d_gates: &mut Vec<f32>,
+    ) -> (Vec<f32>, LayerGrads) {
+        let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
+        let (steps, batch) = (tape.steps, tape.batch);
+        let rows = steps * batch;
+        d_gates.resize(rows * g_dim, 0.0);
         let mut dh_next = vec![0.0f32; batch * h_dim];
         let mut dc_next = vec![0.0f32; batch * h_dim];
         for t in (0..steps).rev() {
