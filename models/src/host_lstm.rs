@@ -340,7 +340,7 @@ impl LayerWeights {
     /// Given the forward pass's input `x` and dL/dh for every step ([S, B, H]), returns dL/dx
     /// ([S, B, input]) and the parameter gradients.
     pub fn backward(&self, tape: &LayerTape, x: &[f32], dh: &[f32]) -> (Vec<f32>, LayerGrads) {
-        let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
+        let h_dim = self.hidden;
         let (steps, batch) = (tape.steps, tape.batch);
         let rows = steps * batch;
         assert_eq!(dh.len(), rows * h_dim);
@@ -398,7 +398,7 @@ impl LayerWeights {
             g_dim,
             rows,
             self.input,
-            &d_gates,
+            d_gates,
             (1, g_dim),
             x,
             (self.input, 1),
@@ -428,7 +428,7 @@ impl LayerWeights {
             }
         }
         let mut dx = vec![0.0f32; rows * self.input];
-        gemm_packed(rows, &d_gates, (g_dim, 1), &self.w_ih, 0.0, &mut dx);
+        gemm_packed(rows, d_gates, (g_dim, 1), &self.w_ih, 0.0, &mut dx);
         (dx, LayerGrads { w_ih, w_hh, bias })
     }
 }
