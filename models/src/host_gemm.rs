@@ -99,19 +99,8 @@ impl AlignedFloats {
 
 #[cfg(target_arch = "x86_64")]
 thread_local! {
-    /// Each thread's panel for the block of B that a product copies ([`Operand::block_in`]):
-    /// reused from call to call, so no product allocates or zeroes one.
+    /// Each thread's panel for the block of B that a product copies ([`Operand::block_in`]).
     static B_PANEL: std::cell::RefCell<AlignedFloats> = std::cell::RefCell::default();
-}
-
-/// Runs `work` with this thread's B panel, at least `len` floats on a 64-byte boundary.
-#[cfg(target_arch = "x86_64")]
-fn with_b_panel<T>(len: usize, work: impl FnOnce(*mut f32) -> T) -> T {
-    B_PANEL.with(|panel| {
-        let mut panel = panel.borrow_mut();
-        panel.grow_to(len);
-        work(panel.as_mut_slice().as_mut_ptr())
-    })
 }
 
 /// Which CPU kernels the host path runs, lowest first.
@@ -470,14 +459,18 @@ unsafe fn own_kernel(
     // B in place is copied a block at a time to an aligned panel wherever four row tiles or
     // more read the block (its rows start wherever the caller's buffer and strides put them);
     // for fewer, the copy costs more than the aligned loads save.
-    let copy = matches!(b, Operand::Rows { .. }) && m >= 4 * mr;
-    with_b_panel(if copy { KC * nr } else { 0 }, |panel| {
-        let panel = copy.then_some(panel);
-        match level {
-            KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
-            _ => avx2::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
-        }
-    })
+    let run = |panel| match level {
+        KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
+        _ => avx2::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
+    };
+    if matches!(b, Operand::Rows { .. }) && m >= 4 * mr {
+        crate::host_parts::with_reused(&B_PANEL, |panel| {
+            panel.grow_to(KC * nr);
+            run(Some(panel.as_mut_slice().as_mut_ptr()))
+        })
+    } else {
+        run(None)
+    }
 }
 
 /// B (k x n) copied once into the blocks the own kernel of a level streams: panels of 256 rows

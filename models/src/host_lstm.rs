@@ -340,16 +340,7 @@ impl LayerWeights {
     /// Given the forward pass's input `x` and dL/dh for every step ([S, B, H]), returns dL/dx
     /// ([S, B, input]) and the parameter gradients.
     pub fn backward(&self, tape: &LayerTape, x: &[f32], dh: &[f32]) -> (Vec<f32>, LayerGrads) {
-        let h_dim = self.hidden;
-        let (steps, batch) = (tape.steps, tape.batch);
-        let rows = steps * batch;
-        assert_eq!(dh.len(), rows * h_dim);
-        assert_eq!(x.len(), rows * self.input);
-        D_GATES.with(|reused| match reused.try_borrow_mut() {
-            Ok(mut d_gates) => self.backward_into(tape, x, dh, &mut d_gates),
-            // Only a backward pass that ran inside another on this thread finds it taken.
-            Err(_) => self.backward_into(tape, x, dh, &mut Vec::new()),
-        })
+        host_parts::with_reused(&D_GATES, |d_gates| self.backward_into(tape, x, dh, d_gates))
     }
 
     /// [`LayerWeights::backward`] with `d_gates` for the gates' gradients, resized to the tape
@@ -364,6 +355,8 @@ impl LayerWeights {
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         let (steps, batch) = (tape.steps, tape.batch);
         let rows = steps * batch;
+        assert_eq!(dh.len(), rows * h_dim);
+        assert_eq!(x.len(), rows * self.input);
         d_gates.resize(rows * g_dim, 0.0);
         let mut dh_next = vec![0.0f32; batch * h_dim];
         let mut dc_next = vec![0.0f32; batch * h_dim];
