@@ -5,6 +5,12 @@ use std::path::{Path, PathBuf};
 use crate::message::{Envelope, Message, Topic};
 use crate::{Compression, RecordingError};
 
+/// zstd's level for session files. On the sensors' JSON lines level 1 both compresses better
+/// and decodes faster than the library's default of 3 (a simulated session: 111 MB against
+/// 122 MB, decoded in a fifth less time; docs/benchmarks.md), and decoding the sessions is
+/// a fifth of the data path's CPU time.
+const ZSTD_LEVEL: i32 = 1;
+
 enum Sink {
     Plain(BufWriter<File>),
     Zstd(zstd::stream::write::Encoder<'static, BufWriter<File>>),
@@ -27,7 +33,7 @@ impl SessionWriter {
         let file = BufWriter::with_capacity(1 << 20, File::create(path).map_err(io)?);
         let sink = match compression {
             Compression::Zstd => {
-                Sink::Zstd(zstd::stream::write::Encoder::new(file, 3).map_err(io)?)
+                Sink::Zstd(zstd::stream::write::Encoder::new(file, ZSTD_LEVEL).map_err(io)?)
             }
             Compression::Plain => Sink::Plain(file),
         };
