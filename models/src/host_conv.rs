@@ -14,7 +14,7 @@
 //! Weights come as PyTorch stores them, [out, in, k].
 
 use crate::host_gemm::{gemm, multiversioned};
-use crate::host_parts;
+use crate::host_parts::{self, Recycler};
 
 /// One convolution layer's weights, laid out for the products.
 pub struct ConvWeights {
@@ -81,10 +81,21 @@ pub struct ConvTape {
 }
 
 struct PartTape {
+    /// Where the buffers go back.
+    buffers: &'static Recycler,
     n: usize,
     w: usize,
     /// The padded input of every layer and the last layer's padded output (after ReLU).
     activations: Vec<Vec<f32>>,
+}
+
+impl Drop for PartTape {
+    /// The buffers go back for the next step's tapes.
+    fn drop(&mut self) {
+        for buffer in self.activations.drain(..) {
+            self.buffers.give(buffer);
+        }
+    }
 }
 
 /// Windows are independent, so the work splits into parts run on threads. The number of parts
@@ -113,13 +124,26 @@ pub fn forward(
     w: usize,
     tape: Tape,
 ) -> (Vec<f32>, ConvTape) {
+    forward_in(layers, x, (n, w), tape, &host_parts::TAPE_BUFFERS)
+}
+
+/// [`forward`] with the tape's buffers taken from (and, when it is dropped, given back to)
+/// `buffers`.
+fn forward_in(
+    layers: &[ConvWeights],
+    x: &[f32],
+    (n, w): (usize, usize),
+    tape: Tape,
+    buffers: &'static Recycler,
+) -> (Vec<f32>, ConvTape) {
     let keep = tape == Tape::Keep;
     let c = layers.first().map(|l| l.input).unwrap_or(0);
     assert_eq!(x.len(), n * w * c, "g_loc input is not [N, W, C]");
     let ranges = parts(n);
     let results: Vec<(Vec<f32>, PartTape)> = host_parts::run(ranges.len(), |i| {
         let r = &ranges[i];
-        forward_part(layers, &x[r.start * w * c..r.end * w * c], r.len(), w, keep)
+        let part = &x[r.start * w * c..r.end * w * c];
+        forward_part(layers, part, (r.len(), w), keep.then_some(buffers))
     });
     let mut mean = Vec::with_capacity(n * layers.last().map(|l| l.output).unwrap_or(0));
     let mut tapes = Vec::new();
@@ -210,31 +234,28 @@ multiversioned! {
     }
 }
 
+/// One part's windows; with `tape`, the activations are kept in buffers from it.
 fn forward_part(
     layers: &[ConvWeights],
     x: &[f32],
-    n: usize,
-    w: usize,
-    keep: bool,
+    (n, w): (usize, usize),
+    tape: Option<&'static Recycler>,
 ) -> (Vec<f32>, PartTape) {
+    let keep = tape.is_some();
     let pad = padding(layers);
     let span = w + 2 * pad;
     let c = layers.first().map(|l| l.input).unwrap_or(0);
     let widths: Vec<usize> = std::iter::once(c)
         .chain(layers.iter().map(|l| l.output))
         .collect();
-    // With `keep`, every layer's activations for all windows (the tape), each block's zeroed
-    // as it is reached: cleared all at once, the tape (6.6 MB a layer for 16 sequences) went
-    // through memory twice, the clearing's lines gone from cache before the products wrote
-    // them. Without `keep`, one block's, reused.
+    // With `keep`, every layer's activations for all windows (the tape), in buffers of earlier
+    // tapes that every block writes over (zeroing them first sent the tape, 3.3 MB a layer for
+    // 16 sequences, through memory once more); without `keep`, one block's, reused.
     let mut activations: Vec<Vec<f32>> = widths
         .iter()
-        .map(|&ch| {
-            if keep {
-                Vec::with_capacity(n * span * ch)
-            } else {
-                vec![0.0f32; BLOCK.min(n) * span * ch]
-            }
+        .map(|&ch| match tape {
+            Some(buffers) => buffers.take(n * span * ch),
+            None => vec![0.0f32; BLOCK.min(n) * span * ch],
         })
         .collect();
     let last = *widths.last().expect("at least the input");
@@ -244,13 +265,9 @@ fn forward_part(
         let count = BLOCK.min(n - start);
         let at = if keep { start } else { 0 };
         let block = |ch: usize| at * span * ch..(at + count) * span * ch;
-        if keep {
-            for (values, &ch) in activations.iter_mut().zip(&widths) {
-                values.resize(block(ch).end, 0.0);
-            }
-        }
-        // The input's valid rows; its padding rows are zero and never written.
+        // The input's valid rows and its padding rows' zeros.
         let input = &mut activations[0][block(c)];
+        clear_padding(input, w, pad, c);
         for q in 0..count {
             let to = (q * span + pad) * c;
             let from = (start + q) * w * c;
@@ -284,7 +301,14 @@ fn forward_part(
     if !keep {
         activations.clear();
     }
-    (mean, PartTape { n, w, activations })
+    let buffers = tape.unwrap_or(&host_parts::TAPE_BUFFERS);
+    let tape = PartTape {
+        buffers,
+        n,
+        w,
+        activations,
+    };
+    (mean, tape)
 }
 
 /// Given dL/d(mean) [N, out], the gradients of every layer's weight (PyTorch layout) and bias.
@@ -396,4 +420,66 @@ fn backward_part(
         .zip(grads)
         .map(|(layer, (d_matrix, d_bias))| (layer.to_torch_layout(&d_matrix), d_bias))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn random(n: usize, rng: &mut SplitMix64) -> Vec<f32> {
+        (0..n).map(|_| (rng.uniform() * 2.0 - 1.0) as f32).collect()
+    }
+
+    /// The tape is written over buffers that earlier tapes left (here: NaN everywhere), padding
+    /// rows included: the forward and backward passes must be the same bits as in fresh,
+    /// zeroed buffers, over parts of two blocks of windows each.
+    #[test]
+    fn a_tape_in_used_buffers_is_the_same_bits_as_one_in_fresh_ones() {
+        let mut rng = SplitMix64::new(8);
+        let (n, w, c, out, k) = (4 * (BLOCK + 6), 14, 9, 16, 3);
+        let layers = vec![
+            ConvWeights::new(
+                &random(out * c * k, &mut rng),
+                random(out, &mut rng),
+                c,
+                out,
+                k,
+            ),
+            ConvWeights::new(
+                &random(out * out * k, &mut rng),
+                random(out, &mut rng),
+                out,
+                out,
+                k,
+            ),
+        ];
+        let x = random(n * w * c, &mut rng);
+        let d_mean = random(n * out, &mut rng);
+        let fresh: &'static Recycler = Box::leak(Box::new(Recycler::new(0)));
+        let used: &'static Recycler = Box::leak(Box::new(Recycler::new(usize::MAX)));
+        let per_part = (n / PARTS) * (w + k - 1) * (c + 2 * out);
+        for _ in 0..PARTS * (layers.len() + 1) {
+            used.give(vec![f32::NAN; per_part]);
+        }
+        let held = used.held_bytes();
+        let (mean_a, tape_a) = forward_in(&layers, &x, (n, w), Tape::Keep, fresh);
+        let (mean_b, tape_b) = forward_in(&layers, &x, (n, w), Tape::Keep, used);
+        assert_eq!(used.held_bytes(), 0, "the tape took the used buffers");
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&mean_a), bits(&mean_b), "the means differ");
+        let (grads_a, grads_b) = (
+            backward(&layers, &tape_a, &d_mean),
+            backward(&layers, &tape_b, &d_mean),
+        );
+        for ((wa, ba), (wb, bb)) in grads_a.iter().zip(&grads_b) {
+            assert_eq!(
+                (bits(wa), bits(ba)),
+                (bits(wb), bits(bb)),
+                "the gradients differ"
+            );
+        }
+        drop(tape_b);
+        assert_eq!(used.held_bytes(), held, "dropped, given back");
+    }
 }

@@ -13,7 +13,7 @@
 //! ([4H, F], gates i, f, g, o).
 
 use crate::host_gemm::{gemm, gemm_packed, multiversioned, PackedB};
-use crate::host_parts;
+use crate::host_parts::{self, Recycler};
 
 /// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
 /// few ulp; branch-free so that loops over slices vectorise, unlike `f32::tanh`.
@@ -181,6 +181,8 @@ pub struct LayerWeights {
 /// What the backward pass needs of one layer's forward pass, besides its input (the layer
 /// below's states, which that layer's tape holds: not copied).
 pub struct LayerTape {
+    /// Where the buffers go back.
+    buffers: &'static Recycler,
     steps: usize,
     batch: usize,
     /// Gate activations i, f, g, o: [S, B, 4H]
@@ -190,6 +192,20 @@ pub struct LayerTape {
     tanh_cell: Vec<f32>,
     /// Hidden states: [S, B, H]
     pub h: Vec<f32>,
+}
+
+impl Drop for LayerTape {
+    /// The buffers go back for the next step's tapes.
+    fn drop(&mut self) {
+        for buffer in [
+            &mut self.gates,
+            &mut self.c,
+            &mut self.tanh_cell,
+            &mut self.h,
+        ] {
+            self.buffers.give(std::mem::take(buffer));
+        }
+    }
 }
 
 /// Gradients of one layer's parameters.
@@ -219,12 +235,12 @@ impl LayerWeights {
         }
     }
 
-    /// Appends the gates' input part for the first `rows` rows of `x` (rows of `input`): each row
-    /// the bias (copied, not zeroed first), then X * W_ih^T.
-    fn project(&self, x: &[f32], rows: usize, gates: &mut Vec<f32>) {
-        let from = gates.len();
-        for _ in 0..rows {
-            gates.extend_from_slice(&self.bias);
+    /// Writes the gates' input part for the rows of `gates` (rows of 4H) from as many rows of
+    /// `x`: each row the bias (copied over whatever the buffer held), then X * W_ih^T.
+    fn project(&self, x: &[f32], gates: &mut [f32]) {
+        let rows = gates.len() / self.bias.len();
+        for row in gates.chunks_exact_mut(self.bias.len()) {
+            row.copy_from_slice(&self.bias);
         }
         gemm_packed(
             rows,
@@ -232,64 +248,75 @@ impl LayerWeights {
             (self.input, 1),
             &self.w_ih_t,
             1.0,
-            &mut gates[from..],
+            gates,
         );
     }
 
     /// Runs the layer over `x` [S, B, input] from zero states. The input projection runs a few
     /// steps ahead of the recurrence, so that the gates a step reads and writes are still in
-    /// cache (all steps' projection at once left the start of its 3.2 MB behind in memory),
-    /// and the states grow a step at a time (the same values: every row of a product sums its
-    /// terms alike however many rows share the call).
+    /// cache (all steps' projection at once left the start of its 3.2 MB behind in memory;
+    /// the same values: every row of a product sums its terms alike however many rows share
+    /// the call). The tape's buffers come from [`host_parts::TAPE_BUFFERS`].
     pub fn forward(&self, x: &[f32], steps: usize, batch: usize) -> LayerTape {
+        self.forward_in(x, steps, batch, &host_parts::TAPE_BUFFERS)
+    }
+
+    /// [`LayerWeights::forward`] with the tape's buffers taken from (and, when it is dropped,
+    /// given back to) `buffers`.
+    fn forward_in(
+        &self,
+        x: &[f32],
+        steps: usize,
+        batch: usize,
+        buffers: &'static Recycler,
+    ) -> LayerTape {
         let (h_dim, g_dim) = (self.hidden, 4 * self.hidden);
         let rows = steps * batch;
         assert_eq!(x.len(), rows * self.input);
-        let mut gates = Vec::with_capacity(rows * g_dim);
-        let mut c = Vec::with_capacity(rows * h_dim);
-        let mut tanh_cell = Vec::with_capacity(rows * h_dim);
-        let mut h = Vec::with_capacity(rows * h_dim);
+        // Buffers of earlier tapes: every element is written below before it is read.
+        let mut tape = LayerTape {
+            buffers,
+            steps,
+            batch,
+            gates: buffers.take(rows * g_dim),
+            c: buffers.take(rows * h_dim),
+            tanh_cell: buffers.take(rows * h_dim),
+            h: buffers.take(rows * h_dim),
+        };
         let (span, gate_span) = (batch * h_dim, batch * g_dim);
         let ahead = projection_steps(batch, g_dim);
         for t0 in (0..steps).step_by(ahead) {
             let count = ahead.min(steps - t0);
-            self.project(&x[t0 * batch * self.input..], count * batch, &mut gates);
+            self.project(
+                &x[t0 * batch * self.input..],
+                &mut tape.gates[t0 * gate_span..(t0 + count) * gate_span],
+            );
             for t in t0..t0 + count {
                 let (g_at, s_at) = (t * gate_span, t * span);
-                let step_gates = &mut gates[g_at..g_at + gate_span];
+                let step_gates = &mut tape.gates[g_at..g_at + gate_span];
                 if t > 0 {
                     gemm_packed(
                         batch,
-                        &h[s_at - span..s_at],
+                        &tape.h[s_at - span..s_at],
                         (h_dim, 1),
                         &self.w_hh_t,
                         1.0,
                         step_gates,
                     );
                 }
-                for states in [&mut c, &mut tanh_cell, &mut h] {
-                    states.resize(s_at + span, 0.0);
-                }
-                let (before, now) = c.split_at_mut(s_at);
+                let (before, now) = tape.c.split_at_mut(s_at);
                 let previous = (t > 0).then(|| &before[s_at - span..]);
                 cell_step(
                     step_gates,
                     previous,
-                    now,
-                    &mut tanh_cell[s_at..],
-                    &mut h[s_at..],
+                    &mut now[..span],
+                    &mut tape.tanh_cell[s_at..s_at + span],
+                    &mut tape.h[s_at..s_at + span],
                     h_dim,
                 );
             }
         }
-        LayerTape {
-            steps,
-            batch,
-            gates,
-            c,
-            tanh_cell,
-            h,
-        }
+        tape
     }
 
     /// The hidden states [S, B, H] for `x` [S, B, input], keeping nothing for a backward pass
@@ -307,8 +334,8 @@ impl LayerWeights {
         let mut tanh_cell = vec![0.0f32; span];
         for t0 in (0..steps).step_by(ahead) {
             let count = ahead.min(steps - t0);
-            gates.clear();
-            self.project(&x[t0 * batch * self.input..], count * batch, &mut gates);
+            gates.resize(count * batch * g_dim, 0.0);
+            self.project(&x[t0 * batch * self.input..], &mut gates);
             for (q, step_gates) in gates.chunks_exact_mut(batch * g_dim).enumerate() {
                 let t = t0 + q;
                 h.resize((t + 1) * span, 0.0);
@@ -650,5 +677,55 @@ mod tests {
                 "rows {rows:?}: gates"
             );
         }
+    }
+
+    /// A tape is written over buffers that earlier tapes left (here: NaN everywhere), and every
+    /// element must be written before it is read: its forward and backward passes must be the
+    /// same bits as in fresh, zeroed buffers.
+    #[test]
+    fn a_tape_in_used_buffers_is_the_same_bits_as_one_in_fresh_ones() {
+        let mut rng = SplitMix64::new(5);
+        let (steps, batch, input, hidden) = (11, 7, 24, 32);
+        let g_dim = 4 * hidden;
+        let layer = LayerWeights::new(
+            hidden,
+            random(g_dim * input, &mut rng),
+            random(g_dim * hidden, &mut rng),
+            random(g_dim, &mut rng),
+        );
+        let x = random(steps * batch * input, &mut rng);
+        let dh = random(steps * batch * hidden, &mut rng);
+        let rows = steps * batch;
+        let fresh: &'static Recycler = Box::leak(Box::new(Recycler::new(0)));
+        let used: &'static Recycler = Box::leak(Box::new(Recycler::new(usize::MAX)));
+        for _ in 0..4 {
+            used.give(vec![f32::NAN; rows * g_dim + 5]);
+        }
+        let same = |a: &[f32], b: &[f32]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
+        };
+        let (a, b) = (
+            layer.forward_in(&x, steps, batch, fresh),
+            layer.forward_in(&x, steps, batch, used),
+        );
+        assert_eq!(used.held_bytes(), 0, "the tape took the used buffers");
+        for (name, p, q) in [
+            ("gates", &a.gates, &b.gates),
+            ("c", &a.c, &b.c),
+            ("tanh(c)", &a.tanh_cell, &b.tanh_cell),
+            ("h", &a.h, &b.h),
+        ] {
+            assert!(same(p, q), "{name} differs");
+        }
+        let ((dx_a, grads_a), (dx_b, grads_b)) =
+            (layer.backward(&a, &x, &dh), layer.backward(&b, &x, &dh));
+        assert!(same(&dx_a, &dx_b) && same(&grads_a.w_ih, &grads_b.w_ih));
+        assert!(same(&grads_a.w_hh, &grads_b.w_hh) && same(&grads_a.bias, &grads_b.bias));
+        drop(b);
+        assert_eq!(
+            used.held_bytes(),
+            4 * (rows * g_dim + 5) * 4,
+            "dropped, given back"
+        );
     }
 }
