@@ -620,6 +620,20 @@ mod tests {
         (0..n).map(|_| (rng.uniform() * 2.0 - 1.0) as f32).collect()
     }
 
+    fn random_layer(input: usize, hidden: usize, rng: &mut SplitMix64) -> LayerWeights {
+        let g_dim = 4 * hidden;
+        LayerWeights::new(
+            hidden,
+            random(g_dim * input, rng),
+            random(g_dim * hidden, rng),
+            random(g_dim, rng),
+        )
+    }
+
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
+    }
+
     /// The input projection runs ahead of the recurrence by as many steps as fit its buffer,
     /// fewer for more rows, yet each row of a product sums its terms alike: a row's states must
     /// be the same bits whether its batch projects 1, 8 or all steps at once, and in the
@@ -629,12 +643,7 @@ mod tests {
         let mut rng = SplitMix64::new(3);
         let (steps, input, hidden) = (19, 20, 128);
         let g_dim = 4 * hidden;
-        let layer = LayerWeights::new(
-            hidden,
-            random(g_dim * input, &mut rng),
-            random(g_dim * hidden, &mut rng),
-            random(g_dim, &mut rng),
-        );
+        let layer = random_layer(input, hidden, &mut rng);
         let batch = 130;
         let x = random(steps * batch * input, &mut rng);
         // Rows `rows` of every step of x [S, B, F], and of states [S, B, H].
@@ -654,26 +663,23 @@ mod tests {
             (all.gates.len(), all.c.len()),
             (all.h.len() * 4, all.h.len())
         );
-        let same = |a: &[f32], b: &[f32]| {
-            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
-        };
         assert!(
-            same(&all.h, &inference),
+            same_bits(&all.h, &inference),
             "training and inference states differ"
         );
         for rows in [0..16, 57..58, 129..130] {
             assert!(projection_steps(rows.len(), g_dim) >= 8);
             let part = layer.forward(&pick(&x, input, rows.clone()), steps, rows.len());
             assert!(
-                same(&part.h, &pick(&all.h, hidden, rows.clone())),
+                same_bits(&part.h, &pick(&all.h, hidden, rows.clone())),
                 "rows {rows:?}: states"
             );
             assert!(
-                same(&part.c, &pick(&all.c, hidden, rows.clone())),
+                same_bits(&part.c, &pick(&all.c, hidden, rows.clone())),
                 "rows {rows:?}: cells"
             );
             assert!(
-                same(&part.gates, &pick(&all.gates, g_dim, rows.clone())),
+                same_bits(&part.gates, &pick(&all.gates, g_dim, rows.clone())),
                 "rows {rows:?}: gates"
             );
         }
@@ -687,12 +693,7 @@ mod tests {
         let mut rng = SplitMix64::new(5);
         let (steps, batch, input, hidden) = (11, 7, 24, 32);
         let g_dim = 4 * hidden;
-        let layer = LayerWeights::new(
-            hidden,
-            random(g_dim * input, &mut rng),
-            random(g_dim * hidden, &mut rng),
-            random(g_dim, &mut rng),
-        );
+        let layer = random_layer(input, hidden, &mut rng);
         let x = random(steps * batch * input, &mut rng);
         let dh = random(steps * batch * hidden, &mut rng);
         let rows = steps * batch;
@@ -701,9 +702,6 @@ mod tests {
         for _ in 0..4 {
             used.give(vec![f32::NAN; rows * g_dim + 5]);
         }
-        let same = |a: &[f32], b: &[f32]| {
-            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
-        };
         let (a, b) = (
             layer.forward_in(&x, steps, batch, fresh),
             layer.forward_in(&x, steps, batch, used),
@@ -715,12 +713,12 @@ mod tests {
             ("tanh(c)", &a.tanh_cell, &b.tanh_cell),
             ("h", &a.h, &b.h),
         ] {
-            assert!(same(p, q), "{name} differs");
+            assert!(same_bits(p, q), "{name} differs");
         }
         let ((dx_a, grads_a), (dx_b, grads_b)) =
             (layer.backward(&a, &x, &dh), layer.backward(&b, &x, &dh));
-        assert!(same(&dx_a, &dx_b) && same(&grads_a.w_ih, &grads_b.w_ih));
-        assert!(same(&grads_a.w_hh, &grads_b.w_hh) && same(&grads_a.bias, &grads_b.bias));
+        assert!(same_bits(&dx_a, &dx_b) && same_bits(&grads_a.w_ih, &grads_b.w_ih));
+        assert!(same_bits(&grads_a.w_hh, &grads_b.w_hh) && same_bits(&grads_a.bias, &grads_b.bias));
         drop(b);
         assert_eq!(
             used.held_bytes(),
