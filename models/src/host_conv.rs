@@ -249,7 +249,7 @@ fn forward_part(
         .chain(layers.iter().map(|l| l.output))
         .collect();
     // With `keep`, every layer's activations for all windows (the tape), in buffers of earlier
-    // tapes that every block writes over (zeroing them first sent the tape, 3.3 MB a layer for
+    // tapes that every block writes over (zeroing them first sent the tape, 6.6 MB a layer for
     // 16 sequences, through memory once more); without `keep`, one block's, reused.
     let mut activations: Vec<Vec<f32>> = widths
         .iter()
