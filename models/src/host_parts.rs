@@ -51,6 +51,11 @@ pub fn product_by_row_blocks<T: Send + Sync>(
 /// Runs `work` with this thread's buffer in `key`, kept from call to call, so that a hot path
 /// neither allocates nor zeroes one each time (the kernels' B panels, the LSTM's gate
 /// gradients). A call made while the buffer is in use on the same thread gets a fresh one.
+///
+/// For scratch that lives inside one call on one thread; buffers that outlive the call and
+/// may be freed on another thread (the tapes) go through a [`Recycler`]. The gate gradients
+/// taken from the shared recycler instead ran the LSTM's backward about 4% slower (median of
+/// nine alternating pairs of `xslider bench model`), so each thread keeps its own.
 pub fn with_reused<T: Default + 'static, R>(
     key: &'static LocalKey<RefCell<T>>,
     work: impl FnOnce(&mut T) -> R,
