@@ -16,7 +16,8 @@
 //! that none of its products copies or streams B's far-apart rows. For layouts the kernels do
 //! not take in place (B by columns, fewer than 8 columns), and at [`KernelLevel::Portable`],
 //! matrixmultiply does the product. Figures, side by side with matrixmultiply at each level:
-//! `cargo run --release -p xslider-models --example gemm_speed` and docs/benchmarks.md.
+//! `cargo build --release --locked --workspace --example gemm_speed` (then
+//! `target/release/examples/gemm_speed`) and docs/benchmarks.md.
 //!
 //! The level is chosen once per process ([`kernel_level`]): the best this CPU runs, or the one
 //! `XSLIDER_CPU_KERNELS` (`avx512`, `avx2`, `portable`) or [`set_kernel_level`] asks for, so
@@ -819,6 +820,10 @@ mod tests {
     #[test]
     fn the_avx2_and_avx512_products_give_the_same_bits() {
         if !(KernelLevel::Avx512.is_supported() && KernelLevel::Avx2.is_supported()) {
+            eprintln!(
+                "skipped: this CPU lacks AVX-512 (or AVX2 + FMA), \
+                 so its two own kernels cannot be compared"
+            );
             return;
         }
         let mut rng = SplitMix64::new(11);
