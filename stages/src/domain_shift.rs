@@ -218,19 +218,22 @@ pub fn quantity_samples(
 /// W1 between two empirical distributions: integral of |U(x) - V(x)| over x, with sorted, finite
 /// inputs.
 ///
-/// One sample is taken per step, the smaller head (`u`'s on a tie), and both CDFs are computed
-/// anew (`i / nu`, `j / nv`), so that no branch depends on which: the two samples interleave at
-/// random, and a branch would be mispredicted every other step (this walk takes half the time of
-/// one over distinct values on interpolated samples). A tie adds `|U - V| * 0`, so the nonzero
-/// terms are those of the walk over distinct values, in its order, with the same CDFs: the same
-/// bits as the definition.
+/// One sample is taken per step, the smaller head (`u`'s on a tie), so that no branch depends on
+/// which: the two samples interleave at random, and a branch would be mispredicted every other
+/// step (this walk takes half the time of one over distinct values on interpolated samples).
+/// The CDFs' difference is kept as its exact numerator, `i * nv - j * nu` over `nu * nv` (an
+/// integer below 2^53 for samples of up to 94 million values together), which one division
+/// turns into the distance at the end: a step costs no division and each term rounds once,
+/// where `i / nu - j / nv` rounded three times. A tie adds `|U - V| * 0`, so the nonzero terms
+/// are those of the walk over distinct values, in its order: the same bits as the definition.
 pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
     if u.is_empty() || v.is_empty() {
         return f64::NAN;
     }
-    let (nu, nv) = (u.len() as f64, v.len() as f64);
+    let (nu, nv) = (u.len() as i64, v.len() as i64);
     let (mut i, mut j) = (0usize, 0usize);
-    let (mut cdf_u, mut cdf_v) = (0.0f64, 0.0f64);
+    // (U - V) * nu * nv at the current point.
+    let mut gap = 0i64;
     let mut x = u[0].min(v[0]);
     let mut total = 0.0;
     while i < u.len() && j < v.len() {
@@ -238,25 +241,24 @@ pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
         let take_u = a <= b;
         // Samples are finite, so `min` is the head taken.
         let next = a.min(b);
-        total += (cdf_u - cdf_v).abs() * (next - x);
+        total += gap.abs() as f64 * (next - x);
         x = next;
         i += take_u as usize;
         j += !take_u as usize;
-        cdf_u = i as f64 / nu;
-        cdf_v = j as f64 / nv;
+        gap += if take_u { nv } else { -nu };
     }
     // One sample is used up, its CDF at 1; the other's tail goes alone.
-    for (&next, count) in u[i..].iter().zip(i + 1..) {
-        total += (cdf_u - cdf_v).abs() * (next - x);
+    for &next in &u[i..] {
+        total += gap.abs() as f64 * (next - x);
         x = next;
-        cdf_u = count as f64 / nu;
+        gap += nv;
     }
-    for (&next, count) in v[j..].iter().zip(j + 1..) {
-        total += (cdf_u - cdf_v).abs() * (next - x);
+    for &next in &v[j..] {
+        total += gap.abs() as f64 * (next - x);
         x = next;
-        cdf_v = count as f64 / nv;
+        gap -= nu;
     }
-    total
+    total / (nu as f64 * nv as f64)
 }
 
 /// The n x n matrix of W1 between sorted samples. The distance is symmetric bit for bit (the same
@@ -437,7 +439,8 @@ impl Stage for DomainShift {
     fn version(&self) -> u32 {
         // 2: one row group per quantity (a `quantity` column) and the growth metrics.
         // 3: the day-to-day control over `repetition`, the turning body-x force.
-        3
+        // 4: W1 from the CDFs' exact numerators (each term rounds once).
+        4
     }
     fn doc(&self) -> &'static str {
         "Per domain and quantity (the paper's raw acceleration norm, the horizontal specific force, the IMU2-IMU1 difference and its component along the chips' baseline) the CDF, the matrix of 1D Wasserstein distances between domains (scipy.stats.wasserstein_distance), and how those grow with the domain index and with the distance from the centre (Spearman)."
@@ -872,8 +875,9 @@ mod tests {
 
     /// W1 as the integral's definition reads, both CDFs divided at every step.
     fn wasserstein_1d_by_definition(u: &[f64], v: &[f64]) -> f64 {
+        // Over each distinct value, |U - V| = |i nv - j nu| / (nu nv), the numerator exact.
         let (mut i, mut j) = (0usize, 0usize);
-        let (nu, nv) = (u.len() as f64, v.len() as f64);
+        let (nu, nv) = (u.len() as i64, v.len() as i64);
         let mut x = u[0].min(v[0]);
         let mut total = 0.0;
         while i < u.len() || j < v.len() {
@@ -883,7 +887,7 @@ mod tests {
                 (None, Some(b)) => *b,
                 (None, None) => unreachable!(),
             };
-            total += (i as f64 / nu - j as f64 / nv).abs() * (next - x);
+            total += (i as i64 * nv - j as i64 * nu).abs() as f64 * (next - x);
             x = next;
             while i < u.len() && u[i] == x {
                 i += 1;
@@ -892,7 +896,7 @@ mod tests {
                 j += 1;
             }
         }
-        total
+        total / (nu as f64 * nv as f64)
     }
 
     #[test]
@@ -939,6 +943,47 @@ mod tests {
         }
         // Disjoint samples are their means apart: 5.5 - 1.
         assert!((wasserstein_1d(&[0.0, 1.0, 2.0], &[5.0, 6.0]) - 4.5).abs() < 1e-12);
+    }
+
+    /// On integer samples every term and partial sum is an exact integer, so the distance is
+    /// the exact rational `sum |i nv - j nu| dx / (nu nv)` rounded once: 1/3 of a metre is the
+    /// f64 nearest to 1/3, not the sum of differences of rounded CDFs.
+    #[test]
+    fn the_distance_on_integer_samples_is_the_rational_rounded_once() {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        for (nu, nv) in [(3, 1), (7, 3), (999, 1000), (4096, 1537)] {
+            let mut sample = |n: usize| {
+                let mut s: Vec<f64> = (0..n)
+                    .map(|_| {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        (state % 50) as f64
+                    })
+                    .collect();
+                s.sort_by(f64::total_cmp);
+                s
+            };
+            let (u, v) = (sample(nu), sample(nv));
+            // The exact numerator over the merged distinct values, in integers.
+            let mut values: Vec<f64> = u.iter().chain(&v).copied().collect();
+            values.sort_by(f64::total_cmp);
+            values.dedup();
+            let numerator: i128 = values
+                .windows(2)
+                .map(|w| {
+                    let below = |s: &[f64]| s.iter().filter(|&&x| x <= w[0]).count() as i128;
+                    (below(&u) * nv as i128 - below(&v) * nu as i128).abs() * (w[1] - w[0]) as i128
+                })
+                .sum();
+            let exact = numerator as f64 / (nu * nv) as f64;
+            assert_eq!(
+                wasserstein_1d(&u, &v).to_bits(),
+                exact.to_bits(),
+                "{nu} x {nv}"
+            );
+        }
+        assert_eq!(wasserstein_1d(&[0.0, 0.0, 1.0], &[0.0]), 1.0 / 3.0);
     }
 
     #[test]
