@@ -81,13 +81,15 @@ pub struct AdaptationTerms {
     pub d_target_predictions: Option<Vec<f32>>,
 }
 
-/// Target sequences per adapted step as a share of the source batch, by default. The transport
-/// and the discriminator see at most 256 states a side (`JointOtConfig::max_points`,
-/// `DomainDiscriminatorConfig::max_points`); half of a batch of 32 sequences of 100 states still
-/// gives 1,600 target states to draw them from (every 6th), while the target's forward and
-/// backward, which cost as much per sequence as the source's, are half the work of an equal
-/// batch. DeepJDOT's reference draws equal batches: a share of 1 reproduces that.
-pub const DEFAULT_TARGET_BATCH_SHARE: f64 = 0.5;
+/// Target sequences per adapted step as a share of the source batch, by default: equal
+/// batches, as DeepJDOT's reference draws them. The transport and the discriminator see at
+/// most 256 states a side (`JointOtConfig::max_points`, `DomainDiscriminatorConfig::max_points`)
+/// whatever the share, but the states of fewer target sequences are fewer trajectories: in the
+/// adaptation experiment at the fair test's scale, half as many target sequences raised OT's
+/// error on the unlabelled domains from 1.97 to 3.40 m and PCIDA's from 0.56 to 0.97 m (p90,
+/// 3 seeds; docs/models.md), for a step a quarter cheaper. A smaller share is the
+/// parameter's to choose (`target_batch_share`).
+pub const DEFAULT_TARGET_BATCH_SHARE: f64 = 1.0;
 
 /// A loss over a source and a target batch, with whatever state it keeps between steps (its
 /// own parameters and optimiser, say), which goes into the training checkpoint.
