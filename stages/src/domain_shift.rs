@@ -222,7 +222,7 @@ pub fn quantity_samples(
 /// which: the two samples interleave at random, and a branch would be mispredicted every other
 /// step (this walk takes half the time of one over distinct values on interpolated samples).
 /// The CDFs' difference is kept as its exact numerator, `i * nv - j * nu` over `nu * nv` (an
-/// integer below 2^53 for samples of up to 94 million values together), which one division
+/// integer below 2^53, so exact in an f64, for samples of up to 94 million values each), which one division
 /// turns into the distance at the end: a step costs no division and each term rounds once,
 /// where `i / nu - j / nv` rounded three times. A tie adds `|U - V| * 0`, so the nonzero terms
 /// are those of the walk over distinct values, in its order: the same bits as the definition.
@@ -873,7 +873,7 @@ mod tests {
         )
     }
 
-    /// W1 as the integral's definition reads, both CDFs divided at every step.
+    /// W1 as the integral's definition reads, a term per distinct value.
     fn wasserstein_1d_by_definition(u: &[f64], v: &[f64]) -> f64 {
         // Over each distinct value, |U - V| = |i nv - j nu| / (nu nv), the numerator exact.
         let (mut i, mut j) = (0usize, 0usize);
@@ -950,17 +950,10 @@ mod tests {
     /// f64 nearest to 1/3, not the sum of differences of rounded CDFs.
     #[test]
     fn the_distance_on_integer_samples_is_the_rational_rounded_once() {
-        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut rng = crate::rng::SplitMix64::new(23);
         for (nu, nv) in [(3, 1), (7, 3), (999, 1000), (4096, 1537)] {
             let mut sample = |n: usize| {
-                let mut s: Vec<f64> = (0..n)
-                    .map(|_| {
-                        state ^= state << 13;
-                        state ^= state >> 7;
-                        state ^= state << 17;
-                        (state % 50) as f64
-                    })
-                    .collect();
+                let mut s: Vec<f64> = (0..n).map(|_| rng.below(50) as f64).collect();
                 s.sort_by(f64::total_cmp);
                 s
             };
