@@ -42,6 +42,14 @@ fn main() {
             false,
             "conv2 weight gradient, A transposed",
         ),
+        (
+            192,
+            959,
+            64,
+            (1, 64),
+            false,
+            "conv2 weight gradient, one block of 64 windows (overlapping columns)",
+        ),
         (16, 128, 512, (128, 1), true, "LSTM recurrence, one step"),
         (
             128,

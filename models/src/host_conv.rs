@@ -3,10 +3,12 @@
 //!
 //! Why: for windows of 14 samples burn's CPU `conv1d` and its backward move far more memory than
 //! the arithmetic needs, and even an im2col copy per layer costs as much as its product. Here
-//! every window is stored with k/2 zero rows on each side ([N, W + k - 1, C], channels last), so
-//! the k shifted rows a convolution output needs are k * C consecutive floats: the product reads
-//! them as overlapping rows of one matrix (row stride C, row length k * C). Rows that straddle
-//! two windows compute garbage that lands only on padding rows, which are zeroed again. The
+//! the windows are stored one after another with k/2 zero rows before the first and after each
+//! ([k/2 + N (W + k/2), C], channels last: neighbours share the zero rows between them), so the
+//! k shifted rows a convolution output needs are k * C consecutive floats: the product reads
+//! them as overlapping rows of one matrix (row stride C, row length k * C). Rows centred on a
+//! zero row compute garbage that lands only on padding rows, which are zeroed again: k/2 rows
+//! of W + k/2 (1 of 15 for the tracker's windows; with k - 1 zero rows a window, 2 of 16). The
 //! backward pass is the same product with the kernel flipped (a transposed convolution) and one
 //! product for the weight gradient. Used by the tracker's CPU training step and inference;
 //! tested equal to `conv1d`.
@@ -164,15 +166,47 @@ fn padding(layers: &[ConvWeights]) -> usize {
     k / 2
 }
 
-/// Zeroes the padding rows of every window in a padded [N, W + 2p, C] buffer.
-fn clear_padding(values: &mut [f32], w: usize, pad: usize, c: usize) {
-    for window in values.chunks_exact_mut((w + 2 * pad) * c) {
-        window[..pad * c].fill(0.0);
-        window[(pad + w) * c..].fill(0.0);
+/// Where a run of windows lies in a padded buffer: `pad` zero rows, then each window's `w` rows
+/// followed by `pad` zero rows.
+#[derive(Clone, Copy, Debug)]
+struct Layout {
+    w: usize,
+    pad: usize,
+}
+
+impl Layout {
+    /// Rows from one window's first row to the next one's.
+    fn stride(self) -> usize {
+        self.w + self.pad
+    }
+
+    /// Rows of `count` windows with their padding.
+    fn rows(self, count: usize) -> usize {
+        self.pad + count * self.stride()
+    }
+
+    /// The first row of window `q`.
+    fn first_row(self, q: usize) -> usize {
+        self.pad + q * self.stride()
+    }
+
+    /// Windows in a buffer of `rows` rows.
+    fn windows(self, rows: usize) -> usize {
+        rows.saturating_sub(self.pad) / self.stride()
     }
 }
 
-/// Windows per block: one block's activations (64 windows x 16 rows x 64 channels, 256 KiB per
+/// Zeroes the padding rows of a padded buffer of `c` channels.
+fn clear_padding(values: &mut [f32], layout: Layout, c: usize) {
+    let Layout { w, pad } = layout;
+    values[..pad * c].fill(0.0);
+    for q in 0..layout.windows(values.len() / c) {
+        let end = layout.first_row(q) + w;
+        values[end * c..(end + pad) * c].fill(0.0);
+    }
+}
+
+/// Windows per block: one block's activations (64 windows x 15 rows x 64 channels, 240 KiB per
 /// layer) stay in L2 from one layer's product to the next, forward and backward.
 const BLOCK: usize = 64;
 
@@ -190,6 +224,7 @@ fn convolve(
     out: &mut [f32],
 ) {
     let pad = kernel / 2;
+    let layout = Layout { w, pad };
     if rows > 2 * pad {
         // View row r is padded rows r..r+k of the input: the output at padded row r + pad.
         gemm(
@@ -204,7 +239,7 @@ fn convolve(
             &mut out[pad * outputs..],
         );
     }
-    clear_padding(out, w, pad, outputs);
+    clear_padding(out, layout, outputs);
 }
 
 multiversioned! {
@@ -212,8 +247,10 @@ multiversioned! {
     /// divergence), on the valid rows of padded windows.
     fn bias_relu(out: &mut [f32], bias: &[f32], w: usize, pad: usize) {
         let c = bias.len();
-        for window in out.chunks_exact_mut((w + 2 * pad) * c) {
-            for row in window[pad * c..(pad + w) * c].chunks_exact_mut(c) {
+        let layout = Layout { w, pad };
+        for q in 0..layout.windows(out.len() / c) {
+            let first = layout.first_row(q);
+            for row in out[first * c..(first + w) * c].chunks_exact_mut(c) {
                 for (v, b) in row.iter_mut().zip(bias) {
                     let x = *v + b;
                     *v = if x <= 0.0 { 0.0 } else { x };
@@ -242,8 +279,10 @@ fn forward_part(
     tape: Option<&'static Recycler>,
 ) -> (Vec<f32>, PartTape) {
     let keep = tape.is_some();
-    let pad = padding(layers);
-    let span = w + 2 * pad;
+    let layout = Layout {
+        w,
+        pad: padding(layers),
+    };
     let c = layers.first().map(|l| l.input).unwrap_or(0);
     let widths: Vec<usize> = std::iter::once(c)
         .chain(layers.iter().map(|l| l.output))
@@ -254,8 +293,8 @@ fn forward_part(
     let mut activations: Vec<Vec<f32>> = widths
         .iter()
         .map(|&ch| match tape {
-            Some(buffers) => buffers.take(n * span * ch),
-            None => vec![0.0f32; BLOCK.min(n) * span * ch],
+            Some(buffers) => buffers.take(layout.rows(n) * ch),
+            None => vec![0.0f32; layout.rows(BLOCK.min(n)) * ch],
         })
         .collect();
     let last = *widths.last().expect("at least the input");
@@ -264,12 +303,14 @@ fn forward_part(
     for start in (0..n).step_by(BLOCK) {
         let count = BLOCK.min(n - start);
         let at = if keep { start } else { 0 };
-        let block = |ch: usize| at * span * ch..(at + count) * span * ch;
+        // A block's rows start with the zero rows it shares with the block before.
+        let from = at * layout.stride();
+        let block = |ch: usize| from * ch..(from + layout.rows(count)) * ch;
         // The input's valid rows and its padding rows' zeros.
         let input = &mut activations[0][block(c)];
-        clear_padding(input, w, pad, c);
+        clear_padding(input, layout, c);
         for q in 0..count {
-            let to = (q * span + pad) * c;
+            let to = layout.first_row(q) * c;
             let from = (start + q) * w * c;
             input[to..to + w * c].copy_from_slice(&x[from..from + w * c]);
         }
@@ -278,7 +319,7 @@ fn forward_part(
             let out = &mut rest[0][block(layer.output)];
             convolve(
                 &done[l][block(layer.input)],
-                count * span,
+                layout.rows(count),
                 layer.input,
                 &layer.matrix,
                 layer.output,
@@ -286,13 +327,13 @@ fn forward_part(
                 w,
                 out,
             );
-            bias_relu(out, &layer.bias, w, pad);
+            bias_relu(out, &layer.bias, w, layout.pad);
         }
         let top = &activations[layers.len()][block(last)];
         for q in 0..count {
             let m = &mut mean[(start + q) * last..(start + q + 1) * last];
-            for row in top[(q * span + pad) * last..(q * span + pad + w) * last].chunks_exact(last)
-            {
+            let first = layout.first_row(q);
+            for row in top[first * last..(first + w) * last].chunks_exact(last) {
                 m.iter_mut().zip(row).for_each(|(m, v)| *m += v);
             }
             m.iter_mut().for_each(|v| *v *= inv);
@@ -352,7 +393,7 @@ fn backward_part(
 ) -> Vec<(Vec<f32>, Vec<f32>)> {
     let (n, w) = (tape.n, tape.w);
     let pad = padding(layers);
-    let span = w + 2 * pad;
+    let layout = Layout { w, pad };
     let last = layers.last().map(|l| l.output).unwrap_or(0);
     let inv = 1.0 / w as f32;
     let mut grads: Vec<(Vec<f32>, Vec<f32>)> = layers
@@ -371,24 +412,24 @@ fn backward_part(
         .map(|l| l.input.max(l.output))
         .max()
         .unwrap_or(0);
-    let mut d_a = Vec::with_capacity(BLOCK.min(n) * span * widest);
-    let mut d_input = Vec::with_capacity(BLOCK.min(n) * span * widest);
+    let mut d_a = Vec::with_capacity(layout.rows(BLOCK.min(n)) * widest);
+    let mut d_input = Vec::with_capacity(layout.rows(BLOCK.min(n)) * widest);
     for start in (0..n).step_by(BLOCK) {
         let count = BLOCK.min(n - start);
-        let rows = count * span;
+        let (rows, from) = (layout.rows(count), start * layout.stride());
         d_a.resize(rows * last, 0.0);
-        clear_padding(&mut d_a, w, pad, last);
+        clear_padding(&mut d_a, layout, last);
         for q in 0..count {
             let d = &d_mean[(start + q) * last..(start + q + 1) * last];
-            let at = (q * span + pad) * last;
+            let at = layout.first_row(q) * last;
             for row in d_a[at..at + w * last].chunks_exact_mut(last) {
                 row.iter_mut().zip(d).for_each(|(r, d)| *r = d * inv);
             }
         }
         for (l, layer) in layers.iter().enumerate().rev() {
             let (c, k, o) = (layer.input, layer.kernel, layer.output);
-            let input = &tape.activations[l][start * span * c..(start + count) * span * c];
-            let out = &tape.activations[l + 1][start * span * o..(start + count) * span * o];
+            let input = &tape.activations[l][from * c..(from + rows) * c];
+            let out = &tape.activations[l + 1][from * o..(from + rows) * o];
             through_relu(&mut d_a, out);
             let (d_matrix, d_bias) = &mut grads[l];
             // dW[j*C + c, o] += sum over view rows r of input[(r + j) * C + c] * d_a[r + pad, o].
@@ -431,6 +472,14 @@ mod tests {
         (0..n).map(|_| (rng.uniform() * 2.0 - 1.0) as f32).collect()
     }
 
+    /// g_loc's two layers (c to `out` channels, then `out` to `out`) with random weights.
+    fn two_layers((c, out, k): (usize, usize, usize), rng: &mut SplitMix64) -> Vec<ConvWeights> {
+        [(c, out), (out, out)]
+            .into_iter()
+            .map(|(i, o)| ConvWeights::new(&random(o * i * k, rng), random(o, rng), i, o, k))
+            .collect()
+    }
+
     /// The tape is written over buffers that earlier tapes left (here: NaN everywhere), padding
     /// rows included: the forward and backward passes must be the same bits as in fresh,
     /// zeroed buffers, over parts of two blocks of windows each.
@@ -438,27 +487,12 @@ mod tests {
     fn a_tape_in_used_buffers_is_the_same_bits_as_one_in_fresh_ones() {
         let mut rng = SplitMix64::new(8);
         let (n, w, c, out, k) = (4 * (BLOCK + 6), 14, 9, 16, 3);
-        let layers = vec![
-            ConvWeights::new(
-                &random(out * c * k, &mut rng),
-                random(out, &mut rng),
-                c,
-                out,
-                k,
-            ),
-            ConvWeights::new(
-                &random(out * out * k, &mut rng),
-                random(out, &mut rng),
-                out,
-                out,
-                k,
-            ),
-        ];
+        let layers = two_layers((c, out, k), &mut rng);
         let x = random(n * w * c, &mut rng);
         let d_mean = random(n * out, &mut rng);
         let fresh: &'static Recycler = Box::leak(Box::new(Recycler::new(0)));
         let used: &'static Recycler = Box::leak(Box::new(Recycler::new(usize::MAX)));
-        let per_part = (n / PARTS) * (w + k - 1) * (c + 2 * out);
+        let per_part = (k / 2 + (n / PARTS) * (w + k / 2)) * (c + 2 * out);
         for _ in 0..PARTS * (layers.len() + 1) {
             used.give(vec![f32::NAN; per_part]);
         }
@@ -481,5 +515,149 @@ mod tests {
         }
         drop(tape_b);
         assert_eq!(used.held_bytes(), held, "dropped, given back");
+    }
+
+    /// The layers written out as sums over the window (zero outside it), in f64: each layer's
+    /// ReLU outputs [W, out] for one window's input [W, C].
+    fn direct_forward(
+        layers: &[ConvWeights],
+        weights: &[Vec<f32>],
+        biases: &[Vec<f32>],
+        x: &[f32],
+        w: usize,
+    ) -> Vec<Vec<f64>> {
+        let mut activations = vec![x.iter().map(|&v| v as f64).collect::<Vec<f64>>()];
+        for (l, layer) in layers.iter().enumerate() {
+            let (c, o, k) = (layer.input, layer.output, layer.kernel);
+            let input = &activations[l];
+            let mut out = vec![0.0f64; w * o];
+            for t in 0..w {
+                for oo in 0..o {
+                    let mut sum = biases[l][oo] as f64;
+                    for j in 0..k {
+                        let Some(row) = (t + j).checked_sub(k / 2).filter(|&r| r < w) else {
+                            continue;
+                        };
+                        for cc in 0..c {
+                            sum += weights[l][(oo * c + cc) * k + j] as f64 * input[row * c + cc];
+                        }
+                    }
+                    out[t * o + oo] = sum.max(0.0);
+                }
+            }
+            activations.push(out);
+        }
+        activations
+    }
+
+    /// Over several blocks of windows in every part, the means and the weight and bias
+    /// gradients are those of the convolutions written out directly.
+    #[test]
+    fn the_means_and_gradients_are_the_direct_convolutions() {
+        let mut rng = SplitMix64::new(3);
+        let (n, w, c, out, k) = (PARTS * (2 * BLOCK + 5), 14, 9, 16, 3);
+        let shapes = [(c, out), (out, out)];
+        let weights: Vec<Vec<f32>> = shapes
+            .iter()
+            .map(|&(i, o)| random(o * i * k, &mut rng))
+            .collect();
+        let biases: Vec<Vec<f32>> = shapes.iter().map(|&(_, o)| random(o, &mut rng)).collect();
+        let layers: Vec<ConvWeights> = shapes
+            .iter()
+            .zip(weights.iter().zip(&biases))
+            .map(|(&(i, o), (wt, b))| ConvWeights::new(wt, b.clone(), i, o, k))
+            .collect();
+        let x = random(n * w * c, &mut rng);
+        let d_mean = random(n * out, &mut rng);
+        let (mean, tape) = forward(&layers, &x, n, w, Tape::Keep);
+        let grads = backward(&layers, &tape, &d_mean);
+        let mut d_weights: Vec<Vec<f64>> = weights.iter().map(|v| vec![0.0; v.len()]).collect();
+        let mut d_biases: Vec<Vec<f64>> = biases.iter().map(|v| vec![0.0; v.len()]).collect();
+        for q in 0..n {
+            let acts = direct_forward(
+                &layers,
+                &weights,
+                &biases,
+                &x[q * w * c..(q + 1) * w * c],
+                w,
+            );
+            for o in 0..out {
+                let direct = (0..w).map(|t| acts[2][t * out + o]).sum::<f64>() / w as f64;
+                let host = mean[q * out + o] as f64;
+                assert!(
+                    (host - direct).abs() <= 1e-5 * (1.0 + direct.abs()),
+                    "window {q}, mean {o}: {host} against {direct}"
+                );
+            }
+            // dL/d(pre-activation) of the top layer, then down through each layer.
+            let mut d_pre: Vec<f64> = (0..w * out)
+                .map(|i| {
+                    if acts[2][i] > 0.0 {
+                        d_mean[q * out + i % out] as f64 / w as f64
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            for l in (0..layers.len()).rev() {
+                let (ci, o) = shapes[l];
+                let mut d_input = vec![0.0f64; w * ci];
+                for t in 0..w {
+                    for oo in 0..o {
+                        let d = d_pre[t * o + oo];
+                        d_biases[l][oo] += d;
+                        for j in 0..k {
+                            let Some(row) = (t + j).checked_sub(k / 2).filter(|&r| r < w) else {
+                                continue;
+                            };
+                            for cc in 0..ci {
+                                let at = (oo * ci + cc) * k + j;
+                                d_weights[l][at] += d * acts[l][row * ci + cc];
+                                d_input[row * ci + cc] += d * weights[l][at] as f64;
+                            }
+                        }
+                    }
+                }
+                d_pre = d_input
+                    .iter()
+                    .zip(&acts[l])
+                    .map(|(d, a)| if *a > 0.0 { *d } else { 0.0 })
+                    .collect();
+            }
+        }
+        for (l, (host_w, host_b)) in grads.iter().enumerate() {
+            for (name, host, direct) in [
+                ("weight", host_w, &d_weights[l]),
+                ("bias", host_b, &d_biases[l]),
+            ] {
+                let scale = direct.iter().map(|v| v.abs()).fold(0.0, f64::max);
+                for (i, (h, d)) in host.iter().zip(direct.iter()).enumerate() {
+                    assert!(
+                        (*h as f64 - d).abs() <= 1e-4 * scale,
+                        "layer {l}, {name} {i}: {h} against {d}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Neighbours share their zero rows, yet a window's mean is the same bits among others as
+    /// alone (where its only neighbours are zeros): no garbage row reaches a valid one.
+    #[test]
+    fn a_windows_mean_is_the_same_bits_among_others_as_alone() {
+        let mut rng = SplitMix64::new(5);
+        let (n, w, c, out, k) = (PARTS * BLOCK + 3, 14, 9, 16, 3);
+        let layers = two_layers((c, out, k), &mut rng);
+        let x = random(n * w * c, &mut rng);
+        let (together, _) = forward(&layers, &x, n, w, Tape::Discard);
+        for q in [0, 1, BLOCK - 1, BLOCK, n / 2, n - 1] {
+            let (alone, _) = forward(&layers, &x[q * w * c..(q + 1) * w * c], 1, w, Tape::Discard);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&together[q * out..(q + 1) * out]),
+                bits(&alone),
+                "window {q}"
+            );
+        }
     }
 }

@@ -7,6 +7,7 @@
 //! prediction is y_s * scale. Layouts are time major: [S, B, F].
 
 use crate::host_gemm::{gemm_in_parts, gemm_packed_in_parts, PackedB};
+use crate::host_parts;
 
 pub struct HeadWeights {
     pub hidden: usize,
@@ -95,47 +96,36 @@ impl HeadWeights {
         let w1_latent_t = PackedB::new(zd, rd, &self.w1, (1, zd + 2));
         gemm_packed_in_parts(rows, &z, (zd, 1), &w1_latent_t, 0.0, &mut a);
         add_rows(&mut a, &self.b1);
-        let (wy0, wy1) = self.feedback_columns();
         let mut r = vec![0.0f32; rows * rd];
         let mut y = vec![0.0f32; rows * 2];
         let mut tanh_u1 = vec![0.0f32; if self.polar { rows } else { 0 }];
         let mut out = vec![0.0f32; rows * 2];
-        for s in 0..steps {
-            for q in 0..batch {
-                let row = s * batch + q;
-                let pre = &mut a[row * rd..(row + 1) * rd];
-                if self.feedback && s > 0 {
-                    let prev = (row - batch) * 2;
-                    let (y0, y1) = (y[prev], y[prev + 1]);
-                    for ((v, w0), w1) in pre.iter_mut().zip(&wy0).zip(&wy1) {
-                        *v += y0 * w0 + y1 * w1;
-                    }
-                }
-                let act = &mut r[row * rd..(row + 1) * rd];
-                for (o, v) in act.iter_mut().zip(pre.iter()) {
-                    *o = if *v <= 0.0 { 0.0 } else { *v };
-                }
-                let mut u = [self.b2[0], self.b2[1]];
-                for (k, uk) in u.iter_mut().enumerate() {
-                    *uk += act
-                        .iter()
-                        .zip(&self.w2[k * rd..(k + 1) * rd])
-                        .map(|(x, w)| x * w)
-                        .sum::<f32>();
-                }
-                let units = if self.polar {
-                    let t = (self.polar_gain * u[1]).tanh();
-                    tanh_u1[row] = t;
-                    [u[0], std::f32::consts::PI * t / self.scale[1]]
-                } else {
-                    u
-                };
-                y[row * 2] = units[0];
-                y[row * 2 + 1] = units[1];
-                out[row * 2] = units[0] * self.scale[0];
-                out[row * 2 + 1] = units[1] * self.scale[1];
-            }
-        }
+        // The feedback runs along each sequence's states, never across sequences, so the batch
+        // splits into parts that run side by side; each row's arithmetic is the same whatever
+        // the parts, so the bits are too.
+        let ranges = host_parts::split(batch, PARTS);
+        let shape = (steps, batch);
+        let parts: Vec<PartStates<'_>> = rows_by_part(&mut a, shape, rd, &ranges)
+            .into_iter()
+            .zip(rows_by_part(&mut r, shape, rd, &ranges))
+            .zip(rows_by_part(&mut y, shape, 2, &ranges))
+            .zip(rows_by_part(
+                &mut tanh_u1,
+                shape,
+                usize::from(self.polar),
+                &ranges,
+            ))
+            .zip(rows_by_part(&mut out, shape, 2, &ranges))
+            .map(|((((pre, act), units), tanh_u1), out)| PartStates {
+                pre,
+                act,
+                units,
+                tanh_u1,
+                out,
+            })
+            .collect();
+        let feedback = self.feedback_columns();
+        host_parts::run_each(parts, |part| self.regress_part(part, &feedback));
         (
             out,
             HeadTape {
@@ -149,6 +139,111 @@ impl HeadWeights {
                 tanh_u1,
             },
         )
+    }
+
+    /// R's recurrence along the states of one batch part's rows: from the latent part of the
+    /// pre-activations, the feedback of the previous estimate, the ReLU, the output layer and,
+    /// for Polar, the bounded angle.
+    fn regress_part(&self, part: PartStates<'_>, (wy0, wy1): &(Vec<f32>, Vec<f32>)) {
+        let rd = self.width;
+        let PartStates {
+            mut pre,
+            mut act,
+            mut units,
+            mut tanh_u1,
+            mut out,
+        } = part;
+        for s in 0..pre.len() {
+            let (done, now) = units.split_at_mut(s);
+            let previous = (self.feedback && s > 0).then(|| &*done[s - 1]);
+            let rows = pre[s].len() / rd;
+            for q in 0..rows {
+                let pre = &mut pre[s][q * rd..(q + 1) * rd];
+                if let Some(previous) = previous {
+                    let (y0, y1) = (previous[q * 2], previous[q * 2 + 1]);
+                    for ((v, w0), w1) in pre.iter_mut().zip(wy0).zip(wy1) {
+                        *v += y0 * w0 + y1 * w1;
+                    }
+                }
+                let act = &mut act[s][q * rd..(q + 1) * rd];
+                for (o, v) in act.iter_mut().zip(pre.iter()) {
+                    *o = if *v <= 0.0 { 0.0 } else { *v };
+                }
+                let mut u = [self.b2[0], self.b2[1]];
+                for (k, uk) in u.iter_mut().enumerate() {
+                    *uk += act
+                        .iter()
+                        .zip(&self.w2[k * rd..(k + 1) * rd])
+                        .map(|(x, w)| x * w)
+                        .sum::<f32>();
+                }
+                let estimate = if self.polar {
+                    let t = (self.polar_gain * u[1]).tanh();
+                    tanh_u1[s][q] = t;
+                    [u[0], std::f32::consts::PI * t / self.scale[1]]
+                } else {
+                    u
+                };
+                now[0][q * 2..q * 2 + 2].copy_from_slice(&estimate);
+                out[s][q * 2] = estimate[0] * self.scale[0];
+                out[s][q * 2 + 1] = estimate[1] * self.scale[1];
+            }
+        }
+    }
+
+    /// R's backward pass along the states (last to first) of the batch rows `range`: writes
+    /// dL/da for them into `d_a` (one slice of the part's rows per state) and returns their
+    /// sums of the output layer's and the feedback columns' gradients.
+    fn backprop_part(
+        &self,
+        tape: &HeadTape,
+        d_out: &[f32],
+        range: std::ops::Range<usize>,
+        mut d_a: Vec<&mut [f32]>,
+        (wy0, wy1): &(Vec<f32>, Vec<f32>),
+    ) -> PartSums {
+        let rd = self.width;
+        let batch = tape.batch;
+        let mut sums = PartSums::zeros(rd);
+        // dL/d(units) reaching step s from step s + 1 through the feedback.
+        let mut carried = vec![0.0f32; range.len() * 2];
+        for s in (0..tape.steps).rev() {
+            for (local, q) in range.clone().enumerate() {
+                let row = s * batch + q;
+                let mut du = [
+                    d_out[row * 2] * self.scale[0] + carried[local * 2],
+                    d_out[row * 2 + 1] * self.scale[1] + carried[local * 2 + 1],
+                ];
+                if self.polar {
+                    let t = tape.tanh_u1[row];
+                    du[1] *= std::f32::consts::PI * (1.0 - t * t) * self.polar_gain / self.scale[1];
+                }
+                sums.b2[0] += du[0];
+                sums.b2[1] += du[1];
+                let act = &tape.r[row * rd..(row + 1) * rd];
+                let pre = &tape.a[row * rd..(row + 1) * rd];
+                let da = &mut d_a[s][local * rd..(local + 1) * rd];
+                for j in 0..rd {
+                    sums.w2[j] += du[0] * act[j];
+                    sums.w2[rd + j] += du[1] * act[j];
+                    let dr = du[0] * self.w2[j] + du[1] * self.w2[rd + j];
+                    da[j] = if pre[j] <= 0.0 { 0.0 } else { dr };
+                }
+                let mut next = [0.0f32; 2];
+                if self.feedback && s > 0 {
+                    let prev = (row - batch) * 2;
+                    let (y0, y1) = (tape.y[prev], tape.y[prev + 1]);
+                    for j in 0..rd {
+                        sums.d_wy0[j] += da[j] * y0;
+                        sums.d_wy1[j] += da[j] * y1;
+                        next[0] += da[j] * wy0[j];
+                        next[1] += da[j] * wy1[j];
+                    }
+                }
+                carried[local * 2..local * 2 + 2].copy_from_slice(&next);
+            }
+        }
+        sums
     }
 
     /// Given dL/d(prediction) [S, B, 2], returns dL/dh [S, B, H] and the parameter gradients.
@@ -169,52 +264,30 @@ impl HeadWeights {
         let rows = steps * batch;
         let mut d_a = vec![0.0f32; rows * rd];
         let mut w1 = vec![0.0f32; rd * (zd + 2)];
-        let (wy0, wy1) = self.feedback_columns();
-        // The gradients of W1's feedback columns, summed contiguously and placed at the end.
-        let (mut d_wy0, mut d_wy1) = (vec![0.0f32; rd], vec![0.0f32; rd]);
-        let mut w2 = vec![0.0f32; 2 * rd];
-        let mut b2 = vec![0.0f32; 2];
-        // dL/d(units) reaching step s from step s + 1 through the feedback.
-        let mut carried = vec![0.0f32; batch * 2];
-        for s in (0..steps).rev() {
-            for q in 0..batch {
-                let row = s * batch + q;
-                let mut d_units = [
-                    d_out[row * 2] * self.scale[0] + carried[q * 2],
-                    d_out[row * 2 + 1] * self.scale[1] + carried[q * 2 + 1],
-                ];
-                if self.polar {
-                    let t = tape.tanh_u1[row];
-                    d_units[1] *=
-                        std::f32::consts::PI * (1.0 - t * t) * self.polar_gain / self.scale[1];
-                }
-                let du = d_units;
-                b2[0] += du[0];
-                b2[1] += du[1];
-                let act = &tape.r[row * rd..(row + 1) * rd];
-                let pre = &tape.a[row * rd..(row + 1) * rd];
-                let da = &mut d_a[row * rd..(row + 1) * rd];
-                for j in 0..rd {
-                    w2[j] += du[0] * act[j];
-                    w2[rd + j] += du[1] * act[j];
-                    let dr = du[0] * self.w2[j] + du[1] * self.w2[rd + j];
-                    da[j] = if pre[j] <= 0.0 { 0.0 } else { dr };
-                }
-                let mut next = [0.0f32; 2];
-                if self.feedback && s > 0 {
-                    let prev = (row - batch) * 2;
-                    let (y0, y1) = (tape.y[prev], tape.y[prev + 1]);
-                    for j in 0..rd {
-                        d_wy0[j] += da[j] * y0;
-                        d_wy1[j] += da[j] * y1;
-                        next[0] += da[j] * wy0[j];
-                        next[1] += da[j] * wy1[j];
-                    }
-                }
-                carried[q * 2] = next[0];
-                carried[q * 2 + 1] = next[1];
-            }
+        // R's gradients along each sequence's states in batch parts side by side (the feedback
+        // never crosses sequences); the parts' sums added in part order, so that the bits
+        // depend on the fixed part count only.
+        let ranges = host_parts::split(batch, PARTS);
+        let feedback = self.feedback_columns();
+        let tasks: Vec<_> = ranges
+            .iter()
+            .cloned()
+            .zip(rows_by_part(&mut d_a, (steps, batch), rd, &ranges))
+            .collect();
+        let mut sums = host_parts::run_each(tasks, |(range, d_a)| {
+            self.backprop_part(tape, d_out, range, d_a, &feedback)
+        })
+        .into_iter();
+        let mut total = sums.next().expect("at least one batch part");
+        for part in sums {
+            total.add(&part);
         }
+        let PartSums {
+            w2,
+            b2,
+            d_wy0,
+            d_wy1,
+        } = total;
         // The latent columns of W1 and everything before R, over all states at once.
         let mut d_wz = vec![0.0f32; rd * zd];
         gemm_in_parts(
@@ -283,10 +356,82 @@ impl HeadWeights {
                 w1,
                 b1,
                 w2,
-                b2,
+                b2: b2.to_vec(),
             },
         )
     }
+}
+
+/// Batch parts of the regressor's recurrence (any count gives the same bits).
+const PARTS: usize = 2;
+
+/// One batch part's rows of the head's per-state arrays, state by state ([S] slices of its rows):
+/// the pre-activations and activations of R's hidden layer, the estimates in units, tanh(u1)
+/// (Polar; empty otherwise) and the predictions.
+struct PartStates<'a> {
+    pre: Vec<&'a mut [f32]>,
+    act: Vec<&'a mut [f32]>,
+    units: Vec<&'a mut [f32]>,
+    tanh_u1: Vec<&'a mut [f32]>,
+    out: Vec<&'a mut [f32]>,
+}
+
+/// One batch part's sums of R's output-layer gradients (W2 [2, R], b2) and of W1's two
+/// feedback columns' gradients.
+struct PartSums {
+    w2: Vec<f32>,
+    b2: [f32; 2],
+    d_wy0: Vec<f32>,
+    d_wy1: Vec<f32>,
+}
+
+impl PartSums {
+    fn zeros(width: usize) -> PartSums {
+        PartSums {
+            w2: vec![0.0; 2 * width],
+            b2: [0.0; 2],
+            d_wy0: vec![0.0; width],
+            d_wy1: vec![0.0; width],
+        }
+    }
+
+    fn add(&mut self, other: &PartSums) {
+        let pairs = [
+            (&mut self.w2, &other.w2),
+            (&mut self.d_wy0, &other.d_wy0),
+            (&mut self.d_wy1, &other.d_wy1),
+        ];
+        for (sum, part) in pairs {
+            sum.iter_mut().zip(part).for_each(|(s, p)| *s += p);
+        }
+        self.b2[0] += other.b2[0];
+        self.b2[1] += other.b2[1];
+    }
+}
+
+/// `values` [S, B, width] cut into each part's rows of every state: `[part][state]`. With width
+/// 0 (an array the head does not keep), every slice is empty.
+fn rows_by_part<'a>(
+    values: &'a mut [f32],
+    (steps, batch): (usize, usize),
+    width: usize,
+    ranges: &[std::ops::Range<usize>],
+) -> Vec<Vec<&'a mut [f32]>> {
+    if width == 0 {
+        return ranges
+            .iter()
+            .map(|_| (0..steps).map(|_| -> &'a mut [f32] { &mut [] }).collect())
+            .collect();
+    }
+    let mut parts: Vec<Vec<&'a mut [f32]>> = ranges.iter().map(|_| Vec::new()).collect();
+    for mut state in values.chunks_exact_mut(batch * width) {
+        for (part, range) in parts.iter_mut().zip(ranges) {
+            let (rows, rest) = std::mem::take(&mut state).split_at_mut(range.len() * width);
+            part.push(rows);
+            state = rest;
+        }
+    }
+    parts
 }
 
 /// The scaled MSE of predictions against targets (both [S, B, 2]) and its gradient.
@@ -301,4 +446,77 @@ pub fn scaled_mse(prediction: &[f32], target: &[f32], scale: [f32; 2]) -> (f64, 
         grad[i] = (2.0 * e as f64 / (sigma as f64 * n)) as f32;
     }
     (loss / n, grad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn random(n: usize, rng: &mut SplitMix64) -> Vec<f32> {
+        (0..n).map(|_| rng.uniform() as f32 - 0.5).collect()
+    }
+
+    fn head(polar: bool, rng: &mut SplitMix64) -> HeadWeights {
+        let (hidden, latent, width) = (12, 6, 10);
+        HeadWeights {
+            hidden,
+            latent,
+            width,
+            polar,
+            polar_gain: 0.7,
+            feedback: true,
+            scale: [0.05, 0.02],
+            latent_w: random(latent * hidden, rng),
+            latent_b: random(latent, rng),
+            w1: random(width * (latent + 2), rng),
+            b1: random(width, rng),
+            w2: random(2 * width, rng),
+            b2: random(2, rng),
+        }
+    }
+
+    /// The feedback never crosses sequences: a batch's predictions are, bit for bit, those of
+    /// each sequence run alone, however the batch is cut into parts.
+    #[test]
+    fn a_batch_predicts_the_bits_of_each_sequence_alone() {
+        let mut rng = SplitMix64::new(7);
+        for polar in [false, true] {
+            let head = head(polar, &mut rng);
+            let (steps, batch) = (9, 5);
+            let h = random(steps * batch * head.hidden, &mut rng);
+            let (together, tape) = head.forward(h.clone(), steps, batch);
+            for q in 0..batch {
+                let alone: Vec<f32> = (0..steps)
+                    .flat_map(|s| {
+                        let at = (s * batch + q) * head.hidden;
+                        h[at..at + head.hidden].to_vec()
+                    })
+                    .collect();
+                let (prediction, alone_tape) = head.forward(alone, steps, 1);
+                for s in 0..steps {
+                    let row = s * batch + q;
+                    assert_eq!(
+                        together[row * 2..row * 2 + 2]
+                            .iter()
+                            .map(|v| v.to_bits())
+                            .collect::<Vec<_>>(),
+                        prediction[s * 2..s * 2 + 2]
+                            .iter()
+                            .map(|v| v.to_bits())
+                            .collect::<Vec<_>>(),
+                        "polar {polar}, sequence {q}, state {s}"
+                    );
+                    let w = head.width;
+                    assert_eq!(
+                        tape.r[row * w..(row + 1) * w],
+                        alone_tape.r[s * w..(s + 1) * w]
+                    );
+                    if polar {
+                        assert_eq!(tape.tanh_u1[row].to_bits(), alone_tape.tanh_u1[s].to_bits());
+                    }
+                }
+            }
+        }
+    }
 }

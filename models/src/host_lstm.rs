@@ -12,6 +12,8 @@
 //! Layouts are row major and time major: sequences [S, B, F], weights as PyTorch stores them
 //! ([4H, F], gates i, f, g, o).
 
+use rayon::prelude::*;
+
 use crate::host_gemm::{gemm, gemm_packed, multiversioned, PackedB};
 use crate::host_parts::{self, Recycler};
 
@@ -224,13 +226,29 @@ impl LayerWeights {
         assert_eq!(bias.len(), g_dim, "the bias is not [4H]");
         let input = w_ih.len() / g_dim;
         assert_eq!(w_ih.len(), g_dim * input, "W_ih is not [4H, input]");
+        // Packed side by side: a training step packs every layer's weights anew, on the
+        // thread that the pool waits on.
+        let ((w_ih_t, w_hh_t), (w_ih_packed, w_hh_packed)) = rayon::join(
+            || {
+                rayon::join(
+                    || PackedB::new(input, g_dim, &w_ih, (1, input)),
+                    || PackedB::new(hidden, g_dim, &w_hh, (1, hidden)),
+                )
+            },
+            || {
+                rayon::join(
+                    || PackedB::new(g_dim, input, &w_ih, (input, 1)),
+                    || PackedB::new(g_dim, hidden, &w_hh, (hidden, 1)),
+                )
+            },
+        );
         LayerWeights {
             input,
             hidden,
-            w_ih_t: PackedB::new(input, g_dim, &w_ih, (1, input)),
-            w_hh_t: PackedB::new(hidden, g_dim, &w_hh, (1, hidden)),
-            w_ih: PackedB::new(g_dim, input, &w_ih, (input, 1)),
-            w_hh: PackedB::new(g_dim, hidden, &w_hh, (hidden, 1)),
+            w_ih_t,
+            w_hh_t,
+            w_ih: w_ih_packed,
+            w_hh: w_hh_packed,
             bias,
         }
     }
@@ -511,15 +529,11 @@ pub fn stack_forward(
         }
         (x, tapes)
     });
-    let mut top = vec![0.0f32; steps * batch * h];
-    for (r, (_, tapes)) in ranges.iter().zip(&parts) {
-        let part = &tapes.last().expect("at least one layer").h;
-        for k in 0..steps {
-            let from = k * r.len() * h;
-            let to = (k * batch + r.start) * h;
-            top[to..to + r.len() * h].copy_from_slice(&part[from..from + r.len() * h]);
-        }
-    }
+    let tops: Vec<&[f32]> = parts
+        .iter()
+        .map(|(_, tapes)| &tapes.last().expect("at least one layer").h[..])
+        .collect();
+    let top = gather_steps(&tops, &ranges, (steps, batch), h);
     let tape = StackTape {
         batch,
         steps,
@@ -551,14 +565,27 @@ pub fn stack_states(
         }
         x
     });
+    let tops: Vec<&[f32]> = parts.iter().map(|part| &part[..]).collect();
+    gather_steps(&tops, &ranges, (steps, batch), h)
+}
+
+/// The batch parts' states ([S, part, H] each, the parts `ranges` of the batch) as one
+/// [S, B, H] array, the steps copied side by side.
+fn gather_steps(
+    parts: &[&[f32]],
+    ranges: &[std::ops::Range<usize>],
+    (steps, batch): (usize, usize),
+    h: usize,
+) -> Vec<f32> {
     let mut top = vec![0.0f32; steps * batch * h];
-    for (r, part) in ranges.iter().zip(&parts) {
-        for k in 0..steps {
-            let from = k * r.len() * h;
-            let to = (k * batch + r.start) * h;
-            top[to..to + r.len() * h].copy_from_slice(&part[from..from + r.len() * h]);
-        }
-    }
+    top.par_chunks_mut((batch * h).max(1))
+        .enumerate()
+        .for_each(|(k, step)| {
+            for (r, part) in ranges.iter().zip(parts) {
+                let from = k * r.len() * h;
+                step[r.start * h..r.end * h].copy_from_slice(&part[from..from + r.len() * h]);
+            }
+        });
     top
 }
 

@@ -24,6 +24,12 @@ pub fn run<T: Send>(parts: usize, work: impl Fn(usize) -> T + Sync + Send) -> Ve
     (0..parts).into_par_iter().map(work).collect()
 }
 
+/// `work(part)` for every part, each task owning its part (mutable slices of shared arrays), in
+/// parallel; the results in part order.
+pub fn run_each<T: Send, R: Send>(parts: Vec<T>, work: impl Fn(T) -> R + Sync + Send) -> Vec<R> {
+    parts.into_par_iter().map(work).collect()
+}
+
 /// A product C (`m` rows of `n`) = A B computed in blocks of `block_rows` rows of C side by side:
 /// `product(rows, A from the block's first row, the block's rows of C)`, A's rows `rsa` apart.
 /// The rows of C are independent, so the blocks give the bits of one call whatever their size.

@@ -138,6 +138,16 @@ impl Params {
     }
 }
 
+/// `read` of a tensor's values on the host as f32, read where `into_data` left them: for a
+/// batch, one copy fewer than [`tensor_to_vec`] (13 MB for 256 sequences, on one core).
+pub fn with_tensor_values<const D: usize, R>(t: Tensor<D>, read: impl FnOnce(&[f32]) -> R) -> R {
+    let data = t.into_data().convert::<f32>();
+    read(
+        data.as_slice::<f32>()
+            .expect("a float tensor converts to f32"),
+    )
+}
+
 /// A tensor's values on the host as f32.
 pub fn tensor_to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()

@@ -21,7 +21,7 @@ use crate::host_head::{self, HeadWeights};
 use crate::host_lstm::swap_batch_and_time;
 use crate::host_lstm::{stack_backward, stack_forward, stack_states, LayerWeights, StackTape};
 use crate::lstm::Lstm;
-use crate::params::tensor_to_vec;
+use crate::params::{tensor_to_vec, with_tensor_values};
 use crate::params::{Init, Params};
 use crate::phases::{self, Phase};
 use crate::rng::SplitMix64;
@@ -241,9 +241,10 @@ impl Tracker {
         let w = self.config.window;
         let s = t / w;
         let convs = self.host_convolutions(p);
-        let x = tensor_to_vec(x);
-        let (summaries, conv_tape) = phases::time(Phase::ConvForward, || {
-            host_conv::forward(&convs, &x, b * s, w, host_conv::Tape::Keep)
+        let (summaries, conv_tape) = with_tensor_values(x, |x| {
+            phases::time(Phase::ConvForward, || {
+                host_conv::forward(&convs, x, b * s, w, host_conv::Tape::Keep)
+            })
         });
         let weights = self.lstm.host_layers(p);
         let (top, lstm_tape) = phases::time(Phase::LstmForward, || {
@@ -268,9 +269,10 @@ impl Tracker {
         let w = self.config.window;
         let s = t / w;
         let convs = self.host_convolutions(p);
-        let x = tensor_to_vec(x);
-        let (summaries, _) = phases::time(Phase::ConvForward, || {
-            host_conv::forward(&convs, &x, b * s, w, host_conv::Tape::Discard)
+        let (summaries, _) = with_tensor_values(x, |x| {
+            phases::time(Phase::ConvForward, || {
+                host_conv::forward(&convs, x, b * s, w, host_conv::Tape::Discard)
+            })
         });
         let layers = self.lstm.host_layers(p);
         let top = phases::time(Phase::LstmForward, || {
