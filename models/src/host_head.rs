@@ -278,7 +278,8 @@ impl HeadWeights {
             self.backprop_part(tape, d_out, range, d_a, &feedback)
         })
         .into_iter();
-        let mut total = sums.next().expect("at least one batch part");
+        // No part for an empty batch: every sum is zero.
+        let mut total = sums.next().unwrap_or_else(|| PartSums::zeros(rd));
         for part in sums {
             total.add(&part);
         }
@@ -410,14 +411,14 @@ impl PartSums {
 }
 
 /// `values` [S, B, width] cut into each part's rows of every state: `[part][state]`. With width
-/// 0 (an array the head does not keep), every slice is empty.
+/// 0 (an array the head does not keep) or no rows, every slice is empty.
 fn rows_by_part<'a>(
     values: &'a mut [f32],
     (steps, batch): (usize, usize),
     width: usize,
     ranges: &[std::ops::Range<usize>],
 ) -> Vec<Vec<&'a mut [f32]>> {
-    if width == 0 {
+    if width == 0 || batch == 0 {
         return ranges
             .iter()
             .map(|_| (0..steps).map(|_| -> &'a mut [f32] { &mut [] }).collect())
@@ -518,5 +519,22 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// An empty batch (no sequence in any part) gives empty predictions and zero gradients.
+    #[test]
+    fn an_empty_batch_predicts_nothing_and_moves_no_weight() {
+        let mut rng = SplitMix64::new(9);
+        let head = head(true, &mut rng);
+        let (prediction, tape) = head.forward(Vec::new(), 4, 0);
+        assert!(prediction.is_empty());
+        let (d_h, grads) = head.backward(&tape, &[]);
+        assert!(d_h.is_empty());
+        assert!(grads
+            .w2
+            .iter()
+            .chain(&grads.b2)
+            .chain(&grads.w1)
+            .all(|v| *v == 0.0));
     }
 }
