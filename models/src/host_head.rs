@@ -96,36 +96,47 @@ impl HeadWeights {
         let w1_latent_t = PackedB::new(zd, rd, &self.w1, (1, zd + 2));
         gemm_packed_in_parts(rows, &z, (zd, 1), &w1_latent_t, 0.0, &mut a);
         add_rows(&mut a, &self.b1);
+        let (wy0, wy1) = self.feedback_columns();
         let mut r = vec![0.0f32; rows * rd];
         let mut y = vec![0.0f32; rows * 2];
         let mut tanh_u1 = vec![0.0f32; if self.polar { rows } else { 0 }];
         let mut out = vec![0.0f32; rows * 2];
-        // The feedback runs along each sequence's states, never across sequences, so the batch
-        // splits into parts that run side by side; each row's arithmetic is the same whatever
-        // the parts, so the bits are too.
-        let ranges = host_parts::split(batch, PARTS);
-        let shape = (steps, batch);
-        let parts: Vec<PartStates<'_>> = rows_by_part(&mut a, shape, rd, &ranges)
-            .into_iter()
-            .zip(rows_by_part(&mut r, shape, rd, &ranges))
-            .zip(rows_by_part(&mut y, shape, 2, &ranges))
-            .zip(rows_by_part(
-                &mut tanh_u1,
-                shape,
-                usize::from(self.polar),
-                &ranges,
-            ))
-            .zip(rows_by_part(&mut out, shape, 2, &ranges))
-            .map(|((((pre, act), units), tanh_u1), out)| PartStates {
-                pre,
-                act,
-                units,
-                tanh_u1,
-                out,
-            })
-            .collect();
-        let feedback = self.feedback_columns();
-        host_parts::run_each(parts, |part| self.regress_part(part, &feedback));
+        for s in 0..steps {
+            for q in 0..batch {
+                let row = s * batch + q;
+                let pre = &mut a[row * rd..(row + 1) * rd];
+                if self.feedback && s > 0 {
+                    let prev = (row - batch) * 2;
+                    let (y0, y1) = (y[prev], y[prev + 1]);
+                    for ((v, w0), w1) in pre.iter_mut().zip(&wy0).zip(&wy1) {
+                        *v += y0 * w0 + y1 * w1;
+                    }
+                }
+                let act = &mut r[row * rd..(row + 1) * rd];
+                for (o, v) in act.iter_mut().zip(pre.iter()) {
+                    *o = if *v <= 0.0 { 0.0 } else { *v };
+                }
+                let mut u = [self.b2[0], self.b2[1]];
+                for (k, uk) in u.iter_mut().enumerate() {
+                    *uk += act
+                        .iter()
+                        .zip(&self.w2[k * rd..(k + 1) * rd])
+                        .map(|(x, w)| x * w)
+                        .sum::<f32>();
+                }
+                let units = if self.polar {
+                    let t = (self.polar_gain * u[1]).tanh();
+                    tanh_u1[row] = t;
+                    [u[0], std::f32::consts::PI * t / self.scale[1]]
+                } else {
+                    u
+                };
+                y[row * 2] = units[0];
+                y[row * 2 + 1] = units[1];
+                out[row * 2] = units[0] * self.scale[0];
+                out[row * 2 + 1] = units[1] * self.scale[1];
+            }
+        }
         (
             out,
             HeadTape {
@@ -139,56 +150,6 @@ impl HeadWeights {
                 tanh_u1,
             },
         )
-    }
-
-    /// R's recurrence along the states of one batch part's rows: from the latent part of the
-    /// pre-activations, the feedback of the previous estimate, the ReLU, the output layer and,
-    /// for Polar, the bounded angle.
-    fn regress_part(&self, part: PartStates<'_>, (wy0, wy1): &(Vec<f32>, Vec<f32>)) {
-        let rd = self.width;
-        let PartStates {
-            mut pre,
-            mut act,
-            mut units,
-            mut tanh_u1,
-            mut out,
-        } = part;
-        for s in 0..pre.len() {
-            let (done, now) = units.split_at_mut(s);
-            let previous = (self.feedback && s > 0).then(|| &*done[s - 1]);
-            let rows = pre[s].len() / rd;
-            for q in 0..rows {
-                let pre = &mut pre[s][q * rd..(q + 1) * rd];
-                if let Some(previous) = previous {
-                    let (y0, y1) = (previous[q * 2], previous[q * 2 + 1]);
-                    for ((v, w0), w1) in pre.iter_mut().zip(wy0).zip(wy1) {
-                        *v += y0 * w0 + y1 * w1;
-                    }
-                }
-                let act = &mut act[s][q * rd..(q + 1) * rd];
-                for (o, v) in act.iter_mut().zip(pre.iter()) {
-                    *o = if *v <= 0.0 { 0.0 } else { *v };
-                }
-                let mut u = [self.b2[0], self.b2[1]];
-                for (k, uk) in u.iter_mut().enumerate() {
-                    *uk += act
-                        .iter()
-                        .zip(&self.w2[k * rd..(k + 1) * rd])
-                        .map(|(x, w)| x * w)
-                        .sum::<f32>();
-                }
-                let estimate = if self.polar {
-                    let t = (self.polar_gain * u[1]).tanh();
-                    tanh_u1[s][q] = t;
-                    [u[0], std::f32::consts::PI * t / self.scale[1]]
-                } else {
-                    u
-                };
-                now[0][q * 2..q * 2 + 2].copy_from_slice(&estimate);
-                out[s][q * 2] = estimate[0] * self.scale[0];
-                out[s][q * 2 + 1] = estimate[1] * self.scale[1];
-            }
-        }
     }
 
     /// R's backward pass along the states (last to first) of the batch rows `range`: writes
@@ -272,7 +233,7 @@ impl HeadWeights {
         let tasks: Vec<_> = ranges
             .iter()
             .cloned()
-            .zip(rows_by_part(&mut d_a, (steps, batch), rd, &ranges))
+            .zip(rows_by_part(&mut d_a, batch, rd, &ranges))
             .collect();
         let mut sums = host_parts::run_each(tasks, |(range, d_a)| {
             self.backprop_part(tape, d_out, range, d_a, &feedback)
@@ -363,19 +324,8 @@ impl HeadWeights {
     }
 }
 
-/// Batch parts of the regressor's recurrence (any count gives the same bits).
+/// Batch parts of the regressor's backward pass: fixed, as their sums' order sets the bits.
 const PARTS: usize = 2;
-
-/// One batch part's rows of the head's per-state arrays, state by state ([S] slices of its rows):
-/// the pre-activations and activations of R's hidden layer, the estimates in units, tanh(u1)
-/// (Polar; empty otherwise) and the predictions.
-struct PartStates<'a> {
-    pre: Vec<&'a mut [f32]>,
-    act: Vec<&'a mut [f32]>,
-    units: Vec<&'a mut [f32]>,
-    tanh_u1: Vec<&'a mut [f32]>,
-    out: Vec<&'a mut [f32]>,
-}
 
 /// One batch part's sums of R's output-layer gradients (W2 [2, R], b2) and of W1's two
 /// feedback columns' gradients.
@@ -410,21 +360,18 @@ impl PartSums {
     }
 }
 
-/// `values` [S, B, width] cut into each part's rows of every state: `[part][state]`. With width
-/// 0 (an array the head does not keep) or no rows, every slice is empty.
+/// `values` [S, B, width] cut into each part's rows of every state: `[part][state]` (none for
+/// an empty batch, which has no part).
 fn rows_by_part<'a>(
     values: &'a mut [f32],
-    (steps, batch): (usize, usize),
+    batch: usize,
     width: usize,
     ranges: &[std::ops::Range<usize>],
 ) -> Vec<Vec<&'a mut [f32]>> {
-    if width == 0 || batch == 0 {
-        return ranges
-            .iter()
-            .map(|_| (0..steps).map(|_| -> &'a mut [f32] { &mut [] }).collect())
-            .collect();
-    }
     let mut parts: Vec<Vec<&'a mut [f32]>> = ranges.iter().map(|_| Vec::new()).collect();
+    if batch * width == 0 {
+        return parts;
+    }
     for mut state in values.chunks_exact_mut(batch * width) {
         for (part, range) in parts.iter_mut().zip(ranges) {
             let (rows, rest) = std::mem::take(&mut state).split_at_mut(range.len() * width);
@@ -478,7 +425,7 @@ mod tests {
     }
 
     /// The feedback never crosses sequences: a batch's predictions are, bit for bit, those of
-    /// each sequence run alone, however the batch is cut into parts.
+    /// each sequence run alone.
     #[test]
     fn a_batch_predicts_the_bits_of_each_sequence_alone() {
         let mut rng = SplitMix64::new(7);
