@@ -9,6 +9,7 @@ mod hash;
 mod objects;
 pub mod registry;
 pub mod table;
+mod writeback;
 
 pub use atomic::{fsync_dir, write_atomic};
 pub use error::{io_advice, StoreError, BUSY_ADVICE, DISK_FULL_ADVICE};

@@ -17,6 +17,7 @@ use parquet::basic::{Compression, Encoding};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
+use crate::writeback::WritebackFile;
 use crate::StoreError;
 
 fn parquet_error(path: &Path) -> impl Fn(String) -> StoreError + '_ {
@@ -48,7 +49,7 @@ pub struct ParquetSink {
     path: std::path::PathBuf,
     schema: Arc<Schema>,
     /// Open from the first batch on, whose values choose each float column's codec.
-    writer: Option<ArrowWriter<fs::File>>,
+    writer: Option<ArrowWriter<WritebackFile>>,
     rows: u64,
 }
 
@@ -66,7 +67,7 @@ impl ParquetSink {
     }
 
     /// The file and its writer, with the settings `first` (the first batch, if any) chooses.
-    fn open(&self, first: Option<&RecordBatch>) -> Result<ArrowWriter<fs::File>, StoreError> {
+    fn open(&self, first: Option<&RecordBatch>) -> Result<ArrowWriter<WritebackFile>, StoreError> {
         let file = fs::File::create(&self.path).map_err(StoreError::io("creating", &self.path))?;
         // Snappy without dictionaries or float statistics. Every table is an artifact that the
         // next stage reads back at once, so the codec is chosen for speed: Snappy writes and
@@ -103,8 +104,12 @@ impl ParquetSink {
                 _ => {}
             }
         }
-        ArrowWriter::try_new(file, self.schema.clone(), Some(properties.build()))
-            .map_err(|e| parquet_error(&self.path)(e.to_string()))
+        ArrowWriter::try_new(
+            WritebackFile::new(file),
+            self.schema.clone(),
+            Some(properties.build()),
+        )
+        .map_err(|e| parquet_error(&self.path)(e.to_string()))
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<(), StoreError> {
@@ -132,7 +137,8 @@ impl ParquetSink {
         let path = self.path;
         let file = writer
             .into_inner()
-            .map_err(|e| parquet_error(&path)(e.to_string()))?;
+            .map_err(|e| parquet_error(&path)(e.to_string()))?
+            .into_inner();
         file.sync_all().map_err(StoreError::io("syncing", &path))?;
         Ok(self.rows)
     }
