@@ -59,13 +59,17 @@ fn next_stretch(requested: u64, written: u64) -> Option<(u64, u64)> {
 #[cfg(target_os = "linux")]
 fn start_writeback(file: &File, offset: u64, length: u64) -> io::Result<()> {
     use std::os::fd::AsRawFd;
+    // The offsets' C type differs between C libraries (off64_t in glibc, off_t in musl).
+    let (Ok(offset), Ok(length)) = (offset.try_into(), length.try_into()) else {
+        return Err(io::Error::from(io::ErrorKind::InvalidInput));
+    };
     // SAFETY: the descriptor is open for as long as `file` is borrowed, and the call reads no
     // memory of ours.
     let status = unsafe {
         libc::sync_file_range(
             file.as_raw_fd(),
-            offset as libc::off64_t,
-            length as libc::off64_t,
+            offset,
+            length,
             libc::SYNC_FILE_RANGE_WRITE,
         )
     };
