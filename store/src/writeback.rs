@@ -5,7 +5,7 @@
 //! which then waits for the whole file to reach the disk while the core idles. Starting the
 //! writeback of each finished stretch as the writer moves on (`sync_file_range` with
 //! `SYNC_FILE_RANGE_WRITE`, which queues the pages and returns) overlaps the disk with the
-//! stage's work, so the closing fsync finds little left to wait for. Durability is the fsync's
+//! stage's work, so the closing fsync finds less left to wait for. Durability is the fsync's
 //! alone: an error of the early writeback surfaces there.
 
 use std::fs::File;
