@@ -222,10 +222,11 @@ pub fn quantity_samples(
 /// which: the two samples interleave at random, and a branch would be mispredicted every other
 /// step (this walk takes half the time of one over distinct values on interpolated samples).
 /// The CDFs' difference is kept as its exact numerator, `i * nv - j * nu` over `nu * nv` (an
-/// integer below 2^53, so exact in an f64, for samples of up to 94 million values each), which one division
-/// turns into the distance at the end: a step costs no division and each term rounds once,
-/// where `i / nu - j / nv` rounded three times. A tie adds `|U - V| * 0`, so the nonzero terms
-/// are those of the walk over distinct values, in its order: the same bits as the definition.
+/// integer below 2^53, so exact in an f64, for samples of up to 94 million values each), which
+/// one division turns into the distance at the end: a step costs no division and each term
+/// rounds once, where `i / nu - j / nv` rounded three times. A tie adds `|U - V| * 0`, so the
+/// nonzero terms are those of the walk over distinct values, in its order: the same bits as the
+/// definition.
 pub fn wasserstein_1d(u: &[f64], v: &[f64]) -> f64 {
     if u.is_empty() || v.is_empty() {
         return f64::NAN;

@@ -92,12 +92,6 @@ impl Write for WritebackFile {
         Ok(n)
     }
 
-    fn write_all(&mut self, buf: &[u8]) -> io::Result<()> {
-        self.file.write_all(buf)?;
-        self.written(buf.len());
-        Ok(())
-    }
-
     fn flush(&mut self) -> io::Result<()> {
         self.file.flush()
     }
