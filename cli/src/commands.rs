@@ -256,14 +256,15 @@ fn bench(command: Command) -> anyhow::Result<i32> {
             train_batch,
             infer_batch,
             target_share,
+            product_rates,
             warmup,
             iters,
             ..
         } => bench_model(
             &device,
             (train_batch, infer_batch, target_share),
-            warmup,
-            iters,
+            (warmup, iters),
+            product_rates,
         ),
         Command::Bench {
             what: crate::BenchTarget::Training,
@@ -1070,8 +1071,8 @@ fn bench_training(device: &str, epochs: usize, tolerance: f64) -> anyhow::Result
 fn bench_model(
     device: &str,
     (train_batch, infer_batch, target_batch_share): (usize, usize, f64),
-    warmup: usize,
-    iters: usize,
+    (warmup, iters): (usize, usize),
+    product_rates: bool,
 ) -> anyhow::Result<i32> {
     let device_handle = xslider_models::device::pick(device)?;
     let options = xslider_models::bench::BenchOptions {
@@ -1080,6 +1081,7 @@ fn bench_model(
         target_batch_share,
         warmup,
         iters,
+        product_rates,
         ..Default::default()
     };
     let report = xslider_models::bench::run(&options, &device_handle);

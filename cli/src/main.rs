@@ -380,6 +380,10 @@ enum Command {
         /// `model`: target sequences of the adapted steps as a share of --train-batch.
         #[arg(long, default_value_t = xslider_models::adapt::DEFAULT_TARGET_BATCH_SHARE)]
         target_share: f64,
+        /// `model`: each case also reports its matrix products' rates by shape, timed inside
+        /// the step (each product's call timed; off, the products are not).
+        #[arg(long)]
+        product_rates: bool,
         #[arg(long, default_value_t = 3)]
         warmup: usize,
         #[arg(long, default_value_t = 20)]

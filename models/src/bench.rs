@@ -13,6 +13,7 @@ use serde::Serialize;
 use crate::adam::Adam;
 use crate::config::TrackerConfig;
 use crate::phases;
+use crate::product_rates::{self, ProductRate};
 use crate::tracker::Tracker;
 use crate::train::SequenceModel;
 
@@ -26,6 +27,8 @@ pub struct BenchOptions {
     pub iters: usize,
     /// Target sequences of the adapted steps as a share of `train_batch`.
     pub target_batch_share: f64,
+    /// Whether each case also reports its products' rates by shape ([`crate::product_rates`]).
+    pub product_rates: bool,
 }
 
 impl Default for BenchOptions {
@@ -38,6 +41,7 @@ impl Default for BenchOptions {
             warmup: 3,
             iters: 20,
             target_batch_share: crate::adapt::DEFAULT_TARGET_BATCH_SHARE,
+            product_rates: false,
         }
     }
 }
@@ -55,6 +59,10 @@ pub struct CaseResult {
     /// Milliseconds a timed call spent in each phase of the host path that ran
     /// ([`crate::phases`]), by phase name; empty on other devices.
     pub phases_ms: BTreeMap<&'static str, f64>,
+    /// The timed calls' matrix products by shape, the longest first, where
+    /// [`BenchOptions::product_rates`] asks for them (host path only).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub products: Vec<ProductRate>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -93,11 +101,13 @@ fn case(
     let mut last = first;
     // What the warm-up calls (and anything before them) spent is not this case's.
     phases::take();
+    product_rates::take();
     for _ in 0..options.iters.max(1) {
         let start = Instant::now();
         last = step();
         times.push(start.elapsed().as_secs_f64());
     }
+    let products = product_rates::take();
     let phases_ms = phases::take()
         .into_iter()
         .filter(|&(_, _, calls)| calls > 0)
@@ -116,11 +126,13 @@ fn case(
         first_value: first,
         last_value: last,
         phases_ms,
+        products,
     }
 }
 
 /// Times training and inference of the tracker on `device`.
 pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
+    product_rates::record(options.product_rates);
     let (mut model, mut params) = Tracker::new(options.config.clone(), 0, device);
     model.set_target_scale([0.05, 0.05]);
     let samples = options.states * options.config.window;
@@ -201,6 +213,7 @@ pub fn run(options: &BenchOptions, device: &Device) -> BenchReport {
         let out = model.forward(&params, x.clone());
         out.narrow(0, 0, 1).sum().into_scalar::<f32>() as f64
     });
+    product_rates::record(false);
     BenchReport {
         parameters: params.count(),
         samples_per_sequence: samples,

@@ -286,8 +286,9 @@ pub fn gemm_at_level(
         unsafe { own_kernel(level, m, k, n, a, (rsa, csa), b, beta, c) };
         return;
     }
+    let shape = || product_shape((m, k, n), (rsa, csa), false, beta != 0.0);
     // SAFETY: as above.
-    unsafe {
+    crate::product_rates::timed(shape, || unsafe {
         sgemm(
             m,
             k,
@@ -304,7 +305,7 @@ pub fn gemm_at_level(
             n as isize,
             1,
         );
-    }
+    })
 }
 
 /// How a tile's A is laid out, which decides how the kernels address its elements: a step's
@@ -464,13 +465,39 @@ unsafe fn own_kernel(
         KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
         _ => avx2::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
     };
-    if matches!(b, Operand::Rows { .. }) && m >= 4 * mr {
-        crate::host_parts::with_reused(&B_PANEL, |panel| {
-            panel.grow_to(KC * nr);
-            run(Some(panel.as_mut_slice().as_mut_ptr()))
-        })
-    } else {
-        run(None)
+    let b_packed = matches!(b, Operand::Panels(_));
+    let shape = || product_shape((m, k, n), (rsa, csa), b_packed, add);
+    crate::product_rates::timed(shape, || {
+        if !b_packed && m >= 4 * mr {
+            crate::host_parts::with_reused(&B_PANEL, |panel| {
+                panel.grow_to(KC * nr);
+                run(Some(panel.as_mut_slice().as_mut_ptr()))
+            })
+        } else {
+            run(None)
+        }
+    })
+}
+
+/// A product's shape as [`crate::product_rates`] records it.
+fn product_shape(
+    (m, k, n): (usize, usize, usize),
+    (rsa, csa): (usize, usize),
+    b_packed: bool,
+    accumulates: bool,
+) -> crate::product_rates::Shape {
+    let a = match (rsa, csa) {
+        (1, _) => "transposed",
+        (_, 1) => "rows",
+        _ => "strided",
+    };
+    crate::product_rates::Shape {
+        m,
+        k,
+        n,
+        a,
+        b_packed,
+        accumulates,
     }
 }
 

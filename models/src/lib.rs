@@ -28,6 +28,7 @@ mod host_parts;
 pub mod lstm;
 pub mod params;
 pub mod phases;
+pub mod product_rates;
 pub mod rng;
 pub mod ronin;
 pub mod sinkhorn;

@@ -1165,12 +1165,17 @@ fn the_host_adapted_step_equals_the_tensor_adapted_step_for_every_objective() {
 }
 
 /// The model bench says, per case, how long a call spent in each phase of the host path: every
-/// phase for a training step, the forward ones for inference.
+/// phase for a training step, the forward ones for inference. Asked for, each case also reports
+/// its products by shape: the training step's include the LSTM's recurrence (16 x 128 by 128 x
+/// 512 at the canonical size; here the tiny model's, one batch part's sequences by its hidden
+/// units, added to the step's input gates), each shape with its calls, time and a rate that is
+/// their FLOPs over that time. One test for both, as recording is process-wide.
 #[test]
-fn the_model_bench_reports_each_cases_phases() {
+fn the_model_bench_reports_each_cases_phases_and_its_products_where_asked() {
     use xslider_models::bench::{run, BenchOptions};
+    let config = tiny(Head::Cartesian);
     let options = BenchOptions {
-        config: tiny(Head::Cartesian),
+        config: config.clone(),
         states: 6,
         train_batch: 4,
         infer_batch: 3,
@@ -1195,4 +1200,45 @@ fn the_model_bench_reports_each_cases_phases() {
         let ms = report.infer.phases_ms.get(phase).copied();
         assert!(ms.is_some_and(|ms| ms > 0.0), "infer {phase}: {ms:?}");
     }
+    for case in [&report.train, &report.adapt, &report.cida, &report.infer] {
+        assert!(
+            case.products.is_empty(),
+            "{}: products not asked for",
+            case.case
+        );
+    }
+
+    let options = BenchOptions {
+        product_rates: true,
+        ..options
+    };
+    let report = run(&options, &cpu());
+    for case in [&report.train, &report.adapt, &report.cida, &report.infer] {
+        assert!(!case.products.is_empty(), "{}: no products", case.case);
+        for p in &case.products {
+            assert!(p.calls > 0 && p.seconds > 0.0, "{}: {p:?}", case.case);
+            let (m, k, n) = (p.shape.m, p.shape.k, p.shape.n);
+            let rate = 2.0 * (m * k * n) as f64 * p.calls as f64 / p.seconds / 1e9;
+            assert!(
+                (p.gflop_per_s - rate).abs() <= 1e-9 * rate,
+                "{}: {p:?}",
+                case.case
+            );
+        }
+        let longest_first = case
+            .products
+            .windows(2)
+            .all(|w| w[0].seconds >= w[1].seconds);
+        assert!(longest_first, "{}: not the longest first", case.case);
+    }
+    let gates = 4 * config.lstm_hidden;
+    let recurrence = report.train.products.iter().find(|p| {
+        let s = p.shape;
+        (s.k, s.n, s.a, s.accumulates) == (config.lstm_hidden, gates, "rows", true)
+    });
+    assert!(
+        recurrence.is_some_and(|p| p.calls as usize >= options.iters * (options.states - 1)),
+        "no recurrence among {:?}",
+        report.train.products
+    );
 }
