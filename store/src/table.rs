@@ -128,18 +128,21 @@ impl ParquetSink {
         Ok(())
     }
 
-    /// Closes the file (footer, fsync) and returns its number of rows.
+    /// Writes the footer, closes the file and returns its number of rows. The file is not yet
+    /// durable: its writeback has started, and the fsync is the store's, when it commits the
+    /// file. Syncing here too would wait for the disk twice per table, each fsync's cache
+    /// flush behind whatever else is being written, before the stage may go on to its next
+    /// output.
     pub fn finish(mut self) -> Result<u64, StoreError> {
         let writer = match self.writer.take() {
             Some(writer) => writer,
             None => self.open(None)?,
         };
-        let path = self.path;
-        let file = writer
+        // Closing the writeback file starts the writeback of its tail.
+        writer
             .into_inner()
-            .map_err(|e| parquet_error(&path)(e.to_string()))?
+            .map_err(|e| parquet_error(&self.path)(e.to_string()))?
             .into_inner();
-        file.sync_all().map_err(StoreError::io("syncing", &path))?;
         Ok(self.rows)
     }
 }

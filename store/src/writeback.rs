@@ -6,7 +6,7 @@
 //! writeback of each finished stretch as the writer moves on (`sync_file_range` with
 //! `SYNC_FILE_RANGE_WRITE`, which queues the pages and returns) overlaps the disk with the
 //! stage's work, so the closing fsync finds less left to wait for. Durability is the fsync's
-//! alone: an error of the early writeback surfaces there.
+//! alone (the store's commit, `objects.rs`): an error of the early writeback surfaces there.
 
 use std::fs::File;
 use std::io::{self, Write};
@@ -33,8 +33,12 @@ impl WritebackFile {
         }
     }
 
-    /// The file, for its closing fsync.
+    /// The file once it is whole, for its closing fsync: the writeback of what no stretch has
+    /// covered starts here, so that the disk has all of it by the time the fsync comes.
     pub fn into_inner(self) -> File {
+        if self.written > self.requested {
+            let _ = start_writeback(&self.file, self.requested, self.written - self.requested);
+        }
         self.file
     }
 
