@@ -915,135 +915,22 @@ fn lower_input<R>(
     value: &Value,
     experiment: &RawExperiment<R>,
 ) -> Option<InputBinding> {
-    let resolve = |lw: &mut Lowering<'_>, reference: &str, at: &[&str]| -> Option<Source> {
-        if let Some(data) = reference.strip_prefix("data.") {
-            if experiment.data.contains_key(data) {
-                return Some(Source::Data(data.to_owned()));
-            }
-            let known: Vec<_> = experiment.data.keys().cloned().collect();
-            lw.value_error(
-                at,
-                format!(
-                    "no data source `{data}` (declared: {})",
-                    if known.is_empty() {
-                        "none".into()
-                    } else {
-                        known.join(", ")
-                    }
-                ),
-            );
-            return None;
-        }
-        if experiment.stages.contains_key(reference) {
-            return Some(Source::Stage(reference.to_owned()));
-        }
-        lw.value_error(at, format!("no stage `{reference}` in this experiment (an input names a stage, or `data.NAME` for a data source)"));
-        None
-    };
     match value {
-        Value::String(reference) => resolve(lw, reference, path).map(|source| InputBinding {
-            source,
-            gather: Gather::Nothing,
-            rename: BTreeMap::new(),
-        }),
-        Value::Mapping(map) => {
-            let mut source = None;
-            let mut gather = Gather::Nothing;
-            let mut rename = BTreeMap::new();
-            for (key, item) in map {
-                let key = key.as_str().unwrap_or("<non-string key>");
-                let at = [path, &[key]].concat();
-                match (key, item) {
-                    ("from", Value::String(reference)) => source = resolve(lw, reference, &at),
-                    ("gather", Value::String(all)) if all == "all" => gather = Gather::All,
-                    ("gather", Value::Sequence(axes)) => {
-                        let mut names = Vec::new();
-                        for (i, axis) in axes.iter().enumerate() {
-                            match axis.as_str() {
-                                Some(a) => names.push(a.to_owned()),
-                                None => lw.value_error(
-                                    &[&at[..], &[i.to_string().as_str()]].concat(),
-                                    "expected an axis name",
-                                ),
-                            }
-                        }
-                        gather = Gather::Axes(names);
-                    }
-                    ("rename", Value::Mapping(pairs)) => {
-                        for (from, to) in pairs {
-                            match (from.as_str(), to.as_str()) {
-                                (Some(f), Some(t)) if valid_name(t) => {
-                                    rename.insert(f.to_owned(), t.to_owned());
-                                }
-                                _ => lw.value_error(
-                                    &[&at[..], &[from.as_str().unwrap_or("?")]].concat(),
-                                    "expected `upstream_axis: new_name` with a plain name",
-                                ),
-                            }
-                        }
-                    }
-                    ("rename", other) => lw.value_error(
-                        &at,
-                        format!(
-                            "expected a mapping of upstream axes to new names, found {}",
-                            describe_yaml(other)
-                        ),
-                    ),
-                    ("from", other) => lw.value_error(
-                        &at,
-                        format!(
-                            "expected a stage name or `data.NAME`, found {}",
-                            describe_yaml(other)
-                        ),
-                    ),
-                    ("gather", other) => lw.value_error(
-                        &at,
-                        format!(
-                            "expected a list of sweep axes or `all`, found {}",
-                            describe_yaml(other)
-                        ),
-                    ),
-                    _ => lw.key_error(
-                        &at,
-                        "unknown key of an input; expected `from` and optionally `gather` and `rename`",
-                    ),
-                }
-            }
-            if !map.contains_key("from") {
-                lw.value_error(
-                    path,
-                    "missing `from`: the stage or `data.NAME` this input reads",
-                );
-            }
-            source.map(|source| InputBinding {
+        Value::String(reference) => {
+            resolve_source(lw, experiment, reference, path).map(|source| InputBinding {
                 source,
-                gather,
-                rename,
+                gather: Gather::Nothing,
+                rename: BTreeMap::new(),
             })
         }
+        Value::Mapping(map) => lower_input_mapping(lw, path, map, experiment),
         Value::Sequence(items)
             if !items.is_empty()
                 && items
                     .iter()
                     .all(|i| i.as_str().is_some_and(|r| r.starts_with("data."))) =>
         {
-            let mut names = Vec::new();
-            for (i, item) in items.iter().enumerate() {
-                let index = i.to_string();
-                let at = [path, &[index.as_str()]].concat();
-                if let Some(Source::Data(name)) = resolve(lw, item.as_str().expect("checked"), &at)
-                {
-                    if names.contains(&name) {
-                        lw.value_error(&at, format!("`data.{name}` is listed twice"));
-                    }
-                    names.push(name);
-                }
-            }
-            (names.len() == items.len()).then_some(InputBinding {
-                rename: BTreeMap::new(),
-                source: Source::DataSweep(names),
-                gather: Gather::Nothing,
-            })
+            lower_data_sweep(lw, path, items, experiment)
         }
         other => {
             lw.value_error(
@@ -1056,6 +943,161 @@ fn lower_input<R>(
             None
         }
     }
+}
+
+/// What an input's reference names: `data.NAME`, a data source, or a stage of this experiment.
+fn resolve_source<R>(
+    lw: &mut Lowering<'_>,
+    experiment: &RawExperiment<R>,
+    reference: &str,
+    at: &[&str],
+) -> Option<Source> {
+    if let Some(data) = reference.strip_prefix("data.") {
+        if experiment.data.contains_key(data) {
+            return Some(Source::Data(data.to_owned()));
+        }
+        let known: Vec<_> = experiment.data.keys().cloned().collect();
+        lw.value_error(
+            at,
+            format!(
+                "no data source `{data}` (declared: {})",
+                if known.is_empty() {
+                    "none".into()
+                } else {
+                    known.join(", ")
+                }
+            ),
+        );
+        return None;
+    }
+    if experiment.stages.contains_key(reference) {
+        return Some(Source::Stage(reference.to_owned()));
+    }
+    lw.value_error(at, format!("no stage `{reference}` in this experiment (an input names a stage, or `data.NAME` for a data source)"));
+    None
+}
+
+/// An input written out: `from`, and optionally `gather` and `rename`.
+fn lower_input_mapping<R>(
+    lw: &mut Lowering<'_>,
+    path: &[&str],
+    map: &serde_yaml::Mapping,
+    experiment: &RawExperiment<R>,
+) -> Option<InputBinding> {
+    let mut source = None;
+    let mut gather = Gather::Nothing;
+    let mut rename = BTreeMap::new();
+    for (key, item) in map {
+        let key = key.as_str().unwrap_or("<non-string key>");
+        let at = [path, &[key]].concat();
+        match (key, item) {
+            ("from", Value::String(reference)) => {
+                source = resolve_source(lw, experiment, reference, &at)
+            }
+            ("gather", Value::String(all)) if all == "all" => gather = Gather::All,
+            ("gather", Value::Sequence(axes)) => gather = lower_gather_axes(lw, &at, axes),
+            ("rename", Value::Mapping(pairs)) => lower_renames(lw, &at, pairs, &mut rename),
+            ("rename", other) => lw.value_error(
+                &at,
+                format!(
+                    "expected a mapping of upstream axes to new names, found {}",
+                    describe_yaml(other)
+                ),
+            ),
+            ("from", other) => lw.value_error(
+                &at,
+                format!(
+                    "expected a stage name or `data.NAME`, found {}",
+                    describe_yaml(other)
+                ),
+            ),
+            ("gather", other) => lw.value_error(
+                &at,
+                format!(
+                    "expected a list of sweep axes or `all`, found {}",
+                    describe_yaml(other)
+                ),
+            ),
+            _ => lw.key_error(
+                &at,
+                "unknown key of an input; expected `from` and optionally `gather` and `rename`",
+            ),
+        }
+    }
+    if !map.contains_key("from") {
+        lw.value_error(
+            path,
+            "missing `from`: the stage or `data.NAME` this input reads",
+        );
+    }
+    source.map(|source| InputBinding {
+        source,
+        gather,
+        rename,
+    })
+}
+
+/// `gather: [axis, ...]`: the sweep axes whose nodes the input collects.
+fn lower_gather_axes(lw: &mut Lowering<'_>, at: &[&str], axes: &[Value]) -> Gather {
+    let mut names = Vec::new();
+    for (i, axis) in axes.iter().enumerate() {
+        match axis.as_str() {
+            Some(a) => names.push(a.to_owned()),
+            None => lw.value_error(
+                &[at, &[i.to_string().as_str()]].concat(),
+                "expected an axis name",
+            ),
+        }
+    }
+    Gather::Axes(names)
+}
+
+/// `rename: {upstream_axis: new_name, ...}`.
+fn lower_renames(
+    lw: &mut Lowering<'_>,
+    at: &[&str],
+    pairs: &serde_yaml::Mapping,
+    rename: &mut BTreeMap<String, String>,
+) {
+    for (from, to) in pairs {
+        match (from.as_str(), to.as_str()) {
+            (Some(f), Some(t)) if valid_name(t) => {
+                rename.insert(f.to_owned(), t.to_owned());
+            }
+            _ => lw.value_error(
+                &[at, &[from.as_str().unwrap_or("?")]].concat(),
+                "expected `upstream_axis: new_name` with a plain name",
+            ),
+        }
+    }
+}
+
+/// A list of data sources: one input swept over them, each listed once.
+fn lower_data_sweep<R>(
+    lw: &mut Lowering<'_>,
+    path: &[&str],
+    items: &[Value],
+    experiment: &RawExperiment<R>,
+) -> Option<InputBinding> {
+    let mut names = Vec::new();
+    for (i, item) in items.iter().enumerate() {
+        let index = i.to_string();
+        let at = [path, &[index.as_str()]].concat();
+        let reference = item
+            .as_str()
+            .expect("the caller checked every item is a string");
+        if let Some(Source::Data(name)) = resolve_source(lw, experiment, reference, &at) {
+            if names.contains(&name) {
+                lw.value_error(&at, format!("`data.{name}` is listed twice"));
+            }
+            names.push(name);
+        }
+    }
+    (names.len() == items.len()).then_some(InputBinding {
+        rename: BTreeMap::new(),
+        source: Source::DataSweep(names),
+        gather: Gather::Nothing,
+    })
 }
 
 /// Rejects dependency cycles between stages, naming every stage on the cycle.
