@@ -64,87 +64,15 @@ pub async fn replay(
     let started = Instant::now();
     let broker = options.broker.to_string();
     let mqtt = mqtt_options(&options.client_id, &options.broker, &options.credentials)?;
-    let (client, mut eventloop) = AsyncClient::new(mqtt, 1024);
-    // The file streams in on a blocking thread; the broker's acknowledgements are counted as
-    // the event loop turns.
-    let (lines, mut outgoing) = tokio::sync::mpsc::channel::<Outgoing>(4096);
-    let path = session.to_path_buf();
-    let reader = tokio::task::spawn_blocking(move || {
-        let mut skipped = 0u64;
-        let read = read_session(&path, |_, outcome| match outcome {
-            LineOutcome::Message {
-                topic,
-                recv_ns,
-                t_ns,
-                seq,
-                message,
-            } => {
-                let _ = lines.blocking_send((topic, recv_ns, t_ns, seq, message));
-            }
-            LineOutcome::Rejected(_) => skipped += 1,
-        });
-        read.map(|_| skipped)
-    });
-    let (acks, mut acknowledged) = tokio::sync::watch::channel(0u64);
-    let (connected, mut connection) = tokio::sync::watch::channel(Ok::<bool, String>(false));
-    let _poller = AbortOnDrop(tokio::spawn(async move {
-        let mut count = 0u64;
-        // What was unacknowledged when the connection broke. rumqttc sends it again only when
-        // the broker still has this client's session; a broker that comes back without it (a
-        // restart that lost it, a clean session) would have it dropped, so it goes again here:
-        // at least once is QoS 1's promise, and the recorder counts duplicates.
-        let mut unacknowledged = std::collections::VecDeque::new();
-        loop {
-            match eventloop.poll().await {
-                Ok(Event::Incoming(Packet::PubAck(_))) => {
-                    count += 1;
-                    let _ = acks.send(count);
-                }
-                Ok(Event::Incoming(Packet::ConnAck(ack))) => {
-                    if !ack.session_present {
-                        eventloop.pending.extend(unacknowledged.drain(..));
-                    }
-                    unacknowledged.clear();
-                    let _ = connected.send(Ok(true));
-                }
-                Ok(_) => {}
-                Err(rumqttc::ConnectionError::ConnectionRefused(code)) => {
-                    let _ = connected
-                        .send(Err(format!("the broker refused the connection ({code:?})")));
-                    return;
-                }
-                Err(e) => {
-                    if !eventloop.pending.is_empty() {
-                        unacknowledged = eventloop.pending.clone();
-                    }
-                    tracing::warn!("replay connection: {e}; reconnecting");
-                    tokio::time::sleep(Duration::from_millis(200)).await;
-                }
-            }
-        }
-    }));
-    // Wait for the connection before the clock of the replay starts.
-    loop {
-        match &*connection.borrow_and_update() {
-            Ok(true) => break,
-            Err(message) => {
-                return Err(AcquisitionError::Broker {
-                    broker,
-                    message: message.clone(),
-                })
-            }
-            Ok(false) => {}
-        }
-        if tokio::time::timeout(Duration::from_secs(30), connection.changed())
-            .await
-            .is_err()
-        {
-            return Err(AcquisitionError::Broker {
-                broker,
-                message: "no connection within 30 s".into(),
-            });
-        }
-    }
+    let (client, eventloop) = AsyncClient::new(mqtt, 1024);
+    let (reader, mut outgoing) = stream_session(session);
+    let BrokerLink {
+        mut acknowledged,
+        mut connected,
+        _poller,
+    } = BrokerLink::poll(eventloop);
+    wait_for_connection(&mut connected, &broker).await?;
+    // The clock of the replay starts once the broker is there.
     let mut published: BTreeMap<String, u64> = BTreeMap::new();
     let mut next_seq: BTreeMap<Topic, u64> = BTreeMap::new();
     let mut first_recv = None;
@@ -201,4 +129,119 @@ pub async fn replay(
         skipped_lines,
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The session's messages, read on a blocking thread into a channel; the task's result is the
+/// number of lines that were not messages.
+fn stream_session(
+    session: &Path,
+) -> (
+    tokio::task::JoinHandle<Result<u64, xslider_recording::RecordingError>>,
+    tokio::sync::mpsc::Receiver<Outgoing>,
+) {
+    let (lines, outgoing) = tokio::sync::mpsc::channel::<Outgoing>(4096);
+    let path = session.to_path_buf();
+    let reader = tokio::task::spawn_blocking(move || {
+        let mut skipped = 0u64;
+        let read = read_session(&path, |_, outcome| match outcome {
+            LineOutcome::Message {
+                topic,
+                recv_ns,
+                t_ns,
+                seq,
+                message,
+            } => {
+                let _ = lines.blocking_send((topic, recv_ns, t_ns, seq, message));
+            }
+            LineOutcome::Rejected(_) => skipped += 1,
+        });
+        read.map(|_| skipped)
+    });
+    (reader, outgoing)
+}
+
+/// The event loop turning on a task of its own: the broker's acknowledgements counted, the
+/// connection's state published, what was unacknowledged resent after a reconnection.
+struct BrokerLink {
+    /// Messages the broker has acknowledged so far.
+    acknowledged: tokio::sync::watch::Receiver<u64>,
+    /// Whether the client is connected, or why the broker refused it.
+    connected: tokio::sync::watch::Receiver<Result<bool, String>>,
+    _poller: AbortOnDrop<()>,
+}
+
+impl BrokerLink {
+    fn poll(mut eventloop: rumqttc::EventLoop) -> BrokerLink {
+        let (acks, acknowledged) = tokio::sync::watch::channel(0u64);
+        let (connected_tx, connected) = tokio::sync::watch::channel(Ok::<bool, String>(false));
+        let poller = AbortOnDrop(tokio::spawn(async move {
+            let mut count = 0u64;
+            // What was unacknowledged when the connection broke. rumqttc sends it again only
+            // when the broker still has this client's session; a broker that comes back without
+            // it (a restart that lost it, a clean session) would have it dropped, so it goes
+            // again here: at least once is QoS 1's promise, and the recorder counts duplicates.
+            let mut unacknowledged = std::collections::VecDeque::new();
+            loop {
+                match eventloop.poll().await {
+                    Ok(Event::Incoming(Packet::PubAck(_))) => {
+                        count += 1;
+                        let _ = acks.send(count);
+                    }
+                    Ok(Event::Incoming(Packet::ConnAck(ack))) => {
+                        if !ack.session_present {
+                            eventloop.pending.extend(unacknowledged.drain(..));
+                        }
+                        unacknowledged.clear();
+                        let _ = connected_tx.send(Ok(true));
+                    }
+                    Ok(_) => {}
+                    Err(rumqttc::ConnectionError::ConnectionRefused(code)) => {
+                        let _ = connected_tx
+                            .send(Err(format!("the broker refused the connection ({code:?})")));
+                        return;
+                    }
+                    Err(e) => {
+                        if !eventloop.pending.is_empty() {
+                            unacknowledged = eventloop.pending.clone();
+                        }
+                        tracing::warn!("replay connection: {e}; reconnecting");
+                        tokio::time::sleep(Duration::from_millis(200)).await;
+                    }
+                }
+            }
+        }));
+        BrokerLink {
+            acknowledged,
+            connected,
+            _poller: poller,
+        }
+    }
+}
+
+/// Waits until the client is connected: an error if the broker refuses it or 30 s pass.
+async fn wait_for_connection(
+    connection: &mut tokio::sync::watch::Receiver<Result<bool, String>>,
+    broker: &str,
+) -> Result<(), AcquisitionError> {
+    loop {
+        match &*connection.borrow_and_update() {
+            Ok(true) => return Ok(()),
+            Err(message) => {
+                return Err(AcquisitionError::Broker {
+                    broker: broker.to_owned(),
+                    message: message.clone(),
+                })
+            }
+            Ok(false) => {}
+        }
+        if tokio::time::timeout(Duration::from_secs(30), connection.changed())
+            .await
+            .is_err()
+        {
+            return Err(AcquisitionError::Broker {
+                broker: broker.to_owned(),
+                message: "no connection within 30 s".into(),
+            });
+        }
+    }
 }
