@@ -517,9 +517,42 @@ fn discover(
         );
         return None;
     }
-    // Partial matches: the directory reached and the placeholders bound on the way.
-    let mut frontier: Vec<(PathBuf, BTreeMap<String, String>)> =
-        vec![(root.clone(), BTreeMap::new())];
+    let (matched, unmatched) = walk_pattern(lw, &at, pattern, &root, first)?;
+    if matched.is_empty() {
+        lw.value_error(
+            &at,
+            format!(
+                "`discover` found nothing matching the pattern under `{}`",
+                root.display()
+            ),
+        );
+        return None;
+    }
+    let typed = typed_bindings(lw, &at, &pattern.axes(), &matched)?;
+    // The entries' names are the directory's own and the root is canonical, so the paths need
+    // no resolving of their own (10,000 `realpath` calls would dominate a large discovery).
+    let instances = matched
+        .into_iter()
+        .zip(typed)
+        .map(|((path, bound), axes)| (DataInstance { axes, path }, bound.into_values().collect()))
+        .collect();
+    let instances = sorted_and_distinct(lw, &at, instances)?;
+    Some((instances, unmatched))
+}
+
+/// A path matched so far: the directory reached and the placeholders bound on the way.
+type PartialMatch = (PathBuf, BTreeMap<String, String>);
+
+/// Every path under `root` that matches the pattern's components from `first` on, and the
+/// entries that did not match (relative to `root`).
+fn walk_pattern(
+    lw: &mut Lowering<'_>,
+    at: &[&str],
+    pattern: &Pattern,
+    root: &Path,
+    first: usize,
+) -> Option<(Vec<PartialMatch>, Vec<PathBuf>)> {
+    let mut frontier: Vec<PartialMatch> = vec![(root.to_path_buf(), BTreeMap::new())];
     let mut unmatched = Vec::new();
     let last = pattern.components.len() - 1;
     for (i, component) in pattern.components.iter().enumerate().skip(first) {
@@ -530,58 +563,64 @@ fn discover(
                 if path.exists() {
                     next.push((path, bound));
                 } else {
-                    unmatched.push(relative(&dir, &root).join(t));
+                    unmatched.push(relative(&dir, root).join(t));
                 }
                 continue;
             }
-            let entries = match std::fs::read_dir(&dir) {
-                Ok(entries) => entries,
-                Err(e) => {
-                    lw.value_error(&at, format!("cannot list `{}`: {e}", dir.display()));
-                    return None;
-                }
-            };
-            let mut names: Vec<(String, bool)> = Vec::new();
-            for entry in entries {
-                let entry = match entry {
-                    Ok(entry) => entry,
-                    Err(e) => {
-                        lw.value_error(&at, format!("cannot list `{}`: {e}", dir.display()));
-                        return None;
-                    }
-                };
-                // A symbolic link counts as what it points to.
-                let is_dir = match entry.file_type() {
-                    Ok(t) if t.is_symlink() => entry.path().is_dir(),
-                    Ok(t) => t.is_dir(),
-                    Err(_) => entry.path().is_dir(),
-                };
-                names.push((entry.file_name().to_string_lossy().into_owned(), is_dir));
-            }
-            names.sort();
-            for (file_name, is_dir) in names {
+            for (file_name, is_dir) in list_directory(lw, at, &dir)? {
                 let fits = i == last || is_dir;
                 match match_component(component, &file_name, &bound) {
                     Some(bound) if fits => next.push((dir.join(&file_name), bound)),
-                    _ => unmatched.push(relative(&dir, &root).join(&file_name)),
+                    _ => unmatched.push(relative(&dir, root).join(&file_name)),
                 }
             }
         }
         frontier = next;
     }
-    if frontier.is_empty() {
-        lw.value_error(
-            &at,
-            format!(
-                "`discover` found nothing matching the pattern under `{}`",
-                root.display()
-            ),
-        );
-        return None;
+    Some((frontier, unmatched))
+}
+
+/// A directory's entries by name, each with whether it is a directory (a symbolic link
+/// counting as what it points to).
+fn list_directory(lw: &mut Lowering<'_>, at: &[&str], dir: &Path) -> Option<Vec<(String, bool)>> {
+    let unlistable = |lw: &mut Lowering<'_>, e: std::io::Error| {
+        lw.value_error(at, format!("cannot list `{}`: {e}", dir.display()));
+    };
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) => {
+            unlistable(lw, e);
+            return None;
+        }
+    };
+    let mut names = Vec::new();
+    for entry in entries {
+        let entry = match entry {
+            Ok(entry) => entry,
+            Err(e) => {
+                unlistable(lw, e);
+                return None;
+            }
+        };
+        let is_dir = match entry.file_type() {
+            Ok(t) if t.is_symlink() => entry.path().is_dir(),
+            Ok(t) => t.is_dir(),
+            Err(_) => entry.path().is_dir(),
+        };
+        names.push((entry.file_name().to_string_lossy().into_owned(), is_dir));
     }
-    // Texts to typed values, one type per axis.
-    let axes = pattern.axes();
-    let mut typed: Vec<BTreeMap<String, ParamValue>> = frontier
+    names.sort();
+    Some(names)
+}
+
+/// The bound texts as typed values, one type per axis.
+fn typed_bindings(
+    lw: &mut Lowering<'_>,
+    at: &[&str],
+    axes: &BTreeSet<String>,
+    matched: &[PartialMatch],
+) -> Option<Vec<BTreeMap<String, ParamValue>>> {
+    let mut typed: Vec<BTreeMap<String, ParamValue>> = matched
         .iter()
         .map(|(_, bound)| {
             bound
@@ -591,10 +630,10 @@ fn discover(
         })
         .collect();
     let mut ok = true;
-    for axis in &axes {
+    for axis in axes {
         let mut column: Vec<ParamValue> = typed.iter().map(|t| t[axis].clone()).collect();
         if let Err(message) = unify(&mut column) {
-            lw.value_error(&at, format!("`{{{axis}}}`: {message}"));
+            lw.value_error(at, format!("`{{{axis}}}`: {message}"));
             ok = false;
             continue;
         }
@@ -602,16 +641,16 @@ fn discover(
             t.insert(axis.clone(), v);
         }
     }
-    if !ok {
-        return None;
-    }
-    // The entries' names are the directory's own and the root is canonical, so the paths need
-    // no resolving of their own (10,000 `realpath` calls would dominate a large discovery).
-    let mut instances: Vec<(DataInstance, Vec<String>)> = frontier
-        .into_iter()
-        .zip(typed)
-        .map(|((path, bound), axes)| (DataInstance { axes, path }, bound.into_values().collect()))
-        .collect();
+    ok.then_some(typed)
+}
+
+/// The instances in the order of their values, an error where two give one combination (each
+/// instance beside the texts its values came from).
+fn sorted_and_distinct(
+    lw: &mut Lowering<'_>,
+    at: &[&str],
+    mut instances: Vec<(DataInstance, Vec<String>)>,
+) -> Option<Vec<DataInstance>> {
     instances.sort_by(|a, b| {
         a.0.axes
             .values()
@@ -626,7 +665,7 @@ fn discover(
         if a.axes == b.axes {
             let values: Vec<String> = a.axes.iter().map(|(k, v)| format!("{k}={v}")).collect();
             lw.value_error(
-                &at,
+                at,
                 format!(
                     "`{}` and `{}` both give {} (from `{}`); rename one",
                     a.path.display(),
@@ -638,8 +677,7 @@ fn discover(
             return None;
         }
     }
-    let instances = instances.into_iter().map(|(i, _)| i).collect();
-    Some((instances, unmatched))
+    Some(instances.into_iter().map(|(i, _)| i).collect())
 }
 
 fn relative(path: &Path, root: &Path) -> PathBuf {
