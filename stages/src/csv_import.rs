@@ -54,6 +54,21 @@ impl ColumnValues {
         }
     }
 
+    /// Empty cells, and cells that read as a float but not a finite one.
+    fn nulls_and_non_finite(&self) -> (u64, u64) {
+        let (nulls, non_finite) = match self {
+            ColumnValues::Int(v) => (v.iter().filter(|x| x.is_none()).count(), 0),
+            ColumnValues::Float(v) => (
+                v.iter().filter(|x| x.is_none()).count(),
+                v.iter()
+                    .filter(|x| x.is_some_and(|x| !x.is_finite()))
+                    .count(),
+            ),
+            ColumnValues::Text(v) => (v.iter().filter(|x| x.is_none()).count(), 0),
+        };
+        (nulls as u64, non_finite as u64)
+    }
+
     fn into_array(self) -> (DataType, ArrayRef) {
         match self {
             ColumnValues::Int(v) => (DataType::Int64, Arc::new(Int64Array::from(v))),
@@ -106,6 +121,46 @@ pub fn import_csv(
     if header.is_empty() {
         return Err(bad_file("the file is empty: expected a header line".into()));
     }
+    let (names, renamed) = column_names(&header).map_err(bad_file)?;
+    let selected = select_columns(&names, wanted).map_err(bad_file)?;
+    let (columns, rows) = read_columns(&mut reader, path, names.len(), &selected)?;
+    let mut fields = Vec::new();
+    let mut arrays = Vec::new();
+    let mut reports = Vec::new();
+    for (column, &i) in columns.into_iter().zip(&selected) {
+        let (nulls, non_finite) = column.nulls_and_non_finite();
+        let (data_type, array) = column.into_array();
+        reports.push(ColumnReport {
+            name: names[i].clone(),
+            source_name: header[i].to_owned(),
+            data_type: data_type.to_string(),
+            nulls,
+            non_finite,
+        });
+        fields.push(Field::new(&names[i], data_type, true));
+        arrays.push(array);
+    }
+    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)?;
+    let report = ImportReport {
+        file: crate::table::file_name(path),
+        rows,
+        null_cells: reports.iter().map(|r| r.nulls).sum(),
+        non_finite_cells: reports.iter().map(|r| r.non_finite).sum(),
+        columns: reports,
+        renamed_columns: renamed,
+    };
+    Ok((
+        batch,
+        serde_json::to_value(report).expect("reports serialise"),
+    ))
+}
+
+/// A column renamed: its name in the file and the name it is given.
+type Rename = (String, String);
+
+/// The header's names, trimmed, an unnamed column named by its place (with the renames made),
+/// or why they cannot name the columns.
+fn column_names(header: &csv::StringRecord) -> Result<(Vec<String>, Vec<Rename>), String> {
     let mut renamed = Vec::new();
     let names: Vec<String> = header
         .iter()
@@ -124,26 +179,36 @@ pub fn import_csv(
         .collect();
     for (i, name) in names.iter().enumerate() {
         if names[..i].contains(name) {
-            return Err(bad_file(format!(
-                "column `{name}` appears twice in the header"
-            )));
+            return Err(format!("column `{name}` appears twice in the header"));
         }
     }
-    let selected: Vec<usize> = if wanted.is_empty() {
-        (0..names.len()).collect()
-    } else {
-        wanted
-            .iter()
-            .map(|w| {
-                names.iter().position(|n| n == w).ok_or_else(|| {
-                    bad_file(format!(
-                        "no column `{w}` (the header has: {})",
-                        names.join(", ")
-                    ))
-                })
-            })
-            .collect::<Result<_, _>>()?
-    };
+    Ok((names, renamed))
+}
+
+/// The indices of the wanted columns in the header (all of them if none is named).
+fn select_columns(names: &[String], wanted: &[String]) -> Result<Vec<usize>, String> {
+    if wanted.is_empty() {
+        return Ok((0..names.len()).collect());
+    }
+    wanted
+        .iter()
+        .map(|w| {
+            names
+                .iter()
+                .position(|n| n == w)
+                .ok_or_else(|| format!("no column `{w}` (the header has: {})", names.join(", ")))
+        })
+        .collect()
+}
+
+/// The selected columns' values and the number of rows, every record checked to have the
+/// header's number of fields.
+fn read_columns(
+    reader: &mut csv::Reader<std::fs::File>,
+    path: &Path,
+    fields: usize,
+    selected: &[usize],
+) -> Result<(Vec<ColumnValues>, u64), StagesError> {
     let mut columns: Vec<ColumnValues> = selected
         .iter()
         .map(|_| ColumnValues::Int(Vec::new()))
@@ -163,61 +228,23 @@ pub fn import_csv(
                 });
             }
         }
-        if record.len() != names.len() {
+        if record.len() != fields {
             let line = record.position().map(|p| p.line()).unwrap_or(rows + 2);
             return Err(StagesError::BadRecord {
                 path: path.to_path_buf(),
                 line,
                 message: format!(
-                    "expected {} fields as in the header, found {}",
-                    names.len(),
+                    "expected {fields} fields as in the header, found {}",
                     record.len()
                 ),
             });
         }
-        for (column, &i) in columns.iter_mut().zip(&selected) {
+        for (column, &i) in columns.iter_mut().zip(selected) {
             column.push(&record[i]);
         }
         rows += 1;
     }
-    let mut fields = Vec::new();
-    let mut arrays = Vec::new();
-    let mut reports = Vec::new();
-    for (column, &i) in columns.into_iter().zip(&selected) {
-        let (nulls, non_finite) = match &column {
-            ColumnValues::Int(v) => (v.iter().filter(|x| x.is_none()).count(), 0),
-            ColumnValues::Float(v) => (
-                v.iter().filter(|x| x.is_none()).count(),
-                v.iter()
-                    .filter(|x| x.is_some_and(|x| !x.is_finite()))
-                    .count(),
-            ),
-            ColumnValues::Text(v) => (v.iter().filter(|x| x.is_none()).count(), 0),
-        };
-        let (data_type, array) = column.into_array();
-        reports.push(ColumnReport {
-            name: names[i].clone(),
-            source_name: header[i].to_owned(),
-            data_type: data_type.to_string(),
-            nulls: nulls as u64,
-            non_finite: non_finite as u64,
-        });
-        fields.push(Field::new(&names[i], data_type, true));
-        arrays.push(array);
-    }
-    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), arrays)?;
-    let report = ImportReport {
-        file: crate::table::file_name(path),
-        rows,
-        null_cells: reports.iter().map(|r| r.nulls).sum(),
-        non_finite_cells: reports.iter().map(|r| r.non_finite).sum(),
-        columns: reports,
-        renamed_columns: renamed,
-    };
-    Ok((
-        batch,
-        serde_json::to_value(report).expect("reports serialise"),
-    ))
+    Ok((columns, rows))
 }
 
 impl Stage for CsvImport {
@@ -302,5 +329,119 @@ impl Stage for CsvImport {
             source,
         })?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float64Type, Int64Type};
+
+    fn import(
+        text: &str,
+        wanted: &[&str],
+    ) -> Result<(RecordBatch, serde_json::Value), StagesError> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("imu.csv");
+        std::fs::write(&path, text).unwrap();
+        let wanted: Vec<String> = wanted.iter().map(|w| w.to_string()).collect();
+        import_csv(&path, b',', &wanted)
+    }
+
+    fn message(error: StagesError) -> String {
+        error.to_string()
+    }
+
+    #[test]
+    fn columns_widen_from_integers_to_floats_to_text_and_their_gaps_are_counted() {
+        let (batch, report) =
+            import(",t,x,label\n0,1,2,a\n1,2,inf,\n2,3,,b\n3,4.5,0.25,7\n", &[]).unwrap();
+        // pandas' unnamed index column is named by its place.
+        assert_eq!(
+            report["renamed_columns"],
+            serde_json::json!([["", "column_0"]])
+        );
+        let schema = batch.schema();
+        let types: Vec<_> = schema
+            .fields()
+            .iter()
+            .map(|f| (f.name().as_str(), f.data_type().clone()))
+            .collect();
+        assert_eq!(
+            types,
+            [
+                ("column_0", DataType::Int64),
+                ("t", DataType::Float64),
+                ("x", DataType::Float64),
+                ("label", DataType::Utf8),
+            ]
+        );
+        assert_eq!(
+            batch
+                .column(0)
+                .as_primitive::<Int64Type>()
+                .values()
+                .to_vec(),
+            [0, 1, 2, 3]
+        );
+        assert_eq!(
+            batch
+                .column(1)
+                .as_primitive::<Float64Type>()
+                .values()
+                .to_vec(),
+            [1.0, 2.0, 3.0, 4.5]
+        );
+        let labels: Vec<Option<&str>> = batch.column(3).as_string::<i32>().iter().collect();
+        assert_eq!(labels, [Some("a"), None, Some("b"), Some("7")]);
+        assert_eq!(report["rows"], 4);
+        assert_eq!(report["null_cells"], 2);
+        assert_eq!(report["non_finite_cells"], 1);
+        assert_eq!(report["columns"][2]["nulls"], 1);
+        assert_eq!(report["columns"][2]["non_finite"], 1);
+    }
+
+    #[test]
+    fn the_wanted_columns_come_in_the_order_asked() {
+        let (batch, _) = import("t,x,y\n1,2,3\n", &["y", "t"]).unwrap();
+        let schema = batch.schema();
+        let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+        assert_eq!(names, ["y", "t"]);
+        assert_eq!(
+            batch
+                .column(0)
+                .as_primitive::<Int64Type>()
+                .values()
+                .to_vec(),
+            [3]
+        );
+    }
+
+    #[test]
+    fn a_header_that_cannot_name_the_columns_is_an_error_saying_why() {
+        let twice = message(import("t, x,x\n1,2,3\n", &[]).unwrap_err());
+        assert!(
+            twice.contains("column `x` appears twice in the header"),
+            "{twice}"
+        );
+        let missing = message(import("t,x\n1,2\n", &["y"]).unwrap_err());
+        assert!(
+            missing.contains("no column `y` (the header has: t, x)"),
+            "{missing}"
+        );
+        let empty = message(import("", &[]).unwrap_err());
+        assert!(empty.contains("expected a header line"), "{empty}");
+    }
+
+    #[test]
+    fn a_record_of_the_wrong_width_names_its_line() {
+        match import("t,x\n1,2\n3\n", &[]).unwrap_err() {
+            StagesError::BadRecord { line, message, .. } => {
+                assert_eq!(line, 3);
+                assert_eq!(message, "expected 2 fields as in the header, found 1");
+            }
+            other => panic!("expected a bad record, got {other}"),
+        }
     }
 }
