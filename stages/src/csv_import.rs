@@ -353,6 +353,23 @@ mod tests {
         error.to_string()
     }
 
+    fn integers(batch: &RecordBatch, column: usize) -> Vec<i64> {
+        batch
+            .column(column)
+            .as_primitive::<Int64Type>()
+            .values()
+            .to_vec()
+    }
+
+    fn names(batch: &RecordBatch) -> Vec<String> {
+        batch
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.name().clone())
+            .collect()
+    }
+
     #[test]
     fn columns_widen_from_integers_to_floats_to_text_and_their_gaps_are_counted() {
         let (batch, report) =
@@ -377,22 +394,9 @@ mod tests {
                 ("label", DataType::Utf8),
             ]
         );
-        assert_eq!(
-            batch
-                .column(0)
-                .as_primitive::<Int64Type>()
-                .values()
-                .to_vec(),
-            [0, 1, 2, 3]
-        );
-        assert_eq!(
-            batch
-                .column(1)
-                .as_primitive::<Float64Type>()
-                .values()
-                .to_vec(),
-            [1.0, 2.0, 3.0, 4.5]
-        );
+        assert_eq!(integers(&batch, 0), [0, 1, 2, 3]);
+        let times = batch.column(1).as_primitive::<Float64Type>().values();
+        assert_eq!(times.to_vec(), [1.0, 2.0, 3.0, 4.5]);
         let labels: Vec<Option<&str>> = batch.column(3).as_string::<i32>().iter().collect();
         assert_eq!(labels, [Some("a"), None, Some("b"), Some("7")]);
         assert_eq!(report["rows"], 4);
@@ -405,17 +409,9 @@ mod tests {
     #[test]
     fn the_wanted_columns_come_in_the_order_asked() {
         let (batch, _) = import("t,x,y\n1,2,3\n", &["y", "t"]).unwrap();
-        let schema = batch.schema();
-        let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
-        assert_eq!(names, ["y", "t"]);
-        assert_eq!(
-            batch
-                .column(0)
-                .as_primitive::<Int64Type>()
-                .values()
-                .to_vec(),
-            [3]
-        );
+        assert_eq!(names(&batch), ["y", "t"]);
+        assert_eq!(integers(&batch, 0), [3]);
+        assert_eq!(integers(&batch, 1), [1]);
     }
 
     #[test]
