@@ -337,33 +337,7 @@ pub fn parse_experiment_with_report<R: ReportSection>(
     kinds: &StageRegistry,
     overrides: &[Override],
 ) -> Result<(Experiment, Option<R::Lowered>), ConfigError> {
-    let raw: RawExperiment<R> = serde_yaml::from_str(text).map_err(|e| {
-        let (line, column) = e
-            .location()
-            .map(|l| (l.line(), l.column()))
-            .unwrap_or((1, 1));
-        let message = e.to_string();
-        // serde_yaml writes "path.to.key: message at line L column C"; split the key out.
-        let message = message
-            .split(" at line ")
-            .next()
-            .unwrap_or(&message)
-            .to_owned();
-        let (key, message) = match message.split_once(": ") {
-            Some((key, rest)) if !key.contains(' ') => (key.to_owned(), rest.to_owned()),
-            _ => ("(document)".to_owned(), message),
-        };
-        ConfigError {
-            diagnostics: vec![Diagnostic {
-                file: file.to_path_buf(),
-                line,
-                column,
-                key,
-                message,
-                set: None,
-            }],
-        }
-    })?;
+    let raw: RawExperiment<R> = serde_yaml::from_str(text).map_err(|e| yaml_error(file, &e))?;
     let raw = if overrides.is_empty() {
         raw
     } else {
@@ -386,32 +360,13 @@ pub fn parse_experiment_with_report<R: ReportSection>(
         });
     }
     lowering.overrides = overrides;
-    let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
-    let base_dir = if base_dir.as_os_str().is_empty() {
-        PathBuf::from(".")
-    } else {
-        base_dir
-    };
-
     if !valid_name(&raw.experiment) {
         lowering.value_error(
             &["experiment"],
             "an experiment name is letters, digits, `-` and `_`",
         );
     }
-    let mut data = BTreeMap::new();
-    for (name, source) in &raw.data {
-        if !valid_name(name) {
-            lowering.key_error(
-                &["data", name],
-                "a data source name is letters, digits, `-` and `_`",
-            );
-        }
-        if let Some(source) = data::lower_data_source(&mut lowering, &base_dir, name, source) {
-            data.insert(name.clone(), source);
-        }
-    }
-
+    let data = lower_data_sources(&mut lowering, file, &raw.data);
     let mut stages = BTreeMap::new();
     for (name, raw_stage) in &raw.stages {
         if let Some(decl) = lower_stage(&mut lowering, name, raw_stage, &raw, kinds) {
@@ -422,21 +377,11 @@ pub fn parse_experiment_with_report<R: ReportSection>(
     let mut report = None;
     if lowering.diagnostics.is_empty() {
         let axes_of = check_axes(&mut lowering, &stages, &data);
-        let outputs_of: BTreeMap<String, Vec<String>> = stages
-            .iter()
-            .map(|(name, decl)| {
-                let outputs = kinds
-                    .get(&decl.kind)
-                    .map(|k| k.outputs().iter().map(|o| o.name.to_owned()).collect())
-                    .unwrap_or_default();
-                (name.clone(), outputs)
-            })
-            .collect();
         report = raw.report.as_ref().map(|r| {
             r.lower(&mut ReportLowering {
                 lowering: &mut lowering,
                 axes_of: &axes_of,
-                outputs_of: &outputs_of,
+                outputs_of: &outputs_of(&stages, kinds),
             })
         });
     }
@@ -456,6 +401,77 @@ pub fn parse_experiment_with_report<R: ReportSection>(
         stages,
     };
     Ok((experiment, report))
+}
+
+/// serde_yaml's error as a diagnostic at its line and column, its key split out of its
+/// message ("path.to.key: message at line L column C").
+fn yaml_error(file: &Path, e: &serde_yaml::Error) -> ConfigError {
+    let (line, column) = e
+        .location()
+        .map(|l| (l.line(), l.column()))
+        .unwrap_or((1, 1));
+    let message = e.to_string();
+    let message = message
+        .split(" at line ")
+        .next()
+        .unwrap_or(&message)
+        .to_owned();
+    let (key, message) = match message.split_once(": ") {
+        Some((key, rest)) if !key.contains(' ') => (key.to_owned(), rest.to_owned()),
+        _ => ("(document)".to_owned(), message),
+    };
+    ConfigError {
+        diagnostics: vec![Diagnostic {
+            file: file.to_path_buf(),
+            line,
+            column,
+            key,
+            message,
+            set: None,
+        }],
+    }
+}
+
+/// The `data:` section, its paths relative to the experiment file's directory.
+fn lower_data_sources(
+    lowering: &mut Lowering<'_>,
+    file: &Path,
+    raw: &BTreeMap<String, data::RawDataSource>,
+) -> BTreeMap<String, DataSource> {
+    let base_dir = match file.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let mut data = BTreeMap::new();
+    for (name, source) in raw {
+        if !valid_name(name) {
+            lowering.key_error(
+                &["data", name],
+                "a data source name is letters, digits, `-` and `_`",
+            );
+        }
+        if let Some(source) = data::lower_data_source(lowering, &base_dir, name, source) {
+            data.insert(name.clone(), source);
+        }
+    }
+    data
+}
+
+/// Each stage's output names, for the report's references to them.
+fn outputs_of(
+    stages: &BTreeMap<String, StageDecl>,
+    kinds: &StageRegistry,
+) -> BTreeMap<String, Vec<String>> {
+    stages
+        .iter()
+        .map(|(name, decl)| {
+            let outputs = kinds
+                .get(&decl.kind)
+                .map(|k| k.outputs().iter().map(|o| o.name.to_owned()).collect())
+                .unwrap_or_default();
+            (name.clone(), outputs)
+        })
+        .collect()
 }
 
 /// The hash of what was planned: the file's text and, after it, the overrides in order.
