@@ -417,6 +417,22 @@ fn swept_data_sources_are_checked_value_by_value() {
         &["5:22 data.logs.sweep.domain: the axis mixes numbers (`0`) and strings (`x`); its values must all be numbers or all strings"],
     );
     check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: [0, 0] }", READ),
+        &["5:26 data.logs.sweep.domain.1: `0` is listed twice"],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: [] }", READ),
+        &["5:22 data.logs.sweep.domain: expected at least one value"],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: 0 }", READ),
+        &["5:22 data.logs.sweep.domain: expected a list of values, found the number 0"],
+    );
+    check(
+        &with_source(dir.path(), "d{domain}\n    sweep: { domain: [a/b] }", READ),
+        &["5:23 data.logs.sweep.domain.0: expected a number or a string without `/`, found the string \"a/b\""],
+    );
+    check(
         &with_source(dir.path(), "d{seed}\n    sweep: { seed: [0] }", READ),
         &["4:11 data.logs.path: `{seed}` is the axis of the model seed; name the placeholder otherwise"],
     );

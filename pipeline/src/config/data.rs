@@ -406,79 +406,16 @@ fn listed(
             ok = false;
             continue;
         }
-        let Value::Sequence(items) = values else {
-            lw.value_error(
-                &at,
-                format!("expected a list of values, found {}", describe_yaml(values)),
-            );
-            ok = false;
-            continue;
-        };
-        if items.is_empty() {
-            lw.value_error(&at, "expected at least one value");
-            ok = false;
-            continue;
+        match axis_values(lw, &at, values) {
+            Some(pairs) => value_lists.push((axis.clone(), pairs)),
+            None => ok = false,
         }
-        let mut list = Vec::new();
-        for (i, item) in items.iter().enumerate() {
-            let index = i.to_string();
-            let value = match axis_value(item) {
-                Some(ParamValue::Str(s)) if s.is_empty() || s.contains('/') => None,
-                value => value,
-            };
-            let Some(value) = value else {
-                lw.value_error(
-                    &[&at[..], &[index.as_str()]].concat(),
-                    format!(
-                        "expected a number or a string without `/`, found {}",
-                        describe_yaml(item)
-                    ),
-                );
-                ok = false;
-                continue;
-            };
-            if list.contains(&value) {
-                lw.value_error(
-                    &[&at[..], &[index.as_str()]].concat(),
-                    format!("`{value}` is listed twice"),
-                );
-                ok = false;
-            }
-            list.push(value);
-        }
-        // Each value keeps its own text for the path: `1` stays `1` on an axis that unifies
-        // to floats.
-        let texts: Vec<String> = list.iter().map(text_of_value).collect();
-        if let Err(message) = unify(&mut list) {
-            lw.value_error(&at, message);
-            ok = false;
-            continue;
-        }
-        let mut pairs: Vec<(ParamValue, String)> = list.into_iter().zip(texts).collect();
-        pairs.sort_by(|a, b| compare_values(&a.0, &b.0));
-        value_lists.push((axis.clone(), pairs));
     }
     if !ok {
         return None;
     }
-    // (values, texts) per combination, in the axes' order.
-    let mut combos: Vec<(BTreeMap<String, ParamValue>, BTreeMap<String, String>)> =
-        vec![Default::default()];
-    for (axis, values) in &value_lists {
-        combos = combos
-            .into_iter()
-            .flat_map(|(c, t)| {
-                values.iter().map(move |(v, text)| {
-                    let (mut c, mut t) = (c.clone(), t.clone());
-                    c.insert(axis.clone(), v.clone());
-                    t.insert(axis.clone(), text.clone());
-                    (c, t)
-                })
-            })
-            .collect();
-    }
-    let mut instances = Vec::with_capacity(combos.len());
-    for (axes, texts) in combos {
+    let mut instances = Vec::new();
+    for (axes, texts) in combinations(&value_lists) {
         let path = pattern.fill(&texts);
         match std::fs::canonicalize(&path) {
             Ok(path) => instances.push(DataInstance { axes, path }),
@@ -497,6 +434,85 @@ fn listed(
         }
     }
     ok.then_some((instances, Vec::new()))
+}
+
+/// One axis's listed values, typed alike and sorted, each beside its own text for the path
+/// (`1` stays `1` on an axis that unifies to floats).
+fn axis_values(
+    lw: &mut Lowering<'_>,
+    at: &[&str],
+    values: &Value,
+) -> Option<Vec<(ParamValue, String)>> {
+    let Value::Sequence(items) = values else {
+        lw.value_error(
+            at,
+            format!("expected a list of values, found {}", describe_yaml(values)),
+        );
+        return None;
+    };
+    if items.is_empty() {
+        lw.value_error(at, "expected at least one value");
+        return None;
+    }
+    let mut ok = true;
+    let mut list = Vec::new();
+    for (i, item) in items.iter().enumerate() {
+        let index = i.to_string();
+        let value = match axis_value(item) {
+            Some(ParamValue::Str(s)) if s.is_empty() || s.contains('/') => None,
+            value => value,
+        };
+        let Some(value) = value else {
+            lw.value_error(
+                &[at, &[index.as_str()]].concat(),
+                format!(
+                    "expected a number or a string without `/`, found {}",
+                    describe_yaml(item)
+                ),
+            );
+            ok = false;
+            continue;
+        };
+        if list.contains(&value) {
+            lw.value_error(
+                &[at, &[index.as_str()]].concat(),
+                format!("`{value}` is listed twice"),
+            );
+            ok = false;
+        }
+        list.push(value);
+    }
+    let texts: Vec<String> = list.iter().map(text_of_value).collect();
+    if let Err(message) = unify(&mut list) {
+        lw.value_error(at, message);
+        return None;
+    }
+    let mut pairs: Vec<(ParamValue, String)> = list.into_iter().zip(texts).collect();
+    pairs.sort_by(|a, b| compare_values(&a.0, &b.0));
+    ok.then_some(pairs)
+}
+
+/// Every combination of the axes' values, with the texts that fill the path, in the axes'
+/// order.
+fn combinations(
+    value_lists: &[(String, Vec<(ParamValue, String)>)],
+) -> Vec<(BTreeMap<String, ParamValue>, BTreeMap<String, String>)> {
+    let mut combos: Vec<(BTreeMap<String, ParamValue>, BTreeMap<String, String>)> =
+        vec![Default::default()];
+    for (axis, values) in value_lists {
+        combos = combos
+            .into_iter()
+            .flat_map(|(c, t)| {
+                values.iter().map(move |(v, text)| {
+                    let (mut c, mut t) = (c.clone(), t.clone());
+                    c.insert(axis.clone(), v.clone());
+                    t.insert(axis.clone(), text.clone());
+                    (c, t)
+                })
+            })
+            .collect();
+    }
+    combos
 }
 
 /// The instances that exist on disk: every path matching the pattern, component by component.
