@@ -92,39 +92,8 @@ impl Stage for FusionBaseline {
             "imu1" => "fusion1",
             _ => "fusion2",
         };
-        let mut wanted = vec!["t_ns".to_owned()];
-        wanted.extend(FUSION_CHANNELS.iter().map(|c| format!("{fusion}_{c}")));
-        let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
-        let synced_path = ctx.single_input("synced")?.path("synced")?;
-        if !table_columns(synced_path)?.iter().any(|c| *c == wanted[1]) {
-            return Err(StageError::bad_input(format!(
-                "the fusion baseline integrates the BNO055's own fusion outputs (`{fusion}`: heading, linear acceleration, gravity), and this recording has none: it cannot run on this source"
-            )));
-        }
-        let synced = read_table_columns(synced_path, &wanted)?;
+        let outputs = FusionOutputs::read(ctx.single_input("synced")?.path("synced")?, fusion)?;
         let test = read_table(ctx.single_input("segments")?.path("test")?)?;
-        let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}"));
-        let heading = column("heading_rad")?;
-        if column("lin_acc_x")?.iter().all(|a| !a.is_finite()) {
-            return Err(StageError::bad_input(format!(
-                "the fusion baseline integrates the fusion's linear acceleration, and `{fusion}` has only a heading in this recording: it cannot run on this source"
-            )));
-        }
-        let acc = [
-            column("lin_acc_x")?,
-            column("lin_acc_y")?,
-            column("lin_acc_z")?,
-        ];
-        let gravity = [
-            column("gravity_x")?,
-            column("gravity_y")?,
-            column("gravity_z")?,
-        ];
-        let row_of: HashMap<i64, usize> = int_column(&synced, "t_ns")?
-            .into_iter()
-            .enumerate()
-            .map(|(i, t)| (t, i))
-            .collect();
         let t = int_column(&test, "t_ns")?;
         let sequence = int32_column(&test, "sequence")?;
         let k_column = int32_column(&test, "k")?;
@@ -135,59 +104,35 @@ impl Stage for FusionBaseline {
         );
         let from_rest = ctx.string("initial_velocity")? == "zero";
         let n = t.len();
-        let (mut dx, mut dy, mut dphi) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut steps = Steps {
+            dx: vec![0.0; n],
+            dy: vec![0.0; n],
+            dphi: vec![0.0; n],
+        };
         let mut start = 0;
         while start < n {
             let mut end = start;
             while end < n && sequence[end] == sequence[start] {
                 end += 1;
             }
-            let rows: Vec<usize> = t[start..end]
-                .iter()
-                .map(|ts| {
-                    row_of.get(ts).copied().ok_or_else(|| {
-                        StageError::bad_input(format!(
-                            "test time stamp {ts} is not on the synced time line"
-                        ))
-                    })
-                })
-                .collect::<Result<_, _>>()?;
             let dt = if end - start > 1 {
                 (t[start + 1] - t[start]) as f64 / 1e9
             } else {
                 1.0 / 70.0
             };
-            let fused: Vec<f64> =
-                unwrap_angles(&rows.iter().map(|&r| heading[r]).collect::<Vec<_>>());
-            let offset = wrap_angle(true_heading[start] - fused[0]);
-            let (mut vx, mut vy) = if from_rest {
+            let velocity = if from_rest {
                 (0.0, 0.0)
             } else {
                 (true_dx[start] / dt, true_dy[start] / dt)
             };
-            for (j, &r) in rows.iter().enumerate() {
-                let i = start + j;
-                let a = [acc[0][r], acc[1][r], acc[2][r]];
-                let up = [gravity[0][r], gravity[1][r], gravity[2][r]];
-                if a.iter().chain(&up).any(|v| !v.is_finite()) || fused[j].is_nan() {
-                    return Err(StageError::bad_input(format!(
-                        "fusion output missing at t = {} ns (is `{fusion}` in the recording?)",
-                        t[i]
-                    )));
-                }
-                let [ax, ay] = level(a, up);
-                let (s, c) = (fused[j] + offset).sin_cos();
-                let (wx, wy) = (c * ax - s * ay, s * ax + c * ay);
-                dx[i] = vx * dt + 0.5 * wx * dt * dt;
-                dy[i] = vy * dt + 0.5 * wy * dt * dt;
-                vx += wx * dt;
-                vy += wy * dt;
-                dphi[i] = if j + 1 < rows.len() {
-                    fused[j + 1] - fused[j]
-                } else {
-                    0.0
-                };
-            }
+            outputs.integrate(
+                &t[start..end],
+                true_heading[start],
+                velocity,
+                dt,
+                &mut steps,
+                start,
+            )?;
             start = end;
         }
         // The true initial velocity is a gift the learners do not get; `evaluate` says so.
@@ -200,9 +145,122 @@ impl Stage for FusionBaseline {
                 Given::GroundTruth
             },
         };
+        let Steps { dx, dy, dphi } = steps;
         let batch = predictions_table(sequence, k_column, t, dx, dy, Some(dphi), &initial)?;
         let path = ctx.create_output("predictions");
         write_table(&path, &batch)?;
+        Ok(())
+    }
+}
+
+/// The predicted steps of every test row: displacements and turns.
+struct Steps {
+    dx: Vec<f64>,
+    dy: Vec<f64>,
+    dphi: Vec<f64>,
+}
+
+/// One IMU's fusion outputs on the synced time line.
+struct FusionOutputs {
+    name: &'static str,
+    row_of: HashMap<i64, usize>,
+    heading: Vec<f64>,
+    acc: [Vec<f64>; 3],
+    gravity: [Vec<f64>; 3],
+}
+
+impl FusionOutputs {
+    /// Reads the fusion's columns of the synced table, an error if the recording has none or
+    /// only a heading.
+    fn read(
+        synced_path: &std::path::Path,
+        fusion: &'static str,
+    ) -> Result<FusionOutputs, StageError> {
+        let mut wanted = vec!["t_ns".to_owned()];
+        wanted.extend(FUSION_CHANNELS.iter().map(|c| format!("{fusion}_{c}")));
+        let wanted: Vec<&str> = wanted.iter().map(String::as_str).collect();
+        if !table_columns(synced_path)?.iter().any(|c| *c == wanted[1]) {
+            return Err(StageError::bad_input(format!(
+                "the fusion baseline integrates the BNO055's own fusion outputs (`{fusion}`: heading, linear acceleration, gravity), and this recording has none: it cannot run on this source"
+            )));
+        }
+        let synced = read_table_columns(synced_path, &wanted)?;
+        let column = |name: &str| numeric_column(&synced, &format!("{fusion}_{name}"));
+        if column("lin_acc_x")?.iter().all(|a| !a.is_finite()) {
+            return Err(StageError::bad_input(format!(
+                "the fusion baseline integrates the fusion's linear acceleration, and `{fusion}` has only a heading in this recording: it cannot run on this source"
+            )));
+        }
+        Ok(FusionOutputs {
+            name: fusion,
+            row_of: int_column(&synced, "t_ns")?
+                .into_iter()
+                .enumerate()
+                .map(|(i, t)| (t, i))
+                .collect(),
+            heading: column("heading_rad")?,
+            acc: [
+                column("lin_acc_x")?,
+                column("lin_acc_y")?,
+                column("lin_acc_z")?,
+            ],
+            gravity: [
+                column("gravity_x")?,
+                column("gravity_y")?,
+                column("gravity_z")?,
+            ],
+        })
+    }
+
+    /// Dead-reckons one test sequence (its time stamps `t`, its steps written from `first` on):
+    /// the levelled linear acceleration rotated by the fused heading, aligned to the true
+    /// heading at the start, double-integrated from `velocity`.
+    fn integrate(
+        &self,
+        t: &[i64],
+        start_heading: f64,
+        velocity: (f64, f64),
+        dt: f64,
+        steps: &mut Steps,
+        first: usize,
+    ) -> Result<(), StageError> {
+        let rows: Vec<usize> = t
+            .iter()
+            .map(|ts| {
+                self.row_of.get(ts).copied().ok_or_else(|| {
+                    StageError::bad_input(format!(
+                        "test time stamp {ts} is not on the synced time line"
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        let fused: Vec<f64> =
+            unwrap_angles(&rows.iter().map(|&r| self.heading[r]).collect::<Vec<_>>());
+        let offset = wrap_angle(start_heading - fused[0]);
+        let (mut vx, mut vy) = velocity;
+        for (j, &r) in rows.iter().enumerate() {
+            let i = first + j;
+            let a = [self.acc[0][r], self.acc[1][r], self.acc[2][r]];
+            let up = [self.gravity[0][r], self.gravity[1][r], self.gravity[2][r]];
+            if a.iter().chain(&up).any(|v| !v.is_finite()) || fused[j].is_nan() {
+                return Err(StageError::bad_input(format!(
+                    "fusion output missing at t = {} ns (is `{}` in the recording?)",
+                    t[j], self.name
+                )));
+            }
+            let [ax, ay] = level(a, up);
+            let (s, c) = (fused[j] + offset).sin_cos();
+            let (wx, wy) = (c * ax - s * ay, s * ax + c * ay);
+            steps.dx[i] = vx * dt + 0.5 * wx * dt * dt;
+            steps.dy[i] = vy * dt + 0.5 * wy * dt * dt;
+            vx += wx * dt;
+            vy += wy * dt;
+            steps.dphi[i] = if j + 1 < rows.len() {
+                fused[j + 1] - fused[j]
+            } else {
+                0.0
+            };
+        }
         Ok(())
     }
 }
