@@ -101,8 +101,8 @@ impl Contents {
                         let i = (topic == Topic::Imu2) as usize;
                         c.imu_t[i].push(t_ns);
                         c.latency[i].push(lat);
-                        for k in 0..3 {
-                            c.acc_sums[i][k] += acc[k];
+                        for (sum, a) in c.acc_sums[i].iter_mut().zip(acc) {
+                            *sum += a;
                         }
                         c.gyr_max[i] = c.gyr_max[i].max(gyr[2].abs());
                     }
@@ -160,10 +160,10 @@ impl Contents {
     /// Each fusion's heading against the nearest SLAM heading plus the IMU's mounting yaw.
     fn print_heading_errors(&self, yaw: [f64; 2]) {
         let slam = &self.slam;
-        for i in 0..2 {
+        for (i, (fusion, yaw)) in self.fusion.iter().zip(yaw).enumerate() {
             let mut errs = Vec::new();
             let mut j = 0;
-            for &(t, h) in &self.fusion[i] {
+            for &(t, h) in fusion {
                 while j + 1 < slam.len() && (slam[j + 1].0 - t).abs() <= (slam[j].0 - t).abs() {
                     j += 1;
                 }
@@ -171,7 +171,7 @@ impl Contents {
                     continue;
                 }
                 // The fusion heading is a compass heading (clockwise).
-                let e = (-h - slam[j].3 - yaw[i]).rem_euclid(360.0);
+                let e = (-h - slam[j].3 - yaw).rem_euclid(360.0);
                 let e = if e > 180.0 { e - 360.0 } else { e };
                 errs.push(e.abs());
             }
