@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
-use xslider_pipeline::slurm::{NodeJobCommand, SlurmConfig, Submission};
+use xslider_pipeline::slurm::{NodeJobCommand, SlurmBatch, SlurmConfig, SlurmOutcome, Submission};
 use xslider_pipeline::{PipelineError, RunOptions};
 use xslider_store::registry::RegistryLocation;
 
@@ -129,41 +129,10 @@ pub async fn run_on_slurm(
         .await?;
     let submit_s = started.elapsed().as_secs_f64();
     if dry_run {
-        if json {
-            print_json(&batch)?;
-        } else {
-            for submission in &batch.submitted {
-                println!(
-                    "# {} ({} nodes): {}",
-                    submission.stage,
-                    submission.nodes.len(),
-                    submission.script_path.display()
-                );
-                print!("{}", submission.script);
-            }
-            println!(
-                "# dry run: {} jobs for {} nodes would be submitted ({} cached, {} still queued)",
-                batch.submitted.len(),
-                batch.n_submitted_nodes(),
-                batch.cached,
-                batch.still_queued.len()
-            );
-        }
+        print_dry_run(&batch, json)?;
         return Ok(0);
     }
-    eprintln!(
-        "{}: submitted {} nodes in {} jobs in {submit_s:.2} s; {} cached, {} still queued from before{}",
-        experiment.name,
-        batch.n_submitted_nodes(),
-        batch.submitted.len(),
-        batch.cached,
-        batch.still_queued.len(),
-        if batch.replaced.is_empty() {
-            String::new()
-        } else {
-            format!("; cancelled {} jobs of another version", batch.replaced.len())
-        }
-    );
+    eprintln!("{}", submitted_line(&experiment.name, &batch, submit_s));
     if detach {
         if json {
             print_json(&json!({"batch": batch, "submit_s": submit_s}))?;
@@ -193,21 +162,65 @@ pub async fn run_on_slurm(
     if json {
         print_json(&json!({"batch": batch, "submit_s": submit_s, "outcome": outcome}))?;
     } else {
-        println!(
-            "{}: {} nodes, {} done, {} failed, {} skipped, {} jobs still queued or running",
-            outcome.experiment,
-            outcome.selected,
-            outcome.done,
-            outcome.failed.len(),
-            outcome.skipped,
-            outcome.live_jobs
-        );
-        for (node, error) in &outcome.failed {
-            println!("  failed {node}: {error}");
-        }
+        print_outcome(&outcome);
     }
     engine.registry.close().await;
     Ok(outcome.exit_code())
+}
+
+/// What a dry run would submit: each job's script, then the counts.
+fn print_dry_run(batch: &SlurmBatch, json: bool) -> anyhow::Result<()> {
+    if json {
+        return print_json(batch);
+    }
+    for submission in &batch.submitted {
+        println!(
+            "# {} ({} nodes): {}",
+            submission.stage,
+            submission.nodes.len(),
+            submission.script_path.display()
+        );
+        print!("{}", submission.script);
+    }
+    println!(
+        "# dry run: {} jobs for {} nodes would be submitted ({} cached, {} still queued)",
+        batch.submitted.len(),
+        batch.n_submitted_nodes(),
+        batch.cached,
+        batch.still_queued.len()
+    );
+    Ok(())
+}
+
+/// The line that says what was submitted, cached, still queued and replaced.
+fn submitted_line(experiment: &str, batch: &SlurmBatch, submit_s: f64) -> String {
+    format!(
+        "{experiment}: submitted {} nodes in {} jobs in {submit_s:.2} s; {} cached, {} still queued from before{}",
+        batch.n_submitted_nodes(),
+        batch.submitted.len(),
+        batch.cached,
+        batch.still_queued.len(),
+        if batch.replaced.is_empty() {
+            String::new()
+        } else {
+            format!("; cancelled {} jobs of another version", batch.replaced.len())
+        }
+    )
+}
+
+fn print_outcome(outcome: &SlurmOutcome) {
+    println!(
+        "{}: {} nodes, {} done, {} failed, {} skipped, {} jobs still queued or running",
+        outcome.experiment,
+        outcome.selected,
+        outcome.done,
+        outcome.failed.len(),
+        outcome.skipped,
+        outcome.live_jobs
+    );
+    for (node, error) in &outcome.failed {
+        println!("  failed {node}: {error}");
+    }
 }
 
 pub async fn cancel(place: &Place, experiment: &str, output: Output) -> anyhow::Result<i32> {
