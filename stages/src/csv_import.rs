@@ -349,10 +349,6 @@ mod tests {
         import_csv(&path, b',', &wanted)
     }
 
-    fn message(error: StagesError) -> String {
-        error.to_string()
-    }
-
     fn integers(batch: &RecordBatch, column: usize) -> Vec<i64> {
         batch
             .column(column)
@@ -416,17 +412,17 @@ mod tests {
 
     #[test]
     fn a_header_that_cannot_name_the_columns_is_an_error_saying_why() {
-        let twice = message(import("t, x,x\n1,2,3\n", &[]).unwrap_err());
+        let twice = import("t, x,x\n1,2,3\n", &[]).unwrap_err().to_string();
         assert!(
             twice.contains("column `x` appears twice in the header"),
             "{twice}"
         );
-        let missing = message(import("t,x\n1,2\n", &["y"]).unwrap_err());
+        let missing = import("t,x\n1,2\n", &["y"]).unwrap_err().to_string();
         assert!(
             missing.contains("no column `y` (the header has: t, x)"),
             "{missing}"
         );
-        let empty = message(import("", &[]).unwrap_err());
+        let empty = import("", &[]).unwrap_err().to_string();
         assert!(empty.contains("expected a header line"), "{empty}");
     }
 

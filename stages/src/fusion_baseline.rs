@@ -104,11 +104,11 @@ impl Stage for FusionBaseline {
         );
         let from_rest = ctx.string("initial_velocity")? == "zero";
         let n = t.len();
-        let mut steps = Steps {
-            dx: vec![0.0; n],
-            dy: vec![0.0; n],
-            dphi: vec![0.0; n],
-        };
+        let (mut dx, mut dy, mut dphi) = (
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+        );
         let mut start = 0;
         while start < n {
             let mut end = start;
@@ -125,14 +125,10 @@ impl Stage for FusionBaseline {
             } else {
                 (true_dx[start] / dt, true_dy[start] / dt)
             };
-            outputs.integrate(
-                &t[start..end],
-                true_heading[start],
-                velocity,
-                dt,
-                &mut steps,
-                start,
-            )?;
+            let steps = outputs.integrate(&t[start..end], true_heading[start], velocity, dt)?;
+            dx.extend(steps.dx);
+            dy.extend(steps.dy);
+            dphi.extend(steps.dphi);
             start = end;
         }
         // The true initial velocity is a gift the learners do not get; `evaluate` says so.
@@ -145,7 +141,6 @@ impl Stage for FusionBaseline {
                 Given::GroundTruth
             },
         };
-        let Steps { dx, dy, dphi } = steps;
         let batch = predictions_table(sequence, k_column, t, dx, dy, Some(dphi), &initial)?;
         let path = ctx.create_output("predictions");
         write_table(&path, &batch)?;
@@ -153,7 +148,7 @@ impl Stage for FusionBaseline {
     }
 }
 
-/// The predicted steps of every test row: displacements and turns.
+/// One sequence's predicted steps: displacements and turns.
 struct Steps {
     dx: Vec<f64>,
     dy: Vec<f64>,
@@ -212,18 +207,16 @@ impl FusionOutputs {
         })
     }
 
-    /// Dead-reckons one test sequence (its time stamps `t`, its steps written from `first` on):
-    /// the levelled linear acceleration rotated by the fused heading, aligned to the true
-    /// heading at the start, double-integrated from `velocity`.
+    /// Dead-reckons one test sequence (its time stamps `t`): the levelled linear acceleration
+    /// rotated by the fused heading, aligned to the true heading at the start,
+    /// double-integrated from `velocity`.
     fn integrate(
         &self,
         t: &[i64],
         start_heading: f64,
         velocity: (f64, f64),
         dt: f64,
-        steps: &mut Steps,
-        first: usize,
-    ) -> Result<(), StageError> {
+    ) -> Result<Steps, StageError> {
         let rows: Vec<usize> = t
             .iter()
             .map(|ts| {
@@ -238,8 +231,12 @@ impl FusionOutputs {
             unwrap_angles(&rows.iter().map(|&r| self.heading[r]).collect::<Vec<_>>());
         let offset = wrap_angle(start_heading - fused[0]);
         let (mut vx, mut vy) = velocity;
+        let mut steps = Steps {
+            dx: Vec::with_capacity(rows.len()),
+            dy: Vec::with_capacity(rows.len()),
+            dphi: Vec::with_capacity(rows.len()),
+        };
         for (j, &r) in rows.iter().enumerate() {
-            let i = first + j;
             let a = [self.acc[0][r], self.acc[1][r], self.acc[2][r]];
             let up = [self.gravity[0][r], self.gravity[1][r], self.gravity[2][r]];
             if a.iter().chain(&up).any(|v| !v.is_finite()) || fused[j].is_nan() {
@@ -251,17 +248,17 @@ impl FusionOutputs {
             let [ax, ay] = level(a, up);
             let (s, c) = (fused[j] + offset).sin_cos();
             let (wx, wy) = (c * ax - s * ay, s * ax + c * ay);
-            steps.dx[i] = vx * dt + 0.5 * wx * dt * dt;
-            steps.dy[i] = vy * dt + 0.5 * wy * dt * dt;
+            steps.dx.push(vx * dt + 0.5 * wx * dt * dt);
+            steps.dy.push(vy * dt + 0.5 * wy * dt * dt);
             vx += wx * dt;
             vy += wy * dt;
-            steps.dphi[i] = if j + 1 < rows.len() {
+            steps.dphi.push(if j + 1 < rows.len() {
                 fused[j + 1] - fused[j]
             } else {
                 0.0
-            };
+            });
         }
-        Ok(())
+        Ok(steps)
     }
 }
 

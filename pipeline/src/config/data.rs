@@ -599,34 +599,29 @@ fn walk_pattern(
 /// A directory's entries by name, each with whether it is a directory (a symbolic link
 /// counting as what it points to).
 fn list_directory(lw: &mut Lowering<'_>, at: &[&str], dir: &Path) -> Option<Vec<(String, bool)>> {
-    let unlistable = |lw: &mut Lowering<'_>, e: std::io::Error| {
-        lw.value_error(at, format!("cannot list `{}`: {e}", dir.display()));
-    };
-    let entries = match std::fs::read_dir(dir) {
-        Ok(entries) => entries,
-        Err(e) => {
-            unlistable(lw, e);
-            return None;
+    let listed: std::io::Result<Vec<(String, bool)>> = std::fs::read_dir(dir).and_then(|entries| {
+        entries
+            .map(|entry| {
+                let entry = entry?;
+                let is_dir = match entry.file_type() {
+                    Ok(t) if t.is_symlink() => entry.path().is_dir(),
+                    Ok(t) => t.is_dir(),
+                    Err(_) => entry.path().is_dir(),
+                };
+                Ok((entry.file_name().to_string_lossy().into_owned(), is_dir))
+            })
+            .collect()
+    });
+    match listed {
+        Ok(mut names) => {
+            names.sort();
+            Some(names)
         }
-    };
-    let mut names = Vec::new();
-    for entry in entries {
-        let entry = match entry {
-            Ok(entry) => entry,
-            Err(e) => {
-                unlistable(lw, e);
-                return None;
-            }
-        };
-        let is_dir = match entry.file_type() {
-            Ok(t) if t.is_symlink() => entry.path().is_dir(),
-            Ok(t) => t.is_dir(),
-            Err(_) => entry.path().is_dir(),
-        };
-        names.push((entry.file_name().to_string_lossy().into_owned(), is_dir));
+        Err(e) => {
+            lw.value_error(at, format!("cannot list `{}`: {e}", dir.display()));
+            None
+        }
     }
-    names.sort();
-    Some(names)
 }
 
 /// The bound texts as typed values, one type per axis.

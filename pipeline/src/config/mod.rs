@@ -961,7 +961,7 @@ fn lower_input<R>(
     }
 }
 
-/// What an input's reference names: `data.NAME`, a data source, or a stage of this experiment.
+/// What an input's reference names: a data source (`data.NAME`) or a stage of this experiment.
 fn resolve_source<R>(
     lw: &mut Lowering<'_>,
     experiment: &RawExperiment<R>,
