@@ -10,13 +10,32 @@
 //! zero row compute garbage that lands only on padding rows, which are zeroed again: k/2 rows
 //! of W + k/2 (1 of 15 for the tracker's windows; with k - 1 zero rows a window, 2 of 16). The
 //! backward pass is the same product with the kernel flipped (a transposed convolution) and one
-//! product for the weight gradient. Used by the tracker's CPU training step and inference;
-//! tested equal to `conv1d`.
+//! product for the weight gradient. Layers of 3 taps and at least
+//! [`host_winograd::MIN_CHANNELS`] input channels (g_loc's second) run all three products in
+//! Winograd F(4, 3)'s tiles instead, with about half the direct products' multiplications
+//! (`host_winograd.rs`). Used by the
+//! tracker's CPU training step and inference; tested equal to `conv1d`.
 //!
 //! Weights come as PyTorch stores them, [out, in, k].
 
 use crate::host_gemm::{gemm, multiversioned};
 use crate::host_parts::{self, Recycler};
+use crate::host_winograd::{self, Winograd43, WinogradGradient};
+
+/// A convolution's product: the [k * in, out] matrix the direct product reads, and for layers
+/// of 3 taps and enough channels the same taps in Winograd's domain.
+struct Taps {
+    matrix: Vec<f32>,
+    winograd: Option<Winograd43>,
+}
+
+impl Taps {
+    fn new(matrix: Vec<f32>, kernel: usize, input: usize, output: usize) -> Taps {
+        let winograd = (kernel == 3 && input >= host_winograd::MIN_CHANNELS)
+            .then(|| Winograd43::new(&matrix, input, output));
+        Taps { matrix, winograd }
+    }
+}
 
 /// One convolution layer's weights, laid out for the products.
 pub struct ConvWeights {
@@ -24,9 +43,9 @@ pub struct ConvWeights {
     pub output: usize,
     pub kernel: usize,
     /// [k*in, out], row index j*in + c: the forward product.
-    matrix: Vec<f32>,
+    matrix: Taps,
     /// [k*out, in], row index j*out + o holding tap k-1-j: the transposed convolution.
-    flipped: Vec<f32>,
+    flipped: Taps,
     bias: Vec<f32>,
 }
 
@@ -56,8 +75,8 @@ impl ConvWeights {
             input,
             output,
             kernel,
-            matrix,
-            flipped,
+            matrix: Taps::new(matrix, kernel, input, output),
+            flipped: Taps::new(flipped, kernel, output, input),
             bias,
         }
     }
@@ -211,13 +230,13 @@ fn clear_padding(values: &mut [f32], layout: Layout, c: usize) {
 const BLOCK: usize = 64;
 
 /// A padded layer output for a padded input (`rows` rows): the forward product (or, with the
-/// flipped matrix, the transposed convolution) over overlapping rows, padding rows zeroed.
+/// flipped taps, the transposed convolution) over overlapping rows, padding rows zeroed.
 #[allow(clippy::too_many_arguments)]
 fn convolve(
     input: &[f32],
     rows: usize,
     channels: usize,
-    matrix: &[f32],
+    taps: &Taps,
     outputs: usize,
     kernel: usize,
     w: usize,
@@ -226,18 +245,23 @@ fn convolve(
     let pad = kernel / 2;
     let layout = Layout { w, pad };
     if rows > 2 * pad {
-        // View row r is padded rows r..r+k of the input: the output at padded row r + pad.
-        gemm(
-            rows - 2 * pad,
-            kernel * channels,
-            outputs,
-            input,
-            (channels, 1),
-            matrix,
-            (outputs, 1),
-            0.0,
-            &mut out[pad * outputs..],
-        );
+        match &taps.winograd {
+            Some(winograd) if w >= host_winograd::OUT_ROWS => {
+                winograd.correlate(input, layout.windows(rows), w, out)
+            }
+            // View row r is padded rows r..r+k of the input: the output at padded row r + pad.
+            _ => gemm(
+                rows - 2 * pad,
+                kernel * channels,
+                outputs,
+                input,
+                (channels, 1),
+                &taps.matrix,
+                (outputs, 1),
+                0.0,
+                &mut out[pad * outputs..],
+            ),
+        }
     }
     clear_padding(out, layout, outputs);
 }
@@ -412,6 +436,15 @@ fn backward_part(
         .map(|l| l.input.max(l.output))
         .max()
         .unwrap_or(0);
+    // The weight gradients of the layers whose forward runs Winograd's tiles, summed in its
+    // domain.
+    let mut winograd_sums: Vec<Option<WinogradGradient>> = layers
+        .iter()
+        .map(|l| {
+            (l.matrix.winograd.is_some() && w >= host_winograd::OUT_ROWS)
+                .then(|| WinogradGradient::new(l.input, l.output))
+        })
+        .collect();
     let mut d_a = Vec::with_capacity(layout.rows(BLOCK.min(n)) * widest);
     let mut d_input = Vec::with_capacity(layout.rows(BLOCK.min(n)) * widest);
     for start in (0..n).step_by(BLOCK) {
@@ -432,8 +465,10 @@ fn backward_part(
             let out = &tape.activations[l + 1][from * o..(from + rows) * o];
             through_relu(&mut d_a, out);
             let (d_matrix, d_bias) = &mut grads[l];
-            // dW[j*C + c, o] += sum over view rows r of input[(r + j) * C + c] * d_a[r + pad, o].
-            if rows > 2 * pad {
+            if let Some(sums) = &mut winograd_sums[l] {
+                sums.add(input, &d_a, count, w);
+            } else if rows > 2 * pad {
+                // dW[j*C + c, o] += sum over view rows r of input[(r + j) * C + c] * d_a[r + pad, o].
                 gemm(
                     k * c,
                     rows - 2 * pad,
@@ -454,6 +489,11 @@ fn backward_part(
                 convolve(&d_a, rows, o, &layer.flipped, c, k, w, &mut d_input);
                 std::mem::swap(&mut d_a, &mut d_input);
             }
+        }
+    }
+    for ((d_matrix, _), sums) in grads.iter_mut().zip(&winograd_sums) {
+        if let Some(sums) = sums {
+            sums.add_to(d_matrix);
         }
     }
     layers
@@ -486,7 +526,7 @@ mod tests {
     #[test]
     fn a_tape_in_used_buffers_is_the_same_bits_as_one_in_fresh_ones() {
         let mut rng = SplitMix64::new(8);
-        let (n, w, c, out, k) = (4 * (BLOCK + 6), 14, 9, 16, 3);
+        let (n, w, c, out, k) = (4 * (BLOCK + 6), 14, 9, 48, 3);
         let layers = two_layers((c, out, k), &mut rng);
         let x = random(n * w * c, &mut rng);
         let d_mean = random(n * out, &mut rng);
@@ -551,11 +591,18 @@ mod tests {
     }
 
     /// Over several blocks of windows in every part, the means and the weight and bias
-    /// gradients are those of the convolutions written out directly.
+    /// gradients are those of the convolutions written out directly: for a second layer of
+    /// 16 channels (the direct products) and of 48 (Winograd's, forward and transposed).
     #[test]
     fn the_means_and_gradients_are_the_direct_convolutions() {
+        for out in [16, 48] {
+            means_and_gradients_against_the_direct_convolutions(out);
+        }
+    }
+
+    fn means_and_gradients_against_the_direct_convolutions(out: usize) {
         let mut rng = SplitMix64::new(3);
-        let (n, w, c, out, k) = (PARTS * (2 * BLOCK + 5), 14, 9, 16, 3);
+        let (n, w, c, k) = (PARTS * (2 * BLOCK + 5), 14, 9, 3);
         let shapes = [(c, out), (out, out)];
         let weights: Vec<Vec<f32>> = shapes
             .iter()
@@ -642,11 +689,18 @@ mod tests {
     }
 
     /// Neighbours share their zero rows, yet a window's mean is the same bits among others as
-    /// alone (where its only neighbours are zeros): no garbage row reaches a valid one.
+    /// alone (where its only neighbours are zeros): no garbage row reaches a valid one, and
+    /// Winograd's tiles (a second layer of 48 channels) keep to their windows.
     #[test]
     fn a_windows_mean_is_the_same_bits_among_others_as_alone() {
+        for out in [16, 48] {
+            a_windows_mean_alone_and_among_others(out);
+        }
+    }
+
+    fn a_windows_mean_alone_and_among_others(out: usize) {
         let mut rng = SplitMix64::new(5);
-        let (n, w, c, out, k) = (PARTS * BLOCK + 3, 14, 9, 16, 3);
+        let (n, w, c, k) = (PARTS * BLOCK + 3, 14, 9, 3);
         let layers = two_layers((c, out, k), &mut rng);
         let x = random(n * w * c, &mut rng);
         let (together, _) = forward(&layers, &x, n, w, Tape::Discard);

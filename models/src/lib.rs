@@ -25,6 +25,7 @@ pub mod host_gemm;
 pub mod host_head;
 pub mod host_lstm;
 mod host_parts;
+mod host_winograd;
 pub mod lstm;
 pub mod params;
 pub mod phases;

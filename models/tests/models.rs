@@ -547,11 +547,12 @@ fn the_host_encoder_step_equals_the_tensor_step() {
         assert_host_tracker_equals_tensor_tracker(config, &data, 3, &what);
     }
     // Large enough that the host kernels split the windows into parts of several blocks, the
-    // LSTM's inference runs several chunks of steps, and channel counts are not multiples of
-    // the 16-lane vectors.
+    // LSTM's inference runs several chunks of steps, g_loc's second layer runs in Winograd's
+    // tiles (32 input channels or more), and channel counts are not multiples of the 16-lane
+    // vectors.
     let config = TrackerConfig {
         window: 14,
-        conv_channels: 20,
+        conv_channels: 36,
         lstm_hidden: 24,
         latent: 12,
         regressor_hidden: 10,

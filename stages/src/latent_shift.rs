@@ -71,7 +71,8 @@ impl Stage for LatentShift {
         "latent-shift"
     }
     fn version(&self) -> u32 {
-        1
+        // 2: the tracker's g_loc runs its wide layers in Winograd's F(4, 3) tiles (other bits).
+        2
     }
     fn doc(&self) -> &'static str {
         "The latent Wasserstein matrix: under each domain's tracker, the debiased Sinkhorn divergence between the latents of its own domain's test sequences and every other domain's."

@@ -23,7 +23,8 @@ impl Stage for AdaptTracker {
         // 4: half as many target sequences as source ones per step by default.
         // 5: the regressor's products on the own kernels instead of matrixmultiply (other bits).
         // 6: g_loc's windows share their zero rows; its weight gradients sum in other blocks.
-        6
+        // 7: g_loc's wide layers run Winograd's F(4, 3) tiles (other bits).
+        7
     }
     fn doc(&self) -> &'static str {
         "The deep inertial tracker trained on the labelled source domains (`sources`, values of the gathered segmentations' `domain` axis) and adapted to the other domains' unlabelled training sequences: `method: ot` by the paper's Algorithm 1 (the debiased Sinkhorn divergence on DeepJDOT's joint cost), `cida` and `pcida` by a discriminator regressing the domain index the encoder also takes; `method: augment` is the multi-domain augmentation baseline on the sources alone. Normalisation and model selection use the sources' data only."

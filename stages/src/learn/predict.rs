@@ -76,7 +76,8 @@ impl Stage for Predict {
         // 4: the Polar head is integrated along the IMU's course; initial conditions recorded.
         // 5: RoNIN's heading estimate (the fused heading) as `dphi_rad`.
         // 6: the tracker's regressor on the own kernels instead of matrixmultiply (other bits).
-        6
+        // 7: the tracker's g_loc runs its wide layers in Winograd's F(4, 3) tiles (other bits).
+        7
     }
     fn doc(&self) -> &'static str {
         "Runs a trained model (train-tracker or train-ronin) on a segmentation's test split and writes per-sample world-frame displacements for `evaluate`."

@@ -19,7 +19,8 @@ impl Stage for TrainTracker {
         // 6: the Polar head's tanh reads its argument scaled by default (`polar_tanh`).
         // 7: the regressor's products on the own kernels instead of matrixmultiply (other bits).
         // 8: g_loc's windows share their zero rows; its weight gradients sum in other blocks.
-        8
+        // 9: g_loc's wide layers run Winograd's F(4, 3) tiles (other bits).
+        9
     }
     fn doc(&self) -> &'static str {
         "Trains the paper's deep inertial tracker (CNN g_loc, LSTM g_ar, FC latent, feedback regressor; Cartesian or Polar head) on pooled training splits: MSE, Adam, LR schedule, early stopping, gradient clipping, resumable checkpoints."
