@@ -301,61 +301,13 @@ pub fn sinkhorn(
         .chain(&reference.gradient_y)
         .copied()
         .collect();
-    let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|g| g * g).sum::<f64>().sqrt();
-    let reference_norm = norm(&mut reference_gradient.iter().copied());
-    // The annealed cases take geomloss's schedule (one update per epsilon, halving from the
-    // largest cost), then one update at epsilon or on to a tolerance.
-    let cases = [
-        (format!("{fixed} iterations"), fixed, 0.0, 10, None),
-        ("converged to 1e-6".to_owned(), 100_000, 1e-6, 1, None),
-        (
-            "epsilon-scaling 0.5 then 1 iteration".to_owned(),
-            1,
-            0.0,
-            1,
-            Some(0.5),
-        ),
-        (
-            "epsilon-scaling 0.5 then converged to 1e-4".to_owned(),
-            100_000,
-            1e-4,
-            1,
-            Some(0.5),
-        ),
-        (
-            "epsilon-scaling 0.5 then converged to 1e-6".to_owned(),
-            100_000,
-            1e-6,
-            1,
-            Some(0.5),
-        ),
-    ];
-    let cases = cases
+    let reference_norm = l2_norm(reference_gradient.iter().copied());
+    let cases = sinkhorn_cases(fixed, epsilon)
         .into_iter()
-        .map(|(name, max_iterations, tolerance, check_every, scaling)| {
-            let config = SinkhornConfig {
-                epsilon,
-                max_iterations,
-                tolerance,
-                check_every,
-                scaling,
-            };
-            let mut times = Vec::new();
-            let mut last = None;
-            for k in 0..warmup + iters {
-                let started = Instant::now();
-                let d = sinkhorn_divergence::<f32>(&x, &y, &config, Gradient::Wanted);
-                let elapsed = started.elapsed().as_secs_f64();
-                if k >= warmup {
-                    times.push(elapsed);
-                }
-                last = Some(d);
-            }
-            times.sort_by(f64::total_cmp);
-            let d = last.expect("at least one run");
-            let difference = norm(
-                &mut d
-                    .gradient_x
+        .map(|(name, config)| {
+            let (times, d) = timed_solves(&x, &y, &config, warmup, iters);
+            let difference = l2_norm(
+                d.gradient_x
                     .iter()
                     .chain(&d.gradient_y)
                     .zip(&reference_gradient)
@@ -387,6 +339,79 @@ pub fn sinkhorn(
         ],
         cases,
     }
+}
+
+fn l2_norm(values: impl Iterator<Item = f64>) -> f64 {
+    values.map(|g| g * g).sum::<f64>().sqrt()
+}
+
+/// The bench's cases, each a name and its solver settings at `epsilon`. The annealed cases
+/// take geomloss's schedule (one update per epsilon, halving from the largest cost), then one
+/// update at epsilon or on to a tolerance.
+fn sinkhorn_cases(fixed: usize, epsilon: f64) -> Vec<(String, crate::sinkhorn::SinkhornConfig)> {
+    let cases = [
+        (format!("{fixed} iterations"), fixed, 0.0, 10, None),
+        ("converged to 1e-6".to_owned(), 100_000, 1e-6, 1, None),
+        (
+            "epsilon-scaling 0.5 then 1 iteration".to_owned(),
+            1,
+            0.0,
+            1,
+            Some(0.5),
+        ),
+        (
+            "epsilon-scaling 0.5 then converged to 1e-4".to_owned(),
+            100_000,
+            1e-4,
+            1,
+            Some(0.5),
+        ),
+        (
+            "epsilon-scaling 0.5 then converged to 1e-6".to_owned(),
+            100_000,
+            1e-6,
+            1,
+            Some(0.5),
+        ),
+    ];
+    cases
+        .into_iter()
+        .map(|(name, max_iterations, tolerance, check_every, scaling)| {
+            let config = crate::sinkhorn::SinkhornConfig {
+                epsilon,
+                max_iterations,
+                tolerance,
+                check_every,
+                scaling,
+            };
+            (name, config)
+        })
+        .collect()
+}
+
+/// The f32 divergence with its gradient solved `warmup + iters` times: the timed runs' seconds,
+/// sorted, and the last run's result.
+fn timed_solves(
+    x: &crate::sinkhorn::Cloud<'_>,
+    y: &crate::sinkhorn::Cloud<'_>,
+    config: &crate::sinkhorn::SinkhornConfig,
+    warmup: usize,
+    iters: usize,
+) -> (Vec<f64>, crate::sinkhorn::Divergence) {
+    use crate::sinkhorn::{sinkhorn_divergence, Gradient};
+    let mut times = Vec::new();
+    let mut last = None;
+    for k in 0..warmup + iters {
+        let started = Instant::now();
+        let d = sinkhorn_divergence::<f32>(x, y, config, Gradient::Wanted);
+        let elapsed = started.elapsed().as_secs_f64();
+        if k >= warmup {
+            times.push(elapsed);
+        }
+        last = Some(d);
+    }
+    times.sort_by(f64::total_cmp);
+    (times, last.expect("at least one run"))
 }
 
 /// `xslider bench training`: the canonical tracker trained for a few epochs on one device and

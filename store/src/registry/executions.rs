@@ -135,50 +135,20 @@ impl Registry {
                 .map_err(self.db("claiming node"))?;
         if let Some(execution_id) = done {
             let outputs = self.outputs_of(&mut tx, execution_id).await?;
-            sqlx::query("UPDATE executions SET state = 'cached', finished_at_ms = $1 WHERE experiment_id = $2 AND node_id = $3 AND runner_id = $4 AND state = 'queued'")
-                .bind(now)
-                .bind(request.experiment_id)
-                .bind(request.node_id)
-                .bind(&request.lease.runner_id)
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("claiming node"))?;
+            self.mark_queued_cached(&mut tx, request, now).await?;
             tx.commit().await.map_err(self.db("claiming node"))?;
             return Ok(Claim::AlreadyDone {
                 execution_id,
                 outputs,
             });
         }
-        let running = sqlx::query("SELECT id, host, pid, runner_id, heartbeat_at_ms FROM executions WHERE key = $1 AND state = 'running'")
-            .bind(request.key)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(self.db("claiming node"))?;
         let mut reclaimed = None;
-        if let Some(row) = running {
-            let held = HeldLease {
-                execution_id: row.get(0),
-                lease: Lease {
-                    host: row.get(1),
-                    pid: row.get::<i64, _>(2) as u32,
-                    runner_id: row.get(3),
-                },
-                heartbeat_at_ms: row.get(4),
-            };
+        if let Some(held) = self.running_lease(&mut tx, request.key).await? {
             if !liveness.is_dead(&held, now) {
                 tx.commit().await.map_err(self.db("claiming node"))?;
                 return Ok(Claim::HeldBy(held));
             }
-            sqlx::query("UPDATE executions SET state = 'abandoned', finished_at_ms = $1, error = $2 WHERE id = $3")
-                .bind(now)
-                .bind(format!(
-                    "lease of {}:{} (runner {}) expired; reclaimed by {}:{}",
-                    held.lease.host, held.lease.pid, held.lease.runner_id, request.lease.host, request.lease.pid
-                ))
-                .bind(held.execution_id)
-                .execute(&mut *tx)
-                .await
-                .map_err(self.db("reclaiming lease"))?;
+            self.abandon(&mut tx, &held, request, now).await?;
             reclaimed = Some(held);
         }
         sqlx::query(
@@ -189,6 +159,83 @@ impl Registry {
         .execute(&mut *tx)
         .await
         .map_err(self.db("recording key"))?;
+        let execution_id = self.start_running(&mut tx, request, now).await?;
+        tx.commit().await.map_err(self.db("claiming node"))?;
+        Ok(Claim::Claimed {
+            execution_id,
+            reclaimed,
+        })
+    }
+
+    /// The node's queued execution of this runner, if any, ends as `cached`.
+    async fn mark_queued_cached(
+        &self,
+        tx: &mut AnyConnection,
+        request: &ClaimRequest<'_>,
+        now: i64,
+    ) -> Result<(), StoreError> {
+        sqlx::query("UPDATE executions SET state = 'cached', finished_at_ms = $1 WHERE experiment_id = $2 AND node_id = $3 AND runner_id = $4 AND state = 'queued'")
+            .bind(now)
+            .bind(request.experiment_id)
+            .bind(request.node_id)
+            .bind(&request.lease.runner_id)
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("claiming node"))?;
+        Ok(())
+    }
+
+    /// The running execution of a key and the lease it holds, if one runs.
+    async fn running_lease(
+        &self,
+        tx: &mut AnyConnection,
+        key: &str,
+    ) -> Result<Option<HeldLease>, StoreError> {
+        let running = sqlx::query("SELECT id, host, pid, runner_id, heartbeat_at_ms FROM executions WHERE key = $1 AND state = 'running'")
+            .bind(key)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(self.db("claiming node"))?;
+        Ok(running.map(|row| HeldLease {
+            execution_id: row.get(0),
+            lease: Lease {
+                host: row.get(1),
+                pid: row.get::<i64, _>(2) as u32,
+                runner_id: row.get(3),
+            },
+            heartbeat_at_ms: row.get(4),
+        }))
+    }
+
+    /// A dead runner's execution ends as `abandoned`, saying who reclaimed its lease.
+    async fn abandon(
+        &self,
+        tx: &mut AnyConnection,
+        held: &HeldLease,
+        request: &ClaimRequest<'_>,
+        now: i64,
+    ) -> Result<(), StoreError> {
+        sqlx::query("UPDATE executions SET state = 'abandoned', finished_at_ms = $1, error = $2 WHERE id = $3")
+            .bind(now)
+            .bind(format!(
+                "lease of {}:{} (runner {}) expired; reclaimed by {}:{}",
+                held.lease.host, held.lease.pid, held.lease.runner_id, request.lease.host, request.lease.pid
+            ))
+            .bind(held.execution_id)
+            .execute(&mut *tx)
+            .await
+            .map_err(self.db("reclaiming lease"))?;
+        Ok(())
+    }
+
+    /// The node's execution starts running under this runner's lease: its queued row where it
+    /// has one, else a new row.
+    async fn start_running(
+        &self,
+        tx: &mut AnyConnection,
+        request: &ClaimRequest<'_>,
+        now: i64,
+    ) -> Result<i64, StoreError> {
         let queued: Option<i64> = sqlx::query_scalar(
             "SELECT MIN(id) FROM executions WHERE experiment_id = $1 AND node_id = $2 AND runner_id = $3 AND state = 'queued'",
         )
@@ -198,7 +245,7 @@ impl Registry {
         .fetch_one(&mut *tx)
         .await
         .map_err(self.db("claiming node"))?;
-        let execution_id = match queued {
+        match queued {
             Some(id) => {
                 sqlx::query(
                     "UPDATE executions SET state = 'running', key = $1, started_at_ms = $2, heartbeat_at_ms = $3, log_path = $4, reason = $5 WHERE id = $6",
@@ -212,7 +259,7 @@ impl Registry {
                 .execute(&mut *tx)
                 .await
                 .map_err(self.db("claiming node"))?;
-                id
+                Ok(id)
             }
             None => sqlx::query_scalar(
                 "INSERT INTO executions (experiment_id, node_id, key, state, host, pid, runner_id, heartbeat_at_ms, queued_at_ms, started_at_ms, log_path, reason)
@@ -231,13 +278,8 @@ impl Registry {
             .bind(request.reason)
             .fetch_one(&mut *tx)
             .await
-            .map_err(self.db("claiming node"))?,
-        };
-        tx.commit().await.map_err(self.db("claiming node"))?;
-        Ok(Claim::Claimed {
-            execution_id,
-            reclaimed,
-        })
+            .map_err(self.db("claiming node")),
+        }
     }
 
     pub(super) async fn outputs_of(
