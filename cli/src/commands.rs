@@ -752,24 +752,7 @@ async fn show(
     json: bool,
 ) -> anyhow::Result<i32> {
     let engine = open_engine(store).await?;
-    let nodes = engine.registry.node(experiment, node_id).await?;
-    let (experiment_name, node) = match nodes.as_slice() {
-        [] => {
-            return Err(PipelineError::Usage(format!(
-                "no node `{node_id}` is recorded (see `xslider plan` for node ids)"
-            ))
-            .into())
-        }
-        [one] => one.clone(),
-        many => {
-            let names: Vec<&str> = many.iter().map(|(e, _)| e.as_str()).collect();
-            return Err(PipelineError::Usage(format!(
-                "node `{node_id}` is in several experiments ({}); pass --experiment",
-                names.join(", ")
-            ))
-            .into());
-        }
-    };
+    let (experiment_name, node) = recorded_node(&engine, node_id, experiment).await?;
     let key = node.current_key.clone();
     let preimage = match &key {
         Some(k) => engine.registry.preimage(k).await?,
@@ -825,33 +808,70 @@ async fn show(
     match &done {
         None => println!("state       not done"),
         Some((execution, outputs, metrics, series)) => {
-            println!(
-                "execution   #{} {} in {} ms on {}:{}",
-                execution.id,
-                execution.state,
-                execution.wall_ms.unwrap_or(0),
-                execution.host.as_deref().unwrap_or("?"),
-                execution.pid.unwrap_or(0)
-            );
-            if let Some(log) = &execution.log_path {
-                println!("log         {log}");
-            }
-            for o in outputs {
-                println!(
-                    "artifact    {} = {}",
-                    o.name,
-                    engine.store.object_path(&o.hash).display()
-                );
-            }
-            for (name, v) in metrics {
-                println!("metric      {name} = {v}");
-            }
-            if !series.is_empty() {
-                println!("series      {} points", series.len());
-            }
+            print_done_execution(&engine, execution, outputs, metrics, series.len())
         }
     }
     Ok(0)
+}
+
+/// The one recorded node of that id (in `experiment`, where given); a usage error where there
+/// is none or it is in several experiments.
+async fn recorded_node(
+    engine: &Engine,
+    node_id: &str,
+    experiment: Option<&str>,
+) -> anyhow::Result<(String, xslider_store::registry::NodeRecord)> {
+    let nodes = engine.registry.node(experiment, node_id).await?;
+    match nodes.as_slice() {
+        [] => Err(PipelineError::Usage(format!(
+            "no node `{node_id}` is recorded (see `xslider plan` for node ids)"
+        ))
+        .into()),
+        [one] => Ok(one.clone()),
+        many => {
+            let names: Vec<&str> = many.iter().map(|(e, _)| e.as_str()).collect();
+            Err(PipelineError::Usage(format!(
+                "node `{node_id}` is in several experiments ({}); pass --experiment",
+                names.join(", ")
+            ))
+            .into())
+        }
+    }
+}
+
+/// `show`'s lines for a node's done execution: where and how long it ran, its log, artifacts,
+/// metrics and how many series points it recorded.
+fn print_done_execution(
+    engine: &Engine,
+    execution: &xslider_store::registry::ExecutionRow,
+    outputs: &[xslider_store::registry::OutputRecord],
+    metrics: &[(String, f64)],
+    series_points: usize,
+) {
+    println!(
+        "execution   #{} {} in {} ms on {}:{}",
+        execution.id,
+        execution.state,
+        execution.wall_ms.unwrap_or(0),
+        execution.host.as_deref().unwrap_or("?"),
+        execution.pid.unwrap_or(0)
+    );
+    if let Some(log) = &execution.log_path {
+        println!("log         {log}");
+    }
+    for o in outputs {
+        println!(
+            "artifact    {} = {}",
+            o.name,
+            engine.store.object_path(&o.hash).display()
+        );
+    }
+    for (name, v) in metrics {
+        println!("metric      {name} = {v}");
+    }
+    if series_points > 0 {
+        println!("series      {series_points} points");
+    }
 }
 
 async fn resolve_preimage(
