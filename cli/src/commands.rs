@@ -970,45 +970,11 @@ async fn report(
         .await?
         .ok_or_else(unknown)?;
     if let Some(asked) = asked.filter(|asked| *asked != recorded.overrides) {
-        let said = |o: &[String]| {
-            if o.is_empty() {
-                "no overrides".to_owned()
-            } else {
-                overrides_text(o)
-            }
-        };
-        return Err(PipelineError::Usage(format!(
-            "`{name}` was last run with {}, not {}: run it with these overrides first",
-            said(&recorded.overrides),
-            said(&asked)
-        ))
-        .into());
+        return Err(overrides_differ(&name, &recorded.overrides, &asked).into());
     }
-    // The report section comes from the file last planned, with the overrides it was planned with.
     let spec = match loaded_spec {
         Some(spec) => spec,
-        None => {
-            let overrides = recorded
-                .overrides
-                .iter()
-                .map(|o| Override::parse(o))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(PipelineError::Usage)?;
-            match xslider_reports::load_experiment(
-                Path::new(&recorded.path),
-                &engine.kinds,
-                &overrides,
-            ) {
-                Ok((_, spec)) => spec,
-                Err(e) => {
-                    eprintln!(
-                        "warning: {}: {e}; reporting every metric of every stage",
-                        recorded.path
-                    );
-                    xslider_reports::ReportSpec::default()
-                }
-            }
-        }
+        None => spec_as_last_planned(&engine, &recorded)?,
     };
     let report =
         xslider_reports::build_report(&engine.registry, &engine.store, &spec, &name).await?;
@@ -1035,6 +1001,47 @@ async fn report(
     }
     print!("{}", xslider_reports::terminal(&report));
     Ok(0)
+}
+
+/// The error for a report asked with other overrides than the experiment last ran with.
+fn overrides_differ(name: &str, recorded: &[String], asked: &[String]) -> PipelineError {
+    let said = |o: &[String]| {
+        if o.is_empty() {
+            "no overrides".to_owned()
+        } else {
+            overrides_text(o)
+        }
+    };
+    PipelineError::Usage(format!(
+        "`{name}` was last run with {}, not {}: run it with these overrides first",
+        said(recorded),
+        said(asked)
+    ))
+}
+
+/// The report section of the file the experiment was last planned from, with the overrides it
+/// was planned with; every metric of every stage, with a warning, where that file no longer
+/// loads.
+fn spec_as_last_planned(
+    engine: &Engine,
+    recorded: &xslider_store::registry::ExperimentRow,
+) -> anyhow::Result<xslider_reports::ReportSpec> {
+    let overrides = recorded
+        .overrides
+        .iter()
+        .map(|o| Override::parse(o))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(PipelineError::Usage)?;
+    match xslider_reports::load_experiment(Path::new(&recorded.path), &engine.kinds, &overrides) {
+        Ok((_, spec)) => Ok(spec),
+        Err(e) => {
+            eprintln!(
+                "warning: {}: {e}; reporting every metric of every stage",
+                recorded.path
+            );
+            Ok(xslider_reports::ReportSpec::default())
+        }
+    }
 }
 
 async fn gc(store: &Place, dry_run: bool, json: bool) -> anyhow::Result<i32> {
