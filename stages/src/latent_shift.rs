@@ -119,23 +119,12 @@ impl Stage for LatentShift {
         let epsilon_relative = ctx.float("epsilon_relative")?;
         let max_iterations = ctx.int("max_iterations")? as usize;
         let device = xslider_models::Device::flex();
-        let mut segments: Vec<(f64, xslider_pipeline::InputArtifacts)> = ctx
-            .input("segments")?
-            .iter()
-            .map(|i| Ok((input_domain(i)?, i.clone())))
-            .collect::<Result<_, StageError>>()?;
-        segments.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut models: Vec<(f64, std::path::PathBuf)> = ctx
-            .input("models")?
-            .iter()
-            .map(|i| Ok((input_domain(i)?, i.path("model")?.to_owned())))
-            .collect::<Result<_, StageError>>()?;
-        models.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let segments = by_domain(ctx.input("segments")?, |i| Ok(i.clone()))?;
+        let models = by_domain(ctx.input("models")?, |i| Ok(i.path("model")?.to_owned()))?;
         // Adjacent and far by rank in the gathered order, which for the slider's consecutive
         // indices is |i - j| = 1 and >= 4.
         let rank = |d: f64| segments.iter().position(|(s, _)| *s == d).unwrap_or(0) as i64;
-        let (mut a_col, mut b_col, mut w_col, mut e_col, mut n_col) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut rows = MatrixRows::default();
         let (mut adjacent, mut far) = (Vec::new(), Vec::new());
         for (i, model_path) in &models {
             let (card, model, params) = load_model(model_path, &device)?;
@@ -176,11 +165,7 @@ impl Stage for LatentShift {
                 if apart >= 4 {
                     far.push(d.value);
                 }
-                a_col.push(*i);
-                b_col.push(*j);
-                w_col.push(d.value);
-                e_col.push(epsilon);
-                n_col.push((x.len().min(y.len())) as i64);
+                rows.push(*i, *j, d.value, epsilon, x.len().min(y.len()));
             }
         }
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
@@ -192,8 +177,48 @@ impl Stage for LatentShift {
         }
         // Both columns of one type: every model's domain is among the segmentations'.
         let whole = all_whole(&segments.iter().map(|(d, _)| *d).collect::<Vec<_>>());
-        let (a_type, a_array) = domain_column(a_col, whole);
-        let (b_type, b_array) = domain_column(b_col, whole);
+        let path = ctx.create_output("matrix");
+        write_table(&path, &rows.into_table(whole)?)?;
+        Ok(())
+    }
+}
+
+/// Each input with its domain, in the domains' order.
+fn by_domain<T>(
+    inputs: &[xslider_pipeline::InputArtifacts],
+    value: impl Fn(&xslider_pipeline::InputArtifacts) -> Result<T, StageError>,
+) -> Result<Vec<(f64, T)>, StageError> {
+    let mut sorted = inputs
+        .iter()
+        .map(|i| Ok((input_domain(i)?, value(i)?)))
+        .collect::<Result<Vec<_>, StageError>>()?;
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(sorted)
+}
+
+/// The matrix's rows as the divergences are computed: a column each.
+#[derive(Default)]
+struct MatrixRows {
+    model_domain: Vec<f64>,
+    data_domain: Vec<f64>,
+    divergence: Vec<f64>,
+    epsilon: Vec<f64>,
+    points: Vec<i64>,
+}
+
+impl MatrixRows {
+    fn push(&mut self, model: f64, data: f64, divergence: f64, epsilon: f64, points: usize) {
+        self.model_domain.push(model);
+        self.data_domain.push(data);
+        self.divergence.push(divergence);
+        self.epsilon.push(epsilon);
+        self.points.push(points as i64);
+    }
+
+    /// The table, its domain columns integers where every domain is `whole`.
+    fn into_table(self, whole: bool) -> Result<RecordBatch, StageError> {
+        let (a_type, a_array) = domain_column(self.model_domain, whole);
+        let (b_type, b_array) = domain_column(self.data_domain, whole);
         let table = RecordBatch::try_new(
             Arc::new(Schema::new(vec![
                 Field::new("model_domain", a_type, false),
@@ -205,14 +230,12 @@ impl Stage for LatentShift {
             vec![
                 a_array,
                 b_array,
-                Arc::new(Float64Array::from(w_col)),
-                Arc::new(Float64Array::from(e_col)),
-                Arc::new(Int64Array::from(n_col)),
+                Arc::new(Float64Array::from(self.divergence)),
+                Arc::new(Float64Array::from(self.epsilon)),
+                Arc::new(Int64Array::from(self.points)),
             ],
         )
         .map_err(StagesError::from)?;
-        let path = ctx.create_output("matrix");
-        write_table(&path, &table)?;
-        Ok(())
+        Ok(table)
     }
 }
