@@ -13,9 +13,11 @@
 //! nor, where they lie 512 B or more apart, fall in a few of L1's sets and evict each other.
 //! A B that many products read (the LSTM's weights: the recurrence reads W_hh^T at every step)
 //! is copied once into the kernel's panels ([`PackedB`], from any strides, aligned alike), so
-//! that none of its products copies or streams B's far-apart rows. For layouts the kernels do
-//! not take in place (B by columns, fewer than 8 columns), and at [`KernelLevel::Portable`],
-//! matrixmultiply does the product. Figures, side by side with matrixmultiply at each level:
+//! that none of its products copies or streams B's far-apart rows. Where B has several column
+//! tiles and A is larger than half of L2 (the regressor's products over all states), A goes in
+//! blocks of rows, so that each block comes from memory once rather than once a tile. For
+//! layouts the kernels do not take in place (B by columns, fewer than 8 columns), and at
+//! [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with matrixmultiply at each level:
 //! `cargo build --release --locked --workspace --example gemm_speed` (then
 //! `target/release/examples/gemm_speed`) and docs/benchmarks.md.
 //!
@@ -435,6 +437,10 @@ impl Operand {
     }
 }
 
+/// A's rows per block of a product whose B has several column tiles: A's k-block of them in
+/// half of L2 (512 KiB a core on the EPYC, 1 MiB on the Xeons).
+const A_BLOCK_BYTES: usize = 256 << 10;
+
 /// The own kernel of `level` (AVX2 or AVX-512, which this CPU must have).
 ///
 /// # Safety
@@ -461,9 +467,25 @@ unsafe fn own_kernel(
     // B in place is copied a block at a time to an aligned panel wherever four row tiles or
     // more read the block (its rows start wherever the caller's buffer and strides put them);
     // for fewer, the copy costs more than the aligned loads save.
-    let run = |panel| match level {
-        KernelLevel::Avx512 => avx512::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
-        _ => avx2::gemm(m, k, n, a, rsa, csa, b, panel, c, add),
+    // Where B has several column tiles, every tile passes over all of A's rows: an A larger
+    // than L2 would come from memory once a tile. In blocks of rows whose A stays in L2, it
+    // comes once. Rows are independent, so the blocks give the bits of one call.
+    let block_rows = if n > nr {
+        (A_BLOCK_BYTES / (KC.min(k).max(1) * 4)).max(mr) / mr * mr
+    } else {
+        m
+    };
+    let run = |panel| {
+        let mut m0 = 0;
+        while m0 < m {
+            let rows = block_rows.min(m - m0);
+            let (a, c) = (a.wrapping_add(m0 * rsa), c.wrapping_add(m0 * n));
+            match level {
+                KernelLevel::Avx512 => avx512::gemm(rows, k, n, a, rsa, csa, b, panel, c, add),
+                _ => avx2::gemm(rows, k, n, a, rsa, csa, b, panel, c, add),
+            }
+            m0 += rows;
+        }
     };
     let b_packed = matches!(b, Operand::Panels(_));
     let shape = || product_shape((m, k, n), (rsa, csa), b_packed, add);
@@ -763,8 +785,9 @@ mod tests {
 
     /// Shapes around the kernels' edges (6 rows; 8, 16 and 64 columns; 256 steps of k) and the
     /// tracker's own (a batch part of the recurrence, g_loc's second convolution over a block,
-    /// the LSTM's weight gradient over a few steps).
-    const SHAPES: [(usize, usize, usize); 14] = [
+    /// the LSTM's weight gradient over a few steps), and last one whose A is larger than
+    /// `A_BLOCK_BYTES` over several column tiles, which runs in blocks of rows.
+    const SHAPES: [(usize, usize, usize); 15] = [
         (1, 1, 8),
         (5, 2, 9),
         (7, 3, 17),
@@ -779,6 +802,7 @@ mod tests {
         (16, 128, 512),
         (64, 192, 64),
         (512, 96, 128),
+        (1100, 300, 40),
     ];
 
     /// Every level this CPU runs, on every shape and layout, with beta 0 and 1, within the
