@@ -1,4 +1,5 @@
-//! Where a training step of the canonical tracker spends its time, part by part (by hand).
+//! Where a training step of the canonical tracker spends its time, part by part (by hand):
+//! `profile_step [STEPS]` (3 by default; more for a profiler to sample).
 use std::time::Instant;
 
 use xslider_models::host_conv::{self, ConvWeights};
@@ -41,7 +42,11 @@ fn main() {
         )
     };
     let (l1, l2) = (layer(64), layer(128));
-    for _ in 0..3 {
+    let steps: usize = match std::env::args().nth(1) {
+        Some(arg) => arg.parse().expect("STEPS is a count of steps"),
+        None => 3,
+    };
+    for _ in 0..steps {
         let t0 = Instant::now();
         let (summaries, tape) = host_conv::forward(&convs, &x, n, w, host_conv::Tape::Keep);
         let t1 = Instant::now();
