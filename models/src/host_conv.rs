@@ -13,8 +13,8 @@
 //! product for the weight gradient. Layers of 3 taps and at least
 //! [`host_winograd::MIN_CHANNELS`] input channels (g_loc's second) run all three products in
 //! Winograd F(4, 3)'s tiles instead, with about half the direct products' multiplications
-//! (`host_winograd.rs`). Used by the
-//! tracker's CPU training step and inference; tested equal to `conv1d`.
+//! (`host_winograd.rs`). Used by the tracker's CPU training step and inference; tested equal
+//! to `conv1d`.
 //!
 //! Weights come as PyTorch stores them, [out, in, k].
 
@@ -34,6 +34,13 @@ impl Taps {
         let winograd = (kernel == 3 && input >= host_winograd::MIN_CHANNELS)
             .then(|| Winograd43::new(&matrix, input, output));
         Taps { matrix, winograd }
+    }
+
+    /// The Winograd taps, where they apply to windows of `w` rows (a tile's rows or more).
+    fn winograd_for(&self, w: usize) -> Option<&Winograd43> {
+        self.winograd
+            .as_ref()
+            .filter(|_| w >= host_winograd::OUT_ROWS)
     }
 }
 
@@ -245,12 +252,10 @@ fn convolve(
     let pad = kernel / 2;
     let layout = Layout { w, pad };
     if rows > 2 * pad {
-        match &taps.winograd {
-            Some(winograd) if w >= host_winograd::OUT_ROWS => {
-                winograd.correlate(input, layout.windows(rows), w, out)
-            }
+        match taps.winograd_for(w) {
+            Some(winograd) => winograd.correlate(input, layout.windows(rows), w, out),
             // View row r is padded rows r..r+k of the input: the output at padded row r + pad.
-            _ => gemm(
+            None => gemm(
                 rows - 2 * pad,
                 kernel * channels,
                 outputs,
@@ -441,8 +446,9 @@ fn backward_part(
     let mut winograd_sums: Vec<Option<WinogradGradient>> = layers
         .iter()
         .map(|l| {
-            (l.matrix.winograd.is_some() && w >= host_winograd::OUT_ROWS)
-                .then(|| WinogradGradient::new(l.input, l.output))
+            l.matrix
+                .winograd_for(w)
+                .map(|_| WinogradGradient::new(l.input, l.output))
         })
         .collect();
     let mut d_a = Vec::with_capacity(layout.rows(BLOCK.min(n)) * widest);

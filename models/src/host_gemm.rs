@@ -17,9 +17,9 @@
 //! tiles and A is larger than half of L2 (the regressor's products over all states), A goes in
 //! blocks of rows, so that each block comes from memory once rather than once a tile. For
 //! layouts the kernels do not take in place (B by columns, fewer than 8 columns), and at
-//! [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with matrixmultiply at each level:
-//! `cargo build --release --locked --workspace --example gemm_speed` (then
-//! `target/release/examples/gemm_speed`) and docs/benchmarks.md.
+//! [`KernelLevel::Portable`], matrixmultiply does the product. Figures, side by side with
+//! matrixmultiply at each level: `cargo build --release --locked --workspace --example
+//! gemm_speed` (then `target/release/examples/gemm_speed`) and docs/benchmarks.md.
 //!
 //! The level is chosen once per process ([`kernel_level`]): the best this CPU runs, or the one
 //! `XSLIDER_CPU_KERNELS` (`avx512`, `avx2`, `portable`) or [`set_kernel_level`] asks for, so
@@ -464,9 +464,6 @@ unsafe fn own_kernel(
         KernelLevel::Avx512 => (avx512::MR, avx512::NR),
         _ => (avx2::MR, avx2::NR),
     };
-    // B in place is copied a block at a time to an aligned panel wherever four row tiles or
-    // more read the block (its rows start wherever the caller's buffer and strides put them);
-    // for fewer, the copy costs more than the aligned loads save.
     // Where B has several column tiles, every tile passes over all of A's rows: an A larger
     // than L2 would come from memory once a tile. In blocks of rows whose A stays in L2, it
     // comes once. Rows are independent, so the blocks give the bits of one call.
@@ -489,6 +486,9 @@ unsafe fn own_kernel(
     };
     let b_packed = matches!(b, Operand::Panels(_));
     let shape = || product_shape((m, k, n), (rsa, csa), b_packed, add);
+    // B in place is copied a block at a time to an aligned panel wherever four row tiles or
+    // more read the block (its rows start wherever the caller's buffer and strides put them);
+    // for fewer, the copy costs more than the aligned loads save.
     crate::product_rates::timed(shape, || {
         if !b_packed && m >= 4 * mr {
             crate::host_parts::with_reused(&B_PANEL, |panel| {

@@ -104,15 +104,12 @@ impl Winograd43 {
             Tiles::new(windows, w),
             (c, o),
             |tiles, first, n, v, m| {
-                for (i, taps) in self.taps.iter().enumerate() {
-                    gemm_packed(
-                        n,
-                        &v[i * n * c..(i + 1) * n * c],
-                        (c, 1),
-                        taps,
-                        0.0,
-                        &mut m[i * n * o..(i + 1) * n * o],
-                    );
+                for ((v, m), taps) in six(v, n * c)
+                    .into_iter()
+                    .zip(six_mut(m, n * o))
+                    .zip(&self.taps)
+                {
+                    gemm_packed(n, v, (c, 1), taps, 0.0, m);
                 }
                 transform_outputs(m, tiles, first, n, o, out);
             },
@@ -171,18 +168,12 @@ impl WinogradGradient {
             (c, o),
             |tiles, first, n, v, z| {
                 transform_gradients(d_out, tiles, first, n, o, z);
-                for i in 0..IN_ROWS {
-                    gemm(
-                        c,
-                        n,
-                        o,
-                        &v[i * n * c..(i + 1) * n * c],
-                        (1, c),
-                        &z[i * n * o..(i + 1) * n * o],
-                        (o, 1),
-                        1.0,
-                        &mut sums[i * c * o..(i + 1) * c * o],
-                    );
+                for ((v, z), sum) in six(v, n * c)
+                    .into_iter()
+                    .zip(six(z, n * o))
+                    .zip(six_mut(sums, c * o))
+                {
+                    gemm(c, n, o, v, (1, c), z, (o, 1), 1.0, sum);
                 }
             },
         );
@@ -242,14 +233,24 @@ impl Tiles {
     }
 }
 
+/// `values` cut into six consecutive slices of `len`: a transform's six matrices.
+#[inline(always)]
+fn six(values: &[f32], len: usize) -> [&[f32]; 6] {
+    let mut parts = values.chunks_exact(len);
+    std::array::from_fn(|_| parts.next().expect("six matrices"))
+}
+
+/// [`six`] for writing.
+#[inline(always)]
+fn six_mut(values: &mut [f32], len: usize) -> [&mut [f32]; 6] {
+    let mut parts = values.chunks_exact_mut(len);
+    std::array::from_fn(|_| parts.next().expect("six matrices"))
+}
+
 multiversioned! {
     /// B^T d for tiles `first..first + n`, into `v` as six [n, c] matrices.
     fn transform_inputs(input: &[f32], tiles: Tiles, first: usize, n: usize, c: usize, v: &mut [f32]) {
-        let (v0, rest) = v.split_at_mut(n * c);
-        let (v1, rest) = rest.split_at_mut(n * c);
-        let (v2, rest) = rest.split_at_mut(n * c);
-        let (v3, rest) = rest.split_at_mut(n * c);
-        let (v4, v5) = rest.split_at_mut(n * c);
+        let [v0, v1, v2, v3, v4, v5] = six_mut(v, n * c);
         for t in 0..n {
             let at = tiles.first_row(first + t) * c;
             let d = &input[at..at + IN_ROWS * c];
@@ -279,11 +280,7 @@ multiversioned! {
     /// with the tile before taken as zeros), into `z` as six [n, o] matrices.
     fn transform_gradients(d_out: &[f32], tiles: Tiles, first: usize, n: usize, o: usize, z: &mut [f32]) {
         let zeros = vec![0.0f32; o];
-        let (z0, rest) = z.split_at_mut(n * o);
-        let (z1, rest) = rest.split_at_mut(n * o);
-        let (z2, rest) = rest.split_at_mut(n * o);
-        let (z3, rest) = rest.split_at_mut(n * o);
-        let (z4, z5) = rest.split_at_mut(n * o);
+        let [z0, z1, z2, z3, z4, z5] = six_mut(z, n * o);
         for t in 0..n {
             let at = (tiles.first_row(first + t) + 1) * o;
             let shared = tiles.shared_rows(first + t);
@@ -312,11 +309,7 @@ multiversioned! {
     /// A^T m for tiles `first..first + n` of six [n, o] products in `m`, into their rows of
     /// `out`.
     fn transform_outputs(m: &[f32], tiles: Tiles, first: usize, n: usize, o: usize, out: &mut [f32]) {
-        let (m0, rest) = m.split_at(n * o);
-        let (m1, rest) = rest.split_at(n * o);
-        let (m2, rest) = rest.split_at(n * o);
-        let (m3, rest) = rest.split_at(n * o);
-        let (m4, m5) = rest.split_at(n * o);
+        let [m0, m1, m2, m3, m4, m5] = six(m, n * o);
         for t in 0..n {
             let row = t * o..(t + 1) * o;
             let (m0, m1, m2) = (&m0[row.clone()], &m1[row.clone()], &m2[row.clone()]);

@@ -591,7 +591,7 @@ fn stage_kind<'k>(
 }
 
 /// An error that lists what a schema takes says `none` rather than nothing.
-fn known_or_none(known: &[&str]) -> String {
+pub(crate) fn known_or_none(known: &[&str]) -> String {
     if known.is_empty() {
         "none".into()
     } else {
@@ -972,16 +972,12 @@ fn resolve_source<R>(
         if experiment.data.contains_key(data) {
             return Some(Source::Data(data.to_owned()));
         }
-        let known: Vec<_> = experiment.data.keys().cloned().collect();
+        let known: Vec<&str> = experiment.data.keys().map(String::as_str).collect();
         lw.value_error(
             at,
             format!(
                 "no data source `{data}` (declared: {})",
-                if known.is_empty() {
-                    "none".into()
-                } else {
-                    known.join(", ")
-                }
+                known_or_none(&known)
             ),
         );
         return None;
@@ -1344,11 +1340,7 @@ fn reaching_axes(
                         &[at, &["gather"]].concat(),
                         format!(
                             "{what} is not swept along `{axis}` (its axes: {})",
-                            if known.is_empty() {
-                                "none".into()
-                            } else {
-                                known.join(", ")
-                            }
+                            known_or_none(&known)
                         ),
                     );
                 }
@@ -1378,11 +1370,7 @@ fn check_per_axis(
                 format!(
                     "this stage has no axis `{}` (its axes: {})",
                     per.axis,
-                    if known.is_empty() {
-                        "none".into()
-                    } else {
-                        known.join(", ")
-                    }
+                    known_or_none(&known)
                 ),
             );
             continue;

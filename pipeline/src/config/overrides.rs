@@ -79,11 +79,7 @@ impl Override {
                 };
                 return Err(format!(
                     "the experiment has no {what} `{name}` (it has: {})",
-                    if known.is_empty() {
-                        "none".to_owned()
-                    } else {
-                        known.join(", ")
-                    }
+                    super::known_or_none(&known)
                 ));
             }
         }
