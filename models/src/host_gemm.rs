@@ -333,10 +333,10 @@ fn a_layout(rsa: usize, csa: usize) -> u8 {
     }
 }
 
-/// Steps per pass over A's rows where each row is contiguous: one pointer per row moves once
-/// a pass, each step's element at a constant offset from it.
+/// Steps per pass over A where its rows or its steps are contiguous: the pointers move once a
+/// pass, each element at an offset from them.
 #[cfg(target_arch = "x86_64")]
-const A_ROWS_UNROLL: usize = 4;
+const A_UNROLL: usize = 4;
 
 /// Calls `step(B's row, the R elements of A)` for each of a tile's `k` steps in order: A's R
 /// rows from `a` (strides `rsa`, `csa`, laid out as `LAYOUT` says), B's rows from `b`, `rsb`
@@ -355,22 +355,37 @@ fn for_each_step<const R: usize, const LAYOUT: u8>(
         A_ROWS => {
             let mut rows: [*const f32; R] =
                 std::array::from_fn(|i| a.wrapping_add(i.wrapping_mul(rsa)));
-            for _ in 0..k / A_ROWS_UNROLL {
-                for u in 0..A_ROWS_UNROLL {
+            for _ in 0..k / A_UNROLL {
+                for u in 0..A_UNROLL {
                     step(b, rows.map(|row| row.wrapping_add(u)));
                     b = b.wrapping_add(rsb);
                 }
-                rows = rows.map(|row| row.wrapping_add(A_ROWS_UNROLL));
+                rows = rows.map(|row| row.wrapping_add(A_UNROLL));
             }
-            for u in 0..k % A_ROWS_UNROLL {
+            for u in 0..k % A_UNROLL {
                 step(b, rows.map(|row| row.wrapping_add(u)));
                 b = b.wrapping_add(rsb);
             }
         }
+        A_COLUMNS => {
+            // Rows 1 apart where A is transposed: each element's address is an offset from one
+            // pointer, which moves once every few steps (one a step cost 3% of these products).
+            let mut a = a;
+            for _ in 0..k / A_UNROLL {
+                for u in 0..A_UNROLL {
+                    let step_at = a.wrapping_add(u * csa);
+                    step(b, std::array::from_fn(|i| step_at.wrapping_add(i)));
+                    b = b.wrapping_add(rsb);
+                }
+                a = a.wrapping_add(A_UNROLL * csa);
+            }
+            for _ in 0..k % A_UNROLL {
+                step(b, std::array::from_fn(|i| a.wrapping_add(i)));
+                a = a.wrapping_add(csa);
+                b = b.wrapping_add(rsb);
+            }
+        }
         _ => {
-            // Rows 1 apart where A is transposed: the constant lets each element's address be
-            // an offset from one pointer.
-            let rsa = if LAYOUT == A_COLUMNS { 1 } else { rsa };
             let mut a = a;
             for _ in 0..k {
                 step(
