@@ -290,12 +290,14 @@ multiversioned! {
 }
 
 multiversioned! {
-    /// Gradients through the ReLU: zero where its output was (padding rows are zero in `out`,
-    /// so they stay zero in `d`).
-    fn through_relu(d: &mut [f32], out: &[f32]) {
-        // A select, not a branch, so that the loop vectorises.
-        for (d, v) in d.iter_mut().zip(out) {
-            *d = if *v <= 0.0 { 0.0 } else { *d };
+    /// Gradients through the ReLU, from `d` into `masked`: zero where its output was (padding
+    /// rows are zero in `out`, so they are zero in `masked`).
+    fn through_relu(d: &[f32], out: &[f32], masked: &mut [f32]) {
+        // Into another buffer: in place, the select that keeps `d` compiles to a masked store,
+        // which AMD's cores run microcoded (the pass was 2.5-3.6% of a training step on a
+        // Zen 3).
+        for ((m, d), v) in masked.iter_mut().zip(d).zip(out) {
+            *m = if *v <= 0.0 { 0.0 } else { *d };
         }
     }
 }
@@ -469,7 +471,9 @@ fn backward_part(
             let (c, k, o) = (layer.input, layer.kernel, layer.output);
             let input = &tape.activations[l][from * c..(from + rows) * c];
             let out = &tape.activations[l + 1][from * o..(from + rows) * o];
-            through_relu(&mut d_a, out);
+            d_input.resize(d_a.len(), 0.0);
+            through_relu(&d_a, out, &mut d_input);
+            std::mem::swap(&mut d_a, &mut d_input);
             let (d_matrix, d_bias) = &mut grads[l];
             if let Some(sums) = &mut winograd_sums[l] {
                 sums.add(input, &d_a, count, w);
