@@ -102,6 +102,16 @@ crate::host_gemm::multiversioned! {
         let mut maxima = [f32::NEG_INFINITY; COLUMN_BLOCK];
         for (i, &hi) in h.iter().enumerate() {
             let row = &costs[i * columns + start..i * columns + start + width];
+            if let Ok(row) = <&[f32; COLUMN_BLOCK]>::try_from(row) {
+                // A whole block's maxima stay in registers. Over a slice they are memory, and
+                // the select that keeps `*m` compiles to a masked store, which AMD's cores run
+                // microcoded.
+                for (m, &c) in maxima.iter_mut().zip(row) {
+                    let z = hi - c * inverse_epsilon;
+                    *m = if z > *m { z } else { *m };
+                }
+                continue;
+            }
             for (m, &c) in maxima[..width].iter_mut().zip(row) {
                 let z = hi - c * inverse_epsilon;
                 *m = if z > *m { z } else { *m };
