@@ -285,7 +285,8 @@ pub fn gemm_at_level(
         let b = Operand::Rows { b: b.as_ptr(), rsb };
         // SAFETY: the asserts above keep every index the strides reach inside the slices, and
         // `c` cannot alias `a` or `b`.
-        unsafe { own_kernel(level, m, k, n, a, (rsa, csa), b, beta, c) };
+        let start = if beta == 0.0 { Start::Zero } else { Start::C };
+        unsafe { own_kernel(level, m, k, n, a, (rsa, csa), b, start, c) };
         return;
     }
     let shape = || product_shape((m, k, n), (rsa, csa), false, beta != 0.0);
@@ -452,6 +453,17 @@ impl Operand {
     }
 }
 
+/// What the own kernels add A * B to: nothing (beta 0), C as it is (beta 1), or one row of n
+/// values on every row of C (the LSTM's bias under its input projection: the same sums as
+/// the row copied into C first, without the pass that copies it).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum Start {
+    Zero,
+    C,
+    Row(*const f32),
+}
+
 /// A's rows per block of a product whose B has several column tiles: A's k-block of them in
 /// half of L2 (512 KiB a core on the EPYC, 1 MiB on the Xeons).
 const A_BLOCK_BYTES: usize = 256 << 10;
@@ -470,11 +482,11 @@ unsafe fn own_kernel(
     a: &[f32],
     (rsa, csa): (usize, usize),
     b: Operand,
-    beta: f32,
+    start: Start,
     c: &mut [f32],
 ) {
     assert!(level.is_supported(), "this CPU cannot run {level:?}");
-    let (a, c, add) = (a.as_ptr(), c.as_mut_ptr(), beta != 0.0);
+    let (a, c, add) = (a.as_ptr(), c.as_mut_ptr(), !matches!(start, Start::Zero));
     let (mr, nr) = match level {
         KernelLevel::Avx512 => (avx512::MR, avx512::NR),
         _ => (avx2::MR, avx2::NR),
@@ -493,8 +505,8 @@ unsafe fn own_kernel(
             let rows = block_rows.min(m - m0);
             let (a, c) = (a.wrapping_add(m0 * rsa), c.wrapping_add(m0 * n));
             match level {
-                KernelLevel::Avx512 => avx512::gemm(rows, k, n, a, rsa, csa, b, panel, c, add),
-                _ => avx2::gemm(rows, k, n, a, rsa, csa, b, panel, c, add),
+                KernelLevel::Avx512 => avx512::gemm(rows, k, n, a, rsa, csa, b, panel, c, start),
+                _ => avx2::gemm(rows, k, n, a, rsa, csa, b, panel, c, start),
             }
             m0 += rows;
         }
@@ -634,12 +646,58 @@ pub fn gemm_packed(
     beta: f32,
     c: &mut [f32],
 ) {
+    assert!(beta == 0.0 || beta == 1.0, "gemm takes beta 0 or 1");
+    let start = if beta == 0.0 { Onto::Zero } else { Onto::C };
+    gemm_packed_from(m, a, (rsa, csa), b, start, c);
+}
+
+/// C (m x n) = `row` on every row + A * B, for a B packed by [`PackedB`]: the bits of `row`
+/// copied into each row of C and then [`gemm_packed`] with beta 1, without that copy where the
+/// own kernels run.
+pub fn gemm_packed_onto_row(
+    m: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &PackedB,
+    row: &[f32],
+    c: &mut [f32],
+) {
+    assert_eq!(row.len(), b.n, "the row added to C is n wide");
+    gemm_packed_from(m, a, (rsa, csa), b, Onto::Row(row), c);
+}
+
+/// Where C starts for [`gemm_packed_from`], before the kernels' [`Start`].
+enum Onto<'a> {
+    Zero,
+    C,
+    Row(&'a [f32]),
+}
+
+/// [`gemm_packed`] and [`gemm_packed_onto_row`]: the own kernels where the panels are theirs,
+/// matrixmultiply (the row copied into C first) otherwise.
+fn gemm_packed_from(
+    m: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &PackedB,
+    start: Onto,
+    c: &mut [f32],
+) {
     let (k, n) = (b.k, b.n);
     if b.nr == 0 || m == 0 || k == 0 {
+        let beta = match start {
+            Onto::Zero => 0.0,
+            Onto::C => 1.0,
+            Onto::Row(row) => {
+                for c_row in c[..m * n].chunks_exact_mut(n) {
+                    c_row.copy_from_slice(row);
+                }
+                1.0
+            }
+        };
         let values = b.values.as_slice();
         return gemm_at_level(b.level, m, k, n, a, (rsa, csa), values, (n, 1), beta, c);
     }
-    assert!(beta == 0.0 || beta == 1.0, "gemm takes beta 0 or 1");
     assert!(
         (m - 1) * rsa + (k - 1) * csa < a.len(),
         "gemm operand too small"
@@ -658,7 +716,11 @@ pub fn gemm_packed(
             a,
             (rsa, csa),
             Operand::Panels(b.values.as_slice().as_ptr()),
-            beta,
+            match start {
+                Onto::Zero => Start::Zero,
+                Onto::C => Start::C,
+                Onto::Row(row) => Start::Row(row.as_ptr()),
+            },
             c,
         )
     };
@@ -753,7 +815,7 @@ pub(crate) use multiversioned;
 mod tests {
     use super::{
         gemm, gemm_at_level, gemm_in_parts, gemm_packed, gemm_packed_in_parts,
-        supported_kernel_levels, KernelLevel, PackedB,
+        gemm_packed_onto_row, supported_kernel_levels, KernelLevel, PackedB,
     };
     use crate::rng::SplitMix64;
 
@@ -969,6 +1031,39 @@ mod tests {
                             "{level:?} m {m} k {k} n {n} strides {sa:?} {sb:?} beta {beta}"
                         );
                     }
+                }
+            }
+        }
+    }
+
+    /// A row added to every row of C in the kernels' stores gives the bits of the row copied
+    /// into C first and a product with beta 1, at every level, for n across and inside the
+    /// kernels' widths and k across several of their blocks.
+    #[test]
+    fn a_product_onto_a_row_gives_the_bits_of_the_row_copied_first() {
+        let mut rng = SplitMix64::new(19);
+        for (m, k, n) in [
+            (1, 1, 8),
+            (7, 3, 17),
+            (16, 64, 512),
+            (13, 300, 64),
+            (40, 600, 200),
+        ] {
+            for (sa, sb) in layouts(m, k, n) {
+                let a = random(&mut rng, (m - 1) * sa.0 + (k - 1) * sa.1 + 1);
+                let b = random(&mut rng, (k - 1) * sb.0 + (n - 1) * sb.1 + 1);
+                let row = random(&mut rng, n);
+                for &level in &supported_kernel_levels() {
+                    let packed = PackedB::at_level(level, k, n, &b, sb);
+                    let mut copied: Vec<f32> = row.repeat(m);
+                    gemm_packed(m, &a, sa, &packed, 1.0, &mut copied);
+                    let mut onto = random(&mut rng, m * n);
+                    gemm_packed_onto_row(m, &a, sa, &packed, &row, &mut onto);
+                    let same = copied
+                        .iter()
+                        .zip(&onto)
+                        .all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(same, "{level:?} m {m} k {k} n {n} strides {sa:?} {sb:?}");
                 }
             }
         }

@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use crate::host_gemm::{gemm, gemm_packed, multiversioned, PackedB};
+use crate::host_gemm::{gemm, gemm_packed, gemm_packed_onto_row, multiversioned, PackedB};
 use crate::host_parts::{self, Recycler};
 
 /// tanh as a rational function (the minimax approximation Eigen uses for `float`), accurate to a
@@ -254,18 +254,15 @@ impl LayerWeights {
     }
 
     /// Writes the gates' input part for the rows of `gates` (rows of 4H) from as many rows of
-    /// `x`: each row the bias (copied over whatever the buffer held), then X * W_ih^T.
+    /// `x`: each row the bias plus X * W_ih^T (over whatever the buffer held).
     fn project(&self, x: &[f32], gates: &mut [f32]) {
         let rows = gates.len() / self.bias.len();
-        for row in gates.chunks_exact_mut(self.bias.len()) {
-            row.copy_from_slice(&self.bias);
-        }
-        gemm_packed(
+        gemm_packed_onto_row(
             rows,
             &x[..rows * self.input],
             (self.input, 1),
             &self.w_ih_t,
-            1.0,
+            &self.bias,
             gates,
         );
     }

@@ -4,7 +4,7 @@
 //! the same bits.
 use std::arch::x86_64::*;
 
-use super::{a_layout, for_each_step, Operand, A_COLUMNS, A_ROWS, A_STRIDED, KC};
+use super::{a_layout, for_each_step, Operand, Start, A_COLUMNS, A_ROWS, A_STRIDED, KC};
 
 /// Rows of C per kernel call: 6 rows of 2 vectors are 12 accumulators, which leaves 2 of the 16
 /// ymm registers for a row of B and one for the broadcast element of A.
@@ -29,13 +29,14 @@ pub unsafe fn gemm(
     b: Operand,
     panel: Option<*mut f32>,
     c: *mut f32,
-    accumulate: bool,
+    start: Start,
 ) {
     let lane_index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let mut k0 = 0;
     while k0 < k {
         let kc = KC.min(k - k0);
-        let add = accumulate || k0 > 0;
+        // A later block of k adds to what the first wrote.
+        let start = if k0 > 0 { Start::C } else { start };
         let mut n0 = 0;
         while n0 < n {
             let cols = NR.min(n - n0);
@@ -55,7 +56,10 @@ pub unsafe fn gemm(
                     rsb: block_rsb,
                     c: c.wrapping_add(m0 * n + n0),
                     ldc: n,
-                    add,
+                    start: match start {
+                        Start::Row(row) => Start::Row(row.wrapping_add(n0)),
+                        start => start,
+                    },
                     mask,
                 };
                 dispatch(&tile, rows, vectors, rest != 0);
@@ -76,7 +80,8 @@ struct Tile {
     rsb: usize,
     c: *mut f32,
     ldc: usize,
-    add: bool,
+    /// What the tile's sums are added to (a row already at the tile's first column).
+    start: Start,
     /// Which lanes of the last vector of columns are inside C, where it is cut short.
     mask: __m256i,
 }
@@ -147,10 +152,10 @@ unsafe fn kernel<const R: usize, const V: usize, const CUT: bool, const LAYOUT: 
     for (i, acc_row) in acc.iter().enumerate() {
         let out = t.c.wrapping_add(i * t.ldc);
         for (v, value) in acc_row.iter().enumerate() {
-            let value = if t.add {
-                _mm256_add_ps(*value, load::<V, CUT>(t, out, v))
-            } else {
-                *value
+            let value = match t.start {
+                Start::Zero => *value,
+                Start::C => _mm256_add_ps(*value, load::<V, CUT>(t, out, v)),
+                Start::Row(row) => _mm256_add_ps(*value, load::<V, CUT>(t, row, v)),
             };
             if CUT && v + 1 == V {
                 _mm256_maskstore_ps(out.wrapping_add(8 * v), t.mask, value);

@@ -1,7 +1,7 @@
 //! The AVX-512 kernel: 6 x 64 blocks of C in 24 zmm accumulators.
 use std::arch::x86_64::*;
 
-use super::{a_layout, for_each_step, Operand, A_COLUMNS, A_ROWS, A_STRIDED, KC};
+use super::{a_layout, for_each_step, Operand, Start, A_COLUMNS, A_ROWS, A_STRIDED, KC};
 
 /// Rows of C per kernel call; with 4 vectors of 16 columns that is 24 accumulators, which
 /// leaves registers for the 4 rows of B (A is broadcast straight from memory).
@@ -25,12 +25,13 @@ pub unsafe fn gemm(
     b: Operand,
     panel: Option<*mut f32>,
     c: *mut f32,
-    accumulate: bool,
+    start: Start,
 ) {
     let mut k0 = 0;
     while k0 < k {
         let kc = KC.min(k - k0);
-        let add = accumulate || k0 > 0;
+        // A later block of k adds to what the first wrote.
+        let start = if k0 > 0 { Start::C } else { start };
         let mut n0 = 0;
         while n0 < n {
             let cols = NR.min(n - n0);
@@ -54,7 +55,10 @@ pub unsafe fn gemm(
                     rsb,
                     c: c.wrapping_add(m0 * n + n0),
                     ldc: n,
-                    add,
+                    start: match start {
+                        Start::Row(row) => Start::Row(row.wrapping_add(n0)),
+                        start => start,
+                    },
                     mask,
                 };
                 dispatch(&tile, rows, vectors);
@@ -75,7 +79,8 @@ struct Tile {
     rsb: usize,
     c: *mut f32,
     ldc: usize,
-    add: bool,
+    /// What the tile's sums are added to (a row already at the tile's first column).
+    start: Start,
     /// Which lanes of the last vector of columns are inside C.
     mask: __mmask16,
 }
@@ -139,10 +144,13 @@ unsafe fn kernel<const R: usize, const V: usize, const LAYOUT: u8>(t: &Tile) {
         for (v, value) in acc_row.iter().enumerate() {
             let mask = if v + 1 == V { t.mask } else { 0xFFFF };
             let at = out.wrapping_add(16 * v);
-            let value = if t.add {
-                _mm512_add_ps(*value, _mm512_maskz_loadu_ps(mask, at))
-            } else {
-                *value
+            let value = match t.start {
+                Start::Zero => *value,
+                Start::C => _mm512_add_ps(*value, _mm512_maskz_loadu_ps(mask, at)),
+                Start::Row(row) => _mm512_add_ps(
+                    *value,
+                    _mm512_maskz_loadu_ps(mask, row.wrapping_add(16 * v)),
+                ),
             };
             _mm512_mask_storeu_ps(at, mask, value);
         }
