@@ -67,7 +67,7 @@ struct Line([f32; 16]);
 /// bytes) crossed a line at every AVX-512 load and every other AVX2 one, which cost the kernels
 /// a fifth to two fifths of their rate on panels that stay in cache.
 #[derive(Clone, Debug, Default)]
-struct AlignedFloats {
+pub(crate) struct AlignedFloats {
     lines: Vec<Line>,
     len: usize,
 }
@@ -81,7 +81,7 @@ impl AlignedFloats {
     }
 
     /// At least `len` floats, their values whatever was there before (zero where new).
-    fn grow_to(&mut self, len: usize) {
+    pub(crate) fn grow_to(&mut self, len: usize) {
         if self.lines.len() * 16 < len {
             self.lines.resize(len.div_ceil(16), Line([0.0; 16]));
         }
@@ -94,7 +94,7 @@ impl AlignedFloats {
         unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast::<f32>(), self.len) }
     }
 
-    fn as_mut_slice(&mut self) -> &mut [f32] {
+    pub(crate) fn as_mut_slice(&mut self) -> &mut [f32] {
         // SAFETY: as in `as_slice`, borrowed mutably once.
         unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast::<f32>(), self.len) }
     }
@@ -425,6 +425,21 @@ impl Operand {
         }
     }
 
+    /// Whether every block of B in place (of `KC` rows of k, `nr` columns) starts its rows on
+    /// cache lines and spans at most L1's 32 KiB, so that its lines cannot evict each other:
+    /// then it is read as fast as the panel it would be copied to (g_loc's Winograd weight
+    /// gradient, 120 x 64 in a 64-byte aligned buffer: 95-97 GFLOP/s in place against 84-88
+    /// with the copy, one thread on the EPYC).
+    fn lies_like_a_panel(self, k: usize, nr: usize) -> bool {
+        match self {
+            Operand::Rows { b, rsb } => {
+                let span = ((KC.min(k).max(1) - 1) * rsb + nr) * 4;
+                (b as usize) % 64 == 0 && rsb % 16 == 0 && span <= 32 << 10
+            }
+            Operand::Panels(_) => true,
+        }
+    }
+
     /// [`Operand::block`], first copied to `panel` (rows `nr` apart) where there is one.
     ///
     /// # Safety
@@ -514,10 +529,11 @@ unsafe fn own_kernel(
     let b_packed = matches!(b, Operand::Panels(_));
     let shape = || product_shape((m, k, n), (rsa, csa), b_packed, add);
     // B in place is copied a block at a time to an aligned panel wherever four row tiles or
-    // more read the block (its rows start wherever the caller's buffer and strides put them);
-    // for fewer, the copy costs more than the aligned loads save.
+    // more read the block (its rows start wherever the caller's buffer and strides put them),
+    // unless it already lies as well as a panel; for fewer tiles, the copy costs more than the
+    // aligned loads save.
     crate::product_rates::timed(shape, || {
-        if !b_packed && m >= 4 * mr {
+        if !b_packed && !b.lies_like_a_panel(k, nr) && m >= 4 * mr {
             crate::host_parts::with_reused(&B_PANEL, |panel| {
                 panel.grow_to(KC * nr);
                 run(Some(panel.as_mut_slice().as_mut_ptr()))
@@ -940,6 +956,30 @@ mod tests {
                         ),
                     }
                 }
+            }
+        }
+    }
+
+    /// A B that lies like a panel (its rows on cache lines, its block within L1), read in place,
+    /// gives the bits of the same B a float off its line, which is copied to a panel first.
+    #[test]
+    fn a_b_read_in_place_gives_the_bits_of_its_copy_to_a_panel() {
+        let mut rng = SplitMix64::new(23);
+        for (m, k, n) in [(40, 120, 64), (64, 200, 32), (30, 300, 16)] {
+            let a = random(&mut rng, m * k);
+            let b = random(&mut rng, k * n);
+            let mut buffer = vec![0.0f32; b.len() + 32];
+            let aligned = buffer.as_ptr().align_offset(64);
+            for level in supported_kernel_levels() {
+                let mut bits = Vec::new();
+                for at in [aligned, aligned + 1] {
+                    buffer[at..at + b.len()].copy_from_slice(&b);
+                    let mut c = vec![0.0f32; m * n];
+                    let b = &buffer[at..at + b.len()];
+                    gemm_at_level(level, m, k, n, &a, (1, m), b, (n, 1), 0.0, &mut c);
+                    bits.push(c.iter().map(|v| v.to_bits()).collect::<Vec<u32>>());
+                }
+                assert!(bits[0] == bits[1], "{level:?} m {m} k {k} n {n}");
             }
         }
     }

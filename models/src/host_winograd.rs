@@ -58,7 +58,7 @@ pub struct Winograd43 {
 
 thread_local! {
     /// Each thread's transformed inputs and products of a chunk, kept from call to call.
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static SCRATCH: RefCell<crate::host_gemm::AlignedFloats> = RefCell::default();
 }
 
 impl Winograd43 {
@@ -126,7 +126,8 @@ fn in_chunks(
     mut work: impl FnMut(Tiles, usize, usize, &[f32], &mut [f32]),
 ) {
     with_reused(&SCRATCH, |scratch| {
-        scratch.resize(IN_ROWS * CHUNK.min(tiles.count()) * (c + o), 0.0);
+        scratch.grow_to(IN_ROWS * CHUNK.min(tiles.count()) * (c + o));
+        let scratch = scratch.as_mut_slice();
         for first in (0..tiles.count()).step_by(CHUNK) {
             let n = CHUNK.min(tiles.count() - first);
             let (v, rest) = scratch.split_at_mut(IN_ROWS * n * c);
