@@ -434,7 +434,7 @@ impl Operand {
         match self {
             Operand::Rows { b, rsb } => {
                 let span = ((KC.min(k).max(1) - 1) * rsb + nr) * 4;
-                (b as usize) % 64 == 0 && rsb % 16 == 0 && span <= 32 << 10
+                (b as usize).is_multiple_of(64) && rsb.is_multiple_of(16) && span <= 32 << 10
             }
             Operand::Panels(_) => true,
         }
