@@ -10,7 +10,8 @@
 //! AVX2 and FMA but no AVX-512 (`avx2.rs`: AMD EPYC up to Zen 3). Wherever four row tiles or
 //! more read a block of B in place, the block is first copied to a panel on a 64-byte
 //! boundary ([`AlignedFloats`]): its rows then neither cross cache lines at every vector load
-//! nor, where they lie 512 B or more apart, fall in a few of L1's sets and evict each other.
+//! nor, where they lie 512 B or more apart, fall in a few of L1's sets and evict each other (a
+//! block whose rows already start on lines within 32 KiB is read where it lies).
 //! A B that many products read (the LSTM's weights: the recurrence reads W_hh^T at every step)
 //! is copied once into the kernel's panels ([`PackedB`], from any strides, aligned alike), so
 //! that none of its products copies or streams B's far-apart rows. Where B has several column
