@@ -18,7 +18,7 @@
 //!
 //! Weights come as PyTorch stores them, [out, in, k].
 
-use crate::host_gemm::{gemm, multiversioned};
+use crate::host_gemm::{gemm, multiversioned, KernelLevel};
 use crate::host_parts::{self, Recycler};
 use crate::host_winograd::{self, Winograd43, WinogradGradient};
 
@@ -113,8 +113,17 @@ struct PartTape {
     buffers: &'static Recycler,
     n: usize,
     w: usize,
-    /// The padded input of every layer and the last layer's padded output (after ReLU).
+    /// The padded input of every layer.
     activations: Vec<Vec<f32>>,
+    /// Where the last layer's padded output was above zero (or NaN), a bit an element,
+    /// [`mask_bytes`] a row: all its backward needs of that output, a 32nd of its bytes (the
+    /// output itself was 12 MB a step for 32 sequences, read back from memory).
+    top_mask: Vec<u8>,
+}
+
+/// Bytes of [`PartTape::top_mask`] per row of `channels`.
+fn mask_bytes(channels: usize) -> usize {
+    channels.div_ceil(8)
 }
 
 impl Drop for PartTape {
@@ -302,6 +311,76 @@ multiversioned! {
     }
 }
 
+/// Each row of `out` (`channels` wide) as the bits of where it is above zero or NaN (what
+/// [`through_relu`] keeps), [`mask_bytes`] a row, bit t of byte b for channel 8 b + t.
+fn relu_mask(out: &[f32], channels: usize, mask: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if channels % 8 == 0 && crate::host_gemm::kernel_level() != KernelLevel::Portable {
+        // SAFETY: every own kernel level runs on a CPU with AVX2.
+        return unsafe { avx2_masks::relu_mask(out, mask) };
+    }
+    let bytes = mask_bytes(channels);
+    for (row, bits) in out.chunks_exact(channels).zip(mask.chunks_exact_mut(bytes)) {
+        for (values, byte) in row.chunks(8).zip(bits.iter_mut()) {
+            *byte = values
+                .iter()
+                .enumerate()
+                .fold(0u8, |m, (t, v)| m | u8::from(!(*v <= 0.0)) << t);
+        }
+    }
+}
+
+/// [`through_relu`] with the output's [`relu_mask`] in place of the output.
+fn through_relu_mask(d: &[f32], mask: &[u8], channels: usize, masked: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if channels % 8 == 0 && crate::host_gemm::kernel_level() != KernelLevel::Portable {
+        // SAFETY: as in `relu_mask`.
+        return unsafe { avx2_masks::through_relu_mask(d, mask, masked) };
+    }
+    let bytes = mask_bytes(channels);
+    let rows = d
+        .chunks_exact(channels)
+        .zip(masked.chunks_exact_mut(channels));
+    for ((d, masked), bits) in rows.zip(mask.chunks_exact(bytes)) {
+        for ((d, masked), &byte) in d.chunks(8).zip(masked.chunks_mut(8)).zip(bits) {
+            for (t, (m, d)) in masked.iter_mut().zip(d).enumerate() {
+                *m = if byte >> t & 1 == 0 { 0.0 } else { *d };
+            }
+        }
+    }
+}
+
+/// The masks' loops by hand where rows are whole bytes: LLVM compiles neither the bits' packing
+/// nor their unpacking to vector code.
+#[cfg(target_arch = "x86_64")]
+mod avx2_masks {
+    use std::arch::x86_64::*;
+
+    /// A byte per eight values: one compare and one movemask.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn relu_mask(out: &[f32], mask: &mut [u8]) {
+        for (values, byte) in out.chunks_exact(8).zip(mask) {
+            let at_or_below = _mm256_cmp_ps::<_CMP_LE_OQ>(
+                crate::host_gemm::load_unaligned::<__m256>(values.as_ptr()),
+                _mm256_setzero_ps(),
+            );
+            *byte = !(_mm256_movemask_ps(at_or_below) as u8);
+        }
+    }
+
+    /// Eight values a byte: its bits spread over the lanes, each lane kept where its bit is set.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn through_relu_mask(d: &[f32], mask: &[u8], masked: &mut [f32]) {
+        let lanes = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+        for ((d, masked), &byte) in d.chunks_exact(8).zip(masked.chunks_exact_mut(8)).zip(mask) {
+            let bits = _mm256_and_si256(_mm256_set1_epi32(i32::from(byte)), lanes);
+            let keep = _mm256_castsi256_ps(_mm256_cmpeq_epi32(bits, lanes));
+            let kept = _mm256_and_ps(crate::host_gemm::load_unaligned::<__m256>(d.as_ptr()), keep);
+            _mm256_storeu_ps(masked.as_mut_ptr(), kept);
+        }
+    }
+}
+
 /// One part's windows; with `tape`, the activations are kept in buffers from it.
 fn forward_part(
     layers: &[ConvWeights],
@@ -321,14 +400,25 @@ fn forward_part(
     // With `keep`, every layer's activations for all windows (the tape), in buffers of earlier
     // tapes that every block writes over (zeroing them first sent the tape, 6.6 MB a layer for
     // 16 sequences, through memory once more); without `keep`, one block's, reused.
+    // The last layer's output is one block's in either case: the tape keeps its mask.
+    let top_layer = layers.len();
     let mut activations: Vec<Vec<f32>> = widths
         .iter()
-        .map(|&ch| match tape {
-            Some(buffers) => buffers.take(layout.rows(n) * ch),
-            None => vec![0.0f32; layout.rows(BLOCK.min(n)) * ch],
+        .enumerate()
+        .map(|(l, &ch)| match tape {
+            Some(buffers) if l < top_layer => buffers.take(layout.rows(n) * ch),
+            _ => vec![0.0f32; layout.rows(BLOCK.min(n)) * ch],
         })
         .collect();
     let last = *widths.last().expect("at least the input");
+    let mut top_mask = vec![
+        0u8;
+        if keep {
+            layout.rows(n) * mask_bytes(last)
+        } else {
+            0
+        }
+    ];
     let mut mean = vec![0.0f32; n * last];
     let inv = 1.0 / w as f32;
     for start in (0..n).step_by(BLOCK) {
@@ -337,6 +427,7 @@ fn forward_part(
         // A block's rows start with the zero rows it shares with the block before.
         let from = at * layout.stride();
         let block = |ch: usize| from * ch..(from + layout.rows(count)) * ch;
+        let top_block = 0..layout.rows(count) * last;
         // The input's valid rows and its padding rows' zeros.
         let input = &mut activations[0][block(c)];
         clear_padding(input, layout, c);
@@ -347,7 +438,11 @@ fn forward_part(
         }
         for (l, layer) in layers.iter().enumerate() {
             let (done, rest) = activations.split_at_mut(l + 1);
-            let out = &mut rest[0][block(layer.output)];
+            let out = if l + 1 == top_layer {
+                &mut rest[0][top_block.clone()]
+            } else {
+                &mut rest[0][block(layer.output)]
+            };
             convolve(
                 &done[l][block(layer.input)],
                 layout.rows(count),
@@ -360,7 +455,12 @@ fn forward_part(
             );
             bias_relu(out, &layer.bias, w, layout.pad);
         }
-        let top = &activations[layers.len()][block(last)];
+        let top = &activations[top_layer][top_block];
+        if keep {
+            let bytes = mask_bytes(last);
+            let mask = &mut top_mask[from * bytes..(from + layout.rows(count)) * bytes];
+            relu_mask(top, last, mask);
+        }
         for q in 0..count {
             let m = &mut mean[(start + q) * last..(start + q + 1) * last];
             let first = layout.first_row(q);
@@ -370,7 +470,9 @@ fn forward_part(
             m.iter_mut().for_each(|v| *v *= inv);
         }
     }
-    if !keep {
+    if keep {
+        activations.truncate(top_layer);
+    } else {
         activations.clear();
     }
     let buffers = tape.unwrap_or(&host_parts::TAPE_BUFFERS);
@@ -379,6 +481,7 @@ fn forward_part(
         n,
         w,
         activations,
+        top_mask,
     };
     (mean, tape)
 }
@@ -395,7 +498,7 @@ pub fn backward(
     for part in &tape.parts {
         assert_eq!(
             part.activations.len(),
-            layers.len() + 1,
+            layers.len(),
             "the g_loc tape was recorded without keeping it"
         );
         offsets.push(at);
@@ -470,9 +573,15 @@ fn backward_part(
         for (l, layer) in layers.iter().enumerate().rev() {
             let (c, k, o) = (layer.input, layer.kernel, layer.output);
             let input = &tape.activations[l][from * c..(from + rows) * c];
-            let out = &tape.activations[l + 1][from * o..(from + rows) * o];
             d_input.resize(d_a.len(), 0.0);
-            through_relu(&d_a, out, &mut d_input);
+            if l + 1 == layers.len() {
+                let bytes = mask_bytes(o);
+                let mask = &tape.top_mask[from * bytes..(from + rows) * bytes];
+                through_relu_mask(&d_a, mask, o, &mut d_input);
+            } else {
+                let out = &tape.activations[l + 1][from * o..(from + rows) * o];
+                through_relu(&d_a, out, &mut d_input);
+            }
             std::mem::swap(&mut d_a, &mut d_input);
             let (d_matrix, d_bias) = &mut grads[l];
             if let Some(sums) = &mut winograd_sums[l] {
@@ -522,6 +631,46 @@ mod tests {
         (0..n).map(|_| (rng.uniform() * 2.0 - 1.0) as f32).collect()
     }
 
+    /// The top layer's mask keeps what the ReLU's output keeps (above zero, or NaN; not -0.0),
+    /// bit t of byte b for channel 8 b + t, and the gradient through it is the gradient through
+    /// the output itself, bit for bit, whether a row is whole bytes (the AVX2 loops where the
+    /// CPU has them) or not.
+    #[test]
+    fn the_relu_mask_passes_what_the_relu_output_passes() {
+        let mut rng = SplitMix64::new(29);
+        for channels in [64, 36, 8, 5] {
+            let rows = 23;
+            let mut out = random(rows * channels, &mut rng);
+            for (i, special) in [f32::NAN, -0.0, 0.0, -f32::NAN, f32::INFINITY]
+                .iter()
+                .enumerate()
+            {
+                out[7 * i + 3] = *special;
+            }
+            let mut mask = vec![0u8; rows * mask_bytes(channels)];
+            relu_mask(&out, channels, &mut mask);
+            for (i, v) in out.iter().enumerate() {
+                let (r, j) = (i / channels, i % channels);
+                let bit = mask[r * mask_bytes(channels) + j / 8] >> (j % 8) & 1;
+                assert_eq!(
+                    bit == 1,
+                    !(*v <= 0.0),
+                    "channels {channels}, element {i} ({v})"
+                );
+            }
+            let d = random(rows * channels, &mut rng);
+            let (mut through_out, mut through_mask) = (vec![1.0; d.len()], vec![2.0; d.len()]);
+            through_relu(&d, &out, &mut through_out);
+            through_relu_mask(&d, &mask, channels, &mut through_mask);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+            assert_eq!(
+                bits(&through_out),
+                bits(&through_mask),
+                "channels {channels}"
+            );
+        }
+    }
+
     /// g_loc's two layers (c to `out` channels, then `out` to `out`) with random weights.
     fn two_layers((c, out, k): (usize, usize, usize), rng: &mut SplitMix64) -> Vec<ConvWeights> {
         [(c, out), (out, out)]
@@ -543,7 +692,9 @@ mod tests {
         let fresh: &'static Recycler = Box::leak(Box::new(Recycler::new(0)));
         let used: &'static Recycler = Box::leak(Box::new(Recycler::new(usize::MAX)));
         let per_part = (k / 2 + (n / PARTS) * (w + k / 2)) * (c + 2 * out);
-        for _ in 0..PARTS * (layers.len() + 1) {
+        // Each part's tape takes a buffer for every layer's input (the top layer's output
+        // leaves only its mask).
+        for _ in 0..PARTS * layers.len() {
             used.give(vec![f32::NAN; per_part]);
         }
         let held = used.held_bytes();

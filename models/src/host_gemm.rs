@@ -52,7 +52,7 @@ const KC: usize = 256;
 /// `at` must be valid for reading a `T`.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn load_unaligned<T: Copy>(at: *const f32) -> T {
+pub(crate) unsafe fn load_unaligned<T: Copy>(at: *const f32) -> T {
     #[repr(C, packed)]
     struct Unaligned<T>(T);
     (*at.cast::<Unaligned<T>>()).0
