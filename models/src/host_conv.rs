@@ -315,7 +315,7 @@ multiversioned! {
 /// [`through_relu`] keeps), [`mask_bytes`] a row, bit t of byte b for channel 8 b + t.
 fn relu_mask(out: &[f32], channels: usize, mask: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
-    if channels % 8 == 0 && crate::host_gemm::kernel_level() != KernelLevel::Portable {
+    if channels.is_multiple_of(8) && crate::host_gemm::kernel_level() != KernelLevel::Portable {
         // SAFETY: every own kernel level runs on a CPU with AVX2.
         return unsafe { avx2_masks::relu_mask(out, mask) };
     }
@@ -325,7 +325,7 @@ fn relu_mask(out: &[f32], channels: usize, mask: &mut [u8]) {
             *byte = values
                 .iter()
                 .enumerate()
-                .fold(0u8, |m, (t, v)| m | u8::from(!(*v <= 0.0)) << t);
+                .fold(0u8, |m, (t, v)| m | u8::from(*v > 0.0 || v.is_nan()) << t);
         }
     }
 }
@@ -333,7 +333,7 @@ fn relu_mask(out: &[f32], channels: usize, mask: &mut [u8]) {
 /// [`through_relu`] with the output's [`relu_mask`] in place of the output.
 fn through_relu_mask(d: &[f32], mask: &[u8], channels: usize, masked: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if channels % 8 == 0 && crate::host_gemm::kernel_level() != KernelLevel::Portable {
+    if channels.is_multiple_of(8) && crate::host_gemm::kernel_level() != KernelLevel::Portable {
         // SAFETY: as in `relu_mask`.
         return unsafe { avx2_masks::through_relu_mask(d, mask, masked) };
     }
