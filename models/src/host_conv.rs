@@ -652,11 +652,8 @@ mod tests {
             for (i, v) in out.iter().enumerate() {
                 let (r, j) = (i / channels, i % channels);
                 let bit = mask[r * mask_bytes(channels) + j / 8] >> (j % 8) & 1;
-                assert_eq!(
-                    bit == 1,
-                    !(*v <= 0.0),
-                    "channels {channels}, element {i} ({v})"
-                );
+                let kept = *v > 0.0 || v.is_nan();
+                assert_eq!(bit == 1, kept, "channels {channels}, element {i} ({v})");
             }
             let d = random(rows * channels, &mut rng);
             let (mut through_out, mut through_mask) = (vec![1.0; d.len()], vec![2.0; d.len()]);
