@@ -126,6 +126,28 @@ fn mask_bytes(channels: usize) -> usize {
     channels.div_ceil(8)
 }
 
+impl PartTape {
+    /// Layer `l`'s gradient `d` (`o` channels, the block's padded rows `from..from + rows`)
+    /// through its ReLU into `masked`: by the top layer's mask, or by a lower layer's output.
+    fn through_relu(
+        &self,
+        l: usize,
+        o: usize,
+        (from, rows): (usize, usize),
+        d: &[f32],
+        masked: &mut [f32],
+    ) {
+        if l + 1 == self.activations.len() {
+            let bytes = mask_bytes(o);
+            let mask = &self.top_mask[from * bytes..(from + rows) * bytes];
+            through_relu_mask(d, mask, o, masked);
+        } else {
+            let out = &self.activations[l + 1][from * o..(from + rows) * o];
+            through_relu(d, out, masked);
+        }
+    }
+}
+
 impl Drop for PartTape {
     /// The buffers go back for the next step's tapes.
     fn drop(&mut self) {
@@ -411,14 +433,12 @@ fn forward_part(
         })
         .collect();
     let last = *widths.last().expect("at least the input");
-    let mut top_mask = vec![
-        0u8;
-        if keep {
-            layout.rows(n) * mask_bytes(last)
-        } else {
-            0
-        }
-    ];
+    let mask_len = if keep {
+        layout.rows(n) * mask_bytes(last)
+    } else {
+        0
+    };
+    let mut top_mask = vec![0u8; mask_len];
     let mut mean = vec![0.0f32; n * last];
     let inv = 1.0 / w as f32;
     for start in (0..n).step_by(BLOCK) {
@@ -461,14 +481,8 @@ fn forward_part(
             let mask = &mut top_mask[from * bytes..(from + layout.rows(count)) * bytes];
             relu_mask(top, last, mask);
         }
-        for q in 0..count {
-            let m = &mut mean[(start + q) * last..(start + q + 1) * last];
-            let first = layout.first_row(q);
-            for row in top[first * last..(first + w) * last].chunks_exact(last) {
-                m.iter_mut().zip(row).for_each(|(m, v)| *m += v);
-            }
-            m.iter_mut().for_each(|v| *v *= inv);
-        }
+        let means = &mut mean[start * last..(start + count) * last];
+        window_means(top, last, layout, inv, means);
     }
     if keep {
         activations.truncate(top_layer);
@@ -484,6 +498,18 @@ fn forward_part(
         top_mask,
     };
     (mean, tape)
+}
+
+/// Each window's mean over its rows of the padded `top`, `width` channels (as many windows as
+/// `means` has rows), `inv` the reciprocal of the rows a window has.
+fn window_means(top: &[f32], width: usize, layout: Layout, inv: f32, means: &mut [f32]) {
+    for (q, m) in means.chunks_exact_mut(width).enumerate() {
+        let first = layout.first_row(q);
+        for row in top[first * width..(first + layout.w) * width].chunks_exact(width) {
+            m.iter_mut().zip(row).for_each(|(m, v)| *m += v);
+        }
+        m.iter_mut().for_each(|v| *v *= inv);
+    }
 }
 
 /// Given dL/d(mean) [N, out], the gradients of every layer's weight (PyTorch layout) and bias.
@@ -574,14 +600,7 @@ fn backward_part(
             let (c, k, o) = (layer.input, layer.kernel, layer.output);
             let input = &tape.activations[l][from * c..(from + rows) * c];
             d_input.resize(d_a.len(), 0.0);
-            if l + 1 == layers.len() {
-                let bytes = mask_bytes(o);
-                let mask = &tape.top_mask[from * bytes..(from + rows) * bytes];
-                through_relu_mask(&d_a, mask, o, &mut d_input);
-            } else {
-                let out = &tape.activations[l + 1][from * o..(from + rows) * o];
-                through_relu(&d_a, out, &mut d_input);
-            }
+            tape.through_relu(l, o, (from, rows), &d_a, &mut d_input);
             std::mem::swap(&mut d_a, &mut d_input);
             let (d_matrix, d_bias) = &mut grads[l];
             if let Some(sums) = &mut winograd_sums[l] {
