@@ -73,10 +73,10 @@ pub fn with_reused<T: Default + 'static, R>(
 }
 
 /// Large f32 buffers kept for reuse. A training step's tapes (the convolutions' activations,
-/// the LSTM's gates and states: about 37 MB for a batch of 32, twice that for an adapted step of equal batches) come
-/// in the same sizes step after step; given back here when a tape is dropped, the next step
-/// writes over them instead of allocating them and zeroing them first. Holds at most its
-/// capacity; what would exceed it is freed.
+/// the LSTM's gates and states: about 37 MB for a batch of 32, twice that for an adapted step
+/// of equal batches) come in the same sizes step after step; given back here when a tape is
+/// dropped, the next step writes over them instead of allocating them and zeroing them first.
+/// Holds at most its capacity; what would exceed it is freed.
 pub struct Recycler {
     buffers: Mutex<Vec<Vec<f32>>>,
     capacity_bytes: usize,
