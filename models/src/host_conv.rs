@@ -18,7 +18,7 @@
 //!
 //! Weights come as PyTorch stores them, [out, in, k].
 
-use crate::host_gemm::{gemm, multiversioned, KernelLevel};
+use crate::host_gemm::{gemm, multiversioned};
 use crate::host_parts::{self, Recycler};
 use crate::host_winograd::{self, Winograd43, WinogradGradient};
 
@@ -337,8 +337,8 @@ multiversioned! {
 /// [`through_relu`] keeps), [`mask_bytes`] a row, bit t of byte b for channel 8 b + t.
 fn relu_mask(out: &[f32], channels: usize, mask: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
-    if channels.is_multiple_of(8) && crate::host_gemm::kernel_level() != KernelLevel::Portable {
-        // SAFETY: every own kernel level runs on a CPU with AVX2.
+    if avx2_masks::apply(channels) {
+        // SAFETY: `apply` checked that this CPU has AVX2.
         return unsafe { avx2_masks::relu_mask(out, mask) };
     }
     let bytes = mask_bytes(channels);
@@ -355,7 +355,7 @@ fn relu_mask(out: &[f32], channels: usize, mask: &mut [u8]) {
 /// [`through_relu`] with the output's [`relu_mask`] in place of the output.
 fn through_relu_mask(d: &[f32], mask: &[u8], channels: usize, masked: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if channels.is_multiple_of(8) && crate::host_gemm::kernel_level() != KernelLevel::Portable {
+    if avx2_masks::apply(channels) {
         // SAFETY: as in `relu_mask`.
         return unsafe { avx2_masks::through_relu_mask(d, mask, masked) };
     }
@@ -377,6 +377,17 @@ fn through_relu_mask(d: &[f32], mask: &[u8], channels: usize, masked: &mut [f32]
 #[cfg(target_arch = "x86_64")]
 mod avx2_masks {
     use std::arch::x86_64::*;
+
+    use crate::host_gemm::KernelLevel;
+
+    /// Whether these loops serve rows of `channels`: whole bytes, a level above the portable
+    /// one (which tests and times the plain loops) and a CPU with AVX2 (the AVX-512 level
+    /// checks only for AVX-512F).
+    pub fn apply(channels: usize) -> bool {
+        channels.is_multiple_of(8)
+            && crate::host_gemm::kernel_level() != KernelLevel::Portable
+            && is_x86_feature_detected!("avx2")
+    }
 
     /// A byte per eight values: one compare and one movemask.
     #[target_feature(enable = "avx2")]

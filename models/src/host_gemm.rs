@@ -830,6 +830,8 @@ pub(crate) use multiversioned;
 
 #[cfg(test)]
 mod tests {
+    #[cfg(target_arch = "x86_64")]
+    use super::{avx2, Operand};
     use super::{
         gemm, gemm_at_level, gemm_in_parts, gemm_packed, gemm_packed_in_parts,
         gemm_packed_onto_row, supported_kernel_levels, KernelLevel, PackedB,
@@ -971,6 +973,19 @@ mod tests {
             let b = random(&mut rng, k * n);
             let mut buffer = vec![0.0f32; b.len() + 32];
             let aligned = buffer.as_ptr().align_offset(64);
+            // The two placements take the two paths: in place, and copied to a panel.
+            #[cfg(target_arch = "x86_64")]
+            for (at, in_place) in [(aligned, true), (aligned + 1, false)] {
+                let b = Operand::Rows {
+                    b: buffer[at..].as_ptr(),
+                    rsb: n,
+                };
+                assert_eq!(
+                    b.lies_like_a_panel(k, avx2::NR),
+                    in_place,
+                    "k {k} n {n} at {at}"
+                );
+            }
             for level in supported_kernel_levels() {
                 let mut bits = Vec::new();
                 for at in [aligned, aligned + 1] {
